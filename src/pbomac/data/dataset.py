@@ -1,0 +1,164 @@
+"""The multi-task offline dataset: our own on-disk format, written atomically, loaded with validation.
+
+A dataset is one ``.npz`` file. For each task ``k`` it holds the arrays ``task<k>/<field>`` for
+the fields of :class:`TaskData`, and one JSON string ``metadata`` (env id, task parameters,
+behaviour policy, seed, format version).
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pbomac.errors import DatasetError
+from pbomac.io import atomic_path
+
+FORMAT_VERSION = 1
+FIELDS = ("obs", "action", "reward", "next_obs", "terminal", "timeout", "traj_id", "step")
+_DTYPES = {"obs": np.float32, "action": np.float32, "reward": np.float32, "next_obs": np.float32,
+           "terminal": np.bool_, "timeout": np.bool_, "traj_id": np.int32, "step": np.int32}
+
+
+@dataclass(frozen=True)
+class TaskData:
+    """The transitions of one task, in trajectory order.
+
+    ``terminal`` marks a true end of episode (no bootstrapping); ``timeout`` marks the last
+    transition of a trajectory cut by the time limit. ``traj_id`` numbers the trajectories of the
+    task and ``step`` is the index of the transition within its trajectory.
+    """
+
+    obs: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray
+    next_obs: np.ndarray
+    terminal: np.ndarray
+    timeout: np.ndarray
+    traj_id: np.ndarray
+    step: np.ndarray
+
+    def __post_init__(self):
+        for name in FIELDS:
+            object.__setattr__(self, name, np.ascontiguousarray(getattr(self, name), dtype=_DTYPES[name]))
+
+    def __len__(self) -> int:
+        return len(self.reward)
+
+    @property
+    def n_trajectories(self) -> int:
+        return len(np.unique(self.traj_id))
+
+    def trajectory_returns(self) -> np.ndarray:
+        """Undiscounted return of every trajectory, in ``traj_id`` order."""
+        ids, inverse = np.unique(self.traj_id, return_inverse=True)
+        return np.bincount(inverse, weights=self.reward.astype(np.float64), minlength=len(ids))
+
+    def done(self, terminal_at_timeout: bool = False) -> np.ndarray:
+        """The flag used in TD targets: ``terminal``, optionally also at time-outs (the authors' loaders)."""
+        return self.terminal | self.timeout if terminal_at_timeout else self.terminal
+
+
+@dataclass(frozen=True)
+class MultiTaskDataset:
+    """Offline data of several tasks of one benchmark."""
+
+    env: str
+    tasks: dict[int, TaskData]
+    task_params: dict[int, dict] = field(default_factory=dict)
+    behaviour: str = "unknown"
+    seed: int | None = None
+    source: str = ""
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def obs_dim(self) -> int:
+        return next(iter(self.tasks.values())).obs.shape[1]
+
+    @property
+    def act_dim(self) -> int:
+        return next(iter(self.tasks.values())).action.shape[1]
+
+    def subset(self, task_ids) -> "MultiTaskDataset":
+        """The dataset restricted to ``task_ids`` (each must be present)."""
+        missing = [k for k in task_ids if k not in self.tasks]
+        if missing:
+            raise DatasetError(f"{self.source or 'dataset'}: tasks {missing} are missing "
+                               f"(present: {sorted(self.tasks)})")
+        return MultiTaskDataset(self.env, {k: self.tasks[k] for k in task_ids},
+                                {k: self.task_params.get(k, {}) for k in task_ids},
+                                self.behaviour, self.seed, self.source, self.extra)
+
+    def mean_return(self, task_ids=None) -> float:
+        """Mean trajectory return over the given tasks (all by default), each trajectory weighted equally per task."""
+        task_ids = sorted(self.tasks) if task_ids is None else task_ids
+        return float(np.mean([self.tasks[k].trajectory_returns().mean() for k in task_ids]))
+
+    def metadata(self) -> dict:
+        return {"format_version": FORMAT_VERSION, "env": self.env, "tasks": sorted(self.tasks),
+                "task_params": {str(k): v for k, v in self.task_params.items()},
+                "behaviour": self.behaviour, "seed": self.seed, "extra": self.extra}
+
+
+def validate_task(task: TaskData, where: str, obs_dim: int | None = None, act_dim: int | None = None) -> None:
+    """Raise :class:`DatasetError` naming ``where`` if the task's arrays are inconsistent."""
+    n = len(task.reward)
+    if n == 0:
+        raise DatasetError(f"{where}: no transitions")
+    for name in FIELDS:
+        arr = getattr(task, name)
+        if arr.shape[0] != n:
+            raise DatasetError(f"{where}: field {name!r} has {arr.shape[0]} rows, expected {n}")
+    for name, dim in (("obs", obs_dim), ("next_obs", obs_dim), ("action", act_dim)):
+        arr = getattr(task, name)
+        if arr.ndim != 2 or (dim is not None and arr.shape[1] != dim):
+            raise DatasetError(f"{where}: field {name!r} has shape {arr.shape}, expected (N, {dim})")
+    for name in ("obs", "action", "reward", "next_obs"):
+        if not np.all(np.isfinite(getattr(task, name))):
+            raise DatasetError(f"{where}: field {name!r} contains NaN or inf")
+
+
+def save_dataset(dataset: MultiTaskDataset, path: str | Path) -> Path:
+    """Write ``dataset`` to ``path`` (``.npz``) atomically and return the path."""
+    path = Path(path)
+    arrays = {f"task{k}/{name}": getattr(t, name) for k, t in dataset.tasks.items() for name in FIELDS}
+    arrays["metadata"] = np.array(json.dumps(dataset.metadata()))
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, **arrays)
+    return path
+
+
+def load_dataset(path: str | Path, obs_dim: int | None = None, act_dim: int | None = None,
+                 env: str | None = None) -> MultiTaskDataset:
+    """Load and validate a dataset written by :func:`save_dataset`."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: no such dataset file")
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            contents = {key: npz[key] for key in npz.files}
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
+        raise DatasetError(f"{path}: unreadable or truncated dataset ({exc})") from None
+    if "metadata" not in contents:
+        raise DatasetError(f"{path}: not a pbomac dataset (no metadata)")
+    meta = json.loads(str(contents["metadata"]))
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise DatasetError(f"{path}: format version {meta.get('format_version')} is not {FORMAT_VERSION}")
+    if env is not None and meta["env"] != env:
+        raise DatasetError(f"{path}: dataset is for env {meta['env']!r}, not {env!r}")
+    tasks = {}
+    for k in meta["tasks"]:
+        missing = [name for name in FIELDS if f"task{k}/{name}" not in contents]
+        if missing:
+            raise DatasetError(f"{path}: task {k} lacks field(s) {missing}")
+        task = TaskData(**{name: contents[f"task{k}/{name}"] for name in FIELDS})
+        validate_task(task, f"{path} (task {k})", obs_dim, act_dim)
+        tasks[int(k)] = task
+    return MultiTaskDataset(env=meta["env"], tasks=tasks,
+                            task_params={int(k): v for k, v in meta.get("task_params", {}).items()},
+                            behaviour=meta.get("behaviour", "unknown"), seed=meta.get("seed"),
+                            source=str(path), extra=meta.get("extra", {}))

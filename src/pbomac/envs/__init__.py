@@ -1,0 +1,42 @@
+"""Benchmarks as Gymnasium task families, registered as ``pbomac/<id>-v0`` on import."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+
+from pbomac.envs.family import TaskFamily
+from pbomac.envs.point_robot_wind import PointRobotWindEnv, PointRobotWindFamily
+from pbomac.errors import ConfigError
+
+FAMILIES: dict[str, type[TaskFamily]] = {
+    "point-robot-wind": PointRobotWindFamily,
+}
+
+_ENTRY_POINTS = {
+    "point-robot-wind": "pbomac.envs.point_robot_wind:PointRobotWindEnv",
+}
+
+DESCRIPTIONS = {
+    "point-robot-wind": "2-D point robot, fixed goal (1, 0), per-task wind; 20 steps; tasks 0-9 train, 10-14 test",
+}
+
+
+def register_all() -> None:
+    """Register every benchmark with Gymnasium (idempotent)."""
+    for env_id, entry_point in _ENTRY_POINTS.items():
+        gym_id = f"pbomac/{env_id}-v0"
+        if gym_id not in gym.registry:
+            gym.register(id=gym_id, entry_point=entry_point, disable_env_checker=True)
+
+
+def get_family(env_id: str, **options) -> TaskFamily:
+    """The task family of benchmark ``env_id`` with ``options`` overriding its defaults."""
+    if env_id not in FAMILIES:
+        raise ConfigError(f"unknown env {env_id!r}; registered: {', '.join(sorted(FAMILIES))}")
+    return FAMILIES[env_id]().with_options(**options)
+
+
+register_all()
+
+__all__ = ["FAMILIES", "DESCRIPTIONS", "TaskFamily", "PointRobotWindEnv", "PointRobotWindFamily",
+           "get_family", "register_all"]

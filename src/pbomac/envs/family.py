@@ -1,0 +1,71 @@
+"""Task families: a benchmark's tasks, its train/test split, and how to build one task's env."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+
+import gymnasium as gym
+
+from pbomac.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class TaskFamily:
+    """Base of every benchmark's task family.
+
+    Subclasses set ``id`` (the benchmark id; the Gymnasium id is ``pbomac/<id>-v0``),
+    ``n_tasks``, ``n_train`` and ``horizon``, and implement :meth:`env_kwargs` and
+    :meth:`task_params`. By default tasks ``0 .. n_train-1`` meta-train and the rest meta-test;
+    families whose protocol meta-tests on the training tasks set ``test_on_train``.
+    """
+
+    id: str = ""
+    n_tasks: int = 1
+    n_train: int = 1
+    horizon: int = 1
+    test_on_train: bool = False
+
+    def __post_init__(self):
+        if not 1 <= self.n_train <= self.n_tasks:
+            raise ConfigError(f"{self.id}: n_train must be in [1, n_tasks={self.n_tasks}], got {self.n_train}")
+        if not self.test_on_train and self.n_train == self.n_tasks:
+            raise ConfigError(f"{self.id}: no meta-test tasks left (n_train == n_tasks == {self.n_tasks})")
+        train, test = set(self.train_tasks), set(self.test_tasks)
+        if not self.test_on_train:
+            assert not train & test, f"{self.id}: train and test tasks overlap: {sorted(train & test)}"
+
+    @property
+    def gym_id(self) -> str:
+        return f"pbomac/{self.id}-v0"
+
+    @property
+    def train_tasks(self) -> tuple[int, ...]:
+        return tuple(range(self.n_train))
+
+    @property
+    def test_tasks(self) -> tuple[int, ...]:
+        if self.test_on_train:
+            return self.train_tasks
+        return tuple(range(self.n_train, self.n_tasks))
+
+    @property
+    def all_tasks(self) -> tuple[int, ...]:
+        return tuple(sorted(set(self.train_tasks) | set(self.test_tasks)))
+
+    def env_kwargs(self) -> dict:
+        raise NotImplementedError
+
+    def task_params(self, task: int) -> dict:
+        raise NotImplementedError
+
+    def make(self, task: int) -> gym.Env:
+        """Build task ``task``'s environment through Gymnasium."""
+        return gym.make(self.gym_id, task=task, **self.env_kwargs())
+
+    def with_options(self, **options) -> "TaskFamily":
+        """A copy with some fields replaced, e.g. ``n_tasks`` or ``action_scale``."""
+        names = {f.name for f in fields(self)} - {"id"}
+        unknown = set(options) - names
+        if unknown:
+            raise ConfigError(f"{self.id}: unknown env option(s) {sorted(unknown)}; known: {sorted(names)}")
+        return replace(self, **options)
