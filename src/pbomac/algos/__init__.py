@@ -1,0 +1,1 @@
+"""Online RL algorithms used to produce behaviour data (SAC, vectorised over tasks)."""

@@ -1,0 +1,426 @@
+"""PBOMAC: PAC-Bayesian offline meta-RL over TD3+BC agents (THEORY.md sections 1, 2, 5, 6).
+
+The actor and the twin critics each carry a prior ``P`` (a :class:`Gaussian` over weights, the
+mean ``theta_P_bar`` of the hyper-posterior) and per-task posteriors ``Q_i``, stored as one
+stacked :class:`Gaussian` with a leading task axis. One meta-step takes a gradient step on
+
+    J = (1/n) sum_i lhat_i(Q_i) + X*(S) sum_i E_{P~HQ} KL(Q_i||P) / (n m)
+        + beta_t (X*(S)/(n m) + X*(D)/n) (KL(HQ||HP) + ln(2/delta))
+
+jointly in the posteriors and the prior, for the critic at every step and for the actor every
+``policy_freq`` steps (followed by the soft target update). :func:`make_train_fn` compiles many
+meta-steps into one call with ``lax.scan``; :func:`make_adapt_fn` is meta-testing's inner loop
+(Algorithm 2): posteriors of new tasks start at the prior and take ``snap_iter_nums`` steps on
+``lhat(Q_new) + X*(S) E KL(Q_new||P) / m_new`` with the prior held fixed.
+
+Our choices (the paper leaves them open): posteriors start equal to the prior
+(``posterior_init="prior"``); target networks keep only means and are evaluated as mean networks;
+the critic inside the actor loss is the posterior's mean network.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from pbomac.algos import td3bc
+from pbomac.bounds.pac_bayes import expected_kl_posterior_prior, kl_hyper, meta_complexity_coef
+from pbomac.data.dataset import MultiTaskDataset
+from pbomac.nets.gaussian import Gaussian, init_gaussian_mlp, mean_forward, mlp_forward
+
+
+@dataclass(frozen=True)
+class PBOMACConfig:
+    """PBOMAC hyperparameters; defaults follow the authors' code except where noted."""
+
+    hidden: tuple[int, ...] = (256, 256)   # CPU default; the paper's size is (300, 300, 300) (preset)
+    batch_size: int = 256                  # transitions per task per meta-step
+    lr: float = 3e-4                       # Adam learning rate (actor and critic)
+    decay_step: int = 20_000               # lr x0.1 every decay_step meta-steps
+    gamma: float = 0.99                    # discount
+    tau: float = 0.005                     # soft target update rate
+    policy_noise: float = 0.1              # target policy smoothing std, x max_action
+    noise_clip: float = 0.5                # target noise clip, x max_action
+    policy_freq: int = 2                   # actor and target updates every policy_freq critic steps
+    alpha: float = 0.1                     # TD3+BC alpha (the authors' 0.1; TD3+BC's paper uses 2.5)
+    kappa_prior: float = 2000.0            # hyper-prior std kappa_p
+    kappa_post: float = 1e-3               # hyper-posterior std kappa_q
+    delta: float = 0.1                     # confidence parameter of the bound
+    log_var_init_mean: float = -10.0       # initial log-variance ~ N(mean, std^2)
+    log_var_init_std: float = 0.1
+    meta_schedule: tuple[int, ...] = (10_000, 20_000, 40_000)  # beta_t halves at each of these steps
+    posterior_init: str = "prior"          # "prior" (ours: KL starts at 0) or "independent" (authors')
+    x_star_s: float = 1.0                  # fractional chromatic number of the sample graph X*(S)
+    x_star_d: float = 1.0                  # fractional chromatic number of the task graph X*(D)
+    terminal_at_timeout: bool = True       # authors' loaders mark a trajectory's last row terminal
+    snap_iter_nums: int = 20               # meta-test adaptation steps
+    snap_init_steps: int = 600             # environment steps of online adaptation data
+    num_evals: int = 10                    # evaluation episodes per task
+    loss_bound: float = 1.0                # b of the bounded surrogate loss in [0, b] (certificate)
+
+    def __post_init__(self):
+        from pbomac.errors import ConfigError
+
+        if self.posterior_init not in ("prior", "independent"):
+            raise ConfigError(f"posterior_init must be 'prior' or 'independent', got {self.posterior_init!r}")
+        for name in ("batch_size", "policy_freq", "decay_step"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.hidden or min(self.hidden) < 1:
+            raise ConfigError(f"hidden must be a non-empty list of positive widths, got {self.hidden}")
+        if not 0 < self.delta < 1:
+            raise ConfigError(f"delta must be in (0, 1), got {self.delta}")
+        if self.kappa_prior <= 0 or self.kappa_post <= 0:
+            raise ConfigError("kappa_prior and kappa_post must be > 0")
+        if self.snap_iter_nums < 0 or self.num_evals < 1:
+            raise ConfigError("snap_iter_nums must be >= 0 and num_evals >= 1")
+
+
+class TaskArrays(NamedTuple):
+    """A multi-task dataset on device, padded to a common length ``M``: leading axes ``(n, M)``."""
+
+    obs: jax.Array
+    action: jax.Array
+    reward: jax.Array
+    next_obs: jax.Array
+    done: jax.Array
+    size: jax.Array        # (n,) number of real rows per task
+
+
+class ObsStats(NamedTuple):
+    """Per-task observation normalisation ``(s - mean) / std``, shapes ``(n, obs_dim)``."""
+
+    mean: jax.Array
+    std: jax.Array
+
+
+def obs_stats(dataset: MultiTaskDataset, tasks, eps: float = 1e-3) -> ObsStats:
+    """Mean and ``std + eps`` of each task's observations (real rows only)."""
+    mean = np.stack([dataset.tasks[k].obs.mean(0) for k in tasks])
+    std = np.stack([dataset.tasks[k].obs.std(0) + eps for k in tasks])
+    return ObsStats(jnp.asarray(mean, jnp.float32), jnp.asarray(std, jnp.float32))
+
+
+def task_arrays(dataset: MultiTaskDataset, tasks, stats: ObsStats, terminal_at_timeout: bool) -> TaskArrays:
+    """Stack tasks ``tasks`` (normalised by ``stats``) into padded device arrays."""
+    sizes = [len(dataset.tasks[k]) for k in tasks]
+    M = max(sizes)
+
+    def pad(x):
+        return np.concatenate([x, np.zeros((M - len(x),) + x.shape[1:], x.dtype)])
+
+    fields = {"obs": [], "action": [], "reward": [], "next_obs": [], "done": []}
+    for i, k in enumerate(tasks):
+        t = dataset.tasks[k]
+        mean, std = np.asarray(stats.mean[i]), np.asarray(stats.std[i])
+        fields["obs"].append(pad((t.obs - mean) / std))
+        fields["next_obs"].append(pad((t.next_obs - mean) / std))
+        fields["action"].append(pad(t.action))
+        fields["reward"].append(pad(t.reward))
+        fields["done"].append(pad(t.done(terminal_at_timeout).astype(np.float32)))
+    return TaskArrays(**{k: jnp.asarray(np.stack(v), jnp.float32) for k, v in fields.items()},
+                      size=jnp.asarray(sizes, jnp.int32))
+
+
+class AgentState(NamedTuple):
+    """Everything meta-training updates. Posterior and target leaves carry a leading task axis;
+    critic leaves additionally carry the twin axis (size 2) after it."""
+
+    actor_prior: Gaussian
+    actor_post: Gaussian
+    actor_target: list
+    critic_prior: Gaussian
+    critic_post: Gaussian
+    critic_target: list
+    actor_opt: optax.OptState
+    critic_opt: optax.OptState
+    step: jax.Array
+    key: jax.Array
+
+
+def _optimizer(cfg: PBOMACConfig, updates_per_decay: int):
+    schedule = optax.exponential_decay(cfg.lr, transition_steps=updates_per_decay, decay_rate=0.1,
+                                       staircase=True)
+    return optax.adam(schedule)
+
+
+def _stack(tree, n: int):
+    return jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), tree)
+
+
+def _init_nets(key, cfg: PBOMACConfig, obs_dim: int, act_dim: int):
+    ka, kc = jax.random.split(key)
+    lv = (cfg.log_var_init_mean, cfg.log_var_init_std)
+    actor = init_gaussian_mlp(ka, [obs_dim, *cfg.hidden, act_dim], *lv)
+    critic = jax.vmap(lambda k: init_gaussian_mlp(k, [obs_dim + act_dim, *cfg.hidden, 1], *lv))(
+        jax.random.split(kc, 2))
+    return actor, critic
+
+
+def init_state(key, cfg: PBOMACConfig, n_tasks: int, obs_dim: int, act_dim: int) -> AgentState:
+    """Prior from the authors' initialisation; posteriors equal to the prior (or independent draws)."""
+    k_prior, k_post, k_state = jax.random.split(key, 3)
+    actor_prior, critic_prior = _init_nets(k_prior, cfg, obs_dim, act_dim)
+    if cfg.posterior_init == "prior":
+        actor_post, critic_post = _stack(actor_prior, n_tasks), _stack(critic_prior, n_tasks)
+    else:
+        actor_post, critic_post = jax.vmap(lambda k: _init_nets(k, cfg, obs_dim, act_dim))(
+            jax.random.split(k_post, n_tasks))
+    actor_opt = _optimizer(cfg, max(1, cfg.decay_step // cfg.policy_freq)).init((actor_post, actor_prior))
+    critic_opt = _optimizer(cfg, cfg.decay_step).init((critic_post, critic_prior))
+    return AgentState(actor_prior, actor_post, actor_post.mean, critic_prior, critic_post, critic_post.mean,
+                      actor_opt, critic_opt, jnp.zeros((), jnp.int32), k_state)
+
+
+# --------------------------------------------------------------------------------------------
+# forward passes
+
+
+def actor_forward(actor: Gaussian, obs, max_action: float, key=None):
+    """``max_action * tanh(f(s))``, sampled (``key``) or the mean network (``key=None``)."""
+    return max_action * mlp_forward(actor, obs, key, out_act=jnp.tanh)
+
+
+def actor_mean(actor_mean_tree: list, obs, max_action: float):
+    return max_action * mean_forward(actor_mean_tree, obs, out_act=jnp.tanh)
+
+
+def twin_q(critic: Gaussian, obs, action, key=None):
+    """Both critics, shape ``(2, B)``; sampled with ``key``, mean networks without."""
+    x = jnp.concatenate([obs, action], axis=-1)
+    if key is None:
+        return jax.vmap(lambda m: mean_forward(m, x)[..., 0])(critic.mean)
+    return jax.vmap(lambda p, k: mlp_forward(p, x, k)[..., 0])(critic, jax.random.split(key, 2))
+
+
+def twin_q_mean(critic_mean: list, obs, action):
+    x = jnp.concatenate([obs, action], axis=-1)
+    return jax.vmap(lambda m: mean_forward(m, x)[..., 0])(critic_mean)
+
+
+# --------------------------------------------------------------------------------------------
+# objectives
+
+
+def sample_batch(data: TaskArrays, key, batch_size: int) -> TaskArrays:
+    """``batch_size`` rows per task, uniformly from each task's real rows: leading axes ``(n, B)``."""
+    n = data.size.shape[0]
+    u = jax.random.uniform(key, (n, batch_size))
+    idx = jnp.minimum((u * data.size[:, None]).astype(jnp.int32), data.size[:, None] - 1)
+
+    def take(x):
+        return jnp.take_along_axis(x, idx.reshape(idx.shape + (1,) * (x.ndim - 2)), axis=1)
+
+    return TaskArrays(take(data.obs), take(data.action), take(data.reward), take(data.next_obs),
+                      take(data.done), data.size)
+
+
+class Coefs(NamedTuple):
+    """Weights of the complexity terms for ``n`` tasks of ``m`` samples."""
+
+    task: float          # X*(S) / (n m)
+    meta: float          # X*(S)/(n m) + X*(D)/n
+    log_term: float      # ln(2/delta)
+
+
+def complexity_coefs(cfg: PBOMACConfig, n: int, m: int) -> Coefs:
+    return Coefs(cfg.x_star_s / (n * m), meta_complexity_coef(n, m, cfg.x_star_s, cfg.x_star_d),
+                 math.log(2 / cfg.delta))
+
+
+def _complexity(post: Gaussian, prior: Gaussian, cfg: PBOMACConfig, coefs: Coefs, beta, learn_prior: bool):
+    ekl = jax.vmap(expected_kl_posterior_prior, in_axes=(0, 0, None, None, None))(
+        post.mean, post.log_var, prior.mean, prior.log_var, cfg.kappa_post)
+    task_term = coefs.task * jnp.sum(ekl)
+    kl_hq = kl_hyper(prior.mean, prior.log_var, cfg.kappa_prior, cfg.kappa_post)
+    meta_term = beta * coefs.meta * (kl_hq + coefs.log_term) if learn_prior else 0.0
+    return task_term, meta_term, jnp.sum(ekl), kl_hq
+
+
+def critic_objective(critic_post, critic_prior, actor_target, critic_target, batch: TaskArrays, key,
+                     beta, cfg: PBOMACConfig, coefs: Coefs, max_action: float, learn_prior: bool):
+    """``J`` of the critic and its parts."""
+    n = batch.obs.shape[0]
+
+    def task_loss(post, a_targ, c_targ, obs, action, reward, next_obs, done, k):
+        k_noise, k_q = jax.random.split(k)
+        noise = cfg.policy_noise * max_action * jax.random.normal(k_noise, action.shape)
+        next_a = td3bc.target_action(actor_mean(a_targ, next_obs, max_action), noise, max_action,
+                                     cfg.noise_clip * max_action)
+        nq = twin_q_mean(c_targ, next_obs, next_a)
+        y = td3bc.td_target(reward, done, nq[0], nq[1], cfg.gamma)
+        q = twin_q(post, obs, action, k_q)
+        return td3bc.critic_loss(q[0], q[1], y), jnp.mean(q[0])
+
+    losses, q_means = jax.vmap(task_loss)(critic_post, actor_target, critic_target, batch.obs, batch.action,
+                                          batch.reward, batch.next_obs, batch.done,
+                                          jax.random.split(key, n))
+    task_term, meta_term, ekl, kl_hq = _complexity(critic_post, critic_prior, cfg, coefs, beta, learn_prior)
+    loss = jnp.mean(losses)
+    total = loss + task_term + meta_term
+    return total, {"critic_loss": loss, "critic_task_complexity": task_term,
+                   "critic_meta_complexity": meta_term, "critic_kl_tasks": ekl, "critic_kl_hyper": kl_hq,
+                   "q_mean": jnp.mean(q_means)}
+
+
+def actor_objective(actor_post, actor_prior, critic_post, batch: TaskArrays, key, beta, cfg: PBOMACConfig,
+                    coefs: Coefs, max_action: float, learn_prior: bool):
+    """``J`` of the actor and its parts."""
+    n = batch.obs.shape[0]
+
+    def task_loss(post, critic_mean, obs, action, k):
+        pi = actor_forward(post, obs, max_action, k)
+        q = twin_q_mean(critic_mean, obs, pi)[0]
+        return td3bc.actor_loss(pi, action, q, cfg.alpha), jnp.mean(jnp.square(pi - action))
+
+    losses, bc = jax.vmap(task_loss)(actor_post, jax.lax.stop_gradient(critic_post.mean), batch.obs,
+                                     batch.action, jax.random.split(key, n))
+    task_term, meta_term, ekl, kl_hq = _complexity(actor_post, actor_prior, cfg, coefs, beta, learn_prior)
+    loss = jnp.mean(losses)
+    total = loss + task_term + meta_term
+    return total, {"actor_loss": loss, "bc_mse": jnp.mean(bc), "actor_task_complexity": task_term,
+                   "actor_meta_complexity": meta_term, "actor_kl_tasks": ekl, "actor_kl_hyper": kl_hq}
+
+
+def meta_factor(step, schedule: tuple[int, ...]):
+    """``beta_t = 0.5 ** #{s in schedule : step >= s}``."""
+    if not schedule:
+        return jnp.ones(())
+    return 0.5 ** jnp.sum(step >= jnp.asarray(schedule))
+
+
+# --------------------------------------------------------------------------------------------
+# compiled update loops
+
+
+def _soft_update(target, online_mean, tau: float):
+    return jax.tree.map(lambda t, o: (1 - tau) * t + tau * o, target, online_mean)
+
+
+def make_step_fn(cfg: PBOMACConfig, n: int, m: int, max_action: float, learn_prior: bool = True):
+    """One TD3 cycle: ``policy_freq`` critic steps, then one actor step and the target update.
+
+    With ``learn_prior=False`` the prior is held fixed (meta-test adaptation): the optimiser
+    states then cover the posteriors only.
+    """
+    coefs = complexity_coefs(cfg, n, m)
+    actor_tx = _optimizer(cfg, max(1, cfg.decay_step // cfg.policy_freq))
+    critic_tx = _optimizer(cfg, cfg.decay_step)
+    argnums = (0, 1) if learn_prior else 0
+
+    def step_fn(state: AgentState, data: TaskArrays):
+        key, *keys = jax.random.split(state.key, 2 * cfg.policy_freq + 3)
+        beta = meta_factor(state.step, cfg.meta_schedule) if learn_prior else 0.0
+        critic_post, critic_prior, critic_opt = state.critic_post, state.critic_prior, state.critic_opt
+        for j in range(cfg.policy_freq):
+            batch = sample_batch(data, keys[2 * j], cfg.batch_size)
+            (_, c_metrics), grads = jax.value_and_grad(critic_objective, argnums=argnums, has_aux=True)(
+                critic_post, critic_prior, state.actor_target, state.critic_target, batch, keys[2 * j + 1],
+                beta, cfg, coefs, max_action, learn_prior)
+            params = (critic_post, critic_prior) if learn_prior else critic_post
+            updates, critic_opt = critic_tx.update(grads, critic_opt, params)
+            params = optax.apply_updates(params, updates)
+            critic_post, critic_prior = params if learn_prior else (params, critic_prior)
+        (_, a_metrics), grads = jax.value_and_grad(actor_objective, argnums=argnums, has_aux=True)(
+            state.actor_post, state.actor_prior, critic_post, batch, keys[-2], beta, cfg, coefs, max_action,
+            learn_prior)
+        params = (state.actor_post, state.actor_prior) if learn_prior else state.actor_post
+        updates, actor_opt = actor_tx.update(grads, state.actor_opt, params)
+        params = optax.apply_updates(params, updates)
+        actor_post, actor_prior = params if learn_prior else (params, state.actor_prior)
+        new = AgentState(actor_prior, actor_post, _soft_update(state.actor_target, actor_post.mean, cfg.tau),
+                         critic_prior, critic_post, _soft_update(state.critic_target, critic_post.mean, cfg.tau),
+                         actor_opt, critic_opt, state.step + cfg.policy_freq, key)
+        return new, {**c_metrics, **a_metrics, "beta": jnp.asarray(beta, jnp.float32)}
+
+    return step_fn
+
+
+def make_train_fn(cfg: PBOMACConfig, n: int, m: int, max_action: float, steps_per_call: int):
+    """``train(state, data) -> (state, metrics)`` running ``steps_per_call`` meta-steps (critic
+    steps) in one compiled call; metrics are means over the call."""
+    if steps_per_call % cfg.policy_freq:
+        raise ValueError(f"steps_per_call={steps_per_call} must be a multiple of policy_freq={cfg.policy_freq}")
+    step_fn = make_step_fn(cfg, n, m, max_action, learn_prior=True)
+
+    @jax.jit
+    def train(state: AgentState, data: TaskArrays):
+        state, metrics = jax.lax.scan(lambda s, _: step_fn(s, data), state, None,
+                                      length=steps_per_call // cfg.policy_freq)
+        return state, jax.tree.map(jnp.mean, metrics)
+
+    return train
+
+
+def init_adapt_state(state: AgentState, cfg: PBOMACConfig, n_new: int, key) -> AgentState:
+    """Posteriors of ``n_new`` new tasks equal to the prior, fresh optimisers over the posteriors."""
+    actor_post, critic_post = _stack(state.actor_prior, n_new), _stack(state.critic_prior, n_new)
+    actor_opt = _optimizer(cfg, max(1, cfg.decay_step // cfg.policy_freq)).init(actor_post)
+    critic_opt = _optimizer(cfg, cfg.decay_step).init(critic_post)
+    return AgentState(state.actor_prior, actor_post, actor_post.mean, state.critic_prior, critic_post,
+                      critic_post.mean, actor_opt, critic_opt, jnp.zeros((), jnp.int32), key)
+
+
+def make_adapt_fn(cfg: PBOMACConfig, n_new: int, m_new: int, max_action: float):
+    """``adapt(state, data, key) -> adapted`` (Algorithm 2): posteriors for the ``n_new`` tasks of
+    ``data`` start at ``state``'s prior and take ``snap_iter_nums`` critic steps (and the
+    interleaved actor steps) on ``lhat(Q_new) + X*(S) E KL(Q_new||P) / m_new``."""
+    step_fn = make_step_fn(cfg, n_new, m_new, max_action, learn_prior=False)
+    cycles = -(-cfg.snap_iter_nums // cfg.policy_freq)
+
+    @jax.jit
+    def adapt(state: AgentState, data: TaskArrays, key):
+        new = init_adapt_state(state, cfg, n_new, key)
+        new, _ = jax.lax.scan(lambda s, _: step_fn(s, data), new, None, length=cycles)
+        return new
+
+    return adapt
+
+
+def make_mean_policy(actor_post_mean: list, stats: ObsStats, max_action: float):
+    """``policy(obs, index)`` acting with task ``index``'s posterior mean network on normalised
+    observations (one jitted call for all envs)."""
+
+    @jax.jit
+    def act(obs, index):
+        params = jax.tree.map(lambda x: x[index], actor_post_mean)
+        norm = (obs - stats.mean[index]) / stats.std[index]
+        return jax.vmap(lambda p, o: actor_mean(p, o, max_action))(params, norm)
+
+    return lambda obs, index: np.asarray(act(jnp.asarray(obs, jnp.float32), jnp.asarray(index)))
+
+
+def make_surrogate_fn(cfg: PBOMACConfig, max_action: float, mc_samples: int = 4):
+    """``surrogate(state, data, key) -> (n,)``: per task, the mean over its transitions of the
+    bounded surrogate loss ``min((Q1(s,a) - y)^2, b)`` with ``b = loss_bound``, ``Q1 ~ Q_i`` (local
+    reparameterisation, ``mc_samples`` draws) and ``y = r + gamma (1 - done) min_j Q_j,targ(s', pi_targ(s'))``."""
+    b = cfg.loss_bound
+
+    @jax.jit
+    def surrogate(state: AgentState, data: TaskArrays, key):
+        n, M = data.reward.shape
+        mask = (jnp.arange(M)[None, :] < data.size[:, None]).astype(jnp.float32)
+
+        def task(post, a_targ, c_targ, obs, action, reward, next_obs, done, m, k):
+            next_a = actor_mean(a_targ, next_obs, max_action)
+            nq = twin_q_mean(c_targ, next_obs, next_a)
+            y = reward + cfg.gamma * (1.0 - done) * jnp.minimum(nq[0], nq[1])
+            x = jnp.concatenate([obs, action], axis=-1)
+            first = jax.tree.map(lambda leaf: leaf[0], post)
+
+            def one(kk):
+                return jnp.minimum(jnp.square(mlp_forward(first, x, kk)[..., 0] - y), b)
+
+            loss = jnp.mean(jax.vmap(one)(jax.random.split(k, mc_samples)), axis=0)
+            return jnp.sum(loss * m) / jnp.sum(m)
+
+        return jax.vmap(task)(state.critic_post, state.actor_target, state.critic_target, data.obs, data.action,
+                              data.reward, data.next_obs, data.done, mask, jax.random.split(key, n))
+
+    return surrogate

@@ -1,0 +1,183 @@
+"""The ``pbomac`` command line: ``envs``, ``collect``, ``train``, ``evaluate``, ``demo``."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+from pbomac.errors import PbomacError
+
+DEMO_STEPS = 4000
+
+
+def _cache_dir() -> Path:
+    base = os.environ.get("PBOMAC_CACHE") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "pbomac")
+    return Path(base)
+
+
+def format_summary(summary: dict) -> str:
+    """The short results table printed after training or evaluation."""
+    rows = [("meta-test return (tasks " + _span(summary["meta_test"]["tasks"]) + ")",
+             _pm(summary["meta_test"]))]
+    if "meta_train" in summary:
+        rows.append(("meta-train return (tasks " + _span(summary["meta_train"]["tasks"]) + ")",
+                     _pm(summary["meta_train"])))
+    rows += [("behaviour data return (test tasks)", _pm(summary["behaviour"])),
+             ("random policy return (test tasks)", _pm(summary["random"]))]
+    bound = summary["bound"]
+    rows.append(("bound value (Theorem 1)", f"{bound['value']:.4g}"))
+    rows.append(("bound vacuous", "yes" if bound["vacuous"] else "no"))
+    sps = summary.get("throughput", {}).get("steps_per_s")
+    if sps:
+        rows.append(("meta-steps / s", f"{sps:.1f}"))
+    width = max(len(r[0]) for r in rows)
+    lines = [f"PBOMAC on {summary['env']}, seed {summary['seed']}, {summary['steps']} meta-steps"]
+    lines += [f"  {name:<{width}}  {value}" for name, value in rows]
+    if bound.get("assumption"):
+        lines.append(f"  bound assumes {bound['assumption']}")
+    return "\n".join(lines)
+
+
+def _pm(block: dict) -> str:
+    return f"{block['return_mean']:8.3f} ± {block['return_std']:.3f}"
+
+
+def _span(tasks) -> str:
+    tasks = list(tasks)
+    if tasks == list(range(tasks[0], tasks[-1] + 1)) and len(tasks) > 2:
+        return f"{tasks[0]}-{tasks[-1]}"
+    return ",".join(map(str, tasks))
+
+
+# --------------------------------------------------------------------------------------------
+# commands
+
+
+def cmd_envs(args) -> int:
+    from pbomac.envs import DESCRIPTIONS, FAMILIES
+
+    for env_id in FAMILIES:
+        print(f"{env_id:<24} pbomac/{env_id}-v0  {DESCRIPTIONS.get(env_id, '')}")
+    return 0
+
+
+def _collect(env: str, out: Path, seed: int, env_steps: int | None, n_trajectories: int,
+             env_options: dict | None = None, progress: bool = True):
+    from pbomac.data.collect import collect
+    from pbomac.envs import get_family
+
+    family = get_family(env, **(env_options or {}))
+    dataset, report = collect(family, out, seed=seed, env_steps=env_steps, n_trajectories=n_trajectories,
+                              progress=progress, tasks=family.all_tasks)
+    print(f"wrote {out / 'dataset.npz'}: {len(dataset.tasks)} tasks x {n_trajectories} trajectories")
+    print("behaviour return per task (mean ± std over trajectories):")
+    for k, t in dataset.tasks.items():
+        r = t.trajectory_returns()
+        print(f"  task {k:3d}: {r.mean():9.3f} ± {r.std():.3f}")
+    print(f"  all tasks: {dataset.mean_return():9.3f}")
+    return dataset
+
+
+def cmd_collect(args) -> int:
+    _collect(args.env, Path(args.out), args.seed, args.budget, args.trajectories, progress=not args.no_progress)
+    return 0
+
+
+def cmd_train(args) -> int:
+    from pbomac.running.config import resolve
+    from pbomac.running.train import train
+
+    cfg = resolve(args)
+    summary = train(cfg, args.out, progress=not args.no_progress)
+    print(format_summary(summary))
+    print(f"run directory: {args.out}")
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from pbomac.running.train import evaluate_run
+
+    summary = evaluate_run(args.run, adapt=args.adapt, num_evals=args.num_evals, data=args.data)
+    print(format_summary(summary))
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from pbomac.running.config import TrainConfig
+    from pbomac.running.train import train
+
+    data_dir = Path(args.data_cache) if args.data_cache else _cache_dir() / "data" / "point-robot-wind"
+    if (data_dir / "dataset.npz").exists():
+        print(f"using cached expert data {data_dir / 'dataset.npz'}")
+    else:
+        print(f"step 1/2: collecting expert data with per-task SAC into {data_dir}")
+        _collect("point-robot-wind", data_dir, seed=0, env_steps=None, n_trajectories=50,
+                 progress=not args.no_progress)
+    print(f"step 2/2: meta-training PBOMAC for {args.steps} meta-steps into {args.out}")
+    cfg = TrainConfig(env="point-robot-wind", data=str(data_dir), steps=args.steps, seed=args.seed)
+    summary = train(cfg, args.out, progress=not args.no_progress)
+    print(format_summary(summary))
+    print(f"run directory: {args.out} (summary.json, metrics.csv, curve.png, checkpoint.npz)")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from pbomac.running.config import add_config_flags
+
+    parser = argparse.ArgumentParser(prog="pbomac", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("envs", help="list the registered benchmarks")
+    p.set_defaults(fn=cmd_envs)
+
+    p = sub.add_parser("collect", help="train per-task SAC experts and record offline data")
+    p.add_argument("--env", required=True)
+    p.add_argument("--out", required=True, help="output folder (dataset.npz, collect.json)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--budget", type=int, default=None, help="SAC environment steps per task (default: per env)")
+    p.add_argument("--trajectories", type=int, default=50, help="trajectories recorded per task")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(fn=cmd_collect)
+
+    p = sub.add_parser("train", help="meta-train PBOMAC, meta-test it and write a run directory")
+    p.add_argument("--out", required=True, help="run directory (resumed if it holds a checkpoint)")
+    p.add_argument("--config", help="JSON config file (flags override it)")
+    p.add_argument("--no-progress", action="store_true")
+    add_config_flags(p)
+    p.set_defaults(fn=cmd_train)
+
+    p = sub.add_parser("evaluate", help="reload a run's checkpoint and meta-test it again")
+    p.add_argument("run")
+    p.add_argument("--adapt", choices=("offline", "online"), default=None)
+    p.add_argument("--num-evals", type=int, default=None)
+    p.add_argument("--data", default=None, help="dataset path, if it moved since training")
+    p.set_defaults(fn=cmd_evaluate)
+
+    p = sub.add_parser("demo", help="collect expert data (cached), meta-train, meta-test, print a table")
+    p.add_argument("--out", default="runs/demo")
+    p.add_argument("--steps", type=int, default=DEMO_STEPS)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--data-cache", default=None, help="where the expert data is cached")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(fn=cmd_demo)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.fn(args)
+    except PbomacError as exc:
+        print(f"pbomac: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("pbomac: interrupted (a run resumes from its last checkpoint)", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Networks whose weights are mean-field Gaussian distributions."""

@@ -1,0 +1,1 @@
+"""Running experiments: configs, rollouts, training loop, run directories, CLI helpers."""

@@ -1,0 +1,187 @@
+"""Run configuration: frozen dataclasses, JSON files and command-line flags generated from them.
+
+Precedence: dataclass defaults < ``--config FILE`` < command-line flags. The resolved config is
+written into every run directory as ``config.json`` and is enough to rebuild the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from pbomac.algos.pbomac import PBOMACConfig
+from pbomac.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One meta-training run."""
+
+    env: str = "point-robot-wind"          # benchmark id (``pbomac envs`` lists them)
+    env_options: dict = field(default_factory=dict)  # task-family options, e.g. {"action_scale": 0.1}
+    data: str = ""                         # dataset: our .npz / folder, or the authors' goal_idx<k> folder
+    steps: int = 4000                      # meta-steps (critic updates)
+    seed: int = 0                          # seed of initialisation, minibatches and evaluation
+    steps_per_call: int = 250              # meta-steps compiled into one call
+    eval_every: int = 1000                 # meta-steps between evaluations (and checkpoints)
+    adapt: str = "offline"                 # meta-test adaptation data: "offline" (task data) or "online"
+    eval_train_tasks: bool = True          # also meta-test the training tasks (meta-overfitting gap)
+    random_episodes: int = 10              # episodes per task of the uniform random baseline
+    pbomac: PBOMACConfig = field(default_factory=PBOMACConfig)
+
+    def __post_init__(self):
+        if self.steps < 0:
+            raise ConfigError(f"steps must be >= 0, got {self.steps}")
+        pf = self.pbomac.policy_freq
+        for name in ("steps_per_call", "eval_every"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.steps_per_call % pf:
+            raise ConfigError(f"steps_per_call={self.steps_per_call} must be a multiple of policy_freq={pf}")
+        if self.eval_every % self.steps_per_call:
+            raise ConfigError(f"eval_every={self.eval_every} must be a multiple of steps_per_call="
+                              f"{self.steps_per_call}")
+        if self.steps % self.steps_per_call:
+            raise ConfigError(f"steps={self.steps} must be a multiple of steps_per_call={self.steps_per_call}")
+        if self.adapt not in ("offline", "online"):
+            raise ConfigError(f"adapt must be 'offline' or 'online', got {self.adapt!r}")
+
+
+def to_dict(cfg) -> dict:
+    """A JSON-ready dict of a (nested) config dataclass."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def _coerce(cls, name: str, tp, value, where: str):
+    origin = typing.get_origin(tp)
+    try:
+        if dataclasses.is_dataclass(tp):
+            if not isinstance(value, dict):
+                raise TypeError("expected an object")
+            return from_dict(tp, value, f"{where}{name}.")
+        if tp is bool:
+            if not isinstance(value, bool):
+                raise TypeError("expected true or false")
+            return value
+        if tp is int:
+            if isinstance(value, bool) or not isinstance(value, int):
+                if isinstance(value, float) and value.is_integer():
+                    return int(value)
+                raise TypeError("expected an integer")
+            return value
+        if tp is float:
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise TypeError("expected a number")
+            return float(value)
+        if tp is str:
+            if not isinstance(value, str):
+                raise TypeError("expected a string")
+            return value
+        if tp is dict or origin is dict:
+            if not isinstance(value, dict):
+                raise TypeError("expected an object")
+            return dict(value)
+        if origin is tuple:
+            if not isinstance(value, (list, tuple)):
+                raise TypeError("expected a list")
+            (inner, _) = typing.get_args(tp)
+            return tuple(_coerce(cls, name, inner, v, where) for v in value)
+    except TypeError as exc:
+        raise ConfigError(f"config field {where}{name}: {exc}, got {value!r}") from None
+    raise ConfigError(f"config field {where}{name}: unsupported type {tp}")
+
+
+def from_dict(cls, data: dict, where: str = ""):
+    """Build dataclass ``cls`` from ``data``, rejecting unknown keys and wrong types."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"unknown config field(s) {', '.join(where + u for u in unknown)}; "
+                          f"known: {', '.join(sorted(names))}")
+    kwargs = {k: _coerce(cls, k, hints[k], v, where) for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def merge(base: dict, override: dict) -> dict:
+    """Deep merge of nested dicts (``override`` wins)."""
+    out = dict(base)
+    for k, v in override.items():
+        out[k] = merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def load_config_file(path: str | Path) -> dict:
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such config file") from None
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"{path}: invalid JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: a config file holds one JSON object")
+    return data
+
+
+# --------------------------------------------------------------------------------------------
+# command-line flags generated from the dataclasses
+
+_FLAG_FIELDS = {  # TrainConfig fields that get a flag; every PBOMACConfig field gets one too
+    "env", "data", "steps", "seed", "steps_per_call", "eval_every", "adapt", "eval_train_tasks",
+    "random_episodes",
+}
+
+
+def _flag_type(tp):
+    if typing.get_origin(tp) is tuple:
+        inner = typing.get_args(tp)[0]
+        return lambda s: tuple(inner(x) for x in s.split(",") if x.strip())
+    return tp
+
+
+def add_config_flags(parser: argparse.ArgumentParser, skip: set[str] = frozenset()) -> None:
+    """Add one flag per config field (defaults ``None``: unset flags do not override)."""
+    for cls, prefix, names in ((TrainConfig, "", _FLAG_FIELDS), (PBOMACConfig, "pbomac.", None)):
+        hints = typing.get_type_hints(cls)
+        group = parser.add_argument_group("PBOMAC hyperparameters" if prefix else "run")
+        for f in dataclasses.fields(cls):
+            if (names is not None and f.name not in names) or f.name in skip:
+                continue
+            tp = hints[f.name]
+            flag = "--" + f.name.replace("_", "-")
+            dest = prefix + f.name
+            default = f.default if f.default is not dataclasses.MISSING else None
+            if tp is bool:
+                group.add_argument(flag, dest=dest, action=argparse.BooleanOptionalAction, default=None,
+                                   help=f"(default {default})")
+            else:
+                shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
+                group.add_argument(flag, dest=dest, type=_flag_type(tp), default=None, metavar="V",
+                                   help=f"(default {shown})")
+
+
+def resolve(args: argparse.Namespace, base: dict | None = None) -> TrainConfig:
+    """TrainConfig from defaults, ``args.config`` (a JSON file) and the flags set in ``args``."""
+    data = dict(base or {})
+    if getattr(args, "config", None):
+        data = merge(data, load_config_file(args.config))
+    flags: dict = {}
+    for dest, value in vars(args).items():
+        if value is None or not (dest in _FLAG_FIELDS or dest.startswith("pbomac.")):
+            continue
+        if dest.startswith("pbomac."):
+            flags.setdefault("pbomac", {})[dest.split(".", 1)[1]] = value
+        else:
+            flags[dest] = value
+    data = merge(data, flags)
+    return from_dict(TrainConfig, data)
+
+
+def config_from_json(data: dict) -> TrainConfig:
+    return from_dict(TrainConfig, data)
+
