@@ -137,7 +137,7 @@ def test_killed_collection_resumes_from_its_checkpoint(tmp_path):
 
 class _LineEnv(gym.Env):
     """1-D walk ``x' = x + (a - 0.5) + drift`` with ``a`` in the box ``[-0.5, 1.5]``, reward
-    ``-|x' - 3|``; terminates on reaching ``x' >= 3``."""
+    ``-|x' - 1|``; terminates on reaching ``x' >= 1``."""
 
     def __init__(self, task):
         self.task = task
@@ -153,7 +153,7 @@ class _LineEnv(gym.Env):
     def step(self, action):
         assert self.action_space.contains(np.asarray(action, np.float32)), action
         self.x += float(action[0]) - 0.5 + 0.1 * self.task
-        return np.array([self.x]), -abs(self.x - 3.0), self.x >= 3.0, False, {}
+        return np.array([self.x]), -abs(self.x - 1.0), self.x >= 1.0, False, {}
 
 
 @dataclass(frozen=True)
@@ -182,9 +182,11 @@ def test_generic_family_with_termination_and_scaled_actions(tmp_path):
         # every trajectory ends exactly once, by termination or by the horizon, never both
         np.testing.assert_array_equal(task.terminal | task.timeout, last)
         assert not (task.terminal & task.timeout).any()
-        np.testing.assert_array_equal(task.terminal, last & (task.next_obs[:, 0] >= 3.0))
+        np.testing.assert_array_equal(task.terminal, last & (task.next_obs[:, 0] >= 1.0))
         assert task.step.max() < 12
         np.testing.assert_array_equal(task.step[task.timeout], 11)
+    assert any(t.terminal.any() for t in data.tasks.values())
+    assert any(t.timeout.any() for t in data.tasks.values())
     assert report["env_steps_per_task"] == 150
 
 

@@ -166,9 +166,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _enable_compile_cache() -> None:
+    """Keep compiled XLA programs on disk so that later runs of the same config start at once."""
+    import jax
+
+    if os.environ.get("PBOMAC_NO_COMPILE_CACHE"):
+        return
+    jax.config.update("jax_compilation_cache_dir", str(_cache_dir() / "jax"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    _enable_compile_cache()
     try:
         return args.fn(args)
     except PbomacError as exc:

@@ -314,21 +314,30 @@ def make_step_fn(cfg: PBOMACConfig, n: int, m: int, max_action: float, learn_pri
     critic_tx = _optimizer(cfg, cfg.decay_step)
     argnums = (0, 1) if learn_prior else 0
 
+    def critic_step(carry, key, state: AgentState, data: TaskArrays, beta):
+        critic_post, critic_prior, critic_opt, _ = carry
+        k_batch, k_loss = jax.random.split(key)
+        batch = sample_batch(data, k_batch, cfg.batch_size)
+        (_, metrics), grads = jax.value_and_grad(critic_objective, argnums=argnums, has_aux=True)(
+            critic_post, critic_prior, state.actor_target, state.critic_target, batch, k_loss,
+            beta, cfg, coefs, max_action, learn_prior)
+        params = (critic_post, critic_prior) if learn_prior else critic_post
+        updates, critic_opt = critic_tx.update(grads, critic_opt, params)
+        params = optax.apply_updates(params, updates)
+        critic_post, critic_prior = params if learn_prior else (params, critic_prior)
+        return (critic_post, critic_prior, critic_opt, batch), metrics
+
     def step_fn(state: AgentState, data: TaskArrays):
-        key, *keys = jax.random.split(state.key, 2 * cfg.policy_freq + 3)
-        beta = meta_factor(state.step, cfg.meta_schedule) if learn_prior else 0.0
-        critic_post, critic_prior, critic_opt = state.critic_post, state.critic_prior, state.critic_opt
-        for j in range(cfg.policy_freq):
-            batch = sample_batch(data, keys[2 * j], cfg.batch_size)
-            (_, c_metrics), grads = jax.value_and_grad(critic_objective, argnums=argnums, has_aux=True)(
-                critic_post, critic_prior, state.actor_target, state.critic_target, batch, keys[2 * j + 1],
-                beta, cfg, coefs, max_action, learn_prior)
-            params = (critic_post, critic_prior) if learn_prior else critic_post
-            updates, critic_opt = critic_tx.update(grads, critic_opt, params)
-            params = optax.apply_updates(params, updates)
-            critic_post, critic_prior = params if learn_prior else (params, critic_prior)
+        key, k_critic, k_actor = jax.random.split(state.key, 3)
+        beta = meta_factor(state.step, cfg.meta_schedule) if learn_prior else jnp.zeros(())
+        empty = sample_batch(data, k_critic, cfg.batch_size)  # shape template of the carried batch
+        (critic_post, critic_prior, critic_opt, batch), c_metrics = jax.lax.scan(
+            lambda c, k: critic_step(c, k, state, data, beta),
+            (state.critic_post, state.critic_prior, state.critic_opt, empty),
+            jax.random.split(k_critic, cfg.policy_freq))
+        c_metrics = jax.tree.map(lambda x: x[-1], c_metrics)
         (_, a_metrics), grads = jax.value_and_grad(actor_objective, argnums=argnums, has_aux=True)(
-            state.actor_post, state.actor_prior, critic_post, batch, keys[-2], beta, cfg, coefs, max_action,
+            state.actor_post, state.actor_prior, critic_post, batch, k_actor, beta, cfg, coefs, max_action,
             learn_prior)
         params = (state.actor_post, state.actor_prior) if learn_prior else state.actor_post
         updates, actor_opt = actor_tx.update(grads, state.actor_opt, params)

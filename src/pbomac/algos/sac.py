@@ -73,13 +73,16 @@ class SACState:
 # --- networks ----------------------------------------------------------------------------------
 
 def _mlp_init(key, sizes):
-    """Dense layers with PyTorch's default init: ``W, b ~ U(±1/sqrt(fan_in))``."""
-    layers = []
-    for k, (n_in, n_out) in zip(jax.random.split(key, len(sizes) - 1), zip(sizes[:-1], sizes[1:])):
-        kw, kb = jax.random.split(k)
-        bound = 1.0 / math.sqrt(n_in)
-        layers.append({"w": jax.random.uniform(kw, (n_in, n_out), minval=-bound, maxval=bound),
-                       "b": jax.random.uniform(kb, (n_out,), minval=-bound, maxval=bound)})
+    """Dense layers with PyTorch's default init: ``W, b ~ U(±1/sqrt(fan_in))``.
+
+    All weights come from one uniform draw (one RNG call compiles much faster than one per layer)."""
+    dims = list(zip(sizes[:-1], sizes[1:]))
+    u = jax.random.uniform(key, (sum((n_in + 1) * n_out for n_in, n_out in dims),), minval=-1.0, maxval=1.0)
+    layers, start = [], 0
+    for n_in, n_out in dims:
+        block = u[start:start + (n_in + 1) * n_out].reshape(n_in + 1, n_out) / math.sqrt(n_in)
+        layers.append({"w": block[:n_in], "b": block[n_in]})
+        start += (n_in + 1) * n_out
     return layers
 
 
@@ -125,6 +128,7 @@ def _init_task(key, obs_dim, act_dim, config):
     return SACState(params, critic, opt_state, jnp.zeros((), jnp.int32), config)
 
 
+@partial(jax.jit, static_argnums=(1, 2, 3, 4))
 def init(key: jax.Array, n_tasks: int, obs_dim: int, act_dim: int,
          config: SACConfig = SACConfig()) -> SACState:
     """Independently initialised agents for ``n_tasks`` tasks, stacked along a leading axis."""

@@ -40,8 +40,12 @@ REPORT_FILE = "collect.json"
 CHECKPOINT_FILE = "collect_checkpoint.npz"
 
 # Per-family defaults: env steps per task, random warm-up steps per task, SAC hyper-parameters.
+# Point-Robot-Wind (horizon 20): 250 episodes per task; small networks and α_0 = 0.1 (α moves
+# by about lr per Adam step, so from 1.0 it would need ~10^4 steps to reach its working range)
+# give experts near the authors' (stochastic return about -2.3) in about 2 minutes on 2 cores.
 DEFAULT_BUDGETS: dict[str, dict] = {
-    "point-robot-wind": {"env_steps": 3000, "warmup_steps": 400, "config": sac.SACConfig()},
+    "point-robot-wind": {"env_steps": 5000, "warmup_steps": 400,
+                         "config": sac.SACConfig(hidden=(64, 64), init_temperature=0.1)},
 }
 
 
@@ -255,84 +259,86 @@ def collect(family, out_dir, *, seed: int = 0, env_steps: int | None = None, n_t
     fingerprint = json.dumps({"family": family_fields, "tasks": tasks, "seed": seed,
                               "env_steps": n_steps, "envs_per_task": envs_per_task,
                               "warmup_steps": warmup_steps, "config": dataclasses.asdict(config)},
-                             sort_keys=True)
+                             sort_keys=True, default=str)
     behaviour = (f"SAC experts, stochastic policy (per-task SAC with automatic temperature, "
                  f"{n_steps} env steps per task incl. {warmup_steps} random warm-up, "
                  f"hidden {list(config.hidden)})")
 
     envs = _Envs(family, tasks, envs_per_task)
-    n_tasks = len(tasks)
-    key = jax.random.PRNGKey(seed)
-    key, k_init = jax.random.split(key)
-    state = sac.init(k_init, n_tasks, envs.obs_dim, envs.act_dim, config)
-    replay = _Replay(n_tasks, min(config.buffer_size, n_steps), envs.obs_dim, envs.act_dim)
-    rng = np.random.default_rng(seed)
-    iteration, credit, elapsed_before, resumed_from = 0, 0.0, 0.0, None
-    ckpt_path = out_dir / CHECKPOINT_FILE
-    if ckpt_path.exists():
-        state, iteration, credit, key, rng, elapsed_before = _load_checkpoint(
-            ckpt_path, fingerprint, state, replay)
-        resumed_from = iteration * envs_per_task
+    try:
+        n_tasks = len(tasks)
+        key = jax.random.PRNGKey(seed)
+        key, k_init = jax.random.split(key)
+        state = sac.init(k_init, n_tasks, envs.obs_dim, envs.act_dim, config)
+        replay = _Replay(n_tasks, min(config.buffer_size, n_steps), envs.obs_dim, envs.act_dim)
+        rng = np.random.default_rng(seed)
+        iteration, credit, elapsed_before, resumed_from = 0, 0.0, 0.0, None
+        ckpt_path = out_dir / CHECKPOINT_FILE
+        if ckpt_path.exists():
+            state, iteration, credit, key, rng, elapsed_before = _load_checkpoint(
+                ckpt_path, fingerprint, state, replay)
+            resumed_from = iteration * envs_per_task
 
-    # --- training: alternate env steps and SAC updates ---
-    obs = envs.reset(_reset_seeds(seed, 0, iteration, envs.shape))
-    ep_return = np.zeros(envs.shape)
-    ep_length = np.zeros(envs.shape, dtype=int)
-    recent = [deque(maxlen=10) for _ in range(n_tasks)]
-    last_metrics = None
-    bar = tqdm(total=n_steps, initial=iteration * envs_per_task, disable=not progress, unit="step",
-               desc=f"SAC {family.id} ({n_tasks} tasks)")
-    while iteration < n_iters:
-        if iteration * envs_per_task < warmup_steps:
-            actions = rng.uniform(-1.0, 1.0, (*envs.shape, envs.act_dim))
-        else:
-            key, k_act = jax.random.split(key)
-            actions = np.asarray(sac.act(state.params, obs, k_act, deterministic=False))
-        for e in range(envs_per_task):
-            step = {k: np.zeros(replay.data[k].shape[:1] + replay.data[k].shape[2:], np.float32)
-                    for k in _Replay.FIELDS}
-            for t in range(n_tasks):
-                ep_length[t, e] += 1
-                next_obs, reward, term, trunc, _ = envs.step(t, e, actions[t, e], ep_length[t, e])
-                step["obs"][t], step["action"][t], step["reward"][t] = obs[t, e], actions[t, e], reward
-                step["next_obs"][t], step["done"][t] = next_obs, float(term)
-                ep_return[t, e] += reward
-                obs[t, e] = next_obs
-                if term or trunc:
-                    recent[t].append(ep_return[t, e])
-                    ep_return[t, e], ep_length[t, e] = 0.0, 0
-                    obs[t, e] = envs.reset_one(t, e)
-            replay.add(**step)
-        iteration += 1
+        # --- training: alternate env steps and SAC updates ---
+        obs = envs.reset(_reset_seeds(seed, 0, iteration, envs.shape))
+        ep_return = np.zeros(envs.shape)
+        ep_length = np.zeros(envs.shape, dtype=int)
+        recent = [deque(maxlen=10) for _ in range(n_tasks)]
+        last_metrics = None
+        bar = tqdm(total=n_steps, initial=iteration * envs_per_task, disable=not progress, unit="step",
+                   desc=f"SAC {family.id} ({n_tasks} tasks)")
+        while iteration < n_iters:
+            if iteration * envs_per_task < warmup_steps:
+                actions = rng.uniform(-1.0, 1.0, (*envs.shape, envs.act_dim))
+            else:
+                key, k_act = jax.random.split(key)
+                actions = np.asarray(sac.act(state.params, obs, k_act, deterministic=False))
+            for e in range(envs_per_task):
+                step = {k: np.zeros(replay.data[k].shape[:1] + replay.data[k].shape[2:], np.float32)
+                        for k in _Replay.FIELDS}
+                for t in range(n_tasks):
+                    ep_length[t, e] += 1
+                    next_obs, reward, term, trunc, _ = envs.step(t, e, actions[t, e], ep_length[t, e])
+                    step["obs"][t], step["action"][t], step["reward"][t] = obs[t, e], actions[t, e], reward
+                    step["next_obs"][t], step["done"][t] = next_obs, float(term)
+                    ep_return[t, e] += reward
+                    obs[t, e] = next_obs
+                    if term or trunc:
+                        recent[t].append(ep_return[t, e])
+                        ep_return[t, e], ep_length[t, e] = 0.0, 0
+                        obs[t, e] = envs.reset_one(t, e)
+                replay.add(**step)
+            iteration += 1
 
-        if iteration * envs_per_task >= warmup_steps and replay.size >= config.batch_size:
-            credit += envs_per_task * config.updates_per_step
-            while credit >= config.updates_per_call:
-                batch = replay.sample(rng, config.updates_per_call, config.batch_size)
-                key, k_upd = jax.random.split(key)
-                state, last_metrics = sac.update(state, batch, k_upd)
-                credit -= config.updates_per_call
+            if iteration * envs_per_task >= warmup_steps and replay.size >= config.batch_size:
+                credit += envs_per_task * config.updates_per_step
+                while credit >= config.updates_per_call:
+                    batch = replay.sample(rng, config.updates_per_call, config.batch_size)
+                    key, k_upd = jax.random.split(key)
+                    state, last_metrics = sac.update(state, batch, k_upd)
+                    credit -= config.updates_per_call
 
-        if iteration % ckpt_every == 0 or iteration == n_iters:
-            _save_checkpoint(ckpt_path, fingerprint, state, replay, iteration, credit, key, rng,
-                             elapsed_before + time.perf_counter() - start)
-        bar.update(envs_per_task)
-        if iteration % 20 == 0 or iteration == n_iters:
-            postfix = {}
-            if all(recent):
-                postfix["return"] = f"{np.mean([np.mean(r) for r in recent]):.2f}"
-            if last_metrics is not None:
-                postfix["alpha"] = f"{float(np.mean(last_metrics['alpha'])):.3f}"
-            bar.set_postfix(postfix)
-        if callback is not None:
-            callback(iteration * envs_per_task)
-    bar.close()
-    train_time = time.perf_counter() - start
+            if iteration % ckpt_every == 0 or iteration == n_iters:
+                _save_checkpoint(ckpt_path, fingerprint, state, replay, iteration, credit, key, rng,
+                                 elapsed_before + time.perf_counter() - start)
+            bar.update(envs_per_task)
+            if iteration % 20 == 0 or iteration == n_iters:
+                postfix = {}
+                if all(recent):
+                    postfix["return"] = f"{np.mean([np.mean(r) for r in recent]):.2f}"
+                if last_metrics is not None:
+                    postfix["alpha"] = f"{float(np.mean(last_metrics['alpha'])):.3f}"
+                bar.set_postfix(postfix)
+            if callback is not None:
+                callback(iteration * envs_per_task)
+        bar.close()
+        train_time = time.perf_counter() - start
 
-    # --- recording: full episodes of the stochastic policies ---
-    key, k_rec = jax.random.split(key)
-    records = _record(envs, state.params, k_rec, n_trajectories, _reset_seeds(seed, 1, 0, envs.shape))
-    envs.close()
+        # --- recording: full episodes of the stochastic policies ---
+        key, k_rec = jax.random.split(key)
+        records = _record(envs, state.params, k_rec, n_trajectories, _reset_seeds(seed, 1, 0, envs.shape))
+    finally:
+        envs.close()
     path = out_dir / DATASET_FILE
     extra = {"collector": "pbomac.data.collect", "env_steps_per_task": n_steps,
              "warmup_steps": warmup_steps, "envs_per_task": envs_per_task, "stochastic_policy": True,

@@ -1,0 +1,133 @@
+"""Run directories: training, summary, checkpoint round trip, resume, evaluate, CLI."""
+
+import csv
+import json
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from pbomac.algos import pbomac as pb
+from pbomac.running.checkpoint import load_checkpoint, save_checkpoint
+from pbomac.running.config import TrainConfig
+from pbomac.running.train import evaluate_run, load_run, train
+
+TINY = dict(steps_per_call=50, eval_every=50, random_episodes=2,
+            pbomac=pb.PBOMACConfig(hidden=(16, 16), batch_size=32, num_evals=2, snap_iter_nums=4))
+TRAIN_COLUMNS = ("critic_loss", "actor_loss", "critic_task_complexity", "critic_meta_complexity",
+                 "actor_task_complexity", "actor_meta_complexity", "q_mean", "meta_test_return")
+
+
+def tiny_config(data, steps=100, **kw):
+    return TrainConfig(env="point-robot-wind", data=str(data), steps=steps, **{"seed": 0, **TINY, **kw})
+
+
+def read_metrics(run):
+    with open(run / "metrics.csv") as fh:
+        return list(csv.DictReader(fh))
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory, scripted_data_path):
+    run = tmp_path_factory.mktemp("runs") / "tiny"
+    summary = train(tiny_config(scripted_data_path), run, progress=False)
+    return run, summary
+
+
+def test_run_directory_contents(tiny_run):
+    run, summary = tiny_run
+    for name in ("config.json", "metrics.csv", "checkpoint.npz", "curve.png", "summary.json"):
+        assert (run / name).is_file(), name
+    on_disk = json.loads((run / "summary.json").read_text())
+    assert on_disk == json.loads(json.dumps(summary))
+    for key in ("env", "seed", "steps"):
+        assert key in on_disk
+    assert on_disk["steps"] == 100
+    for block in ("meta_test", "meta_train", "random"):
+        assert np.isfinite(on_disk[block]["return_mean"]) and np.isfinite(on_disk[block]["return_std"])
+    assert np.isfinite(on_disk["behaviour"]["return_mean"])
+    bound = on_disk["bound"]
+    assert set(bound["terms"]) == {"empirical", "task_complexity", "sample_complexity", "confidence"}
+    assert bound["value"] == pytest.approx(sum(bound["terms"].values()))
+    assert isinstance(bound["vacuous"], bool) and "X*(S) = X*(D) = 1" in bound["assumption"]
+    assert on_disk["throughput"]["steps_per_s"] > 0
+    rows = read_metrics(run)
+    assert [int(float(r["step"])) for r in rows] == [50, 100]
+    assert all(r[c] != "" for r in rows for c in TRAIN_COLUMNS)
+    config = json.loads((run / "config.json").read_text())
+    assert config["pbomac"]["hidden"] == [16, 16] and config["steps"] == 100
+
+
+def test_checkpoint_round_trip(tmp_path):
+    state = pb.init_state(jax.random.PRNGKey(5), TINY["pbomac"], 3, 2, 2)
+    save_checkpoint(tmp_path / "c.npz", state, {"step": 7})
+    template = pb.init_state(jax.random.PRNGKey(0), TINY["pbomac"], 3, 2, 2)
+    back, meta = load_checkpoint(tmp_path / "c.npz", template)
+    assert meta["step"] == 7
+    assert jax.tree.structure(back) == jax.tree.structure(state)
+    for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(state)):
+        assert a.dtype == b.dtype and np.array_equal(a, b)
+
+
+def test_resume_matches_uninterrupted_run(tmp_path, tiny_run, scripted_data_path):
+    run_full, _ = tiny_run
+    run = tmp_path / "resumed"
+    train(tiny_config(scripted_data_path, steps=50), run, progress=False)   # "killed" after step 50
+    train(tiny_config(scripted_data_path, steps=100), run, progress=False)  # resumes
+    full, resumed = read_metrics(run_full), read_metrics(run)
+    assert len(full) == len(resumed) == 2
+    for a, b in zip(full, resumed):
+        for c in TRAIN_COLUMNS:
+            assert float(a[c]) == pytest.approx(float(b[c]), rel=1e-6), c
+    _, s_full, _ = load_run(run_full)
+    _, s_res, _ = load_run(run)
+    for a, b in zip(jax.tree.leaves(s_full), jax.tree.leaves(s_res)):
+        assert np.allclose(a, b, rtol=1e-6, atol=1e-7)
+
+
+def test_resume_refuses_a_different_config(tmp_path, scripted_data_path):
+    from pbomac.errors import RunDirError
+
+    run = tmp_path / "r"
+    train(tiny_config(scripted_data_path, steps=50), run, progress=False)
+    with pytest.raises(RunDirError, match="different config"):
+        train(tiny_config(scripted_data_path, steps=100, seed=1), run, progress=False)
+
+
+def test_evaluate_reloads_the_checkpoint(tiny_run):
+    run, summary = tiny_run
+    again = evaluate_run(run)
+    assert again["meta_test"]["return_mean"] == pytest.approx(summary["meta_test"]["return_mean"], abs=1e-5)
+    assert again["bound"]["value"] == pytest.approx(summary["bound"]["value"], rel=1e-5)
+
+
+def _cli(*args, timeout=600):
+    return subprocess.run([sys.executable, "-m", "pbomac.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_cli_train_and_evaluate(tmp_path, scripted_data_path):
+    run = tmp_path / "cli"
+    proc = _cli("train", "--env", "point-robot-wind", "--data", str(scripted_data_path.parent), "--out", str(run),
+                "--steps", "100", "--steps-per-call", "50", "--eval-every", "50", "--hidden", "16,16",
+                "--batch-size", "32", "--num-evals", "2", "--snap-iter-nums", "4", "--random-episodes", "2",
+                "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    assert "meta-test return" in proc.stdout and "bound vacuous" in proc.stdout
+    assert json.loads((run / "summary.json").read_text())["steps"] == 100
+    proc = _cli("evaluate", str(run))
+    assert proc.returncode == 0, proc.stderr
+    assert "meta-test return" in proc.stdout
+    assert "point-robot-wind" in _cli("envs").stdout
+
+
+def test_cli_bad_config_is_one_line(tmp_path, scripted_data_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"pbomac": {"hiden": [8]}}))
+    proc = _cli("train", "--data", str(scripted_data_path), "--out", str(tmp_path / "x"), "--config", str(bad))
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0 and "pbomac.hiden" in proc.stderr, proc.stderr
+    proc = _cli("evaluate", str(tmp_path / "nothing"))
+    assert proc.returncode == 2 and "not a run directory" in proc.stderr
