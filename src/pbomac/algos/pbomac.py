@@ -39,7 +39,7 @@ from pbomac.nets.gaussian import Gaussian, init_gaussian_mlp, mean_forward, mlp_
 class PBOMACConfig:
     """PBOMAC hyperparameters; defaults follow the authors' code except where noted."""
 
-    hidden: tuple[int, ...] = (256, 256)   # CPU default; the paper's size is (300, 300, 300) (preset)
+    hidden: tuple[int, ...] = (64, 64)     # CPU default; the paper's size is (300, 300, 300) (preset)
     batch_size: int = 256                  # transitions per task per meta-step
     lr: float = 3e-4                       # Adam learning rate (actor and critic)
     decay_step: int = 20_000               # lr x0.1 every decay_step meta-steps
