@@ -28,3 +28,17 @@ def test_default_budget_reaches_the_authors_data_return(tmp_path):
     s = train(cfg, tmp_path / "run", progress=False)
     assert s["meta_test"]["return_mean"] >= s["behaviour"]["return_mean"], s["meta_test"]
     assert s["meta_test"]["return_mean"] > s["random"]["return_mean"] + 20
+
+
+@pytest.mark.slow
+def test_default_budget_beats_data_from_pbomac_collect(tmp_path):
+    """The same check on our own expert data: `pbomac collect`'s default budget, then the CPU default."""
+    from pbomac.data.collect import collect
+    from pbomac.envs import get_family
+
+    family = get_family("point-robot-wind")
+    collect(family, tmp_path / "data", seed=1, progress=False, tasks=family.all_tasks)
+    cfg = TrainConfig(env="point-robot-wind", data=str(tmp_path / "data"), seed=1)
+    s = train(cfg, tmp_path / "run", progress=False)
+    assert s["meta_test"]["return_mean"] >= s["behaviour"]["return_mean"], (s["meta_test"], s["behaviour"])
+    assert s["meta_test"]["return_mean"] > s["random"]["return_mean"] + 20

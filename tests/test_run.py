@@ -54,8 +54,9 @@ def test_run_directory_contents(tiny_run):
     assert isinstance(bound["vacuous"], bool) and "X*(S) = X*(D) = 1" in bound["assumption"]
     assert on_disk["throughput"]["steps_per_s"] > 0
     rows = read_metrics(run)
-    assert [int(float(r["step"])) for r in rows] == [50, 100]
-    assert all(r[c] != "" for r in rows for c in TRAIN_COLUMNS)
+    assert [int(float(r["step"])) for r in rows] == [0, 50, 100]
+    assert rows[0]["meta_test_return"] != "" and rows[0]["critic_loss"] == ""
+    assert all(r[c] != "" for r in rows[1:] for c in TRAIN_COLUMNS)
     config = json.loads((run / "config.json").read_text())
     assert config["pbomac"]["hidden"] == [16, 16] and config["steps"] == 100
 
@@ -77,8 +78,8 @@ def test_resume_matches_uninterrupted_run(tmp_path, tiny_run, scripted_data_path
     train(tiny_config(scripted_data_path, steps=50), run, progress=False)   # "killed" after step 50
     train(tiny_config(scripted_data_path, steps=100), run, progress=False)  # resumes
     full, resumed = read_metrics(run_full), read_metrics(run)
-    assert len(full) == len(resumed) == 2
-    for a, b in zip(full, resumed):
+    assert len(full) == len(resumed) == 3
+    for a, b in zip(full[1:], resumed[1:]):
         for c in TRAIN_COLUMNS:
             assert float(a[c]) == pytest.approx(float(b[c]), rel=1e-6), c
     _, s_full, _ = load_run(run_full)
@@ -131,3 +132,18 @@ def test_cli_bad_config_is_one_line(tmp_path, scripted_data_path):
     assert proc.stderr.strip().count("\n") == 0 and "pbomac.hiden" in proc.stderr, proc.stderr
     proc = _cli("evaluate", str(tmp_path / "nothing"))
     assert proc.returncode == 2 and "not a run directory" in proc.stderr
+
+
+def test_online_adaptation(tiny_run):
+    """--adapt online: the prior's mean policy collects snap_init_steps steps per test task."""
+    from pbomac.running.train import meta_test
+
+    run, _ = tiny_run
+    setup, state, _ = load_run(run)
+    returns, adapted, stats, data = meta_test(setup, state, setup.family.test_tasks, jax.random.PRNGKey(0),
+                                              adapt="online", num_evals=2)
+    assert returns.shape == (5, 2) and np.isfinite(returns).all()
+    assert data.reward.shape == (5, 600)  # 30 episodes of 20 steps
+    assert np.allclose(stats.mean, setup.prior_stats.mean)
+    summary = evaluate_run(run, adapt="online", num_evals=2)
+    assert summary["meta_test"]["adapt"] == "online"

@@ -253,6 +253,13 @@ def _mean(x) -> float:
     return float(np.mean(x))
 
 
+def _eval_values(ev: dict) -> dict:
+    values = {"meta_test_return": _mean(ev["meta_test"][0])}
+    if "meta_train" in ev:
+        values.update(meta_train_return=_mean(ev["meta_train"]), train_posterior_return=_mean(ev["train_posterior"]))
+    return values
+
+
 def train(cfg: TrainConfig, out: str | Path, progress: bool = True, setup: Setup | None = None,
           log=print) -> dict:
     """Meta-train into run directory ``out`` (resuming from its checkpoint), meta-test, and
@@ -281,6 +288,8 @@ def train(cfg: TrainConfig, out: str | Path, progress: bool = True, setup: Setup
     bar = tqdm(total=cfg.steps, initial=start, disable=not progress, unit="step", dynamic_ncols=True,
                desc=f"PBOMAC {cfg.env}")
     step = start
+    if start == 0 and cfg.steps > 0 and not metrics.rows:  # the curve starts at the untrained prior
+        metrics.append({"step": 0, **_eval_values(evaluate_state(setup, state, _eval_key(cfg, 0)))})
     while step < cfg.steps:
         t0 = time.perf_counter()
         state, call_metrics = train_fn(state, train_data)
@@ -295,11 +304,7 @@ def train(cfg: TrainConfig, out: str | Path, progress: bool = True, setup: Setup
         metrics.append(row)
         bar.update(cfg.steps_per_call)
         if step % cfg.eval_every == 0 or step >= cfg.steps:
-            ev = evaluate_state(setup, state, _eval_key(cfg, step))
-            values = {"meta_test_return": _mean(ev["meta_test"][0])}
-            if "meta_train" in ev:
-                values.update(meta_train_return=_mean(ev["meta_train"]),
-                              train_posterior_return=_mean(ev["train_posterior"]))
+            values = _eval_values(evaluate_state(setup, state, _eval_key(cfg, step)))
             metrics.update_last(values)
             bar.set_postfix({k.replace("_return", ""): f"{v:.2f}" for k, v in values.items()})
             metrics.write()
