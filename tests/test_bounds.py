@@ -7,7 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pbomac.bounds.pac_bayes import expected_kl_posterior_prior, kl_hyper, meta_complexity_coef, theorem1
+from pbomac.bounds.pac_bayes import (expected_kl_posterior_prior, kl_hyper, meta_complexity_coef, theorem1,
+                                     tightened_theorem1)
 
 
 def _diag_kl(mu_q, lv_q, mu_p, lv_p):
@@ -86,3 +87,18 @@ def test_kl_terms_are_jittable_and_differentiable():
     prior = {"w": jnp.zeros(3)}
     g = jax.grad(lambda m: kl_hyper({"w": m}, prior, 2.0, 0.1))(jnp.ones(3))
     assert np.allclose(g, 1 / 4.0)
+
+
+def test_tightened_bound_is_the_grid_minimum():
+    kl, ekl, n, m, delta, b, xs, xd, G = 30.0, 200.0, 10, 1000, 0.1, 1.0, 20.0, 1.0, 16
+    t = tightened_theorem1(0.1, kl, ekl, n, m, delta, b, xs, xd, G)
+    log = math.log(2 * G / delta)
+    for name, kl_log, W, K in (("task_complexity", kl + log, xd, n), ("sample_complexity", kl + ekl + log, xs, n * m)):
+        grid = [K / W * 2.0 ** (g - G // 2) for g in range(G)]
+        best = min(kl_log / lam + lam * W * b**2 / (8 * K) for lam in grid)
+        assert t["terms"][name] == pytest.approx(best)
+        # never below the continuous optimum sqrt(W (KL + log) (b-a)^2 / (2K))
+        assert t["terms"][name] >= math.sqrt(W * kl_log * b**2 / (2 * K)) * (1 - 1e-12)
+    assert t["terms"]["value"] == pytest.approx(0.1 + t["terms"]["task_complexity"] + t["terms"]["sample_complexity"])
+    # with many samples the tightened form beats the paper's constant (b-a)^2/4
+    assert t["terms"]["value"] < theorem1(0.1, kl, ekl, n, m, delta, b, xs, xd)["value"]

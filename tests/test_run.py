@@ -51,7 +51,10 @@ def test_run_directory_contents(tiny_run):
     bound = on_disk["bound"]
     assert set(bound["terms"]) == {"empirical", "task_complexity", "sample_complexity", "confidence"}
     assert bound["value"] == pytest.approx(sum(bound["terms"].values()))
-    assert isinstance(bound["vacuous"], bool) and "X*(S) = X*(D) = 1" in bound["assumption"]
+    assert isinstance(bound["vacuous"], bool)
+    assert bound["x_star_s"] == 20 and bound["x_star_d"] == 1  # whole 20-step trajectories are cliques
+    assert bound["tightened"]["value"] == pytest.approx(sum(bound["tightened"]["terms"].values()))
+    assert on_disk["objective"] == {"sampler": "uniform", "x_star_s": 1.0, "x_star_d": 1.0}
     assert on_disk["throughput"]["steps_per_s"] > 0
     rows = read_metrics(run)
     assert [int(float(r["step"])) for r in rows] == [0, 50, 100]
@@ -147,3 +150,48 @@ def test_online_adaptation(tiny_run):
     assert np.allclose(stats.mean, setup.prior_stats.mean)
     summary = evaluate_run(run, adapt="online", num_evals=2)
     assert summary["meta_test"]["adapt"] == "online"
+
+
+def test_certificate_kl_terms_match_numpy(tiny_run):
+    """The certificate's KL terms against an independent NumPy evaluation of the closed forms."""
+    from pbomac.running.certificate import certificate
+    from pbomac.running.train import meta_test
+
+    run, _ = tiny_run
+    setup, state, _ = load_run(run)
+    cfg = setup.cfg.pbomac
+    _, adapted, _, data = meta_test(setup, state, setup.family.test_tasks, jax.random.PRNGKey(0), num_evals=1)
+    cert = certificate(setup, state, adapted, data, jax.random.PRNGKey(1), window=0)
+    assert cert["x_star_s"] == 1.0  # k = 0: transitions i.i.d.
+    flat = lambda tree: np.concatenate([np.asarray(x, np.float64).ravel() for x in jax.tree.leaves(tree)])  # noqa: E731
+    mu_p, lv_p = flat(state.critic_prior.mean), flat(state.critic_prior.log_var)
+    kp, kq = cfg.kappa_prior, cfg.kappa_post
+    D = 2 * mu_p.size
+    kl_hq = (np.sum(mu_p**2) + np.sum(lv_p**2) + D * kq**2) / (2 * kp**2) + D * np.log(kp / kq) - D / 2
+    assert cert["kl_hyper"] == pytest.approx(kl_hq, rel=1e-5)
+    ekl = 0.0
+    for i in range(len(setup.family.train_tasks)):
+        mu_i = flat(jax.tree.map(lambda x: x[i], state.critic_post.mean))
+        lv_i = flat(jax.tree.map(lambda x: x[i], state.critic_post.log_var))
+        ekl += 0.5 * np.sum(lv_p - lv_i - 1 + (np.exp(lv_i) + (mu_i - mu_p) ** 2 + kq**2) * np.exp(-lv_p + kq**2 / 2))
+    assert cert["kl_tasks_sum"] == pytest.approx(ekl, rel=1e-4)
+    assert 0 <= cert["terms"]["empirical"] <= cfg.loss_bound and 0 <= cert["meta_test_surrogate"] <= cfg.loss_bound
+
+
+def test_cli_certify(tiny_run):
+    run, _ = tiny_run
+    proc = _cli("certify", str(run), "--window", "4")
+    assert proc.returncode == 0, proc.stderr
+    cert = json.loads((run / "certificate.json").read_text())
+    assert cert["x_star_s"] == 5 and cert["sample_graph"]["window"] == 4
+    for word in ("task_complexity", "sample_complexity", "tightened", "vacuous", "meta-test"):
+        assert word in proc.stdout
+
+
+def test_dgod_sampler_trains_with_graph_x_star(tmp_path, scripted_data_path):
+    cfg = tiny_config(scripted_data_path, steps=50, eval_train_tasks=False,
+                      pbomac=pb.PBOMACConfig(hidden=(16, 16), batch_size=32, num_evals=2, snap_iter_nums=4,
+                                             sampler="dgod", dgod_window=3))
+    s = train(cfg, tmp_path / "dgod", progress=False)
+    assert s["objective"] == {"sampler": "dgod", "x_star_s": 4.0, "x_star_d": 1.0}
+    assert np.isfinite(s["meta_test"]["return_mean"])

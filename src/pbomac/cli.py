@@ -105,6 +105,47 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def format_certificate(cert: dict) -> str:
+    """Every term of the certificate, the paper's form beside the tightened one."""
+    paper, tight = cert["terms"], cert["tightened"]["terms"]
+    lines = [f"Theorem-1 certificate ({cert['loss']})",
+             f"  n = {cert['n']} tasks, m = {cert['m']} samples per task, delta = {cert['delta']}",
+             f"  {cert['assumption']}",
+             f"  KL(HQ||HP) = {cert['kl_hyper']:.6g}, sum_i E KL(Q_i||P) = {cert['kl_tasks_sum']:.6g}",
+             f"  {'term':<22} {'paper form':>14} {'tightened':>14}"]
+    for name in ("empirical", "task_complexity", "sample_complexity", "confidence"):
+        a = f"{paper[name]:.6g}" if name in paper else "-"
+        b = f"{tight[name]:.6g}" if name in tight else "(in levels)"
+        lines.append(f"  {name:<22} {a:>14} {b:>14}")
+    lines.append(f"  {'bound':<22} {cert['value']:>14.6g} {cert['tightened']['value']:>14.6g}")
+    lines.append(f"  {'vacuous (> b - a)':<22} {str(cert['vacuous']):>14} {str(cert['tightened']['vacuous']):>14}")
+    lines.append(f"  surrogate loss measured on the meta-test tasks after adaptation: "
+                 f"{cert['meta_test_surrogate']:.6g}")
+    return "\n".join(lines)
+
+
+def cmd_certify(args) -> int:
+    import jax
+
+    from pbomac.io import write_json
+    from pbomac.running.certificate import certificate
+    from pbomac.running.train import load_run, meta_test
+
+    setup, state, _ = load_run(args.run, args.data)
+    key = jax.random.fold_in(jax.random.PRNGKey(setup.cfg.seed + 4), int(state.step))
+    k_adapt, k_cert = jax.random.split(key)
+    _, adapted, _, test_data = meta_test(setup, state, setup.family.test_tasks, k_adapt, num_evals=1)
+    window = None if args.window is not None and args.window < 0 else args.window
+    cert = certificate(setup, state, adapted, test_data, k_cert, window=False if args.window is None else window,
+                       delta=args.delta, grid_size=args.grid_size)
+    cert["run"] = str(args.run)
+    cert["steps"] = int(state.step)
+    write_json(Path(args.run) / "certificate.json", cert)
+    print(format_certificate(cert))
+    print(f"wrote {Path(args.run) / 'certificate.json'}")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from pbomac.running.config import TrainConfig
     from pbomac.running.train import train
@@ -155,6 +196,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-evals", type=int, default=None)
     p.add_argument("--data", default=None, help="dataset path, if it moved since training")
     p.set_defaults(fn=cmd_evaluate)
+
+    p = sub.add_parser("certify", help="evaluate Theorem 1 for a trained run and write certificate.json")
+    p.add_argument("run")
+    p.add_argument("--window", type=int, default=None,
+                   help="k of the dependency window (-1: whole trajectories; default: the run's dgod_window)")
+    p.add_argument("--delta", type=float, default=None, help="confidence parameter (default: the run's)")
+    p.add_argument("--grid-size", type=int, default=32, help="lambda grid of the tightened bound")
+    p.add_argument("--data", default=None, help="dataset path, if it moved since training")
+    p.set_defaults(fn=cmd_certify)
 
     p = sub.add_parser("demo", help="collect expert data (cached), meta-train, meta-test, print a table")
     p.add_argument("--out", default="runs/demo")

@@ -32,6 +32,7 @@ import optax
 from pbomac.algos import td3bc
 from pbomac.bounds.pac_bayes import expected_kl_posterior_prior, kl_hyper, meta_complexity_coef
 from pbomac.data.dataset import MultiTaskDataset
+from pbomac.dgod import WindowMembers, sample_task_indices, window_graph, window_members
 from pbomac.nets.gaussian import Gaussian, init_gaussian_mlp, mean_forward, mlp_forward
 
 
@@ -63,6 +64,8 @@ class PBOMACConfig:
     snap_init_steps: int = 600             # environment steps of online adaptation data
     num_evals: int = 10                    # evaluation episodes per task
     loss_bound: float = 1.0                # b of the bounded surrogate loss in [0, b] (certificate)
+    sampler: str = "uniform"               # minibatches: "uniform", or "dgod" (one i.i.d. sub-dataset each)
+    dgod_window: int = -1                  # k of the k-dependence window; -1 = whole trajectory (clique)
 
     def __post_init__(self):
         from pbomac.errors import ConfigError
@@ -78,6 +81,10 @@ class PBOMACConfig:
             raise ConfigError(f"delta must be in (0, 1), got {self.delta}")
         if self.kappa_prior <= 0 or self.kappa_post <= 0:
             raise ConfigError("kappa_prior and kappa_post must be > 0")
+        if self.sampler not in ("uniform", "dgod"):
+            raise ConfigError(f"sampler must be 'uniform' or 'dgod', got {self.sampler!r}")
+        if self.dgod_window < -1:
+            raise ConfigError(f"dgod_window must be >= 0, or -1 for whole trajectories, got {self.dgod_window}")
         if self.snap_iter_nums < 0 or self.num_evals < 1:
             raise ConfigError("snap_iter_nums must be >= 0 and num_evals >= 1")
 
@@ -91,6 +98,7 @@ class TaskArrays(NamedTuple):
     next_obs: jax.Array
     done: jax.Array
     size: jax.Array        # (n,) number of real rows per task
+    dgod: WindowMembers | None = None  # the DGOD sub-datasets per task (sampler "dgod")
 
 
 class ObsStats(NamedTuple):
@@ -107,8 +115,15 @@ def obs_stats(dataset: MultiTaskDataset, tasks, eps: float = 1e-3) -> ObsStats:
     return ObsStats(jnp.asarray(mean, jnp.float32), jnp.asarray(std, jnp.float32))
 
 
-def task_arrays(dataset: MultiTaskDataset, tasks, stats: ObsStats, terminal_at_timeout: bool) -> TaskArrays:
-    """Stack tasks ``tasks`` (normalised by ``stats``) into padded device arrays."""
+def dgod_window(cfg: PBOMACConfig) -> int | None:
+    """The window ``k`` of the dependency model (``None``: whole trajectories are cliques)."""
+    return None if cfg.dgod_window < 0 else cfg.dgod_window
+
+
+def task_arrays(dataset: MultiTaskDataset, tasks, stats: ObsStats, terminal_at_timeout: bool,
+                dgod_k: int | None | bool = False) -> TaskArrays:
+    """Stack tasks ``tasks`` (normalised by ``stats``) into padded device arrays; with ``dgod_k``
+    (an int, or ``None`` for whole trajectories) also the DGOD sub-datasets for the sampler."""
     sizes = [len(dataset.tasks[k]) for k in tasks]
     M = max(sizes)
 
@@ -124,8 +139,9 @@ def task_arrays(dataset: MultiTaskDataset, tasks, stats: ObsStats, terminal_at_t
         fields["action"].append(pad(t.action))
         fields["reward"].append(pad(t.reward))
         fields["done"].append(pad(t.done(terminal_at_timeout).astype(np.float32)))
+    members = None if dgod_k is False else window_members(window_graph(dataset, dgod_k, tasks))
     return TaskArrays(**{k: jnp.asarray(np.stack(v), jnp.float32) for k, v in fields.items()},
-                      size=jnp.asarray(sizes, jnp.int32))
+                      size=jnp.asarray(sizes, jnp.int32), dgod=members)
 
 
 class AgentState(NamedTuple):
@@ -209,16 +225,21 @@ def twin_q_mean(critic_mean: list, obs, action):
 
 
 def sample_batch(data: TaskArrays, key, batch_size: int) -> TaskArrays:
-    """``batch_size`` rows per task, uniformly from each task's real rows: leading axes ``(n, B)``."""
+    """``batch_size`` rows per task: leading axes ``(n, B)``. Uniformly from each task's real rows,
+    or, with DGOD sub-datasets, from one sub-dataset ``S_j`` per task drawn with probability
+    ``w_j |C_j| / K`` (so a batch holds no two dependent transitions)."""
     n = data.size.shape[0]
-    u = jax.random.uniform(key, (n, batch_size))
-    idx = jnp.minimum((u * data.size[:, None]).astype(jnp.int32), data.size[:, None] - 1)
+    if data.dgod is not None:
+        _, idx = sample_task_indices(key, data.dgod, batch_size)
+    else:
+        u = jax.random.uniform(key, (n, batch_size))
+        idx = jnp.minimum((u * data.size[:, None]).astype(jnp.int32), data.size[:, None] - 1)
 
     def take(x):
         return jnp.take_along_axis(x, idx.reshape(idx.shape + (1,) * (x.ndim - 2)), axis=1)
 
-    return TaskArrays(take(data.obs), take(data.action), take(data.reward), take(data.next_obs),
-                      take(data.done), data.size)
+    return data._replace(obs=take(data.obs), action=take(data.action), reward=take(data.reward),
+                         next_obs=take(data.next_obs), done=take(data.done), dgod=None)
 
 
 class Coefs(NamedTuple):

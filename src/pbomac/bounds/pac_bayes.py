@@ -69,3 +69,36 @@ def theorem1(empirical_loss, kl_hq_hp, sum_expected_kl, n: int, m: int, delta: f
     }
     terms["value"] = sum(terms.values())
     return terms
+
+
+def linear_level_term(kl_plus_log, weight: float, count: int, loss_range: float, lam: float) -> float:
+    """One level of the bound for a fixed ``lambda > 0``:
+    ``(KL + log) / lambda + lambda W (b - a)^2 / (8 K)``. The paper's choice ``lambda = K / W``
+    gives ``W (KL + log) / K + (b - a)^2 / 8``; the best ``lambda`` gives
+    ``sqrt(W (KL + log) (b - a)^2 / (2 K))``."""
+    return float(kl_plus_log / lam + lam * weight * loss_range**2 / (8 * count))
+
+
+def lambda_grid(count: int, weight: float, grid_size: int) -> list[float]:
+    """``lambda_g = (K / W) 2^g`` for ``g = -G/2 .. G/2 - 1`` (contains the paper's ``K / W``)."""
+    return [count / weight * 2.0 ** (g - grid_size // 2) for g in range(grid_size)]
+
+
+def tightened_theorem1(empirical_loss, kl_hq_hp, sum_expected_kl, n: int, m: int, delta: float,
+                       loss_range: float, x_star_s: float = 1.0, x_star_d: float = 1.0,
+                       grid_size: int = 32) -> dict:
+    """Theorem 1 with ``lambda`` chosen per level from a grid of ``G = grid_size`` values
+    (:func:`lambda_grid`); the union bound over the ``2G`` events replaces ``ln(2/delta)`` by
+    ``ln(2G/delta)``. Returns the terms, the chosen ``lambda`` per level and ``value``."""
+    if grid_size < 1:
+        raise ValueError(f"grid_size must be >= 1, got {grid_size}")
+    log_term = math.log(2 * grid_size / delta)
+    levels = {"task_complexity": (kl_hq_hp + log_term, x_star_d, n),
+              "sample_complexity": (kl_hq_hp + sum_expected_kl + log_term, x_star_s, n * m)}
+    terms, lambdas = {"empirical": float(empirical_loss)}, {}
+    for name, (kl_log, weight, count) in levels.items():
+        values = [(linear_level_term(kl_log, weight, count, loss_range, lam), lam)
+                  for lam in lambda_grid(count, weight, grid_size)]
+        terms[name], lambdas[name] = min(values)
+    terms["value"] = sum(terms.values())
+    return {"terms": terms, "lambda": lambdas, "grid_size": grid_size, "log_term": log_term}

@@ -22,13 +22,13 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from pbomac.algos import pbomac as pb
-from pbomac.bounds.pac_bayes import theorem1
 from pbomac.data import load_any
 from pbomac.data.dataset import MultiTaskDataset
 from pbomac.envs import get_family
 from pbomac.envs.family import TaskFamily
 from pbomac.errors import RunDirError
 from pbomac.io import write_json, write_text
+from pbomac.running.certificate import certificate, sample_x_star
 from pbomac.running.checkpoint import load_checkpoint, read_checkpoint_metadata, save_checkpoint
 from pbomac.running.config import TrainConfig, config_from_json, to_dict
 from pbomac.running.rollout import random_policy, rollout
@@ -80,8 +80,22 @@ class Setup:
     def stats(self, tasks) -> pb.ObsStats:
         return pb.obs_stats(self.dataset, tasks)
 
-    def arrays(self, tasks, stats: pb.ObsStats) -> pb.TaskArrays:
-        return pb.task_arrays(self.dataset, tasks, stats, self.cfg.pbomac.terminal_at_timeout)
+    def arrays(self, tasks, stats: pb.ObsStats, dataset: MultiTaskDataset | None = None) -> pb.TaskArrays:
+        """Device arrays of ``tasks`` (of ``dataset``, default the setup's), with the DGOD
+        sub-datasets when the sampler is ``"dgod"``."""
+        cfg = self.cfg.pbomac
+        dgod_k = pb.dgod_window(cfg) if cfg.sampler == "dgod" else False
+        return pb.task_arrays(dataset or self.dataset, tasks, stats, cfg.terminal_at_timeout, dgod_k)
+
+    @cached_property
+    def algo(self) -> pb.PBOMACConfig:
+        """The algorithm's config as trained: with the DGOD sampler, ``X*(S)`` of the objective is
+        the training data's fractional chromatic number under the window model."""
+        cfg = self.cfg.pbomac
+        if cfg.sampler != "dgod":
+            return cfg
+        x_star = sample_x_star(self.dataset, self.family.train_tasks, pb.dgod_window(cfg))["x_star"]
+        return replace(cfg, x_star_s=x_star)
 
     def m(self, tasks) -> int:
         """Samples per task in the bound: ``m = min_i m_i``."""
@@ -103,7 +117,7 @@ class Setup:
 def _adapt_fn(setup: Setup, n_new: int, m_new: int):
     cache = setup.__dict__.setdefault("_adapt_cache", {})
     if (n_new, m_new) not in cache:
-        cache[(n_new, m_new)] = pb.make_adapt_fn(setup.cfg.pbomac, n_new, m_new, setup.max_action)
+        cache[(n_new, m_new)] = pb.make_adapt_fn(setup.algo, n_new, m_new, setup.max_action)
     return cache[(n_new, m_new)]
 
 
@@ -125,7 +139,7 @@ def meta_test(setup: Setup, state: pb.AgentState, tasks, key, adapt: str | None 
         episodes = max(1, math.ceil(cfg.snap_init_steps / setup.family.horizon))
         _, online = rollout(setup.family, tasks, episodes, prior_policy, seed=seed, record=True)
         data_ds = MultiTaskDataset(setup.family.id, dict(zip(tasks, online)))
-        data = pb.task_arrays(data_ds, tasks, stats, cfg.terminal_at_timeout)
+        data = setup.arrays(tasks, stats, data_ds)
         m = min(len(t) for t in online)
     else:
         stats = setup.stats(tasks)
@@ -156,40 +170,6 @@ def evaluate_state(setup: Setup, state: pb.AgentState, key, adapt: str | None = 
         out["train_posterior"] = posterior_returns(setup, state, num_evals or setup.cfg.pbomac.num_evals,
                                                    int(jax.random.randint(k_post, (), 0, 2**31 - 1)))
     return out
-
-
-def bound_report(setup: Setup, state: pb.AgentState, adapted_test: pb.AgentState, test_data: pb.TaskArrays,
-                 key) -> dict:
-    """Theorem 1 for the critic's bounded surrogate loss, every term by name."""
-    cfg = setup.cfg.pbomac
-    tasks, _, train_data = setup.train
-    n, m = len(tasks), setup.m(tasks)
-    surrogate = pb.make_surrogate_fn(cfg, setup.max_action)
-    k1, k2 = jax.random.split(key)
-    empirical = float(jnp.mean(surrogate(state, train_data, k1)))
-    held_out = float(jnp.mean(surrogate(adapted_test, test_data, k2)))
-    kl_hq = float(pb.kl_hyper(state.critic_prior.mean, state.critic_prior.log_var, cfg.kappa_prior, cfg.kappa_post))
-    ekl = jax.vmap(pb.expected_kl_posterior_prior, in_axes=(0, 0, None, None, None))(
-        state.critic_post.mean, state.critic_post.log_var, state.critic_prior.mean, state.critic_prior.log_var,
-        cfg.kappa_post)
-    terms = theorem1(empirical, kl_hq, float(jnp.sum(ekl)), n, m, cfg.delta, cfg.loss_bound,
-                     cfg.x_star_s, cfg.x_star_d)
-    value = terms.pop("value")
-    return {
-        "value": value,
-        "terms": terms,
-        "vacuous": bool(value > cfg.loss_bound),
-        "loss": f"critic TD error (Q1(s,a) - y)^2 clipped to [0, {cfg.loss_bound}]",
-        "loss_range": [0.0, cfg.loss_bound],
-        "kl_hyper": kl_hq,
-        "kl_tasks_sum": float(jnp.sum(ekl)),
-        "n": n, "m": m, "delta": cfg.delta,
-        "x_star_s": cfg.x_star_s, "x_star_d": cfg.x_star_d,
-        "assumption": ("X*(S) = X*(D) = 1: transitions and tasks treated as i.i.d. (DGOD dependency "
-                       "graphs not yet applied)") if (cfg.x_star_s, cfg.x_star_d) == (1.0, 1.0) else
-                      "X*(S), X*(D) as configured",
-        "meta_test_surrogate": held_out,
-    }
 
 
 # --------------------------------------------------------------------------------------------
@@ -283,7 +263,7 @@ def train(cfg: TrainConfig, out: str | Path, progress: bool = True, setup: Setup
         metrics = MetricsLog.load(out / METRICS_FILE, start)
         log(f"resuming {out} from step {start}")
     write_json(out / CONFIG_FILE, resolved)
-    train_fn = pb.make_train_fn(cfg.pbomac, n, m, setup.max_action, cfg.steps_per_call)
+    train_fn = pb.make_train_fn(setup.algo, n, m, setup.max_action, cfg.steps_per_call)
     timed_steps, timed_seconds, first_call = 0, 0.0, True
     bar = tqdm(total=cfg.steps, initial=start, disable=not progress, unit="step", dynamic_ncols=True,
                desc=f"PBOMAC {cfg.env}")
@@ -354,7 +334,9 @@ def summarize(setup: Setup, state: pb.AgentState, throughput: dict, adapt: str |
     summary["behaviour"] = {"return_mean": float(behaviour.mean()), "return_std": float(behaviour.std()),
                             "tasks": list(fam.test_tasks), "source": setup.dataset.behaviour}
     summary["random"] = block(rand, fam.test_tasks)
-    summary["bound"] = bound_report(setup, state, adapted, test_data, k_bound)
+    summary["bound"] = certificate(setup, state, adapted, test_data, k_bound)
+    summary["objective"] = {"sampler": setup.algo.sampler, "x_star_s": setup.algo.x_star_s,
+                            "x_star_d": setup.algo.x_star_d}
     summary["throughput"] = throughput
     return summary
 
