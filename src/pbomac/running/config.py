@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import inspect
 import json
+import re
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -144,10 +146,17 @@ def _flag_type(tp):
     return tp
 
 
+def field_comments(cls) -> dict[str, str]:
+    """The ``# comment`` after each field of dataclass ``cls`` in its source (the flag's help)."""
+    pattern = re.compile(r"^\s+(\w+):[^#]*#\s*(.*)$")
+    return {m.group(1): m.group(2) for line in inspect.getsource(cls).splitlines() if (m := pattern.match(line))}
+
+
 def add_config_flags(parser: argparse.ArgumentParser, skip: set[str] = frozenset()) -> None:
     """Add one flag per config field (defaults ``None``: unset flags do not override)."""
     for cls, prefix, names in ((TrainConfig, "", _FLAG_FIELDS), (PBOMACConfig, "pbomac.", None)):
         hints = typing.get_type_hints(cls)
+        comments = field_comments(cls)
         group = parser.add_argument_group("PBOMAC hyperparameters" if prefix else "run")
         for f in dataclasses.fields(cls):
             if (names is not None and f.name not in names) or f.name in skip:
@@ -158,11 +167,11 @@ def add_config_flags(parser: argparse.ArgumentParser, skip: set[str] = frozenset
             default = f.default if f.default is not dataclasses.MISSING else None
             if tp is bool:
                 group.add_argument(flag, dest=dest, action=argparse.BooleanOptionalAction, default=None,
-                                   help=f"(default {default})")
+                                   help=f"{comments.get(f.name, '')} (default {default})".replace("%", "%%"))
             else:
                 shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
                 group.add_argument(flag, dest=dest, type=_flag_type(tp), default=None, metavar="V",
-                                   help=f"(default {shown})")
+                                   help=f"{comments.get(f.name, '')} (default {shown})".replace("%", "%%"))
 
 
 def resolve(args: argparse.Namespace, base: dict | None = None) -> TrainConfig:
