@@ -135,9 +135,10 @@ def cmd_certify(args) -> int:
     key = jax.random.fold_in(jax.random.PRNGKey(setup.cfg.seed + 4), int(state.step))
     k_adapt, k_cert = jax.random.split(key)
     _, adapted, _, test_data = meta_test(setup, state, setup.family.test_tasks, k_adapt, num_evals=1)
-    window = None if args.window is not None and args.window < 0 else args.window
-    cert = certificate(setup, state, adapted, test_data, k_cert, window=False if args.window is None else window,
-                       delta=args.delta, grid_size=args.grid_size)
+    # --window absent: the run's dgod_window; negative: whole trajectories (None); else k
+    window = False if args.window is None else (None if args.window < 0 else args.window)
+    cert = certificate(setup, state, adapted, test_data, k_cert, window=window, delta=args.delta,
+                       grid_size=args.grid_size)
     cert["run"] = str(args.run)
     cert["steps"] = int(state.step)
     write_json(Path(args.run) / "certificate.json", cert)
