@@ -24,8 +24,9 @@ moments and gradients to ~1e-5: the loop replays the compiled step's key splits 
 ``split(key, 1)`` of a one-task slice return the very per-task key that the vmapped version uses,
 so both draw identical local-reparameterisation and target-policy noise.
 
-Rates exclude compilation (two warm-up calls of the compiled update, one warm-up cycle for the loop). The machine may be shared: compare ``ratio`` (per-rep compiled/loop ratios,
-median), not absolute numbers across runs.
+Rates exclude compilation (two warm-up calls of the compiled update, one warm-up cycle for the
+loop). The machine may be shared: compare ``ratio`` (median of per-rep compiled/loop ratios), not
+absolute numbers across runs.
 """
 
 from __future__ import annotations
@@ -33,7 +34,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import datetime as _dt
-import math
 import os
 import platform
 import statistics
@@ -48,7 +48,6 @@ import optax
 from pbomac.algos import pbomac as pb
 from pbomac.bounds.pac_bayes import kl_hyper
 from pbomac.io import write_json
-from pbomac.nets.gaussian import Gaussian
 
 OBS_DIM, ACT_DIM, M_PER_TASK, N_TASKS, BATCH = 2, 2, 1000, 10, 256
 MAX_ACTION = 1.0

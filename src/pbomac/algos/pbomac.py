@@ -320,6 +320,14 @@ def meta_factor(step, schedule: tuple[int, ...]):
 # compiled update loops
 
 
+def _compiled(fn):
+    """``jax.jit`` with XLA:CPU's YNNPACK fusions off: on jaxlib 0.10.2 they take the reductions
+    over the task axis (the prior's KL gradients) and cost 1.25-1.33x at the paper's size
+    (``benchmarks/throughput.py``). The option is experimental: re-check it when upgrading jaxlib."""
+    options = {"xla_cpu_experimental_ynn_fusion_type": ""} if jax.default_backend() == "cpu" else None
+    return jax.jit(fn, compiler_options=options)
+
+
 def _soft_update(target, online_mean, tau: float):
     return jax.tree.map(lambda t, o: (1 - tau) * t + tau * o, target, online_mean)
 
@@ -379,13 +387,12 @@ def make_train_fn(cfg: PBOMACConfig, n: int, m: int, max_action: float, steps_pe
         raise ValueError(f"steps_per_call={steps_per_call} must be a multiple of policy_freq={cfg.policy_freq}")
     step_fn = make_step_fn(cfg, n, m, max_action, learn_prior=True)
 
-    @jax.jit
     def train(state: AgentState, data: TaskArrays):
         state, metrics = jax.lax.scan(lambda s, _: step_fn(s, data), state, None,
                                       length=steps_per_call // cfg.policy_freq)
         return state, jax.tree.map(jnp.mean, metrics)
 
-    return train
+    return _compiled(train)
 
 
 def init_adapt_state(state: AgentState, cfg: PBOMACConfig, n_new: int, key) -> AgentState:
@@ -404,13 +411,12 @@ def make_adapt_fn(cfg: PBOMACConfig, n_new: int, m_new: int, max_action: float):
     step_fn = make_step_fn(cfg, n_new, m_new, max_action, learn_prior=False)
     cycles = -(-cfg.snap_iter_nums // cfg.policy_freq)
 
-    @jax.jit
     def adapt(state: AgentState, data: TaskArrays, key):
         new = init_adapt_state(state, cfg, n_new, key)
         new, _ = jax.lax.scan(lambda s, _: step_fn(s, data), new, None, length=cycles)
         return new
 
-    return adapt
+    return _compiled(adapt)
 
 
 def make_mean_policy(actor_post_mean: list, stats: ObsStats, max_action: float):
