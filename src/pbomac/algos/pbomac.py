@@ -166,7 +166,8 @@ def _optimizer(cfg: PBOMACConfig, updates_per_decay: int):
     return optax.adam(schedule)
 
 
-def _stack(tree, n: int):
+def stack_tasks(tree, n: int):
+    """``n`` copies of ``tree`` along a new leading task axis."""
     return jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), tree)
 
 
@@ -184,7 +185,7 @@ def init_state(key, cfg: PBOMACConfig, n_tasks: int, obs_dim: int, act_dim: int)
     k_prior, k_post, k_state = jax.random.split(key, 3)
     actor_prior, critic_prior = _init_nets(k_prior, cfg, obs_dim, act_dim)
     if cfg.posterior_init == "prior":
-        actor_post, critic_post = _stack(actor_prior, n_tasks), _stack(critic_prior, n_tasks)
+        actor_post, critic_post = stack_tasks(actor_prior, n_tasks), stack_tasks(critic_prior, n_tasks)
     else:
         actor_post, critic_post = jax.vmap(lambda k: _init_nets(k, cfg, obs_dim, act_dim))(
             jax.random.split(k_post, n_tasks))
@@ -397,7 +398,7 @@ def make_train_fn(cfg: PBOMACConfig, n: int, m: int, max_action: float, steps_pe
 
 def init_adapt_state(state: AgentState, cfg: PBOMACConfig, n_new: int, key) -> AgentState:
     """Posteriors of ``n_new`` new tasks equal to the prior, fresh optimisers over the posteriors."""
-    actor_post, critic_post = _stack(state.actor_prior, n_new), _stack(state.critic_prior, n_new)
+    actor_post, critic_post = stack_tasks(state.actor_prior, n_new), stack_tasks(state.critic_prior, n_new)
     actor_opt = _optimizer(cfg, max(1, cfg.decay_step // cfg.policy_freq)).init(actor_post)
     critic_opt = _optimizer(cfg, cfg.decay_step).init(critic_post)
     return AgentState(state.actor_prior, actor_post, actor_post.mean, state.critic_prior, critic_post,

@@ -138,7 +138,7 @@ def meta_test(setup: Setup, state: pb.AgentState, tasks, key, adapt: str | None 
     if adapt == "online":
         stats = pb.ObsStats(jnp.repeat(setup.prior_stats.mean, len(tasks), 0),
                             jnp.repeat(setup.prior_stats.std, len(tasks), 0))
-        prior_policy = pb.make_mean_policy(pb._stack(state.actor_prior.mean, len(tasks)), stats, setup.max_action)
+        prior_policy = pb.make_mean_policy(pb.stack_tasks(state.actor_prior.mean, len(tasks)), stats, setup.max_action)
         episodes = max(1, math.ceil(cfg.snap_init_steps / setup.family.horizon))
         _, online = rollout(setup.family, tasks, episodes, prior_policy, seed=seed, record=True)
         data_ds = MultiTaskDataset(setup.family.id, dict(zip(tasks, online)))
