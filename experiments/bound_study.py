@@ -47,7 +47,7 @@ from pbomac.envs import get_family
 from pbomac.io import atomic_path, write_json, write_text
 from pbomac.running.certificate import certificate
 from pbomac.running.config import TrainConfig, to_dict
-from pbomac.running.checkpoint import load_checkpoint
+from pbomac.checkpoint import load_checkpoint
 from pbomac.running.train import CHECKPOINT_FILE, SUMMARY_FILE, Setup, load_run, meta_test, train
 
 ENV = "point-robot-wind"

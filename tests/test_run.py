@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from pbomac.algos import pbomac as pb
-from pbomac.running.checkpoint import load_checkpoint, save_checkpoint
+from pbomac.checkpoint import load_checkpoint, save_checkpoint
 from pbomac.running.config import TrainConfig
 from pbomac.running.train import evaluate_run, load_run, train
 

@@ -34,7 +34,8 @@ from pbomac.algos import sac
 from pbomac.data import DATASET_FILE
 from pbomac.data.dataset import MultiTaskDataset, TaskData, save_dataset
 from pbomac.errors import ConfigError
-from pbomac.io import atomic_path, write_json
+from pbomac.checkpoint import load_checkpoint, read_checkpoint_metadata, save_checkpoint
+from pbomac.io import write_json
 
 REPORT_FILE = "collect.json"
 CHECKPOINT_FILE = "collect_checkpoint.npz"
@@ -148,34 +149,19 @@ def _reset_seeds(seed: int, phase: int, offset: int, shape) -> np.ndarray:
 # --- checkpoints -------------------------------------------------------------------------------
 
 def _save_checkpoint(path, fingerprint, state, replay, iteration, credit, key, rng, elapsed):
-    leaves = jax.tree.leaves(state)
-    arrays = {f"state/{i}": np.asarray(leaf) for i, leaf in enumerate(leaves)}
-    arrays.update({f"replay/{k}": v for k, v in replay.data.items()})
     meta = {"fingerprint": fingerprint, "iteration": iteration, "credit": credit, "ptr": replay.ptr,
-            "size": replay.size, "rng": rng.bit_generator.state, "elapsed": elapsed,
-            "n_leaves": len(leaves)}
-    arrays["key"] = np.asarray(key)
-    arrays["meta"] = np.array(json.dumps(meta))
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, **arrays)
+            "size": replay.size, "rng": rng.bit_generator.state, "elapsed": elapsed}
+    save_checkpoint(path, (state, replay.data, key), meta)
 
 
 def _load_checkpoint(path, fingerprint, template, replay):
     """Restore onto ``template`` (a fresh state) and ``replay``; return the loop variables."""
-    with np.load(path, allow_pickle=False) as npz:
-        meta = json.loads(str(npz["meta"]))
-        if meta["fingerprint"] != fingerprint:
-            raise ConfigError(f"{path}: checkpoint of a collection with other arguments; call collect "
-                              f"with the same arguments or delete the checkpoint")
-        leaves, treedef = jax.tree.flatten(template)
-        if meta["n_leaves"] != len(leaves):
-            raise ConfigError(f"{path}: checkpoint does not match the SAC state's structure")
-        restored = [jax.numpy.asarray(npz[f"state/{i}"], dtype=leaf.dtype) for i, leaf in enumerate(leaves)]
-        state = jax.tree.unflatten(treedef, restored)
-        for k in replay.data:
-            replay.data[k][...] = npz[f"replay/{k}"]
-        key = jax.numpy.asarray(npz["key"])
+    if read_checkpoint_metadata(path)["fingerprint"] != fingerprint:
+        raise ConfigError(f"{path}: checkpoint of a collection with other arguments; call collect "
+                          f"with the same arguments or delete the checkpoint")
+    (state, data, key), meta = load_checkpoint(path, (template, replay.data, jax.random.PRNGKey(0)))
+    for k in replay.data:
+        replay.data[k][...] = np.asarray(data[k])
     replay.ptr, replay.size = meta["ptr"], meta["size"]
     rng = np.random.default_rng()
     rng.bit_generator.state = meta["rng"]

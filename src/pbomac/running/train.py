@@ -29,7 +29,7 @@ from pbomac.envs.family import TaskFamily
 from pbomac.errors import RunDirError
 from pbomac.io import write_json, write_text
 from pbomac.running.certificate import certificate, sample_x_star
-from pbomac.running.checkpoint import load_checkpoint, read_checkpoint_metadata, save_checkpoint
+from pbomac.checkpoint import load_checkpoint, read_checkpoint_metadata, save_checkpoint
 from pbomac.running.config import TrainConfig, config_from_json, to_dict
 from pbomac.running.rollout import random_policy, rollout
 
