@@ -73,3 +73,18 @@ def test_env_reproduces_every_authors_transition():
                 nxt, rew, *_ = env.step(np.asarray(a, np.float64))
                 worst = max(worst, np.abs(nxt - np.asarray(s2, float)).max(), abs(rew - float(r)))
     assert worst < 1e-9, worst
+
+
+def test_recorded_rollouts_are_contiguous_trajectories():
+    from pbomac.running.rollout import random_policy, rollout
+
+    fam = get_family("point-robot-wind")
+    returns, data = rollout(fam, [10, 11], 3, random_policy(2, seed=0), seed=0, record=True)
+    assert returns.shape == (2, 3)
+    for t, r in zip(data, returns):
+        assert len(t) == 60 and list(t.step[:20]) == list(range(20)) and t.n_trajectories == 3
+        same = t.traj_id[1:] == t.traj_id[:-1]
+        assert np.array_equal(t.obs[1:][same], t.next_obs[:-1][same])  # s_{t+1} of one row is s of the next
+        assert np.array_equal(t.obs[t.step == 0], np.zeros((3, 2)))
+        assert t.trajectory_returns() == pytest.approx(r)
+        assert t.timeout.sum() == 3 and not t.terminal.any()

@@ -195,16 +195,7 @@ def _record(envs: _Envs, params, key, n_trajectories: int, seeds: np.ndarray) ->
                     current[t][e] = []
                     if len(episodes[t][e]) < quota[e]:
                         obs[t, e] = envs.reset_one(t, e)
-    tasks = []
-    for t in range(n_tasks):
-        trajs = [ep for e in range(copies) for ep in episodes[t][e]]
-        cols = list(zip(*[tr for ep in trajs for tr in ep]))
-        tasks.append(TaskData(obs=np.stack(cols[0]), action=np.stack(cols[1]), reward=np.array(cols[2]),
-                              next_obs=np.stack(cols[3]), terminal=np.array(cols[4]),
-                              timeout=np.array(cols[5]),
-                              traj_id=np.concatenate([np.full(len(ep), i) for i, ep in enumerate(trajs)]),
-                              step=np.concatenate([np.arange(len(ep)) for ep in trajs])))
-    return tasks
+    return [TaskData.from_episodes([ep for e in range(copies) for ep in episodes[t][e]]) for t in range(n_tasks)]
 
 
 # --- collect -----------------------------------------------------------------------------------

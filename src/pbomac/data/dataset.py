@@ -48,6 +48,16 @@ class TaskData:
     def __len__(self) -> int:
         return len(self.reward)
 
+    @classmethod
+    def from_episodes(cls, episodes) -> "TaskData":
+        """Build from episodes, each a list of ``(obs, action, reward, next_obs, terminal, timeout)``
+        rows; ``traj_id`` is the episode's index and ``step`` the row's position in it."""
+        cols = list(zip(*[row for ep in episodes for row in ep]))
+        return cls(obs=np.stack(cols[0]), action=np.stack(cols[1]), reward=np.array(cols[2]),
+                   next_obs=np.stack(cols[3]), terminal=np.array(cols[4]), timeout=np.array(cols[5]),
+                   traj_id=np.concatenate([np.full(len(ep), i) for i, ep in enumerate(episodes)]),
+                   step=np.concatenate([np.arange(len(ep)) for ep in episodes]))
+
     @property
     def n_trajectories(self) -> int:
         return len(np.unique(self.traj_id))

@@ -30,31 +30,22 @@ def rollout(family: TaskFamily, tasks, episodes: int, policy: Callable[[np.ndarr
     active = np.ones(len(envs), dtype=bool)
     returns = np.zeros(len(envs))
     logs = [[] for _ in envs] if record else None
-    t = 0
     while active.any():
         actions = np.asarray(policy(obs, index))
         for i in np.flatnonzero(active):
             next_obs, reward, terminated, truncated, _ = envs[i].step(actions[i])
             returns[i] += reward
             if record:
-                logs[i].append((obs[i], actions[i], reward, next_obs, terminated, truncated and not terminated, t))
+                logs[i].append((obs[i].copy(), actions[i], reward, next_obs, terminated, truncated and not terminated))
             obs[i] = next_obs
             if terminated or truncated:
                 active[i] = False
-        t += 1
     for env in envs:
         env.close()
     returns = returns.reshape(len(tasks), episodes)
     if not record:
         return returns
-    data = []
-    for j in range(len(tasks)):
-        rows = [(e, row) for e in range(episodes) for row in logs[j * episodes + e]]
-        data.append(TaskData(
-            obs=np.stack([r[0] for _, r in rows]), action=np.stack([r[1] for _, r in rows]),
-            reward=np.array([r[2] for _, r in rows]), next_obs=np.stack([r[3] for _, r in rows]),
-            terminal=np.array([r[4] for _, r in rows]), timeout=np.array([r[5] for _, r in rows]),
-            traj_id=np.array([e for e, _ in rows]), step=np.array([r[6] for _, r in rows])))
+    data = [TaskData.from_episodes(logs[j * episodes:(j + 1) * episodes]) for j in range(len(tasks))]
     return returns, data
 
 
