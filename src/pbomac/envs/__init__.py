@@ -4,20 +4,31 @@ from __future__ import annotations
 
 import gymnasium as gym
 
+from pbomac.envs.ant_dir import AntDirEnv, AntDirFamily
 from pbomac.envs.family import TaskFamily
+from pbomac.envs.half_cheetah import CheetahDirEnv, CheetahDirFamily, CheetahVelEnv, CheetahVelFamily
 from pbomac.envs.point_robot_wind import PointRobotWindEnv, PointRobotWindFamily
 from pbomac.errors import ConfigError
 
 FAMILIES: dict[str, type[TaskFamily]] = {
     "point-robot-wind": PointRobotWindFamily,
+    "cheetah-vel": CheetahVelFamily,
+    "cheetah-dir": CheetahDirFamily,
+    "ant-dir": AntDirFamily,
 }
 
 _ENTRY_POINTS = {
     "point-robot-wind": "pbomac.envs.point_robot_wind:PointRobotWindEnv",
+    "cheetah-vel": "pbomac.envs.half_cheetah:CheetahVelEnv",
+    "cheetah-dir": "pbomac.envs.half_cheetah:CheetahDirEnv",
+    "ant-dir": "pbomac.envs.ant_dir:AntDirEnv",
 }
 
 DESCRIPTIONS = {
     "point-robot-wind": "2-D point robot, fixed goal (1, 0), per-task wind; 20 steps; tasks 0-9 train, 10-14 test",
+    "cheetah-vel": "Half-Cheetah, per-task target velocity (seed-1337 U(0, 3)); 200 steps; tasks 0-9 train, 10-14 test",
+    "cheetah-dir": "Half-Cheetah, task 0 backward, task 1 forward; 200 steps; meta-tests on the training tasks",
+    "ant-dir": "Ant, task 0 +x, task 1 -x, health termination; 200 steps; meta-tests on the training tasks",
 }
 
 
@@ -26,7 +37,8 @@ def register_all() -> None:
     for env_id, entry_point in _ENTRY_POINTS.items():
         gym_id = f"pbomac/{env_id}-v0"
         if gym_id not in gym.registry:
-            gym.register(id=gym_id, entry_point=entry_point, disable_env_checker=True)
+            gym.register(id=gym_id, entry_point=entry_point, disable_env_checker=True,
+                         max_episode_steps=FAMILIES[env_id]().horizon)
 
 
 def get_family(env_id: str, **options) -> TaskFamily:
@@ -39,4 +51,5 @@ def get_family(env_id: str, **options) -> TaskFamily:
 register_all()
 
 __all__ = ["FAMILIES", "DESCRIPTIONS", "TaskFamily", "PointRobotWindEnv", "PointRobotWindFamily",
-           "get_family", "register_all"]
+           "CheetahVelEnv", "CheetahVelFamily", "CheetahDirEnv", "CheetahDirFamily", "AntDirEnv",
+           "AntDirFamily", "get_family", "register_all"]

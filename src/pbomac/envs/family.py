@@ -59,8 +59,8 @@ class TaskFamily:
         raise NotImplementedError
 
     def make(self, task: int) -> gym.Env:
-        """Build task ``task``'s environment through Gymnasium."""
-        return gym.make(self.gym_id, task=task, **self.env_kwargs())
+        """Build task ``task``'s environment through Gymnasium (time limit ``horizon``)."""
+        return gym.make(self.gym_id, task=task, max_episode_steps=self.horizon, **self.env_kwargs())
 
     def with_options(self, **options) -> "TaskFamily":
         """A copy with some fields replaced, e.g. ``n_tasks`` or ``action_scale``."""
