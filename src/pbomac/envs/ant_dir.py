@@ -49,8 +49,8 @@ class AntDirEnv(AntEnv):
         self.do_simulation(action, self.frame_skip)
         xy_velocity = (self.data.xpos[self._torso, :2] - xy_before) / self.dt
         forward = float(xy_velocity @ self.direction)
-        ctrl = self.control_cost(action)
-        contact = self.contact_cost if self._contact_cost_weight else 0.0
+        ctrl = float(self.control_cost(np.asarray(action, np.float64)))  # float64 (NumPy 2 keeps float32)
+        contact = float(self.contact_cost) if self._contact_cost_weight else 0.0
         reward = forward - ctrl - contact + SURVIVE_REWARD
         terminated = not self.is_healthy
         info = {"task": self.task, "x_position": self.data.qpos[0], "y_position": self.data.qpos[1],
