@@ -1,4 +1,4 @@
-"""The ``pbomac`` command line: ``envs``, ``collect``, ``train``, ``evaluate``, ``demo``."""
+"""The ``pbomac`` command line: ``envs``, ``collect``, ``train``, ``evaluate``, ``check-data``, ``demo``."""
 
 from __future__ import annotations
 
@@ -147,6 +147,34 @@ def cmd_certify(args) -> int:
     return 0
 
 
+def cmd_check_data(args) -> int:
+    """Re-simulate logged transitions; exit 1 with a one-line reason when a task is above tolerance."""
+    from dataclasses import replace
+
+    from pbomac.data.check import DEFAULT_TOLERANCES, check_dataset, family_for_check, format_table, load_for_check
+    from pbomac.errors import ConfigError
+    from pbomac.io import write_json
+
+    family = family_for_check(args.env, args.n_tasks)
+    tol = DEFAULT_TOLERANCES[family.id]
+    given = {"reward_median": args.reward_tol, "reward_p90": args.reward_p90_tol, "param": args.param_tol}
+    for name, value in given.items():
+        if value is not None and not value >= 0:
+            raise ConfigError(f"tolerance {name} must be >= 0, got {value}")
+    tol = replace(tol, **{k: v for k, v in given.items() if v is not None})
+    limit = None if args.transitions is not None and args.transitions < 0 else args.transitions
+    dataset = load_for_check(args.data, family)
+    report = check_dataset(family, dataset, limit, tol)
+    print(format_table(report))
+    if args.out:
+        write_json(Path(args.out) / "check.json", report)
+        print(f"wrote {Path(args.out) / 'check.json'}")
+    if not report["passed"]:
+        print(f"pbomac: check-data failed: {report['reason']}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def cmd_demo(args) -> int:
     from pbomac.running.config import TrainConfig
     from pbomac.running.train import train
@@ -206,6 +234,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--grid-size", type=int, default=32, help="lambda grid of the tightened bound")
     p.add_argument("--data", default=None, help="dataset path, if it moved since training")
     p.set_defaults(fn=cmd_certify)
+
+    p = sub.add_parser("check-data", help="re-simulate a dataset's transitions in our envs and check "
+                       "rewards and task parameters")
+    p.add_argument("--env", required=True, help="point-robot-wind, cheetah-vel, cheetah-dir or ant-dir")
+    p.add_argument("--data", required=True, help="dataset: the authors' folder, a dataset.npz or its folder")
+    p.add_argument("--n-tasks", type=int, default=None, help="the family's task count (e.g. 100 for cheetah-vel)")
+    p.add_argument("--transitions", type=int, default=2000,
+                   help="transitions checked per task, whole trajectories from the start (-1: all)")
+    p.add_argument("--reward-tol", "--tolerance", type=float, default=None,
+                   help="median |reward residual| allowed (default: 2e-2; point-robot-wind 1e-5)")
+    p.add_argument("--reward-p90-tol", type=float, default=None,
+                   help="90th-percentile |reward residual| allowed (default: 0.1; point-robot-wind 1e-5)")
+    p.add_argument("--param-tol", type=float, default=None,
+                   help="task-parameter error allowed (default: velocity 0.02, direction 0.05, "
+                        "heading 0.05 rad, wind 1e-6)")
+    p.add_argument("--out", default=None, help="folder to write check.json into")
+    p.set_defaults(fn=cmd_check_data)
 
     p = sub.add_parser("demo", help="collect expert data (cached), meta-train, meta-test, print a table")
     p.add_argument("--out", default="runs/demo")
