@@ -35,6 +35,8 @@ def format_summary(summary: dict) -> str:
         rows.append(("meta-steps / s", f"{sps:.1f}"))
     width = max(len(r[0]) for r in rows)
     lines = [f"PBOMAC on {summary['env']}, seed {summary['seed']}, {summary['steps']} meta-steps"]
+    if summary.get("protocol", "").startswith("meta-test tasks = meta-train tasks"):
+        lines.append(f"  note: {summary['protocol']}")
     lines += [f"  {name:<{width}}  {value}" for name, value in rows]
     if bound.get("assumption"):
         lines.append(f"  bound assumes {bound['assumption']}")
@@ -65,14 +67,22 @@ def cmd_envs(args) -> int:
 
 
 def _collect(env: str, out: Path, seed: int, env_steps: int | None, n_trajectories: int,
-             env_options: dict | None = None, progress: bool = True):
+             env_options: dict | None = None, progress: bool = True, envs_per_task: int = 1,
+             asynchronous: bool = False):
     from pbomac.data.collect import collect
     from pbomac.envs import get_family
 
     family = get_family(env, **(env_options or {}))
     dataset, report = collect(family, out, seed=seed, env_steps=env_steps, n_trajectories=n_trajectories,
-                              progress=progress, tasks=family.all_tasks)
+                              progress=progress, tasks=family.all_tasks, envs_per_task=envs_per_task,
+                              asynchronous=asynchronous)
     print(f"wrote {out / 'dataset.npz'}: {len(dataset.tasks)} tasks x {n_trajectories} trajectories")
+    rates = report["throughput"]
+    if rates["env_steps_per_s"]:
+        print(f"SAC: {report['env_steps_per_task']} env steps and {report['gradient_steps_per_task']} "
+              f"gradient steps per task; {rates['env_steps_per_s']:.0f} env steps/s, "
+              f"{rates['gradient_steps_per_s_per_task']:.1f} gradient steps/s per task "
+              f"({len(dataset.tasks)} tasks in parallel), {report['train_time_s']:.0f} s training")
     print("behaviour return per task (mean ± std over trajectories):")
     for k, t in dataset.tasks.items():
         r = t.trajectory_returns()
@@ -82,7 +92,8 @@ def _collect(env: str, out: Path, seed: int, env_steps: int | None, n_trajectori
 
 
 def cmd_collect(args) -> int:
-    _collect(args.env, Path(args.out), args.seed, args.budget, args.trajectories, progress=not args.no_progress)
+    _collect(args.env, Path(args.out), args.seed, args.budget, args.trajectories, progress=not args.no_progress,
+             envs_per_task=args.envs_per_task, asynchronous=args.async_envs)
     return 0
 
 
@@ -100,7 +111,8 @@ def cmd_train(args) -> int:
 def cmd_evaluate(args) -> int:
     from pbomac.running.train import evaluate_run
 
-    summary = evaluate_run(args.run, adapt=args.adapt, num_evals=args.num_evals, data=args.data)
+    summary = evaluate_run(args.run, adapt=args.adapt, num_evals=args.num_evals, data=args.data,
+                           adapt_steps=args.adapt_steps)
     print(format_summary(summary))
     return 0
 
@@ -209,6 +221,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--budget", type=int, default=None, help="SAC environment steps per task (default: per env)")
     p.add_argument("--trajectories", type=int, default=50, help="trajectories recorded per task")
+    p.add_argument("--envs-per-task", type=int, default=1,
+                   help="env copies per task in the vector env (the budget is split over them)")
+    p.add_argument("--async-envs", action="store_true",
+                   help="step the envs in worker processes (gymnasium AsyncVectorEnv)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(fn=cmd_collect)
 
@@ -223,6 +239,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run")
     p.add_argument("--adapt", choices=("offline", "online"), default=None)
     p.add_argument("--num-evals", type=int, default=None)
+    p.add_argument("--adapt-steps", type=int, default=None,
+                   help="meta-test adaptation steps (default: the run's snap_iter_nums)")
     p.add_argument("--data", default=None, help="dataset path, if it moved since training")
     p.set_defaults(fn=cmd_evaluate)
 

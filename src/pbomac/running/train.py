@@ -351,8 +351,10 @@ def finish_run(out: Path, summary: dict, metrics: MetricsLog) -> None:
     plot_curve(metrics.rows, summary, out / CURVE_FILE)
 
 
-def load_run(run: str | Path, data: str | None = None) -> tuple[Setup, pb.AgentState, dict]:
-    """Rebuild a run's setup and its checkpointed state from the run directory alone."""
+def load_run(run: str | Path, data: str | None = None,
+             adapt_steps: int | None = None) -> tuple[Setup, pb.AgentState, dict]:
+    """Rebuild a run's setup and its checkpointed state from the run directory alone
+    (``data``: the dataset's new path; ``adapt_steps``: another meta-test adaptation budget)."""
     run = Path(run)
     if not (run / CHECKPOINT_FILE).exists():
         raise RunDirError(f"{run}: not a run directory (no {CHECKPOINT_FILE})")
@@ -360,6 +362,8 @@ def load_run(run: str | Path, data: str | None = None) -> tuple[Setup, pb.AgentS
     cfg = config_from_json(meta["config"])
     if data:
         cfg = replace(cfg, data=data)
+    if adapt_steps is not None:
+        cfg = replace(cfg, pbomac=replace(cfg.pbomac, snap_iter_nums=adapt_steps))
     setup = Setup.build(cfg)
     tasks = setup.family.train_tasks
     template = pb.init_state(jax.random.PRNGKey(cfg.seed), cfg.pbomac, len(tasks), setup.obs_dim, setup.act_dim)
@@ -368,10 +372,10 @@ def load_run(run: str | Path, data: str | None = None) -> tuple[Setup, pb.AgentS
 
 
 def evaluate_run(run: str | Path, adapt: str | None = None, num_evals: int | None = None,
-                 data: str | None = None) -> dict:
+                 data: str | None = None, adapt_steps: int | None = None) -> dict:
     """Reload a run's checkpoint, meta-test it again and rewrite ``summary.json``."""
     run = Path(run)
-    setup, state, _ = load_run(run, data)
+    setup, state, _ = load_run(run, data, adapt_steps)
     previous = {}
     if (run / SUMMARY_FILE).exists():
         previous = json.loads((run / SUMMARY_FILE).read_text())
