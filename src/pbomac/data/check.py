@@ -33,13 +33,13 @@ import numpy as np
 from pbomac.data.dataset import MultiTaskDataset, TaskData, load_dataset
 from pbomac.data.official import is_official_layout, load_official, official_task_ids
 from pbomac.envs import get_family
+from pbomac.envs.ant_dir import CTRL_COST_WEIGHT as ANT_CTRL
+from pbomac.envs.ant_dir import SURVIVE_REWARD as ANT_SURVIVE
+from pbomac.envs.half_cheetah import CTRL_COST_WEIGHT as CHEETAH_CTRL
 from pbomac.envs.family import TaskFamily
 from pbomac.errors import ConfigError, DatasetError
 
 SUPPORTED = ("point-robot-wind", "cheetah-vel", "cheetah-dir", "ant-dir")
-CHEETAH_CTRL = 0.05
-ANT_CTRL = 0.5
-ANT_SURVIVE = 1.0
 DEFAULT_TRANSITIONS = 2000
 # dims of the observation that are arbitrary global positions after setting the state
 GLOBAL_DIMS = {"cheetah-vel": (17,), "cheetah-dir": (17,)}
