@@ -9,10 +9,12 @@ import pytest
 
 from pbomac.algos import sac
 from pbomac.data import load_dataset
-from pbomac.data.collect import CHECKPOINT_FILE, REPORT_FILE, collect
+from pbomac.data.collect import CHECKPOINT_FILE, DEFAULT_BUDGETS, REPORT_FILE, collect, episode_quotas
 from pbomac.envs import get_family
 from pbomac.envs.family import TaskFamily
+from pbomac.envs.vector import make_vector_env
 from pbomac.errors import ConfigError
+from pbomac.running.rollout import random_policy, rollout
 
 TINY = sac.SACConfig(hidden=(32, 32), batch_size=32, updates_per_call=10)
 
@@ -188,6 +190,105 @@ def test_generic_family_with_termination_and_scaled_actions(tmp_path):
     assert any(t.terminal.any() for t in data.tasks.values())
     assert any(t.timeout.any() for t in data.tasks.values())
     assert report["env_steps_per_task"] == 150
+
+
+
+def test_vector_env_is_task_major_and_episode_limits_idle_the_envs():
+    family = _LineFamily()
+    venv = make_vector_env(family, (1, 0), 3, max_episodes=[1, 0, 2, 1, 1, 1])
+    assert venv.num_envs == 6
+    assert [venv.envs[i].unwrapped.task for i in range(6)] == [1, 1, 1, 0, 0, 0]
+    obs, _ = venv.reset(seed=list(range(6)))
+    finished = np.zeros(6, dtype=int)
+    for _ in range(3 * family.horizon):
+        obs, reward, term, trunc, info = venv.step(np.full((6, 1), 1.5, np.float32))
+        finished += term | trunc
+    np.testing.assert_array_equal(finished, [1, 0, 2, 1, 1, 1])
+    venv.close()
+    np.testing.assert_array_equal(episode_quotas(7, 3), [3, 2, 2])
+    with pytest.raises(ConfigError, match="one entry per sub-env"):
+        make_vector_env(family, (0, 1), 2, max_episodes=[1, 1, 1])
+
+
+def test_rollout_runs_exactly_one_episode_per_env_with_early_termination():
+    family = _LineFamily()
+    policy = lambda obs, index: np.where(index[:, None] == 0, 1.5, 0.45).astype(np.float32)
+    returns, data = rollout(family, [0, 1], 4, policy, seed=0, record=True)
+    assert returns.shape == (2, 4)
+    # task 0 moves by +1 per step and terminates within 2 steps; task 1 moves by 0.05 and times out
+    for task, r in zip(data, returns):
+        last = np.r_[task.traj_id[1:] != task.traj_id[:-1], True]
+        assert task.n_trajectories == 4
+        np.testing.assert_array_equal(task.terminal | task.timeout, last)
+        assert task.trajectory_returns() == pytest.approx(r)
+    assert data[0].terminal.sum() == 4 and len(data[0]) <= 8
+    assert len(data[1]) == 4 * family.horizon and data[1].timeout.sum() == 4
+
+
+@pytest.mark.parametrize("env_id", ["cheetah-vel", "cheetah-dir", "ant-dir"])
+def test_mujoco_benchmarks_have_default_budgets(env_id):
+    budget = DEFAULT_BUDGETS[env_id]
+    assert budget["env_steps"] >= 10 * budget["warmup_steps"] > 0
+    assert isinstance(budget["config"], sac.SACConfig)
+
+
+def _check_mujoco_dataset(path, env_id, tasks, n_traj, obs_dim, act_dim):
+    family = get_family(env_id)
+    data = load_dataset(path, obs_dim=obs_dim, act_dim=act_dim, env=env_id)
+    assert sorted(data.tasks) == list(tasks)
+    for k in tasks:
+        task = data.tasks[k]
+        assert data.task_params[k] == family.task_params(k)
+        assert task.obs.dtype == task.next_obs.dtype == np.float32 and task.obs.shape[1] == obs_dim
+        assert task.n_trajectories == n_traj
+        last = np.r_[task.traj_id[1:] != task.traj_id[:-1], True]
+        np.testing.assert_array_equal(task.terminal | task.timeout, last)
+        inner = task.step[1:] > 0
+        np.testing.assert_array_equal(task.obs[1:][inner], task.next_obs[:-1][inner])
+        assert np.all(np.abs(task.action) <= 1)
+    assert data.extra["sac_config"]["hidden"] == list(TINY.hidden) and "SAC" in data.behaviour
+    return data
+
+
+def test_tiny_cheetah_dir_collection_is_valid_and_resumes(tmp_path):
+    family = get_family("cheetah-dir")
+    kwargs = dict(seed=0, env_steps=400, n_trajectories=2, envs_per_task=2, progress=False,
+                  config=TINY, warmup_steps=100, checkpoint_every=0.25)
+    _, full = collect(family, tmp_path / "full", **kwargs)
+    data = _check_mujoco_dataset(tmp_path / "full" / "dataset.npz", "cheetah-dir", (0, 1), 2, 20, 6)
+    for task in data.tasks.values():  # no termination: 200-step trajectories
+        assert len(task) == 2 * 200 and task.timeout.sum() == 2 and not task.terminal.any()
+        np.testing.assert_array_equal(task.step, np.tile(np.arange(200), 2))
+    assert data.task_params == {0: {"direction": -1.0}, 1: {"direction": 1.0}}
+    rates = full["throughput"]
+    assert rates["env_steps_per_s"] > 0 and rates["gradient_steps_per_s_per_task"] > 0
+    assert full["gradient_steps_per_task"] == (400 - 100) // 10 * 10
+
+    def kill(env_steps_done):
+        if env_steps_done == 260:  # checkpoints every 100 steps
+            raise _Stop
+
+    with pytest.raises(_Stop):
+        collect(family, tmp_path / "run", callback=kill, **kwargs)
+    assert (tmp_path / "run" / CHECKPOINT_FILE).exists()
+    _, report = collect(family, tmp_path / "run", **kwargs)
+    assert report["resumed_from_env_step"] == 200
+    assert report["gradient_steps_per_task"] == full["gradient_steps_per_task"]
+    assert not (tmp_path / "run" / CHECKPOINT_FILE).exists()
+    _check_mujoco_dataset(tmp_path / "run" / "dataset.npz", "cheetah-dir", (0, 1), 2, 20, 6)
+
+
+def test_ant_dir_collection_in_worker_processes_matches_the_synchronous_one(tmp_path):
+    family = get_family("ant-dir")
+    kwargs = dict(seed=1, env_steps=150, n_trajectories=3, progress=False, config=TINY,
+                  warmup_steps=100)
+    sync, _ = collect(family, tmp_path / "sync", **kwargs)
+    asyn, report = collect(family, tmp_path / "async", asynchronous=True, **kwargs)
+    assert report["asynchronous"]
+    _check_mujoco_dataset(tmp_path / "async" / "dataset.npz", "ant-dir", (0, 1), 3, 27, 8)
+    for k in (0, 1):
+        np.testing.assert_array_equal(sync.tasks[k].obs, asyn.tasks[k].obs)
+        np.testing.assert_array_equal(sync.tasks[k].action, asyn.tasks[k].action)
 
 
 @pytest.mark.slow

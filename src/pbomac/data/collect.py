@@ -1,18 +1,21 @@
 """Expert data: train one SAC agent per task, all tasks as one vectorised computation, then record
 trajectories of the stochastic policies.
 
-:func:`collect` builds ``envs_per_task`` Gymnasium envs per task (``family.make(task)``), acts
-uniformly at random for a warm-up, then alternates environment steps (one batched
-:func:`pbomac.algos.sac.act` call for all envs) and SAC gradient steps (one
-:func:`pbomac.algos.sac.update` call vmapped over tasks, each task sampling its own replay buffer).
-Afterwards it records ``n_trajectories`` full episodes per task with sampled actions and writes
-``dataset.npz`` and ``collect.json``. A checkpoint (``collect_checkpoint.npz``: agents, replay
-buffers, step counter, RNG states) is written every ``checkpoint_every`` of the budget, so a killed
-collection resumes when called again with the same arguments; it is deleted once the dataset is
-written.
+:func:`collect` builds ONE Gymnasium vector env over all (task, copy) pairs
+(:func:`pbomac.envs.vector.make_vector_env`, ``envs_per_task`` copies per task), acts uniformly
+at random for a warm-up, then alternates vector-env steps (one batched :func:`pbomac.algos.sac.act`
+call for all envs) and SAC gradient steps (one :func:`pbomac.algos.sac.update` call vmapped over
+tasks, each task sampling its own replay buffer). Afterwards it records ``n_trajectories`` full
+episodes per task with sampled actions, again in one vector env, and writes ``dataset.npz`` and
+``collect.json``. A checkpoint (``collect_checkpoint.npz``: agents, replay buffers, step counter,
+RNG states) is written every ``checkpoint_every`` of the budget, so a killed collection resumes
+when called again with the same arguments (episodes in progress restart); it is deleted once the
+dataset is written.
 
 Episodes end when the env terminates or truncates, or after ``family.horizon`` steps. Only a true
-termination stops bootstrapping: the SAC target uses ``d = terminated``.
+termination stops bootstrapping: the SAC target uses ``d = terminated``; at a truncation the
+replay stores the episode's final observation (``info["final_obs"]`` of the same-step
+auto-reset) as ``s'``.
 """
 
 from __future__ import annotations
@@ -31,23 +34,49 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from pbomac.algos import sac
+from pbomac.checkpoint import load_checkpoint, read_checkpoint_metadata, save_checkpoint
 from pbomac.data import DATASET_FILE
 from pbomac.data.dataset import MultiTaskDataset, TaskData, save_dataset
+from pbomac.envs.vector import make_vector_env, step_observations
 from pbomac.errors import ConfigError
-from pbomac.checkpoint import load_checkpoint, read_checkpoint_metadata, save_checkpoint
 from pbomac.io import write_json
 
 REPORT_FILE = "collect.json"
 CHECKPOINT_FILE = "collect_checkpoint.npz"
 
 # Per-family defaults: env steps per task, random warm-up steps per task, SAC hyper-parameters.
-# Point-Robot-Wind (horizon 20): 250 episodes per task; small networks and α_0 = 0.1 (α moves
-# by about lr per Adam step, so from 1.0 it would need ~10^4 steps to reach its working range)
-# give experts near the authors' (stochastic return about -2.3) in about 2 minutes on 2 cores.
 DEFAULT_BUDGETS: dict[str, dict] = {
+    # Point-Robot-Wind (horizon 20): 250 episodes per task; small networks and α_0 = 0.1 (α moves
+    # by about lr per Adam step, so from 1.0 it would need ~10^4 steps to reach its working range)
+    # give experts near the authors' (stochastic return about -2.3) in about 2 minutes on 2 cores.
     "point-robot-wind": {"env_steps": 5000, "warmup_steps": 400,
                          "config": sac.SACConfig(hidden=(64, 64), init_temperature=0.1)},
+    "cheetah-dir": {"env_steps": 300_000, "warmup_steps": 5000, "config": sac.SACConfig(hidden=(128, 128))},
+    "ant-dir": {"env_steps": 300_000, "warmup_steps": 5000, "config": sac.SACConfig(hidden=(128, 128))},
+    "cheetah-vel": {"env_steps": 150_000, "warmup_steps": 5000, "config": sac.SACConfig(hidden=(64, 64))},
 }
+"""Default collection budgets per benchmark (``pbomac collect --budget`` overrides ``env_steps``).
+
+SAC does one gradient step per env step and task, so on a CPU the updates set the pace: on 2
+shared cores (measured with the collect report's ``throughput``, cheetah-dir, 2 tasks vmapped,
+batch 256) the tasks together run 125 gradient steps/s at hidden (256, 256), 274 at (128, 128) and
+490-540 at (64, 64); the vector env with the batched policy call alone does ~3,600-4,100 env
+steps/s. cheetah-vel's 15 tasks run ~230 (128, 128) or ~610 (64, 64) gradient steps/s together,
+ant-dir's 2 ~225 at (128, 128). Returns reached (stochastic policy, 200 steps; authors' data in
+brackets): cheetah-dir tasks 0/1 588/265 after 25k steps at (256, 256), 676/532 after 30k at
+(128, 128), 693/280 after 30k and 991/981 after 120k at (64, 64) [2025/1888]; ant-dir 108/124
+after 30k at (128, 128) [895/671]; cheetah-vel tasks 0/7 -66/-394 after 30k at (128, 128)
+[-11/-43]. That is the usual SAC learning curve (about 5 reward per step at 100k steps on
+Half-Cheetah); the authors' returns (about 10 per step) need roughly 0.8-1M env steps per task
+(their data are 800k-step checkpoints), i.e. about 1 h per task at (128, 128) and 2.2 h per task
+at (256, 256) on 2 cores.
+
+The defaults trade quality for time: 300k steps at (128, 128) for cheetah-dir and ant-dir (about
+40-45 min each for both tasks on 2 cores) and 150k at (64, 64) for cheetah-vel's 15 tasks (about
+1 h); by the curve above that should give roughly half to most of the authors' returns (not
+measured at these budgets). Pass ``--budget 1000000`` for data at the authors' level.
+Warm-up 5000 random steps; α_0 = 1 (SAC's default; α is near 0.01-0.1 after 30k steps).
+"""
 
 
 def default_budget(family) -> dict:
@@ -77,11 +106,13 @@ class _Replay:
         self.data = {k: np.zeros((n_tasks, capacity, *s), np.float32) for k, s in shapes.items()}
 
     def add(self, **batch):
-        """Add one transition per task; each value has shape ``(T, ...)``."""
+        """Add ``E`` transitions per task; each value has shape ``(T, E, ...)``."""
+        n = batch["reward"].shape[1]
+        idx = (self.ptr + np.arange(n)) % self.capacity
         for k in self.FIELDS:
-            self.data[k][:, self.ptr] = batch[k]
-        self.ptr = (self.ptr + 1) % self.capacity
-        self.size = min(self.size + 1, self.capacity)
+            self.data[k][:, idx] = batch[k]
+        self.ptr = int((self.ptr + n) % self.capacity)
+        self.size = min(self.size + n, self.capacity)
 
     def sample(self, rng: np.random.Generator, n_steps: int, batch_size: int) -> dict:
         """Independent uniform batches: each field ``(T, n_steps, batch_size, ...)``."""
@@ -93,57 +124,60 @@ class _Replay:
 
 # --- envs --------------------------------------------------------------------------------------
 
-class _Envs:
-    """``envs[t][e]``: copy ``e`` of task ``tasks[t]``, with flat observations and actions
-    rescaled from ``[-1, 1]`` to the action box."""
+@dataclasses.dataclass(frozen=True)
+class _Box:
+    """The shared action box of a vector env's sub-envs, and the flat dimensions."""
 
-    def __init__(self, family, tasks, copies):
-        self.envs = [[family.make(k) for _ in range(copies)] for k in tasks]
-        first = self.envs[0][0]
-        for env in (e for row in self.envs for e in row):
-            if not isinstance(env.action_space, gym.spaces.Box):
-                raise ConfigError(f"{family.id}: SAC needs a Box action space, got {env.action_space}")
-            if env.action_space.shape != first.action_space.shape \
-                    or env.observation_space.shape != first.observation_space.shape:
-                raise ConfigError(f"{family.id}: tasks have different observation or action spaces")
-        self.obs_dim = int(np.prod(first.observation_space.shape))
-        self.act_dim = int(np.prod(first.action_space.shape))
-        self.act_shape = first.action_space.shape
-        self.low = np.asarray(first.action_space.low, np.float64).reshape(-1)
-        self.high = np.asarray(first.action_space.high, np.float64).reshape(-1)
-        if not (np.all(np.isfinite(self.low)) and np.all(np.isfinite(self.high))):
-            raise ConfigError(f"{family.id}: SAC needs a bounded action box")
-        self.horizon = family.horizon
-        self.shape = (len(tasks), copies)
+    low: np.ndarray
+    high: np.ndarray
+    shape: tuple
+    dtype: np.dtype
+    obs_dim: int
 
-    def reset(self, seeds: np.ndarray) -> np.ndarray:
-        """Reset every env with its seed; return observations ``(T, E, obs_dim)``."""
-        obs = np.zeros((*self.shape, self.obs_dim), np.float32)
-        for t, row in enumerate(self.envs):
-            for e, env in enumerate(row):
-                obs[t, e] = np.ravel(env.reset(seed=int(seeds[t, e]))[0])
-        return obs
+    @property
+    def act_dim(self) -> int:
+        return int(self.low.size)
 
-    def reset_one(self, t, e) -> np.ndarray:
-        return np.ravel(self.envs[t][e].reset()[0]).astype(np.float32)
+    @classmethod
+    def of(cls, venv: gym.vector.VectorEnv, family_id: str) -> "_Box":
+        space = venv.single_action_space
+        if not isinstance(space, gym.spaces.Box):
+            raise ConfigError(f"{family_id}: SAC needs a Box action space, got {space}")
+        low = np.asarray(space.low, np.float64).reshape(-1)
+        high = np.asarray(space.high, np.float64).reshape(-1)
+        if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
+            raise ConfigError(f"{family_id}: SAC needs a bounded action box")
+        obs_dim = int(np.prod(venv.single_observation_space.shape))
+        return cls(low, high, tuple(space.shape), space.dtype, obs_dim)
 
-    def step(self, t, e, action: np.ndarray, length: int):
-        """Step env ``(t, e)`` with ``action`` in ``[-1, 1]``; ``length`` counts the episode's steps
-        after this one, and reaching ``horizon`` truncates."""
-        env_action = self.low + 0.5 * (np.asarray(action, np.float64) + 1.0) * (self.high - self.low)
-        env_action = env_action.reshape(self.act_shape).astype(self.envs[t][e].action_space.dtype)
-        obs, reward, terminated, truncated, _ = self.envs[t][e].step(env_action)
-        truncated = bool(truncated) or length >= self.horizon
-        return np.ravel(obs).astype(np.float32), float(reward), bool(terminated), truncated, env_action
 
-    def close(self):
-        for env in (e for row in self.envs for e in row):
-            env.close()
+def to_env_action(action: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """Rescale actions ``(..., act_dim)`` from ``[-1, 1]`` to the box ``[low, high]``."""
+    return low + 0.5 * (np.asarray(action, np.float64) + 1.0) * (high - low)
+
+
+def _step(venv, box: _Box, actions: np.ndarray):
+    """Step every sub-env with its ``[-1, 1]`` action ``(N, act_dim)``. Returns the flat float32
+    observations after the step (next episode's first one where an episode ended), the flat
+    ``s'`` of the step, the env-box actions, rewards, terminated and truncated flags."""
+    n = actions.shape[0]
+    env_actions = to_env_action(actions, box.low, box.high).astype(box.dtype)
+    obs, reward, terminated, truncated, info = venv.step(env_actions.reshape(n, *box.shape))
+    done = np.logical_or(terminated, truncated)
+    next_obs = step_observations(obs, done, info)
+    flat = lambda x: np.asarray(x, np.float32).reshape(n, box.obs_dim)
+    return flat(obs), flat(next_obs), env_actions.reshape(n, -1), np.asarray(reward, np.float64), \
+        np.asarray(terminated, bool), np.asarray(truncated, bool)
 
 
 def _reset_seeds(seed: int, phase: int, offset: int, shape) -> np.ndarray:
     """Deterministic env-reset seeds for a phase (0 training, 1 recording) and a resume offset."""
     return np.random.default_rng([seed, phase, offset]).integers(0, 2 ** 31 - 1, size=shape)
+
+
+def _reset(venv, box: _Box, seeds: np.ndarray) -> np.ndarray:
+    obs, _ = venv.reset(seed=[int(s) for s in np.ravel(seeds)])
+    return np.asarray(obs, np.float32).reshape(venv.num_envs, box.obs_dim)
 
 
 # --- checkpoints -------------------------------------------------------------------------------
@@ -170,32 +204,48 @@ def _load_checkpoint(path, fingerprint, template, replay):
 
 # --- recording ---------------------------------------------------------------------------------
 
-def _record(envs: _Envs, params, key, n_trajectories: int, seeds: np.ndarray) -> list[TaskData]:
-    """``n_trajectories`` full episodes per task from the stochastic policies. Copy ``e`` of a task
-    records episodes ``e, e + E, ...`` (fixed quotas, so short episodes are not favoured)."""
-    n_tasks, copies = envs.shape
-    quota = np.array([n_trajectories // copies + (e < n_trajectories % copies) for e in range(copies)])
-    episodes = [[[] for _ in range(copies)] for _ in range(n_tasks)]
-    current = [[[] for _ in range(copies)] for _ in range(n_tasks)]
-    obs = envs.reset(seeds)
-    while any(len(episodes[t][e]) < quota[e] for t in range(n_tasks) for e in range(copies)):
-        key, k_act = jax.random.split(key)
-        actions = np.asarray(sac.act(params, obs, k_act, deterministic=False))
-        for t in range(n_tasks):
-            for e in range(copies):
-                if len(episodes[t][e]) >= quota[e]:
-                    continue
-                length = len(current[t][e]) + 1
-                next_obs, reward, term, trunc, env_action = envs.step(t, e, actions[t, e], length)
-                current[t][e].append((obs[t, e].copy(), np.ravel(env_action), reward, next_obs, term,
-                                      trunc and not term))
-                obs[t, e] = next_obs
-                if term or trunc:
-                    episodes[t][e].append(current[t][e])
-                    current[t][e] = []
-                    if len(episodes[t][e]) < quota[e]:
-                        obs[t, e] = envs.reset_one(t, e)
-    return [TaskData.from_episodes([ep for e in range(copies) for ep in episodes[t][e]]) for t in range(n_tasks)]
+def episode_quotas(n_trajectories: int, copies: int) -> np.ndarray:
+    """Episodes recorded by each copy of a task: ``n // E`` each, the first ``n % E`` copies one more
+    (fixed quotas, so short episodes are not favoured)."""
+    return np.array([n_trajectories // copies + (e < n_trajectories % copies) for e in range(copies)])
+
+
+def _record(family, tasks, copies, params, key, n_trajectories: int, seeds: np.ndarray,
+            asynchronous: bool = False, progress: bool = False) -> list[TaskData]:
+    """``n_trajectories`` full episodes per task from the stochastic policies, in one vector env
+    whose copy ``e`` of each task runs exactly ``episode_quotas(...)[e]`` episodes."""
+    n_tasks = len(tasks)
+    quota = np.tile(episode_quotas(n_trajectories, copies), n_tasks)
+    venv = make_vector_env(family, tasks, copies, max_episodes=quota, asynchronous=asynchronous)
+    bar = tqdm(total=int(quota.sum()), disable=not progress, unit="episode",
+               desc=f"recording {family.id} ({n_tasks} tasks x {copies} envs)")
+    try:
+        box = _Box.of(venv, family.id)
+        n = venv.num_envs
+        episodes = [[] for _ in range(n)]
+        current = [[] for _ in range(n)]
+        obs = _reset(venv, box, seeds)
+        while True:
+            active = np.flatnonzero([len(episodes[i]) < quota[i] for i in range(n)])
+            if not active.size:
+                break
+            key, k_act = jax.random.split(key)
+            actions = np.asarray(sac.act(params, obs.reshape(n_tasks, copies, -1), k_act,
+                                         deterministic=False)).reshape(n, -1)
+            next_start, next_obs, env_actions, reward, term, trunc = _step(venv, box, actions)
+            for i in active:
+                current[i].append((obs[i], env_actions[i], float(reward[i]), next_obs[i], bool(term[i]),
+                                   bool(trunc[i] and not term[i])))
+                if term[i] or trunc[i]:
+                    episodes[i].append(current[i])
+                    current[i] = []
+                    bar.update(1)
+            obs = next_start
+    finally:
+        bar.close()
+        venv.close()
+    return [TaskData.from_episodes([ep for e in range(copies) for ep in episodes[t * copies + e]])
+            for t in range(n_tasks)]
 
 
 # --- collect -----------------------------------------------------------------------------------
@@ -203,7 +253,7 @@ def _record(envs: _Envs, params, key, n_trajectories: int, seeds: np.ndarray) ->
 def collect(family, out_dir, *, seed: int = 0, env_steps: int | None = None, n_trajectories: int = 50,
             envs_per_task: int = 1, progress: bool = True, tasks=None,
             config: sac.SACConfig | None = None, warmup_steps: int | None = None,
-            checkpoint_every: float = 0.1,
+            checkpoint_every: float = 0.1, asynchronous: bool = False,
             callback: Callable[[int], None] | None = None) -> tuple[MultiTaskDataset, dict]:
     """Train per-task SAC experts on ``family``'s ``tasks`` (default ``family.all_tasks``) and record
     ``n_trajectories`` episodes per task of their stochastic policies.
@@ -211,8 +261,9 @@ def collect(family, out_dir, *, seed: int = 0, env_steps: int | None = None, n_t
     ``env_steps`` (per task, over its ``envs_per_task`` copies), ``warmup_steps`` and ``config``
     default to :func:`default_budget`. ``checkpoint_every`` is the fraction of the budget between
     checkpoints; ``callback(env_steps_done)`` runs after every training iteration (after any
-    checkpoint). Writes ``out_dir/dataset.npz`` and ``out_dir/collect.json``; returns the dataset and
-    the report (per-task mean and std of the recorded returns, env steps, wall time).
+    checkpoint). ``asynchronous`` steps the envs in worker processes (same results). Writes
+    ``out_dir/dataset.npz`` and ``out_dir/collect.json``; returns the dataset and the report
+    (per-task mean and std of the recorded returns, env steps, throughput, wall time).
     """
     start = time.perf_counter()
     out_dir = Path(out_dir)
@@ -229,76 +280,90 @@ def collect(family, out_dir, *, seed: int = 0, env_steps: int | None = None, n_t
     if not 0.0 < checkpoint_every <= 1.0:
         raise ConfigError(f"collect: checkpoint_every must be in (0, 1], got {checkpoint_every}")
 
-    n_iters = math.ceil(env_steps / envs_per_task)  # one iteration steps every env once
-    n_steps = n_iters * envs_per_task               # env steps per task actually taken
+    n_tasks, copies = len(tasks), envs_per_task
+    n_iters = math.ceil(env_steps / copies)  # one iteration steps every env once
+    n_steps = n_iters * copies               # env steps per task actually taken
     ckpt_every = max(1, round(checkpoint_every * n_iters))
     family_fields = dataclasses.asdict(family) if dataclasses.is_dataclass(family) else repr(family)
     fingerprint = json.dumps({"family": family_fields, "tasks": tasks, "seed": seed,
-                              "env_steps": n_steps, "envs_per_task": envs_per_task,
+                              "env_steps": n_steps, "envs_per_task": copies,
                               "warmup_steps": warmup_steps, "config": dataclasses.asdict(config)},
                              sort_keys=True, default=str)
     behaviour = (f"SAC experts, stochastic policy (per-task SAC with automatic temperature, "
                  f"{n_steps} env steps per task incl. {warmup_steps} random warm-up, "
                  f"hidden {list(config.hidden)})")
 
-    envs = _Envs(family, tasks, envs_per_task)
+    venv = make_vector_env(family, tasks, copies, asynchronous=asynchronous)
     try:
-        n_tasks = len(tasks)
+        box = _Box.of(venv, family.id)
         key = jax.random.PRNGKey(seed)
         key, k_init = jax.random.split(key)
-        state = sac.init(k_init, n_tasks, envs.obs_dim, envs.act_dim, config)
-        replay = _Replay(n_tasks, min(config.buffer_size, n_steps), envs.obs_dim, envs.act_dim)
+        state = sac.init(k_init, n_tasks, box.obs_dim, box.act_dim, config)
+        replay = _Replay(n_tasks, min(config.buffer_size, n_steps), box.obs_dim, box.act_dim)
         rng = np.random.default_rng(seed)
         iteration, credit, elapsed_before, resumed_from = 0, 0.0, 0.0, None
         ckpt_path = out_dir / CHECKPOINT_FILE
         if ckpt_path.exists():
             state, iteration, credit, key, rng, elapsed_before = _load_checkpoint(
                 ckpt_path, fingerprint, state, replay)
-            resumed_from = iteration * envs_per_task
+            resumed_from = iteration * copies
+        first_iteration, grad_steps_before = iteration, int(np.asarray(state.step)[0])
 
-        # --- training: alternate env steps and SAC updates ---
-        obs = envs.reset(_reset_seeds(seed, 0, iteration, envs.shape))
-        ep_return = np.zeros(envs.shape)
-        ep_length = np.zeros(envs.shape, dtype=int)
+        # --- training: alternate vector-env steps and SAC updates ---
+        obs = _reset(venv, box, _reset_seeds(seed, 0, iteration, (n_tasks, copies)))
+        ep_return = np.zeros(venv.num_envs)
         recent = [deque(maxlen=10) for _ in range(n_tasks)]
         last_metrics = None
-        bar = tqdm(total=n_steps, initial=iteration * envs_per_task, disable=not progress, unit="step",
-                   desc=f"SAC {family.id} ({n_tasks} tasks)")
+        timing = {"env_s": 0.0, "update_s": 0.0, "compile_s": 0.0}
+        timed_updates = 0  # gradient steps per task inside timing["update_s"]
+        compiled_act = compiled_update = False
+        bar = tqdm(total=n_steps, initial=iteration * copies, disable=not progress, unit="step",
+                   desc=f"SAC {family.id} ({n_tasks} tasks x {copies} envs)")
+        train_start = time.perf_counter()
         while iteration < n_iters:
-            if iteration * envs_per_task < warmup_steps:
-                actions = rng.uniform(-1.0, 1.0, (*envs.shape, envs.act_dim))
+            t0 = time.perf_counter()
+            if iteration * copies < warmup_steps:
+                actions = rng.uniform(-1.0, 1.0, (venv.num_envs, box.act_dim))
+                first_act = False
             else:
                 key, k_act = jax.random.split(key)
-                actions = np.asarray(sac.act(state.params, obs, k_act, deterministic=False))
-            for e in range(envs_per_task):
-                step = {k: np.zeros(replay.data[k].shape[:1] + replay.data[k].shape[2:], np.float32)
-                        for k in _Replay.FIELDS}
-                for t in range(n_tasks):
-                    ep_length[t, e] += 1
-                    next_obs, reward, term, trunc, _ = envs.step(t, e, actions[t, e], ep_length[t, e])
-                    step["obs"][t], step["action"][t], step["reward"][t] = obs[t, e], actions[t, e], reward
-                    step["next_obs"][t], step["done"][t] = next_obs, float(term)
-                    ep_return[t, e] += reward
-                    obs[t, e] = next_obs
-                    if term or trunc:
-                        recent[t].append(ep_return[t, e])
-                        ep_return[t, e], ep_length[t, e] = 0.0, 0
-                        obs[t, e] = envs.reset_one(t, e)
-                replay.add(**step)
+                actions = np.asarray(sac.act(state.params, obs.reshape(n_tasks, copies, -1), k_act,
+                                             deterministic=False)).reshape(venv.num_envs, -1)
+                first_act, compiled_act = not compiled_act, True
+            t1 = time.perf_counter()
+            next_start, next_obs, _, reward, term, trunc = _step(venv, box, actions)
+            shaped = lambda x: x.reshape(n_tasks, copies, *x.shape[1:])
+            replay.add(obs=shaped(obs), action=shaped(actions), reward=shaped(reward),
+                       next_obs=shaped(next_obs), done=shaped(term.astype(np.float32)))
+            ep_return += reward
+            for i in np.flatnonzero(term | trunc):
+                recent[i // copies].append(ep_return[i])
+                ep_return[i] = 0.0
+            obs = next_start
             iteration += 1
+            t2 = time.perf_counter()
+            timing["compile_s" if first_act else "env_s"] += t1 - t0
+            timing["env_s"] += t2 - t1
 
-            if iteration * envs_per_task >= warmup_steps and replay.size >= config.batch_size:
-                credit += envs_per_task * config.updates_per_step
+            if iteration * copies >= warmup_steps and replay.size >= config.batch_size:
+                credit += copies * config.updates_per_step
                 while credit >= config.updates_per_call:
+                    t0 = time.perf_counter()
                     batch = replay.sample(rng, config.updates_per_call, config.batch_size)
                     key, k_upd = jax.random.split(key)
-                    state, last_metrics = sac.update(state, batch, k_upd)
+                    state, last_metrics = jax.block_until_ready(sac.update(state, batch, k_upd))
                     credit -= config.updates_per_call
+                    if compiled_update:
+                        timing["update_s"] += time.perf_counter() - t0
+                        timed_updates += config.updates_per_call
+                    else:
+                        timing["compile_s"] += time.perf_counter() - t0
+                        compiled_update = True
 
             if iteration % ckpt_every == 0 or iteration == n_iters:
                 _save_checkpoint(ckpt_path, fingerprint, state, replay, iteration, credit, key, rng,
                                  elapsed_before + time.perf_counter() - start)
-            bar.update(envs_per_task)
+            bar.update(copies)
             if iteration % 20 == 0 or iteration == n_iters:
                 postfix = {}
                 if all(recent):
@@ -307,18 +372,22 @@ def collect(family, out_dir, *, seed: int = 0, env_steps: int | None = None, n_t
                     postfix["alpha"] = f"{float(np.mean(last_metrics['alpha'])):.3f}"
                 bar.set_postfix(postfix)
             if callback is not None:
-                callback(iteration * envs_per_task)
+                callback(iteration * copies)
         bar.close()
-        train_time = time.perf_counter() - start
-
-        # --- recording: full episodes of the stochastic policies ---
-        key, k_rec = jax.random.split(key)
-        records = _record(envs, state.params, k_rec, n_trajectories, _reset_seeds(seed, 1, 0, envs.shape))
+        train_time = time.perf_counter() - train_start
     finally:
-        envs.close()
+        venv.close()
+
+    # --- recording: full episodes of the stochastic policies ---
+    t0 = time.perf_counter()
+    key, k_rec = jax.random.split(key)
+    records = _record(family, tasks, copies, state.params, k_rec, n_trajectories,
+                      _reset_seeds(seed, 1, 0, (n_tasks, copies)), asynchronous, progress)
+    record_time = time.perf_counter() - t0
+
     path = out_dir / DATASET_FILE
     extra = {"collector": "pbomac.data.collect", "env_steps_per_task": n_steps,
-             "warmup_steps": warmup_steps, "envs_per_task": envs_per_task, "stochastic_policy": True,
+             "warmup_steps": warmup_steps, "envs_per_task": copies, "stochastic_policy": True,
              "sac_config": dataclasses.asdict(config)}
     dataset = MultiTaskDataset(env=family.id, tasks=dict(zip(tasks, records)),
                                task_params={k: family.task_params(k) for k in tasks},
@@ -328,16 +397,37 @@ def collect(family, out_dir, *, seed: int = 0, env_steps: int | None = None, n_t
         returns = data.trajectory_returns()
         per_task[str(k)] = {"mean_return": float(returns.mean()), "std_return": float(returns.std()),
                             "n_trajectories": int(len(returns)), "n_transitions": len(data)}
+    grad_steps = int(np.asarray(state.step)[0])
+    env_steps_run = (iteration - first_iteration) * copies  # per task, in this call
     wall = time.perf_counter() - start
     report = {"env": family.id, "behaviour": behaviour, "seed": seed, "tasks": list(tasks),
               "env_steps_per_task": n_steps, "warmup_steps": warmup_steps,
-              "envs_per_task": envs_per_task, "gradient_steps_per_task": int(np.asarray(state.step)[0]),
+              "envs_per_task": copies, "asynchronous": asynchronous,
+              "gradient_steps_per_task": grad_steps,
               "n_trajectories": n_trajectories, "sac_config": dataclasses.asdict(config),
               "mean_return": float(np.mean([v["mean_return"] for v in per_task.values()])),
               "per_task": per_task, "resumed_from_env_step": resumed_from,
-              "train_time_s": train_time, "wall_time_s": wall,
+              "throughput": throughput(n_tasks, env_steps_run, grad_steps - grad_steps_before,
+                                       train_time, timing, timed_updates),
+              "train_time_s": train_time, "record_time_s": record_time, "wall_time_s": wall,
               "total_wall_time_s": elapsed_before + wall}
     save_dataset(dataset, path)
     write_json(out_dir / REPORT_FILE, report)
     ckpt_path.unlink(missing_ok=True)
     return dataset, report
+
+
+def throughput(n_tasks: int, env_steps: int, grad_steps: int, train_time: float, timing: dict,
+               timed_updates: int) -> dict:
+    """Rates of one training call. ``env_steps`` and ``grad_steps`` are per task (all tasks run in
+    parallel); ``*_per_s`` rates divide by the whole training time, ``env_steps_per_env_s`` by the
+    time spent acting and stepping envs and ``gradient_steps_per_update_s`` by the time spent in
+    SAC updates, both without the first (compiling) calls (``compile_s``)."""
+    rate = lambda a, b: a / b if b > 0 else None
+    return {"env_steps_per_s": rate(n_tasks * env_steps, train_time),
+            "env_steps_per_s_per_task": rate(env_steps, train_time),
+            "gradient_steps_per_s_per_task": rate(grad_steps, train_time),
+            "gradient_steps_per_s": rate(n_tasks * grad_steps, train_time),
+            "env_steps_per_env_s": rate(n_tasks * env_steps, timing["env_s"]),
+            "gradient_steps_per_update_s_per_task": rate(timed_updates, timing["update_s"]),
+            "env_s": timing["env_s"], "update_s": timing["update_s"], "compile_s": timing["compile_s"]}

@@ -1,7 +1,8 @@
 """Batched policy rollouts over many tasks and episodes at once.
 
-One Gymnasium env per (task, episode); at every time step one batched policy call acts in all
-of them. Used for evaluation (mean policies of adapted posteriors), the random baseline and
+One sub-env of a Gymnasium vector env (:func:`pbomac.envs.vector.make_vector_env`) per (task,
+episode), each running exactly one episode; at every time step one batched policy call acts in
+all of them. Used for evaluation (mean policies of adapted posteriors), the random baseline and
 online adaptation data.
 """
 
@@ -13,35 +14,41 @@ import numpy as np
 
 from pbomac.data.dataset import TaskData
 from pbomac.envs.family import TaskFamily
+from pbomac.envs.vector import make_vector_env, step_observations
 
 
 def rollout(family: TaskFamily, tasks, episodes: int, policy: Callable[[np.ndarray, np.ndarray], np.ndarray],
-            seed: int = 0, record: bool = False):
+            seed: int = 0, record: bool = False, asynchronous: bool = False):
     """Run ``episodes`` episodes in each of ``tasks``.
 
     ``policy(obs, env_task_index)`` maps raw observations ``(E, obs_dim)`` of all ``E`` envs and
-    each env's index into ``tasks`` to actions ``(E, act_dim)``. Returns the episode returns,
+    each env's index into ``tasks`` to actions ``(E, act_dim)``; envs whose episode has ended
+    ignore their actions. Env ``i`` is reset with seed ``seed + i``. Returns the episode returns,
     shape ``(len(tasks), episodes)``, and, with ``record``, one :class:`TaskData` per task.
     """
     tasks = list(tasks)
-    envs = [family.make(k) for k in tasks for _ in range(episodes)]
+    venv = make_vector_env(family, tasks, episodes, max_episodes=1, asynchronous=asynchronous)
+    n = venv.num_envs
     index = np.repeat(np.arange(len(tasks)), episodes)
-    obs = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs)])
-    active = np.ones(len(envs), dtype=bool)
-    returns = np.zeros(len(envs))
-    logs = [[] for _ in envs] if record else None
-    while active.any():
-        actions = np.asarray(policy(obs, index))
-        for i in np.flatnonzero(active):
-            next_obs, reward, terminated, truncated, _ = envs[i].step(actions[i])
-            returns[i] += reward
+    active = np.ones(n, dtype=bool)
+    returns = np.zeros(n)
+    logs = [[] for _ in range(n)] if record else None
+    try:
+        obs, _ = venv.reset(seed=[seed + i for i in range(n)])
+        while active.any():
+            actions = np.asarray(policy(obs, index))
+            step_obs, reward, terminated, truncated, info = venv.step(actions)
+            done = terminated | truncated
+            next_obs = step_observations(step_obs, done, info)
+            returns[active] += reward[active]
             if record:
-                logs[i].append((obs[i].copy(), actions[i], reward, next_obs, terminated, truncated and not terminated))
-            obs[i] = next_obs
-            if terminated or truncated:
-                active[i] = False
-    for env in envs:
-        env.close()
+                for i in np.flatnonzero(active):
+                    logs[i].append((obs[i], actions[i], float(reward[i]), next_obs[i], bool(terminated[i]),
+                                    bool(truncated[i] and not terminated[i])))
+            active &= ~done
+            obs = step_obs
+    finally:
+        venv.close()
     returns = returns.reshape(len(tasks), episodes)
     if not record:
         return returns
