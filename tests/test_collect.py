@@ -280,8 +280,9 @@ def test_tiny_cheetah_dir_collection_is_valid_and_resumes(tmp_path):
 
 def test_ant_dir_collection_in_worker_processes_matches_the_synchronous_one(tmp_path):
     family = get_family("ant-dir")
+    # random warm-up only (no SAC update to compile for ant-dir's shapes): the env side is tested
     kwargs = dict(seed=1, env_steps=150, n_trajectories=3, progress=False, config=TINY,
-                  warmup_steps=100)
+                  warmup_steps=150)
     sync, _ = collect(family, tmp_path / "sync", **kwargs)
     asyn, report = collect(family, tmp_path / "async", asynchronous=True, **kwargs)
     assert report["asynchronous"]

@@ -75,8 +75,9 @@ def make_vector_env(family, tasks: Sequence[int], copies: int = 1, *, asynchrono
 
     ``max_episodes`` (one int for all, or one per sub-env) caps the episodes each sub-env runs.
     ``asynchronous`` runs the sub-envs in worker processes (``AsyncVectorEnv`` with the
-    multiprocessing ``context``; ``spawn`` is safe in a process that has started JAX threads);
-    otherwise they step one after another in this process (``SyncVectorEnv``).
+    multiprocessing ``context``; ``spawn`` is safe in a process that has started JAX threads,
+    and, as for any spawned process, a calling script needs the ``if __name__ == "__main__"``
+    guard); otherwise they step one after another in this process (``SyncVectorEnv``).
     """
     tasks = [int(k) for k in tasks]
     if not tasks or copies < 1:
@@ -94,7 +95,9 @@ def make_vector_env(family, tasks: Sequence[int], copies: int = 1, *, asynchrono
         if asynchronous:
             return AsyncVectorEnv(fns, context=context, autoreset_mode=autoreset_mode)
         return SyncVectorEnv(fns, autoreset_mode=autoreset_mode)
-    except RuntimeError as exc:  # the sub-envs' spaces differ
+    except RuntimeError as exc:
+        if "space" not in str(exc):
+            raise
         raise ConfigError(f"{family.id}: tasks cannot share one vector env ({exc})") from exc
 
 
