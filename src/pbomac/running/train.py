@@ -285,6 +285,7 @@ def train(cfg: TrainConfig, out: str | Path, progress: bool = True, setup: Setup
         row = {"step": step, **{k: float(v) for k, v in call_metrics.items()},
                "steps_per_s": cfg.steps_per_call / dt}
         metrics.append(row)
+        metrics.write()  # losses visible while training
         bar.update(cfg.steps_per_call)
         if step % cfg.eval_every == 0 or step >= cfg.steps:
             values = _eval_values(evaluate_state(setup, state, _eval_key(cfg, step)))
