@@ -62,7 +62,7 @@ def cmd_envs(args) -> int:
     from pbomac.envs import DESCRIPTIONS, FAMILIES
 
     for env_id in FAMILIES:
-        print(f"{env_id:<24} pbomac/{env_id}-v0  {DESCRIPTIONS.get(env_id, '')}")
+        print(f"{env_id:<18} {'pbomac/' + env_id + '-v0':<28} {DESCRIPTIONS.get(env_id, '')}")
     return 0
 
 
