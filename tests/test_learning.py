@@ -2,7 +2,7 @@
 
 import pytest
 
-from conftest import POINT_ROBOT_DATA, needs_official
+from conftest import OFFICIAL, POINT_ROBOT_DATA, needs_official
 from pbomac.algos import pbomac as pb
 from pbomac.running.config import TrainConfig
 from pbomac.running.train import train
@@ -42,3 +42,17 @@ def test_default_budget_beats_data_from_pbomac_collect(tmp_path):
     s = train(cfg, tmp_path / "run", progress=False)
     assert s["meta_test"]["return_mean"] >= s["behaviour"]["return_mean"], (s["meta_test"], s["behaviour"])
     assert s["meta_test"]["return_mean"] > s["random"]["return_mean"] + 20
+
+
+@pytest.mark.slow
+@needs_official(OFFICIAL / "cheetah_dir_new_norm")
+def test_cheetah_dir_learns_from_the_authors_data(tmp_path):
+    """A short MuJoCo check: 4,000 meta-steps on the authors' Half-Cheetah-Fwd-Back data take the
+    meta-test return far above both the random policy and the untrained prior (about -6 and -2)."""
+    cfg = TrainConfig(env="cheetah-dir", data=str(OFFICIAL / "cheetah_dir_new_norm"), steps=4000,
+                      steps_per_call=500, eval_every=4000, eval_train_tasks=False, random_episodes=4,
+                      pbomac=pb.PBOMACConfig(hidden=(64, 64), num_evals=3, snap_iter_nums=200,
+                                             log_var_init_mean=-6.0, decay_step=50000))
+    s = train(cfg, tmp_path / "run", progress=False)
+    test, random = s["meta_test"]["return_mean"], s["random"]["return_mean"]
+    assert test > random + 150 and test > 150, (test, random)
