@@ -7,6 +7,7 @@ import gymnasium as gym
 from pbomac.envs.ant_dir import AntDirEnv, AntDirFamily
 from pbomac.envs.family import TaskFamily
 from pbomac.envs.half_cheetah import CheetahDirEnv, CheetahDirFamily, CheetahVelEnv, CheetahVelFamily
+from pbomac.envs.metaworld_tasks import MetaWorldDoorCloseFamily, MetaWorldDrawerOpenFamily, MetaWorldReachFamily
 from pbomac.envs.point_robot_wind import PointRobotWindEnv, PointRobotWindFamily
 from pbomac.errors import ConfigError
 
@@ -15,6 +16,9 @@ FAMILIES: dict[str, type[TaskFamily]] = {
     "cheetah-vel": CheetahVelFamily,
     "cheetah-dir": CheetahDirFamily,
     "ant-dir": AntDirFamily,
+    "metaworld-reach": MetaWorldReachFamily,
+    "metaworld-door-close": MetaWorldDoorCloseFamily,
+    "metaworld-drawer-open": MetaWorldDrawerOpenFamily,
 }
 
 _ENTRY_POINTS = {
@@ -22,6 +26,9 @@ _ENTRY_POINTS = {
     "cheetah-vel": "pbomac.envs.half_cheetah:CheetahVelEnv",
     "cheetah-dir": "pbomac.envs.half_cheetah:CheetahDirEnv",
     "ant-dir": "pbomac.envs.ant_dir:AntDirEnv",
+    "metaworld-reach": "pbomac.envs.metaworld_tasks:MetaWorldReachEnv",
+    "metaworld-door-close": "pbomac.envs.metaworld_tasks:MetaWorldDoorCloseEnv",
+    "metaworld-drawer-open": "pbomac.envs.metaworld_tasks:MetaWorldDrawerOpenEnv",
 }
 
 DESCRIPTIONS = {
@@ -29,6 +36,9 @@ DESCRIPTIONS = {
     "cheetah-vel": "Half-Cheetah, per-task target velocity (seed-1337 U(0, 3)); 200 steps; tasks 0-9 train, 10-14 test",
     "cheetah-dir": "Half-Cheetah, task 0 backward, task 1 forward; 200 steps; meta-tests on the training tasks",
     "ant-dir": "Ant, task 0 +x, task 1 -x, health termination; 200 steps; meta-tests on the training tasks",
+    "metaworld-reach": "MetaWorld reach-v3, seed-1234 goals (goal hidden); 500 steps; tasks 0-9 train, 10-14 test",
+    "metaworld-door-close": "MetaWorld door-close-v3, seed-1234 door positions; 500 steps; tasks 0-9 train, 10-14 test",
+    "metaworld-drawer-open": "MetaWorld drawer-open-v3, seed-1234 drawer positions; 500 steps; tasks 0-9 train, 10-14 test",
 }
 
 
