@@ -140,3 +140,17 @@ def test_tiny_scripted_collection_round_trips(tmp_path):
     np.testing.assert_allclose(task.reward, dataset.tasks[12].reward)
     again = collect_scripted(family, tmp_path / "again", n_trajectories=2, action_noise=0.1, seed=3, tasks=[12])
     np.testing.assert_array_equal(again.tasks[12].action, dataset.tasks[12].action)  # fixed per seed
+
+
+def test_cli_collects_metaworld_with_the_scripted_expert(tmp_path):
+    from pbomac.cli import main
+    from pbomac.data import load_dataset
+    from pbomac.envs import get_family
+
+    assert get_family("metaworld-reach", horizon=20).horizon == 20
+    assert main(["collect", "--env", "metaworld-reach", "--out", str(tmp_path), "--trajectories", "1",
+                 "--action-noise", "0.2"]) == 0
+    ds = load_dataset(tmp_path / "dataset.npz")
+    assert ds.env == "metaworld-reach" and sorted(ds.tasks) == list(range(15))
+    assert ds.extra["scripted_expert"] and ds.extra["action_noise"] == 0.2
+    assert ds.obs_dim == 39 and ds.act_dim == 4

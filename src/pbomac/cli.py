@@ -62,22 +62,29 @@ def cmd_envs(args) -> int:
     from pbomac.envs import DESCRIPTIONS, FAMILIES
 
     for env_id in FAMILIES:
-        print(f"{env_id:<18} {'pbomac/' + env_id + '-v0':<28} {DESCRIPTIONS.get(env_id, '')}")
+        print(f"{env_id:<22} {'pbomac/' + env_id + '-v0':<31} {DESCRIPTIONS.get(env_id, '')}")
     return 0
 
 
 def _collect(env: str, out: Path, seed: int, env_steps: int | None, n_trajectories: int,
              env_options: dict | None = None, progress: bool = True, envs_per_task: int = 1,
-             asynchronous: bool = False):
+             asynchronous: bool = False, expert: str = "sac", action_noise: float = 0.1):
     from pbomac.data.collect import collect
     from pbomac.envs import get_family
 
     family = get_family(env, **(env_options or {}))
-    dataset, report = collect(family, out, seed=seed, env_steps=env_steps, n_trajectories=n_trajectories,
-                              progress=progress, tasks=family.all_tasks, envs_per_task=envs_per_task,
-                              asynchronous=asynchronous)
-    print(f"wrote {out / 'dataset.npz'}: {len(dataset.tasks)} tasks x {n_trajectories} trajectories")
-    rates = report["throughput"]
+    if expert == "scripted":
+        from pbomac.data.scripted import collect_scripted
+
+        dataset = collect_scripted(family, out, n_trajectories=n_trajectories, action_noise=action_noise, seed=seed)
+        report = None
+    else:
+        dataset, report = collect(family, out, seed=seed, env_steps=env_steps, n_trajectories=n_trajectories,
+                                  progress=progress, tasks=family.all_tasks, envs_per_task=envs_per_task,
+                                  asynchronous=asynchronous)
+    print(f"wrote {out / 'dataset.npz'}: {len(dataset.tasks)} tasks x {n_trajectories} trajectories "
+          f"({dataset.behaviour})")
+    rates = report["throughput"] if report else {"env_steps_per_s": None}
     if rates["env_steps_per_s"]:
         print(f"SAC: {report['env_steps_per_task']} env steps and {report['gradient_steps_per_task']} "
               f"gradient steps per task; {rates['env_steps_per_s']:.0f} env steps/s, "
@@ -88,12 +95,16 @@ def _collect(env: str, out: Path, seed: int, env_steps: int | None, n_trajectori
         r = t.trajectory_returns()
         print(f"  task {k:3d}: {r.mean():9.3f} ± {r.std():.3f}")
     print(f"  all tasks: {dataset.mean_return():9.3f}")
+    if "mean_success_rate" in dataset.extra:
+        print(f"  success rate (MetaWorld's flag, any step), all tasks: {dataset.extra['mean_success_rate']:.3f}")
     return dataset
 
 
 def cmd_collect(args) -> int:
     _collect(args.env, Path(args.out), args.seed, args.budget, args.trajectories, progress=not args.no_progress,
-             envs_per_task=args.envs_per_task, asynchronous=args.async_envs)
+             envs_per_task=args.envs_per_task, asynchronous=args.async_envs,
+             expert=args.expert or ("scripted" if args.env.startswith("metaworld-") else "sac"),
+             action_noise=args.action_noise)
     return 0
 
 
@@ -225,6 +236,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="env copies per task in the vector env (the budget is split over them)")
     p.add_argument("--async-envs", action="store_true",
                    help="step the envs in worker processes (gymnasium AsyncVectorEnv)")
+    p.add_argument("--expert", choices=("sac", "scripted"), default=None,
+                   help="per-task SAC (default) or MetaWorld's scripted policies (default for metaworld-*)")
+    p.add_argument("--action-noise", type=float, default=0.1,
+                   help="std of the Gaussian noise on the scripted expert's actions")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(fn=cmd_collect)
 
