@@ -92,21 +92,13 @@ def family_for_check(env_id: str, n_tasks: int | None = None) -> TaskFamily:
     return family
 
 
-def env_dims(family: TaskFamily) -> tuple[int, int]:
-    env = family.make(family.all_tasks[0])
-    try:
-        return env.observation_space.shape[0], env.action_space.shape[0]
-    finally:
-        env.close()
-
-
 def load_for_check(path, family: TaskFamily) -> MultiTaskDataset:
     """The tasks of ``family`` that the dataset at ``path`` holds (authors' layout, a ``.npz``
     file, or a folder holding ``dataset.npz``)."""
     path = Path(path)
     if not path.exists():
         raise DatasetError(f"{path}: no such data folder or file")
-    obs_dim, act_dim = env_dims(family)
+    obs_dim, act_dim, _ = family.spaces()
     wanted = set(family.all_tasks)
     if is_official_layout(path):
         tasks = [k for k in official_task_ids(path) if k in wanted]

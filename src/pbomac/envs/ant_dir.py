@@ -16,6 +16,7 @@ termination when any state entry is non-finite or the torso height ``qpos[2]`` l
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -72,6 +73,7 @@ class AntDirEnv(AntEnv):
 class AntDirFamily(TaskFamily):
     """Two tasks (0 forward, 1 backward), meta-tested on the training tasks (the paper's protocol)."""
 
+    FIXED_N_TASKS: ClassVar[int | None] = 2
     id: str = "ant-dir"
     n_tasks: int = 2
     n_train: int = 2
@@ -80,8 +82,6 @@ class AntDirFamily(TaskFamily):
     contact_cost_weight: float = 0.0
 
     def __post_init__(self):
-        if self.n_tasks != 2:
-            raise ConfigError(f"{self.id}: has exactly 2 tasks (forward, backward), got n_tasks={self.n_tasks}")
         if self.contact_cost_weight < 0:
             raise ConfigError(f"{self.id}: contact_cost_weight must be >= 0, got {self.contact_cost_weight}")
         super().__post_init__()

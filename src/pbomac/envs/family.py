@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
+from typing import ClassVar
 
 import gymnasium as gym
 
@@ -19,6 +20,8 @@ class TaskFamily:
     families whose protocol meta-tests on the training tasks set ``test_on_train``.
     """
 
+    FIXED_N_TASKS: ClassVar[int | None] = None  # benchmarks with a fixed task list (e.g. two directions)
+
     id: str = ""
     n_tasks: int = 1
     n_train: int = 1
@@ -26,6 +29,8 @@ class TaskFamily:
     test_on_train: bool = False
 
     def __post_init__(self):
+        if self.FIXED_N_TASKS is not None and self.n_tasks != self.FIXED_N_TASKS:
+            raise ConfigError(f"{self.id}: has exactly {self.FIXED_N_TASKS} tasks, got n_tasks={self.n_tasks}")
         if not 1 <= self.n_train <= self.n_tasks:
             raise ConfigError(f"{self.id}: n_train must be in [1, n_tasks={self.n_tasks}], got {self.n_train}")
         if not self.test_on_train and self.n_train == self.n_tasks:
@@ -57,6 +62,14 @@ class TaskFamily:
 
     def task_params(self, task: int) -> dict:
         raise NotImplementedError
+
+    def spaces(self) -> tuple[int, int, float]:
+        """Observation dim, action dim and the action bound of the family's environments."""
+        env = self.make(self.all_tasks[0])
+        try:
+            return env.observation_space.shape[0], env.action_space.shape[0], float(env.action_space.high[0])
+        finally:
+            env.close()
 
     def make(self, task: int) -> gym.Env:
         """Build task ``task``'s environment through Gymnasium (time limit ``horizon``)."""

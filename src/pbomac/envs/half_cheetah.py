@@ -18,13 +18,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import ClassVar
 
 import gymnasium as gym
 import numpy as np
 from gymnasium.envs.mujoco.half_cheetah_v5 import HalfCheetahEnv
 
 from pbomac.envs.family import TaskFamily
-from pbomac.errors import ConfigError
 
 CTRL_COST_WEIGHT = 0.05
 VELOCITY_SEED = 1337
@@ -128,16 +128,12 @@ class CheetahVelFamily(TaskFamily):
 class CheetahDirFamily(TaskFamily):
     """Two tasks (0 backward, 1 forward), meta-tested on the training tasks (the paper's protocol)."""
 
+    FIXED_N_TASKS: ClassVar[int | None] = 2
     id: str = "cheetah-dir"
     n_tasks: int = 2
     n_train: int = 2
     horizon: int = 200
     test_on_train: bool = True
-
-    def __post_init__(self):
-        if self.n_tasks != 2:
-            raise ConfigError(f"{self.id}: has exactly 2 tasks (backward, forward), got n_tasks={self.n_tasks}")
-        super().__post_init__()
 
     def env_kwargs(self) -> dict:
         return {"n_tasks": 2}

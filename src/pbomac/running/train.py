@@ -38,14 +38,6 @@ SUMMARY_FILE, CURVE_FILE = "summary.json", "curve.png"
 EVAL_COLUMNS = ("meta_test_return", "meta_train_return", "train_posterior_return")
 
 
-def _spaces(family: TaskFamily) -> tuple[int, int, float]:
-    """Observation dim, action dim and the action bound of ``family``'s environments."""
-    env = family.make(0)
-    out = (env.observation_space.shape[0], env.action_space.shape[0], float(env.action_space.high[0]))
-    env.close()
-    return out
-
-
 @dataclass
 class Setup:
     """A benchmark, its data and the device arrays training and meta-testing need."""
@@ -60,13 +52,13 @@ class Setup:
         if dataset is None:
             if not cfg.data:
                 raise RunDirError("no dataset given: pass --data DIR (pbomac collect writes one)")
-            obs_dim, act_dim, _ = _spaces(family)
+            obs_dim, act_dim, _ = family.spaces()
             dataset = load_any(cfg.data, family, obs_dim, act_dim)
         return cls(cfg, family, dataset)
 
     @cached_property
     def spaces(self) -> tuple[int, int, float]:
-        return _spaces(self.family)
+        return self.family.spaces()
 
     @property
     def obs_dim(self) -> int:
