@@ -213,7 +213,7 @@ def test_vector_env_is_task_major_and_episode_limits_idle_the_envs():
 def test_rollout_runs_exactly_one_episode_per_env_with_early_termination():
     family = _LineFamily()
     policy = lambda obs, index: np.where(index[:, None] == 0, 1.5, 0.45).astype(np.float32)
-    returns, data = rollout(family, [0, 1], 4, policy, seed=0, record=True)
+    returns, _, data = rollout(family, [0, 1], 4, policy, seed=0, record=True)
     assert returns.shape == (2, 4)
     # task 0 moves by +1 per step and terminates within 2 steps; task 1 moves by 0.05 and times out
     for task, r in zip(data, returns):

@@ -79,7 +79,8 @@ def test_recorded_rollouts_are_contiguous_trajectories():
     from pbomac.running.rollout import random_policy, rollout
 
     fam = get_family("point-robot-wind")
-    returns, data = rollout(fam, [10, 11], 3, random_policy(2, seed=0), seed=0, record=True)
+    returns, success, data = rollout(fam, [10, 11], 3, random_policy(2, seed=0), seed=0, record=True)
+    assert success is None  # Point-Robot-Wind has no success flag
     assert returns.shape == (2, 3)
     for t, r in zip(data, returns):
         assert len(t) == 60 and list(t.step[:20]) == list(range(20)) and t.n_trajectories == 3

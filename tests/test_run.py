@@ -54,7 +54,8 @@ def test_run_directory_contents(tiny_run):
     assert isinstance(bound["vacuous"], bool)
     assert bound["x_star_s"] == 20 and bound["x_star_d"] == 1  # whole 20-step trajectories are cliques
     assert bound["tightened"]["value"] == pytest.approx(sum(bound["tightened"]["terms"].values()))
-    assert on_disk["objective"] == {"sampler": "uniform", "x_star_s": 1.0, "x_star_d": 1.0}
+    assert on_disk["objective"] == {"sampler": "uniform", "x_star_s": 1.0, "x_star_d": 1.0,
+                                    "task_complexity": True, "meta_complexity": True}
     assert on_disk["throughput"]["steps_per_s"] > 0
     rows = read_metrics(run)
     assert [int(float(r["step"])) for r in rows] == [0, 50, 100]
@@ -139,12 +140,10 @@ def test_cli_bad_config_is_one_line(tmp_path, scripted_data_path):
 
 def test_online_adaptation(tiny_run):
     """--adapt online: the prior's mean policy collects snap_init_steps steps per test task."""
-    from pbomac.running.train import meta_test
-
     run, _ = tiny_run
     setup, state, _ = load_run(run)
-    returns, adapted, stats, data = meta_test(setup, state, setup.family.test_tasks, jax.random.PRNGKey(0),
-                                              adapt="online", num_evals=2)
+    (returns, _, _), adapted, stats, data = setup.learner.meta_test(state, setup.test_tasks, jax.random.PRNGKey(0),
+                                                                   adapt="online", num_evals=2)
     assert returns.shape == (5, 2) and np.isfinite(returns).all()
     assert data.reward.shape == (5, 600)  # 30 episodes of 20 steps
     assert np.allclose(stats.mean, setup.prior_stats.mean)
@@ -155,12 +154,11 @@ def test_online_adaptation(tiny_run):
 def test_certificate_kl_terms_match_numpy(tiny_run):
     """The certificate's KL terms against an independent NumPy evaluation of the closed forms."""
     from pbomac.running.certificate import certificate
-    from pbomac.running.train import meta_test
 
     run, _ = tiny_run
     setup, state, _ = load_run(run)
     cfg = setup.cfg.pbomac
-    _, adapted, _, data = meta_test(setup, state, setup.family.test_tasks, jax.random.PRNGKey(0), num_evals=1)
+    _, adapted, _, data = setup.learner.meta_test(state, setup.test_tasks, jax.random.PRNGKey(0), num_evals=1)
     cert = certificate(setup, state, adapted, data, jax.random.PRNGKey(1), window=0)
     assert cert["x_star_s"] == 1.0  # k = 0: transitions i.i.d.
     flat = lambda tree: np.concatenate([np.asarray(x, np.float64).ravel() for x in jax.tree.leaves(tree)])  # noqa: E731
@@ -193,5 +191,6 @@ def test_dgod_sampler_trains_with_graph_x_star(tmp_path, scripted_data_path):
                       pbomac=pb.PBOMACConfig(hidden=(16, 16), batch_size=32, num_evals=2, snap_iter_nums=4,
                                              sampler="dgod", dgod_window=3))
     s = train(cfg, tmp_path / "dgod", progress=False)
-    assert s["objective"] == {"sampler": "dgod", "x_star_s": 4.0, "x_star_d": 1.0}
+    assert s["objective"] == {"sampler": "dgod", "x_star_s": 4.0, "x_star_d": 1.0,
+                              "task_complexity": True, "meta_complexity": True}
     assert np.isfinite(s["meta_test"]["return_mean"])

@@ -27,18 +27,23 @@ def format_summary(summary: dict) -> str:
                      _pm(summary["meta_train"])))
     rows += [("behaviour data return (test tasks)", _pm(summary["behaviour"])),
              ("random policy return (test tasks)", _pm(summary["random"]))]
-    bound = summary["bound"]
-    rows.append(("bound value (Theorem 1)", f"{bound['value']:.4g}"))
-    rows.append(("bound vacuous", "yes" if bound["vacuous"] else "no"))
+    for key, name in (("meta_test", "meta-test"), ("behaviour", "behaviour data"), ("random", "random policy")):
+        if "success_rate" in summary.get(key, {}):
+            rows.append((f"{name} success rate", f"{summary[key]['success_rate']:8.3f}"))
+    bound = summary.get("bound")
+    if bound:
+        rows.append(("bound value (Theorem 1)", f"{bound['value']:.4g}"))
+        rows.append(("bound vacuous", "yes" if bound["vacuous"] else "no"))
     sps = summary.get("throughput", {}).get("steps_per_s")
     if sps:
         rows.append(("meta-steps / s", f"{sps:.1f}"))
     width = max(len(r[0]) for r in rows)
-    lines = [f"PBOMAC on {summary['env']}, seed {summary['seed']}, {summary['steps']} meta-steps"]
+    lines = [f"{summary.get('algo', 'pbomac')} on {summary['env']}, seed {summary['seed']}, "
+             f"{summary['steps']} meta-steps"]
     if summary.get("protocol", "").startswith("meta-test tasks = meta-train tasks"):
         lines.append(f"  note: {summary['protocol']}")
     lines += [f"  {name:<{width}}  {value}" for name, value in rows]
-    if bound.get("assumption"):
+    if bound and bound.get("assumption"):
         lines.append(f"  bound assumes {bound['assumption']}")
     return "\n".join(lines)
 
@@ -152,12 +157,15 @@ def cmd_certify(args) -> int:
 
     from pbomac.io import write_json
     from pbomac.running.certificate import certificate
-    from pbomac.running.train import load_run, meta_test
+    from pbomac.running.train import load_run
 
     setup, state, _ = load_run(args.run, args.data)
+    if not hasattr(setup.learner, "certificate"):
+        raise PbomacError(f"{args.run}: a {setup.cfg.algo} run has no PAC-Bayes posterior to certify")
     key = jax.random.fold_in(jax.random.PRNGKey(setup.cfg.seed + 4), int(state.step))
     k_adapt, k_cert = jax.random.split(key)
-    _, adapted, _, test_data = meta_test(setup, state, setup.family.test_tasks, k_adapt, num_evals=1)
+    test = setup.learner.meta_test(state, setup.test_tasks, k_adapt, num_evals=1)
+    adapted, test_data = test.adapted, test.data
     # --window absent: the run's dgod_window; negative: whole trajectories (None); else k
     window = False if args.window is None else (None if args.window < 0 else args.window)
     cert = certificate(setup, state, adapted, test_data, k_cert, window=window, delta=args.delta,

@@ -66,6 +66,8 @@ class PBOMACConfig:
     loss_bound: float = 1.0                # b of the bounded surrogate loss in [0, b] (certificate)
     sampler: str = "uniform"               # minibatches: "uniform", or "dgod" (one i.i.d. sub-dataset each)
     dgod_window: int = -1                  # k of the k-dependence window; -1 = whole trajectory (clique)
+    task_complexity: bool = True           # the task-complexity term X*(S) sum_i E KL(Q_i||P)/(n m) (ablations switch it off)
+    meta_complexity: bool = True           # the meta-complexity term beta_t (...)(KL(HQ||HP) + ln 2/delta) (ablations)
 
     def __post_init__(self):
         from pbomac.errors import ConfigError
@@ -259,9 +261,9 @@ def complexity_coefs(cfg: PBOMACConfig, n: int, m: int) -> Coefs:
 def _complexity(post: Gaussian, prior: Gaussian, cfg: PBOMACConfig, coefs: Coefs, beta, learn_prior: bool):
     ekl = jax.vmap(expected_kl_posterior_prior, in_axes=(0, 0, None, None, None))(
         post.mean, post.log_var, prior.mean, prior.log_var, cfg.kappa_post)
-    task_term = coefs.task * jnp.sum(ekl)
+    task_term = coefs.task * jnp.sum(ekl) if cfg.task_complexity else 0.0
     kl_hq = kl_hyper(prior.mean, prior.log_var, cfg.kappa_prior, cfg.kappa_post)
-    meta_term = beta * coefs.meta * (kl_hq + coefs.log_term) if learn_prior else 0.0
+    meta_term = beta * coefs.meta * (kl_hq + coefs.log_term) if learn_prior and cfg.meta_complexity else 0.0
     return task_term, meta_term, jnp.sum(ekl), kl_hq
 
 

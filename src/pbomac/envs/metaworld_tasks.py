@@ -172,6 +172,7 @@ class MetaWorldFamily(TaskFamily):
     """A MetaWorld benchmark: ``n_tasks`` seed-``seed`` tasks, the first ``n_train`` meta-train."""
 
     ENV_NAME: ClassVar[str] = ""
+    HAS_SUCCESS: ClassVar[bool] = True
     n_tasks: int = 15
     n_train: int = 10
     horizon: int = MAX_PATH_LENGTH

@@ -42,7 +42,7 @@ def x_stars(setup, window: int | None | bool = False) -> tuple[dict, dict]:
     """Both graphs of ``setup``'s training tasks (``window`` overrides the config's ``dgod_window``)."""
     cfg = setup.cfg.pbomac
     k = pb.dgod_window(cfg) if window is False else window
-    tasks = setup.family.train_tasks
+    tasks = setup.train_tasks
     return sample_x_star(setup.dataset, tasks, k), task_x_star(tasks)
 
 

@@ -23,6 +23,7 @@ from pbomac.errors import ConfigError
 class TrainConfig:
     """One meta-training run."""
 
+    algo: str = "pbomac"                   # algorithm id (``pbomac algos`` lists them)
     env: str = "point-robot-wind"          # benchmark id (``pbomac envs`` lists them)
     env_options: dict = field(default_factory=dict)  # task-family options, e.g. {"action_scale": 0.1}
     data: str = ""                         # dataset: our .npz / folder, or the authors' goal_idx<k> folder
@@ -33,6 +34,7 @@ class TrainConfig:
     adapt: str = "offline"                 # meta-test adaptation data: "offline" (task data) or "online"
     eval_train_tasks: bool = True          # also meta-test the training tasks (meta-overfitting gap)
     random_episodes: int = 10              # episodes per task of the uniform random baseline
+    train_task_limit: int = 0              # meta-train on the first k training tasks only (0: all)
     pbomac: PBOMACConfig = field(default_factory=PBOMACConfig)
 
     def __post_init__(self):
@@ -49,6 +51,11 @@ class TrainConfig:
                               f"{self.steps_per_call}")
         if self.steps % self.steps_per_call:
             raise ConfigError(f"steps={self.steps} must be a multiple of steps_per_call={self.steps_per_call}")
+        if self.train_task_limit < 0:
+            raise ConfigError(f"train_task_limit must be >= 0 (0: all training tasks), got {self.train_task_limit}")
+        from pbomac.algos.registry import get_algo
+
+        get_algo(self.algo)  # unknown ids raise ConfigError listing the known ones
         if self.adapt not in ("offline", "online"):
             raise ConfigError(f"adapt must be 'offline' or 'online', got {self.adapt!r}")
 
@@ -134,8 +141,8 @@ def load_config_file(path: str | Path) -> dict:
 # command-line flags generated from the dataclasses
 
 _FLAG_FIELDS = {  # TrainConfig fields that get a flag; every PBOMACConfig field gets one too
-    "env", "data", "steps", "seed", "steps_per_call", "eval_every", "adapt", "eval_train_tasks",
-    "random_episodes",
+    "algo", "env", "data", "steps", "seed", "steps_per_call", "eval_every", "adapt", "eval_train_tasks",
+    "random_episodes", "train_task_limit",
 }
 
 

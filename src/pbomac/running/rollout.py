@@ -8,7 +8,7 @@ online adaptation data.
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 
@@ -17,14 +17,22 @@ from pbomac.envs.family import TaskFamily
 from pbomac.envs.vector import make_vector_env, step_observations
 
 
+class Rollouts(NamedTuple):
+    """Episode returns and success flags, shapes ``(len(tasks), episodes)``, and the recorded data."""
+
+    returns: np.ndarray
+    success: np.ndarray | None          # 1.0 if the env's ``info["success"]`` was set at any step
+    data: list[TaskData] | None = None  # one TaskData per task (``record=True``)
+
+
 def rollout(family: TaskFamily, tasks, episodes: int, policy: Callable[[np.ndarray, np.ndarray], np.ndarray],
             seed: int = 0, record: bool = False, asynchronous: bool = False):
     """Run ``episodes`` episodes in each of ``tasks``.
 
     ``policy(obs, env_task_index)`` maps raw observations ``(E, obs_dim)`` of all ``E`` envs and
     each env's index into ``tasks`` to actions ``(E, act_dim)``; envs whose episode has ended
-    ignore their actions. Env ``i`` is reset with seed ``seed + i``. Returns the episode returns,
-    shape ``(len(tasks), episodes)``, and, with ``record``, one :class:`TaskData` per task.
+    ignore their actions. Env ``i`` is reset with seed ``seed + i``. Returns :class:`Rollouts`:
+    ``success`` is ``None`` for families without a success flag (``family.HAS_SUCCESS``).
     """
     tasks = list(tasks)
     venv = make_vector_env(family, tasks, episodes, max_episodes=1, asynchronous=asynchronous)
@@ -32,6 +40,7 @@ def rollout(family: TaskFamily, tasks, episodes: int, policy: Callable[[np.ndarr
     index = np.repeat(np.arange(len(tasks)), episodes)
     active = np.ones(n, dtype=bool)
     returns = np.zeros(n)
+    success = np.zeros(n)
     logs = [[] for _ in range(n)] if record else None
     try:
         obs, _ = venv.reset(seed=[seed + i for i in range(n)])
@@ -41,6 +50,8 @@ def rollout(family: TaskFamily, tasks, episodes: int, policy: Callable[[np.ndarr
             done = terminated | truncated
             next_obs = step_observations(step_obs, done, info)
             returns[active] += reward[active]
+            if family.HAS_SUCCESS:
+                success[active] = np.maximum(success[active], np.asarray(info["success"], float)[active])
             if record:
                 for i in np.flatnonzero(active):
                     logs[i].append((obs[i], actions[i], float(reward[i]), next_obs[i], bool(terminated[i]),
@@ -49,11 +60,11 @@ def rollout(family: TaskFamily, tasks, episodes: int, policy: Callable[[np.ndarr
             obs = step_obs
     finally:
         venv.close()
-    returns = returns.reshape(len(tasks), episodes)
-    if not record:
-        return returns
-    data = [TaskData.from_episodes(logs[j * episodes:(j + 1) * episodes]) for j in range(len(tasks))]
-    return returns, data
+    shape = (len(tasks), episodes)
+    data = None
+    if record:
+        data = [TaskData.from_episodes(logs[j * episodes:(j + 1) * episodes]) for j in range(len(tasks))]
+    return Rollouts(returns.reshape(shape), success.reshape(shape) if family.HAS_SUCCESS else None, data)
 
 
 def random_policy(act_dim: int, seed: int = 0, low: float = -1.0, high: float = 1.0):

@@ -1,0 +1,114 @@
+"""Learners: what the run loop (:mod:`pbomac.running.train`) needs from each algorithm.
+
+A learner builds the initial state (also the template a checkpoint is loaded onto), the
+compiled training call, meta-tests a state on a list of tasks (adapt, then roll out), and,
+where the algorithm has them, rolls out its per-task policies on the training tasks and
+computes the Theorem-1 certificate. Every learner meta-tests on the same data, with the same
+normalisation and adaptation budget (``snap_iter_nums``), so their returns compare.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from pbomac.algos import pbomac as pb
+from pbomac.algos.registry import get_algo
+from pbomac.data.dataset import MultiTaskDataset
+from pbomac.errors import ConfigError
+from pbomac.running.rollout import Rollouts, rollout
+from pbomac.running.setup import Setup
+
+
+class MetaTest(NamedTuple):
+    """Meta-test rollouts on ``tasks``, the adapted state, and the normalisation and data used."""
+
+    rollouts: Rollouts
+    adapted: Any
+    stats: pb.ObsStats
+    data: pb.TaskArrays
+
+    @property
+    def returns(self):
+        return self.rollouts.returns
+
+
+def _seed(key) -> int:
+    return int(jax.random.randint(key, (), 0, 2**31 - 1))
+
+
+def offline_adaptation_data(setup: Setup, tasks) -> tuple[pb.ObsStats, pb.TaskArrays, int]:
+    """Each task's own offline data, normalised with its own statistics, and ``m = min_i m_i``."""
+    stats = setup.stats(tasks)
+    return stats, setup.arrays(tasks, stats), setup.m(tasks)
+
+
+class PBOMACLearner:
+    """PBOMAC and its ablations (THEORY.md sections 5-6)."""
+
+    def __init__(self, setup: Setup):
+        self.setup = setup
+        self._adapt_cache: dict = {}
+
+    def init_state(self, key) -> pb.AgentState:
+        s = self.setup
+        return pb.init_state(key, s.cfg.pbomac, len(s.train_tasks), s.obs_dim, s.act_dim)
+
+    def make_train_fn(self, steps_per_call: int):
+        s = self.setup
+        return pb.make_train_fn(s.algo, len(s.train_tasks), s.m(s.train_tasks), s.max_action, steps_per_call)
+
+    def _adapt_fn(self, n_new: int, m_new: int):
+        if (n_new, m_new) not in self._adapt_cache:
+            self._adapt_cache[(n_new, m_new)] = pb.make_adapt_fn(self.setup.algo, n_new, m_new, self.setup.max_action)
+        return self._adapt_cache[(n_new, m_new)]
+
+    def meta_test(self, state: pb.AgentState, tasks, key, adapt: str | None = None,
+                  num_evals: int | None = None) -> MetaTest:
+        """Algorithm 2 on ``tasks``: posteriors start at the prior, adapt on the task's offline data
+        (or on ``snap_init_steps`` online steps of the prior's mean policy), then the posterior mean
+        policy is rolled out for ``num_evals`` episodes."""
+        setup = self.setup
+        cfg = setup.cfg.pbomac
+        adapt = adapt or setup.cfg.adapt
+        num_evals = num_evals or cfg.num_evals
+        tasks = tuple(tasks)
+        seed = _seed(key)
+        if adapt == "online":
+            stats = pb.ObsStats(jnp.repeat(setup.prior_stats.mean, len(tasks), 0),
+                                jnp.repeat(setup.prior_stats.std, len(tasks), 0))
+            prior_policy = pb.make_mean_policy(pb.stack_tasks(state.actor_prior.mean, len(tasks)), stats,
+                                               setup.max_action)
+            episodes = max(1, math.ceil(cfg.snap_init_steps / setup.family.horizon))
+            online = rollout(setup.family, tasks, episodes, prior_policy, seed=seed, record=True).data
+            data = setup.arrays(tasks, stats, MultiTaskDataset(setup.family.id, dict(zip(tasks, online))))
+            m = min(len(t) for t in online)
+        else:
+            stats, data, m = offline_adaptation_data(setup, tasks)
+        adapted = self._adapt_fn(len(tasks), m)(state, data, key)
+        policy = pb.make_mean_policy(adapted.actor_post.mean, stats, setup.max_action)
+        return MetaTest(rollout(setup.family, tasks, num_evals, policy, seed=seed + 1), adapted, stats, data)
+
+    def train_task_rollouts(self, state: pb.AgentState, num_evals: int, seed: int) -> Rollouts:
+        """The meta-trained posteriors themselves on their training tasks."""
+        tasks, stats, _ = self.setup.train
+        policy = pb.make_mean_policy(state.actor_post.mean, stats, self.setup.max_action)
+        return rollout(self.setup.family, tasks, num_evals, policy, seed=seed)
+
+    def certificate(self, state: pb.AgentState, test: MetaTest, key) -> dict:
+        from pbomac.running.certificate import certificate
+
+        return certificate(self.setup, state, test.adapted, test.data, key)
+
+
+def make_learner(setup: Setup):
+    """The learner of ``setup.cfg.algo``."""
+    spec = get_algo(setup.cfg.algo)
+    if spec.learner == "pbomac":
+        return PBOMACLearner(setup)
+    if setup.cfg.adapt != "offline":
+        raise ConfigError(f"--adapt {setup.cfg.adapt}: only PBOMAC adapts online; {spec.id} adapts offline")
+    raise ConfigError(f"algorithm {spec.id!r} is not available yet")
