@@ -1,4 +1,5 @@
-"""The ``pbomac`` command line: ``envs``, ``collect``, ``train``, ``evaluate``, ``check-data``, ``demo``."""
+"""The ``pbomac`` command line: ``envs``, ``algos``, ``collect``, ``train``, ``evaluate``, ``certify``,
+``check-data``, ``experiment``, ``demo``."""
 
 from __future__ import annotations
 
@@ -68,6 +69,17 @@ def cmd_envs(args) -> int:
 
     for env_id in FAMILIES:
         print(f"{env_id:<22} {'pbomac/' + env_id + '-v0':<31} {DESCRIPTIONS.get(env_id, '')}")
+    return 0
+
+
+def cmd_algos(args) -> int:
+    from pbomac.algos.registry import ALGORITHMS
+
+    width = max(len(a) for a in ALGORITHMS)
+    for spec in ALGORITHMS.values():
+        print(f"{spec.id:<{width}}  {spec.summary}")
+        if args.verbose:
+            print(f"{'':<{width}}  isolates: {spec.isolates}")
     return 0
 
 
@@ -234,6 +246,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("envs", help="list the registered benchmarks")
     p.set_defaults(fn=cmd_envs)
 
+    p = sub.add_parser("algos", help="list the algorithms (pbomac train --algo ID)")
+    p.add_argument("-v", "--verbose", action="store_true", help="also say what each comparison isolates")
+    p.set_defaults(fn=cmd_algos)
+
     p = sub.add_parser("collect", help="train per-task SAC experts and record offline data")
     p.add_argument("--env", required=True)
     p.add_argument("--out", required=True, help="output folder (dataset.npz, collect.json)")
@@ -251,7 +267,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(fn=cmd_collect)
 
-    p = sub.add_parser("train", help="meta-train PBOMAC, meta-test it and write a run directory")
+    p = sub.add_parser("train", help="meta-train an algorithm (default PBOMAC), meta-test it, write a run directory")
     p.add_argument("--out", required=True, help="run directory (resumed if it holds a checkpoint)")
     p.add_argument("--config", help="JSON config file (flags override it)")
     p.add_argument("--no-progress", action="store_true")

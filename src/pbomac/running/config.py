@@ -15,6 +15,7 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from pbomac.algos.focal import FocalConfig
 from pbomac.algos.pbomac import PBOMACConfig
 from pbomac.errors import ConfigError
 
@@ -35,7 +36,8 @@ class TrainConfig:
     eval_train_tasks: bool = True          # also meta-test the training tasks (meta-overfitting gap)
     random_episodes: int = 10              # episodes per task of the uniform random baseline
     train_task_limit: int = 0              # meta-train on the first k training tasks only (0: all)
-    pbomac: PBOMACConfig = field(default_factory=PBOMACConfig)
+    pbomac: PBOMACConfig = field(default_factory=PBOMACConfig)  # PBOMAC, and the TD3+BC settings every algorithm shares
+    focal: FocalConfig = field(default_factory=FocalConfig)     # FOCAL's own settings (--algo focal)
 
     def __post_init__(self):
         if self.steps < 0:
@@ -140,7 +142,8 @@ def load_config_file(path: str | Path) -> dict:
 # --------------------------------------------------------------------------------------------
 # command-line flags generated from the dataclasses
 
-_FLAG_FIELDS = {  # TrainConfig fields that get a flag; every PBOMACConfig field gets one too
+SECTIONS = {"pbomac": PBOMACConfig, "focal": FocalConfig}  # nested sections; each field gets a flag
+_FLAG_FIELDS = {  # TrainConfig fields that get a flag; every section field gets one too
     "algo", "env", "data", "steps", "seed", "steps_per_call", "eval_every", "adapt", "eval_train_tasks",
     "random_episodes", "train_task_limit",
 }
@@ -161,10 +164,13 @@ def field_comments(cls) -> dict[str, str]:
 
 def add_config_flags(parser: argparse.ArgumentParser, skip: set[str] = frozenset()) -> None:
     """Add one flag per config field (defaults ``None``: unset flags do not override)."""
-    for cls, prefix, names in ((TrainConfig, "", _FLAG_FIELDS), (PBOMACConfig, "pbomac.", None)):
+    titles = {"pbomac": "PBOMAC hyperparameters (TD3+BC ones shared by every algorithm)",
+              "focal": "FOCAL hyperparameters (--algo focal)"}
+    sections = [(TrainConfig, "", _FLAG_FIELDS)] + [(cls, name + ".", None) for name, cls in SECTIONS.items()]
+    for cls, prefix, names in sections:
         hints = typing.get_type_hints(cls)
         comments = field_comments(cls)
-        group = parser.add_argument_group("PBOMAC hyperparameters" if prefix else "run")
+        group = parser.add_argument_group(titles[prefix[:-1]] if prefix else "run")
         for f in dataclasses.fields(cls):
             if (names is not None and f.name not in names) or f.name in skip:
                 continue
@@ -188,10 +194,11 @@ def resolve(args: argparse.Namespace, base: dict | None = None) -> TrainConfig:
         data = merge(data, load_config_file(args.config))
     flags: dict = {}
     for dest, value in vars(args).items():
-        if value is None or not (dest in _FLAG_FIELDS or dest.startswith("pbomac.")):
+        section, _, name = dest.partition(".")
+        if value is None or not (dest in _FLAG_FIELDS or (name and section in SECTIONS)):
             continue
-        if dest.startswith("pbomac."):
-            flags.setdefault("pbomac", {})[dest.split(".", 1)[1]] = value
+        if name:
+            flags.setdefault(section, {})[name] = value
         else:
             flags[dest] = value
     data = merge(data, flags)

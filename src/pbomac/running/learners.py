@@ -15,6 +15,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from pbomac.algos import focal, multitask
 from pbomac.algos import pbomac as pb
 from pbomac.algos.registry import get_algo
 from pbomac.data.dataset import MultiTaskDataset
@@ -104,6 +105,63 @@ class PBOMACLearner:
         return certificate(self.setup, state, test.adapted, test.data, key)
 
 
+class FocalLearner:
+    """FOCAL: meta-test infers each task's latent from its offline transitions; no fine-tuning."""
+
+    def __init__(self, setup: Setup):
+        self.setup = setup
+        self._encode = focal.make_encode_fn(setup.cfg.focal)
+
+    def init_state(self, key) -> focal.FocalState:
+        s = self.setup
+        return focal.init_state(key, s.cfg.focal, s.algo, s.obs_dim, s.act_dim)
+
+    def make_train_fn(self, steps_per_call: int):
+        s = self.setup
+        return focal.make_train_fn(s.cfg.focal, s.algo, len(s.train_tasks), s.max_action, steps_per_call)
+
+    def meta_test(self, state: focal.FocalState, tasks, key, adapt=None, num_evals=None) -> MetaTest:
+        setup = self.setup
+        tasks = tuple(tasks)
+        stats, data, _ = offline_adaptation_data(setup, tasks)
+        z = self._encode(state, data, key)
+        policy = focal.make_policy(state, z, stats, setup.max_action)
+        rollouts = rollout(setup.family, tasks, num_evals or setup.cfg.pbomac.num_evals, policy, seed=_seed(key) + 1)
+        return MetaTest(rollouts, z, stats, data)
+
+    def train_task_rollouts(self, state, num_evals: int, seed: int) -> None:
+        return None  # one policy for all tasks: the meta-train rollouts are its training-task returns
+
+
+class MultitaskLearner:
+    """Multi-task TD3+BC (``mt-td3bc``), optionally fine-tuned per test task (``pretrain-finetune``)."""
+
+    def __init__(self, setup: Setup, finetune: bool):
+        self.setup = setup
+        self.finetune = finetune
+        self._finetune = multitask.make_finetune_fn(setup.algo, setup.max_action) if finetune else None
+
+    def init_state(self, key) -> multitask.MultitaskState:
+        s = self.setup
+        return multitask.init_state(key, s.algo, s.obs_dim, s.act_dim)
+
+    def make_train_fn(self, steps_per_call: int):
+        return multitask.make_train_fn(self.setup.algo, self.setup.max_action, steps_per_call)
+
+    def meta_test(self, state: multitask.MultitaskState, tasks, key, adapt=None, num_evals=None) -> MetaTest:
+        setup = self.setup
+        tasks = tuple(tasks)
+        stats, data, _ = offline_adaptation_data(setup, tasks)
+        adapted = self._finetune(state, data, key) if self.finetune else None
+        actors = adapted.actor if self.finetune else pb.stack_tasks(state.actor, len(tasks))
+        policy = multitask.make_policy(actors, stats, setup.max_action)
+        rollouts = rollout(setup.family, tasks, num_evals or setup.cfg.pbomac.num_evals, policy, seed=_seed(key) + 1)
+        return MetaTest(rollouts, adapted, stats, data)
+
+    def train_task_rollouts(self, state, num_evals: int, seed: int) -> None:
+        return None
+
+
 def make_learner(setup: Setup):
     """The learner of ``setup.cfg.algo``."""
     spec = get_algo(setup.cfg.algo)
@@ -111,4 +169,6 @@ def make_learner(setup: Setup):
         return PBOMACLearner(setup)
     if setup.cfg.adapt != "offline":
         raise ConfigError(f"--adapt {setup.cfg.adapt}: only PBOMAC adapts online; {spec.id} adapts offline")
-    raise ConfigError(f"algorithm {spec.id!r} is not available yet")
+    if spec.learner == "focal":
+        return FocalLearner(setup)
+    return MultitaskLearner(setup, finetune=spec.finetune)
