@@ -1,0 +1,74 @@
+"""The algorithm registry, PBOMAC's ablation switches and the multi-task baselines."""
+
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from pbomac.algos import multitask
+from pbomac.algos import pbomac as pb
+from pbomac.algos.registry import ALGORITHMS, get_algo
+from pbomac.errors import ConfigError
+from pbomac.running.config import TrainConfig
+
+REQUIRED = ("pbomac", "focal", "mt-td3bc", "pretrain-finetune", "pbomac-no-task-kl", "pbomac-no-meta-kl")
+
+
+def test_registry_lists_every_required_algorithm():
+    assert set(REQUIRED) <= set(ALGORITHMS)
+    with pytest.raises(ConfigError, match="unknown algorithm 'td4'.*pbomac"):
+        get_algo("td4")
+    with pytest.raises(ConfigError, match="unknown algorithm"):
+        TrainConfig(algo="nope")
+    proc = subprocess.run([sys.executable, "-m", "pbomac.cli", "algos", "-v"], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    for algo in REQUIRED:
+        assert any(line.startswith(algo + " ") for line in proc.stdout.splitlines()), algo
+    assert proc.stdout.count("isolates:") == len(ALGORITHMS)
+
+
+def _toy_arrays(n=3, M=40, obs_dim=3, act_dim=2, seed=0):
+    rng = np.random.default_rng(seed)
+    f = lambda *s: jnp.asarray(rng.standard_normal(s), jnp.float32)  # noqa: E731
+    return pb.TaskArrays(f(n, M, obs_dim), jnp.tanh(f(n, M, act_dim)), f(n, M), f(n, M, obs_dim),
+                         jnp.zeros((n, M)), jnp.full((n,), M, jnp.int32))
+
+
+@pytest.mark.parametrize("switch", ["task_complexity", "meta_complexity"])
+def test_ablation_switch_removes_exactly_its_term(switch):
+    data = _toy_arrays()
+    cfg = pb.PBOMACConfig(hidden=(8,), batch_size=16, posterior_init="independent")
+    off = pb.PBOMACConfig(**{**cfg.__dict__, switch: False})
+    state = pb.init_state(jax.random.PRNGKey(0), cfg, 3, 3, 2)
+    coefs = pb.complexity_coefs(cfg, 3, 40)
+    batch = pb.sample_batch(data, jax.random.PRNGKey(1), 16)
+    args = (state.critic_prior, state.actor_target, state.critic_target, batch, jax.random.PRNGKey(2), 1.0)
+    total_on, m_on = pb.critic_objective(state.critic_post, *args, cfg, coefs, 1.0, True)
+    total_off, m_off = pb.critic_objective(state.critic_post, *args, off, coefs, 1.0, True)
+    name = "critic_task_complexity" if switch == "task_complexity" else "critic_meta_complexity"
+    other = "critic_meta_complexity" if switch == "task_complexity" else "critic_task_complexity"
+    assert float(m_on[name]) > 0 and float(m_off[name]) == 0.0
+    assert float(m_off[other]) == pytest.approx(float(m_on[other]))
+    assert float(total_on - total_off) == pytest.approx(float(m_on[name]), rel=1e-4)
+
+
+def test_multitask_training_and_per_task_finetuning():
+    data = _toy_arrays()
+    td3 = pb.PBOMACConfig(hidden=(16, 16), batch_size=16, snap_iter_nums=20, lr=1e-3)
+    state = multitask.init_state(jax.random.PRNGKey(0), td3, 3, 2)
+    train = multitask.make_train_fn(td3, 1.0, 100)
+    first, m0 = train(state, data)
+    trained, m1 = train(first, data)
+    assert int(trained.step) == 200 and float(m1["critic_loss"]) < float(m0["critic_loss"])
+    tuned = multitask.make_finetune_fn(td3, 1.0)(trained, data, jax.random.PRNGKey(3))
+    w = lambda tree: np.asarray(tree[0]["w"])  # noqa: E731
+    assert w(tuned.actor).shape == (3,) + w(trained.actor).shape
+    assert not np.allclose(w(tuned.actor)[0], w(trained.actor))         # fine-tuning moved the actor
+    assert not np.allclose(w(tuned.actor)[0], w(tuned.actor)[1])        # each task on its own data
+    assert np.all(np.asarray(tuned.step) == 20)
+    zero = pb.PBOMACConfig(**{**td3.__dict__, "snap_iter_nums": 0})
+    same = multitask.make_finetune_fn(zero, 1.0)(trained, data, jax.random.PRNGKey(3))
+    np.testing.assert_allclose(w(same.actor)[2], w(trained.actor))
