@@ -9,6 +9,7 @@ import math
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from pbomac.errors import ConfigError
@@ -75,7 +76,7 @@ def test_expansion_of_algorithms_and_example_specs(tmp_path):
         trials = ex.expand_spec(path, data_fn=lambda env: f"/data/{env}", check_paths=False)
         counts[path.stem] = len(trials)
         assert all(t["config"]["data"] == f"/data/{t['config']['env']}" for t in trials)
-    assert counts == {"figure3-point-robot-wind": 12, "overfitting-point-robot-wind": 18, "figure3-mujoco": 36}
+    assert counts == {"figure3-point-robot-wind": 18, "overfitting-point-robot-wind": 18, "figure3-mujoco": 36}
     over = ex.expand_spec(folder / "overfitting-point-robot-wind.json", data_fn=str, check_paths=False)
     assert {t["config"]["train_task_limit"] for t in over} == {2, 5, 10}
     assert over[0]["id"] == "pbomac/point-robot-wind/tasks=2/seed0"
@@ -107,7 +108,6 @@ BAD_SPECS = [
     ("benchmarks.0.id", "a b", "field benchmarks[0].id"),
     ("benchmarks.0.config", "/no/such/config.json", "field benchmarks[0].config"),
     ("benchmarks.0.data", "/no/such/data.npz", "field benchmarks[0].data"),
-    ("benchmarks.0.data", "", "field benchmarks[0].data"),  # default_data: not wired yet
     ("benchmarks.0.nonsense", 1, "field benchmarks[0]"),
     ("seed", 3, "unknown field(s) seed"),
     ("vary", {"no_such_field": [1]}, "field vary.no_such_field"),
@@ -370,3 +370,38 @@ def test_tiny_experiment_through_ray(tmp_path, ray_session, scripted_data_path):
     assert [(run / "summary.json").stat().st_mtime_ns for run in runs] == mtimes
     doc = json.loads((exp / "experiment.json").read_text())
     assert [t["status"] for t in doc["trials"]] == ["skipped", "skipped"]
+
+
+def test_every_algorithm_runs_through_the_runner(tmp_path, scripted_data_path):
+    """All registered algorithms, one seed each, a tiny budget, in-process: every trial finishes
+    with a summary of its own algorithm and the table has one row per algorithm."""
+    from pbomac.algos.registry import ALGORITHMS
+
+    s = spec(scripted_data_path, name="all", algos=list(ALGORITHMS), seeds=[0],
+             overrides={"focal": {"latent_dim": 4, "encoder_hidden": [16, 16], "context_size": 16}})
+    records = ex.run_experiment(s, tmp_path, ray_mode=False, progress=False)
+    assert [r["status"] for r in records] == ["done"] * len(ALGORITHMS), [r["error"] for r in records]
+    for algo in ALGORITHMS:
+        summary = json.loads((tmp_path / "all" / "trials" / algo / "prw" / "seed0" / "summary.json").read_text())
+        assert summary["algo"] == algo and np.isfinite(summary["meta_test"]["return_mean"])
+        assert ("bound" in summary) == algo.startswith("pbomac")
+    rows = list(csv.DictReader(open(tmp_path / "all" / "results.csv")))
+    assert sorted(r["algo"] for r in rows) == sorted(ALGORITHMS)
+
+
+def test_empty_data_means_the_default_dataset(tmp_path, monkeypatch, scripted_data_path):
+    """``"data": ""``: the cached expert data, else the authors' folder, else a clear error
+    (never an implicit hour-long MuJoCo collection)."""
+    monkeypatch.setenv("PBOMAC_CACHE", str(tmp_path / "cache"))
+    monkeypatch.delenv("PBOMAC_OFFICIAL_DATA", raising=False)
+    s = spec("", benchmarks=[{"id": "cd", "config": {**TINY, "env": "cheetah-dir"}, "data": ""}])
+    with pytest.raises(ConfigError, match=r"benchmarks\[0\]\.data.*pbomac collect --env cheetah-dir"):
+        ex.expand_spec(s)
+    official = tmp_path / "official" / "cheetah_dir_new_norm"
+    official.mkdir(parents=True)
+    monkeypatch.setenv("PBOMAC_OFFICIAL_DATA", str(official.parent))
+    assert {t["config"]["data"] for t in ex.expand_spec(s)} == {str(official)}
+    cached = tmp_path / "cache" / "data" / "cheetah-dir"
+    cached.mkdir(parents=True)
+    (cached / "dataset.npz").write_bytes(Path(scripted_data_path).read_bytes())
+    assert {t["config"]["data"] for t in ex.expand_spec(s)} == {str(cached)}

@@ -14,9 +14,9 @@ DEMO_STEPS = 4000
 
 
 def _cache_dir() -> Path:
-    base = os.environ.get("PBOMAC_CACHE") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "pbomac")
-    return Path(base)
+    from pbomac.data.cache import cache_dir
+
+    return cache_dir()
 
 
 def format_summary(summary: dict) -> str:
@@ -218,6 +218,33 @@ def cmd_check_data(args) -> int:
     return 0
 
 
+def _spec_path(name: str) -> Path:
+    path = Path(name)
+    if path.suffix == ".json" or path.exists():
+        return path
+    return Path("configs") / "experiments" / f"{name}.json"
+
+
+def cmd_experiment(args) -> int:
+    from pbomac.running.aggregate import aggregate_experiment
+    from pbomac.running.experiment import failed, load_spec, run_experiment
+
+    spec = _spec_path(args.name)
+    if not spec.exists():
+        raise PbomacError(f"no experiment {args.name!r}: {spec} does not exist (configs/experiments/ lists them)")
+    if args.aggregate_only:
+        result = aggregate_experiment(Path(args.out) / load_spec(spec)["name"])
+        print(f"aggregated {result['finished']} finished trials: {', '.join(result['files'])}")
+        return 0
+    records = run_experiment(spec, args.out, address=args.address, num_cpus=args.num_cpus,
+                             cpus_per_trial=args.cpus_per_trial, ray_mode=not args.local,
+                             progress=not args.no_progress)
+    bad = failed(records)
+    for rec in bad:
+        print(f"pbomac: trial {rec['id']} failed: {rec['error']}", file=sys.stderr)
+    return 1 if bad else 0
+
+
 def cmd_demo(args) -> int:
     from pbomac.running.config import TrainConfig
     from pbomac.running.train import train
@@ -308,6 +335,18 @@ def build_parser() -> argparse.ArgumentParser:
                         "heading 0.05 rad, wind 1e-6)")
     p.add_argument("--out", default=None, help="folder to write check.json into")
     p.set_defaults(fn=cmd_check_data)
+
+    p = sub.add_parser("experiment", help="run a grid of algorithms x benchmarks x seeds on Ray, then "
+                       "aggregate curves and tables")
+    p.add_argument("name", help="an experiment in configs/experiments/ (e.g. figure3-point-robot-wind) or a spec file")
+    p.add_argument("--out", default="runs/experiments", help="root folder; the experiment writes OUT/NAME/")
+    p.add_argument("--address", default=None, help="address of an existing Ray cluster (default: local Ray)")
+    p.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray instance (default: all)")
+    p.add_argument("--cpus-per-trial", type=float, default=1, help="CPUs Ray reserves per trial")
+    p.add_argument("--local", action="store_true", help="run trials one by one in this process, without Ray")
+    p.add_argument("--aggregate-only", action="store_true", help="only aggregate the finished trials")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(fn=cmd_experiment)
 
     p = sub.add_parser("demo", help="collect expert data (cached), meta-train, meta-test, print a table")
     p.add_argument("--out", default="runs/demo")

@@ -66,12 +66,12 @@ TrialFn = Callable[[dict, str], "dict | None"]
 
 
 def default_data(env: str) -> str:
-    """The dataset a benchmark with ``"data": ""`` trains on.
+    """The dataset a benchmark with ``"data": ""`` trains on: :func:`pbomac.data.cache.default_dataset`
+    (our cached expert data, the authors' under ``PBOMAC_OFFICIAL_DATA``, or Point-Robot-Wind's
+    collected on first use)."""
+    from pbomac.data.cache import default_dataset
 
-    The hook for the cached default expert data of ``env`` (e.g. the demo's cache); for now
-    every benchmark has to name its data."""
-    raise ConfigError(f"benchmark {env!r}: no default dataset for this env yet; pass \"data\" "
-                      f"(a dataset path) in the spec's benchmark entry")
+    return default_dataset(env)
 
 
 # --------------------------------------------------------------------------------------------
