@@ -66,3 +66,15 @@ def test_mujoco_paper_presets_have_the_authors_hyperparameters(env, decay, sched
                                                                                       1e-3, 0.1)
     cpu = config_from_json(load_config_file(folder / f"{env}.json"))
     assert cpu.env == env and cpu.pbomac.decay_step == decay and cpu.pbomac.meta_schedule == schedule
+
+
+@pytest.mark.parametrize("task", ["reach", "door-close", "drawer-open"])
+def test_metaworld_presets_load(task):
+    """The paper's size (appendix C.4 gives no other values: the authors' defaults, THEORY.md) and a
+    CPU preset for each MetaWorld benchmark; both meta-test with several episodes."""
+    folder = Path(CONFIGS[0]).parent
+    paper = config_from_json(load_config_file(folder / f"metaworld-{task}-paper.json"))
+    cpu = config_from_json(load_config_file(folder / f"metaworld-{task}.json"))
+    assert paper.env == cpu.env == f"metaworld-{task}"
+    assert paper.steps == 400_000 and paper.pbomac.hidden == (300, 300, 300) and paper.pbomac.snap_iter_nums == 20
+    assert cpu.pbomac.hidden == (64, 64) and cpu.steps <= 50_000 and cpu.pbomac.num_evals >= 3
