@@ -154,3 +154,47 @@ def test_cli_collects_metaworld_with_the_scripted_expert(tmp_path):
     assert ds.env == "metaworld-reach" and sorted(ds.tasks) == list(range(15))
     assert ds.extra["scripted_expert"] and ds.extra["action_noise"] == 0.2
     assert ds.obs_dim == 39 and ds.act_dim == 4
+
+
+def test_rollout_success_rates_come_from_metaworlds_flag():
+    """Batched rollouts report per-episode success (MetaWorld's flag at any step): a proportional
+    controller to each task's (hidden) goal succeeds on Reach, standing still does not."""
+    from pbomac.running.rollout import rollout
+
+    family = get_family("metaworld-reach", horizon=60)
+    tasks = [0, 11]
+    goals = np.array([family.task_params(k)["goal"] for k in tasks])
+
+    def to_goal(obs, index):
+        a = np.zeros((len(obs), 4))
+        a[:, :3] = np.clip(10 * (goals[index] - obs[:, :3]), -1, 1)
+        return a
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        good = rollout(family, tasks, 2, to_goal, seed=0)
+        still = rollout(family, tasks, 2, lambda obs, index: np.zeros((len(obs), 4)), seed=0)
+    assert good.success.shape == (2, 2) and good.success.min() == 1.0
+    assert still.success.max() == 0.0
+    assert good.returns.mean() > still.returns.mean()
+
+
+def test_summary_reports_success_rates(tmp_path):
+    """A tiny PBOMAC run on MetaWorld: meta-test, behaviour and random blocks carry success rates."""
+    from pbomac.algos import pbomac as pb
+    from pbomac.running.config import TrainConfig
+    from pbomac.running.train import train
+
+    options = {"n_tasks": 4, "n_train": 2, "horizon": 30}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        collect_scripted(get_family("metaworld-reach", **options), tmp_path / "data", n_trajectories=2, seed=0)
+        cfg = TrainConfig(env="metaworld-reach", env_options=options, data=str(tmp_path / "data"), steps=50,
+                          steps_per_call=50, eval_every=50, random_episodes=2,
+                          pbomac=pb.PBOMACConfig(hidden=(16, 16), batch_size=32, num_evals=2, snap_iter_nums=4))
+        summary = train(cfg, tmp_path / "run", progress=False)
+    for block in ("meta_test", "meta_train", "random"):
+        assert 0.0 <= summary[block]["success_rate"] <= 1.0
+        assert set(summary[block]["per_task_success"]) == {str(k) for k in summary[block]["tasks"]}
+    assert 0.0 <= summary["behaviour"]["success_rate"] <= 1.0
+    assert "meta_test_success" in open(tmp_path / "run" / "metrics.csv").readline()

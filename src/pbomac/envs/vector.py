@@ -112,3 +112,15 @@ def step_observations(obs: np.ndarray, done: np.ndarray, info: dict) -> np.ndarr
         for i in np.flatnonzero(done):
             next_obs[i] = final[i]
     return next_obs
+
+
+def step_info(info: dict, key: str, done: np.ndarray, default: float = 0.0) -> np.ndarray:
+    """``info[key]`` of the step for every sub-env, ``(N,)`` floats: for the episodes that ended
+    (``done``) from ``info["final_info"]`` (SAME_STEP autoreset replaces their info with the reset's);
+    ``default`` where a sub-env reported no value."""
+    out = np.full(len(done), default, dtype=float)
+    for source, rows in ((info, ~done), (info.get("final_info", {}), done)):
+        if key in source:
+            mask = source.get("_" + key, np.ones(len(done), bool)) & rows
+            out[mask] = np.asarray(source[key], float)[mask]
+    return out

@@ -14,7 +14,7 @@ import numpy as np
 
 from pbomac.data.dataset import TaskData
 from pbomac.envs.family import TaskFamily
-from pbomac.envs.vector import make_vector_env, step_observations
+from pbomac.envs.vector import make_vector_env, step_info, step_observations
 
 
 class Rollouts(NamedTuple):
@@ -51,7 +51,7 @@ def rollout(family: TaskFamily, tasks, episodes: int, policy: Callable[[np.ndarr
             next_obs = step_observations(step_obs, done, info)
             returns[active] += reward[active]
             if family.HAS_SUCCESS:
-                success[active] = np.maximum(success[active], np.asarray(info["success"], float)[active])
+                success[active] = np.maximum(success[active], step_info(info, "success", done)[active])
             if record:
                 for i in np.flatnonzero(active):
                     logs[i].append((obs[i], actions[i], float(reward[i]), next_obs[i], bool(terminated[i]),
