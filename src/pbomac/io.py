@@ -36,3 +36,18 @@ def write_text(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` atomically."""
     with atomic_path(path) as tmp:
         tmp.write_text(text)
+
+
+def read_json_object(path: str | os.PathLike, what: str, error: type[Exception]) -> dict:
+    """The JSON object in ``path``; a missing file, invalid JSON or a non-object raises ``error``
+    with a one-line message naming ``what`` the file should be."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise error(f"{path}: no such {what}") from None
+    except json.JSONDecodeError as exc:
+        raise error(f"{path}: invalid JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise error(f"{path}: a {what} holds one JSON object")
+    return data

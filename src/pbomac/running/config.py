@@ -127,16 +127,9 @@ def merge(base: dict, override: dict) -> dict:
 
 
 def load_config_file(path: str | Path) -> dict:
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such config file") from None
-    except json.JSONDecodeError as exc:
-        raise ConfigError(f"{path}: invalid JSON ({exc})") from None
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: a config file holds one JSON object")
-    return data
+    from pbomac.io import read_json_object
+
+    return read_json_object(path, "config file", ConfigError)
 
 
 # --------------------------------------------------------------------------------------------

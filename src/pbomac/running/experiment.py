@@ -47,7 +47,7 @@ from pathlib import Path
 from typing import Callable
 
 from pbomac.errors import ConfigError, PbomacError
-from pbomac.io import write_json
+from pbomac.io import read_json_object, write_json
 
 EXPERIMENT_FILE, TRIALS_DIR, LOG_FILE = "experiment.json", "trials", "trial.log"
 SUMMARY_FILE, CONFIG_FILE = "summary.json", "config.json"
@@ -87,14 +87,7 @@ def load_spec(spec: str | os.PathLike | dict) -> dict:
     if isinstance(spec, dict):
         return dict(spec)
     path = Path(spec)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such experiment spec") from None
-    except json.JSONDecodeError as exc:
-        raise ConfigError(f"{path}: invalid JSON ({exc})") from None
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: an experiment spec holds one JSON object")
+    data = read_json_object(path, "experiment spec", ConfigError)
     data["_path"] = str(path)
     return data
 
@@ -543,10 +536,5 @@ def load_experiment(exp_dir: str | os.PathLike) -> dict:
     """``experiment.json`` of an experiment folder."""
     from pbomac.errors import RunDirError
 
-    path = Path(exp_dir) / EXPERIMENT_FILE
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        raise RunDirError(f"{exp_dir}: not an experiment folder (no {EXPERIMENT_FILE})") from None
-    except json.JSONDecodeError as exc:
-        raise RunDirError(f"{path}: invalid JSON ({exc})") from None
+    return read_json_object(Path(exp_dir) / EXPERIMENT_FILE, "experiment record (not an experiment folder?)",
+                            RunDirError)
