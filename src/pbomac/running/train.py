@@ -217,8 +217,9 @@ def summarize(setup: Setup, state, throughput: dict, adapt: str | None = None,
         summary["generalisation_gap"] = summary["meta_train"]["return_mean"] - summary["meta_test"]["return_mean"]
     summary["behaviour"] = {"return_mean": float(behaviour.mean()), "return_std": float(behaviour.std()),
                             "tasks": list(setup.test_tasks), "source": setup.dataset.behaviour}
-    if "mean_success_rate" in setup.dataset.extra:
-        summary["behaviour"]["success_rate"] = float(setup.dataset.extra["mean_success_rate"])
+    rates = setup.dataset.extra.get("success_rate")
+    if isinstance(rates, dict) and all(str(k) in rates for k in setup.test_tasks):  # the test tasks' data
+        summary["behaviour"]["success_rate"] = _mean([rates[str(k)] for k in setup.test_tasks])
     summary["random"] = _block(rand, setup.test_tasks)
     if hasattr(setup.learner, "certificate"):
         summary["bound"] = setup.learner.certificate(state, test, k_bound)
