@@ -56,3 +56,25 @@ def test_cheetah_dir_learns_from_the_authors_data(tmp_path):
     s = train(cfg, tmp_path / "run", progress=False)
     test, random = s["meta_test"]["return_mean"], s["random"]["return_mean"]
     assert test > random + 150 and test > 150, (test, random)
+
+
+@pytest.mark.slow
+def test_reach_success_rate_far_above_random(tmp_path):
+    """MetaWorld Reach: PBOMAC on a little scripted-expert data (5 trajectories per task) reaches
+    the held-out targets far more often than the random policy, and scores a higher return."""
+    import warnings
+
+    from pbomac.data.scripted import collect_scripted
+    from pbomac.envs import get_family
+
+    options = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        collect_scripted(get_family("metaworld-reach", **options), tmp_path / "data", n_trajectories=5, seed=0)
+        cfg = TrainConfig(env="metaworld-reach", env_options=options, data=str(tmp_path / "data"), steps=5000,
+                          steps_per_call=500, eval_every=5000, eval_train_tasks=False, random_episodes=4,
+                          pbomac=pb.PBOMACConfig(hidden=(64, 64), num_evals=4, snap_iter_nums=100))
+        s = train(cfg, tmp_path / "run", progress=False)
+    test, random = s["meta_test"], s["random"]
+    assert test["success_rate"] >= random["success_rate"] + 0.5, (test["success_rate"], random["success_rate"])
+    assert test["return_mean"] > random["return_mean"] + 200, (test["return_mean"], random["return_mean"])
