@@ -268,7 +268,8 @@ def _save(fig, path: Path) -> None:
 
 def plot_curves(groups: list[dict], path: str | Path, title: str = "") -> bool:
     """Figure-3 style: a panel per benchmark, meta-test return over meta-steps, a line per
-    algorithm (and vary point) with its shaded 95% interval. False if nothing to plot."""
+    algorithm (and vary point) with its shaded 95% interval; the y axis covers the evaluations after
+    the first (untrained) one and the behaviour return. False if nothing to plot."""
     plt = _plt()
     groups = [g for g in groups if g["stats"] and g["stats"]["curve"]["step"]]
     if not groups:
@@ -280,19 +281,26 @@ def plot_curves(groups: list[dict], path: str | Path, title: str = "") -> bool:
     nrows = math.ceil(len(benches) / ncols)
     fig, axes = plt.subplots(nrows, ncols, figsize=(5.0 * ncols, 3.8 * nrows), dpi=110, squeeze=False)
     for ax, bench in zip(axes.flat, benches):
-        baselines = {}
+        baselines, trained = {}, []
         for g in (g for g in groups if g["benchmark"] == bench):
             c, lab = g["stats"]["curve"], _label(g)
             ax.plot(c["step"], c["mean"], "-o", markersize=3, color=colors[lab], label=f"{lab} (n={c['n']})")
             if c["n"] > 1:
                 ax.fill_between(c["step"], c["lo"], c["hi"], color=colors[lab], alpha=0.2, lw=0)
+            trained += [v for v in c["lo"][1:] + c["hi"][1:] + c["mean"][1:] if v is not None and math.isfinite(v)]
             for key in ("behaviour", "random"):
                 if g["stats"][key]["mean"] is not None:
                     baselines.setdefault(key, g["stats"][key]["mean"])
         for key, color in (("behaviour", "tab:green"), ("random", "tab:red")):
             if key in baselines:
-                ax.axhline(baselines[key], ls="--", lw=1, color=color, alpha=0.7, label=f"{key} data" if key ==
-                           "behaviour" else "random policy")
+                name = "behaviour data" if key == "behaviour" else "random policy"
+                ax.axhline(baselines[key], ls="--", lw=1, color=color, alpha=0.7,
+                           label=f"{name} ({baselines[key]:.3g})")
+        if trained:  # zoom on the trained part: the untrained first evaluations can be far off
+            lo, hi = min(trained + [baselines.get("behaviour", trained[0])]), max(trained + [baselines.get(
+                "behaviour", trained[0])])
+            pad = 0.1 * (hi - lo) or 1.0
+            ax.set_ylim(lo - pad, hi + pad)
         ax.set_title(bench)
         ax.set_xlabel("meta-steps")
         ax.set_ylabel("meta-test return")
@@ -300,7 +308,7 @@ def plot_curves(groups: list[dict], path: str | Path, title: str = "") -> bool:
         ax.legend(fontsize=7)
     for ax in list(axes.flat)[len(benches):]:
         ax.set_visible(False)
-    fig.suptitle((title + ": " if title else "") + "meta-test return, mean and 95% interval across seeds", fontsize=10)
+    fig.suptitle((title + "\n" if title else "") + "mean and 95% interval over seeds", fontsize=9)
     fig.tight_layout()
     _save(fig, Path(path))
     return True
