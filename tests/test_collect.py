@@ -14,7 +14,7 @@ from pbomac.envs import get_family
 from pbomac.envs.family import TaskFamily
 from pbomac.envs.vector import make_vector_env
 from pbomac.errors import ConfigError
-from pbomac.running.rollout import random_policy, rollout
+from pbomac.running.rollout import rollout
 
 TINY = sac.SACConfig(hidden=(32, 32), batch_size=32, updates_per_call=10)
 

@@ -26,18 +26,16 @@ trajectories are checked from their first step so that this chain is right.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import numpy as np
 
-from pbomac.data.dataset import MultiTaskDataset, TaskData, load_dataset
-from pbomac.data.official import is_official_layout, load_official, official_task_ids
+from pbomac.data.dataset import MultiTaskDataset, TaskData
 from pbomac.envs import get_family
 from pbomac.envs.ant_dir import CTRL_COST_WEIGHT as ANT_CTRL
 from pbomac.envs.ant_dir import SURVIVE_REWARD as ANT_SURVIVE
 from pbomac.envs.half_cheetah import CTRL_COST_WEIGHT as CHEETAH_CTRL
 from pbomac.envs.family import TaskFamily
-from pbomac.errors import ConfigError, DatasetError
+from pbomac.errors import ConfigError
 
 SUPPORTED = ("point-robot-wind", "cheetah-vel", "cheetah-dir", "ant-dir")
 DEFAULT_TRANSITIONS = 2000
@@ -95,25 +93,10 @@ def family_for_check(env_id: str, n_tasks: int | None = None) -> TaskFamily:
 def load_for_check(path, family: TaskFamily) -> MultiTaskDataset:
     """The tasks of ``family`` that the dataset at ``path`` holds (authors' layout, a ``.npz``
     file, or a folder holding ``dataset.npz``)."""
-    path = Path(path)
-    if not path.exists():
-        raise DatasetError(f"{path}: no such data folder or file")
+    from pbomac.data import load_any
+
     obs_dim, act_dim, _ = family.spaces()
-    wanted = set(family.all_tasks)
-    if is_official_layout(path):
-        tasks = [k for k in official_task_ids(path) if k in wanted]
-        if not tasks:
-            raise DatasetError(f"{path}: none of {family.id}'s tasks 0-{family.n_tasks - 1} is in the data")
-        return load_official(path, family.id, tasks, family.horizon, obs_dim, act_dim)
-    file = path / "dataset.npz" if path.is_dir() else path
-    if not file.exists():
-        raise DatasetError(f"{path}: neither a pbomac dataset folder (dataset.npz) nor the authors' "
-                           f"layout (goal_idx<k>/ folders)")
-    dataset = load_dataset(file, obs_dim, act_dim, env=family.id)
-    tasks = [k for k in sorted(dataset.tasks) if k in wanted]
-    if not tasks:
-        raise DatasetError(f"{file}: none of {family.id}'s tasks 0-{family.n_tasks - 1} is in the data")
-    return dataset.subset(tasks)
+    return load_any(path, family, obs_dim, act_dim, partial=True)
 
 
 def trajectory_starts(task: TaskData) -> np.ndarray:

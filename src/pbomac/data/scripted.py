@@ -63,7 +63,7 @@ def collect_scripted(family, out_dir, n_trajectories: int = 50, action_noise: fl
     depend on which other tasks are collected.
     """
     policy_name = SCRIPTED_POLICIES.get(family.id)
-    scripted_policy(family)  # validates the family
+    policy = scripted_policy(family)  # also validates the family (stateless: one serves every task)
     if not isinstance(n_trajectories, (int, np.integer)) or n_trajectories < 1:
         raise ConfigError(f"n_trajectories must be a positive integer, got {n_trajectories!r}")
     try:
@@ -82,7 +82,6 @@ def collect_scripted(family, out_dir, n_trajectories: int = 50, action_noise: fl
         k = int(k)
         rng = np.random.default_rng([seed, k])
         env = family.make(k)
-        policy = scripted_policy(family)
         episodes, successes, finals = [], [], []
         for i in range(n_trajectories):
             rows, success, final = _rollout(env, policy, rng, noise, reset_seed=seed + i)

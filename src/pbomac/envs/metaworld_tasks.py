@@ -193,16 +193,18 @@ class MetaWorldFamily(TaskFamily):
         return {"n_tasks": self.n_tasks, "seed": self.seed, "horizon": self.horizon,
                 "goal_observable": self.goal_observable}
 
-    def task_params(self, task: int) -> dict:
+    def _check_task(self, task: int) -> None:
         if not 0 <= task < self.n_tasks:
             raise ConfigError(f"{self.id}: task must be in [0, {self.n_tasks}), got {task}")
+
+    def task_params(self, task: int) -> dict:
+        self._check_task(task)
         spec = _SPECS[self.ENV_NAME]
         v = task_vectors(self.ENV_NAME, self.n_tasks, self.seed)[task]
         return {"object": [float(x) for x in spec["object"](v)], "goal": [float(x) for x in spec["goal"](v)]}
 
     def make(self, task: int) -> gym.Env:
-        if not 0 <= task < self.n_tasks:
-            raise ConfigError(f"{self.id}: task must be in [0, {self.n_tasks}), got {task}")
+        self._check_task(task)
         return super().make(task)
 
 

@@ -22,7 +22,6 @@ from pbomac.checkpoint import load_checkpoint, read_checkpoint_metadata, save_ch
 from pbomac.errors import RunDirError
 from pbomac.io import write_json, write_text
 from pbomac.running.config import TrainConfig, config_from_json, to_dict
-from pbomac.running.learners import MetaTest  # noqa: F401  (re-exported)
 from pbomac.running.rollout import random_policy, rollout
 from pbomac.running.setup import Setup
 
