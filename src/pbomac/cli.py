@@ -13,12 +13,6 @@ from pbomac.errors import PbomacError
 DEMO_STEPS = 4000
 
 
-def _cache_dir() -> Path:
-    from pbomac.data.cache import cache_dir
-
-    return cache_dir()
-
-
 def format_summary(summary: dict) -> str:
     """The short results table printed after training or evaluation."""
     rows = [("meta-test return (tasks " + _span(summary["meta_test"]["tasks"]) + ")",
@@ -246,10 +240,11 @@ def cmd_experiment(args) -> int:
 
 
 def cmd_demo(args) -> int:
+    from pbomac.data.cache import cached_data_dir
     from pbomac.running.config import TrainConfig
     from pbomac.running.train import train
 
-    data_dir = Path(args.data_cache) if args.data_cache else _cache_dir() / "data" / "point-robot-wind"
+    data_dir = Path(args.data_cache) if args.data_cache else cached_data_dir("point-robot-wind")
     if (data_dir / "dataset.npz").exists():
         print(f"using cached expert data {data_dir / 'dataset.npz'}")
     else:
@@ -364,7 +359,9 @@ def _enable_compile_cache() -> None:
 
     if os.environ.get("PBOMAC_NO_COMPILE_CACHE"):
         return
-    jax.config.update("jax_compilation_cache_dir", str(_cache_dir() / "jax"))
+    from pbomac.data.cache import cache_dir
+
+    jax.config.update("jax_compilation_cache_dir", str(cache_dir() / "jax"))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 

@@ -37,7 +37,8 @@ class MetaTest(NamedTuple):
         return self.rollouts.returns
 
 
-def _seed(key) -> int:
+def seed_from_key(key) -> int:
+    """An environment seed drawn from a JAX key."""
     return int(jax.random.randint(key, (), 0, 2**31 - 1))
 
 
@@ -45,6 +46,17 @@ def offline_adaptation_data(setup: Setup, tasks) -> tuple[pb.ObsStats, pb.TaskAr
     """Each task's own offline data, normalised with its own statistics, and ``m = min_i m_i``."""
     stats = setup.stats(tasks)
     return stats, setup.arrays(tasks, stats), setup.m(tasks)
+
+
+def offline_meta_test(setup: Setup, tasks, key, num_evals: int | None, adapt_fn) -> MetaTest:
+    """Meta-test ``tasks`` from their offline data: ``adapt_fn(stats, data) -> (policy, adapted)``
+    adapts to them, then the policy is rolled out for ``num_evals`` episodes per task."""
+    tasks = tuple(tasks)
+    stats, data, _ = offline_adaptation_data(setup, tasks)
+    policy, adapted = adapt_fn(stats, data)
+    rollouts = rollout(setup.family, tasks, num_evals or setup.cfg.pbomac.num_evals, policy,
+                       seed=seed_from_key(key) + 1)
+    return MetaTest(rollouts, adapted, stats, data)
 
 
 class PBOMACLearner:
@@ -77,7 +89,7 @@ class PBOMACLearner:
         adapt = adapt or setup.cfg.adapt
         num_evals = num_evals or cfg.num_evals
         tasks = tuple(tasks)
-        seed = _seed(key)
+        seed = seed_from_key(key)
         if adapt == "online":
             stats = pb.ObsStats(jnp.repeat(setup.prior_stats.mean, len(tasks), 0),
                                 jnp.repeat(setup.prior_stats.std, len(tasks), 0))
@@ -121,13 +133,11 @@ class FocalLearner:
         return focal.make_train_fn(s.cfg.focal, s.algo, len(s.train_tasks), s.max_action, steps_per_call)
 
     def meta_test(self, state: focal.FocalState, tasks, key, adapt=None, num_evals=None) -> MetaTest:
-        setup = self.setup
-        tasks = tuple(tasks)
-        stats, data, _ = offline_adaptation_data(setup, tasks)
-        z = self._encode(state, data, key)
-        policy = focal.make_policy(state, z, stats, setup.max_action)
-        rollouts = rollout(setup.family, tasks, num_evals or setup.cfg.pbomac.num_evals, policy, seed=_seed(key) + 1)
-        return MetaTest(rollouts, z, stats, data)
+        def encode(stats, data):
+            z = self._encode(state, data, key)
+            return focal.make_policy(state, z, stats, self.setup.max_action), z
+
+        return offline_meta_test(self.setup, tasks, key, num_evals, encode)
 
     def train_task_rollouts(self, state, num_evals: int, seed: int) -> None:
         return None  # one policy for all tasks: the meta-train rollouts are its training-task returns
@@ -149,14 +159,12 @@ class MultitaskLearner:
         return multitask.make_train_fn(self.setup.algo, self.setup.max_action, steps_per_call)
 
     def meta_test(self, state: multitask.MultitaskState, tasks, key, adapt=None, num_evals=None) -> MetaTest:
-        setup = self.setup
-        tasks = tuple(tasks)
-        stats, data, _ = offline_adaptation_data(setup, tasks)
-        adapted = self._finetune(state, data, key) if self.finetune else None
-        actors = adapted.actor if self.finetune else pb.stack_tasks(state.actor, len(tasks))
-        policy = multitask.make_policy(actors, stats, setup.max_action)
-        rollouts = rollout(setup.family, tasks, num_evals or setup.cfg.pbomac.num_evals, policy, seed=_seed(key) + 1)
-        return MetaTest(rollouts, adapted, stats, data)
+        def finetune(stats, data):
+            adapted = self._finetune(state, data, key) if self.finetune else None
+            actors = adapted.actor if self.finetune else pb.stack_tasks(state.actor, data.size.shape[0])
+            return multitask.make_policy(actors, stats, self.setup.max_action), adapted
+
+        return offline_meta_test(self.setup, tasks, key, num_evals, finetune)
 
     def train_task_rollouts(self, state, num_evals: int, seed: int) -> None:
         return None

@@ -22,6 +22,7 @@ from pbomac.checkpoint import load_checkpoint, read_checkpoint_metadata, save_ch
 from pbomac.errors import RunDirError
 from pbomac.io import write_json, write_text
 from pbomac.running.config import TrainConfig, config_from_json, to_dict
+from pbomac.running.learners import seed_from_key
 from pbomac.running.rollout import random_policy, rollout
 from pbomac.running.setup import Setup
 
@@ -38,8 +39,7 @@ def evaluate_state(setup: Setup, state, key, adapt: str | None = None, num_evals
     out = {"meta_test": learner.meta_test(state, setup.test_tasks, k_test, adapt, num_evals)}
     if setup.cfg.eval_train_tasks:
         out["meta_train"] = learner.meta_test(state, setup.train_tasks, k_train, adapt, num_evals).rollouts
-        trained = learner.train_task_rollouts(state, num_evals or setup.cfg.pbomac.num_evals,
-                                              int(jax.random.randint(k_post, (), 0, 2**31 - 1)))
+        trained = learner.train_task_rollouts(state, num_evals or setup.cfg.pbomac.num_evals, seed_from_key(k_post))
         if trained is not None:
             out["train_posterior"] = trained
     return out
