@@ -28,8 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pbomac.errors import RunDirError
-from pbomac.io import atomic_path, read_json_object, write_text
+from pbomac.io import atomic_path, write_text
 
 METRICS_FILE, SUMMARY_FILE = "metrics.csv", "summary.json"
 RESULTS_MD, RESULTS_CSV, CURVES_PNG, OVERFITTING_PNG = "results.md", "results.csv", "curves.png", "overfitting.png"
@@ -361,7 +360,9 @@ def aggregate_experiment(exp_dir: str | Path) -> dict:
 
     Returns :func:`aggregate_trials`'s dict plus ``"files"`` (the names written)."""
     exp_dir = Path(exp_dir)
-    exp = read_json_object(exp_dir / "experiment.json", "experiment record (not an experiment folder?)", RunDirError)
+    from pbomac.running.experiment import load_experiment
+
+    exp = load_experiment(exp_dir)
     spec = exp.get("spec", {})
     name = exp.get("name", exp_dir.name)
     result = aggregate_trials(exp.get("trials", []), exp_dir, spec)
