@@ -55,6 +55,30 @@ def test_ablation_switch_removes_exactly_its_term(switch):
     assert float(total_on - total_off) == pytest.approx(float(m_on[name]), rel=1e-4)
 
 
+def test_lambda_ratio_divides_the_sample_level_weights():
+    base, tempered = pb.PBOMACConfig(), pb.PBOMACConfig(lambda_ratio=8.0)
+    c1, c8 = pb.complexity_coefs(base, 10, 1000), pb.complexity_coefs(tempered, 10, 1000)
+    assert c8.task == pytest.approx(c1.task / 8)
+    assert c8.meta == pytest.approx(1 / (8 * 10 * 1000) + 1 / 10)  # the task level (X*(D)/n) is unchanged
+    with pytest.raises(ConfigError, match="lambda_ratio"):
+        pb.PBOMACConfig(lambda_ratio=0.0)
+
+
+def _adapted_distance(cfg, data, state):
+    adapted = pb.make_adapt_fn(cfg, 3, 40, 1.0)(state, data, jax.random.PRNGKey(5))
+    d = jax.tree.map(lambda q, p: q - p[None], adapted.actor_post.mean, state.actor_prior.mean)
+    return float(sum(jnp.sum(jnp.square(x)) for x in jax.tree.leaves(d)))
+
+
+def test_a_larger_lambda_ratio_lets_adaptation_move_further_from_the_prior():
+    data = _toy_arrays()
+    cfg = pb.PBOMACConfig(hidden=(16,), batch_size=16, snap_iter_nums=60, lr=1e-2, log_var_init_mean=-8.0)
+    state = pb.init_state(jax.random.PRNGKey(0), cfg, 3, 3, 2)
+    tight, loose = (_adapted_distance(pb.PBOMACConfig(**{**cfg.__dict__, "lambda_ratio": c}), data, state)
+                    for c in (1.0, 1e3))
+    assert loose > 3 * tight > 0
+
+
 def test_multitask_training_and_per_task_finetuning():
     data = _toy_arrays()
     td3 = pb.PBOMACConfig(hidden=(16, 16), batch_size=16, snap_iter_nums=20, lr=1e-3)

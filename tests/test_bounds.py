@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pbomac.bounds.pac_bayes import (expected_kl_posterior_prior, kl_hyper, meta_complexity_coef, theorem1,
-                                     tightened_theorem1)
+from pbomac.bounds.pac_bayes import (expected_kl_posterior_prior, kl_hyper, linear_level_term, meta_complexity_coef,
+                                     theorem1, tightened_theorem1)
 
 
 def _diag_kl(mu_q, lv_q, mu_p, lv_p):
@@ -69,6 +69,22 @@ def test_theorem1_terms():
     assert meta_complexity_coef(10, 1000, 2.0, 3.0) == pytest.approx(2 / 10_000 + 3 / 10)
     with pytest.raises(ValueError):
         theorem1(0.2, 1.0, 1.0, n=0, m=10, delta=0.1, loss_range=1.0)
+    assert meta_complexity_coef(10, 1000, 2.0, 3.0, 4.0) == pytest.approx(2 / 40_000 + 3 / 10)
+
+
+def test_theorem1_at_another_lambda_is_the_linear_level_term():
+    """lambda_ratio c sets the sample level's lambda = c n m / X*(S): (KL + log)/lambda +
+    lambda X*(S) (b-a)^2 / (8 n m); the task level keeps the paper's (b-a)^2 / 8."""
+    kl, ekl, n, m, delta, b, xs = 30.0, 200.0, 10, 1000, 0.1, 2.0, 5.0
+    log = math.log(2 / delta)
+    for c in (0.5, 1.0, 8.0):
+        t = theorem1(0.1, kl, ekl, n, m, delta, b, xs, 1.0, c)
+        lam = c * n * m / xs
+        assert t["sample_complexity"] + t["confidence"] - b**2 / 8 == pytest.approx(
+            linear_level_term(kl + ekl + log, xs, n * m, b, lam))
+    assert theorem1(0.1, kl, ekl, n, m, delta, b, xs) == theorem1(0.1, kl, ekl, n, m, delta, b, xs, 1.0, 1.0)
+    with pytest.raises(ValueError, match="lambda_ratio"):
+        theorem1(0.1, kl, ekl, n, m, delta, b, xs, 1.0, 0.0)
 
 
 @settings(max_examples=50, deadline=None)

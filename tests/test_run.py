@@ -54,7 +54,7 @@ def test_run_directory_contents(tiny_run):
     assert isinstance(bound["vacuous"], bool)
     assert bound["x_star_s"] == 20 and bound["x_star_d"] == 1  # whole 20-step trajectories are cliques
     assert bound["tightened"]["value"] == pytest.approx(sum(bound["tightened"]["terms"].values()))
-    assert on_disk["objective"] == {"sampler": "uniform", "x_star_s": 1.0, "x_star_d": 1.0,
+    assert on_disk["objective"] == {"sampler": "uniform", "x_star_s": 1.0, "x_star_d": 1.0, "lambda_ratio": 1.0,
                                     "task_complexity": True, "meta_complexity": True}
     assert on_disk["throughput"]["steps_per_s"] > 0
     rows = read_metrics(run)
@@ -191,6 +191,6 @@ def test_dgod_sampler_trains_with_graph_x_star(tmp_path, scripted_data_path):
                       pbomac=pb.PBOMACConfig(hidden=(16, 16), batch_size=32, num_evals=2, snap_iter_nums=4,
                                              sampler="dgod", dgod_window=3))
     s = train(cfg, tmp_path / "dgod", progress=False)
-    assert s["objective"] == {"sampler": "dgod", "x_star_s": 4.0, "x_star_d": 1.0,
+    assert s["objective"] == {"sampler": "dgod", "x_star_s": 4.0, "x_star_d": 1.0, "lambda_ratio": 1.0,
                               "task_complexity": True, "meta_complexity": True}
     assert np.isfinite(s["meta_test"]["return_mean"])

@@ -16,6 +16,12 @@ meta-steps into one call with ``lax.scan``; :func:`make_adapt_fn` is meta-testin
 Our choices (the paper leaves them open): posteriors start equal to the prior
 (``posterior_init="prior"``); target networks keep only means and are evaluated as mean networks;
 the critic inside the actor loss is the posterior's mean network.
+
+``lambda_ratio = c`` (ours, default 1 = the paper): the sample-level PAC-Bayes inequality holds for
+any ``lambda`` fixed in advance, ``(KL + log)/lambda + lambda W (b-a)^2/(8K)``; the paper takes
+``lambda = K/W``, we allow ``lambda = c K/W``, which divides the ``X*(S)/(n m)`` weights above
+(task complexity, and that part of the meta complexity) by ``c`` in training and in adaptation
+and multiplies the sample level's constant ``(b-a)^2/8`` by ``c`` in the certificate.
 """
 
 from __future__ import annotations
@@ -59,6 +65,7 @@ class PBOMACConfig:
     posterior_init: str = "prior"          # "prior" (ours: KL starts at 0) or "independent" (authors')
     x_star_s: float = 1.0                  # fractional chromatic number of the sample graph X*(S)
     x_star_d: float = 1.0                  # fractional chromatic number of the task graph X*(D)
+    lambda_ratio: float = 1.0              # c = lambda W / K of the sample-level inequality: 1 = Theorem 1 as stated; c > 1 divides the task KL weight by c
     terminal_at_timeout: bool = True       # authors' loaders mark a trajectory's last row terminal
     snap_iter_nums: int = 20               # meta-test adaptation steps
     snap_init_steps: int = 600             # environment steps of online adaptation data
@@ -83,6 +90,8 @@ class PBOMACConfig:
             raise ConfigError(f"delta must be in (0, 1), got {self.delta}")
         if self.kappa_prior <= 0 or self.kappa_post <= 0:
             raise ConfigError("kappa_prior and kappa_post must be > 0")
+        if not self.lambda_ratio > 0:
+            raise ConfigError(f"lambda_ratio must be > 0, got {self.lambda_ratio}")
         if self.sampler not in ("uniform", "dgod"):
             raise ConfigError(f"sampler must be 'uniform' or 'dgod', got {self.sampler!r}")
         if self.dgod_window < -1:
@@ -246,15 +255,16 @@ def sample_batch(data: TaskArrays, key, batch_size: int) -> TaskArrays:
 
 
 class Coefs(NamedTuple):
-    """Weights of the complexity terms for ``n`` tasks of ``m`` samples."""
+    """Weights of the complexity terms for ``n`` tasks of ``m`` samples (``c = lambda_ratio``)."""
 
-    task: float          # X*(S) / (n m)
-    meta: float          # X*(S)/(n m) + X*(D)/n
+    task: float          # X*(S) / (c n m)
+    meta: float          # X*(S)/(c n m) + X*(D)/n
     log_term: float      # ln(2/delta)
 
 
 def complexity_coefs(cfg: PBOMACConfig, n: int, m: int) -> Coefs:
-    return Coefs(cfg.x_star_s / (n * m), meta_complexity_coef(n, m, cfg.x_star_s, cfg.x_star_d),
+    c = cfg.lambda_ratio
+    return Coefs(cfg.x_star_s / (c * n * m), meta_complexity_coef(n, m, cfg.x_star_s, cfg.x_star_d, c),
                  math.log(2 / cfg.delta))
 
 

@@ -40,22 +40,28 @@ def expected_kl_posterior_prior(post_mean, post_log_var, prior_mean, prior_log_v
     return _tree_sum(term, post_mean, post_log_var, prior_mean, prior_log_var)
 
 
-def meta_complexity_coef(n: int, m: int, x_star_s: float = 1.0, x_star_d: float = 1.0) -> float:
-    """The weight of ``KL(HQ||HP) + ln(2/delta)`` in the objective: ``X*(S)/(n m) + X*(D)/n``."""
-    return x_star_s / (n * m) + x_star_d / n
+def meta_complexity_coef(n: int, m: int, x_star_s: float = 1.0, x_star_d: float = 1.0,
+                         lambda_ratio: float = 1.0) -> float:
+    """The weight of ``KL(HQ||HP) + ln(2/delta)`` in the objective: ``X*(S)/(c n m) + X*(D)/n``
+    (``c = lambda_ratio``, 1 in the paper)."""
+    return x_star_s / (lambda_ratio * n * m) + x_star_d / n
 
 
 def theorem1(empirical_loss, kl_hq_hp, sum_expected_kl, n: int, m: int, delta: float,
-             loss_range: float, x_star_s: float = 1.0, x_star_d: float = 1.0) -> dict:
+             loss_range: float, x_star_s: float = 1.0, x_star_d: float = 1.0, lambda_ratio: float = 1.0) -> dict:
     """Theorem 1 of Sun et al. (2023), every term by name::
 
         L(HQ, tau) <= Lhat + X*(D) (KL(HQ||HP) + ln(2/delta)) / n
-                           + X*(S) (KL(HQ||HP) + sum_i E KL(Q_i||P) + ln(2/delta)) / (n m)
-                           + (b - a)^2 / 4
+                           + X*(S) (KL(HQ||HP) + sum_i E KL(Q_i||P) + ln(2/delta)) / (c n m)
+                           + (1 + c) (b - a)^2 / 8
 
-    ``loss_range = b - a``. Returns floats: ``empirical``, ``task_complexity`` (task level),
-    ``sample_complexity`` (sample level), ``confidence`` and their sum ``value``.
+    ``loss_range = b - a``; ``c = lambda_ratio`` sets the sample level's ``lambda = c n m / X*(S)``
+    (:func:`linear_level_term`); ``c = 1`` is the paper's statement. Returns floats: ``empirical``,
+    ``task_complexity`` (task level), ``sample_complexity`` (sample level), ``confidence`` and
+    their sum ``value``.
     """
+    if not lambda_ratio > 0:
+        raise ValueError(f"lambda_ratio must be > 0, got {lambda_ratio}")
     if n < 1 or m < 1:
         raise ValueError(f"n and m must be >= 1, got n={n}, m={m}")
     if not 0 < delta < 1:
@@ -64,8 +70,8 @@ def theorem1(empirical_loss, kl_hq_hp, sum_expected_kl, n: int, m: int, delta: f
     terms = {
         "empirical": float(empirical_loss),
         "task_complexity": float(x_star_d * (kl_hq_hp + log_term) / n),
-        "sample_complexity": float(x_star_s * (kl_hq_hp + sum_expected_kl + log_term) / (n * m)),
-        "confidence": float(loss_range**2 / 4),
+        "sample_complexity": float(x_star_s * (kl_hq_hp + sum_expected_kl + log_term) / (lambda_ratio * n * m)),
+        "confidence": float((1 + lambda_ratio) * loss_range**2 / 8),
     }
     terms["value"] = sum(terms.values())
     return terms

@@ -48,8 +48,9 @@ def x_stars(setup, window: int | None | bool = False) -> tuple[dict, dict]:
 
 def certificate(setup, state: pb.AgentState, adapted_test: pb.AgentState, test_data: pb.TaskArrays, key,
                 window: int | None | bool = False, delta: float | None = None, grid_size: int = 32) -> dict:
-    """Every term of Theorem 1 (the paper's form and the tightened grid-``lambda`` form) for the
-    critic's bounded surrogate loss, with the same surrogate measured on the meta-test tasks."""
+    """Every term of Theorem 1 (at the training objective's ``lambda_ratio``, also at the paper's
+    ``lambda_ratio = 1`` when it differs, and the tightened grid-``lambda`` form) for the critic's
+    bounded surrogate loss, with the same surrogate measured on the meta-test tasks."""
     cfg = setup.cfg.pbomac
     delta = cfg.delta if delta is None else delta
     tasks, _, train_data = setup.train
@@ -65,7 +66,8 @@ def certificate(setup, state: pb.AgentState, adapted_test: pb.AgentState, test_d
         state.critic_post.mean, state.critic_post.log_var, state.critic_prior.mean, state.critic_prior.log_var,
         cfg.kappa_post)))
     b = cfg.loss_bound
-    paper = theorem1(empirical, kl_hq, ekl, n, m, delta, b, xs, xd)
+    c = cfg.lambda_ratio
+    paper = theorem1(empirical, kl_hq, ekl, n, m, delta, b, xs, xd, c)
     value = paper.pop("value")
     tight = tightened_theorem1(empirical, kl_hq, ekl, n, m, delta, b, xs, xd, grid_size)
     tight_value = tight["terms"].pop("value")
@@ -73,6 +75,8 @@ def certificate(setup, state: pb.AgentState, adapted_test: pb.AgentState, test_d
         "value": value,
         "terms": paper,
         "vacuous": bool(value > b),
+        "lambda_ratio": c,
+        **({"paper_lambda": theorem1(empirical, kl_hq, ekl, n, m, delta, b, xs, xd)} if c != 1 else {}),
         "tightened": {**tight, "value": tight_value, "vacuous": bool(tight_value > b)},
         "loss": f"critic squared TD error (Q1(s,a) - y)^2 clipped to [0, {b}], y from the target networks",
         "loss_range": [0.0, b],

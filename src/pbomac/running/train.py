@@ -223,7 +223,7 @@ def summarize(setup: Setup, state, throughput: dict, adapt: str | None = None,
     if hasattr(setup.learner, "certificate"):
         summary["bound"] = setup.learner.certificate(state, test, k_bound)
         summary["objective"] = {"sampler": setup.algo.sampler, "x_star_s": setup.algo.x_star_s,
-                                "x_star_d": setup.algo.x_star_d,
+                                "x_star_d": setup.algo.x_star_d, "lambda_ratio": setup.algo.lambda_ratio,
                                 "task_complexity": setup.algo.task_complexity,
                                 "meta_complexity": setup.algo.meta_complexity}
     summary["throughput"] = throughput
