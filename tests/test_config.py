@@ -64,8 +64,10 @@ def test_mujoco_paper_presets_have_the_authors_hyperparameters(env, decay, sched
     assert (p.decay_step, p.meta_schedule, p.num_evals, p.snap_iter_nums) == (decay, schedule, num_evals, snap)
     assert (p.lr, p.gamma, p.tau, p.alpha, p.kappa_prior, p.kappa_post, p.delta) == (3e-4, 0.99, 0.005, 0.1, 2000.0,
                                                                                       1e-3, 0.1)
+    assert p.lambda_ratio == 1.0  # Theorem 1 as the paper states it
     cpu = config_from_json(load_config_file(folder / f"{env}.json"))
     assert cpu.env == env and cpu.pbomac.decay_step == decay and cpu.pbomac.meta_schedule == schedule
+    assert cpu.pbomac.lambda_ratio == {"cheetah-vel": 64.0}.get(env, 1.0)  # results/mujoco/README.md
 
 
 @pytest.mark.parametrize("task", ["reach", "door-close", "drawer-open"])
