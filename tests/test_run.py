@@ -176,6 +176,29 @@ def test_certificate_kl_terms_match_numpy(tiny_run):
     assert 0 <= cert["terms"]["empirical"] <= cfg.loss_bound and 0 <= cert["meta_test_surrogate"] <= cfg.loss_bound
 
 
+def test_certificate_at_the_trained_lambda_ratio(tiny_run):
+    """With lambda_ratio c the certificate is Theorem 1 at lambda = c n m / X*(S), and the paper's
+    form (c = 1) is reported beside it, with the same KL terms."""
+    from dataclasses import replace
+
+    from pbomac.running.certificate import certificate
+    from pbomac.running.setup import Setup
+
+    run, _ = tiny_run
+    setup, state, _ = load_run(run)
+    test = setup.learner.meta_test(state, setup.test_tasks, jax.random.PRNGKey(0), num_evals=1)
+    paper = certificate(setup, state, test.adapted, test.data, jax.random.PRNGKey(1))
+    tempered_setup = Setup.build(replace(setup.cfg, pbomac=replace(setup.cfg.pbomac, lambda_ratio=8.0)))
+    tempered = certificate(tempered_setup, state, test.adapted, test.data, jax.random.PRNGKey(1))
+    assert "paper_lambda" not in paper and paper["lambda_ratio"] == 1.0 and tempered["lambda_ratio"] == 8.0
+    assert tempered["paper_lambda"]["value"] == pytest.approx(paper["value"])
+    assert tempered["terms"]["sample_complexity"] == pytest.approx(paper["terms"]["sample_complexity"] / 8)
+    b = setup.cfg.pbomac.loss_bound
+    assert tempered["terms"]["confidence"] == pytest.approx(9 * b**2 / 8)
+    assert tempered["terms"]["task_complexity"] == pytest.approx(paper["terms"]["task_complexity"])
+    assert tempered["tightened"]["value"] == pytest.approx(paper["tightened"]["value"])  # lambda-free
+
+
 def test_cli_certify(tiny_run):
     run, _ = tiny_run
     proc = _cli("certify", str(run), "--window", "4")
