@@ -49,13 +49,27 @@ def test_run_directory_contents(tiny_run):
         assert np.isfinite(on_disk[block]["return_mean"]) and np.isfinite(on_disk[block]["return_std"])
     assert np.isfinite(on_disk["behaviour"]["return_mean"])
     bound = on_disk["bound"]
-    assert set(bound["terms"]) == {"empirical", "task_complexity", "sample_complexity", "confidence"}
-    assert bound["value"] == pytest.approx(sum(bound["terms"].values()))
-    assert isinstance(bound["vacuous"], bool)
-    assert bound["x_star_s"] == 20 and bound["x_star_d"] == 1  # whole 20-step trajectories are cliques
-    assert bound["tightened"]["value"] == pytest.approx(sum(bound["tightened"]["terms"].values()))
-    assert on_disk["objective"] == {"sampler": "uniform", "x_star_s": 1.0, "x_star_d": 1.0, "lambda_ratio": 1.0,
-                                    "task_complexity": True, "meta_complexity": True}
+    paper = bound["paper"]
+    assert set(paper["terms"]) == {"empirical", "task_complexity", "sample_complexity", "confidence"}
+    assert paper["value"] == pytest.approx(sum(paper["terms"].values()))
+    assert isinstance(paper["vacuous"], bool) and paper["valid_as_stated"] is False
+    assert paper["x_star_s"] == 20 and paper["x_star_d"] == 1  # whole 20-step trajectories are cliques
+    assert paper["tightened"]["value"] == pytest.approx(sum(paper["tightened"]["terms"].values()))
+    assert [r["task"] for r in bound["per_task"]] == list(range(10, 15))
+    for r in bound["per_task"]:
+        assert r["valid"] and 0 <= r["empirical"] <= r["empirical_upper"] <= r["value"] <= 1
+        assert {"task", "value", "empirical", "heldout", "kl", "m_eff"} <= set(r)
+    assert set(bound["transfer"]) >= {"value", "empirical", "heldout", "n_tasks", "kl"}
+    assert bound["transfer"]["n_tasks"] == 5 and bound["transfer"]["value"] >= bound["transfer"]["floor"]
+    d = bound["delta"]
+    assert d["paper"] + d["transfer_task_level"] + 5 * (d["per_task_sample_level"] + d["per_task_monte_carlo"]) \
+        == pytest.approx(d["total"])
+    assert bound["choices"] == []
+    objective = dict(on_disk["objective"])
+    assert objective.pop("vs_bound") == bound["objective_vs_bound"]
+    assert objective == {"sampler": "uniform", "x_star_s": 1.0, "x_star_d": 1.0, "lambda_ratio": 1.0,
+                         "task_complexity": True, "meta_complexity": True, "adapt_objective": "td3bc"}
+    assert not bound["objective_vs_bound"]["meta_training"]["same"]
     assert on_disk["throughput"]["steps_per_s"] > 0
     rows = read_metrics(run)
     assert [int(float(r["step"])) for r in rows] == [0, 50, 100]
@@ -105,7 +119,7 @@ def test_evaluate_reloads_the_checkpoint(tiny_run):
     run, summary = tiny_run
     again = evaluate_run(run)
     assert again["meta_test"]["return_mean"] == pytest.approx(summary["meta_test"]["return_mean"], abs=1e-5)
-    assert again["bound"]["value"] == pytest.approx(summary["bound"]["value"], rel=1e-5)
+    assert again["bound"]["paper"]["value"] == pytest.approx(summary["bound"]["paper"]["value"], rel=1e-5)
 
 
 def _cli(*args, timeout=600):
@@ -153,13 +167,13 @@ def test_online_adaptation(tiny_run):
 
 def test_certificate_kl_terms_match_numpy(tiny_run):
     """The certificate's KL terms against an independent NumPy evaluation of the closed forms."""
-    from pbomac.running.certificate import certificate
+    from pbomac.running.certificate import theorem1_section
 
     run, _ = tiny_run
     setup, state, _ = load_run(run)
     cfg = setup.cfg.pbomac
     _, adapted, _, data = setup.learner.meta_test(state, setup.test_tasks, jax.random.PRNGKey(0), num_evals=1)
-    cert = certificate(setup, state, adapted, data, jax.random.PRNGKey(1), window=0)
+    cert = theorem1_section(setup, state, adapted, data, jax.random.PRNGKey(1), window=0)
     assert cert["x_star_s"] == 1.0  # k = 0: transitions i.i.d.
     flat = lambda tree: np.concatenate([np.asarray(x, np.float64).ravel() for x in jax.tree.leaves(tree)])  # noqa: E731
     mu_p, lv_p = flat(state.critic_prior.mean), flat(state.critic_prior.log_var)
@@ -173,7 +187,7 @@ def test_certificate_kl_terms_match_numpy(tiny_run):
         lv_i = flat(jax.tree.map(lambda x: x[i], state.critic_post.log_var))
         ekl += 0.5 * np.sum(lv_p - lv_i - 1 + (np.exp(lv_i) + (mu_i - mu_p) ** 2 + kq**2) * np.exp(-lv_p + kq**2 / 2))
     assert cert["kl_tasks_sum"] == pytest.approx(ekl, rel=1e-4)
-    assert 0 <= cert["terms"]["empirical"] <= cfg.loss_bound and 0 <= cert["meta_test_surrogate"] <= cfg.loss_bound
+    assert 0 <= cert["terms"]["empirical"] <= cfg.loss_bound and 0 <= cert["meta_test_surrogate_in_sample"] <= cfg.loss_bound
 
 
 def test_certificate_at_the_trained_lambda_ratio(tiny_run):
@@ -181,7 +195,7 @@ def test_certificate_at_the_trained_lambda_ratio(tiny_run):
     form (c = 1) is reported beside it, with the same KL terms."""
     from dataclasses import replace
 
-    from pbomac.running.certificate import certificate
+    from pbomac.running.certificate import theorem1_section as certificate
     from pbomac.running.setup import Setup
 
     run, _ = tiny_run
@@ -204,9 +218,13 @@ def test_cli_certify(tiny_run):
     proc = _cli("certify", str(run), "--window", "4")
     assert proc.returncode == 0, proc.stderr
     cert = json.loads((run / "certificate.json").read_text())
-    assert cert["x_star_s"] == 5 and cert["sample_graph"]["window"] == 4
-    for word in ("task_complexity", "sample_complexity", "tightened", "vacuous", "meta-test"):
+    assert cert["paper"]["x_star_s"] == 5 and cert["paper"]["sample_graph"]["window"] == 4
+    assert all(r["x_star"] == 5 and r["window"] == 4 for r in cert["per_task"])
+    assert set(cert) >= {"paper", "per_task", "transfer", "delta", "choices"}
+    for word in ("heldout", "transfer", "Theorem 1", "delta"):
         assert word in proc.stdout
+    bad = _cli("certify", str(run), "--delta", "5")
+    assert bad.returncode != 0 and "Traceback" not in bad.stderr and "delta" in bad.stderr
 
 
 def test_dgod_sampler_trains_with_graph_x_star(tmp_path, scripted_data_path):
@@ -214,6 +232,7 @@ def test_dgod_sampler_trains_with_graph_x_star(tmp_path, scripted_data_path):
                       pbomac=pb.PBOMACConfig(hidden=(16, 16), batch_size=32, num_evals=2, snap_iter_nums=4,
                                              sampler="dgod", dgod_window=3))
     s = train(cfg, tmp_path / "dgod", progress=False)
-    assert s["objective"] == {"sampler": "dgod", "x_star_s": 4.0, "x_star_d": 1.0, "lambda_ratio": 1.0,
-                              "task_complexity": True, "meta_complexity": True}
+    objective = {k: v for k, v in s["objective"].items() if k != "vs_bound"}
+    assert objective == {"sampler": "dgod", "x_star_s": 4.0, "x_star_d": 1.0, "lambda_ratio": 1.0,
+                         "task_complexity": True, "meta_complexity": True, "adapt_objective": "td3bc"}
     assert np.isfinite(s["meta_test"]["return_mean"])

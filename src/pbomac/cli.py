@@ -27,8 +27,13 @@ def format_summary(summary: dict) -> str:
             rows.append((f"{name} success rate", f"{summary[key]['success_rate']:8.3f}"))
     bound = summary.get("bound")
     if bound:
-        rows.append(("bound value (Theorem 1)", f"{bound['value']:.4g}"))
-        rows.append(("bound vacuous", "yes" if bound["vacuous"] else "no"))
+        per_task = bound["per_task"]
+        rows.append(("per-task certificates (max, test tasks)", f"{max(r['value'] for r in per_task):.4f}"))
+        if all("heldout" in r for r in per_task):
+            rows.append(("held-out certified loss (max)", f"{max(r['heldout'] for r in per_task):.4f}"))
+        rows.append(("transfer certificate", f"{bound['transfer']['value']:.4f}"
+                     + ("" if bound["transfer"]["valid"] else " (not valid: prior saw these tasks)")))
+        rows.append(("paper's Theorem 1 (comparison)", f"{bound['paper']['value']:.4g}"))
     sps = summary.get("throughput", {}).get("steps_per_s")
     if sps:
         rows.append(("meta-steps / s", f"{sps:.1f}"))
@@ -38,8 +43,8 @@ def format_summary(summary: dict) -> str:
     if summary.get("protocol", "").startswith("meta-test tasks = meta-train tasks"):
         lines.append(f"  note: {summary['protocol']}")
     lines += [f"  {name:<{width}}  {value}" for name, value in rows]
-    if bound and bound.get("assumption"):
-        lines.append(f"  bound assumes {bound['assumption']}")
+    if bound:
+        lines.append(f"  certified loss: {bound['loss']}; {bound['meaning']} (delta = {bound['delta']['total']:g})")
     return "\n".join(lines)
 
 
@@ -140,42 +145,54 @@ def cmd_evaluate(args) -> int:
 
 
 def format_certificate(cert: dict) -> str:
-    """Every term of the certificate, the paper's form beside the tightened one."""
-    paper, tight = cert["terms"], cert["tightened"]["terms"]
-    lines = [f"Theorem-1 certificate ({cert['loss']})",
-             f"  n = {cert['n']} tasks, m = {cert['m']} samples per task, delta = {cert['delta']}",
-             f"  {cert['assumption']}",
-             f"  KL(HQ||HP) = {cert['kl_hyper']:.6g}, sum_i E KL(Q_i||P) = {cert['kl_tasks_sum']:.6g}",
-             f"  {'term':<22} {'paper form':>14} {'tightened':>14}"]
-    for name in ("empirical", "task_complexity", "sample_complexity", "confidence"):
-        a = f"{paper[name]:.6g}" if name in paper else "-"
-        b = f"{tight[name]:.6g}" if name in tight else "(in levels)"
-        lines.append(f"  {name:<22} {a:>14} {b:>14}")
-    lines.append(f"  {'bound':<22} {cert['value']:>14.6g} {cert['tightened']['value']:>14.6g}")
-    lines.append(f"  {'vacuous (> b - a)':<22} {str(cert['vacuous']):>14} {str(cert['tightened']['vacuous']):>14}")
-    lines.append(f"  surrogate loss measured on the meta-test tasks after adaptation: "
-                 f"{cert['meta_test_surrogate']:.6g}")
+    """The per-task and transfer certificates, the held-out loss beside each, and the paper's form."""
+    d = cert["delta"]
+    lines = [f"Certificates ({cert['loss']})", f"  {cert['meaning']}",
+             f"  delta = {d['total']:g} in all: per task {d['per_task_sample_level']:.3g} (sample level) + "
+             f"{d['per_task_monte_carlo']:.3g} (Monte Carlo), transfer {d['transfer_task_level']:.3g}, "
+             f"paper {d['paper']:.3g}; adaptation objective: {cert['adapt_objective']}",
+             f"  {'task':>6} {'bound':>8} {'heldout':>8} {'empirical':>10} {'KL(Q||P)':>10} {'m_eff':>8}"]
+    for r in cert["per_task"]:
+        held = f"{r['heldout']:.4f}" if "heldout" in r else "-"
+        flag = "" if r["valid"] else "  (not valid: " + r["why_not_valid"] + ")"
+        lines.append(f"  {r['task']:>6} {r['value']:>8.4f} {held:>8} {r['empirical']:>10.4f} {r['kl']:>10.4g} "
+                     f"{r['m_eff']:>8.4g}{flag}")
+    t = cert["transfer"]
+    held = f", held-out {t['heldout']:.4f}" if "heldout" in t else ""
+    lines.append(f"  transfer (new task from the task distribution, n = {t['n_tasks']}): {t['value']:.4f} "
+                 f"(floor {t['floor']:.4f}, mean per-task bound {t['per_task_mean']:.4f}{held})"
+                 + ("" if t["valid"] else "  (not valid: the prior saw these tasks)"))
+    for c in cert["choices"]:
+        lines.append(f"  choice {c['name']}: {c['candidates']} candidates ({c.get('chosen_on', '')}), "
+                     f"{c['cost_nats']:.3g} nats in every bound")
+    p = cert["paper"]
+    lines.append(f"  paper's Theorem 1 (not valid as stated; comparison): {p['value']:.6g}, tightened "
+                 f"{p['tightened']['value']:.6g}, for {p['loss']}")
     return "\n".join(lines)
 
 
 def cmd_certify(args) -> int:
+    from dataclasses import replace
+
     import jax
 
     from pbomac.io import write_json
-    from pbomac.running.certificate import certificate
     from pbomac.running.train import load_run
 
     setup, state, _ = load_run(args.run, args.data)
     if not hasattr(setup.learner, "certificate"):
         raise PbomacError(f"{args.run}: a {setup.cfg.algo} run has no PAC-Bayes posterior to certify")
+    if args.delta is not None and not 0 < args.delta < 1:
+        raise PbomacError(f"--delta must be in (0, 1), got {args.delta}")
+    if args.adapt_objective:
+        setup.cfg = replace(setup.cfg, pbomac=replace(setup.cfg.pbomac, adapt_objective=args.adapt_objective))
+        setup.__dict__.pop("algo", None)
     key = jax.random.fold_in(jax.random.PRNGKey(setup.cfg.seed + 4), int(state.step))
     k_adapt, k_cert = jax.random.split(key)
     test = setup.learner.meta_test(state, setup.test_tasks, k_adapt, num_evals=1)
-    adapted, test_data = test.adapted, test.data
     # --window absent: the run's dgod_window; negative: whole trajectories (None); else k
     window = False if args.window is None else (None if args.window < 0 else args.window)
-    cert = certificate(setup, state, adapted, test_data, k_cert, window=window, delta=args.delta,
-                       grid_size=args.grid_size)
+    cert = setup.learner.certificate(state, test, k_cert, window=window, delta=args.delta, grid_size=args.grid_size)
     cert["run"] = str(args.run)
     cert["steps"] = int(state.step)
     write_json(Path(args.run) / "certificate.json", cert)
@@ -309,7 +326,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run")
     p.add_argument("--window", type=int, default=None,
                    help="k of the dependency window (-1: whole trajectories; default: the run's dgod_window)")
-    p.add_argument("--delta", type=float, default=None, help="confidence parameter (default: the run's)")
+    p.add_argument("--delta", type=float, default=None,
+                   help="total confidence of the certificate, split over its statements (default: the run's cert_delta)")
+    p.add_argument("--adapt-objective", choices=("td3bc", "bound"), default=None,
+                   help="adaptation certified (default: the run's; choosing after seeing both costs ln 2)")
     p.add_argument("--grid-size", type=int, default=32, help="lambda grid of the tightened bound")
     p.add_argument("--data", default=None, help="dataset path, if it moved since training")
     p.set_defaults(fn=cmd_certify)

@@ -68,6 +68,7 @@ class PBOMACConfig:
     lambda_ratio: float = 1.0              # c = lambda W / K of the sample-level inequality: 1 = Theorem 1 as stated; c > 1 divides the task KL weight by c
     terminal_at_timeout: bool = True       # authors' loaders mark a trajectory's last row terminal
     snap_iter_nums: int = 20               # meta-test adaptation steps
+    adapt_objective: str = "td3bc"         # meta-test adaptation: "td3bc" (Algorithm 2) or "bound" (the actor minimises its per-task certificate)
     snap_init_steps: int = 600             # environment steps of online adaptation data
     num_evals: int = 10                    # evaluation episodes per task
     loss_bound: float = 1.0                # b of the bounded surrogate loss in [0, b] (certificate)
@@ -92,6 +93,8 @@ class PBOMACConfig:
             raise ConfigError("kappa_prior and kappa_post must be > 0")
         if not self.lambda_ratio > 0:
             raise ConfigError(f"lambda_ratio must be > 0, got {self.lambda_ratio}")
+        if self.adapt_objective not in ("td3bc", "bound"):
+            raise ConfigError(f"adapt_objective must be 'td3bc' or 'bound', got {self.adapt_objective!r}")
         if self.sampler not in ("uniform", "dgod"):
             raise ConfigError(f"sampler must be 'uniform' or 'dgod', got {self.sampler!r}")
         if self.dgod_window < -1:
@@ -428,6 +431,39 @@ def make_adapt_fn(cfg: PBOMACConfig, n_new: int, m_new: int, max_action: float):
         new = init_adapt_state(state, cfg, n_new, key)
         new, _ = jax.lax.scan(lambda s, _: step_fn(s, data), new, None, length=cycles)
         return new
+
+    return _compiled(adapt)
+
+
+def make_bound_adapt_fn(cfg: PBOMACConfig, n_new: int, max_action: float, eps: float, units, consts):
+    """``adapt(state, data, key) -> adapted`` with ``adapt_objective = "bound"``: each new task's actor
+    posterior starts at the prior and takes ``snap_iter_nums`` Adam steps on its own per-task
+    certificate ``kl^-1(e_hat(Q_i), (KL(Q_i||P) + consts[i]) / units[i])`` (:func:`certified.bound_objective`,
+    ``e_hat`` on a minibatch of ``batch_size`` rows); the critic posteriors stay at the prior."""
+    from pbomac.algos import certified
+
+    units, consts = jnp.asarray(units, jnp.float32), jnp.asarray(consts, jnp.float32)
+    tx = _optimizer(cfg, max(1, cfg.decay_step // cfg.policy_freq))
+
+    def total(post, prior, batch, key):
+        values, _, _ = jax.vmap(certified.bound_objective, in_axes=(0, None, 0, 0, 0, 0, 0, None, None))(
+            post, prior, batch.obs, batch.action, jax.random.split(key, n_new), units, consts, max_action, eps)
+        return jnp.sum(values)
+
+    def adapt(state: AgentState, data: TaskArrays, key):
+        new = init_adapt_state(state, cfg, n_new, key)
+
+        def step(carry, k):
+            post, opt = carry
+            kb, kl = jax.random.split(k)
+            batch = sample_batch(data, kb, cfg.batch_size)
+            grads = jax.grad(total)(post, state.actor_prior, batch, kl)
+            updates, opt = tx.update(grads, opt, post)
+            return (optax.apply_updates(post, updates), opt), None
+
+        (post, opt), _ = jax.lax.scan(step, (new.actor_post, tx.init(new.actor_post)),
+                                      jax.random.split(key, cfg.snap_iter_nums))
+        return new._replace(actor_post=post, actor_target=post.mean, actor_opt=opt)
 
     return _compiled(adapt)
 

@@ -62,6 +62,11 @@ class TaskData:
     def n_trajectories(self) -> int:
         return len(np.unique(self.traj_id))
 
+    def select_trajectories(self, traj_ids) -> "TaskData":
+        """The rows of the trajectories ``traj_ids`` (in the task's row order)."""
+        keep = np.isin(self.traj_id, np.asarray(traj_ids))
+        return TaskData(**{name: getattr(self, name)[keep] for name in FIELDS})
+
     def trajectory_returns(self) -> np.ndarray:
         """Undiscounted return of every trajectory, in ``traj_id`` order."""
         ids, inverse = np.unique(self.traj_id, return_inverse=True)

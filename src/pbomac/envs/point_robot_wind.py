@@ -8,10 +8,18 @@ The winds are the authors' list: a private legacy NumPy RNG seeded with 1337 dra
 ``wx = U(-0.05, 0.05, N)`` and then ``wy = U(-0.05, 0.05, N)`` with ``N = n_wind_draws = 20``
 (the y-components depend on ``N``; 20 matches the shipped data), and task ``k`` has
 ``w_k = (wx[k], wy[k])``.
+
+Larger families draw more winds from the same distribution: ``n_tasks`` tasks need
+``n_wind_draws >= n_tasks``, e.g. ``get_family("point-robot-wind", n_tasks=200, n_train=160,
+n_wind_draws=200)``. Their x-components extend the 20-draw list (the first 20 are the same), while
+every y-component differs from the 20-draw one, since the ``wy`` draws start after ``N`` ``wx``
+draws.
 """
 
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -19,6 +27,7 @@ import gymnasium as gym
 import numpy as np
 
 from pbomac.envs.family import TaskFamily
+from pbomac.errors import ConfigError
 
 GOAL = np.array([1.0, 0.0])
 WIND_LIMIT = 0.05
@@ -93,6 +102,20 @@ class PointRobotWindFamily(TaskFamily):
     n_wind_draws: int = 20
     action_scale: float = 1.0
     horizon: int = 20
+
+    def __post_init__(self):
+        # checked here so that a bad option fails when the family is built, with a one-line
+        # ConfigError, not later inside gym.make
+        if isinstance(self.n_wind_draws, bool) or not isinstance(self.n_wind_draws, numbers.Integral) \
+                or self.n_wind_draws < self.n_tasks:
+            raise ConfigError(f"{self.id}: n_tasks={self.n_tasks} needs n_wind_draws >= n_tasks (an integer), "
+                              f"got n_wind_draws={self.n_wind_draws!r}")
+        if isinstance(self.action_scale, bool) or not isinstance(self.action_scale, numbers.Real) \
+                or not math.isfinite(self.action_scale) or self.action_scale <= 0:
+            raise ConfigError(f"{self.id}: action_scale must be a finite number > 0, got {self.action_scale!r}")
+        if isinstance(self.horizon, bool) or not isinstance(self.horizon, numbers.Integral) or self.horizon < 1:
+            raise ConfigError(f"{self.id}: horizon must be an integer >= 1, got {self.horizon!r}")
+        super().__post_init__()
 
     def env_kwargs(self) -> dict:
         return {"n_tasks": self.n_tasks, "n_wind_draws": self.n_wind_draws,

@@ -1,21 +1,45 @@
-"""The certificate: Theorem 1 evaluated for a trained run (THEORY.md sections 3-4).
+"""The certificates of a trained run (``docs/certificates.md``; THEORY.md sections 3, 4 and 7).
 
-``X*(S)`` comes from the sample-level dependency graph of the training data (the ``k``-window
-model, its optimal cover checked before use) and ``X*(D)`` from the task graph (edgeless: tasks
-i.i.d. from ``tau``). The loss is a bounded surrogate, the critic's squared TD error clipped to
-``[0, b]`` (*our choice*): its empirical value on the training tasks' data enters the bound, and
-the same surrogate measured on the meta-test tasks after adaptation is reported beside it.
+``certify_run`` returns one dict, written as ``certificate.json`` and as ``summary.json``'s ``bound``:
+
+- ``per_task``: for each meta-test task, the PAC-Bayes-kl bound on the adapted actor posterior's
+  expected certified loss (:mod:`pbomac.algos.certified`), with the meta-learned prior ``P``
+  frozen (``P`` never saw the task), ``m_eff = K / X*`` independent units from the DGOD cover of
+  the task's adaptation split, the Monte-Carlo correction of the Gibbs estimate, and the loss
+  measured on the held-out trajectories beside it;
+- ``transfer``: the bound on the expected certified loss of a new task drawn from the task
+  distribution, the task level in kl form over the meta-test tasks (the hyper-posterior is the
+  point mass on the learned prior, chosen without these tasks: ``KL = 0`` plus the choices' cost);
+- ``paper``: Theorem 1 exactly as the seed states it (the critic's clipped TD error; kept for
+  comparison, not valid as stated: its targets and normaliser come from the certified data);
+- ``delta``: how the confidence is split; ``choices``: every data-dependent choice and its cost;
+  ``objective_vs_bound``: where the run's objectives and the bounds differ, exactly.
+
+``X*(S)`` of ``paper`` comes from the training data's window graph and ``X*(D)`` from the task
+graph (edgeless: tasks i.i.d. from ``tau``).
 """
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from pbomac.algos import certified
 from pbomac.algos import pbomac as pb
+from pbomac.bounds.kl import cover_log_xi, kl_inverse, log_xi, monte_carlo_upper, pac_bayes_kl
 from pbomac.bounds.pac_bayes import expected_kl_posterior_prior, kl_hyper, theorem1, tightened_theorem1
+from pbomac.data.dataset import MultiTaskDataset
 from pbomac.dgod import check_cover, check_window_cover, fractional_cover, task_graph, window_cover, window_graph
 from pbomac.errors import PbomacError
+
+# shares of the certificate's total delta (``certificate.cert_delta``)
+DELTA_SHARES = {"paper": 0.1, "transfer_task_level": 0.3, "per_task_sample_level": 0.5, "per_task_monte_carlo": 0.1}
+MEANING = ("a value v means: with probability at least 1 - delta over the data, on at most a share v of "
+           "the expert's states of a task (in expectation over the posterior's weights) does the adapted "
+           "policy's action differ from the expert's by epsilon * max_action or more in some coordinate")
 
 
 def sample_x_star(dataset, tasks, k: int | None) -> dict:
@@ -46,11 +70,12 @@ def x_stars(setup, window: int | None | bool = False) -> tuple[dict, dict]:
     return sample_x_star(setup.dataset, tasks, k), task_x_star(tasks)
 
 
-def certificate(setup, state: pb.AgentState, adapted_test: pb.AgentState, test_data: pb.TaskArrays, key,
-                window: int | None | bool = False, delta: float | None = None, grid_size: int = 32) -> dict:
+def theorem1_section(setup, state: pb.AgentState, adapted_test: pb.AgentState, test_data: pb.TaskArrays, key,
+                     window: int | None | bool = False, delta: float | None = None, grid_size: int = 32) -> dict:
     """Every term of Theorem 1 (at the training objective's ``lambda_ratio``, also at the paper's
     ``lambda_ratio = 1`` when it differs, and the tightened grid-``lambda`` form) for the critic's
-    bounded surrogate loss, with the same surrogate measured on the meta-test tasks."""
+    bounded surrogate loss, with the same surrogate measured on the meta-test tasks' adaptation data
+    (in-sample for the adapted posteriors: not a held-out loss)."""
     cfg = setup.cfg.pbomac
     delta = cfg.delta if delta is None else delta
     tasks, _, train_data = setup.train
@@ -79,12 +104,201 @@ def certificate(setup, state: pb.AgentState, adapted_test: pb.AgentState, test_d
         **({"paper_lambda": theorem1(empirical, kl_hq, ekl, n, m, delta, b, xs, xd)} if c != 1 else {}),
         "tightened": {**tight, "value": tight_value, "vacuous": bool(tight_value > b)},
         "loss": f"critic squared TD error (Q1(s,a) - y)^2 clipped to [0, {b}], y from the target networks",
+        "valid_as_stated": False,
+        "why_not_valid": "the TD targets y come from target networks trained on the certified data and the "
+                         "observation normaliser is fit on it, so the loss is not a fixed function g(h, z)",
         "loss_range": [0.0, b],
-        "meta_test_surrogate": held_out,
+        "meta_test_surrogate_in_sample": held_out,
         "kl_hyper": kl_hq, "kl_tasks_sum": ekl,
         "n": n, "m": m, "delta": delta,
         "x_star_s": xs, "x_star_d": xd,
         "sample_graph": graph_s, "task_graph": graph_d,
         "assumption": f"dependency graphs: X*(S) = {xs:g} ({graph_s['model']}, k = {graph_s['window']}), "
                       f"X*(D) = {xd:g} ({graph_d['model']})",
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# per-task (A) and transfer (B) certificates
+
+
+def delta_split(delta: float, n_tasks: int) -> dict:
+    """How the total ``delta`` is shared (:data:`DELTA_SHARES`): every statement of the
+    certificate holds at once with probability ``>= 1 - delta`` (union bound); the per-task
+    shares are divided equally over the ``n_tasks`` meta-test tasks."""
+    if not 0 < delta < 1:
+        raise PbomacError(f"delta must be in (0, 1), got {delta}")
+    n = max(1, n_tasks)
+    return {"total": delta, "shares": dict(DELTA_SHARES), "n_tasks": n_tasks,
+            "paper": DELTA_SHARES["paper"] * delta,
+            "transfer_task_level": DELTA_SHARES["transfer_task_level"] * delta,
+            "per_task_sample_level": DELTA_SHARES["per_task_sample_level"] * delta / n,
+            "per_task_monte_carlo": DELTA_SHARES["per_task_monte_carlo"] * delta / n}
+
+
+def choices_cost(setup) -> tuple[list[dict], float]:
+    """The config's data-dependent choices, each costing ``ln(candidates)`` nats in every bound
+    (a union bound over the candidates), and their total."""
+    rows = [{**c, "cost_nats": math.log(c["candidates"])} for c in setup.cfg.certificate.choices]
+    return rows, float(sum(r["cost_nats"] for r in rows))
+
+
+def cover_units(part: MultiTaskDataset, task: int, k: int | None) -> dict:
+    """The DGOD cover of one task's split under the window model: ``K`` samples, its weight ``X*``,
+    the independent units ``K / X*`` and ``ln sum_j (w_j / W) xi(|C_j|)``."""
+    graph = window_graph(part, k, [task])
+    cover = window_cover(graph)
+    weight = check_window_cover(graph, cover)
+    if abs(weight - cover.x_star) > 1e-9:
+        raise PbomacError(f"window cover weight {weight} differs from X* = {cover.x_star}")
+    sizes = np.array([len(c) for c in cover.sets])
+    return {"samples": graph.n_vertices, "x_star": float(cover.x_star), "window": graph.k,
+            "units": graph.n_vertices / cover.x_star, "log_xi": cover_log_xi(sizes, cover.weights)}
+
+
+def per_task_constants(setup, tasks, window: int | None | bool = False, delta: float | None = None):
+    """For each task: its cover of the adaptation split (:func:`cover_units`) and the constant
+    ``const = ln(candidates) + ln xi + ln(1/delta_i)`` of ``kl^-1(e_hat, (KL + const) / units)``."""
+    cfg = setup.cfg.certificate
+    split = delta_split(cfg.cert_delta if delta is None else delta, len(tasks))
+    _, cost = choices_cost(setup)
+    k = pb.dgod_window(setup.cfg.pbomac) if window is False else window
+    adapt = setup.part(tasks, "adapt")
+    rows = [cover_units(adapt, t, k) for t in tasks]
+    consts = [cost + r["log_xi"] + math.log(1 / split["per_task_sample_level"]) for r in rows]
+    return rows, consts, split
+
+
+def _task_slice(tree, i: int):
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+def _gibbs_fn(samples: int, max_action: float, eps: float):
+    return jax.jit(lambda post, obs, action, mask, key: certified.gibbs_losses(
+        post, obs, action, mask, key, samples, max_action, eps))
+
+
+def per_task_section(setup, state: pb.AgentState, adapted: pb.AgentState, tasks, key,
+                     window: int | None | bool = False, delta: float | None = None) -> dict:
+    """Certificate (A) for each of ``tasks`` (adapted posteriors ``adapted.actor_post``, prior
+    ``state.actor_prior`` frozen), with the held-out loss, and the split of ``delta`` used."""
+    cfg = setup.cfg.certificate
+    tasks = tuple(tasks)
+    units, consts, split = per_task_constants(setup, tasks, window, delta)
+    stats, data, _ = setup.adaptation_data(tasks)
+    heldout = setup.arrays(tasks, stats, setup.part(tasks, "heldout")) if cfg.heldout_fraction > 0 else None
+    gibbs = _gibbs_fn(cfg.cert_samples, setup.max_action, cfg.cert_epsilon)
+    seen = set(setup.train_tasks)
+    rows = []
+    for i, (task, u, const) in enumerate(zip(tasks, units, consts)):
+        post = _task_slice(adapted.actor_post, i)
+        kl = float(certified.kl_gaussian(post, state.actor_prior))
+        k_adapt, k_held = jax.random.split(jax.random.fold_in(key, task))
+        mask = (jnp.arange(data.obs.shape[1]) < data.size[i]).astype(jnp.float32)
+        estimate = float(jnp.mean(gibbs(post, data.obs[i], data.action[i], mask, k_adapt)))
+        upper = monte_carlo_upper(estimate, cfg.cert_samples, split["per_task_monte_carlo"])
+        at_estimate = kl_inverse(estimate, (kl + const) / u["units"])
+        value = kl_inverse(upper, (kl + const) / u["units"])
+        row = {"task": int(task), "value": value, "empirical": estimate, "empirical_upper": upper,
+               "bound_at_estimate": at_estimate, "kl": kl, "m_eff": u["units"], "samples": u["samples"],
+               "x_star": u["x_star"], "window": u["window"], "log_xi": u["log_xi"], "const": const,
+               "valid": task not in seen}
+        if heldout is not None:
+            hmask = (jnp.arange(heldout.obs.shape[1]) < heldout.size[i]).astype(jnp.float32)
+            row["heldout"] = float(jnp.mean(gibbs(post, heldout.obs[i], heldout.action[i], hmask, k_held)))
+            row["heldout_rows"] = int(heldout.size[i])
+        if not row["valid"]:
+            row["why_not_valid"] = "the prior was meta-trained on this task's data"
+        rows.append(row)
+    return {"tasks": rows, "delta": split}
+
+
+def transfer_section(per_task: list[dict], n_tasks: int, delta_task_level: float, hyper_kl: float) -> dict:
+    """Certificate (B): ``er <= kl^-1(mean_i u_i, (KL(HQ||HP) + ln xi(n) + ln(1/delta_t)) / n)``
+    over ``n`` tasks P never saw, ``u_i`` their per-task certificates (all holding at once)."""
+    n = n_tasks
+    mean_u = float(np.mean([r["value"] for r in per_task]))
+    c = (hyper_kl + log_xi(n) + math.log(1 / delta_task_level)) / n
+    out = {"value": kl_inverse(mean_u, c), "per_task_mean": mean_u,
+           "empirical": float(np.mean([r["empirical"] for r in per_task])),
+           "n_tasks": n, "kl": hyper_kl, "floor": kl_inverse(0.0, c), "delta": delta_task_level,
+           "valid": all(r["valid"] for r in per_task),
+           "hyper_prior": "point mass on the meta-learned prior, fixed before these tasks were seen "
+                          "(KL = the choices' ln(candidates) only)"}
+    if all("heldout" in r for r in per_task):
+        out["heldout"] = float(np.mean([r["heldout"] for r in per_task]))
+    return out
+
+
+def objective_vs_bound(setup, per_task_tasks: list[dict]) -> dict:
+    """Where the run's objectives and the certified expressions differ, exactly."""
+    algo, c = setup.algo, setup.cfg.certificate
+    n, m = len(setup.train_tasks), setup.m(setup.train_tasks)
+    x_cert = sample_x_star(setup.dataset, setup.train_tasks, pb.dgod_window(algo))["x_star"]
+    meta = {"certified_expression": "Theorem 1 (section paper) at lambda = lambda_ratio n m / X*(S)",
+            "objective_x_star_s": algo.x_star_s, "certificate_x_star_s": x_cert,
+            "objective_lambda_ratio": algo.lambda_ratio, "sampler": algo.sampler,
+            "meta_schedule": list(algo.meta_schedule),
+            "same": bool(algo.x_star_s == x_cert and not algo.meta_schedule and algo.task_complexity
+                         and algo.meta_complexity),
+            "differences": []}
+    if algo.x_star_s != x_cert:
+        meta["differences"].append(f"the objective weighs the sample level with X*(S) = {algo.x_star_s:g}, "
+                                   f"the certificate with X*(S) = {x_cert:g} (the objective's lambda is "
+                                   f"{x_cert / algo.x_star_s:g} times the certified one)")
+    if algo.meta_schedule:
+        meta["differences"].append(f"the objective multiplies the meta complexity by beta_t, halved at steps "
+                                   f"{list(algo.meta_schedule)}; the bound has beta = 1")
+    meta["differences"].append("the objective's loss is the unclipped TD3+BC loss; the paper section certifies "
+                               "the clipped TD error")
+    if algo.adapt_objective == "bound":
+        units = [r["m_eff"] for r in per_task_tasks]
+        adapt = {"objective": "bound", "same": True,
+                 "expression": "kl^-1(e_hat(Q), (KL(Q||P) + const_i) / m_eff_i), the same m_eff_i, const_i "
+                               "and epsilon as per_task",
+                 "differences": [f"the objective estimates e_hat on minibatches of {algo.batch_size} rows of the "
+                                 f"adaptation split with one local-reparameterisation draw per row; the certificate "
+                                 f"uses every row and {c.cert_samples} weight draws, then adds the Monte-Carlo "
+                                 f"correction (empirical_upper)"],
+                 "m_eff": units}
+    else:
+        kl_weight = algo.x_star_s / algo.lambda_ratio
+        adapt = {"objective": "td3bc", "same": False,
+                 "differences": [f"adaptation minimises the TD3+BC losses + {kl_weight:g} KL(Q||P) / m (m = "
+                                 f"transitions of the adaptation split) for actor and critic; the certificate is "
+                                 f"kl^-1(e_hat, (KL + const) / m_eff) for the actor's certified loss "
+                                 f"(adapt_objective 'bound' makes them the same)"]}
+    return {"meta_training": meta, "adaptation": adapt}
+
+
+def certify_run(setup, state: pb.AgentState, test, key, window: int | None | bool = False,
+                delta: float | None = None, grid_size: int = 32) -> dict:
+    """Every section of ``certificate.json`` for meta-test ``test`` (a
+    :class:`~pbomac.running.learners.MetaTest` of ``setup.test_tasks``) of ``state``."""
+    cfg = setup.cfg.certificate
+    delta = cfg.cert_delta if delta is None else delta
+    tasks = tuple(setup.test_tasks)
+    k_paper, k_task = jax.random.split(key)
+    split = delta_split(delta, len(tasks))
+    paper = theorem1_section(setup, state, test.adapted, test.data, k_paper, window, split["paper"], grid_size)
+    choices, cost = choices_cost(setup)
+    per_task = per_task_section(setup, state, test.adapted, tasks, k_task, window, delta)["tasks"]
+    transfer = transfer_section(per_task, len(tasks), split["transfer_task_level"], cost)
+    held = [r for r in per_task if "heldout" in r]
+    return {
+        "loss": (f"certified loss of the actor: clip((d - eps/2) / (eps/2), 0, 1), d = ||pi(s) - a||_inf / "
+                 f"max_action, eps = {cfg.cert_epsilon} (between 1{{d >= eps}} and 1{{d > eps/2}}); Gibbs "
+                 f"posterior over the actor's weights"),
+        "meaning": MEANING,
+        "epsilon": cfg.cert_epsilon,
+        "per_task": per_task,
+        "transfer": transfer,
+        "heldout_below_bound": all(r["heldout"] <= r["value"] for r in held) if held else None,
+        "paper": paper,
+        "delta": split,
+        "choices": choices,
+        "splits": {"norm_fraction": cfg.norm_fraction, "heldout_fraction": cfg.heldout_fraction,
+                   "split_seed": cfg.split_seed, "by": "trajectories, fixed before training"},
+        "objective_vs_bound": objective_vs_bound(setup, per_task),
+        "adapt_objective": setup.algo.adapt_objective,
     }

@@ -21,6 +21,36 @@ from pbomac.errors import ConfigError
 
 
 @dataclass(frozen=True)
+class CertificateConfig:
+    """The per-task and transfer certificates (``docs/certificates.md``), fixed before training."""
+
+    norm_fraction: float = 0.1             # share of each task's trajectories that only fits its observation normaliser
+    heldout_fraction: float = 0.2          # share held out from adaptation and certificate (the measured loss)
+    split_seed: int = 0                    # seed of the trajectory splits (independent of the data's content)
+    cert_delta: float = 0.05               # total confidence of certificate.json, split over its statements
+    cert_epsilon: float = 0.5              # certified deviation: ||pi(s) - a||_inf >= epsilon * max_action counts as an error
+    cert_samples: int = 10000              # posterior weight draws of the Gibbs estimate
+    choices: tuple[dict, ...] = ()         # data-dependent choices: {"name", "candidates", "chosen_on"}; each costs ln(candidates)
+
+    def __post_init__(self):
+        from pbomac.data.splits import check_fractions
+
+        check_fractions(self.norm_fraction, self.heldout_fraction)
+        if not 0 < self.cert_delta < 1:
+            raise ConfigError(f"cert_delta must be in (0, 1), got {self.cert_delta}")
+        if not 0 < self.cert_epsilon <= 2:
+            raise ConfigError(f"cert_epsilon must be in (0, 2] (a share of max_action), got {self.cert_epsilon}")
+        if self.cert_samples < 1:
+            raise ConfigError(f"cert_samples must be >= 1, got {self.cert_samples}")
+        for choice in self.choices:
+            if not isinstance(choice, dict) or set(choice) - {"name", "candidates", "chosen_on"} \
+                    or not isinstance(choice.get("name"), str) or isinstance(choice.get("candidates"), bool) \
+                    or not isinstance(choice.get("candidates"), int) or choice["candidates"] < 1:
+                raise ConfigError(f"each of certificate.choices must be {{\"name\": str, \"candidates\": int >= 1, "
+                                  f"\"chosen_on\": str}}, got {choice!r}")
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """One meta-training run."""
 
@@ -38,6 +68,7 @@ class TrainConfig:
     train_task_limit: int = 0              # meta-train on the first k training tasks only (0: all)
     pbomac: PBOMACConfig = field(default_factory=PBOMACConfig)  # PBOMAC, and the TD3+BC settings every algorithm shares
     focal: FocalConfig = field(default_factory=FocalConfig)     # FOCAL's own settings (--algo focal)
+    certificate: CertificateConfig = field(default_factory=CertificateConfig)  # data splits and the certificates
 
     def __post_init__(self):
         if self.steps < 0:
@@ -135,7 +166,7 @@ def load_config_file(path: str | Path) -> dict:
 # --------------------------------------------------------------------------------------------
 # command-line flags generated from the dataclasses
 
-SECTIONS = {"pbomac": PBOMACConfig, "focal": FocalConfig}  # nested sections; each field gets a flag
+SECTIONS = {"pbomac": PBOMACConfig, "focal": FocalConfig, "certificate": CertificateConfig}  # nested sections; each field gets a flag
 _FLAG_FIELDS = {  # TrainConfig fields that get a flag; every section field gets one too
     "algo", "env", "data", "steps", "seed", "steps_per_call", "eval_every", "adapt", "eval_train_tasks",
     "random_episodes", "train_task_limit",
@@ -158,7 +189,8 @@ def field_comments(cls) -> dict[str, str]:
 def add_config_flags(parser: argparse.ArgumentParser, skip: set[str] = frozenset()) -> None:
     """Add one flag per config field (defaults ``None``: unset flags do not override)."""
     titles = {"pbomac": "PBOMAC hyperparameters (TD3+BC ones shared by every algorithm)",
-              "focal": "FOCAL hyperparameters (--algo focal)"}
+              "focal": "FOCAL hyperparameters (--algo focal)",
+              "certificate": "data splits and certificates"}
     sections = [(TrainConfig, "", _FLAG_FIELDS)] + [(cls, name + ".", None) for name, cls in SECTIONS.items()]
     for cls, prefix, names in sections:
         hints = typing.get_type_hints(cls)
@@ -168,6 +200,8 @@ def add_config_flags(parser: argparse.ArgumentParser, skip: set[str] = frozenset
             if (names is not None and f.name not in names) or f.name in skip:
                 continue
             tp = hints[f.name]
+            if typing.get_origin(tp) is tuple and typing.get_args(tp)[0] is dict:
+                continue  # lists of objects live in config files only
             flag = "--" + f.name.replace("_", "-")
             dest = prefix + f.name
             default = f.default if f.default is not dataclasses.MISSING else None

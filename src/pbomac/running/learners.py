@@ -43,9 +43,9 @@ def seed_from_key(key) -> int:
 
 
 def offline_adaptation_data(setup: Setup, tasks) -> tuple[pb.ObsStats, pb.TaskArrays, int]:
-    """Each task's own offline data, normalised with its own statistics, and ``m = min_i m_i``."""
-    stats = setup.stats(tasks)
-    return stats, setup.arrays(tasks, stats), setup.m(tasks)
+    """Each task's adaptation split, normalised with its normaliser split, and ``m = min_i m_i``
+    (:meth:`Setup.adaptation_data`); the same for every learner."""
+    return setup.adaptation_data(tasks)
 
 
 def offline_meta_test(setup: Setup, tasks, key, num_evals: int | None, adapt_fn) -> MetaTest:
@@ -79,6 +79,17 @@ class PBOMACLearner:
             self._adapt_cache[(n_new, m_new)] = pb.make_adapt_fn(self.setup.algo, n_new, m_new, self.setup.max_action)
         return self._adapt_cache[(n_new, m_new)]
 
+    def _bound_adapt_fn(self, tasks):
+        """Adaptation on each task's own per-task certificate (``adapt_objective = "bound"``)."""
+        from pbomac.running.certificate import per_task_constants
+
+        if ("bound", tasks) not in self._adapt_cache:
+            s = self.setup
+            units, consts, _ = per_task_constants(s, tasks)
+            self._adapt_cache[("bound", tasks)] = pb.make_bound_adapt_fn(
+                s.algo, len(tasks), s.max_action, s.cfg.certificate.cert_epsilon, [u["units"] for u in units], consts)
+        return self._adapt_cache[("bound", tasks)]
+
     def meta_test(self, state: pb.AgentState, tasks, key, adapt: str | None = None,
                   num_evals: int | None = None) -> MetaTest:
         """Algorithm 2 on ``tasks``: posteriors start at the prior, adapt on the task's offline data
@@ -101,7 +112,10 @@ class PBOMACLearner:
             m = min(len(t) for t in online)
         else:
             stats, data, m = offline_adaptation_data(setup, tasks)
-        adapted = self._adapt_fn(len(tasks), m)(state, data, key)
+        if adapt == "offline" and setup.algo.adapt_objective == "bound":
+            adapted = self._bound_adapt_fn(tasks)(state, data, key)
+        else:
+            adapted = self._adapt_fn(len(tasks), m)(state, data, key)
         policy = pb.make_mean_policy(adapted.actor_post.mean, stats, setup.max_action)
         return MetaTest(rollout(setup.family, tasks, num_evals, policy, seed=seed + 1), adapted, stats, data)
 
@@ -111,10 +125,10 @@ class PBOMACLearner:
         policy = pb.make_mean_policy(state.actor_post.mean, stats, self.setup.max_action)
         return rollout(self.setup.family, tasks, num_evals, policy, seed=seed)
 
-    def certificate(self, state: pb.AgentState, test: MetaTest, key) -> dict:
-        from pbomac.running.certificate import certificate
+    def certificate(self, state: pb.AgentState, test: MetaTest, key, **options) -> dict:
+        from pbomac.running.certificate import certify_run
 
-        return certificate(self.setup, state, test.adapted, test.data, key)
+        return certify_run(self.setup, state, test, key, **options)
 
 
 class FocalLearner:

@@ -8,10 +8,12 @@ from functools import cached_property
 from pbomac.algos import pbomac as pb
 from pbomac.algos.registry import get_algo
 from pbomac.data import load_any
+from pbomac.data.cache import default_dataset_for
 from pbomac.data.dataset import MultiTaskDataset
+from pbomac.data.splits import TaskSplit, split_task
 from pbomac.envs import get_family
 from pbomac.envs.family import TaskFamily
-from pbomac.errors import ConfigError, RunDirError
+from pbomac.errors import ConfigError
 from pbomac.running.certificate import sample_x_star
 from pbomac.running.config import TrainConfig
 
@@ -28,10 +30,8 @@ class Setup:
     def build(cls, cfg: TrainConfig, dataset: MultiTaskDataset | None = None) -> "Setup":
         family = get_family(cfg.env, **cfg.env_options)
         if dataset is None:
-            if not cfg.data:
-                raise RunDirError("no dataset given: pass --data DIR (pbomac collect writes one)")
             obs_dim, act_dim, _ = family.spaces()
-            dataset = load_any(cfg.data, family, obs_dim, act_dim)
+            dataset = load_any(cfg.data or default_dataset_for(cfg.env, cfg.env_options, progress=False), family, obs_dim, act_dim)
         return cls(cfg, family, dataset)
 
     @cached_property
@@ -70,6 +70,35 @@ class Setup:
             return cfg
         x_star = sample_x_star(self.dataset, self.train_tasks, pb.dgod_window(cfg))["x_star"]
         return replace(cfg, x_star_s=x_star)
+
+    def split(self, task: int) -> TaskSplit:
+        """Task ``task``'s trajectories split into normaliser / adaptation / held-out parts
+        (``certificate`` section of the config; fixed by the split seed alone)."""
+        cache = self.__dict__.setdefault("_splits", {})
+        if task not in cache:
+            c = self.cfg.certificate
+            cache[task] = split_task(self.dataset.tasks[task], task, c.norm_fraction, c.heldout_fraction, c.split_seed)
+        return cache[task]
+
+    def part(self, tasks, name: str) -> MultiTaskDataset:
+        """The ``name`` part (``"norm"``, ``"adapt"``, ``"heldout"``) of ``tasks``' splits as a dataset;
+        ``"norm"`` falls back to ``"adapt"`` where the normaliser split is empty."""
+        parts = {}
+        for k in tasks:
+            split = self.split(k)
+            parts[k] = getattr(split, name) if getattr(split, name) is not None or name != "norm" else split.adapt
+        if any(v is None for v in parts.values()):
+            raise ConfigError(f"no {name} split: set certificate.heldout_fraction > 0")
+        return MultiTaskDataset(self.dataset.env, parts, {k: self.dataset.task_params.get(k, {}) for k in tasks},
+                                self.dataset.behaviour, self.dataset.seed, self.dataset.source, self.dataset.extra)
+
+    def adaptation_data(self, tasks) -> tuple[pb.ObsStats, pb.TaskArrays, int]:
+        """What a new task adapts on: its ``adapt`` split, normalised with statistics of its ``norm``
+        split, and ``m = min_i m_i`` of the adaptation splits."""
+        tasks = tuple(tasks)
+        adapt = self.part(tasks, "adapt")
+        stats = pb.obs_stats(self.part(tasks, "norm"), tasks)
+        return stats, self.arrays(tasks, stats, adapt), min(len(adapt.tasks[k]) for k in tasks)
 
     def m(self, tasks) -> int:
         """Samples per task in the bound: ``m = min_i m_i``."""

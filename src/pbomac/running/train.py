@@ -225,7 +225,9 @@ def summarize(setup: Setup, state, throughput: dict, adapt: str | None = None,
         summary["objective"] = {"sampler": setup.algo.sampler, "x_star_s": setup.algo.x_star_s,
                                 "x_star_d": setup.algo.x_star_d, "lambda_ratio": setup.algo.lambda_ratio,
                                 "task_complexity": setup.algo.task_complexity,
-                                "meta_complexity": setup.algo.meta_complexity}
+                                "meta_complexity": setup.algo.meta_complexity,
+                                "adapt_objective": setup.algo.adapt_objective,
+                                "vs_bound": summary["bound"]["objective_vs_bound"]}
     summary["throughput"] = throughput
     return summary
 

@@ -1,0 +1,59 @@
+"""Trajectory splits of a task's data, fixed before training (``docs/certificates.md``).
+
+Each meta-test task's trajectories are split three ways by a permutation that depends only on the
+split seed, the task id and the number of trajectories (never on the data's content):
+
+- ``norm``: fits the observation normaliser, so that the certified loss is a fixed function of
+  ``(h, z)`` on the other two parts;
+- ``adapt``: the data the posterior adapts on and the per-task certificate is computed on;
+- ``heldout``: seen by neither; the loss measured on it is checked against the certificate.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from pbomac.data.dataset import TaskData
+from pbomac.errors import ConfigError
+
+SPLITS = ("norm", "adapt", "heldout")
+
+
+class TaskSplit(NamedTuple):
+    norm: TaskData | None     # None: no normaliser split (the normaliser comes from ``adapt``)
+    adapt: TaskData
+    heldout: TaskData | None  # None: nothing held out
+
+
+def split_counts(n_trajectories: int, norm_fraction: float, heldout_fraction: float) -> tuple[int, int, int]:
+    """Trajectories per part: ``round(f n)`` for each non-zero fraction (at least one), the rest adapts."""
+    check_fractions(norm_fraction, heldout_fraction)
+    n_norm = max(1, round(norm_fraction * n_trajectories)) if norm_fraction > 0 else 0
+    n_held = max(1, round(heldout_fraction * n_trajectories)) if heldout_fraction > 0 else 0
+    n_adapt = n_trajectories - n_norm - n_held
+    if n_adapt < 1:
+        raise ConfigError(f"a task with {n_trajectories} trajectories leaves none to adapt on after "
+                          f"norm_fraction={norm_fraction} and heldout_fraction={heldout_fraction}")
+    return n_norm, n_adapt, n_held
+
+
+def check_fractions(norm_fraction: float, heldout_fraction: float) -> None:
+    for name, f in (("norm_fraction", norm_fraction), ("heldout_fraction", heldout_fraction)):
+        if not 0 <= f < 1:
+            raise ConfigError(f"{name} must be in [0, 1), got {f}")
+    if norm_fraction + heldout_fraction >= 1:
+        raise ConfigError(f"norm_fraction + heldout_fraction must be < 1 (the rest adapts), got "
+                          f"{norm_fraction} + {heldout_fraction}")
+
+
+def split_task(task: TaskData, task_id: int, norm_fraction: float, heldout_fraction: float,
+               seed: int = 0) -> TaskSplit:
+    """Split ``task``'s trajectories into norm / adapt / held-out parts (see the module docstring)."""
+    ids = np.unique(task.traj_id)
+    n_norm, n_adapt, _ = split_counts(len(ids), norm_fraction, heldout_fraction)
+    order = ids[np.random.default_rng([int(seed), int(task_id), len(ids)]).permutation(len(ids))]
+    parts = np.split(order, [n_norm, n_norm + n_adapt])
+    norm, adapt, held = (task.select_trajectories(p) if len(p) else None for p in parts)
+    return TaskSplit(norm, adapt, held)

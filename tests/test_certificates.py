@@ -1,0 +1,228 @@
+"""The PAC-Bayes-kl certificates: kl inversion, Maurer's constant, the Monte-Carlo correction,
+per-task and transfer certificates of a trained run, their validity checks."""
+
+import math
+from dataclasses import replace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import brentq
+
+from pbomac.algos import certified
+from pbomac.algos import pbomac as pb
+from pbomac.bounds.kl import (cover_log_xi, kl_bernoulli, kl_inverse, kl_inverse_jax, log_xi, monte_carlo_upper,
+                              pac_bayes_kl)
+from pbomac.running.config import CertificateConfig, TrainConfig
+
+TINY = dict(steps_per_call=50, eval_every=50, random_episodes=2, eval_train_tasks=False,
+            pbomac=pb.PBOMACConfig(hidden=(16, 16), batch_size=32, num_evals=2, snap_iter_nums=4))
+
+
+def reference_kl_inverse(q, c):
+    """``sup{p in [q, 1] : kl(q||p) <= c}`` by Brent's method on ``kl(q||p) - c``."""
+    if kl_bernoulli(q, 1 - 1e-15) <= c:
+        return 1.0
+    return brentq(lambda p: kl_bernoulli(q, p) - c, q, 1 - 1e-15, xtol=1e-15)
+
+
+@pytest.mark.parametrize("q", [0.0, 1e-4, 0.01, 0.1, 0.37, 0.8, 0.999])
+@pytest.mark.parametrize("c", [0.0, 1e-3, 0.05, 0.5, 3.0])
+def test_kl_inverse_against_a_root_finder(q, c):
+    p = kl_inverse(q, c)
+    assert p == pytest.approx(reference_kl_inverse(q, c), abs=1e-8)  # kl is flat (quadratic) at p = q
+    assert p >= q and (p == 1.0 or kl_bernoulli(q, p) >= c - 1e-9)
+
+
+def test_kl_inverse_known_values_and_monotonicity():
+    for c in (0.01, 0.1, 1.0):
+        assert kl_inverse(0.0, c) == pytest.approx(1 - math.exp(-c), rel=1e-12)  # kl(0||p) = -ln(1 - p)
+    assert kl_inverse(0.3, 0.0) == pytest.approx(0.3, abs=1e-8) and kl_inverse(1.0, 0.2) == 1.0
+    grid = np.linspace(0, 1, 21)
+    assert all(np.diff([kl_inverse(q, 0.1) for q in grid]) >= 0)
+    assert all(np.diff([kl_inverse(0.2, c) for c in np.linspace(0, 2, 21)]) >= 0)
+    with pytest.raises(ValueError):
+        kl_inverse(1.2, 0.1)
+    with pytest.raises(ValueError):
+        kl_inverse(0.2, -1.0)
+
+
+def test_kl_inverse_jax_value_and_gradient():
+    for q, c in [(0.1, 0.05), (0.01, 0.3), (0.4, 0.02)]:
+        assert float(kl_inverse_jax(jnp.float32(q), jnp.float32(c))) == pytest.approx(kl_inverse(q, c), abs=2e-6)
+        dq, dc = jax.grad(kl_inverse_jax, argnums=(0, 1))(q, c)
+        h = 1e-6
+        assert float(dq) == pytest.approx((kl_inverse(q + h, c) - kl_inverse(q - h, c)) / (2 * h), rel=2e-3)
+        assert float(dc) == pytest.approx((kl_inverse(q, c + h) - kl_inverse(q, c - h)) / (2 * h), rel=2e-3)
+
+
+def test_maurer_constant():
+    assert math.exp(log_xi(1)) == pytest.approx(2.0) and math.exp(log_xi(2)) == pytest.approx(2.5)
+    for m in (8, 9, 20, 140, 1000, 5000):
+        assert math.sqrt(m) <= math.exp(log_xi(m)) <= 2 * math.sqrt(m)
+    # a cover of equal sets has the constant of one set; unequal sets average xi with weights w_j / W
+    assert cover_log_xi([35] * 20, np.ones(20)) == pytest.approx(log_xi(35))
+    mixed = cover_log_xi([10, 40], [1.0, 3.0])
+    assert mixed == pytest.approx(math.log(0.25 * math.exp(log_xi(10)) + 0.75 * math.exp(log_xi(40))))
+
+
+def _violation_rate(bound_fn, p, trials, rng):
+    return np.mean([bound_fn(rng) < p for _ in range(trials)])
+
+
+def test_monte_carlo_correction_covers_the_gibbs_risk():
+    """``kl^-1(mean of L draws, ln(1/delta)/L)`` lies above the true mean in >= 1 - delta of repeats."""
+    rng = np.random.default_rng(0)
+    delta, L = 0.1, 200
+    for p in (0.02, 0.3):
+        rate = _violation_rate(lambda r: monte_carlo_upper(r.binomial(L, p) / L, L, delta), p, 2000, rng)
+        assert rate <= delta
+    assert monte_carlo_upper(0.0, 10_000, 0.001) == pytest.approx(1 - math.exp(-math.log(1000) / 10_000))
+    assert monte_carlo_upper(0.1, 100, 0.05) > 0.1
+
+
+def test_pac_bayes_kl_covers_a_fixed_hypothesis():
+    """With KL = 0 (posterior = prior) the bound holds with probability >= 1 - delta (i.i.d. data)."""
+    rng = np.random.default_rng(1)
+    m, delta = 60, 0.1
+    for p in (0.05, 0.25):
+        rate = _violation_rate(lambda r: pac_bayes_kl(r.binomial(m, p) / m, 0.0, m, log_xi(m), delta), p, 2000, rng)
+        assert rate <= delta / 4  # ln xi makes it conservative
+    # Maurer's form: (KL + ln(2 sqrt(m)/delta)) / m is never tighter than ours
+    assert pac_bayes_kl(0.1, 3.0, m, log_xi(m), delta) <= kl_inverse(0.1, (3 + math.log(2 * math.sqrt(m) / delta)) / m)
+
+
+def test_certified_loss_is_a_ramp_between_two_indicators():
+    d = jnp.linspace(0, 1, 101)
+    g = certified.ramp_loss(d, 0.4)
+    assert bool(jnp.all((d >= 0.4) <= g)) and bool(jnp.all(g <= (d > 0.2)))
+    assert float(certified.ramp_loss(jnp.array(0.3), 0.4)) == pytest.approx(0.5)
+
+
+def test_kl_gaussian_matches_numpy():
+    q = pb.init_state(jax.random.PRNGKey(0), pb.PBOMACConfig(hidden=(8,)), 1, 2, 2).actor_prior
+    p = pb.init_state(jax.random.PRNGKey(1), pb.PBOMACConfig(hidden=(8,), log_var_init_mean=-6), 1, 2, 2).actor_prior
+    flat = lambda t: np.concatenate([np.asarray(x, np.float64).ravel() for x in jax.tree.leaves(t)])  # noqa: E731
+    mq, lq, mp, lp = flat(q.mean), flat(q.log_var), flat(p.mean), flat(p.log_var)
+    ref = 0.5 * np.sum(lp - lq - 1 + (np.exp(lq) + (mq - mp) ** 2) * np.exp(-lp))
+    assert float(certified.kl_gaussian(q, p)) == pytest.approx(ref, rel=1e-5)
+    assert float(certified.kl_gaussian(p, p)) == pytest.approx(0.0, abs=1e-3)
+
+
+# --------------------------------------------------------------------------------------------
+# a trained run
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory, scripted_data_path):
+    from pbomac.running.train import load_run, train
+
+    run = tmp_path_factory.mktemp("runs") / "cert"
+    cfg = TrainConfig(env="point-robot-wind", data=str(scripted_data_path), steps=100, seed=0,
+                      certificate=CertificateConfig(cert_samples=500), **TINY)
+    summary = train(cfg, run, progress=False)
+    setup, state, _ = load_run(run)
+    return setup, state, summary
+
+
+def _certify(setup, state, key=1):
+    from pbomac.running.certificate import certify_run
+
+    test = setup.learner.meta_test(state, setup.test_tasks, jax.random.PRNGKey(0), num_evals=1)
+    return certify_run(setup, state, test, jax.random.PRNGKey(key))
+
+
+def test_the_bound_lies_above_the_heldout_loss_on_every_test_task(tiny):
+    setup, state, summary = tiny
+    per_task = summary["bound"]["per_task"]
+    assert [r["task"] for r in per_task] == list(setup.test_tasks)
+    for r in per_task:
+        assert r["valid"] and r["heldout_rows"] > 0
+        assert r["heldout"] <= r["value"] <= 1
+        assert r["m_eff"] == pytest.approx(r["samples"] / 20)  # whole 20-step trajectories: X* = 20
+    assert summary["bound"]["heldout_below_bound"] is True
+    t = summary["bound"]["transfer"]
+    assert t["heldout"] <= t["value"] and t["per_task_mean"] <= t["value"]
+
+
+def test_certificate_reads_no_target_network(tiny):
+    """Replacing every target network by random weights changes neither certificate."""
+    setup, state, _ = tiny
+    rand = lambda tree, k: jax.tree.map(lambda x: jax.random.normal(k, x.shape), tree)  # noqa: E731
+    scrambled = state._replace(actor_target=rand(state.actor_target, jax.random.PRNGKey(7)),
+                               critic_target=rand(state.critic_target, jax.random.PRNGKey(8)))
+    a, b = _certify(setup, state), _certify(setup, scrambled)
+    # the adaptation (td3bc) reads the targets only through the critic; certify the same adapted
+    # posteriors by adapting with the bound objective, which reads no critic at all
+    assert a["paper"]["value"] != b["paper"]["value"]  # the paper's loss does read them
+    bound_setup = _with(setup, pbomac={"adapt_objective": "bound"})
+    a, b = _certify(bound_setup, state), _certify(bound_setup, scrambled)
+    assert [r["value"] for r in a["per_task"]] == [r["value"] for r in b["per_task"]]
+    assert a["transfer"]["value"] == b["transfer"]["value"]
+
+
+def _with(setup, **sections):
+    from pbomac.running.setup import Setup
+
+    cfg = setup.cfg
+    for name, values in sections.items():
+        cfg = replace(cfg, **{name: replace(getattr(cfg, name), **values)})
+    return Setup.build(cfg, dataset=setup.dataset)
+
+
+def test_candidates_raise_the_bound_by_their_ln_k_share(tiny):
+    setup, state, _ = tiny
+    base = _certify(setup, state)
+    chosen = _certify(_with(setup, certificate={"choices": ({"name": "lambda_ratio", "candidates": 4,
+                                                             "chosen_on": "validation tasks"},)}), state)
+    assert chosen["choices"][0]["cost_nats"] == pytest.approx(math.log(4))
+    for r0, r1 in zip(base["per_task"], chosen["per_task"]):
+        assert r1["const"] == pytest.approx(r0["const"] + math.log(4))
+        assert r1["value"] == pytest.approx(kl_inverse(r0["empirical_upper"], (r0["kl"] + r0["const"] + math.log(4))
+                                                       / r0["m_eff"]), abs=1e-12)
+        assert r1["value"] > r0["value"]
+    t0, t1 = base["transfer"], chosen["transfer"]
+    assert t1["kl"] == pytest.approx(t0["kl"] + math.log(4))
+
+
+def test_bound_objective_is_the_certified_expression(tiny):
+    """With adapt_objective 'bound' the adaptation minimises the certificate's own expression: at
+    the final state, the objective's value (same units, constants, KL) equals bound_at_estimate."""
+    from pbomac.running.certificate import per_task_constants
+
+    setup, state, _ = tiny
+    bound_setup = _with(setup, pbomac={"adapt_objective": "bound", "snap_iter_nums": 30})
+    tasks = tuple(bound_setup.test_tasks)
+    test = bound_setup.learner.meta_test(state, tasks, jax.random.PRNGKey(0), num_evals=1)
+    from pbomac.running.certificate import certify_run
+
+    cert = certify_run(bound_setup, state, test, jax.random.PRNGKey(1))
+    units, consts, _ = per_task_constants(bound_setup, tasks)
+    assert cert["objective_vs_bound"]["adaptation"]["same"]
+    for i, r in enumerate(cert["per_task"]):
+        post = jax.tree.map(lambda x: x[i], test.adapted.actor_post)
+        kl = certified.kl_gaussian(post, state.actor_prior)
+        value = certified.task_bound(jnp.float32(r["empirical"]), kl, units[i]["units"], consts[i])
+        assert float(value) == pytest.approx(r["bound_at_estimate"], abs=1e-6)
+        assert r["value"] >= r["bound_at_estimate"]  # the Monte-Carlo correction is the only difference
+    # the objective moved the posteriors only where the bound gains: it is no larger than at the prior
+    prior_setup = _with(setup, pbomac={"adapt_objective": "bound", "snap_iter_nums": 0})
+    at_prior = certify_run(prior_setup, state, prior_setup.learner.meta_test(state, tasks, jax.random.PRNGKey(0),
+                                                                             num_evals=1), jax.random.PRNGKey(1))
+    assert np.mean([r["bound_at_estimate"] for r in cert["per_task"]]) <= \
+        np.mean([r["bound_at_estimate"] for r in at_prior["per_task"]]) + 1e-3
+
+
+def test_splits_are_disjoint_and_fixed_by_the_seed(scripted_data):
+    from pbomac.data.splits import split_task
+
+    task = scripted_data.tasks[10]
+    a = split_task(task, 10, 0.1, 0.2, seed=0)
+    b = split_task(task, 10, 0.1, 0.2, seed=0)
+    ids = [set(np.unique(p.traj_id)) for p in a]
+    assert [len(s) for s in ids] == [1, 7, 2]
+    assert not (ids[0] & ids[1]) and not (ids[1] & ids[2]) and not (ids[0] & ids[2])
+    assert all(np.array_equal(x.obs, y.obs) for x, y in zip(a, b))
+    c = split_task(task, 10, 0.1, 0.2, seed=1)
+    assert any(set(np.unique(x.traj_id)) != set(np.unique(y.traj_id)) for x, y in zip(a, c))
