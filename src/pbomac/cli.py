@@ -139,8 +139,10 @@ def cmd_evaluate(args) -> int:
     from pbomac.running.train import evaluate_run
 
     summary = evaluate_run(args.run, adapt=args.adapt, num_evals=args.num_evals, data=args.data,
-                           adapt_steps=args.adapt_steps)
+                           adapt_steps=args.adapt_steps, test_tasks=args.test_tasks)
     print(format_summary(summary))
+    if args.test_tasks:
+        print(f"wrote {Path(args.run) / ('test-' + args.test_tasks.replace(',', '_'))}")
     return 0
 
 
@@ -319,7 +321,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-evals", type=int, default=None)
     p.add_argument("--adapt-steps", type=int, default=None,
                    help="meta-test adaptation steps (default: the run's snap_iter_nums)")
-    p.add_argument("--data", default=None, help="dataset path, if it moved since training")
+    p.add_argument("--data", default=None,
+                   help="dataset path, if it moved since training; with --test-tasks the data holding those tasks "
+                        "(our format or the authors' layout)")
+    p.add_argument("--test-tasks", default=None,
+                   help="meta-test (and certify) on these tasks instead, e.g. 80-99; writes RUN/test-<tasks>/")
     p.set_defaults(fn=cmd_evaluate)
 
     p = sub.add_parser("certify", help="evaluate Theorem 1 for a trained run and write certificate.json")

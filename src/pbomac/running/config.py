@@ -66,6 +66,8 @@ class TrainConfig:
     eval_train_tasks: bool = True          # also meta-test the training tasks (meta-overfitting gap)
     random_episodes: int = 10              # episodes per task of the uniform random baseline
     train_task_limit: int = 0              # meta-train on the first k training tasks only (0: all)
+    test_tasks: str = ""                   # meta-test tasks "A-B" or "a,b,c" (default: the family's)
+    test_data: str = ""                    # dataset holding the meta-test tasks, if not --data (pbomac evaluate --test-tasks)
     pbomac: PBOMACConfig = field(default_factory=PBOMACConfig)  # PBOMAC, and the TD3+BC settings every algorithm shares
     focal: FocalConfig = field(default_factory=FocalConfig)     # FOCAL's own settings (--algo focal)
     certificate: CertificateConfig = field(default_factory=CertificateConfig)  # data splits and the certificates
@@ -169,7 +171,7 @@ def load_config_file(path: str | Path) -> dict:
 SECTIONS = {"pbomac": PBOMACConfig, "focal": FocalConfig, "certificate": CertificateConfig}  # nested sections; each field gets a flag
 _FLAG_FIELDS = {  # TrainConfig fields that get a flag; every section field gets one too
     "algo", "env", "data", "steps", "seed", "steps_per_call", "eval_every", "adapt", "eval_train_tasks",
-    "random_episodes", "train_task_limit",
+    "random_episodes", "train_task_limit", "test_tasks",
 }
 
 

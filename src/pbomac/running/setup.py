@@ -13,7 +13,7 @@ from pbomac.data.dataset import MultiTaskDataset
 from pbomac.data.splits import TaskSplit, split_task
 from pbomac.envs import get_family
 from pbomac.envs.family import TaskFamily
-from pbomac.errors import ConfigError
+from pbomac.errors import ConfigError, DatasetError
 from pbomac.running.certificate import sample_x_star
 from pbomac.running.config import TrainConfig
 
@@ -31,7 +31,17 @@ class Setup:
         family = get_family(cfg.env, **cfg.env_options)
         if dataset is None:
             obs_dim, act_dim, _ = family.spaces()
-            dataset = load_any(cfg.data or default_dataset_for(cfg.env, cfg.env_options, progress=False), family, obs_dim, act_dim)
+            needed = run_tasks(cfg, family)
+            path = cfg.data or default_dataset_for(cfg.env, cfg.env_options, progress=False)
+            dataset = load_any(path, family, obs_dim, act_dim, partial=True)
+            if cfg.test_data:
+                test = load_any(cfg.test_data, family, obs_dim, act_dim, partial=True)
+                test = test.subset(_present(test, needed[1], cfg.test_data, "meta-test"))
+                keep = [k for k in dataset.tasks if k not in set(needed[1])]
+                dataset = merge_datasets(dataset.subset(keep), test)
+            _present(dataset, needed[0], path, "meta-training")
+            _present(dataset, needed[1], path, "meta-test")
+            dataset = dataset.subset(sorted(set(needed[0]) | set(needed[1])))
         return cls(cfg, family, dataset)
 
     @cached_property
@@ -107,16 +117,13 @@ class Setup:
     @property
     def train_tasks(self) -> tuple[int, ...]:
         """The meta-training tasks: the family's, or its first ``train_task_limit``."""
-        tasks = self.family.train_tasks
-        limit = self.cfg.train_task_limit
-        if limit > len(tasks):
-            raise ConfigError(f"train_task_limit={limit} exceeds the {len(tasks)} training tasks of {self.cfg.env}")
-        return tasks[:limit] if limit else tasks
+        return run_tasks(self.cfg, self.family)[0]
 
     @property
     def test_tasks(self) -> tuple[int, ...]:
-        """The meta-test tasks (for benchmarks that meta-test on their training tasks: those used)."""
-        return self.train_tasks if self.family.test_on_train else self.family.test_tasks
+        """The meta-test tasks: ``test_tasks`` of the config, or the family's (for benchmarks that
+        meta-test on their training tasks: those used)."""
+        return run_tasks(self.cfg, self.family)[1]
 
     @cached_property
     def learner(self):
@@ -136,3 +143,53 @@ class Setup:
         """Normalisation for tasks without offline data (online adaptation): the training tasks' average."""
         stats = self.train[1]
         return pb.ObsStats(stats.mean.mean(0, keepdims=True), stats.std.mean(0, keepdims=True))
+
+
+def parse_tasks(spec: str, n_tasks: int) -> tuple[int, ...]:
+    """``"A-B"`` (inclusive) or ``"a,b,c"`` as task indices of a family of ``n_tasks`` tasks."""
+    try:
+        tasks = []
+        for part in spec.split(","):
+            a, _, b = part.strip().partition("-")
+            tasks += list(range(int(a), int(b) + 1)) if b else [int(a)]
+    except ValueError:
+        raise ConfigError(f"test_tasks must look like 'A-B' or 'a,b,c', got {spec!r}") from None
+    bad = [k for k in tasks if not 0 <= k < n_tasks]
+    if bad or not tasks or len(set(tasks)) != len(tasks):
+        raise ConfigError(f"test_tasks {spec!r}: need distinct tasks in [0, {n_tasks}), got {tasks}")
+    return tuple(tasks)
+
+
+def run_tasks(cfg: TrainConfig, family: TaskFamily) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """``(meta-training tasks, meta-test tasks)`` of a run."""
+    train = family.train_tasks
+    limit = cfg.train_task_limit
+    if limit > len(train):
+        raise ConfigError(f"train_task_limit={limit} exceeds the {len(train)} training tasks of {cfg.env}")
+    train = train[:limit] if limit else train
+    if cfg.test_tasks:
+        test = parse_tasks(cfg.test_tasks, family.n_tasks)
+        overlap = sorted(set(test) & set(train))
+        if overlap and not family.test_on_train:
+            raise ConfigError(f"test_tasks {cfg.test_tasks!r} overlap the meta-training tasks ({overlap})")
+        return train, test
+    return train, (train if family.test_on_train else family.test_tasks)
+
+
+def merge_datasets(a: MultiTaskDataset, b: MultiTaskDataset) -> MultiTaskDataset:
+    """The tasks of ``a`` and ``b`` (``b`` wins where both hold a task)."""
+    return MultiTaskDataset(a.env, {**a.tasks, **b.tasks}, {**a.task_params, **b.task_params}, a.behaviour, a.seed,
+                            f"{a.source} + {b.source}", a.extra)
+
+
+def _present(dataset: MultiTaskDataset, tasks, path, role: str) -> tuple[int, ...]:
+    missing = [k for k in tasks if k not in dataset.tasks]
+    if missing:
+        raise DatasetError(f"{path}: lacks the {role} task(s) {_span(missing)}; name data that hold them "
+                           f"(for meta-test tasks kept elsewhere: pbomac evaluate RUN --data DIR --test-tasks A-B)")
+    return tuple(tasks)
+
+
+def _span(tasks) -> str:
+    tasks = sorted(tasks)
+    return f"{tasks[0]}-{tasks[-1]}" if tasks == list(range(tasks[0], tasks[-1] + 1)) else ",".join(map(str, tasks))

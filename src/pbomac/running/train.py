@@ -239,15 +239,19 @@ def finish_run(out: Path, summary: dict, metrics: MetricsLog) -> None:
     plot_curve(metrics.rows, summary, out / CURVE_FILE)
 
 
-def load_run(run: str | Path, data: str | None = None, adapt_steps: int | None = None) -> tuple[Setup, object, dict]:
+def load_run(run: str | Path, data: str | None = None, adapt_steps: int | None = None,
+             test_tasks: str | None = None) -> tuple[Setup, object, dict]:
     """Rebuild a run's setup and its checkpointed state from the run directory alone
-    (``data``: the dataset's new path; ``adapt_steps``: another meta-test adaptation budget)."""
+    (``data``: the dataset's new path, or with ``test_tasks`` the data holding those meta-test
+    tasks; ``adapt_steps``: another meta-test adaptation budget)."""
     run = Path(run)
     if not (run / CHECKPOINT_FILE).exists():
         raise RunDirError(f"{run}: not a run directory (no {CHECKPOINT_FILE})")
     meta = read_checkpoint_metadata(run / CHECKPOINT_FILE)
     cfg = config_from_json(meta["config"])
-    if data:
+    if test_tasks:
+        cfg = replace(cfg, test_tasks=test_tasks, test_data=data or "")
+    elif data:
         cfg = replace(cfg, data=data)
     if adapt_steps is not None:
         cfg = replace(cfg, pbomac=replace(cfg.pbomac, snap_iter_nums=adapt_steps))
@@ -257,14 +261,23 @@ def load_run(run: str | Path, data: str | None = None, adapt_steps: int | None =
 
 
 def evaluate_run(run: str | Path, adapt: str | None = None, num_evals: int | None = None,
-                 data: str | None = None, adapt_steps: int | None = None) -> dict:
-    """Reload a run's checkpoint, meta-test it again and rewrite ``summary.json``."""
+                 data: str | None = None, adapt_steps: int | None = None, test_tasks: str | None = None) -> dict:
+    """Reload a run's checkpoint, meta-test (and certify) it again and rewrite ``summary.json``;
+    with ``test_tasks`` (held in ``data``, or in the run's own data) the meta-test runs on those
+    tasks instead and writes ``RUN/test-<tasks>/summary.json`` and ``certificate.json``."""
     run = Path(run)
-    setup, state, _ = load_run(run, data, adapt_steps)
+    setup, state, _ = load_run(run, data, adapt_steps, test_tasks)
     previous = {}
     if (run / SUMMARY_FILE).exists():
         previous = json.loads((run / SUMMARY_FILE).read_text())
     summary = summarize(setup, state, previous.get("throughput", {}), adapt, num_evals)
     metrics = MetricsLog.load(run / METRICS_FILE, int(state.step))
-    finish_run(run, summary, metrics)
+    out = run
+    if test_tasks:
+        out = run / f"test-{test_tasks.replace(',', '_')}"
+        out.mkdir(exist_ok=True)
+        summary["test_data"] = setup.cfg.test_data or setup.cfg.data
+        if "bound" in summary:
+            write_json(out / "certificate.json", summary["bound"])
+    finish_run(out, summary, metrics)
     return summary
