@@ -1,31 +1,48 @@
-"""How the Theorem-1 bound and the measured held-out loss move with n, m, k and the network width.
+"""How the certificates, the held-out loss and the return move with n, m, k and the network width.
 
     python experiments/bound_study.py --data DIR --out OUTDIR [--steps N] [--seed S] [--quick]
+                                      [--factors n,m,k,hidden] [--delta D] [--jax-cache DIR]
 
-Point-Robot-Wind, one factor varied at a time around the default setting
+Point-Robot-Wind (15-task family), one factor varied at a time around the default setting
 
     n = 10 training tasks, m = 50 trajectories per task (of 20 steps), k = 19, hidden (64, 64)
 
 * ``n`` (2, 5, 10): the family option ``n_train`` with ``n_tasks = 15``, so the meta-test tasks
   are ``n .. 14``;
 * ``m`` (10, 25, 50): every task's data (training and meta-test tasks alike, so that a new task
-  also brings ``m`` trajectories to adapt on) is cut to its first ``m`` trajectories by
-  ``traj_id`` before training; the bound's ``m`` is the number of transitions, ``20 m``;
-* ``k`` (0, 4, 19): the window of the sample dependency graph. It only changes ``X*(S)`` in the
-  certificate, so ONE trained run (the default) is certified at every ``k``; ``k = 19`` is the
-  whole trajectory (``X*(S) = 20``), ``k = 0`` treats transitions as independent;
+  also brings ``m`` trajectories) is cut to its first ``m`` trajectories by ``traj_id`` before
+  training; a meta-test task's ``m`` trajectories are then split (``certificate`` section of the
+  config) into normaliser / adaptation / held-out trajectories;
+* ``k`` (0, 4, 19): the window of the dependency graph. It only enters the certificates (the
+  DGOD cover of each task's adaptation split, hence ``m_eff``, and ``X*(S)`` of Theorem 1), so
+  ONE trained run per ``(n, m, hidden)`` is certified at every ``k``; ``k = 19`` is the whole
+  trajectory (``X* = 20``), ``k = 0`` treats transitions as independent;
 * the width: hidden ``(16, 16)``, ``(64, 64)``, ``(128, 128)``.
+
+Each run is certified (:func:`pbomac.running.certificate.certify_run`) after two meta-test
+adaptations of the same trained state on the same data (no retraining):
+
+* ``td3bc``: the run's own adaptation (Algorithm 2, TD3+BC losses + KL);
+* ``bound``: each meta-test task's actor posterior minimises its own per-task certificate
+  (``adapt_objective = "bound"``, at the window ``k`` it is certified at).
+
+Reported per setting and adaptation: (A) the per-task certificates (mean and max over the meta-test
+tasks), the held-out loss (mean, max), mean ``KL(Q||P)`` and mean ``m_eff``; (B) the transfer
+certificate and its floor (its value at zero per-task certificates); the meta-test return
+(``num_evals`` episodes per task, from the config). Per setting also Theorem 1 as the paper states
+it and its tightened form (section ``paper``; not a valid certificate, kept for comparison).
 
 Each trained setting has its own run directory ``OUTDIR/runs/<name>`` (``pbomac.running.train``
 format). A run directory that already holds ``summary.json`` is reused: its checkpoint is loaded
-instead of retraining. Every run is meta-tested once more here (the posteriors of the meta-test
-tasks adapted from the prior on their own data) and certified with
-:func:`pbomac.running.certificate.certificate`.
+instead of retraining.
 
-Writes ``OUTDIR/bound_study.json`` (every term of both forms per setting, rewritten after each
-run), ``OUTDIR/bound_study.md`` (a Markdown table) and ``OUTDIR/bound_study.png`` (one panel per
-factor, log-scale y), prints the table and the smallest bound reached (paper and tightened form).
-``--quick`` is a smoke test: two values per factor, small networks, 200 meta-steps.
+Writes ``OUTDIR/bound_study.json`` (every setting, rewritten after each run), ``OUTDIR/bound_study.md``
+(Markdown tables) and ``OUTDIR/bound_study.png`` (one panel per factor), prints the tables, the
+smallest per-task max and transfer certificates reached and whether every held-out loss was below
+its bound. ``--quick`` is a smoke test: two values per factor, small networks, 200 meta-steps,
+200 weight draws per Gibbs estimate, no meta-test of the training tasks. ``--factors`` varies only
+the factors named. XLA compilation dominates small runs, so JAX's persistent compilation cache is
+on by default (``OUTDIR/jax_cache``).
 """
 
 from __future__ import annotations
@@ -40,20 +57,21 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from pbomac.algos import pbomac as pb
 from pbomac.algos.pbomac import PBOMACConfig
-from pbomac.data.dataset import MultiTaskDataset, TaskData, FIELDS
+from pbomac.checkpoint import load_checkpoint
+from pbomac.data.dataset import MultiTaskDataset
 from pbomac.envs import get_family
 from pbomac.io import atomic_path, write_json, write_text
-from pbomac.running.certificate import certificate
-from pbomac.running.config import TrainConfig, to_dict
-from pbomac.checkpoint import load_checkpoint
-from pbomac.running.train import CHECKPOINT_FILE, SUMMARY_FILE, Setup, load_run, meta_test, train
+from pbomac.running.certificate import certify_run
+from pbomac.running.config import CertificateConfig, TrainConfig, to_dict
+from pbomac.running.setup import Setup
+from pbomac.running.train import CHECKPOINT_FILE, CONFIG_FILE, SUMMARY_FILE, train
 
 ENV = "point-robot-wind"
 N_TASKS = 15
 HORIZON = 20
 FACTORS = ("n", "m", "k", "hidden")
+OBJECTIVES = ("td3bc", "bound")
 FACTOR_LABELS = {"n": "training tasks n", "m": "trajectories per task m", "k": "window k",
                  "hidden": "hidden width"}
 STUDY_FILE = "study_setting.json"  # in each run dir: what the run's config alone does not say (m)
@@ -63,11 +81,13 @@ FULL = {
     "values": {"n": [2, 5, 10], "m": [10, 25, 50], "k": [0, 4, 19],
                "hidden": [(16, 16), (64, 64), (128, 128)]},
     "steps": 2000,
+    "config": {},  # the defaults: cert_samples 10000, meta-test of the training tasks, 10 episodes
 }
 QUICK = {
     "default": {"n": 5, "m": 10, "k": 19, "hidden": (16, 16)},
     "values": {"n": [2, 5], "m": [5, 10], "k": [0, 19], "hidden": [(8, 8), (16, 16)]},
-    "steps": 200,  # and no meta-test of the training tasks inside train()
+    "steps": 200,
+    "config": {"eval_train_tasks": False, "random_episodes": 2, "cert_samples": 200},
 }
 
 
@@ -75,20 +95,19 @@ QUICK = {
 # settings, data and runs
 
 
-def settings(plan: dict) -> list[dict]:
-    """One row per (factor, value): the default with that factor replaced."""
+def settings(plan: dict, factors=FACTORS) -> list[dict]:
+    """One row per (factor, value) of ``factors``: the default with that factor replaced."""
+    default = {**plan["default"], "hidden": tuple(plan["default"]["hidden"])}
     rows = []
-    for factor in FACTORS:
+    for factor in (f for f in FACTORS if f in factors):
         for value in plan["values"][factor]:
-            s = dict(plan["default"], **{factor: value})
-            s["hidden"] = tuple(s["hidden"])
-            rows.append({"id": len(rows), "factor": factor, "value": value, **s,
-                         "is_default": s == {**plan["default"], "hidden": tuple(plan["default"]["hidden"])}})
+            s = dict(default, **{factor: tuple(value) if factor == "hidden" else value})
+            rows.append({"id": len(rows), "factor": factor, "value": s[factor], **s, "is_default": s == default})
     return rows
 
 
-def run_name(n: int, m: int, hidden, steps: int, seed: int) -> str:
-    return f"n{n}_m{m}_h{'x'.join(map(str, hidden))}_steps{steps}_seed{seed}"
+def run_name(n: int, m: int, hidden, steps: int, seed: int, quick: bool) -> str:
+    return f"n{n}_m{m}_h{'x'.join(map(str, hidden))}_steps{steps}_seed{seed}" + ("_quick" if quick else "")
 
 
 def first_trajectories(dataset: MultiTaskDataset, m: int) -> MultiTaskDataset:
@@ -98,8 +117,7 @@ def first_trajectories(dataset: MultiTaskDataset, m: int) -> MultiTaskDataset:
         ids = np.unique(t.traj_id)
         if len(ids) < m:
             sys.exit(f"task {k} has only {len(ids)} trajectories, fewer than m = {m}")
-        keep = np.isin(t.traj_id, ids[:m])
-        tasks[k] = TaskData(**{name: getattr(t, name)[keep] for name in FIELDS})
+        tasks[k] = t.select_trajectories(ids[:m])
     extra = {**dataset.extra, "trajectories_per_task": m}
     return MultiTaskDataset(dataset.env, tasks, dict(dataset.task_params), dataset.behaviour, dataset.seed,
                             dataset.source, extra)
@@ -112,73 +130,142 @@ def steps_per_call(steps: int) -> int:
     sys.exit(f"--steps must be a multiple of 2, got {steps}")
 
 
-def train_config(data: str, n: int, hidden, steps: int, seed: int, eval_train: bool = True) -> TrainConfig:
+def train_config(data: str, n: int, hidden, steps: int, seed: int, options: dict) -> TrainConfig:
     spc = steps_per_call(steps) if steps else 250
+    algo = {k: options[k] for k in ("batch_size", "num_evals") if k in options}
+    cert = {k: options[k] for k in ("cert_samples",) if k in options}
+    run = {k: options[k] for k in ("eval_train_tasks", "random_episodes") if k in options}
     return TrainConfig(env=ENV, env_options={"n_tasks": N_TASKS, "n_train": n}, data=data, steps=steps,
-                       seed=seed, steps_per_call=spc, eval_every=steps or spc, eval_train_tasks=eval_train,
-                       pbomac=PBOMACConfig(hidden=tuple(hidden)))
+                       seed=seed, steps_per_call=spc, eval_every=steps or spc, **run,
+                       pbomac=PBOMACConfig(hidden=tuple(hidden), **algo), certificate=CertificateConfig(**cert))
 
 
-def get_run(run_dir: Path, cfg: TrainConfig, m: int, full: MultiTaskDataset) -> tuple[Setup, object, dict, float, bool]:
+def _comparable(cfg: dict) -> dict:
+    return {k: v for k, v in cfg.items() if k != "data"}  # the data may have moved
+
+
+def get_run(run_dir: Path, cfg: TrainConfig, m: int, full: MultiTaskDataset, family) -> tuple:
     """Train the run (or reuse a finished one); returns its setup on the cut data, the trained
     state, its summary, the training wall time and whether it was reused."""
     marker = {"m_trajectories": m, "n": cfg.env_options["n_train"], "hidden": list(cfg.pbomac.hidden)}
-    dataset = first_trajectories(full, m)
+    setup = Setup(cfg, family, first_trajectories(full, m))
     reused = (run_dir / SUMMARY_FILE).exists()
     t0 = time.perf_counter()
     if reused:
         saved = json.loads((run_dir / STUDY_FILE).read_text()) if (run_dir / STUDY_FILE).exists() else {}
-        if saved and {k: saved.get(k) for k in marker} != marker:
-            sys.exit(f"{run_dir}: holds a different setting ({run_dir / STUDY_FILE}); remove it or choose another --out")
-        loaded, state, _ = load_run(run_dir)
-        if to_dict(loaded.cfg) != to_dict(replace(cfg, data=loaded.cfg.data)):
+        if {k: saved.get(k) for k in marker} != marker:
+            sys.exit(f"{run_dir}: holds a different setting ({run_dir / STUDY_FILE}); remove it or choose "
+                     f"another --out")
+        if _comparable(json.loads((run_dir / CONFIG_FILE).read_text())) != _comparable(to_dict(cfg)):
             sys.exit(f"{run_dir}: its config differs from this study's setting; remove it or choose another --out")
-        # load_run rebuilds the setup from the full data: put back the cut data the run was trained on
-        setup = Setup(loaded.cfg, loaded.family, dataset)
     else:
         write_json(run_dir / STUDY_FILE, marker)
-        setup = Setup(cfg, get_family(cfg.env, **cfg.env_options), dataset)
         train(cfg, run_dir, progress=False, setup=setup, log=lambda s: print("  " + s))
-        # the setup that trained keeps its device arrays and compiled adaptation
-        template = pb.init_state(jax.random.PRNGKey(cfg.seed), cfg.pbomac, len(setup.family.train_tasks),
-                                 setup.obs_dim, setup.act_dim)
-        state, _ = load_checkpoint(run_dir / CHECKPOINT_FILE, template)
         saved = {**marker, "train_wall_s": round(time.perf_counter() - t0, 1)}
         write_json(run_dir / STUDY_FILE, saved)
-    train_s = saved.get("train_wall_s") if reused else time.perf_counter() - t0
+    state, _ = load_checkpoint(run_dir / CHECKPOINT_FILE, setup.learner.init_state(jax.random.PRNGKey(cfg.seed)))
     summary = json.loads((run_dir / SUMMARY_FILE).read_text())
-    return setup, state, summary, train_s, reused
+    return setup, state, summary, saved.get("train_wall_s"), reused
 
 
-def n_critic_params(state) -> int:
-    """``D``: the prior's critic parameters (means and log-variances, both twins)."""
-    return 2 * sum(int(leaf.size) for leaf in jax.tree.leaves(state.critic_prior.mean))
+def n_params(tree) -> int:
+    """Means and log-variances of a Gaussian over a network (both twins for the critic)."""
+    return 2 * sum(int(leaf.size) for leaf in jax.tree.leaves(tree.mean))
+
+
+def with_objective(setup: Setup, objective: str, k: int) -> Setup:
+    """The run's setup (same data, family and config) adapting with ``objective``; the ``bound``
+    objective minimises the per-task certificate at window ``k``, the one it is certified at."""
+    algo = setup.cfg.pbomac
+    if objective == "td3bc" and algo.adapt_objective == "td3bc":
+        return setup
+    algo = replace(algo, adapt_objective=objective, **({"dgod_window": k} if objective == "bound" else {}))
+    return Setup(replace(setup.cfg, pbomac=algo), setup.family, setup.dataset)
 
 
 # --------------------------------------------------------------------------------------------
 # one record per setting
 
 
-def record(row: dict, cert: dict, returns: np.ndarray, summary: dict, D: int, run: str, train_s: float,
-           reused: bool) -> dict:
-    paper, tight = cert["terms"], cert["tightened"]["terms"]
+def _stat(xs, fn) -> float | None:
+    xs = [x for x in xs if x is not None]
+    return float(fn(xs)) if xs else None
+
+
+def adaptation_record(cert: dict, returns: np.ndarray) -> dict:
+    """One adaptation's certificates: (A) per task, summarised over the meta-test tasks, and (B)."""
+    rows = cert["per_task"]
+    value = [r["value"] for r in rows]
+    held = [r.get("heldout") for r in rows]
+    t = cert["transfer"]
+    return {
+        "meta_test_return": float(np.mean(returns)),
+        "meta_test_return_std": float(np.std(returns)),
+        "episodes_per_task": int(returns.shape[1]),
+        "per_task": {"mean": _stat(value, np.mean), "max": _stat(value, np.max),
+                     "heldout_mean": _stat(held, np.mean), "heldout_max": _stat(held, np.max),
+                     "empirical_mean": _stat([r["empirical"] for r in rows], np.mean),
+                     "kl_mean": _stat([r["kl"] for r in rows], np.mean),
+                     "m_eff_mean": _stat([r["m_eff"] for r in rows], np.mean),
+                     "x_star": _stat([r["x_star"] for r in rows], np.mean),
+                     "heldout_below_bound": cert["heldout_below_bound"],
+                     "valid": all(r["valid"] for r in rows)},
+        "transfer": {k: t.get(k) for k in ("value", "floor", "per_task_mean", "empirical", "heldout", "n_tasks",
+                                           "kl", "valid")},
+        "tasks": [{k: r.get(k) for k in ("task", "value", "empirical", "empirical_upper", "bound_at_estimate",
+                                         "heldout", "kl", "m_eff", "samples", "x_star", "window", "const",
+                                         "valid")} for r in rows],
+        "objective_vs_bound": cert["objective_vs_bound"]["adaptation"],
+    }
+
+
+def failed_record(reason: str, returns: np.ndarray) -> dict:
+    """An adaptation that could not be certified (its posteriors are not finite)."""
+    return {"failed": reason, "meta_test_return": float(np.mean(returns)),
+            "meta_test_return_std": float(np.std(returns)), "episodes_per_task": int(returns.shape[1]),
+            "per_task": {}, "transfer": {}, "tasks": []}
+
+
+def non_finite_tasks(test, tasks) -> list[int]:
+    """The tasks whose adapted actor posterior holds a NaN or an infinity."""
+    bad = np.zeros(len(tasks), bool)
+    for leaf in jax.tree.leaves(test.adapted.actor_post):
+        bad |= ~np.isfinite(np.asarray(leaf)).reshape(len(tasks), -1).all(axis=1)
+    return [int(t) for t, b in zip(tasks, bad) if b]
+
+
+def certify(setup: Setup, state, test, key, k: int, args) -> dict | str:
+    """``certify_run`` at window ``k``, or why the adaptation cannot be certified."""
+    bad = non_finite_tasks(test, setup.test_tasks)
+    if bad:
+        return (f"adapted posteriors not finite on tasks {bad} (adapt_objective {setup.algo.adapt_objective}, "
+                f"window {k})")
+    return certify_run(setup, state, test, key, window=k, delta=args.delta, grid_size=args.grid_size)
+
+
+def record(row: dict, certs: dict, returns: dict, summary: dict, D: int, D_actor: int, run: str,
+           train_s, reused: bool) -> dict:
+    # Theorem 1 reads the trained state (and, in meta_test_surrogate_in_sample only, the adapted critic)
+    first = certs["td3bc"] if not isinstance(certs["td3bc"], str) else certs["bound"]
+    paper = first["paper"]
+    tight = paper["tightened"]
     return {
         "factor": row["factor"], "value": list(row["value"]) if isinstance(row["value"], tuple) else row["value"],
         "is_default": row["is_default"],
-        "n": cert["n"], "m_trajectories": row["m"], "m": cert["m"], "k": row["k"], "hidden": list(row["hidden"]),
-        "D": D, "x_star_s": cert["x_star_s"], "x_star_d": cert["x_star_d"], "delta": cert["delta"],
-        "kl_hyper": cert["kl_hyper"], "kl_tasks_sum": cert["kl_tasks_sum"],
-        "paper": {**paper, "value": cert["value"], "vacuous": cert["vacuous"]},
-        "tightened": {**tight, "value": cert["tightened"]["value"], "vacuous": cert["tightened"]["vacuous"],
-                      "lambda": cert["tightened"]["lambda"], "grid_size": cert["tightened"]["grid_size"],
-                      "log_term": cert["tightened"]["log_term"]},
-        "empirical_surrogate": paper["empirical"],
-        "meta_test_surrogate": cert["meta_test_surrogate"],
-        "meta_test_return": float(np.mean(returns)),
-        "meta_test_tasks": summary["meta_test"]["tasks"],
+        "n": paper["n"], "m_trajectories": row["m"], "m": paper["m"], "k": row["k"], "hidden": list(row["hidden"]),
+        "D": D, "D_actor": D_actor, "meta_test_tasks": summary["meta_test"]["tasks"],
+        "delta": first["delta"]["total"], "epsilon": first["epsilon"],
+        "adapt": {obj: failed_record(certs[obj], returns[obj]) if isinstance(certs[obj], str) else
+                  adaptation_record(certs[obj], returns[obj]) for obj in OBJECTIVES},
+        "paper": {"value": paper["value"], "vacuous": paper["vacuous"], **paper["terms"],
+                  "x_star_s": paper["x_star_s"], "x_star_d": paper["x_star_d"], "delta": paper["delta"],
+                  "kl_hyper": paper["kl_hyper"], "kl_tasks_sum": paper["kl_tasks_sum"],
+                  "meta_test_surrogate_in_sample": paper["meta_test_surrogate_in_sample"],
+                  "loss_range": paper["loss_range"], "valid_as_stated": paper["valid_as_stated"]},
+        "tightened": {**tight["terms"], "value": tight["value"], "vacuous": tight["vacuous"],
+                      **{k: tight[k] for k in ("lambda", "grid_size", "log_term") if k in tight}},
         "meta_train_return": summary.get("meta_train", {}).get("return_mean"),
-        "loss_range": cert["loss_range"],
-        "run": run, "steps": summary["steps"], "train_wall_s": None if train_s is None else round(train_s, 1), "reused": reused,
+        "run": run, "steps": summary["steps"], "train_wall_s": train_s, "reused": reused,
     }
 
 
@@ -190,42 +277,106 @@ def _g(x, digits: int = 4) -> str:
     return "-" if x is None else f"{x:.{digits}g}"
 
 
-def markdown_table(records: list[dict]) -> str:
-    head = ["factor", "n", "m traj", "m", "k", "hidden", "D", "X*(S)", "KL(HQ‖HP)", "Σ E KL(Qi‖P)",
-            "empirical", "task (paper)", "sample (paper)", "conf (paper)", "bound (paper)",
-            "task (tight)", "sample (tight)", "bound (tight)", "vacuous p/t", "held-out surrogate",
+def _yn(x) -> str:
+    return "-" if x is None else ("yes" if x else "no")
+
+
+def _setting_cells(r: dict) -> list:
+    return [r["factor"] + (" *" if r["is_default"] else ""), r["n"], r["m_trajectories"], r["k"],
+            "x".join(map(str, r["hidden"]))]
+
+
+def markdown_tables(records: list[dict]) -> str:
+    head = ["factor", "n", "m traj", "k", "hidden", "adapt", "per-task mean", "per-task max", "held-out mean",
+            "held-out max", "held-out ≤ bound", "mean KL(Q‖P)", "mean m_eff", "transfer", "transfer floor",
             "meta-test return"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in records:
+        for obj in OBJECTIVES:
+            a = r["adapt"][obj]
+            p, t = a["per_task"], a["transfer"]
+            ret = f"{a['meta_test_return']:.4g} ± {a['meta_test_return_std']:.2g}"
+            if "failed" in a:
+                cells = _setting_cells(r) + [obj, f"not certified: {a['failed']}"] + ["-"] * 9 + [ret]
+            else:
+                cells = _setting_cells(r) + [obj, _g(p["mean"]), _g(p["max"]), _g(p["heldout_mean"]),
+                                             _g(p["heldout_max"]), _yn(p["heldout_below_bound"]), _g(p["kl_mean"]),
+                                             _g(p["m_eff_mean"]), _g(t["value"]), _g(t["floor"]), ret]
+            lines.append("| " + " | ".join(map(str, cells)) + " |")
+    head2 = ["factor", "n", "m traj", "k", "hidden", "m", "D", "X*(S)", "KL(HQ‖HP)", "Σ E KL(Qi‖P)", "empirical",
+             "Theorem 1 (paper)", "Theorem 1 (tightened)", "vacuous p/t"]
+    lines2 = ["| " + " | ".join(head2) + " |", "|" + "---|" * len(head2)]
+    for r in records:
         p, t = r["paper"], r["tightened"]
-        cells = [r["factor"] + (" *" if r["is_default"] else ""), r["n"], r["m_trajectories"], r["m"], r["k"],
-                 "x".join(map(str, r["hidden"])), r["D"], _g(r["x_star_s"]), _g(r["kl_hyper"], 6),
-                 _g(r["kl_tasks_sum"]), _g(p["empirical"]), _g(p["task_complexity"]),
-                 _g(p["sample_complexity"]), _g(p["confidence"]), _g(p["value"]), _g(t["task_complexity"]),
-                 _g(t["sample_complexity"]), _g(t["value"]),
-                 f"{'yes' if p['vacuous'] else 'no'}/{'yes' if t['vacuous'] else 'no'}",
-                 _g(r["meta_test_surrogate"]), _g(r["meta_test_return"])]
-        lines.append("| " + " | ".join(map(str, cells)) + " |")
-    return "\n".join(lines) + "\n"
+        cells = _setting_cells(r) + [r["m"], r["D"], _g(p["x_star_s"]), _g(p["kl_hyper"], 6), _g(p["kl_tasks_sum"]),
+                                     _g(p["empirical"]), _g(p["value"]), _g(t["value"]),
+                                     f"{_yn(p['vacuous'])}/{_yn(t['vacuous'])}"]
+        lines2.append("| " + " | ".join(map(str, cells)) + " |")
+    return ("Certificates (A) per task and (B) transfer, after each adaptation:\n\n" + "\n".join(lines) +
+            "\n\nTheorem 1 of the paper (critic's clipped TD error on the training tasks; not valid as stated):\n\n" +
+            "\n".join(lines2) + "\n")
+
+
+def _where(r: dict) -> dict:
+    return {"n": r["n"], "m_trajectories": r["m_trajectories"], "k": r["k"], "hidden": r["hidden"],
+            "factor": r["factor"]}
 
 
 def smallest(records: list[dict]) -> dict:
+    """The smallest per-task max and transfer certificate of each adaptation, and whether every
+    held-out loss lay below its per-task bound."""
     out = {}
-    for form in ("paper", "tightened"):
-        best = min(records, key=lambda r: r[form]["value"])
-        out[form] = {"value": best[form]["value"], "vacuous": best[form]["vacuous"], "n": best["n"],
-                     "m_trajectories": best["m_trajectories"], "m": best["m"], "k": best["k"],
-                     "hidden": best["hidden"], "D": best["D"]}
+    for obj in OBJECTIVES:
+        ok = [r for r in records if "failed" not in r["adapt"][obj]]
+        failed = [{**_where(r), "why": r["adapt"][obj]["failed"]} for r in records if "failed" in r["adapt"][obj]]
+        if not ok:
+            out[obj] = {"per_task_max": None, "transfer": None, "failed": failed}
+            continue
+        best_task = min(ok, key=lambda r: r["adapt"][obj]["per_task"]["max"])
+        best_transfer = min(ok, key=lambda r: r["adapt"][obj]["transfer"]["value"])
+        out[obj] = {"per_task_max": {"value": best_task["adapt"][obj]["per_task"]["max"], **_where(best_task)},
+                    "transfer": {"value": best_transfer["adapt"][obj]["transfer"]["value"],
+                                 "floor": best_transfer["adapt"][obj]["transfer"]["floor"], **_where(best_transfer)},
+                    "failed": failed}
+    checks = [(r, obj, t) for r in records for obj in OBJECTIVES for t in r["adapt"][obj]["tasks"]
+              if t.get("heldout") is not None]
+    out["heldout_checks"] = len(checks)
+    out["heldout_violations"] = [{**_where(r), "adapt": obj, "task": t["task"], "heldout": t["heldout"],
+                                  "bound": t["value"]} for r, obj, t in checks if t["heldout"] > t["value"]]
+    out["every_heldout_below_bound"] = bool(checks) and not out["heldout_violations"]
+    distinct = {(r["n"], r["m_trajectories"], r["k"], tuple(r["hidden"])): r for r in records}  # default once
+    gaps = [r["adapt"]["td3bc"]["meta_test_return"] - r["adapt"]["bound"]["meta_test_return"]
+            for r in distinct.values()]
+    out["return_td3bc_minus_bound"] = {"mean": float(np.mean(gaps)), "min": float(np.min(gaps)),
+                                       "max": float(np.max(gaps)),
+                                       "bound_better_in": int(sum(g < 0 for g in gaps)), "settings": len(gaps)}
     return out
 
 
-def describe_smallest(best: dict, b: float) -> str:
+def describe_smallest(best: dict) -> str:
+    def at(s):
+        return (f"n = {s['n']}, m = {s['m_trajectories']} trajectories, k = {s['k']}, "
+                f"hidden = {tuple(s['hidden'])}")
+
     lines = []
-    for form, s in best.items():
-        lines.append(f"smallest bound ({form} form): {s['value']:.6g} (b = {b:g}; "
-                     f"{'vacuous' if s['vacuous'] else 'non-vacuous'}) at n = {s['n']}, "
-                     f"m = {s['m_trajectories']} trajectories ({s['m']} transitions), k = {s['k']}, "
-                     f"hidden = {tuple(s['hidden'])}, D = {s['D']}")
+    for obj in OBJECTIVES:
+        b = best[obj]
+        if b["failed"]:
+            lines.append(f"adapt {obj}: NOT certified in {len(b['failed'])} setting(s): " +
+                         "; ".join(f"{at(f)}: {f['why']}" for f in b["failed"]))
+        if b["per_task_max"] is None:
+            continue
+        lines.append(f"adapt {obj}: smallest per-task max {b['per_task_max']['value']:.4g} at {at(b['per_task_max'])}; "
+                     f"smallest transfer {b['transfer']['value']:.4g} (floor {b['transfer']['floor']:.4g}) at "
+                     f"{at(b['transfer'])}")
+    v = best["heldout_violations"]
+    every = "yes" if best["every_heldout_below_bound"] else "no"
+    lines.append(f"every held-out loss below its per-task bound: {every} "
+                 f"({best['heldout_checks'] - len(v)} of {best['heldout_checks']} (setting, adaptation, task))")
+    g = best["return_td3bc_minus_bound"]
+    lines.append(f"meta-test return, td3bc minus bound adaptation: mean {g['mean']:.4g} (from {g['min']:.4g} to "
+                 f"{g['max']:.4g}); the bound adaptation returns more in {g['bound_better_in']} of {g['settings']} "
+                 f"distinct settings")
     return "\n".join(lines)
 
 
@@ -235,17 +386,13 @@ def plot(records: list[dict], path: Path, title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    series = [  # (label, getter, colour, style)
-        ("task complexity (paper)", lambda r: r["paper"]["task_complexity"], "tab:blue", "-"),
-        ("task complexity (tightened)", lambda r: r["tightened"]["task_complexity"], "tab:blue", "--"),
-        ("sample complexity (paper)", lambda r: r["paper"]["sample_complexity"], "tab:orange", "-"),
-        ("sample complexity (tightened)", lambda r: r["tightened"]["sample_complexity"], "tab:orange", "--"),
-        ("bound (paper)", lambda r: r["paper"]["value"], "black", "-"),
-        ("bound (tightened)", lambda r: r["tightened"]["value"], "black", "--"),
-        ("held-out surrogate (meta-test, adapted)", lambda r: r["meta_test_surrogate"], "tab:green", "-"),
-        ("empirical surrogate (training tasks)", lambda r: r["empirical_surrogate"], "tab:green", ":"),
+    colours = {"td3bc": "tab:blue", "bound": "tab:orange"}
+    series = [  # (label, getter, style, marker)
+        ("per-task mean", lambda a: a["per_task"]["mean"], "-", "o"),
+        ("per-task max", lambda a: a["per_task"]["max"], "--", "^"),
+        ("held-out mean", lambda a: a["per_task"]["heldout_mean"], ":", "o"),
+        ("transfer", lambda a: a["transfer"]["value"], "-.", "s"),
     ]
-    b = records[0]["loss_range"][1] if records else 1.0
     fig, axes = plt.subplots(2, 2, figsize=(13, 9.5), sharey=True)
     axes = axes.ravel()
     handles = None
@@ -256,36 +403,39 @@ def plot(records: list[dict], path: Path, title: str) -> None:
             continue
         if factor == "hidden":
             xs = [r["hidden"][0] for r in rows]
-            ticks = [("x".join(map(str, r["hidden"]))) for r in rows]
+            ticks = ["x".join(map(str, r["hidden"])) for r in rows]
         else:
             xs = [r["m_trajectories"] if factor == "m" else r[factor] for r in rows]
             ticks = [str(x) for x in xs]
-        for label, get, colour, style in series:
-            ys = np.array([get(r) for r in rows], float)
-            ys = np.where(ys > 0, ys, np.nan)
-            wide = label.startswith("task")  # drawn wide: the bound lies almost on top of it
-            ax.plot(xs, ys, style, color=colour, marker="o", ms=4, lw=3.5 if wide else 1.4, alpha=0.6 if wide else 1,
-                    label=label)
-        ax.axhline(b, color="red", lw=0.8, ls="-.", label=f"vacuity threshold b - a = {b:g}")
-        ax.set_yscale("log")
+        for obj in OBJECTIVES:
+            for label, get, style, marker in series:
+                ys = np.array([np.nan if "failed" in r["adapt"][obj] or get(r["adapt"][obj]) is None
+                               else get(r["adapt"][obj]) for r in rows], float)
+                wide = obj == "td3bc"  # drawn wide and pale: the two adaptations often lie on top of each other
+                ax.plot(xs, ys, style, color=colours[obj], marker=marker, ms=6 if wide else 4, lw=3.5 if wide else 1.4,
+                        alpha=0.5 if wide else 1.0, label=f"{label} ({obj})")
+        floor = np.array([r["adapt"]["td3bc"]["transfer"].get("floor", np.nan) for r in rows], float)
+        ax.plot(xs, floor, "-", color="grey", lw=0.8, label="transfer floor")
+        tight = np.array([min(r["tightened"]["value"], 1.0) for r in rows], float)
+        ax.plot(xs, tight, "-", color="black", lw=0.8, marker="x", label="Theorem 1 tightened (capped at 1)")
+        ax.set_ylim(0, 1.05)
         ax.set_xticks(xs)
         ax.set_xticklabels(ticks)
         ax.set_xlabel(FACTOR_LABELS[factor])
         default = next((r for r in rows if r["is_default"]), None)
         if default is not None:
-            dx = default["hidden"][0] if factor == "hidden" else (
-                default["m_trajectories"] if factor == "m" else default[factor])
-            ax.axvline(dx, color="grey", lw=0.6, ls=":")
-        rets = ", ".join(f"{r['meta_test_return']:.3g}" for r in rows)
-        ax.set_title(f"vary {factor} (others at the default)\nmeta-test return: {rets}", fontsize=10)
-        ax.grid(True, which="major", alpha=0.3)
+            ax.axvline(xs[rows.index(default)], color="grey", lw=0.6, ls=":")
+        rets = "; ".join(f"{obj} " + ", ".join(f"{r['adapt'][obj]['meta_test_return']:.3g}" for r in rows)
+                         for obj in OBJECTIVES)
+        ax.set_title(f"vary {factor} (others at the default)\nmeta-test return: {rets}", fontsize=9)
+        ax.grid(True, alpha=0.3)
         handles = ax.get_legend_handles_labels()
     for ax in axes[::2]:
-        ax.set_ylabel("value (log scale)")
+        ax.set_ylabel("certified loss / bound")
     if handles:
-        fig.legend(*handles, loc="lower center", ncol=3, fontsize=9, frameon=False)
+        fig.legend(*handles, loc="lower center", ncol=4, fontsize=8, frameon=False)
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout(rect=(0, 0.09, 1, 0.96))
+    fig.tight_layout(rect=(0, 0.1, 1, 0.96))
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=110)
     plt.close(fig)
@@ -294,41 +444,63 @@ def plot(records: list[dict], path: Path, title: str) -> None:
 # --------------------------------------------------------------------------------------------
 
 
-def main(argv=None) -> int:
+def main(argv=None, dataset: MultiTaskDataset | None = None) -> int:
+    """``dataset``: Point-Robot-Wind data already in memory (then ``--data`` only labels it)."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--data", required=True, help="Point-Robot-Wind data (our format or the authors' layout)")
+    ap.add_argument("--data", required=dataset is None, default="",
+                    help="Point-Robot-Wind data (our format or the authors' layout)")
     ap.add_argument("--out", required=True, help="study folder: run directories and the outputs")
     ap.add_argument("--steps", type=int, default=None, help="meta-steps per run (default 2000; 200 with --quick)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--delta", type=float, default=None, help="confidence parameter (default: the config's)")
-    ap.add_argument("--grid-size", type=int, default=32, help="lambda grid of the tightened form")
+    ap.add_argument("--delta", type=float, default=None, help="total confidence of the certificates "
+                    "(default: the config's certificate.cert_delta)")
+    ap.add_argument("--grid-size", type=int, default=32, help="lambda grid of Theorem 1's tightened form")
     ap.add_argument("--quick", action="store_true", help="smoke test: 2 values per factor, small nets, 200 steps")
+    ap.add_argument("--factors", default=",".join(FACTORS),
+                    help=f"comma-separated factors to vary (default all: {','.join(FACTORS)})")
+    ap.add_argument("--jax-cache", default=None, help="JAX's persistent compilation cache (default OUTDIR/jax_cache, "
+                    "unless one is configured already; '' for none): the certificates recompile otherwise")
     args = ap.parse_args(argv)
+    if args.delta is not None and not 0 < args.delta < 1:
+        ap.error(f"--delta must be in (0, 1), got {args.delta}")
+    factors = [f.strip() for f in args.factors.split(",") if f.strip()]
+    if not factors or set(factors) - set(FACTORS):
+        ap.error(f"--factors: choose among {', '.join(FACTORS)}, got {args.factors!r}")
+    cache = str(Path(args.out) / "jax_cache") if args.jax_cache is None else args.jax_cache
+    if cache and not jax.config.jax_compilation_cache_dir:
+        jax.config.update("jax_compilation_cache_dir", cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
 
     plan = QUICK if args.quick else FULL
     steps = plan["steps"] if args.steps is None else args.steps
     out = Path(args.out)
-    data = str(Path(args.data).resolve())
-    rows = settings(plan)
+    data = str(Path(args.data).resolve()) if args.data else ""
+    rows = settings(plan, factors)
+    d = plan["default"]
     t_start = time.perf_counter()
 
-    base = Setup.build(train_config(data, plan["default"]["n"], plan["default"]["hidden"], steps, args.seed))
-    full = base.dataset
+    family = get_family(ENV, n_tasks=N_TASKS, n_train=d["n"])
+    full = (dataset if dataset is not None else
+            Setup.build(train_config(data, d["n"], d["hidden"], steps, args.seed, plan["config"])).dataset)
+    full = full.subset(family.all_tasks)
     trained: dict[tuple, list[dict]] = {}  # one run per (n, m, hidden), certified at every k it is needed
     for row in rows:
         trained.setdefault((row["n"], row["m"], row["hidden"]), []).append(row)
-    d = plan["default"]
     order = sorted(trained, key=lambda key: key != (d["n"], d["m"], tuple(d["hidden"])))  # default first
 
     by_row: dict[int, dict] = {}
-    meta = {"env": ENV, "data": data, "steps": steps, "seed": args.seed, "quick": args.quick,
-            "default": {**d, "hidden": list(d["hidden"])},
+    meta = {"env": ENV, "data": data or "(in memory)", "steps": steps, "seed": args.seed, "quick": args.quick,
+            "factors": factors,
+            "default": {**d, "hidden": list(d["hidden"])}, "config_overrides": plan["config"],
             "values": {f: [list(v) if isinstance(v, tuple) else v for v in vals] for f, vals in plan["values"].items()},
-            "notes": ["m: every task (training and meta-test) cut to its first m trajectories; "
-                      "the bound's m is transitions per task",
-                      "k: one trained run certified at several windows (only X*(S) changes)",
-                      "held-out surrogate: the clipped TD error of the meta-test tasks' adapted posteriors "
-                      "on those tasks' own (adaptation) data"]}
+            "notes": ["m: every task (training and meta-test) cut to its first m trajectories, then each meta-test "
+                      "task split by trajectories into norm / adapt / held-out parts (config section certificate)",
+                      "k: one trained run certified at several windows (the per-task covers, m_eff, and X*(S))",
+                      "adapt td3bc: the run's adaptation; adapt bound: each task's actor posterior minimises its "
+                      "per-task certificate at window k; both from the same trained state, no retraining",
+                      "per-task and transfer: the actor's certified ramp loss; held-out: that loss on the held-out "
+                      "trajectories; paper / tightened: Theorem 1 on the critic's clipped TD error (not valid as "
+                      "stated)"]}
 
     def results(partial: bool) -> dict:
         recs = [by_row[i] for i in sorted(by_row)]
@@ -336,45 +508,67 @@ def main(argv=None) -> int:
                 "smallest": smallest(recs) if recs else None, "settings": recs}
 
     for j, (n, m, hidden) in enumerate(order):
-        name = run_name(n, m, hidden, steps, args.seed)
+        name = run_name(n, m, hidden, steps, args.seed, args.quick)
         run_dir = out / "runs" / name
         t0 = time.perf_counter()
         print(f"[{j + 1}/{len(order)}] {name}: n = {n}, m = {m} trajectories, hidden = {hidden}", flush=True)
-        cfg = train_config(data, n, hidden, steps, args.seed, eval_train=not args.quick)
-        setup, state, summary, train_s, reused = get_run(run_dir, cfg, m, full)
+        cfg = train_config(data, n, hidden, steps, args.seed, plan["config"])
+        fam = get_family(ENV, **cfg.env_options)
+        setup, state, summary, train_s, reused = get_run(run_dir, cfg, m, full, fam)
         key = jax.random.fold_in(jax.random.PRNGKey(args.seed + 4), int(state.step))
         k_adapt, k_cert = jax.random.split(key)
-        returns, adapted, _, test_data = meta_test(setup, state, setup.family.test_tasks, k_adapt)
-        D = n_critic_params(state)
-        certs = {}  # one certificate per window k of this run
+        tasks = setup.test_tasks
+        num_evals = cfg.pbomac.num_evals
+        td3bc = with_objective(setup, "td3bc", 0)
+        test_td3bc = td3bc.learner.meta_test(state, tasks, k_adapt, num_evals=num_evals)  # the same for every k
+        D, D_actor = n_params(state.critic_prior), n_params(state.actor_prior)
+        done: dict[int, dict] = {}
         for row in trained[(n, m, hidden)]:
-            if row["k"] not in certs:
-                certs[row["k"]] = certificate(setup, state, adapted, test_data, k_cert, window=row["k"],
-                                              delta=args.delta, grid_size=args.grid_size)
-            by_row[row["id"]] = record(row, certs[row["k"]], returns, summary, D, str(run_dir), train_s, reused)
+            k = row["k"]
+            if k not in done:
+                bound = with_objective(setup, "bound", k)
+                test_bound = bound.learner.meta_test(state, tasks, k_adapt, num_evals=num_evals)
+                certs = {"td3bc": certify(td3bc, state, test_td3bc, k_cert, k, args),
+                         "bound": certify(bound, state, test_bound, k_cert, k, args)}
+                for obj, c in certs.items():
+                    if isinstance(c, str):
+                        print(f"  k = {k}, adapt {obj}: not certified: {c}", flush=True)
+                if all(isinstance(c, str) for c in certs.values()):
+                    sys.exit(f"{name}: neither adaptation can be certified at k = {k}")
+                returns = {"td3bc": np.asarray(test_td3bc.returns), "bound": np.asarray(test_bound.returns)}
+                done[k] = {"certs": certs, "returns": returns}
+            by_row[row["id"]] = record(row, done[k]["certs"], done[k]["returns"], summary, D, D_actor,
+                                       str(run_dir), train_s, reused)
         write_json(out / "bound_study.json", results(partial=j + 1 < len(order)))
         how = (f"reused (trained earlier in {train_s:.0f} s)" if reused and train_s is not None else
                "reused" if reused else f"trained in {train_s:.0f} s")
-        print(f"  {how}; {time.perf_counter() - t0:.0f} s for this setting in all; "
-              f"meta-test return {np.mean(returns):.3f}", flush=True)
+        first = done[trained[(n, m, hidden)][0]["k"]]["returns"]
+        print(f"  {how}; {time.perf_counter() - t0:.0f} s for this setting in all; meta-test return "
+              f"td3bc {np.mean(first['td3bc']):.3f}, bound {np.mean(first['bound']):.3f}", flush=True)
 
     res = results(partial=False)
-    table = markdown_table(res["settings"])
-    b = res["settings"][0]["loss_range"][1]
-    best_text = describe_smallest(res["smallest"], b)
-    header = (f"# Theorem-1 bound study (Point-Robot-Wind)\n\n"
-              f"data `{data}`, {steps} meta-steps per run, seed {args.seed}{', quick' if args.quick else ''}; "
-              f"default setting (*) n = {d['n']}, m = {d['m']} trajectories, k = {d['k']}, hidden = {tuple(d['hidden'])}. "
-              f"Surrogate loss: critic squared TD error clipped to [0, {b:g}]; bounds above {b:g} are vacuous. "
-              f"'m' is transitions per task ({HORIZON} per trajectory); D counts the critic prior's means "
-              f"and log-variances (both twins).\n\n")
-    write_text(out / "bound_study.md", header + table + "\n" + best_text.replace("\n", "\n\n") + "\n")
+    tables = markdown_tables(res["settings"])
+    best_text = describe_smallest(res["smallest"])
+    r0 = res["settings"][0]
+    header = (f"# Certificate study (Point-Robot-Wind)\n\n"
+              f"data `{meta['data']}`, {steps} meta-steps per run, seed {args.seed}{', quick' if args.quick else ''}; "
+              f"default setting (*) n = {d['n']}, m = {d['m']} trajectories, k = {d['k']}, "
+              f"hidden = {tuple(d['hidden'])}. "
+              f"Per-task and transfer certificates bound the actor's certified loss (epsilon = {r0['epsilon']:g}, "
+              f"total delta = {r0['delta']:g}) of the meta-test tasks n .. {N_TASKS - 1}; held-out: the same "
+              f"loss on each task's held-out trajectories; m_eff: independent units of the adaptation split at "
+              f"window k. Two adaptations of the same trained state: td3bc (the run's) and bound (minimises the "
+              f"per-task certificate). Meta-test return over {r0['adapt']['td3bc']['episodes_per_task']} episodes "
+              f"per task. Theorem 1: the critic's TD error clipped to [0, {r0['paper']['loss_range'][1]:g}], "
+              f"'m' transitions per task ({HORIZON} per trajectory), D the critic prior's means and "
+              f"log-variances (both twins).\n\n")
+    write_text(out / "bound_study.md", header + tables + "\n" + best_text.replace("\n", "\n\n") + "\n")
     plot(res["settings"], out / "bound_study.png",
-         f"Theorem-1 terms vs one factor at a time (Point-Robot-Wind, {steps} meta-steps, default "
+         f"Certificates vs one factor at a time (Point-Robot-Wind, {steps} meta-steps, default "
          f"n={d['n']}, m={d['m']} traj, k={d['k']}, hidden={tuple(d['hidden'])})")
     write_json(out / "bound_study.json", res)
     print()
-    print(table)
+    print(tables)
     print(best_text)
     print(f"wall time {res['wall_s']:.0f} s; wrote {out / 'bound_study.json'}, {out / 'bound_study.md'}, "
           f"{out / 'bound_study.png'}")

@@ -1,6 +1,7 @@
 """The PAC-Bayes-kl certificates: kl inversion, Maurer's constant, the Monte-Carlo correction,
 per-task and transfer certificates of a trained run, their validity checks."""
 
+import json
 import math
 from dataclasses import replace
 
@@ -55,6 +56,13 @@ def test_kl_inverse_jax_value_and_gradient():
         h = 1e-6
         assert float(dq) == pytest.approx((kl_inverse(q + h, c) - kl_inverse(q - h, c)) / (2 * h), rel=2e-3)
         assert float(dc) == pytest.approx((kl_inverse(q, c + h) - kl_inverse(q, c - h)) / (2 * h), rel=2e-3)
+
+
+def test_kl_inverse_jax_gradient_is_finite_where_the_bound_saturates():
+    for q, c in [(0.77, 5.0), (0.999, 0.5), (0.0, 50.0)]:
+        dq, dc = jax.grad(kl_inverse_jax, argnums=(0, 1))(jnp.float32(q), jnp.float32(c))
+        assert np.isfinite(float(dq)) and np.isfinite(float(dc))
+        assert float(kl_inverse_jax(jnp.float32(q), jnp.float32(c))) == pytest.approx(kl_inverse(q, c), abs=1e-5)
 
 
 def test_maurer_constant():
@@ -123,6 +131,7 @@ def tiny(tmp_path_factory, scripted_data_path):
                       certificate=CertificateConfig(cert_samples=500), **TINY)
     summary = train(cfg, run, progress=False)
     setup, state, _ = load_run(run)
+    setup.run_dir = run
     return setup, state, summary
 
 
@@ -226,3 +235,27 @@ def test_splits_are_disjoint_and_fixed_by_the_seed(scripted_data):
     assert all(np.array_equal(x.obs, y.obs) for x, y in zip(a, b))
     c = split_task(task, 10, 0.1, 0.2, seed=1)
     assert any(set(np.unique(x.traj_id)) != set(np.unique(y.traj_id)) for x, y in zip(a, c))
+
+
+def test_evaluate_on_test_tasks_held_elsewhere(tiny, tmp_path):
+    """``evaluate RUN --data DIR --test-tasks A-B``: the meta-test tasks come from another folder."""
+    from conftest import scripted_dataset
+
+    from pbomac.data import save_dataset
+    from pbomac.errors import ConfigError, DatasetError
+    from pbomac.running.train import evaluate_run
+
+    setup, _, _ = tiny
+    other = tmp_path / "other"
+    other.mkdir()
+    save_dataset(scripted_dataset(n_trajectories=10, seed=5, tasks=[12, 13, 14]), other / "dataset.npz")
+    summary = evaluate_run(setup.run_dir, data=str(other), test_tasks="12-14", num_evals=1)
+    out = setup.run_dir / "test-12-14"
+    assert summary["meta_test"]["tasks"] == [12, 13, 14] and summary["test_data"] == str(other)
+    cert = json.loads((out / "certificate.json").read_text())
+    assert [r["task"] for r in cert["per_task"]] == [12, 13, 14] and cert["transfer"]["n_tasks"] == 3
+    assert json.loads((out / "summary.json").read_text())["bound"] == cert
+    with pytest.raises(ConfigError, match="overlap"):
+        evaluate_run(setup.run_dir, data=str(other), test_tasks="8-12")
+    with pytest.raises(DatasetError, match="meta-test task.* missing"):
+        evaluate_run(setup.run_dir, data=str(other), test_tasks="10-11")

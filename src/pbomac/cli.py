@@ -139,10 +139,10 @@ def cmd_evaluate(args) -> int:
     from pbomac.running.train import evaluate_run
 
     summary = evaluate_run(args.run, adapt=args.adapt, num_evals=args.num_evals, data=args.data,
-                           adapt_steps=args.adapt_steps, test_tasks=args.test_tasks)
+                           adapt_steps=args.adapt_steps, test_tasks=args.test_tasks,
+                           adapt_objective=args.adapt_objective)
     print(format_summary(summary))
-    if args.test_tasks:
-        print(f"wrote {Path(args.run) / ('test-' + args.test_tasks.replace(',', '_'))}")
+    print(f"wrote {summary['out']}")
     return 0
 
 
@@ -326,6 +326,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "(our format or the authors' layout)")
     p.add_argument("--test-tasks", default=None,
                    help="meta-test (and certify) on these tasks instead, e.g. 80-99; writes RUN/test-<tasks>/")
+    p.add_argument("--adapt-objective", choices=("td3bc", "bound"), default=None,
+                   help="adapt this way instead of the run's; writes RUN/adapt-<objective>/")
     p.set_defaults(fn=cmd_evaluate)
 
     p = sub.add_parser("certify", help="evaluate Theorem 1 for a trained run and write certificate.json")

@@ -94,7 +94,7 @@ def _kl_inverse_jvp(primals, tangents):
     pc = jnp.clip(p, 1e-12, 1 - 1e-12)
     inner = (pc > qc) & (p < 1.0)
     scale = jnp.where(inner, pc * (1 - pc) / jnp.where(inner, pc - qc, 1.0), 0.0)
-    dkl_dq = jnp.log(qc * (1 - pc) / (pc * (1 - qc)))
+    dkl_dq = jnp.where(inner, jnp.log(qc * (1 - pc) / (pc * (1 - qc))), 0.0)  # p = 1: flat, no 0 * inf
     return p, scale * dc - scale * dkl_dq * dq
 
 

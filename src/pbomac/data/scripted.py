@@ -100,6 +100,12 @@ def collect_scripted(family, out_dir, n_trajectories: int = 50, action_noise: fl
              "horizon": family.horizon, "family_seed": family.seed, "goal_observable": family.goal_observable,
              "success_rate": success_rate, "final_success_rate": final_success_rate,
              "mean_success_rate": float(np.mean(list(success_rate.values())))}
+    return write_expert_dataset(family, out_dir, records, behaviour, seed, extra)
+
+
+def write_expert_dataset(family, out_dir, records: dict, behaviour: str, seed: int, extra: dict) -> MultiTaskDataset:
+    """``records`` (task -> :class:`TaskData`) with the family's task parameters, written
+    atomically to ``out_dir/dataset.npz``; returns the dataset."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / DATASET_FILE

@@ -17,12 +17,10 @@ collected. 200 tasks x 50 trajectories x 20 steps take a few seconds on 2 cores.
 from __future__ import annotations
 
 import numbers
-from pathlib import Path
 
 import numpy as np
 
-from pbomac.data import DATASET_FILE
-from pbomac.data.dataset import MultiTaskDataset, TaskData, save_dataset
+from pbomac.data.dataset import MultiTaskDataset, TaskData
 from pbomac.envs.point_robot_wind import GOAL, PointRobotWindFamily, wind_list
 from pbomac.errors import ConfigError
 
@@ -121,11 +119,6 @@ def collect_scripted_point(family: PointRobotWindFamily, out_dir, n_trajectories
              "n_trajectories": int(n_trajectories), **family_signature(family), "n_train": family.n_train,
              "goal": GOAL.tolist(), "return_mean": returns,
              "mean_return": float(np.mean(list(returns.values())))}
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / DATASET_FILE
-    dataset = MultiTaskDataset(env=family.id, tasks=records,
-                               task_params={k: family.task_params(k) for k in records},
-                               behaviour=behaviour, seed=int(seed), source=str(path), extra=extra)
-    save_dataset(dataset, path)
-    return dataset
+    from pbomac.data.scripted import write_expert_dataset
+
+    return write_expert_dataset(family, out_dir, records, behaviour, int(seed), extra)

@@ -21,6 +21,7 @@ graph (edgeless: tasks i.i.d. from ``tau``).
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -29,7 +30,7 @@ import numpy as np
 
 from pbomac.algos import certified
 from pbomac.algos import pbomac as pb
-from pbomac.bounds.kl import cover_log_xi, kl_inverse, log_xi, monte_carlo_upper, pac_bayes_kl
+from pbomac.bounds.kl import cover_log_xi, kl_inverse, monte_carlo_upper
 from pbomac.bounds.pac_bayes import expected_kl_posterior_prior, kl_hyper, theorem1, tightened_theorem1
 from pbomac.data.dataset import MultiTaskDataset
 from pbomac.dgod import check_cover, check_window_cover, fractional_cover, task_graph, window_cover, window_graph
@@ -173,6 +174,7 @@ def _task_slice(tree, i: int):
     return jax.tree.map(lambda x: x[i], tree)
 
 
+@functools.lru_cache(maxsize=16)
 def _gibbs_fn(samples: int, max_action: float, eps: float):
     return jax.jit(lambda post, obs, action, mask, key: certified.gibbs_losses(
         post, obs, action, mask, key, samples, max_action, eps))
@@ -214,17 +216,21 @@ def per_task_section(setup, state: pb.AgentState, adapted: pb.AgentState, tasks,
 
 
 def transfer_section(per_task: list[dict], n_tasks: int, delta_task_level: float, hyper_kl: float) -> dict:
-    """Certificate (B): ``er <= kl^-1(mean_i u_i, (KL(HQ||HP) + ln xi(n) + ln(1/delta_t)) / n)``
-    over ``n`` tasks P never saw, ``u_i`` their per-task certificates (all holding at once)."""
+    """Certificate (B): ``er <= kl^-1(mean_i u_i, (ln K + ln(1/delta_t)) / n)`` over ``n`` tasks the
+    prior never saw, ``u_i`` their per-task certificates (all holding at once) and ``ln K =
+    hyper_kl`` the cost of choosing the prior among ``K`` candidates: the hyper-posterior is the
+    point mass on the prior, so the task level is the one-sided Chernoff bound in kl form for ``n``
+    i.i.d. losses in [0, 1] (Hoeffding 1963), with a union bound over the candidates."""
     n = n_tasks
     mean_u = float(np.mean([r["value"] for r in per_task]))
-    c = (hyper_kl + log_xi(n) + math.log(1 / delta_task_level)) / n
+    c = (hyper_kl + math.log(1 / delta_task_level)) / n
     out = {"value": kl_inverse(mean_u, c), "per_task_mean": mean_u,
            "empirical": float(np.mean([r["empirical"] for r in per_task])),
            "n_tasks": n, "kl": hyper_kl, "floor": kl_inverse(0.0, c), "delta": delta_task_level,
            "valid": all(r["valid"] for r in per_task),
            "hyper_prior": "point mass on the meta-learned prior, fixed before these tasks were seen "
-                          "(KL = the choices' ln(candidates) only)"}
+                          "(KL = the choices' ln(candidates) only)",
+           "form": "kl^-1(mean per-task bound, (ln K + ln(1/delta)) / n_tasks): Chernoff in kl form over the tasks"}
     if all("heldout" in r for r in per_task):
         out["heldout"] = float(np.mean([r["heldout"] for r in per_task]))
     return out

@@ -29,7 +29,7 @@ class CertificateConfig:
     split_seed: int = 0                    # seed of the trajectory splits (independent of the data's content)
     cert_delta: float = 0.05               # total confidence of certificate.json, split over its statements
     cert_epsilon: float = 0.5              # certified deviation: ||pi(s) - a||_inf >= epsilon * max_action counts as an error
-    cert_samples: int = 10000              # posterior weight draws of the Gibbs estimate
+    cert_samples: int = 2000               # posterior weight draws of the Gibbs estimate
     choices: tuple[dict, ...] = ()         # data-dependent choices: {"name", "candidates", "chosen_on"}; each costs ln(candidates)
 
     def __post_init__(self):

@@ -185,7 +185,7 @@ def merge_datasets(a: MultiTaskDataset, b: MultiTaskDataset) -> MultiTaskDataset
 def _present(dataset: MultiTaskDataset, tasks, path, role: str) -> tuple[int, ...]:
     missing = [k for k in tasks if k not in dataset.tasks]
     if missing:
-        raise DatasetError(f"{path}: lacks the {role} task(s) {_span(missing)}; name data that hold them "
+        raise DatasetError(f"{path}: the {role} task(s) {_span(missing)} are missing; name data that hold them "
                            f"(for meta-test tasks kept elsewhere: pbomac evaluate RUN --data DIR --test-tasks A-B)")
     return tuple(tasks)
 

@@ -240,7 +240,7 @@ def finish_run(out: Path, summary: dict, metrics: MetricsLog) -> None:
 
 
 def load_run(run: str | Path, data: str | None = None, adapt_steps: int | None = None,
-             test_tasks: str | None = None) -> tuple[Setup, object, dict]:
+             test_tasks: str | None = None, adapt_objective: str | None = None) -> tuple[Setup, object, dict]:
     """Rebuild a run's setup and its checkpointed state from the run directory alone
     (``data``: the dataset's new path, or with ``test_tasks`` the data holding those meta-test
     tasks; ``adapt_steps``: another meta-test adaptation budget)."""
@@ -255,29 +255,38 @@ def load_run(run: str | Path, data: str | None = None, adapt_steps: int | None =
         cfg = replace(cfg, data=data)
     if adapt_steps is not None:
         cfg = replace(cfg, pbomac=replace(cfg.pbomac, snap_iter_nums=adapt_steps))
+    if adapt_objective is not None:
+        cfg = replace(cfg, pbomac=replace(cfg.pbomac, adapt_objective=adapt_objective))
     setup = Setup.build(cfg)
     state, meta = load_checkpoint(run / CHECKPOINT_FILE, setup.learner.init_state(jax.random.PRNGKey(cfg.seed)))
     return setup, state, meta
 
 
 def evaluate_run(run: str | Path, adapt: str | None = None, num_evals: int | None = None,
-                 data: str | None = None, adapt_steps: int | None = None, test_tasks: str | None = None) -> dict:
+                 data: str | None = None, adapt_steps: int | None = None, test_tasks: str | None = None,
+                 adapt_objective: str | None = None) -> dict:
     """Reload a run's checkpoint, meta-test (and certify) it again and rewrite ``summary.json``;
     with ``test_tasks`` (held in ``data``, or in the run's own data) the meta-test runs on those
-    tasks instead and writes ``RUN/test-<tasks>/summary.json`` and ``certificate.json``."""
+    tasks instead, and with an ``adapt_objective`` other than the run's it adapts that way: both
+    write ``RUN/<test-TASKS>[-]<adapt-OBJECTIVE>/summary.json`` and ``certificate.json`` instead."""
     run = Path(run)
-    setup, state, _ = load_run(run, data, adapt_steps, test_tasks)
+    setup, state, _ = load_run(run, data, adapt_steps, test_tasks, adapt_objective)
+    trained = config_from_json(read_checkpoint_metadata(run / CHECKPOINT_FILE)["config"])
+    other = [f"test-{test_tasks.replace(',', '_')}"] if test_tasks else []
+    if adapt_objective and adapt_objective != trained.pbomac.adapt_objective:
+        other.append(f"adapt-{adapt_objective}")
     previous = {}
     if (run / SUMMARY_FILE).exists():
         previous = json.loads((run / SUMMARY_FILE).read_text())
     summary = summarize(setup, state, previous.get("throughput", {}), adapt, num_evals)
     metrics = MetricsLog.load(run / METRICS_FILE, int(state.step))
     out = run
-    if test_tasks:
-        out = run / f"test-{test_tasks.replace(',', '_')}"
+    if other:
+        out = run / "-".join(other)
         out.mkdir(exist_ok=True)
         summary["test_data"] = setup.cfg.test_data or setup.cfg.data
         if "bound" in summary:
             write_json(out / "certificate.json", summary["bound"])
     finish_run(out, summary, metrics)
+    summary["out"] = str(out)
     return summary
