@@ -11,7 +11,7 @@ import pytest
 from conftest import scripted_dataset
 from pbomac.data import load_any, load_dataset, save_dataset
 from pbomac.data import scripted_point
-from pbomac.data.cache import cache_dir, default_dataset_for, point_robot_cache_name
+from pbomac.data.cache import SCRIPTED_POINT_SETTINGS, cache_dir, default_dataset_for, point_robot_cache_name
 from pbomac.data.scripted_point import collect_scripted_point, expert_action
 from pbomac.envs import get_family
 from pbomac.envs.point_robot_wind import wind_list
@@ -177,8 +177,9 @@ def test_default_dataset_for_collects_once_and_caches(cache, monkeypatch):
     assert Path(path) == cache_dir() / "data" / "point-robot-wind-30" and len(logs) == 1
     fam = get_family("point-robot-wind", **SMALL)
     data = load_any(path, fam, 2, 2)
-    assert sorted(data.tasks) == list(range(30)) and all(len(t) == 50 * 20 for t in data.tasks.values())
-    assert data.extra["n_trajectories"] == 50 and data.extra["action_noise"] == 0.1
+    n_traj = SCRIPTED_POINT_SETTINGS["n_trajectories"]
+    assert sorted(data.tasks) == list(range(30)) and all(len(t) == n_traj * 20 for t in data.tasks.values())
+    assert data.extra["n_trajectories"] == n_traj and data.extra["action_noise"] == 0.1
     mtime = (Path(path) / "dataset.npz").stat().st_mtime_ns
     _no_collection(monkeypatch)
     # a different split of the same tasks trains on the same data
@@ -193,12 +194,12 @@ def test_default_dataset_for_collects_once_and_caches(cache, monkeypatch):
 def test_mismatching_scripted_cache_is_recollected(cache):
     folder = cache / "data" / "point-robot-wind-30"
     other = get_family("point-robot-wind", n_tasks=30, n_train=24, n_wind_draws=40)  # other y-winds
-    collect_scripted_point(other, folder, n_trajectories=2)
+    collect_scripted_point(other, folder, n_trajectories=SCRIPTED_POINT_SETTINGS["n_trajectories"])
     logs = []
     path = default_dataset_for("point-robot-wind", SMALL, progress=False, log=logs.append)
     assert Path(path) == folder and "re-collecting" in logs[0] and "n_wind_draws=40" in logs[0]
     meta = load_dataset(folder / "dataset.npz")
-    assert meta.extra["n_wind_draws"] == 30 and meta.extra["n_trajectories"] == 50
+    assert meta.extra["n_wind_draws"] == 30 and meta.extra["n_trajectories"] == SCRIPTED_POINT_SETTINGS["n_trajectories"]
     assert meta.task_params[5] == get_family("point-robot-wind", **SMALL).task_params(5)
     # too few tasks (e.g. a partial collection) is re-collected as well
     collect_scripted_point(get_family("point-robot-wind", **SMALL), folder, n_trajectories=2, tasks=[0, 1])

@@ -134,7 +134,7 @@ def test_cli_train_and_evaluate(tmp_path, scripted_data_path):
                 "--batch-size", "32", "--num-evals", "2", "--snap-iter-nums", "4", "--random-episodes", "2",
                 "--no-progress")
     assert proc.returncode == 0, proc.stderr
-    assert "meta-test return" in proc.stdout and "bound vacuous" in proc.stdout
+    assert "meta-test return" in proc.stdout and "per-task certificates" in proc.stdout
     assert json.loads((run / "summary.json").read_text())["steps"] == 100
     proc = _cli("evaluate", str(run))
     assert proc.returncode == 0, proc.stderr

@@ -28,11 +28,14 @@ class TaskSplit(NamedTuple):
 
 
 def split_counts(n_trajectories: int, norm_fraction: float, heldout_fraction: float) -> tuple[int, int, int]:
-    """Trajectories per part: ``round(f n)`` for each non-zero fraction (at least one), the rest adapts."""
+    """Trajectories per part: ``round(f n)`` for each non-zero fraction (at least one), the rest
+    adapts; a task too small for all three keeps at least one to adapt on, then one held out, and
+    goes without the normaliser split (its certificate is then marked not valid)."""
     check_fractions(norm_fraction, heldout_fraction)
-    n_norm = max(1, round(norm_fraction * n_trajectories)) if norm_fraction > 0 else 0
-    n_held = max(1, round(heldout_fraction * n_trajectories)) if heldout_fraction > 0 else 0
-    n_adapt = n_trajectories - n_norm - n_held
+    n = n_trajectories
+    n_held = max(1, round(heldout_fraction * n)) if heldout_fraction > 0 and n >= 2 else 0
+    n_norm = max(1, round(norm_fraction * n)) if norm_fraction > 0 and n - n_held >= 2 else 0
+    n_adapt = n - n_norm - n_held
     if n_adapt < 1:
         raise ConfigError(f"a task with {n_trajectories} trajectories leaves none to adapt on after "
                           f"norm_fraction={norm_fraction} and heldout_fraction={heldout_fraction}")

@@ -204,13 +204,15 @@ def per_task_section(setup, state: pb.AgentState, adapted: pb.AgentState, tasks,
         row = {"task": int(task), "value": value, "empirical": estimate, "empirical_upper": upper,
                "bound_at_estimate": at_estimate, "kl": kl, "m_eff": u["units"], "samples": u["samples"],
                "x_star": u["x_star"], "window": u["window"], "log_xi": u["log_xi"], "const": const,
-               "valid": task not in seen}
+               "valid": task not in seen and setup.split(task).norm is not None}
         if heldout is not None:
             hmask = (jnp.arange(heldout.obs.shape[1]) < heldout.size[i]).astype(jnp.float32)
             row["heldout"] = float(jnp.mean(gibbs(post, heldout.obs[i], heldout.action[i], hmask, k_held)))
             row["heldout_rows"] = int(heldout.size[i])
-        if not row["valid"]:
+        if task in seen:
             row["why_not_valid"] = "the prior was meta-trained on this task's data"
+        elif not row["valid"]:
+            row["why_not_valid"] = "no normaliser split: the observation normaliser is fit on the certified data"
         rows.append(row)
     return {"tasks": rows, "delta": split}
 
