@@ -140,7 +140,7 @@ def cmd_evaluate(args) -> int:
 
     summary = evaluate_run(args.run, adapt=args.adapt, num_evals=args.num_evals, data=args.data,
                            adapt_steps=args.adapt_steps, test_tasks=args.test_tasks,
-                           adapt_objective=args.adapt_objective)
+                           adapt_objective=args.adapt_objective, certificate=_certificate_overrides(args))
     print(format_summary(summary))
     print(f"wrote {summary['out']}")
     return 0
@@ -173,22 +173,43 @@ def format_certificate(cert: dict) -> str:
     return "\n".join(lines)
 
 
-def cmd_certify(args) -> int:
-    from dataclasses import replace
+def _certificate_overrides(args) -> dict:
+    """``--cert-epsilon``, ``--cert-samples`` and ``--choice NAME=K[:WHY]`` (repeatable) of certify / evaluate."""
+    choices = []
+    for text in args.choice or ():
+        name, _, rest = text.partition("=")
+        count, _, why = rest.partition(":")
+        try:
+            k = int(count)
+        except ValueError:
+            k = 0
+        if not name or k < 1:
+            raise PbomacError(f"--choice must look like NAME=K or NAME=K:WHY with K >= 1, got {text!r}")
+        choices.append({"name": name, "candidates": k, "chosen_on": why or "after training"})
+    return {"cert_epsilon": args.cert_epsilon, "cert_samples": args.cert_samples, "choices": choices}
 
+
+def _add_certificate_flags(p) -> None:
+    p.add_argument("--cert-epsilon", type=float, default=None,
+                   help="certified deviation, a share of max_action (default: the run's)")
+    p.add_argument("--cert-samples", type=int, default=None, help="posterior draws of the Gibbs estimate")
+    p.add_argument("--choice", action="append", metavar="NAME=K[:WHY]",
+                   help="a setting chosen among K candidates after seeing these tasks (e.g. this --cert-epsilon): "
+                        "costs ln K in every bound; repeatable")
+
+
+def cmd_certify(args) -> int:
     import jax
 
     from pbomac.io import write_json
     from pbomac.running.train import load_run
 
-    setup, state, _ = load_run(args.run, args.data)
-    if not hasattr(setup.learner, "certificate"):
-        raise PbomacError(f"{args.run}: a {setup.cfg.algo} run has no PAC-Bayes posterior to certify")
     if args.delta is not None and not 0 < args.delta < 1:
         raise PbomacError(f"--delta must be in (0, 1), got {args.delta}")
-    if args.adapt_objective:
-        setup.cfg = replace(setup.cfg, pbomac=replace(setup.cfg.pbomac, adapt_objective=args.adapt_objective))
-        setup.__dict__.pop("algo", None)
+    setup, state, _ = load_run(args.run, args.data, adapt_objective=args.adapt_objective,
+                               certificate=_certificate_overrides(args))
+    if not hasattr(setup.learner, "certificate"):
+        raise PbomacError(f"{args.run}: a {setup.cfg.algo} run has no PAC-Bayes posterior to certify")
     key = jax.random.fold_in(jax.random.PRNGKey(setup.cfg.seed + 4), int(state.step))
     k_adapt, k_cert = jax.random.split(key)
     test = setup.learner.meta_test(state, setup.test_tasks, k_adapt, num_evals=1)
@@ -328,6 +349,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="meta-test (and certify) on these tasks instead, e.g. 80-99; writes RUN/test-<tasks>/")
     p.add_argument("--adapt-objective", choices=("td3bc", "bound"), default=None,
                    help="adapt this way instead of the run's; writes RUN/adapt-<objective>/")
+    _add_certificate_flags(p)
     p.set_defaults(fn=cmd_evaluate)
 
     p = sub.add_parser("certify", help="evaluate Theorem 1 for a trained run and write certificate.json")
@@ -339,6 +361,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--adapt-objective", choices=("td3bc", "bound"), default=None,
                    help="adaptation certified (default: the run's; choosing after seeing both costs ln 2)")
     p.add_argument("--grid-size", type=int, default=32, help="lambda grid of the tightened bound")
+    _add_certificate_flags(p)
     p.add_argument("--data", default=None, help="dataset path, if it moved since training")
     p.set_defaults(fn=cmd_certify)
 

@@ -240,7 +240,8 @@ def finish_run(out: Path, summary: dict, metrics: MetricsLog) -> None:
 
 
 def load_run(run: str | Path, data: str | None = None, adapt_steps: int | None = None,
-             test_tasks: str | None = None, adapt_objective: str | None = None) -> tuple[Setup, object, dict]:
+             test_tasks: str | None = None, adapt_objective: str | None = None,
+             certificate: dict | None = None) -> tuple[Setup, object, dict]:
     """Rebuild a run's setup and its checkpointed state from the run directory alone
     (``data``: the dataset's new path, or with ``test_tasks`` the data holding those meta-test
     tasks; ``adapt_steps``: another meta-test adaptation budget)."""
@@ -257,6 +258,10 @@ def load_run(run: str | Path, data: str | None = None, adapt_steps: int | None =
         cfg = replace(cfg, pbomac=replace(cfg.pbomac, snap_iter_nums=adapt_steps))
     if adapt_objective is not None:
         cfg = replace(cfg, pbomac=replace(cfg.pbomac, adapt_objective=adapt_objective))
+    if certificate:  # post-hoc certificate settings: epsilon, posterior draws, choices added after training
+        extra = tuple(certificate.get("choices", ()))
+        rest = {k: v for k, v in certificate.items() if k != "choices" and v is not None}
+        cfg = replace(cfg, certificate=replace(cfg.certificate, **rest, choices=cfg.certificate.choices + extra))
     setup = Setup.build(cfg)
     state, meta = load_checkpoint(run / CHECKPOINT_FILE, setup.learner.init_state(jax.random.PRNGKey(cfg.seed)))
     return setup, state, meta
@@ -264,17 +269,20 @@ def load_run(run: str | Path, data: str | None = None, adapt_steps: int | None =
 
 def evaluate_run(run: str | Path, adapt: str | None = None, num_evals: int | None = None,
                  data: str | None = None, adapt_steps: int | None = None, test_tasks: str | None = None,
-                 adapt_objective: str | None = None) -> dict:
+                 adapt_objective: str | None = None, certificate: dict | None = None) -> dict:
     """Reload a run's checkpoint, meta-test (and certify) it again and rewrite ``summary.json``;
     with ``test_tasks`` (held in ``data``, or in the run's own data) the meta-test runs on those
     tasks instead, and with an ``adapt_objective`` other than the run's it adapts that way: both
     write ``RUN/<test-TASKS>[-]<adapt-OBJECTIVE>/summary.json`` and ``certificate.json`` instead."""
     run = Path(run)
-    setup, state, _ = load_run(run, data, adapt_steps, test_tasks, adapt_objective)
+    setup, state, _ = load_run(run, data, adapt_steps, test_tasks, adapt_objective, certificate)
     trained = config_from_json(read_checkpoint_metadata(run / CHECKPOINT_FILE)["config"])
     other = [f"test-{test_tasks.replace(',', '_')}"] if test_tasks else []
     if adapt_objective and adapt_objective != trained.pbomac.adapt_objective:
         other.append(f"adapt-{adapt_objective}")
+    epsilon = (certificate or {}).get("cert_epsilon")
+    if epsilon is not None and epsilon != trained.certificate.cert_epsilon:
+        other.append(f"eps{epsilon:g}")
     previous = {}
     if (run / SUMMARY_FILE).exists():
         previous = json.loads((run / SUMMARY_FILE).read_text())
