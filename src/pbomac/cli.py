@@ -207,7 +207,7 @@ def cmd_certify(args) -> int:
     if args.delta is not None and not 0 < args.delta < 1:
         raise PbomacError(f"--delta must be in (0, 1), got {args.delta}")
     setup, state, _ = load_run(args.run, args.data, adapt_objective=args.adapt_objective,
-                               certificate=_certificate_overrides(args))
+                               certificate={**_certificate_overrides(args), "cert_delta": args.delta})
     if not hasattr(setup.learner, "certificate"):
         raise PbomacError(f"{args.run}: a {setup.cfg.algo} run has no PAC-Bayes posterior to certify")
     key = jax.random.fold_in(jax.random.PRNGKey(setup.cfg.seed + 4), int(state.step))
@@ -215,7 +215,7 @@ def cmd_certify(args) -> int:
     test = setup.learner.meta_test(state, setup.test_tasks, k_adapt, num_evals=1)
     # --window absent: the run's dgod_window; negative: whole trajectories (None); else k
     window = False if args.window is None else (None if args.window < 0 else args.window)
-    cert = setup.learner.certificate(state, test, k_cert, window=window, delta=args.delta, grid_size=args.grid_size)
+    cert = setup.learner.certificate(state, test, k_cert, window=window, grid_size=args.grid_size)
     cert["run"] = str(args.run)
     cert["steps"] = int(state.step)
     write_json(Path(args.run) / "certificate.json", cert)

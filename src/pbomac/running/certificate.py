@@ -238,7 +238,7 @@ def transfer_section(per_task: list[dict], n_tasks: int, delta_task_level: float
     return out
 
 
-def objective_vs_bound(setup, per_task_tasks: list[dict]) -> dict:
+def objective_vs_bound(setup, per_task_tasks: list[dict], window: int | None | bool = False) -> dict:
     """Where the run's objectives and the certified expressions differ, exactly."""
     algo, c = setup.algo, setup.cfg.certificate
     n, m = len(setup.train_tasks), setup.m(setup.train_tasks)
@@ -269,6 +269,11 @@ def objective_vs_bound(setup, per_task_tasks: list[dict]) -> dict:
                                  f"uses every row and {c.cert_samples} weight draws, then adds the Monte-Carlo "
                                  f"correction (empirical_upper)"],
                  "m_eff": units}
+        trained_window = pb.dgod_window(algo)
+        if window is not False and window != trained_window:
+            adapt["same"] = False
+            adapt["differences"].append(f"the adaptation used the dependency window {trained_window} (None: whole "
+                                        f"trajectories), the certificate the window {window}")
     else:
         kl_weight = algo.x_star_s / algo.lambda_ratio
         adapt = {"objective": "td3bc", "same": False,
@@ -307,6 +312,6 @@ def certify_run(setup, state: pb.AgentState, test, key, window: int | None | boo
         "choices": choices,
         "splits": {"norm_fraction": cfg.norm_fraction, "heldout_fraction": cfg.heldout_fraction,
                    "split_seed": cfg.split_seed, "by": "trajectories, fixed before training"},
-        "objective_vs_bound": objective_vs_bound(setup, per_task),
+        "objective_vs_bound": objective_vs_bound(setup, per_task, window),
         "adapt_objective": setup.algo.adapt_objective,
     }
