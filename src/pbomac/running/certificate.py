@@ -43,13 +43,20 @@ MEANING = ("a value v means: with probability at least 1 - delta over the data, 
            "policy's action differ from the expert's by epsilon * max_action or more in some coordinate")
 
 
-def sample_x_star(dataset, tasks, k: int | None) -> dict:
-    """``X*(S)`` of the window graph of ``tasks``' transitions, with its checked optimal cover."""
+def checked_window_cover(dataset, tasks, k: int | None):
+    """The window graph of ``tasks``' transitions and its optimal cover, checked to be an exact
+    proper fractional cover of weight ``X*``."""
     graph = window_graph(dataset, k, tasks)
     cover = window_cover(graph)
     weight = check_window_cover(graph, cover)
     if abs(weight - cover.x_star) > 1e-9:
         raise PbomacError(f"window cover weight {weight} differs from X* = {cover.x_star}")
+    return graph, cover
+
+
+def sample_x_star(dataset, tasks, k: int | None) -> dict:
+    """``X*(S)`` of the window graph of ``tasks``' transitions, with its checked optimal cover."""
+    graph, cover = checked_window_cover(dataset, tasks, k)
     return {"x_star": cover.x_star, "window": graph.k, "vertices": graph.n_vertices,
             "sets": len(cover.sets), "model": "k-dependence window within trajectories, "
             "trajectories and tasks independent"}
@@ -147,11 +154,7 @@ def choices_cost(setup) -> tuple[list[dict], float]:
 def cover_units(part: MultiTaskDataset, task: int, k: int | None) -> dict:
     """The DGOD cover of one task's split under the window model: ``K`` samples, its weight ``X*``,
     the independent units ``K / X*`` and ``ln sum_j (w_j / W) xi(|C_j|)``."""
-    graph = window_graph(part, k, [task])
-    cover = window_cover(graph)
-    weight = check_window_cover(graph, cover)
-    if abs(weight - cover.x_star) > 1e-9:
-        raise PbomacError(f"window cover weight {weight} differs from X* = {cover.x_star}")
+    graph, cover = checked_window_cover(part, [task], k)
     sizes = np.array([len(c) for c in cover.sets])
     return {"samples": graph.n_vertices, "x_star": float(cover.x_star), "window": graph.k,
             "units": graph.n_vertices / cover.x_star, "log_xi": cover_log_xi(sizes, cover.weights)}
@@ -180,14 +183,16 @@ def _gibbs_fn(samples: int, max_action: float, eps: float):
         post, obs, action, mask, key, samples, max_action, eps))
 
 
-def per_task_section(setup, state: pb.AgentState, adapted: pb.AgentState, tasks, key,
+def per_task_section(setup, state: pb.AgentState, test, tasks, key,
                      window: int | None | bool = False, delta: float | None = None) -> dict:
-    """Certificate (A) for each of ``tasks`` (adapted posteriors ``adapted.actor_post``, prior
-    ``state.actor_prior`` frozen), with the held-out loss, and the split of ``delta`` used."""
+    """Certificate (A) for each of ``tasks`` (``test``: their :class:`~pbomac.running.learners.MetaTest`;
+    adapted posteriors ``test.adapted.actor_post``, prior ``state.actor_prior`` frozen), with the
+    held-out loss, and the split of ``delta`` used."""
     cfg = setup.cfg.certificate
     tasks = tuple(tasks)
     units, consts, split = per_task_constants(setup, tasks, window, delta)
-    stats, data, _ = setup.adaptation_data(tasks)
+    adapted = test.adapted
+    stats, data, _ = setup.adaptation_data(tasks)  # the offline split, also after online adaptation
     heldout = setup.arrays(tasks, stats, setup.part(tasks, "heldout")) if cfg.heldout_fraction > 0 else None
     gibbs = _gibbs_fn(cfg.cert_samples, setup.max_action, cfg.cert_epsilon)
     seen = set(setup.train_tasks)
@@ -295,7 +300,7 @@ def certify_run(setup, state: pb.AgentState, test, key, window: int | None | boo
     split = delta_split(delta, len(tasks))
     paper = theorem1_section(setup, state, test.adapted, test.data, k_paper, window, split["paper"], grid_size)
     choices, cost = choices_cost(setup)
-    per_task = per_task_section(setup, state, test.adapted, tasks, k_task, window, delta)["tasks"]
+    per_task = per_task_section(setup, state, test, tasks, k_task, window, delta)["tasks"]
     transfer = transfer_section(per_task, len(tasks), split["transfer_task_level"], cost)
     held = [r for r in per_task if "heldout" in r]
     return {
