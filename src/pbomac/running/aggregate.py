@@ -6,7 +6,8 @@ Only finished trials (``summary.json`` present) count; nothing is rerun. A group
 * learning curves: the ``metrics.csv`` rows with a ``meta_test_return`` (and
   ``meta_train_return``), mean and 95% interval at every step all its seeds evaluated;
 * final numbers from each ``summary.json``: meta-test and meta-train return, their gap
-  (meta-train - meta-test), the behaviour data's and the random policy's returns.
+  (meta-train - meta-test), the behaviour data's and the random policy's returns, and the
+  normalised score ``(meta-test - random) / (behaviour - random)`` of each seed (random 0, data 1).
 
 Intervals are Student-t 95% intervals of the mean across seeds,
 ``t.ppf(0.975, k - 1) * std(ddof=1) / sqrt(k)`` for k seeds; with one seed there is no
@@ -16,6 +17,8 @@ Files written into the experiment folder: ``results.md``, ``results.csv``, ``cur
 panel per benchmark, meta-test return over meta-steps, one line per algorithm with its shaded
 interval, as in the paper's Figure 3) and, when the spec varies ``train_task_limit``,
 ``overfitting.png`` (meta-train return, meta-test return and gap over the number of training tasks).
+``results.md`` ends with how the settings were chosen: the validation grid search recorded under
+``experiment.json``'s ``"selection"`` (also written as ``selection.csv``), or the benchmark's preset.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from pbomac.io import atomic_path, write_text
 
 METRICS_FILE, SUMMARY_FILE = "metrics.csv", "summary.json"
 RESULTS_MD, RESULTS_CSV, CURVES_PNG, OVERFITTING_PNG = "results.md", "results.csv", "curves.png", "overfitting.png"
+SELECTION_CSV = "selection.csv"
 TASKS_KEY = "train_task_limit"
 ONE_SEED_NOTE = "1 seed: no interval (the point itself)"
 
@@ -84,15 +88,27 @@ def curve_stats(curves: list[list[tuple[int, float]]]) -> dict:
     return out
 
 
+def normalised_score(test, behaviour, random) -> float | None:
+    """``(test - random) / (behaviour - random)``: 0 is the random policy, 1 the behaviour data;
+    ``None`` when a value is missing or ``behaviour - random`` is 0 or not finite."""
+    if test is None or behaviour is None or random is None:
+        return None
+    span = behaviour - random
+    if span == 0 or not math.isfinite(span) or not math.isfinite(test - random):
+        return None
+    return (test - random) / span
+
+
 def _final(summary: dict) -> dict:
     test = summary.get("meta_test", {}).get("return_mean")
     train = summary.get("meta_train", {}).get("return_mean")
+    behaviour = summary.get("behaviour", {}).get("return_mean")
+    random = summary.get("random", {}).get("return_mean")
     gap = summary.get("generalisation_gap")
     if gap is None and test is not None and train is not None:
         gap = train - test
-    return {"meta_test": test, "meta_train": train, "gap": gap,
-            "behaviour": summary.get("behaviour", {}).get("return_mean"),
-            "random": summary.get("random", {}).get("return_mean"),
+    return {"meta_test": test, "meta_train": train, "gap": gap, "behaviour": behaviour, "random": random,
+            "normalised": normalised_score(test, behaviour, random),
             "steps": summary.get("steps"), "n_train_tasks": len(summary.get("meta_train", {}).get("tasks", [])) or None}
 
 
@@ -103,7 +119,7 @@ def group_stats(run_dirs: list[str | Path]) -> dict:
     out = {"seeds": [s.get("seed") for s in summaries],
            "curve": curve_stats([read_curve(d) for d in run_dirs]),
            "train_curve": curve_stats([read_curve(d, "meta_train_return") for d in run_dirs])}
-    for key in ("meta_test", "meta_train", "gap", "behaviour", "random"):
+    for key in ("meta_test", "meta_train", "gap", "behaviour", "random", "normalised"):
         out[key] = mean_ci([f[key] for f in finals])
     steps = [f["steps"] for f in finals if f["steps"] is not None]
     out["final_step"] = min(steps) if steps else None
@@ -172,8 +188,9 @@ def _train_tasks(group: dict) -> int | None:
     return (group["stats"] or {}).get("n_train_tasks")
 
 
-CSV_COLUMNS = ("n_seeds", "n_missing", "final_step", "meta_test_mean", "meta_test_ci95", "meta_train_mean",
-               "meta_train_ci95", "gap_mean", "gap_ci95", "behaviour_mean", "random_mean", "note")
+CSV_COLUMNS = ("n_seeds", "n_missing", "final_step", "meta_test_mean", "meta_test_ci95", "normalised_mean",
+               "normalised_ci95", "meta_train_mean", "meta_train_ci95", "gap_mean", "gap_ci95", "behaviour_mean",
+               "random_mean", "note")
 
 
 def table_rows(groups: list[dict], vary_keys: list[str]) -> list[dict]:
@@ -186,7 +203,7 @@ def table_rows(groups: list[dict], vary_keys: list[str]) -> list[dict]:
         if TASKS_KEY in vary_keys:
             row["train_tasks"] = _train_tasks(g)
         row.update(n_seeds=g["n_seeds"], n_missing=len(g["missing"]), final_step=s.get("final_step"))
-        for key in ("meta_test", "meta_train", "gap"):
+        for key in ("meta_test", "normalised", "meta_train", "gap"):
             block = s.get(key) or {}
             row[f"{key}_mean"], row[f"{key}_ci95"] = block.get("mean"), block.get("ci95")
         for key in ("behaviour", "random"):
@@ -214,18 +231,20 @@ def results_markdown(rows: list[dict], vary_keys: list[str], title: str = "") ->
     extra = [k for k in vary_keys if k != TASKS_KEY] + (["train_tasks"] if TASKS_KEY in vary_keys else [])
     names = {"train_tasks": "meta-training tasks"}
     head = ["benchmark", "algorithm", *[names.get(k, k) for k in extra], "seeds", "meta-test return",
-            "meta-train return", "gap (train - test)", "behaviour", "random"]
+            "normalised (random 0, data 1)", "meta-train return", "gap (train - test)", "behaviour", "random"]
     lines = [f"# {title}\n" if title else "",
              "Final returns (each run's summary.json): mean ± half-width of the 95% Student-t "
              "interval across seeds; with 1 seed there is no interval. Gap = meta-train - meta-test "
-             "return, per seed.\n",
+             "return, per seed. Normalised = (meta-test - random) / (behaviour - random) from each seed's "
+             "own summary.json (random policy 0, behaviour data 1), then mean ± 95% interval across seeds.\n",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         n = r["n_seeds"]
         seeds = f"{n}" + (f" ({r['n_missing']} unfinished)" if r["n_missing"] else "")
         cells = [r["benchmark"], r["algo"], *[("all" if k == "train_tasks" and r[k] is None else str(r[k]))
                                              for k in extra], seeds,
-                 _fmt(r["meta_test_mean"], r["meta_test_ci95"], n), _fmt(r["meta_train_mean"], r["meta_train_ci95"], n),
+                 _fmt(r["meta_test_mean"], r["meta_test_ci95"], n), _fmt(r["normalised_mean"], r["normalised_ci95"], n),
+                 _fmt(r["meta_train_mean"], r["meta_train_ci95"], n),
                  _fmt(r["gap_mean"], r["gap_ci95"], n), _fmt(r["behaviour_mean"]), _fmt(r["random_mean"])]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(line for line in lines if line != "") + "\n"
@@ -238,6 +257,83 @@ def results_csv(rows: list[dict]) -> str:
     writer.writeheader()
     for r in rows:
         writer.writerow({k: ("" if r.get(k) is None else r[k]) for k in columns})
+    return buf.getvalue()
+
+
+# --------------------------------------------------------------------------------------------
+# how the settings were chosen (``experiment.json``'s "selection")
+
+
+def _show(value) -> str:
+    return value if isinstance(value, str) else json.dumps(value)
+
+
+def _point(point: dict) -> str:
+    return ", ".join(f"`{k}={_show(v)}`" for k, v in point.items())
+
+
+def _selection_group_markdown(g: dict, metric: str, sense: str, k_default) -> list[str]:
+    keys = list(g.get("grid", {}))
+    ids = list(g.get("validation_task_ids") or [])
+    k = len(ids) or k_default
+    grid = "; ".join(f"`{key}` in {{{', '.join(_show(v) for v in values)}}}"
+                     for key, values in g.get("grid", {}).items())
+    lines = [f"### {g['benchmark']}, {g['algo']}\n",
+             f"Grid: {grid}. Chosen by the {sense} of the mean `{metric}` across seeds on validation tasks "
+             f"{', '.join(str(i) for i in ids) or 'n/a'} (the last {k} training tasks, never meta-trained on "
+             f"in the validation runs).\n"]
+    chosen = g.get("chosen")
+    head = [*keys, f"mean {metric}", "seeds", "chosen"]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for score in g.get("scores", []):
+        point = score.get("point", {})
+        mark = "**chosen**" if chosen is not None and point == chosen else ""
+        cells = [_show(point.get(key)) for key in keys] + [_fmt(score.get("mean")), str(score.get("seeds", 0)), mark]
+        lines.append("| " + " | ".join(cells) + " |")
+    if chosen is None:
+        missing = [str(t) for score in g.get("scores", []) for t in score.get("missing", [])]
+        lines.append(f"\nnot yet chosen (validation trials unfinished: {', '.join(missing) or 'unknown'})\n")
+    else:
+        lines.append(f"\nChosen: {_point(chosen)}.\n")
+    return lines
+
+
+def selection_markdown(selection: dict | None, groups: list[dict]) -> str:
+    """The "How settings were chosen" section of results.md: each validation grid search of ``selection``
+    (``experiment.json``'s ``"selection"``, ``None`` when there was none) and the (benchmark, algorithm)
+    pairs of the final ``groups`` that were not tuned. Empty when there is nothing to say."""
+    selection = selection or {}
+    sel_groups = selection.get("groups", [])
+    metric, sense = selection.get("metric", "meta_test_return"), selection.get("sense", "max")
+    lines = []
+    for g in sel_groups:
+        lines += _selection_group_markdown(g, metric, sense, selection.get("validation_tasks"))
+    tuned = {(g["benchmark"], g["algo"]) for g in sel_groups}
+    untuned = [p for p in dict.fromkeys((g["benchmark"], g["algo"]) for g in groups) if p not in tuned]
+    if untuned:
+        pairs = ", ".join(f"{b} / {a}" for b, a in untuned)
+        lines.append(f"Settings of {pairs}: as configured in the benchmark's preset; not tuned in this experiment.\n")
+    if not lines:
+        return ""
+    return "## How settings were chosen\n\n" + "\n".join(lines) + "\n"
+
+
+def selection_csv(selection: dict) -> str:
+    """One row per selection group and grid point: benchmark, algo, each grid key, mean, seeds, chosen."""
+    groups = selection.get("groups", [])
+    keys = list(dict.fromkeys(k for g in groups for k in g.get("grid", {})))
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=["benchmark", "algo", *keys, "mean", "seeds", "chosen"],
+                            restval="", extrasaction="ignore")
+    writer.writeheader()
+    for g in groups:
+        chosen = g.get("chosen")
+        for score in g.get("scores", []):
+            point = score.get("point", {})
+            writer.writerow({"benchmark": g["benchmark"], "algo": g["algo"],
+                             **{k: _show(v) for k, v in point.items()},
+                             "mean": "" if score.get("mean") is None else score["mean"], "seeds": score.get("seeds", 0),
+                             "chosen": "true" if chosen is not None and point == chosen else "false"})
     return buf.getvalue()
 
 
@@ -356,7 +452,8 @@ def plot_overfitting(groups: list[dict], path: str | Path, title: str = "") -> b
 
 def aggregate_experiment(exp_dir: str | Path) -> dict:
     """Aggregate the experiment folder ``exp_dir`` (``OUT_ROOT/NAME``) from its files alone:
-    writes results.md, results.csv, curves.png and (with a ``train_task_limit`` vary) overfitting.png.
+    writes results.md, results.csv, curves.png, (with a ``train_task_limit`` vary) overfitting.png and
+    (with a ``"selection"`` in experiment.json) selection.csv.
 
     Returns :func:`aggregate_trials`'s dict plus ``"files"`` (the names written)."""
     exp_dir = Path(exp_dir)
@@ -366,9 +463,15 @@ def aggregate_experiment(exp_dir: str | Path) -> dict:
     spec = exp.get("spec", {})
     name = exp.get("name", exp_dir.name)
     result = aggregate_trials(exp.get("trials", []), exp_dir, spec)
-    write_text(exp_dir / RESULTS_MD, results_markdown(result["rows"], result["vary_keys"], f"Experiment {name}"))
+    selection = exp.get("selection")
+    md = results_markdown(result["rows"], result["vary_keys"], f"Experiment {name}")
+    section = selection_markdown(selection, result["groups"])
+    write_text(exp_dir / RESULTS_MD, md + ("\n" + section if section else ""))
     write_text(exp_dir / RESULTS_CSV, results_csv(result["rows"]))
     files = [RESULTS_MD, RESULTS_CSV]
+    if selection:
+        write_text(exp_dir / SELECTION_CSV, selection_csv(selection))
+        files.append(SELECTION_CSV)
     if plot_curves(result["groups"], exp_dir / CURVES_PNG, name):
         files.append(CURVES_PNG)
     if TASKS_KEY in result["vary_keys"] and plot_overfitting(result["groups"], exp_dir / OVERFITTING_PNG, name):

@@ -144,10 +144,18 @@ def delta_split(delta: float, n_tasks: int) -> dict:
             "per_task_monte_carlo": DELTA_SHARES["per_task_monte_carlo"] * delta / n}
 
 
-def choices_cost(setup) -> tuple[list[dict], float]:
-    """The config's data-dependent choices, each costing ``ln(candidates)`` nats in every bound
-    (a union bound over the candidates), and their total."""
-    rows = [{**c, "cost_nats": math.log(c["candidates"])} for c in setup.cfg.certificate.choices]
+def choices_cost(setup, tasks=None) -> tuple[list[dict], float]:
+    """The config's data-dependent choices and their total cost in the bounds of ``tasks`` (default
+    the meta-test tasks). A choice costs ``ln(candidates)`` nats (a union bound over the
+    candidates), unless it names the ``tasks`` it looked at and they are disjoint from the
+    certified ones: the certified data are then independent of the choice, which is free."""
+    certified = set(setup.test_tasks if tasks is None else tasks)
+    rows = []
+    for c in setup.cfg.certificate.choices:
+        seen = c.get("tasks")
+        free = bool(seen) and not certified & set(seen)
+        rows.append({**c, "cost_nats": 0.0 if free else math.log(c["candidates"]),
+                     "paid": "no: chosen on tasks disjoint from the certified ones" if free else "ln(candidates)"})
     return rows, float(sum(r["cost_nats"] for r in rows))
 
 
@@ -165,7 +173,7 @@ def per_task_constants(setup, tasks, window: int | None | bool = False, delta: f
     ``const = ln(candidates) + ln xi + ln(1/delta_i)`` of ``kl^-1(e_hat, (KL + const) / units)``."""
     cfg = setup.cfg.certificate
     split = delta_split(cfg.cert_delta if delta is None else delta, len(tasks))
-    _, cost = choices_cost(setup)
+    _, cost = choices_cost(setup, tasks)
     k = pb.dgod_window(setup.cfg.pbomac) if window is False else window
     adapt = setup.part(tasks, "adapt")
     rows = [cover_units(adapt, t, k) for t in tasks]
@@ -299,7 +307,7 @@ def certify_run(setup, state: pb.AgentState, test, key, window: int | None | boo
     k_paper, k_task = jax.random.split(key)
     split = delta_split(delta, len(tasks))
     paper = theorem1_section(setup, state, test.adapted, test.data, k_paper, window, split["paper"], grid_size)
-    choices, cost = choices_cost(setup)
+    choices, cost = choices_cost(setup, tasks)
     per_task = per_task_section(setup, state, test, tasks, k_task, window, delta)["tasks"]
     transfer = transfer_section(per_task, len(tasks), split["transfer_task_level"], cost)
     held = [r for r in per_task if "heldout" in r]

@@ -30,7 +30,7 @@ class CertificateConfig:
     cert_delta: float = 0.05               # total confidence of certificate.json, split over its statements
     cert_epsilon: float = 0.5              # certified deviation: ||pi(s) - a||_inf >= epsilon * max_action counts as an error
     cert_samples: int = 2000               # posterior weight draws of the Gibbs estimate
-    choices: tuple[dict, ...] = ()         # data-dependent choices: {"name", "candidates", "chosen_on"}; each costs ln(candidates)
+    choices: tuple[dict, ...] = ()         # data-dependent choices: {"name", "candidates", "chosen_on"[, "tasks"]}; each costs ln(candidates) unless its "tasks" are disjoint from the certified ones
 
     def __post_init__(self):
         from pbomac.data.splits import check_fractions
@@ -43,11 +43,15 @@ class CertificateConfig:
         if self.cert_samples < 1:
             raise ConfigError(f"cert_samples must be >= 1, got {self.cert_samples}")
         for choice in self.choices:
-            if not isinstance(choice, dict) or set(choice) - {"name", "candidates", "chosen_on"} \
+            tasks = choice.get("tasks", []) if isinstance(choice, dict) else None
+            if not isinstance(choice, dict) or set(choice) - {"name", "candidates", "chosen_on", "tasks"} \
                     or not isinstance(choice.get("name"), str) or isinstance(choice.get("candidates"), bool) \
-                    or not isinstance(choice.get("candidates"), int) or choice["candidates"] < 1:
+                    or not isinstance(choice.get("candidates"), int) or choice["candidates"] < 1 \
+                    or not isinstance(tasks, (list, tuple)) \
+                    or not all(isinstance(t, int) and not isinstance(t, bool) for t in tasks):
                 raise ConfigError(f"each of certificate.choices must be {{\"name\": str, \"candidates\": int >= 1, "
-                                  f"\"chosen_on\": str}}, got {choice!r}")
+                                  f"\"chosen_on\": str[, \"tasks\": [the task ids the choice looked at]]}}, "
+                                  f"got {choice!r}")
 
 
 @dataclass(frozen=True)
@@ -66,6 +70,7 @@ class TrainConfig:
     eval_train_tasks: bool = True          # also meta-test the training tasks (meta-overfitting gap)
     random_episodes: int = 10              # episodes per task of the uniform random baseline
     train_task_limit: int = 0              # meta-train on the first k training tasks only (0: all)
+    validation_tasks: int = 0              # hold the last K training tasks out of meta-training and meta-test on them (for choosing settings)
     test_tasks: str = ""                   # meta-test tasks "A-B" or "a,b,c" (default: the family's)
     test_data: str = ""                    # dataset holding the meta-test tasks, if not --data (pbomac evaluate --test-tasks)
     pbomac: PBOMACConfig = field(default_factory=PBOMACConfig)  # PBOMAC, and the TD3+BC settings every algorithm shares
@@ -86,6 +91,11 @@ class TrainConfig:
                               f"{self.steps_per_call}")
         if self.steps % self.steps_per_call:
             raise ConfigError(f"steps={self.steps} must be a multiple of steps_per_call={self.steps_per_call}")
+        if self.validation_tasks < 0:
+            raise ConfigError(f"validation_tasks must be >= 0 (0: no validation tasks), got {self.validation_tasks}")
+        if self.validation_tasks and self.test_tasks:
+            raise ConfigError("validation_tasks and test_tasks exclude each other: a validation run meta-tests on "
+                              "its held-out training tasks")
         if self.train_task_limit < 0:
             raise ConfigError(f"train_task_limit must be >= 0 (0: all training tasks), got {self.train_task_limit}")
         from pbomac.algos.registry import get_algo
@@ -171,7 +181,7 @@ def load_config_file(path: str | Path) -> dict:
 SECTIONS = {"pbomac": PBOMACConfig, "focal": FocalConfig, "certificate": CertificateConfig}  # nested sections; each field gets a flag
 _FLAG_FIELDS = {  # TrainConfig fields that get a flag; every section field gets one too
     "algo", "env", "data", "steps", "seed", "steps_per_call", "eval_every", "adapt", "eval_train_tasks",
-    "random_episodes", "train_task_limit", "test_tasks",
+    "random_episodes", "train_task_limit", "validation_tasks", "test_tasks",
 }
 
 

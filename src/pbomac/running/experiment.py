@@ -13,7 +13,11 @@ Spec format (``configs/experiments/*.json``)::
       "algos": ["pbomac", "mt-td3bc"],                 # algorithm ids (pbomac.algos.registry)
       "seeds": [0, 1, 2],
       "vary": {"train_task_limit": [2, 5, 10]},        # optional: grid over extra config fields
-      "overrides": {"steps": 4000}                     # optional: merged into every trial
+      "overrides": {"steps": 4000},                    # optional: merged into every trial
+      "select": {"vary": {"pbomac.lambda_ratio": [1, 8, 64]},   # optional: settings chosen on
+                 "validation_tasks": 3,                # validation tasks (the last K training tasks),
+                 "metric": "meta_test_return",         # never on the meta-test tasks
+                 "seeds": [0], "algos": ["pbomac"]}     # (default: the spec's first seed, every algo)
     }
 
 A trial's config is ``base < benchmark config < overrides < one vary point < {algo, seed,
@@ -21,6 +25,15 @@ data}`` (deep merges, later wins). A vary key is a TrainConfig field or a dotted
 ``pbomac.<field>``; ``algo``, ``seed``, ``env`` and ``data`` come from their own spec entries and
 cannot be varied. Trial ids read ``<algo>/<benchmark>/<key>=<value>/.../seed<S>`` (the key of
 ``train_task_limit`` is written ``tasks``), e.g. ``pbomac/point-robot-wind/tasks=5/seed0``.
+
+With ``select``, each (algorithm in ``select.algos``, benchmark) first runs one validation trial
+per ``select.vary`` point and select seed, with ``validation_tasks = K``: meta-trained without
+the last ``K`` training tasks and meta-tested on them. The point with the best mean ``metric``
+(:data:`METRICS`) is chosen, and the experiment's own trials then meta-train on all training tasks
+with it and meta-test once on the meta-test tasks. Each chosen key is recorded in the trial's
+``certificate.choices`` with the validation tasks it looked at (disjoint from the meta-test
+tasks, so the certificates do not pay for it). Validation trials live under ``trials/select/``;
+``experiment.json`` holds them and the choice under ``selection``.
 
 Relative paths in a spec (``base``, benchmark ``config`` and ``data``) resolve against the
 current working directory, not the spec file's folder: run experiments from the repository root,
@@ -51,7 +64,9 @@ from pbomac.io import read_json_object, write_json
 
 EXPERIMENT_FILE, TRIALS_DIR, LOG_FILE = "experiment.json", "trials", "trial.log"
 SUMMARY_FILE, CONFIG_FILE = "summary.json", "config.json"
-SPEC_KEYS = ("name", "description", "base", "benchmarks", "algos", "seeds", "vary", "overrides")
+SPEC_KEYS = ("name", "description", "base", "benchmarks", "algos", "seeds", "vary", "overrides", "select")
+SELECT_KEYS = ("vary", "validation_tasks", "metric", "seeds", "algos")
+SELECT_DIR = "select"                             # validation trials: trials/select/<algo>/<benchmark>/...
 BENCHMARK_KEYS = ("id", "config", "data")
 FIXED_KEYS = ("algo", "seed", "env", "data")      # set by their own spec entries, never varied
 VARY_LABELS = {"train_task_limit": "tasks"}       # short names of vary keys in trial ids
@@ -233,7 +248,60 @@ def validate_spec(spec: dict) -> dict:
     if not isinstance(base, (dict, str)):
         _fail("base", f"expected a config object or a path to a config file, got {base!r}")
     vary = _validate_vary(spec.get("vary"))
-    return {**spec, "description": spec.get("description", ""), "base": base, "overrides": overrides, "vary": vary}
+    select = _validate_select(spec.get("select"), vary, algos, seeds)
+    return {**spec, "description": spec.get("description", ""), "base": base, "overrides": overrides, "vary": vary,
+            "select": select}
+
+
+def _normalised(summary: dict):
+    """``(meta-test - random) / (behaviour - random)`` of one run (random 0, data 1)."""
+    test, data, rand = (summary.get(k, {}).get("return_mean") for k in ("meta_test", "behaviour", "random"))
+    if None in (test, data, rand) or not data - rand:
+        return None
+    return (test - rand) / (data - rand)
+
+
+def _max_per_task_bound(summary: dict):
+    values = [r["value"] for r in (summary.get("bound") or {}).get("per_task", []) if "value" in r]
+    return max(values) if values else None
+
+
+METRICS = {  # name: (sense, value of a validation run's summary.json)
+    "meta_test_return": ("max", lambda s: s.get("meta_test", {}).get("return_mean")),
+    "normalised_return": ("max", _normalised),
+    "per_task_bound": ("min", _max_per_task_bound),
+}
+
+
+def _validate_select(select, vary: dict, algos: list, seeds: list) -> dict | None:
+    """The ``select`` block with its defaults (``None`` when the spec has none)."""
+    if select is None:
+        return None
+    if not isinstance(select, dict):
+        _fail("select", f"expected an object with {', '.join(SELECT_KEYS)}, got {select!r}")
+    unknown = sorted(set(select) - set(SELECT_KEYS))
+    if unknown:
+        _fail("select", f"unknown key(s) {', '.join(unknown)}; known: {', '.join(SELECT_KEYS)}")
+    grid = _validate_vary(select.get("vary"), "select.vary")
+    if not grid:
+        _fail("select.vary", "expected a non-empty grid {field: [values]} to choose from")
+    both = sorted(set(grid) & set(vary))
+    if both:
+        _fail("select.vary", f"{', '.join(both)} cannot be both varied and selected")
+    k = select.get("validation_tasks")
+    if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+        _fail("select.validation_tasks", f"expected an integer >= 1 (the last K training tasks), got {k!r}")
+    metric = select.get("metric", "meta_test_return")
+    if metric not in METRICS:
+        _fail("select.metric", f"unknown metric {metric!r}; known: {', '.join(METRICS)}")
+    sel_seeds = select.get("seeds", seeds[:1])
+    if (not isinstance(sel_seeds, list) or not sel_seeds or len(set(sel_seeds)) != len(sel_seeds)
+            or not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in sel_seeds)):
+        _fail("select.seeds", f"expected a non-empty list of distinct integers >= 0, got {sel_seeds!r}")
+    sel_algos = select.get("algos", list(algos))
+    if not isinstance(sel_algos, list) or not sel_algos or not set(sel_algos) <= set(algos):
+        _fail("select.algos", f"expected a non-empty list of the spec's algos {algos}, got {sel_algos!r}")
+    return {"vary": grid, "validation_tasks": k, "metric": metric, "seeds": sel_seeds, "algos": sel_algos}
 
 
 # --------------------------------------------------------------------------------------------
@@ -261,50 +329,171 @@ def _check_trial(tid: str, cfg: dict) -> dict:
     try:
         tc = config_from_json(cfg)
         family = get_family(tc.env, **tc.env_options)
-        limit = getattr(tc, "train_task_limit", 0)
-        if limit > len(family.train_tasks):
-            raise ConfigError(f"train_task_limit={limit} exceeds the {len(family.train_tasks)} "
-                              f"meta-training tasks of {tc.env}")
+        from pbomac.running.setup import run_tasks
+
+        run_tasks(tc, family)
     except ConfigError as exc:
         raise ConfigError(f"experiment trial {tid}: {exc}") from None
     return to_dict(tc)
 
 
-def expand_spec(spec: str | os.PathLike | dict, data_fn: Callable[[str], str] | None = None,
-                check_paths: bool = True) -> list[dict]:
-    """The spec's trials, each ``{"id", "algo", "benchmark", "seed", "vary", "config"}``, with
-    every config validated (``config`` is the resolved TrainConfig as a JSON dict).
-
-    ``data_fn`` replaces :func:`default_data` for benchmarks with ``"data": ""``;
-    ``check_paths=False`` skips the check that every dataset exists."""
+def _benchmarks(spec: dict, data_fn, check_paths: bool):
+    """``(benchmark entry, its config without trial keys, its dataset path)`` for each benchmark."""
     from pbomac.running.config import merge
 
-    spec = validate_spec(load_spec(spec))
-    data_fn = data_fn or default_data
-    has_algo = "algo" in _train_fields()
     base = _config_part(spec["base"], "base") if spec["base"] else {}
-    vary = spec["vary"]
-    grid = [dict(zip(vary, point)) for point in itertools.product(*vary.values())]
+    for i, bench in enumerate(spec["benchmarks"]):
+        where = f"benchmarks[{i}]"
+        bench_cfg = _config_part(bench["config"], f"{where}.config") if "config" in bench else {}
+        common = merge(merge(base, bench_cfg), spec["overrides"])
+        yield bench, common, _resolve_data(bench, common, where, data_fn, check_paths)
+
+
+def _grid(vary: dict) -> list[dict]:
+    return [dict(zip(vary, point)) for point in itertools.product(*vary.values())]
+
+
+def _apply(cfg: dict, point: dict) -> dict:
+    from pbomac.running.config import merge
+
+    for key, value in point.items():
+        cfg = merge(cfg, _nested(key, value))
+    return cfg
+
+
+def _labels(point: dict) -> list[str]:
+    return [f"{VARY_LABELS.get(k, k.split('.')[-1])}={_label_value(v)}" for k, v in point.items()]
+
+
+def _trials(spec: dict, data_fn, check_paths: bool, prefix: tuple, grid: list[dict], seeds: list, algos: list,
+            extra: Callable[[str, str, dict], "dict | None"]) -> list[dict]:
+    """Trials ``prefix/<algo>/<benchmark>/<point>/seed<S>``; ``extra(algo, benchmark, cfg)`` gives the
+    config a trial starts from (``None``: the pair has no trials yet)."""
+    from pbomac.running.config import merge
+
+    has_algo = "algo" in _train_fields()
     trials, ids = [], set()
-    for algo in spec["algos"]:
-        for i, bench in enumerate(spec["benchmarks"]):
-            where = f"benchmarks[{i}]"
-            bench_cfg = _config_part(bench["config"], f"{where}.config") if "config" in bench else {}
-            common = merge(merge(base, bench_cfg), spec["overrides"])
-            data = _resolve_data(bench, common, where, data_fn, check_paths)
+    benches = list(_benchmarks(spec, data_fn, check_paths))
+    for algo in algos:
+        for bench, common, data in benches:
+            start = extra(algo, bench["id"], common)
+            if start is None:
+                continue
             for point in grid:
-                cfg = common
-                for key, value in point.items():
-                    cfg = merge(cfg, _nested(key, value))
-                parts = [f"{VARY_LABELS.get(k, k.split('.')[-1])}={_label_value(v)}" for k, v in point.items()]
-                for seed in spec["seeds"]:
-                    tid = "/".join([algo, bench["id"], *parts, f"seed{seed}"])
+                cfg = _apply(start, point)
+                for seed in seeds:
+                    tid = "/".join([*prefix, algo, bench["id"], *_labels(point), f"seed{seed}"])
                     trial_cfg = merge(cfg, {"seed": seed, "data": data, **({"algo": algo} if has_algo else {})})
                     if tid in ids:
                         raise ConfigError(f"experiment spec: two trials share the id {tid!r}")
                     ids.add(tid)
                     trials.append({"id": tid, "algo": algo, "benchmark": bench["id"], "seed": seed,
                                    "vary": dict(point), "config": _check_trial(tid, trial_cfg)})
+    return trials
+
+
+def expand_selection(spec: str | os.PathLike | dict, data_fn: Callable[[str], str] | None = None,
+                     check_paths: bool = True) -> list[dict]:
+    """The validation trials of the spec's ``select`` block (none without one): every grid point
+    and select seed of each selected (algorithm, benchmark), with ``validation_tasks = K``."""
+    spec = validate_spec(load_spec(spec))
+    select = spec["select"]
+    if not select:
+        return []
+
+    def start(algo, bench, cfg):
+        from pbomac.running.config import merge
+
+        return merge(cfg, {"validation_tasks": select["validation_tasks"], "test_tasks": "", "test_data": ""})
+
+    return _trials(spec, data_fn or default_data, check_paths, (SELECT_DIR,), _grid(select["vary"]),
+                   select["seeds"], select["algos"], start)
+
+
+def choose(spec: dict, records: list[dict], exp_dir: str | os.PathLike) -> dict | None:
+    """The selection from the finished validation trials ``records``: per selected (algorithm,
+    benchmark), each grid point's mean ``metric`` over its seeds and the best point (``chosen``,
+    ``None`` until every point has all its seeds)."""
+    spec = validate_spec(load_spec(spec))
+    select = spec["select"]
+    if not select:
+        return None
+    sense, value_of = METRICS[select["metric"]]
+    grid = _grid(select["vary"])
+    groups = []
+    for algo in select["algos"]:
+        for bench in (b["id"] for b in spec["benchmarks"]):
+            scores, tasks = [], None
+            for point in grid:
+                recs = [r for r in records if r["algo"] == algo and r["benchmark"] == bench and r["vary"] == point]
+                values, missing = [], []
+                for r in recs:
+                    summary = _summary(Path(exp_dir) / r["dir"])
+                    value = value_of(summary) if summary else None
+                    if value is None:
+                        missing.append(r["id"])
+                    else:
+                        values.append(float(value))
+                        tasks = summary.get("meta_test", {}).get("tasks", tasks)
+                scores.append({"point": point, "mean": sum(values) / len(values) if values else None,
+                               "seeds": len(values), "missing": missing})
+            complete = all(not sc["missing"] and sc["seeds"] for sc in scores)
+            pick = min if sense == "min" else max
+            best = pick(scores, key=lambda sc: sc["mean"]) if complete else None  # ties: the first in grid order
+            groups.append({"algo": algo, "benchmark": bench, "grid": select["vary"],
+                           "chosen": dict(best["point"]) if best else None,
+                           "validation_task_ids": list(tasks or []), "scores": scores})
+    return {"metric": select["metric"], "sense": sense, "validation_tasks": select["validation_tasks"],
+            "seeds": select["seeds"], "groups": groups}
+
+
+def _summary(run: Path) -> dict | None:
+    try:
+        return json.loads((run / SUMMARY_FILE).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _with_choice(cfg: dict, group: dict, metric: str) -> dict:
+    """``cfg`` with the chosen point, and each chosen key in ``certificate.choices`` (replacing a
+    preset's entry of the same name) with the validation tasks it was chosen on."""
+    from pbomac.running.config import merge
+
+    names = {k.split(".")[-1] for k in group["chosen"]}
+    old = [c for c in cfg.get("certificate", {}).get("choices", []) if c.get("name") not in names]
+    ids = group["validation_task_ids"]
+    new = [{"name": k.split(".")[-1], "candidates": len(values), "tasks": list(ids),
+            "chosen_on": f"validation tasks {ids} by {metric} (experiment select)"}
+           for k, values in group["grid"].items()]
+    return merge(_apply(cfg, group["chosen"]), {"certificate": {"choices": old + new}})
+
+
+def expand_spec(spec: str | os.PathLike | dict, data_fn: Callable[[str], str] | None = None,
+                check_paths: bool = True, selection: dict | None = None) -> list[dict]:
+    """The spec's trials, each ``{"id", "algo", "benchmark", "seed", "vary", "config"}`` (plus
+    ``"selected"`` where a setting was chosen), with every config validated (``config`` is the
+    resolved TrainConfig as a JSON dict).
+
+    With a ``select`` block, the trials of a selected (algorithm, benchmark) exist only once
+    ``selection`` (:func:`choose`) has chosen its point. ``data_fn`` replaces :func:`default_data`
+    for benchmarks with ``"data": ""``; ``check_paths=False`` skips the check that every dataset
+    exists."""
+    spec = validate_spec(load_spec(spec))
+    select = spec["select"]
+    chosen = {(g["algo"], g["benchmark"]): g for g in (selection or {}).get("groups", []) if g["chosen"]}
+
+    def start(algo, bench, cfg):
+        if not select or algo not in select["algos"]:
+            return cfg
+        group = chosen.get((algo, bench))
+        return _with_choice(cfg, group, select["metric"]) if group else None
+
+    trials = _trials(spec, data_fn or default_data, check_paths, (), _grid(spec["vary"]), spec["seeds"],
+                     spec["algos"], start)
+    for t in trials:
+        group = chosen.get((t["algo"], t["benchmark"]))
+        if group:
+            t["selected"] = dict(group["chosen"])
     return trials
 
 
@@ -378,16 +567,21 @@ def _finished_conflict(run: Path, config: dict) -> str | None:
 
 
 class _Book:
-    """The trial records and ``experiment.json``, rewritten atomically after every change."""
+    """The trial records and ``experiment.json``, rewritten atomically after every change: the
+    experiment's trials, and under ``selection`` the validation trials and the choice."""
 
     def __init__(self, exp_dir: Path, spec: dict, records: list[dict]):
         self.exp_dir, self.spec, self.records = exp_dir, spec, records
+        self.select_records: list[dict] = []
+        self.selection: dict | None = None
 
     def write(self) -> None:
         counts = {s: sum(r["status"] == s for r in self.records) for s in STATUSES}
-        write_json(self.exp_dir / EXPERIMENT_FILE, {
-            "name": self.spec["name"], "spec": self.spec, "updated": time.strftime("%Y-%m-%dT%H:%M:%S"),
-            "counts": {k: v for k, v in counts.items() if v}, "trials": self.records})
+        record = {"name": self.spec["name"], "spec": self.spec, "updated": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                  "counts": {k: v for k, v in counts.items() if v}, "trials": self.records}
+        if self.select_records:
+            record["selection"] = {**(self.selection or {}), "trials": self.select_records}
+        write_json(self.exp_dir / EXPERIMENT_FILE, record)
 
     def finish(self, record: dict, result: dict) -> None:
         record["seconds"] = result.get("seconds")
@@ -436,28 +630,8 @@ def _init_ray(address: str | None, num_cpus: int | None, cpus_per_trial: float, 
     return ray, True
 
 
-def run_experiment(spec: str | os.PathLike | dict, out_root: str | os.PathLike, address: str | None = None,
-                   num_cpus: int | None = None, cpus_per_trial: float = 1, trial_fn: TrialFn | None = None,
-                   progress: bool = True, ray_mode: bool = True, data_fn: Callable[[str], str] | None = None,
-                   aggregate: bool = True) -> list[dict]:
-    """Run every unfinished trial of ``spec`` into ``out_root/NAME/trials/<id>/``; returns the
-    trial records (``status``: ``"done"``, ``"skipped"`` (finished before: not submitted) or
-    ``"failed"`` (with ``error``)).
-
-    Trials run as Ray tasks (``num_cpus=cpus_per_trial`` each) on a local Ray instance with
-    ``num_cpus`` CPUs (default: all), on the cluster at ``address``, or on an already
-    initialised Ray; ``ray_mode=False`` runs them one after the other in this process.
-    ``trial_fn(config_dict, run_dir) -> summary`` defaults to :func:`run_trial`; it must be
-    picklable for Ray. A failed trial does not stop the others; check :func:`failed`.
-    Finally the experiment is aggregated (:func:`pbomac.running.aggregate.aggregate_experiment`).
-    """
-    raw = load_spec(spec)
-    trials = expand_spec(raw, data_fn=data_fn)
-    if not cpus_per_trial or cpus_per_trial <= 0:
-        raise ConfigError(f"cpus_per_trial must be > 0, got {cpus_per_trial}")
-    trial_fn = trial_fn or run_trial
-    exp_dir = Path(out_root).resolve() / raw["name"]
-    exp_dir.mkdir(parents=True, exist_ok=True)
+def _records(trials: list[dict], exp_dir: Path) -> list[dict]:
+    """Records of ``trials``: ``pending``, or ``skipped`` (finished before with the same config)."""
     records = []
     for t in trials:
         run = trial_dir(exp_dir, t["id"])
@@ -466,18 +640,22 @@ def run_experiment(spec: str | os.PathLike | dict, out_root: str | os.PathLike, 
             conflict = _finished_conflict(run, t["config"])
             rec.update(status="failed" if conflict else "skipped", error=conflict)
         records.append(rec)
-    book = _Book(exp_dir, {k: v for k, v in raw.items()}, records)
-    book.write()
+    return records
+
+
+def _run_records(book: _Book, records: list[dict], what: str, exp_dir: Path, trial_fn: TrialFn, run_opts: dict,
+                 progress: bool) -> None:
+    """Run the pending ``records`` (Ray or in-process), rewriting ``experiment.json`` as they end."""
     todo = [r for r in records if r["status"] == "pending"]
     skipped = sum(r["status"] == "skipped" for r in records)
-    _say(progress, f"experiment {raw['name']}: {len(records)} trials, {skipped} finished before, "
-                   f"{len(todo)} to run -> {exp_dir}")
+    _say(progress, f"{what}: {len(records)} trials, {skipped} finished before, {len(todo)} to run -> {exp_dir}")
     for r in records:
         if r["status"] == "failed":
             _say(progress, f"FAILED  {r['id']}: {r['error']}")
     try:
-        if todo and ray_mode:
-            _run_ray(book, todo, exp_dir, trial_fn, address, num_cpus, cpus_per_trial, progress)
+        if todo and run_opts["ray_mode"]:
+            _run_ray(book, todo, exp_dir, trial_fn, run_opts["address"], run_opts["num_cpus"],
+                     run_opts["cpus_per_trial"], progress)
         else:
             for k, rec in enumerate(todo, 1):
                 _say(progress, f"[{k}/{len(todo)}] running {rec['id']}")
@@ -488,6 +666,46 @@ def run_experiment(spec: str | os.PathLike | dict, out_root: str | os.PathLike, 
             if rec["status"] == "pending":
                 rec["status"] = "interrupted"
         book.write()
+
+
+def run_experiment(spec: str | os.PathLike | dict, out_root: str | os.PathLike, address: str | None = None,
+                   num_cpus: int | None = None, cpus_per_trial: float = 1, trial_fn: TrialFn | None = None,
+                   progress: bool = True, ray_mode: bool = True, data_fn: Callable[[str], str] | None = None,
+                   aggregate: bool = True) -> list[dict]:
+    """Run every unfinished trial of ``spec`` into ``out_root/NAME/trials/<id>/``; returns the
+    trial records (``status``: ``"done"``, ``"skipped"`` (finished before: not submitted) or
+    ``"failed"`` (with ``error``)); with a ``select`` block the validation trials come first
+    (and their records too), then the trials of the chosen settings.
+
+    Trials run as Ray tasks (``num_cpus=cpus_per_trial`` each) on a local Ray instance with
+    ``num_cpus`` CPUs (default: all), on the cluster at ``address``, or on an already
+    initialised Ray; ``ray_mode=False`` runs them one after the other in this process.
+    ``trial_fn(config_dict, run_dir) -> summary`` defaults to :func:`run_trial`; it must be
+    picklable for Ray. A failed trial does not stop the others; check :func:`failed`.
+    Finally the experiment is aggregated (:func:`pbomac.running.aggregate.aggregate_experiment`).
+    """
+    raw = load_spec(spec)
+    if not cpus_per_trial or cpus_per_trial <= 0:
+        raise ConfigError(f"cpus_per_trial must be > 0, got {cpus_per_trial}")
+    trial_fn = trial_fn or run_trial
+    run_opts = {"ray_mode": ray_mode, "address": address, "num_cpus": num_cpus, "cpus_per_trial": cpus_per_trial}
+    exp_dir = Path(out_root).resolve() / raw["name"]
+    validation = expand_selection(raw, data_fn=data_fn)
+    expand_spec(raw, data_fn=data_fn)  # every unselected trial's config is checked before anything runs
+    exp_dir.mkdir(parents=True, exist_ok=True)
+    book = _Book(exp_dir, dict(raw), [])
+    if validation:
+        book.select_records = _records(validation, exp_dir)
+        book.write()
+        _run_records(book, book.select_records, f"experiment {raw['name']}, validation (select)", exp_dir,
+                     trial_fn, run_opts, progress)
+        book.selection = choose(raw, book.select_records, exp_dir)
+        for g in book.selection["groups"]:
+            _say(progress, f"selected for {g['algo']} on {g['benchmark']}: "
+                           f"{g['chosen'] if g['chosen'] else 'nothing yet (validation trials unfinished)'}")
+    book.records = _records(expand_spec(raw, data_fn=data_fn, selection=book.selection), exp_dir)
+    book.write()
+    _run_records(book, book.records, f"experiment {raw['name']}", exp_dir, trial_fn, run_opts, progress)
     if aggregate:
         from pbomac.running.aggregate import aggregate_experiment
 
@@ -496,7 +714,10 @@ def run_experiment(spec: str | os.PathLike | dict, out_root: str | os.PathLike, 
             _say(progress, f"aggregated {result['finished']} finished trials: {', '.join(result['files'])}")
         except PbomacError as exc:
             _say(progress, f"aggregation skipped: {exc}")
-    return records
+    unchosen = [g for g in (book.selection or {}).get("groups", []) if not g["chosen"]]
+    return book.select_records + book.records + [
+        {"id": f"{g['algo']}/{g['benchmark']}", "status": "failed", "algo": g["algo"], "benchmark": g["benchmark"],
+         "error": "no setting chosen: its validation trials did not all finish"} for g in unchosen]
 
 
 def _run_ray(book: _Book, todo: list[dict], exp_dir: Path, trial_fn: TrialFn, address, num_cpus,

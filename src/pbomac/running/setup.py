@@ -161,12 +161,23 @@ def parse_tasks(spec: str, n_tasks: int) -> tuple[int, ...]:
 
 
 def run_tasks(cfg: TrainConfig, family: TaskFamily) -> tuple[tuple[int, ...], tuple[int, ...]]:
-    """``(meta-training tasks, meta-test tasks)`` of a run."""
+    """``(meta-training tasks, meta-test tasks)`` of a run. With ``validation_tasks = K`` the last
+    ``K`` of the family's training tasks are the meta-test tasks and are never meta-trained on;
+    ``train_task_limit`` then counts among the remaining ones."""
     train = family.train_tasks
+    held = cfg.validation_tasks
+    if held:
+        if held >= len(train):
+            raise ConfigError(f"validation_tasks={held} leaves none of the {len(train)} training tasks of "
+                              f"{cfg.env} to meta-train on")
+        train, validation = train[:-held], train[-held:]
     limit = cfg.train_task_limit
     if limit > len(train):
-        raise ConfigError(f"train_task_limit={limit} exceeds the {len(train)} training tasks of {cfg.env}")
+        raise ConfigError(f"train_task_limit={limit} exceeds the {len(train)} training tasks of {cfg.env}"
+                          + (f" left after {held} validation tasks" if held else ""))
     train = train[:limit] if limit else train
+    if held:
+        return train, validation
     if cfg.test_tasks:
         test = parse_tasks(cfg.test_tasks, family.n_tasks)
         overlap = sorted(set(test) & set(train))

@@ -178,6 +178,16 @@ def train(cfg: TrainConfig, out: str | Path, progress: bool = True, setup: Setup
     return summary
 
 
+def protocol(setup) -> str:
+    """How a run's meta-test tasks relate to its meta-training tasks (summary.json's ``protocol``)."""
+    if setup.cfg.validation_tasks:
+        return (f"validation: meta-test tasks {list(setup.test_tasks)} are the last {setup.cfg.validation_tasks} "
+                f"training tasks, held out of meta-training; for choosing settings, not for reporting")
+    if setup.family.test_on_train:
+        return "meta-test tasks = meta-train tasks (the paper's protocol for this benchmark)"
+    return "meta-test tasks disjoint from meta-train tasks"
+
+
 def _block(rollouts, tasks) -> dict:
     returns = rollouts.returns
     block = {"return_mean": _mean(returns), "return_std": float(np.std(returns)),
@@ -204,10 +214,10 @@ def summarize(setup: Setup, state, throughput: dict, adapt: str | None = None,
     summary = {
         "env": cfg.env, "seed": cfg.seed, "steps": int(state.step), "algo": cfg.algo,
         "data": cfg.data,
-        "protocol": ("meta-test tasks = meta-train tasks (the paper's protocol for this benchmark)"
-                     if fam.test_on_train else "meta-test tasks disjoint from meta-train tasks"),
+        "protocol": protocol(setup),
         "meta_test": {**_block(test.rollouts, setup.test_tasks), "adapt": adapt or cfg.adapt,
-                      "adapt_steps": cfg.pbomac.snap_iter_nums},
+                      "adapt_steps": cfg.pbomac.snap_iter_nums,
+                      "role": "validation" if cfg.validation_tasks else "test"},
     }
     if "meta_train" in ev:
         summary["meta_train"] = _block(ev["meta_train"], setup.train_tasks)
