@@ -187,6 +187,27 @@ def test_select_by_the_certificate_minimises_it(tmp_path, monkeypatch):
     assert exp["selection"]["groups"][0]["chosen"] == {"pbomac.lambda_ratio": 64}
 
 
+def test_select_blocks_choose_per_benchmark_and_algorithm(tmp_path, monkeypatch):
+    """Two blocks: lambda_ratio for pbomac, snap_iter_nums for mt-td3bc, each on its own grid."""
+    monkeypatch.setattr(ex, "_resolve_data", lambda bench, cfg, where, data_fn, check: "/d")
+    spec = select_spec()
+    spec["select"] = [spec["select"], {"vary": {"pbomac.snap_iter_nums": [5, 50]}, "validation_tasks": 2,
+                                       "algos": ["mt-td3bc"], "metric": "per_task_bound"}]
+    run_select(tmp_path, spec)
+    exp = json.loads((tmp_path / "sel" / "experiment.json").read_text())
+    groups = {g["algo"]: g for g in exp["selection"]["groups"]}
+    assert groups["pbomac"]["chosen"] == {"pbomac.lambda_ratio": 8}
+    assert groups["mt-td3bc"]["chosen"] == {"pbomac.snap_iter_nums": 5}  # ties: the first grid point
+    assert groups["mt-td3bc"]["validation_tasks"] == 2 and len(groups["mt-td3bc"]["validation_task_ids"]) == 2
+    assert len(exp["selection"]["trials"]) == 6 + 2
+    mt = [t for t in exp["trials"] if t["algo"] == "mt-td3bc"]
+    assert all(t["config"]["pbomac"]["snap_iter_nums"] == 5 for t in mt)
+    # only one benchmark of a spec: the same trials, the blocks cut to it
+    only = ex.only_benchmarks(spec, ["prw"])
+    assert [t["id"] for t in ex.expand_selection(only, check_paths=False)] == [
+        t["id"] for t in ex.expand_selection(spec, check_paths=False)]
+
+
 def test_select_resumes_and_waits_for_unfinished_validation(tmp_path, monkeypatch):
     monkeypatch.setattr(ex, "_resolve_data", lambda bench, cfg, where, data_fn, check: "/d")
     calls = []
@@ -220,6 +241,8 @@ def test_select_resumes_and_waits_for_unfinished_validation(tmp_path, monkeypatc
     ({"vary": {"pbomac.lambda_ratio": [1, 8]}, "validation_tasks": 3, "algos": ["focal"]}, "select.algos"),
     ({"vary": {"pbomac.lambda_ratio": [1, 8]}, "validation_tasks": 3, "grid": 1}, "unknown key"),
     ({"vary": {"seed": [1, 2]}, "validation_tasks": 3}, "cannot be varied"),
+    ([{"vary": {"pbomac.lambda_ratio": [1, 8]}, "validation_tasks": 3},
+      {"vary": {"pbomac.alpha": [0.1, 2.5]}, "validation_tasks": 3, "algos": ["pbomac"]}], "already chosen"),
 ])
 def test_bad_select_blocks_are_one_line_errors(select, match):
     spec = {**select_spec(), "select": select}

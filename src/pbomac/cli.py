@@ -261,7 +261,7 @@ def _spec_path(name: str) -> Path:
 
 def cmd_experiment(args) -> int:
     from pbomac.running.aggregate import aggregate_experiment
-    from pbomac.running.experiment import failed, load_spec, run_experiment
+    from pbomac.running.experiment import failed, load_spec, only_benchmarks, run_experiment
 
     spec = _spec_path(args.name)
     if not spec.exists():
@@ -270,6 +270,8 @@ def cmd_experiment(args) -> int:
         result = aggregate_experiment(Path(args.out) / load_spec(spec)["name"])
         print(f"aggregated {result['finished']} finished trials: {', '.join(result['files'])}")
         return 0
+    if args.benchmarks:
+        spec = only_benchmarks(load_spec(spec), [b.strip() for b in args.benchmarks.split(",") if b.strip()])
     records = run_experiment(spec, args.out, address=args.address, num_cpus=args.num_cpus,
                              cpus_per_trial=args.cpus_per_trial, ray_mode=not args.local,
                              progress=not args.no_progress)
@@ -391,6 +393,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cpus-per-trial", type=float, default=1, help="CPUs Ray reserves per trial")
     p.add_argument("--local", action="store_true", help="run trials one by one in this process, without Ray")
     p.add_argument("--aggregate-only", action="store_true", help="only aggregate the finished trials")
+    p.add_argument("--benchmarks", default="", metavar="ID,...",
+                   help="run only these benchmarks of the spec (a later full run skips what they finished)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(fn=cmd_experiment)
 

@@ -9,7 +9,8 @@ Spec format (``configs/experiments/*.json``)::
       "base": {...} | "configs/x.json",                # optional: defaults under every benchmark
       "benchmarks": [{"id": "point-robot-wind",        # label in trial ids, tables and figures
                       "config": "configs/point-robot-wind.json",   # preset path or config dict
-                      "data": ""}],                    # dataset path; "" = default_data(env)
+                      "data": "",                      # dataset path; "" = default_data(env)
+                      "overrides": {"steps": 20000}}], # optional: this benchmark's own overrides
       "algos": ["pbomac", "mt-td3bc"],                 # algorithm ids (pbomac.algos.registry)
       "seeds": [0, 1, 2],
       "vary": {"train_task_limit": [2, 5, 10]},        # optional: grid over extra config fields
@@ -17,16 +18,18 @@ Spec format (``configs/experiments/*.json``)::
       "select": {"vary": {"pbomac.lambda_ratio": [1, 8, 64]},   # optional: settings chosen on
                  "validation_tasks": 3,                # validation tasks (the last K training tasks),
                  "metric": "meta_test_return",         # never on the meta-test tasks
-                 "seeds": [0], "algos": ["pbomac"]}     # (default: the spec's first seed, every algo)
+                 "seeds": [0], "algos": ["pbomac"],    # (default: the spec's first seed, every algo
+                 "benchmarks": ["point-robot-wind"]}   #  and benchmark); or a list of such blocks
     }
 
-A trial's config is ``base < benchmark config < overrides < one vary point < {algo, seed,
-data}`` (deep merges, later wins). A vary key is a TrainConfig field or a dotted
+A trial's config is ``base < benchmark config < overrides < benchmark overrides < one vary
+point < {algo, seed, data}`` (deep merges, later wins). A vary key is a TrainConfig field or a dotted
 ``pbomac.<field>``; ``algo``, ``seed``, ``env`` and ``data`` come from their own spec entries and
 cannot be varied. Trial ids read ``<algo>/<benchmark>/<key>=<value>/.../seed<S>`` (the key of
 ``train_task_limit`` is written ``tasks``), e.g. ``pbomac/point-robot-wind/tasks=5/seed0``.
 
-With ``select``, each (algorithm in ``select.algos``, benchmark) first runs one validation trial
+With ``select``, each (algorithm in ``select.algos``, benchmark in ``select.benchmarks``; each pair
+in one block at most) first runs one validation trial
 per ``select.vary`` point and select seed, with ``validation_tasks = K``: meta-trained without
 the last ``K`` training tasks and meta-tested on them. The point with the best mean ``metric``
 (:data:`METRICS`) is chosen, and the experiment's own trials then meta-train on all training tasks
@@ -65,9 +68,9 @@ from pbomac.io import read_json_object, write_json
 EXPERIMENT_FILE, TRIALS_DIR, LOG_FILE = "experiment.json", "trials", "trial.log"
 SUMMARY_FILE, CONFIG_FILE = "summary.json", "config.json"
 SPEC_KEYS = ("name", "description", "base", "benchmarks", "algos", "seeds", "vary", "overrides", "select")
-SELECT_KEYS = ("vary", "validation_tasks", "metric", "seeds", "algos")
+SELECT_KEYS = ("vary", "validation_tasks", "metric", "seeds", "algos", "benchmarks")
 SELECT_DIR = "select"                             # validation trials: trials/select/<algo>/<benchmark>/...
-BENCHMARK_KEYS = ("id", "config", "data")
+BENCHMARK_KEYS = ("id", "config", "data", "overrides")
 FIXED_KEYS = ("algo", "seed", "env", "data")      # set by their own spec entries, never varied
 VARY_LABELS = {"train_task_limit": "tasks"}       # short names of vary keys in trial ids
 STATUSES = ("pending", "done", "skipped", "failed", "interrupted")
@@ -180,6 +183,28 @@ def _validate_vary(vary, where: str = "vary") -> dict[str, list]:
     return out
 
 
+def only_benchmarks(spec: dict, ids: list[str]) -> dict:
+    """``spec`` restricted to the benchmarks ``ids`` (same trial ids and configs, so a later run of
+    the whole spec skips what this one finished)."""
+    known = [b.get("id") for b in spec.get("benchmarks", []) if isinstance(b, dict)]
+    unknown = [i for i in ids if i not in known]
+    if unknown:
+        raise ConfigError(f"no benchmark(s) {', '.join(unknown)} in experiment {spec.get('name')!r}; "
+                          f"it has {', '.join(map(str, known))}")
+    out = {**spec, "benchmarks": [b for b in spec["benchmarks"] if b.get("id") in ids]}
+    if "select" in spec:
+        blocks = spec["select"] if isinstance(spec["select"], list) else [spec["select"]]
+        kept = []
+        for block in blocks:
+            if isinstance(block, dict) and isinstance(block.get("benchmarks"), list):
+                block = {**block, "benchmarks": [b for b in block["benchmarks"] if b in ids]}
+                if not block["benchmarks"]:
+                    continue
+            kept.append(block)
+        out["select"] = kept
+    return out
+
+
 def validate_spec(spec: dict) -> dict:
     """Check the spec's shape (not yet the trial configs); returns it with defaults filled in."""
     if not isinstance(spec, dict):
@@ -214,6 +239,8 @@ def validate_spec(spec: dict) -> dict:
             _fail(f"{w}.config", f"expected a config object or a path, got {b['config']!r}")
         if not isinstance(b.get("data", ""), str):
             _fail(f"{w}.data", f"expected a dataset path or \"\", got {b['data']!r}")
+        if not isinstance(b.get("overrides", {}), dict) or {"algo", "seed"} & set(b.get("overrides", {})):
+            _fail(f"{w}.overrides", f"expected a config object without algo or seed, got {b['overrides']!r}")
 
     algos = spec.get("algos")
     if not isinstance(algos, list) or not algos or not all(isinstance(a, str) and a for a in algos):
@@ -248,7 +275,7 @@ def validate_spec(spec: dict) -> dict:
     if not isinstance(base, (dict, str)):
         _fail("base", f"expected a config object or a path to a config file, got {base!r}")
     vary = _validate_vary(spec.get("vary"))
-    select = _validate_select(spec.get("select"), vary, algos, seeds)
+    select = _validate_select(spec.get("select"), vary, algos, seeds, [b["id"] for b in benchmarks])
     return {**spec, "description": spec.get("description", ""), "base": base, "overrides": overrides, "vary": vary,
             "select": select}
 
@@ -273,35 +300,54 @@ METRICS = {  # name: (sense, value of a validation run's summary.json)
 }
 
 
-def _validate_select(select, vary: dict, algos: list, seeds: list) -> dict | None:
-    """The ``select`` block with its defaults (``None`` when the spec has none)."""
+def _validate_select(select, vary: dict, algos: list, seeds: list, benchmarks: list) -> list[dict]:
+    """The ``select`` block(s) with their defaults: a list (empty when the spec has none). Each
+    (algorithm, benchmark) pair is chosen by at most one block."""
     if select is None:
-        return None
-    if not isinstance(select, dict):
-        _fail("select", f"expected an object with {', '.join(SELECT_KEYS)}, got {select!r}")
-    unknown = sorted(set(select) - set(SELECT_KEYS))
+        return []
+    blocks = select if isinstance(select, list) else [select]
+    out, owner = [], {}
+    for i, block in enumerate(blocks):
+        w = f"select[{i}]" if isinstance(select, list) else "select"
+        out.append(_validate_block(block, w, vary, algos, seeds, benchmarks))
+        for pair in itertools.product(out[-1]["algos"], out[-1]["benchmarks"]):
+            if pair in owner:
+                _fail(w, f"{pair[0]} on {pair[1]} is already chosen by {owner[pair]}")
+            owner[pair] = w
+    return out
+
+
+def _validate_block(block, w: str, vary: dict, algos: list, seeds: list, benchmarks: list) -> dict:
+    if not isinstance(block, dict):
+        _fail(w, f"expected an object with {', '.join(SELECT_KEYS)}, got {block!r}")
+    unknown = sorted(set(block) - set(SELECT_KEYS))
     if unknown:
-        _fail("select", f"unknown key(s) {', '.join(unknown)}; known: {', '.join(SELECT_KEYS)}")
-    grid = _validate_vary(select.get("vary"), "select.vary")
+        _fail(w, f"unknown key(s) {', '.join(unknown)}; known: {', '.join(SELECT_KEYS)}")
+    grid = _validate_vary(block.get("vary"), f"{w}.vary")
     if not grid:
-        _fail("select.vary", "expected a non-empty grid {field: [values]} to choose from")
+        _fail(f"{w}.vary", "expected a non-empty grid {field: [values]} to choose from")
     both = sorted(set(grid) & set(vary))
     if both:
-        _fail("select.vary", f"{', '.join(both)} cannot be both varied and selected")
-    k = select.get("validation_tasks")
+        _fail(f"{w}.vary", f"{', '.join(both)} cannot be both varied and selected")
+    k = block.get("validation_tasks")
     if isinstance(k, bool) or not isinstance(k, int) or k < 1:
-        _fail("select.validation_tasks", f"expected an integer >= 1 (the last K training tasks), got {k!r}")
-    metric = select.get("metric", "meta_test_return")
+        _fail(f"{w}.validation_tasks", f"expected an integer >= 1 (the last K training tasks), got {k!r}")
+    metric = block.get("metric", "meta_test_return")
     if metric not in METRICS:
-        _fail("select.metric", f"unknown metric {metric!r}; known: {', '.join(METRICS)}")
-    sel_seeds = select.get("seeds", seeds[:1])
+        _fail(f"{w}.metric", f"unknown metric {metric!r}; known: {', '.join(METRICS)}")
+    sel_seeds = block.get("seeds", seeds[:1])
     if (not isinstance(sel_seeds, list) or not sel_seeds or len(set(sel_seeds)) != len(sel_seeds)
             or not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in sel_seeds)):
-        _fail("select.seeds", f"expected a non-empty list of distinct integers >= 0, got {sel_seeds!r}")
-    sel_algos = select.get("algos", list(algos))
+        _fail(f"{w}.seeds", f"expected a non-empty list of distinct integers >= 0, got {sel_seeds!r}")
+    sel_algos = block.get("algos", list(algos))
     if not isinstance(sel_algos, list) or not sel_algos or not set(sel_algos) <= set(algos):
-        _fail("select.algos", f"expected a non-empty list of the spec's algos {algos}, got {sel_algos!r}")
-    return {"vary": grid, "validation_tasks": k, "metric": metric, "seeds": sel_seeds, "algos": sel_algos}
+        _fail(f"{w}.algos", f"expected a non-empty list of the spec's algos {algos}, got {sel_algos!r}")
+    sel_benchmarks = block.get("benchmarks", list(benchmarks))
+    if not isinstance(sel_benchmarks, list) or not sel_benchmarks or not set(sel_benchmarks) <= set(benchmarks):
+        _fail(f"{w}.benchmarks", f"expected a non-empty list of the spec's benchmark ids {benchmarks}, "
+                                 f"got {sel_benchmarks!r}")
+    return {"vary": grid, "validation_tasks": k, "metric": metric, "seeds": sel_seeds, "algos": sel_algos,
+            "benchmarks": sel_benchmarks}
 
 
 # --------------------------------------------------------------------------------------------
@@ -345,7 +391,7 @@ def _benchmarks(spec: dict, data_fn, check_paths: bool):
     for i, bench in enumerate(spec["benchmarks"]):
         where = f"benchmarks[{i}]"
         bench_cfg = _config_part(bench["config"], f"{where}.config") if "config" in bench else {}
-        common = merge(merge(base, bench_cfg), spec["overrides"])
+        common = merge(merge(merge(base, bench_cfg), spec["overrides"]), bench.get("overrides", {}))
         yield bench, common, _resolve_data(bench, common, where, data_fn, check_paths)
 
 
@@ -394,57 +440,61 @@ def _trials(spec: dict, data_fn, check_paths: bool, prefix: tuple, grid: list[di
 
 def expand_selection(spec: str | os.PathLike | dict, data_fn: Callable[[str], str] | None = None,
                      check_paths: bool = True) -> list[dict]:
-    """The validation trials of the spec's ``select`` block (none without one): every grid point
+    """The validation trials of the spec's ``select`` blocks (none without one): every grid point
     and select seed of each selected (algorithm, benchmark), with ``validation_tasks = K``."""
     spec = validate_spec(load_spec(spec))
-    select = spec["select"]
-    if not select:
-        return []
+    trials = []
+    for block in spec["select"]:
+        def start(algo, bench, cfg, block=block):
+            from pbomac.running.config import merge
 
-    def start(algo, bench, cfg):
-        from pbomac.running.config import merge
+            if bench not in block["benchmarks"]:
+                return None
+            return merge(cfg, {"validation_tasks": block["validation_tasks"], "test_tasks": "", "test_data": ""})
 
-        return merge(cfg, {"validation_tasks": select["validation_tasks"], "test_tasks": "", "test_data": ""})
-
-    return _trials(spec, data_fn or default_data, check_paths, (SELECT_DIR,), _grid(select["vary"]),
-                   select["seeds"], select["algos"], start)
+        trials += _trials(spec, data_fn or default_data, check_paths, (SELECT_DIR,), _grid(block["vary"]),
+                          block["seeds"], block["algos"], start)
+    return trials
 
 
 def choose(spec: dict, records: list[dict], exp_dir: str | os.PathLike) -> dict | None:
     """The selection from the finished validation trials ``records``: per selected (algorithm,
     benchmark), each grid point's mean ``metric`` over its seeds and the best point (``chosen``,
-    ``None`` until every point has all its seeds)."""
+    ``None`` until every point has all its seeds). Ties go to the first point in grid order."""
     spec = validate_spec(load_spec(spec))
-    select = spec["select"]
-    if not select:
+    if not spec["select"]:
         return None
-    sense, value_of = METRICS[select["metric"]]
-    grid = _grid(select["vary"])
     groups = []
-    for algo in select["algos"]:
-        for bench in (b["id"] for b in spec["benchmarks"]):
-            scores, tasks = [], None
-            for point in grid:
-                recs = [r for r in records if r["algo"] == algo and r["benchmark"] == bench and r["vary"] == point]
-                values, missing = [], []
-                for r in recs:
-                    summary = _summary(Path(exp_dir) / r["dir"])
-                    value = value_of(summary) if summary else None
-                    if value is None:
-                        missing.append(r["id"])
-                    else:
-                        values.append(float(value))
-                        tasks = summary.get("meta_test", {}).get("tasks", tasks)
-                scores.append({"point": point, "mean": sum(values) / len(values) if values else None,
-                               "seeds": len(values), "missing": missing})
-            complete = all(not sc["missing"] and sc["seeds"] for sc in scores)
-            pick = min if sense == "min" else max
-            best = pick(scores, key=lambda sc: sc["mean"]) if complete else None  # ties: the first in grid order
-            groups.append({"algo": algo, "benchmark": bench, "grid": select["vary"],
-                           "chosen": dict(best["point"]) if best else None,
-                           "validation_task_ids": list(tasks or []), "scores": scores})
-    return {"metric": select["metric"], "sense": sense, "validation_tasks": select["validation_tasks"],
-            "seeds": select["seeds"], "groups": groups}
+    for block in spec["select"]:
+        sense, value_of = METRICS[block["metric"]]
+        for algo in block["algos"]:
+            for bench in (b["id"] for b in spec["benchmarks"] if b["id"] in block["benchmarks"]):
+                scores, tasks = [], None
+                for point in _grid(block["vary"]):
+                    recs = [r for r in records
+                            if r["algo"] == algo and r["benchmark"] == bench and r["vary"] == point]
+                    values, missing = [], []
+                    for r in recs:
+                        summary = _summary(Path(exp_dir) / r["dir"])
+                        value = value_of(summary) if summary else None
+                        if value is None:
+                            missing.append(r["id"])
+                        else:
+                            values.append(float(value))
+                            tasks = summary.get("meta_test", {}).get("tasks", tasks)
+                    scores.append({"point": point, "mean": sum(values) / len(values) if values else None,
+                                   "seeds": len(values), "missing": missing})
+                complete = all(not sc["missing"] and sc["seeds"] for sc in scores)
+                pick = min if sense == "min" else max
+                best = pick(scores, key=lambda sc: sc["mean"]) if complete else None
+                groups.append({"algo": algo, "benchmark": bench, "grid": block["vary"],
+                               "metric": block["metric"], "sense": sense,
+                               "validation_tasks": block["validation_tasks"], "seeds": block["seeds"],
+                               "chosen": dict(best["point"]) if best else None,
+                               "validation_task_ids": list(tasks or []), "scores": scores})
+    first = spec["select"][0]
+    return {"metric": first["metric"], "sense": METRICS[first["metric"]][0],
+            "validation_tasks": first["validation_tasks"], "groups": groups}
 
 
 def _summary(run: Path) -> dict | None:
@@ -479,14 +529,14 @@ def expand_spec(spec: str | os.PathLike | dict, data_fn: Callable[[str], str] | 
     for benchmarks with ``"data": ""``; ``check_paths=False`` skips the check that every dataset
     exists."""
     spec = validate_spec(load_spec(spec))
-    select = spec["select"]
+    selected = {pair for b in spec["select"] for pair in itertools.product(b["algos"], b["benchmarks"])}
     chosen = {(g["algo"], g["benchmark"]): g for g in (selection or {}).get("groups", []) if g["chosen"]}
 
     def start(algo, bench, cfg):
-        if not select or algo not in select["algos"]:
+        if (algo, bench) not in selected:
             return cfg
         group = chosen.get((algo, bench))
-        return _with_choice(cfg, group, select["metric"]) if group else None
+        return _with_choice(cfg, group, group["metric"]) if group else None
 
     trials = _trials(spec, data_fn or default_data, check_paths, (), _grid(spec["vary"]), spec["seeds"],
                      spec["algos"], start)
