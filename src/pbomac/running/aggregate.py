@@ -306,8 +306,9 @@ def selection_markdown(selection: dict | None, groups: list[dict]) -> str:
     sel_groups = selection.get("groups", [])
     metric, sense = selection.get("metric", "meta_test_return"), selection.get("sense", "max")
     lines = []
-    for g in sel_groups:
-        lines += _selection_group_markdown(g, metric, sense, selection.get("validation_tasks"))
+    for g in sel_groups:  # each group may carry its own block's metric
+        lines += _selection_group_markdown(g, g.get("metric", metric), g.get("sense", sense),
+                                           g.get("validation_tasks", selection.get("validation_tasks")))
     tuned = {(g["benchmark"], g["algo"]) for g in sel_groups}
     untuned = [p for p in dict.fromkeys((g["benchmark"], g["algo"]) for g in groups) if p not in tuned]
     if untuned:
