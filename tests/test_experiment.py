@@ -76,8 +76,11 @@ def test_expansion_of_algorithms_and_example_specs(tmp_path):
         trials = ex.expand_spec(path, data_fn=lambda env: f"/data/{env}", check_paths=False)
         counts[path.stem] = len(trials)
         assert all(t["config"]["data"] == f"/data/{t['config']['env']}" for t in trials)
+    # figure3-cpu: 60 trials, of which the 12 of the selected pairs wait for their validation trials
     assert counts == {"figure3-point-robot-wind": 18, "overfitting-point-robot-wind": 27, "figure3-mujoco": 36,
-                      "overfitting-cheetah-vel": 27}
+                      "overfitting-cheetah-vel": 27, "figure3-cpu": 48, "overfitting-cheetah-vel-100": 54}
+    validation = ex.expand_selection(folder / "figure3-cpu.json", data_fn=lambda env: f"/data/{env}", check_paths=False)
+    assert len(validation) == 3 + 6 + 2 + 3 and all(t["config"]["validation_tasks"] == 3 for t in validation)
     over = ex.expand_spec(folder / "overfitting-point-robot-wind.json", data_fn=str, check_paths=False)
     assert {t["config"]["train_task_limit"] for t in over} == {2, 5, 10}
     assert over[0]["id"] == "pbomac/point-robot-wind/tasks=2/seed0"
