@@ -42,7 +42,7 @@ def test_precedence_defaults_file_flags(tmp_path):
     ({"stepz": 3}, "stepz"),
     ({"steps": "many"}, "expected an integer"),
     ({"pbomac": {"hidden": "64"}}, "pbomac.hidden"),
-    ({"steps": 333}, "multiple of steps_per_call"),
+    ({"steps": 333}, "multiple of policy_freq.*try 332 or 334"),
     ({"adapt": "sideways"}, "adapt"),
 ])
 def test_bad_configs_raise_config_error(data, match):

@@ -224,14 +224,14 @@ def test_cli_certify(tiny_run):
     for word in ("heldout", "transfer", "Theorem 1", "delta"):
         assert word in proc.stdout
     for flags, word in ((("--delta", "5"), "delta"), (("--choice", "eps"), "--choice"),
-                        (("--cert-epsilon", "7"), "cert_epsilon")):
+                        (("--cert-epsilon", "7"), "cert-epsilon")):
         bad = _cli("certify", str(run), *flags)
         assert bad.returncode != 0 and "Traceback" not in bad.stderr and word in bad.stderr, bad.stderr
     paid = _cli("certify", str(run), "--choice", "cert_epsilon=2:tried after 0.25")
     assert paid.returncode == 0, paid.stderr
     cert = json.loads((run / "certificate.json").read_text())
     assert cert["choices"] == [{"name": "cert_epsilon", "candidates": 2, "chosen_on": "tried after 0.25",
-                                "cost_nats": pytest.approx(0.6931471805599453)}]
+                                "cost_nats": pytest.approx(0.6931471805599453), "paid": "ln(candidates)"}]
 
 
 def test_dgod_sampler_trains_with_graph_x_star(tmp_path, scripted_data_path):

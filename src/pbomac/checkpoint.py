@@ -1,13 +1,15 @@
 """Checkpoints: the leaves of a state pytree + JSON metadata in one ``.npz``, written atomically.
 
 Loading rebuilds the pytree on a template of the same structure (made from the saved config),
-so a checkpoint is weights + config + format version and nothing else.
+so a checkpoint is weights + config + format version and nothing else. A missing, truncated or
+corrupt checkpoint raises a one-line :class:`~pbomac.errors.RunDirError` naming the file.
 """
 
 from __future__ import annotations
 
 import json
 import zipfile
+import zlib
 from pathlib import Path
 
 import jax
@@ -17,6 +19,9 @@ from pbomac.errors import RunDirError
 from pbomac.io import atomic_path
 
 CHECKPOINT_VERSION = 1
+_ZIP_MAGIC = b"PK\x03\x04"
+_UNREADABLE = (zipfile.BadZipFile, zlib.error, OSError, ValueError, KeyError, EOFError)
+_REMEDY = "delete it and run the training (or collection) that wrote it again, or restore it from a copy"
 
 
 def save_checkpoint(path: str | Path, state, metadata: dict) -> None:
@@ -30,31 +35,44 @@ def save_checkpoint(path: str | Path, state, metadata: dict) -> None:
             np.savez(fh, **arrays)
 
 
-def read_checkpoint_metadata(path: str | Path) -> dict:
-    path = Path(path)
+def _read(path: Path, leaves: bool) -> tuple[dict, list[np.ndarray]]:
+    """The metadata and (with ``leaves``) every saved array, each checked against its CRC."""
+    if not path.is_file():
+        raise RunDirError(f"{path}: no checkpoint")
     try:
+        with open(path, "rb") as fh:
+            if fh.read(4) != _ZIP_MAGIC:
+                raise RunDirError(f"{path}: not a checkpoint (not a zip archive); {_REMEDY}")
         with np.load(path, allow_pickle=False) as npz:
             meta = json.loads(str(npz["metadata"]))
-    except FileNotFoundError:
-        raise RunDirError(f"{path}: no checkpoint") from None
-    except (zipfile.BadZipFile, OSError, ValueError, KeyError, EOFError) as exc:
-        raise RunDirError(f"{path}: unreadable checkpoint ({exc})") from None
+            if not isinstance(meta, dict) or not isinstance(meta.get("n_leaves"), int):
+                raise ValueError("metadata is not a checkpoint's")
+            arrays = [npz[f"leaf{i:05d}"] for i in range(meta["n_leaves"])] if leaves else []
+    except _UNREADABLE as exc:
+        raise RunDirError(f"{path}: corrupt or truncated checkpoint ({exc}); {_REMEDY}") from None
     if meta.get("checkpoint_version") != CHECKPOINT_VERSION:
         raise RunDirError(f"{path}: checkpoint version {meta.get('checkpoint_version')} is not "
                           f"{CHECKPOINT_VERSION}")
-    return meta
+    return meta, arrays
+
+
+def read_checkpoint_metadata(path: str | Path) -> dict:
+    """The metadata saved with a checkpoint (the arrays are not read)."""
+    return _read(Path(path), leaves=False)[0]
 
 
 def load_checkpoint(path: str | Path, template):
     """The saved state, rebuilt on ``template``'s structure, and its metadata."""
-    meta = read_checkpoint_metadata(path)
+    path = Path(path)
+    meta, saved = _read(path, leaves=True)
     leaves, treedef = jax.tree.flatten(template)
     if meta["n_leaves"] != len(leaves):
         raise RunDirError(f"{path}: checkpoint has {meta['n_leaves']} arrays, the config needs {len(leaves)}")
-    with np.load(path, allow_pickle=False) as npz:
-        saved = [npz[f"leaf{i:05d}"] for i in range(len(leaves))]
     for i, (a, b) in enumerate(zip(saved, leaves)):
         if a.shape != np.shape(b):
             raise RunDirError(f"{path}: array {i} has shape {a.shape}, the config needs {np.shape(b)}")
-    restored = [jax.numpy.asarray(a, dtype=np.asarray(b).dtype) for a, b in zip(saved, leaves)]
+    try:
+        restored = [jax.numpy.asarray(a, dtype=np.asarray(b).dtype) for a, b in zip(saved, leaves)]
+    except (TypeError, ValueError) as exc:
+        raise RunDirError(f"{path}: an array of the checkpoint has the wrong type ({exc}); {_REMEDY}") from None
     return jax.tree.unflatten(treedef, restored), meta

@@ -1,5 +1,5 @@
 """The ``pbomac`` command line: ``envs``, ``algos``, ``collect``, ``train``, ``evaluate``, ``certify``,
-``check-data``, ``experiment``, ``demo``."""
+``check-data``, ``data export``, ``experiment``, ``demo``."""
 
 from __future__ import annotations
 
@@ -84,23 +84,34 @@ def cmd_algos(args) -> int:
 
 def _collect(env: str, out: Path, seed: int, env_steps: int | None, n_trajectories: int,
              env_options: dict | None = None, progress: bool = True, envs_per_task: int = 1,
-             asynchronous: bool = False, expert: str = "sac", action_noise: float = 0.1):
-    from pbomac.data.collect import collect
+             asynchronous: bool = False, expert: str = "sac", action_noise: float = 0.1, force: bool = False):
+    from pbomac.data.collect import collect, family_fields, finished_collection, record_arguments
     from pbomac.envs import get_family
 
     family = get_family(env, **(env_options or {}))
     if expert == "scripted":
         from pbomac.data.scripted import collect_scripted
 
-        dataset = collect_scripted(family, out, n_trajectories=n_trajectories, action_noise=action_noise, seed=seed)
-        report = None
+        arguments = {"expert": "scripted", "env": family.id, "family": family_fields(family),
+                     "tasks": list(family.all_tasks), "seed": seed, "trajectories": n_trajectories,
+                     "action_noise": action_noise}
+        dataset, report = finished_collection(out, arguments, force), None
+        already = dataset is not None
+        if already:
+            print(f"{out / 'dataset.npz'} is already collected with these arguments (pass --force to collect again)")
+        else:
+            print(f"rolling out the scripted expert: {len(family.all_tasks)} {family.id} tasks x "
+                  f"{n_trajectories} trajectories, action noise {action_noise}")
+            dataset = record_arguments(collect_scripted(family, out, n_trajectories=n_trajectories,
+                                                        action_noise=action_noise, seed=seed), arguments)
     else:
         dataset, report = collect(family, out, seed=seed, env_steps=env_steps, n_trajectories=n_trajectories,
                                   progress=progress, tasks=family.all_tasks, envs_per_task=envs_per_task,
-                                  asynchronous=asynchronous)
-    print(f"wrote {out / 'dataset.npz'}: {len(dataset.tasks)} tasks x {n_trajectories} trajectories "
-          f"({dataset.behaviour})")
-    rates = report["throughput"] if report else {"env_steps_per_s": None}
+                                  asynchronous=asynchronous, force=force, log=print)
+        already = report.get("already_collected", False)
+    print(f"{'kept' if already else 'wrote'} {out / 'dataset.npz'}: {len(dataset.tasks)} tasks x "
+          f"{n_trajectories} trajectories ({dataset.behaviour})")
+    rates = (report or {}).get("throughput") or {"env_steps_per_s": None}
     if rates["env_steps_per_s"]:
         print(f"SAC: {report['env_steps_per_task']} env steps and {report['gradient_steps_per_task']} "
               f"gradient steps per task; {rates['env_steps_per_s']:.0f} env steps/s, "
@@ -117,27 +128,78 @@ def _collect(env: str, out: Path, seed: int, env_steps: int | None, n_trajectori
 
 
 def cmd_collect(args) -> int:
-    _collect(args.env, Path(args.out), args.seed, args.budget, args.trajectories, progress=not args.no_progress,
-             envs_per_task=args.envs_per_task, asynchronous=args.async_envs,
+    from pbomac.io import output_dir
+
+    for flag, value in (("--budget", args.budget), ("--trajectories", args.trajectories),
+                        ("--envs-per-task", args.envs_per_task)):
+        if value is not None and value < 1:
+            raise PbomacError(f"{flag} must be >= 1, got {value}")
+    if not args.action_noise >= 0 or args.action_noise == float("inf"):
+        raise PbomacError(f"--action-noise must be a finite number >= 0, got {args.action_noise}")
+    _collect(args.env, output_dir(args.out), args.seed, args.budget, args.trajectories,
+             progress=not args.no_progress, envs_per_task=args.envs_per_task, asynchronous=args.async_envs,
              expert=args.expert or ("scripted" if args.env.startswith("metaworld-") else "sac"),
-             action_noise=args.action_noise)
+             action_noise=args.action_noise, force=args.force)
     return 0
 
 
 def cmd_train(args) -> int:
+    from pbomac.io import output_dir
     from pbomac.running.config import resolve
     from pbomac.running.train import train
 
     cfg = resolve(args)
-    summary = train(cfg, args.out, progress=not args.no_progress)
+    out = output_dir(args.out)
+    if (out / "checkpoint.npz").exists():
+        _check_run_files(out)
+    summary = train(cfg, out, progress=not args.no_progress)
     print(format_summary(summary))
     print(f"run directory: {args.out}")
     return 0
 
 
+def _check_run_files(run: Path) -> None:
+    """One-line errors for a run directory's ``config.json``, ``summary.json`` and ``metrics.csv``
+    when present but unreadable (training reads them on resume, evaluation reads the last two)."""
+    import csv
+
+    from pbomac.errors import RunDirError
+    from pbomac.io import read_json_object
+
+    for name in ("config.json", "summary.json"):
+        if (run / name).exists():
+            read_json_object(run / name, "run file", RunDirError)
+    metrics = run / "metrics.csv"
+    if metrics.exists():
+        try:
+            with open(metrics, newline="") as fh:
+                for row in csv.DictReader(fh):
+                    for value in row.values():
+                        if value not in ("", None):
+                            float(value)
+                    if row.get("step") not in ("", None):
+                        int(float(row["step"]))
+        except (ValueError, TypeError, OverflowError, csv.Error, UnicodeDecodeError) as exc:
+            raise RunDirError(f"{metrics}: unreadable metrics ({type(exc).__name__}: {exc}); delete or "
+                              f"repair it (it only holds the training curve)") from None
+
+
+def _check_numbers(args) -> None:
+    """The numeric flags of ``evaluate`` and ``certify``, checked before the run is loaded."""
+    checks = (("delta", lambda v: 0 < v < 1, "in (0, 1)"), ("cert_epsilon", lambda v: 0 < v <= 2, "in (0, 2]"),
+              ("cert_samples", lambda v: v >= 1, ">= 1"), ("grid_size", lambda v: v >= 1, ">= 1"),
+              ("num_evals", lambda v: v >= 1, ">= 1"), ("adapt_steps", lambda v: v >= 0, ">= 0"))
+    for name, ok, rule in checks:
+        value = getattr(args, name, None)
+        if value is not None and not ok(value):
+            raise PbomacError(f"--{name.replace('_', '-')} must be {rule}, got {value}")
+
+
 def cmd_evaluate(args) -> int:
     from pbomac.running.train import evaluate_run
 
+    _check_numbers(args)
+    _check_run_files(Path(args.run))
     summary = evaluate_run(args.run, adapt=args.adapt, num_evals=args.num_evals, data=args.data,
                            adapt_steps=args.adapt_steps, test_tasks=args.test_tasks,
                            adapt_objective=args.adapt_objective, certificate=_certificate_overrides(args))
@@ -204,8 +266,7 @@ def cmd_certify(args) -> int:
     from pbomac.io import write_json
     from pbomac.running.train import load_run
 
-    if args.delta is not None and not 0 < args.delta < 1:
-        raise PbomacError(f"--delta must be in (0, 1), got {args.delta}")
+    _check_numbers(args)
     setup, state, _ = load_run(args.run, args.data, adapt_objective=args.adapt_objective,
                                certificate={**_certificate_overrides(args), "cert_delta": args.delta})
     if not hasattr(setup.learner, "certificate"):
@@ -230,8 +291,10 @@ def cmd_check_data(args) -> int:
 
     from pbomac.data.check import DEFAULT_TOLERANCES, check_dataset, family_for_check, format_table, load_for_check
     from pbomac.errors import ConfigError
-    from pbomac.io import write_json
+    from pbomac.io import output_dir, write_json
 
+    if args.out:
+        output_dir(args.out)
     family = family_for_check(args.env, args.n_tasks)
     tol = DEFAULT_TOLERANCES[family.id]
     given = {"reward_median": args.reward_tol, "reward_p90": args.reward_p90_tol, "param": args.param_tol}
@@ -249,6 +312,19 @@ def cmd_check_data(args) -> int:
     if not report["passed"]:
         print(f"pbomac: check-data failed: {report['reason']}", file=sys.stderr)
         return 1
+    return 0
+
+
+def cmd_data_export(args) -> int:
+    """Write a dataset (any form ``--data`` reads) as local Minari datasets ``NAME/task-<k>-v0``."""
+    from pbomac.data import load_every_task
+    from pbomac.data.minari_io import datasets_root, export_minari
+
+    dataset = load_every_task(args.dir, env=args.env, n_tasks=args.n_tasks)
+    ids = export_minari(dataset, args.minari)
+    print(f"wrote {len(ids)} Minari datasets {ids[0]} .. {ids[-1]} ({dataset.env}, "
+          f"{sum(len(t) for t in dataset.tasks.values())} transitions) under {datasets_root()}")
+    print(f"train on it with --data minari:{args.minari}")
     return 0
 
 
@@ -283,10 +359,12 @@ def cmd_experiment(args) -> int:
 
 def cmd_demo(args) -> int:
     from pbomac.data.cache import cached_data_dir
+    from pbomac.io import output_dir
     from pbomac.running.config import TrainConfig
     from pbomac.running.train import train
 
-    data_dir = Path(args.data_cache) if args.data_cache else cached_data_dir("point-robot-wind")
+    output_dir(args.out)
+    data_dir = output_dir(args.data_cache, "--data-cache") if args.data_cache else cached_data_dir("point-robot-wind")
     if (data_dir / "dataset.npz").exists():
         print(f"using cached expert data {data_dir / 'dataset.npz'}")
     else:
@@ -328,13 +406,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="per-task SAC (default) or MetaWorld's scripted policies (default for metaworld-*)")
     p.add_argument("--action-noise", type=float, default=0.1,
                    help="std of the Gaussian noise on the scripted expert's actions")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--force", action="store_true",
+                   help="collect again and overwrite a finished dataset in --out (by default a finished "
+                        "collection with the same arguments is kept, one with other arguments refused)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars; still a line per phase")
     p.set_defaults(fn=cmd_collect)
 
     p = sub.add_parser("train", help="meta-train an algorithm (default PBOMAC), meta-test it, write a run directory")
     p.add_argument("--out", required=True, help="run directory (resumed if it holds a checkpoint)")
     p.add_argument("--config", help="JSON config file (flags override it)")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar; still a line per phase")
     add_config_flags(p)
     p.set_defaults(fn=cmd_train)
 
@@ -384,6 +465,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="folder to write check.json into")
     p.set_defaults(fn=cmd_check_data)
 
+    p = sub.add_parser("data", help="convert datasets: 'data export DIR --minari NAME'")
+    data_sub = p.add_subparsers(dest="data_command", required=True)
+    q = data_sub.add_parser("export", help="write a dataset as local Minari datasets NAME/task-<k>-v0 "
+                            "(MINARI_DATASETS_PATH; needs pbomac[minari]); read back with --data minari:NAME")
+    q.add_argument("dir", help="dataset: a dataset.npz or its folder, the authors' folder, or minari:NAME")
+    q.add_argument("--minari", required=True, metavar="NAME", help="Minari namespace to create, e.g. pbomac/prw-expert")
+    q.add_argument("--env", default=None, help="benchmark of the authors' layout (our format names its own)")
+    q.add_argument("--n-tasks", type=int, default=None, help="the family's task count for the authors' layout")
+    q.set_defaults(fn=cmd_data_export)
+
     p = sub.add_parser("experiment", help="run a grid of algorithms x benchmarks x seeds on Ray, then "
                        "aggregate curves and tables")
     p.add_argument("name", help="an experiment in configs/experiments/ (e.g. figure3-point-robot-wind) or a spec file")
@@ -427,6 +518,9 @@ def main(argv=None) -> int:
     try:
         return args.fn(args)
     except PbomacError as exc:
+        print(f"pbomac: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a file system refusal no check caught: still one line, never a traceback
         print(f"pbomac: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -1,23 +1,37 @@
-"""Atomic file writes: write to a temporary file in the same folder, then rename."""
+"""Atomic file writes (a temporary file in the same folder, then a rename), output folders, and
+JSON reads with one-line errors."""
 
 from __future__ import annotations
 
 import json
 import os
-import tempfile
+import secrets
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator
 
+from pbomac.errors import RunDirError
+
+
+def _new_temp_file(path: Path) -> Path:
+    """Create an empty ``.NAME.XXXX.tmp`` beside ``path``, mode ``0o666 & ~umask`` like any new file
+    (``tempfile.mkstemp`` would make it ``0o600``, and the rename keeps the mode)."""
+    while True:
+        tmp = path.parent / f".{path.name}.{secrets.token_hex(4)}.tmp"
+        try:
+            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+            return tmp
+        except FileExistsError:
+            continue
+
 
 @contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; on success it replaces ``path`` atomically."""
+    """Yield a temporary path beside ``path``; on success it replaces ``path`` atomically. The file
+    written there gets the user's umask (mode ``0o666 & ~umask``)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
+    tmp_path = _new_temp_file(path)
     try:
         yield tmp_path
         os.replace(tmp_path, path)
@@ -38,16 +52,37 @@ def write_text(path: str | os.PathLike, text: str) -> None:
         tmp.write_text(text)
 
 
+def output_dir(path: str | os.PathLike, flag: str = "--out") -> Path:
+    """Create the output folder ``path`` (and its parents) before any work starts; a file in the
+    way or a folder that cannot be created raises a one-line :class:`RunDirError` naming ``flag``."""
+    path = Path(path)
+    in_the_way = next((p for p in (path, *path.parents) if p.exists() and not p.is_dir()), None)
+    if in_the_way is not None:
+        what = "is a file" if in_the_way == path else f"{in_the_way} is a file"
+        raise RunDirError(f"{flag} {path}: {what}, not a folder; choose another {flag}")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise RunDirError(f"{flag} {path}: cannot create the folder ({exc.strerror or exc})") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise RunDirError(f"{flag} {path}: the folder is not writable")
+    return path
+
+
 def read_json_object(path: str | os.PathLike, what: str, error: type[Exception]) -> dict:
-    """The JSON object in ``path``; a missing file, invalid JSON or a non-object raises ``error``
-    with a one-line message naming ``what`` the file should be."""
+    """The JSON object in ``path``; a missing or unreadable file, invalid JSON or a non-object
+    raises ``error`` with a one-line message naming ``what`` the file should be."""
     path = Path(path)
     try:
         data = json.loads(path.read_text())
     except FileNotFoundError:
         raise error(f"{path}: no such {what}") from None
+    except UnicodeDecodeError:
+        raise error(f"{path}: not a text file (a {what} is JSON)") from None
     except json.JSONDecodeError as exc:
         raise error(f"{path}: invalid JSON ({exc})") from None
+    except OSError as exc:
+        raise error(f"{path}: cannot read the {what} ({exc.strerror or exc})") from None
     if not isinstance(data, dict):
-        raise error(f"{path}: a {what} holds one JSON object")
+        raise error(f"{path}: a {what} holds one JSON object, not {type(data).__name__}")
     return data

@@ -50,22 +50,15 @@ class FocalConfig:
     def __post_init__(self):
         from pbomac.errors import ConfigError
 
-        if self.latent_dim < 1:
-            raise ConfigError(f"latent_dim must be >= 1, got {self.latent_dim}")
-        if not self.encoder_hidden or min(self.encoder_hidden) < 1:
-            raise ConfigError(f"encoder_hidden must be a non-empty list of positive widths, got {self.encoder_hidden}")
-        if self.context_size < 1:
-            raise ConfigError(f"context_size must be >= 1, got {self.context_size}")
-        if self.metric_beta < 0:
-            raise ConfigError(f"metric_beta must be >= 0, got {self.metric_beta}")
-        if self.metric_power <= 0:
-            raise ConfigError(f"metric_power must be > 0, got {self.metric_power}")
-        if self.metric_eps <= 0:
-            raise ConfigError(f"metric_eps must be > 0 (it keeps beta / (d^n + eps) finite), got {self.metric_eps}")
-        if self.encoder_lr <= 0:
-            raise ConfigError(f"encoder_lr must be > 0, got {self.encoder_lr}")
-        if self.adapt_context < 1 and self.adapt_context != -1:
-            raise ConfigError(f"adapt_context must be >= 1, or -1 for all real rows, got {self.adapt_context}")
+        pb.check_int("latent_dim", self.latent_dim, 1, "the dimension of z")
+        pb.check_widths("encoder_hidden", self.encoder_hidden)
+        pb.check_int("context_size", self.context_size, 1, "transitions per task per meta-step")
+        pb.check_number("metric_beta", self.metric_beta, 0, why="the weight of the inverse-distance term")
+        pb.check_number("metric_power", self.metric_power, 0, why="the power n of the distance", low_open=True)
+        pb.check_number("metric_eps", self.metric_eps, 0, why="it keeps beta / (d^n + eps) finite", low_open=True)
+        pb.check_number("encoder_lr", self.encoder_lr, 0, why="the encoder's Adam step size", low_open=True)
+        if not (pb.is_int(self.adapt_context) and (self.adapt_context >= 1 or self.adapt_context == -1)):
+            raise ConfigError(f"adapt_context must be >= 1, or -1 for all real rows, got {self.adapt_context!r}")
 
 
 class FocalState(NamedTuple):

@@ -27,6 +27,7 @@ and multiplies the sample level's constant ``(b-a)^2/8`` by ``c`` in the certifi
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -80,27 +81,87 @@ class PBOMACConfig:
     def __post_init__(self):
         from pbomac.errors import ConfigError
 
+        check_widths("hidden", self.hidden)
+        for name, why in (("batch_size", "transitions per task per meta-step"),
+                          ("decay_step", "meta-steps between lr decays"),
+                          ("policy_freq", "critic steps per actor step")):
+            check_int(name, getattr(self, name), 1, why)
+        check_number("lr", self.lr, 0, why="the Adam step size", low_open=True)
+        check_number("gamma", self.gamma, 0, 1, "the discount; 1 lets the TD target grow without bound",
+                     high_open=True)
+        check_number("tau", self.tau, 0, 1, "the soft target update rate; 0 freezes the targets", low_open=True)
+        check_number("policy_noise", self.policy_noise, 0, why="a noise std, a share of max_action")
+        check_number("noise_clip", self.noise_clip, 0, why="a clip on the noise, a share of max_action")
+        check_number("alpha", self.alpha, 0, why="the TD3+BC weight of the Q term")
+        check_number("kappa_prior", self.kappa_prior, 0, why="the hyper-prior std", low_open=True)
+        check_number("kappa_post", self.kappa_post, 0, why="the hyper-posterior std", low_open=True)
+        check_number("delta", self.delta, 0, 1, "the bound's confidence parameter", low_open=True, high_open=True)
+        check_number("log_var_init_mean", self.log_var_init_mean, why="the initial log-variance's mean")
+        check_number("log_var_init_std", self.log_var_init_std, 0, why="the initial log-variance's std")
+        schedule = self.meta_schedule
+        if not isinstance(schedule, (tuple, list)) or not all(is_int(s) and s >= 0 for s in schedule) \
+                or any(a >= b for a, b in zip(schedule, schedule[1:])):
+            raise ConfigError(f"meta_schedule must be increasing meta-steps >= 0 (beta_t halves at each), "
+                              f"got {self.meta_schedule}")
         if self.posterior_init not in ("prior", "independent"):
             raise ConfigError(f"posterior_init must be 'prior' or 'independent', got {self.posterior_init!r}")
-        for name in ("batch_size", "policy_freq", "decay_step"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not self.hidden or min(self.hidden) < 1:
-            raise ConfigError(f"hidden must be a non-empty list of positive widths, got {self.hidden}")
-        if not 0 < self.delta < 1:
-            raise ConfigError(f"delta must be in (0, 1), got {self.delta}")
-        if self.kappa_prior <= 0 or self.kappa_post <= 0:
-            raise ConfigError("kappa_prior and kappa_post must be > 0")
-        if not self.lambda_ratio > 0:
-            raise ConfigError(f"lambda_ratio must be > 0, got {self.lambda_ratio}")
+        for name in ("x_star_s", "x_star_d"):
+            check_number(name, getattr(self, name), 1, why="a fractional chromatic number is at least 1")
+        check_number("lambda_ratio", self.lambda_ratio, 0, why="c = lambda W / K", low_open=True)
+        check_int("snap_iter_nums", self.snap_iter_nums, 0, "meta-test adaptation steps")
         if self.adapt_objective not in ("td3bc", "bound"):
             raise ConfigError(f"adapt_objective must be 'td3bc' or 'bound', got {self.adapt_objective!r}")
+        check_int("snap_init_steps", self.snap_init_steps, 0, "environment steps of online adaptation data")
+        check_int("num_evals", self.num_evals, 1, "evaluation episodes per task")
+        check_number("loss_bound", self.loss_bound, 0, why="b of the surrogate loss in [0, b]", low_open=True)
         if self.sampler not in ("uniform", "dgod"):
             raise ConfigError(f"sampler must be 'uniform' or 'dgod', got {self.sampler!r}")
-        if self.dgod_window < -1:
-            raise ConfigError(f"dgod_window must be >= 0, or -1 for whole trajectories, got {self.dgod_window}")
-        if self.snap_iter_nums < 0 or self.num_evals < 1:
-            raise ConfigError("snap_iter_nums must be >= 0 and num_evals >= 1")
+        check_int("dgod_window", self.dgod_window, -1, "the window k; -1 = whole trajectories")
+
+
+def is_int(value) -> bool:
+    """Whether ``value`` is an integer (not a bool)."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def check_int(name: str, value, low: int, why: str) -> None:
+    """Raise :class:`ConfigError` unless ``value`` is an int ``>= low`` (``why``: what it is)."""
+    from pbomac.errors import ConfigError
+
+    if not is_int(value):
+        raise ConfigError(f"{name} must be an integer ({why}), got {value!r}")
+    if value < low:
+        raise ConfigError(f"{name} must be >= {low} ({why}), got {value!r}")
+
+
+def check_number(name: str, value, low: float | None = None, high: float | None = None, why: str = "",
+                 low_open: bool = False, high_open: bool = False) -> None:
+    """Raise :class:`ConfigError` unless ``value`` is a finite number in the range from ``low``
+    to ``high`` (either may be ``None``; ``*_open``: the end itself is excluded)."""
+    from pbomac.errors import ConfigError
+
+    ok = not isinstance(value, bool) and isinstance(value, numbers.Real) and math.isfinite(value)
+    ok = ok and (low is None or (value > low if low_open else value >= low))
+    ok = ok and (high is None or (value < high if high_open else value <= high))
+    if not ok:
+        if low is not None and high is not None:
+            span = f"in {'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+        elif low is not None:
+            span = f"{'>' if low_open else '>='} {low:g}"
+        elif high is not None:
+            span = f"{'<' if high_open else '<='} {high:g}"
+        else:
+            span = ""
+        words = " ".join(w for w in ("must be a finite number", span, f"({why})" if why else "") if w)
+        raise ConfigError(f"{name} {words}, got {value!r}")
+
+
+def check_widths(name: str, widths) -> None:
+    """Raise :class:`ConfigError` unless ``widths`` is a non-empty list of positive ints."""
+    from pbomac.errors import ConfigError
+
+    if not isinstance(widths, (tuple, list)) or not widths or not all(is_int(w) and w >= 1 for w in widths):
+        raise ConfigError(f"{name} must be a non-empty list of positive widths, got {widths}")
 
 
 class TaskArrays(NamedTuple):

@@ -5,15 +5,37 @@ from pathlib import Path
 from pbomac.data.dataset import (FIELDS, FORMAT_VERSION, MultiTaskDataset, TaskData, load_dataset,
                                  save_dataset)
 from pbomac.data.official import is_official_layout, load_official, official_task_ids
-from pbomac.errors import DatasetError
+from pbomac.errors import ConfigError, DatasetError
 
 DATASET_FILE = "dataset.npz"
 
 
+MINARI_PREFIX = "minari:"
+
+
+def is_minari_ref(path) -> bool:
+    """Whether ``path`` names a local Minari dataset (``minari:NAME``) rather than a file or folder."""
+    return isinstance(path, str) and path.startswith(MINARI_PREFIX)
+
+
+def resolve_data_ref(path) -> str:
+    """``path`` made absolute for a config or an experiment spec; ``minari:NAME`` as it is."""
+    return path if is_minari_ref(path) else str(Path(path).resolve())
+
+
 def load_any(path, family, obs_dim=None, act_dim=None, partial: bool = False) -> MultiTaskDataset:
-    """Load ``path`` as our format (a ``.npz`` file or a folder holding ``dataset.npz``) or the
-    authors' layout (a folder of ``goal_idx<k>`` folders), with the tasks ``family`` needs; with
+    """Load ``path`` as our format (a ``.npz`` file or a folder holding ``dataset.npz``), the
+    authors' layout (a folder of ``goal_idx<k>`` folders) or a local Minari export
+    (``minari:NAME``, see :mod:`pbomac.data.minari_io`), with the tasks ``family`` needs; with
     ``partial`` those of them the data holds (at least one)."""
+    if is_minari_ref(path):
+        from pbomac.data.minari_io import load_minari
+
+        dataset = load_minari(path[len(MINARI_PREFIX):], obs_dim, act_dim, env=family.id)
+        wanted = family.all_tasks
+        if partial:
+            wanted = _present(path, [k for k in sorted(dataset.tasks) if k in set(wanted)], family)
+        return dataset.subset(wanted)
     path = Path(path)
     if not path.exists():
         raise DatasetError(f"{path}: no such data folder or file")
@@ -33,6 +55,38 @@ def load_any(path, family, obs_dim=None, act_dim=None, partial: bool = False) ->
     return dataset.subset(wanted)
 
 
+def load_every_task(path, env: str | None = None, n_tasks: int | None = None) -> MultiTaskDataset:
+    """Every task that the data at ``path`` holds, in any form :func:`load_any` reads. Our format
+    and Minari exports name their env (``env``, if given, must match); the authors' layout needs
+    ``env`` (and ``n_tasks`` when the family has more tasks than its default)."""
+    if is_minari_ref(path):
+        from pbomac.data.minari_io import load_minari
+
+        return load_minari(path[len(MINARI_PREFIX):], env=env)
+    p = Path(path)
+    if not p.exists():
+        raise DatasetError(f"{p}: no such data folder or file")
+    if not is_official_layout(p):
+        file = p / DATASET_FILE if p.is_dir() else p
+        if p.is_dir() and not file.exists():
+            raise DatasetError(f"{p}: neither a pbomac dataset folder ({DATASET_FILE}) nor the authors' "
+                               f"layout (goal_idx<k>/ folders)")
+        return load_dataset(file, env=env)
+    if env is None:
+        raise ConfigError(f"{p}: the authors' layout does not name its benchmark: give --env")
+    from pbomac.envs import get_family
+
+    family = get_family(env)
+    if n_tasks is not None and n_tasks != family.n_tasks:
+        if n_tasks < 1:
+            raise ConfigError(f"--n-tasks must be >= 1, got {n_tasks}")
+        options = {"n_tasks": n_tasks}
+        if family.n_train >= n_tasks:
+            options.update(n_train=n_tasks, test_on_train=True)
+        family = family.with_options(**options)
+    return load_any(p, family, partial=True)
+
+
 def _present(path, tasks, family):
     if not tasks:
         raise DatasetError(f"{path}: none of {family.id}'s tasks 0-{family.n_tasks - 1} is in the data")
@@ -40,4 +94,5 @@ def _present(path, tasks, family):
 
 
 __all__ = ["FIELDS", "FORMAT_VERSION", "MultiTaskDataset", "TaskData", "load_dataset", "save_dataset",
-           "load_official", "is_official_layout", "load_any", "DATASET_FILE", "DatasetError"]
+           "load_official", "is_official_layout", "load_any", "load_every_task", "is_minari_ref", "resolve_data_ref",
+           "MINARI_PREFIX", "DATASET_FILE", "DatasetError"]

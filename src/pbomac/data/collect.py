@@ -10,7 +10,9 @@ episodes per task with sampled actions, again in one vector env, and writes ``da
 ``collect.json``. A checkpoint (``collect_checkpoint.npz``: agents, replay buffers, step counter,
 RNG states) is written every ``checkpoint_every`` of the budget, so a killed collection resumes
 when called again with the same arguments (episodes in progress restart); it is deleted once the
-dataset is written.
+dataset is written. The dataset's metadata records the collection's arguments
+(``extra["collect_arguments"]``): a folder that already holds a finished dataset is not collected
+again (same arguments) nor overwritten (other arguments) unless ``force``.
 
 Episodes end when the env terminates or truncates, or after ``family.horizon`` steps. Only a true
 termination stops bootstrapping: the SAC target uses ``d = terminated``; at a truncation the
@@ -36,10 +38,10 @@ from tqdm.auto import tqdm
 from pbomac.algos import sac
 from pbomac.checkpoint import load_checkpoint, read_checkpoint_metadata, save_checkpoint
 from pbomac.data import DATASET_FILE
-from pbomac.data.dataset import MultiTaskDataset, TaskData, save_dataset
+from pbomac.data.dataset import MultiTaskDataset, TaskData, load_dataset, read_dataset_metadata, save_dataset
 from pbomac.envs.vector import make_vector_env, step_observations
-from pbomac.errors import ConfigError
-from pbomac.io import write_json
+from pbomac.errors import ConfigError, DatasetError, RunDirError
+from pbomac.io import read_json_object, write_json
 
 REPORT_FILE = "collect.json"
 CHECKPOINT_FILE = "collect_checkpoint.npz"
@@ -190,9 +192,9 @@ def _save_checkpoint(path, fingerprint, state, replay, iteration, credit, key, r
 
 def _load_checkpoint(path, fingerprint, template, replay):
     """Restore onto ``template`` (a fresh state) and ``replay``; return the loop variables."""
-    if read_checkpoint_metadata(path)["fingerprint"] != fingerprint:
+    if read_checkpoint_metadata(path).get("fingerprint") != fingerprint:
         raise ConfigError(f"{path}: checkpoint of a collection with other arguments; call collect "
-                          f"with the same arguments or delete the checkpoint")
+                          f"with the same arguments, pass --force, or delete the checkpoint")
     (state, data, key), meta = load_checkpoint(path, (template, replay.data, jax.random.PRNGKey(0)))
     for k in replay.data:
         replay.data[k][...] = np.asarray(data[k])
@@ -248,13 +250,80 @@ def _record(family, tasks, copies, params, key, n_trajectories: int, seeds: np.n
             for t in range(n_tasks)]
 
 
+# --- the collection record: refuse to redo or overwrite a finished dataset ---------------------
+
+ARGUMENTS_KEY = "collect_arguments"
+_FLAGS = {"expert": "--expert", "env": "--env", "seed": "--seed", "env_steps": "--budget",
+          "trajectories": "--trajectories", "envs_per_task": "--envs-per-task", "action_noise": "--action-noise"}
+
+
+def family_fields(family):
+    """The family's settings (its dataclass fields), JSON-ready."""
+    fields = dataclasses.asdict(family) if dataclasses.is_dataclass(family) else repr(family)
+    return json.loads(json.dumps(fields, sort_keys=True, default=str))
+
+
+def json_ready(arguments: dict) -> dict:
+    """``arguments`` as they read back from JSON (tuples become lists, other objects strings)."""
+    return json.loads(json.dumps(arguments, default=str))
+
+
+def argument_differences(stored: dict, current: dict, prefix: str = "") -> list[str]:
+    """``"NAME: A in the dataset, B now"`` for every argument (nested ones dotted) that differs."""
+    out = []
+    for key in sorted(set(stored) | set(current), key=str):
+        a, b = stored.get(key, "(absent)"), current.get(key, "(absent)")
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += argument_differences(a, b, f"{prefix}{key}.")
+        elif a != b:
+            out.append(f"{_FLAGS.get(prefix + key, prefix + key)}: {a} in the dataset, {b} now")
+    return out
+
+
+def finished_collection(out_dir, arguments: dict, force: bool = False) -> MultiTaskDataset | None:
+    """The dataset already collected in ``out_dir`` with ``arguments`` (``None``: none there, or
+    ``force``). A finished dataset collected with other arguments, or with unrecorded ones, raises
+    :class:`RunDirError` saying which arguments differ."""
+    path = Path(out_dir) / DATASET_FILE
+    if force or not path.exists():
+        return None
+    try:
+        stored = read_dataset_metadata(path).get("extra", {}).get(ARGUMENTS_KEY)
+    except DatasetError as exc:
+        raise RunDirError(f"{exc}; pass --force to collect it again, or choose another --out") from None
+    if stored is None:
+        raise RunDirError(f"{path}: holds a finished dataset whose collection arguments are not recorded; "
+                          f"pass --force to overwrite it, or choose another --out")
+    differ = argument_differences(stored, json_ready(arguments))
+    if differ:
+        raise RunDirError(f"{path}: holds a finished dataset collected with other arguments "
+                          f"({'; '.join(differ)}); pass --force to overwrite it, or choose another --out")
+    return load_dataset(path)
+
+
+def record_arguments(dataset: MultiTaskDataset, arguments: dict) -> MultiTaskDataset:
+    """Rewrite ``dataset`` (at ``dataset.source``, written by another collector) with ``arguments``
+    in its metadata, so that :func:`finished_collection` recognises it."""
+    dataset = dataclasses.replace(dataset, extra={**dataset.extra, ARGUMENTS_KEY: json_ready(arguments)})
+    save_dataset(dataset, dataset.source)
+    return dataset
+
+
+def _stored_report(out_dir: Path) -> dict:
+    try:
+        return read_json_object(out_dir / REPORT_FILE, "collection report", RunDirError)
+    except RunDirError:
+        return {}
+
+
 # --- collect -----------------------------------------------------------------------------------
 
 def collect(family, out_dir, *, seed: int = 0, env_steps: int | None = None, n_trajectories: int = 50,
             envs_per_task: int = 1, progress: bool = True, tasks=None,
             config: sac.SACConfig | None = None, warmup_steps: int | None = None,
             checkpoint_every: float = 0.1, asynchronous: bool = False,
-            callback: Callable[[int], None] | None = None) -> tuple[MultiTaskDataset, dict]:
+            callback: Callable[[int], None] | None = None, force: bool = False,
+            log: Callable[[str], None] = lambda line: None) -> tuple[MultiTaskDataset, dict]:
     """Train per-task SAC experts on ``family``'s ``tasks`` (default ``family.all_tasks``) and record
     ``n_trajectories`` episodes per task of their stochastic policies.
 
@@ -264,6 +333,12 @@ def collect(family, out_dir, *, seed: int = 0, env_steps: int | None = None, n_t
     checkpoint). ``asynchronous`` steps the envs in worker processes (same results). Writes
     ``out_dir/dataset.npz`` and ``out_dir/collect.json``; returns the dataset and the report
     (per-task mean and std of the recorded returns, env steps, throughput, wall time).
+
+    When ``out_dir`` already holds the dataset of a collection with the same arguments, that
+    dataset and its stored report (with ``"already_collected": True``) are returned without any
+    work; one with other arguments raises :class:`RunDirError` (see :func:`finished_collection`).
+    ``force`` collects again and overwrites it (ignoring a checkpoint of other arguments).
+    ``log`` receives one line per phase.
     """
     start = time.perf_counter()
     out_dir = Path(out_dir)
@@ -284,11 +359,18 @@ def collect(family, out_dir, *, seed: int = 0, env_steps: int | None = None, n_t
     n_iters = math.ceil(env_steps / copies)  # one iteration steps every env once
     n_steps = n_iters * copies               # env steps per task actually taken
     ckpt_every = max(1, round(checkpoint_every * n_iters))
-    family_fields = dataclasses.asdict(family) if dataclasses.is_dataclass(family) else repr(family)
-    fingerprint = json.dumps({"family": family_fields, "tasks": tasks, "seed": seed,
+    fingerprint = json.dumps({"family": family_fields(family), "tasks": tasks, "seed": seed,
                               "env_steps": n_steps, "envs_per_task": copies,
                               "warmup_steps": warmup_steps, "config": dataclasses.asdict(config)},
                              sort_keys=True, default=str)
+    arguments = json_ready({"expert": "sac", "env": family.id, "family": family_fields(family), "tasks": tasks,
+                            "seed": seed, "env_steps": n_steps, "envs_per_task": copies,
+                            "warmup_steps": warmup_steps, "sac_config": dataclasses.asdict(config),
+                            "trajectories": n_trajectories})
+    existing = finished_collection(out_dir, arguments, force)
+    if existing is not None:
+        log(f"{out_dir / DATASET_FILE} is already collected with these arguments (pass --force to collect again)")
+        return existing, {**_stored_report(out_dir), "already_collected": True}
     behaviour = (f"SAC experts, stochastic policy (per-task SAC with automatic temperature, "
                  f"{n_steps} env steps per task incl. {warmup_steps} random warm-up, "
                  f"hidden {list(config.hidden)})")
@@ -303,10 +385,18 @@ def collect(family, out_dir, *, seed: int = 0, env_steps: int | None = None, n_t
         rng = np.random.default_rng(seed)
         iteration, credit, elapsed_before, resumed_from = 0, 0.0, 0.0, None
         ckpt_path = out_dir / CHECKPOINT_FILE
+        if force and ckpt_path.exists() and read_checkpoint_metadata(ckpt_path).get("fingerprint") != fingerprint:
+            log(f"deleting {ckpt_path}: the checkpoint of a collection with other arguments (--force)")
+            ckpt_path.unlink()
         if ckpt_path.exists():
             state, iteration, credit, key, rng, elapsed_before = _load_checkpoint(
                 ckpt_path, fingerprint, state, replay)
             resumed_from = iteration * copies
+        what = f"{n_tasks} {family.id} tasks x {copies} envs, {n_steps} env steps per task"
+        if resumed_from is None:
+            log(f"training SAC experts: {what} ({warmup_steps} random warm-up steps)")
+        else:
+            log(f"training SAC experts: {what}, resuming from env step {resumed_from} ({ckpt_path})")
         first_iteration, grad_steps_before = iteration, int(np.asarray(state.step)[0])
 
         # --- training: alternate vector-env steps and SAC updates ---
@@ -379,6 +469,7 @@ def collect(family, out_dir, *, seed: int = 0, env_steps: int | None = None, n_t
         venv.close()
 
     # --- recording: full episodes of the stochastic policies ---
+    log(f"recording {n_trajectories} trajectories per task of the stochastic policies")
     t0 = time.perf_counter()
     key, k_rec = jax.random.split(key)
     records = _record(family, tasks, copies, state.params, k_rec, n_trajectories,
@@ -388,7 +479,7 @@ def collect(family, out_dir, *, seed: int = 0, env_steps: int | None = None, n_t
     path = out_dir / DATASET_FILE
     extra = {"collector": "pbomac.data.collect", "env_steps_per_task": n_steps,
              "warmup_steps": warmup_steps, "envs_per_task": copies, "stochastic_policy": True,
-             "sac_config": dataclasses.asdict(config)}
+             "sac_config": dataclasses.asdict(config), ARGUMENTS_KEY: arguments}
     dataset = MultiTaskDataset(env=family.id, tasks=dict(zip(tasks, records)),
                                task_params={k: family.task_params(k) for k in tasks},
                                behaviour=behaviour, seed=seed, source=str(path), extra=extra)
@@ -404,13 +495,14 @@ def collect(family, out_dir, *, seed: int = 0, env_steps: int | None = None, n_t
               "env_steps_per_task": n_steps, "warmup_steps": warmup_steps,
               "envs_per_task": copies, "asynchronous": asynchronous,
               "gradient_steps_per_task": grad_steps,
-              "n_trajectories": n_trajectories, "sac_config": dataclasses.asdict(config),
+              "n_trajectories": n_trajectories, "sac_config": dataclasses.asdict(config), "arguments": arguments,
               "mean_return": float(np.mean([v["mean_return"] for v in per_task.values()])),
               "per_task": per_task, "resumed_from_env_step": resumed_from,
               "throughput": throughput(n_tasks, env_steps_run, grad_steps - grad_steps_before,
                                        train_time, timing, timed_updates),
               "train_time_s": train_time, "record_time_s": record_time, "wall_time_s": wall,
               "total_wall_time_s": elapsed_before + wall}
+    log(f"writing {path} and {out_dir / REPORT_FILE}")
     save_dataset(dataset, path)
     write_json(out_dir / REPORT_FILE, report)
     ckpt_path.unlink(missing_ok=True)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -19,6 +20,7 @@ from pbomac.io import atomic_path
 
 FORMAT_VERSION = 1
 FIELDS = ("obs", "action", "reward", "next_obs", "terminal", "timeout", "traj_id", "step")
+_UNREADABLE = (zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError)
 _DTYPES = {"obs": np.float32, "action": np.float32, "reward": np.float32, "next_obs": np.float32,
            "terminal": np.bool_, "timeout": np.bool_, "traj_id": np.int32, "step": np.int32}
 
@@ -125,12 +127,17 @@ def validate_task(task: TaskData, where: str, obs_dim: int | None = None, act_di
         raise DatasetError(f"{where}: no transitions")
     for name in FIELDS:
         arr = getattr(task, name)
-        if arr.shape[0] != n:
-            raise DatasetError(f"{where}: field {name!r} has {arr.shape[0]} rows, expected {n}")
+        if arr.ndim == 0 or arr.shape[0] != n:
+            raise DatasetError(f"{where}: field {name!r} has shape {arr.shape}, expected {n} rows")
+    for name in ("reward", "terminal", "timeout", "traj_id", "step"):
+        if getattr(task, name).ndim != 1:
+            raise DatasetError(f"{where}: field {name!r} has shape {getattr(task, name).shape}, expected ({n},)")
     for name, dim in (("obs", obs_dim), ("next_obs", obs_dim), ("action", act_dim)):
         arr = getattr(task, name)
         if arr.ndim != 2 or (dim is not None and arr.shape[1] != dim):
             raise DatasetError(f"{where}: field {name!r} has shape {arr.shape}, expected (N, {dim})")
+    if task.next_obs.shape != task.obs.shape:
+        raise DatasetError(f"{where}: field 'next_obs' has shape {task.next_obs.shape}, 'obs' {task.obs.shape}")
     for name in ("obs", "action", "reward", "next_obs"):
         if not np.all(np.isfinite(getattr(task, name))):
             raise DatasetError(f"{where}: field {name!r} contains NaN or inf")
@@ -147,22 +154,59 @@ def save_dataset(dataset: MultiTaskDataset, path: str | Path) -> Path:
     return path
 
 
-def load_dataset(path: str | Path, obs_dim: int | None = None, act_dim: int | None = None,
-                 env: str | None = None) -> MultiTaskDataset:
-    """Load and validate a dataset written by :func:`save_dataset`."""
-    path = Path(path)
+def _parse_metadata(path: Path, raw) -> dict:
+    """The ``metadata`` entry as a dict with an env id and integer task ids, or a :class:`DatasetError`."""
+    try:
+        meta = json.loads(str(raw))
+    except json.JSONDecodeError as exc:
+        raise DatasetError(f"{path}: invalid metadata (not JSON: {exc})") from None
+    if not isinstance(meta, dict):
+        raise DatasetError(f"{path}: invalid metadata (not a JSON object)")
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise DatasetError(f"{path}: format version {meta.get('format_version')} is not {FORMAT_VERSION}")
+    tasks, params = meta.get("tasks"), meta.get("task_params", {})
+    if not isinstance(meta.get("env"), str) or not isinstance(tasks, list) \
+            or not all(isinstance(k, int) and not isinstance(k, bool) for k in tasks) \
+            or not isinstance(params, dict) or not all(k.lstrip("-").isdigit() for k in params) \
+            or not isinstance(meta.get("extra", {}), dict):
+        raise DatasetError(f"{path}: invalid metadata (needs an env id, a list of integer task ids, "
+                           f"task_params by task id and an extra object)")
+    return meta
+
+
+def _read_entries(path: Path, metadata_only: bool = False) -> dict:
+    """The arrays of the ``.npz`` file ``path`` by name (only ``metadata`` with ``metadata_only``),
+    each checked against its CRC."""
     if not path.is_file():
         raise DatasetError(f"{path}: no such dataset file")
     try:
+        with open(path, "rb") as fh:
+            if fh.read(4) != b"PK\x03\x04":
+                raise DatasetError(f"{path}: not a pbomac dataset (not an .npz archive)")
         with np.load(path, allow_pickle=False) as npz:
-            contents = {key: npz[key] for key in npz.files}
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
+            keys = [k for k in npz.files if k == "metadata" or not metadata_only]
+            contents = {key: npz[key] for key in keys}
+    except _UNREADABLE as exc:
         raise DatasetError(f"{path}: unreadable or truncated dataset ({exc})") from None
     if "metadata" not in contents:
         raise DatasetError(f"{path}: not a pbomac dataset (no metadata)")
-    meta = json.loads(str(contents["metadata"]))
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise DatasetError(f"{path}: format version {meta.get('format_version')} is not {FORMAT_VERSION}")
+    return contents
+
+
+def read_dataset_metadata(path: str | Path) -> dict:
+    """The metadata of the dataset file ``path`` (env, tasks, task parameters, behaviour, seed,
+    extra) without reading its arrays."""
+    path = Path(path)
+    return _parse_metadata(path, _read_entries(path, metadata_only=True)["metadata"])
+
+
+def load_dataset(path: str | Path, obs_dim: int | None = None, act_dim: int | None = None,
+                 env: str | None = None) -> MultiTaskDataset:
+    """Load and validate a dataset written by :func:`save_dataset`; a truncated or corrupt file,
+    missing fields, wrong shapes or types and NaN values raise :class:`DatasetError`."""
+    path = Path(path)
+    contents = _read_entries(path)
+    meta = _parse_metadata(path, contents["metadata"])
     if env is not None and meta["env"] != env:
         raise DatasetError(f"{path}: dataset is for env {meta['env']!r}, not {env!r}")
     tasks = {}
@@ -170,9 +214,14 @@ def load_dataset(path: str | Path, obs_dim: int | None = None, act_dim: int | No
         missing = [name for name in FIELDS if f"task{k}/{name}" not in contents]
         if missing:
             raise DatasetError(f"{path}: task {k} lacks field(s) {missing}")
-        task = TaskData(**{name: contents[f"task{k}/{name}"] for name in FIELDS})
+        try:
+            task = TaskData(**{name: contents[f"task{k}/{name}"] for name in FIELDS})
+        except (TypeError, ValueError) as exc:
+            raise DatasetError(f"{path} (task {k}): a field has the wrong type ({exc})") from None
         validate_task(task, f"{path} (task {k})", obs_dim, act_dim)
         tasks[int(k)] = task
+    if not tasks:
+        raise DatasetError(f"{path}: no tasks")
     return MultiTaskDataset(env=meta["env"], tasks=tasks,
                             task_params={int(k): v for k, v in meta.get("task_params", {}).items()},
                             behaviour=meta.get("behaviour", "unknown"), seed=meta.get("seed"),

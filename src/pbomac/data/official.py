@@ -33,8 +33,11 @@ def official_task_ids(path: str | Path) -> list[int]:
 def _load_trajectory(file: Path, obs_dim: int | None, act_dim: int | None):
     try:
         arr = np.load(file, allow_pickle=True)
-    except (OSError, ValueError, EOFError) as exc:
-        raise DatasetError(f"{file}: unreadable or truncated trajectory file ({exc})") from None
+    except Exception as exc:  # noqa: BLE001  (a damaged pickle can raise almost any error)
+        raise DatasetError(f"{file}: unreadable or truncated trajectory file "
+                           f"({type(exc).__name__}: {exc})") from None
+    if not isinstance(arr, np.ndarray):
+        raise DatasetError(f"{file}: not a .npy array file (got {type(arr).__name__})")
     if arr.ndim != 2 or arr.shape[1] != 4 or arr.shape[0] == 0:
         raise DatasetError(f"{file}: expected an object array of shape (T, 4), got {arr.shape}")
     try:

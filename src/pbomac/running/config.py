@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from pbomac.algos.focal import FocalConfig
-from pbomac.algos.pbomac import PBOMACConfig
+from pbomac.algos.pbomac import PBOMACConfig, check_int, check_number
 from pbomac.errors import ConfigError
 
 
@@ -35,13 +35,14 @@ class CertificateConfig:
     def __post_init__(self):
         from pbomac.data.splits import check_fractions
 
+        for name in ("norm_fraction", "heldout_fraction"):
+            check_number(name, getattr(self, name), 0, 1, "a share of each task's trajectories", high_open=True)
         check_fractions(self.norm_fraction, self.heldout_fraction)
-        if not 0 < self.cert_delta < 1:
-            raise ConfigError(f"cert_delta must be in (0, 1), got {self.cert_delta}")
-        if not 0 < self.cert_epsilon <= 2:
-            raise ConfigError(f"cert_epsilon must be in (0, 2] (a share of max_action), got {self.cert_epsilon}")
-        if self.cert_samples < 1:
-            raise ConfigError(f"cert_samples must be >= 1, got {self.cert_samples}")
+        check_int("split_seed", self.split_seed, 0, "a NumPy seed")
+        check_number("cert_delta", self.cert_delta, 0, 1, "a confidence", low_open=True, high_open=True)
+        check_number("cert_epsilon", self.cert_epsilon, 0, 2, "a share of max_action; actions span 2 max_action",
+                     low_open=True)
+        check_int("cert_samples", self.cert_samples, 1, "posterior draws of the Gibbs estimate")
         for choice in self.choices:
             tasks = choice.get("tasks", []) if isinstance(choice, dict) else None
             if not isinstance(choice, dict) or set(choice) - {"name", "candidates", "chosen_on", "tasks"} \
@@ -64,8 +65,8 @@ class TrainConfig:
     data: str = ""                         # dataset: our .npz / folder, or the authors' goal_idx<k> folder
     steps: int = 4000                      # meta-steps (critic updates)
     seed: int = 0                          # seed of initialisation, minibatches and evaluation
-    steps_per_call: int = 250              # meta-steps compiled into one call
-    eval_every: int = 1000                 # meta-steps between evaluations (and checkpoints)
+    steps_per_call: int = 250              # meta-steps compiled into one call (the last call runs the remainder)
+    eval_every: int = 1000                 # meta-steps between evaluations and checkpoints (at the first call boundary at or after each multiple)
     adapt: str = "offline"                 # meta-test adaptation data: "offline" (task data) or "online"
     eval_train_tasks: bool = True          # also meta-test the training tasks (meta-overfitting gap)
     random_episodes: int = 10              # episodes per task of the uniform random baseline
@@ -78,31 +79,34 @@ class TrainConfig:
     certificate: CertificateConfig = field(default_factory=CertificateConfig)  # data splits and the certificates
 
     def __post_init__(self):
-        if self.steps < 0:
-            raise ConfigError(f"steps must be >= 0, got {self.steps}")
+        check_int("steps", self.steps, 0, "meta-steps")
+        check_int("seed", self.seed, 0, "NumPy and environment seeds are non-negative")
+        check_int("steps_per_call", self.steps_per_call, 1, "meta-steps per compiled call")
+        check_int("eval_every", self.eval_every, 1, "meta-steps between evaluations")
+        check_int("random_episodes", self.random_episodes, 1, "the random baseline needs an episode per task")
+        check_int("train_task_limit", self.train_task_limit, 0, "0: all training tasks")
+        check_int("validation_tasks", self.validation_tasks, 0, "0: no validation tasks")
         pf = self.pbomac.policy_freq
-        for name in ("steps_per_call", "eval_every"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.steps_per_call % pf:
-            raise ConfigError(f"steps_per_call={self.steps_per_call} must be a multiple of policy_freq={pf}")
-        if self.eval_every % self.steps_per_call:
-            raise ConfigError(f"eval_every={self.eval_every} must be a multiple of steps_per_call="
-                              f"{self.steps_per_call}")
-        if self.steps % self.steps_per_call:
-            raise ConfigError(f"steps={self.steps} must be a multiple of steps_per_call={self.steps_per_call}")
-        if self.validation_tasks < 0:
-            raise ConfigError(f"validation_tasks must be >= 0 (0: no validation tasks), got {self.validation_tasks}")
+            raise ConfigError(f"steps_per_call={self.steps_per_call} must be a multiple of policy_freq={pf} "
+                              f"(a call runs whole actor cycles); try {_nearest_multiples(self.steps_per_call, pf)}")
+        if self.steps % pf:
+            raise ConfigError(f"steps={self.steps} must be a multiple of policy_freq={pf} (training runs whole "
+                              f"actor cycles); try {_nearest_multiples(self.steps, pf)}")
         if self.validation_tasks and self.test_tasks:
             raise ConfigError("validation_tasks and test_tasks exclude each other: a validation run meta-tests on "
                               "its held-out training tasks")
-        if self.train_task_limit < 0:
-            raise ConfigError(f"train_task_limit must be >= 0 (0: all training tasks), got {self.train_task_limit}")
         from pbomac.algos.registry import get_algo
 
         get_algo(self.algo)  # unknown ids raise ConfigError listing the known ones
         if self.adapt not in ("offline", "online"):
             raise ConfigError(f"adapt must be 'offline' or 'online', got {self.adapt!r}")
+
+
+def _nearest_multiples(value: int, k: int) -> str:
+    """``"a or b"``: the multiples of ``k`` nearest ``value`` (below and above; only positive ones)."""
+    below, above = value - value % k, value - value % k + k
+    return " or ".join(str(v) for v in (below, above) if v > 0)
 
 
 def to_dict(cfg) -> dict:

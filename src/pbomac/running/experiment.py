@@ -361,6 +361,10 @@ def _resolve_data(bench: dict, cfg: dict, where: str, data_fn, check_paths: bool
             data = data_fn(cfg.get("env", "point-robot-wind"))
         except ConfigError as exc:
             _fail(f"{where}.data", str(exc))
+    from pbomac.data import is_minari_ref
+
+    if is_minari_ref(data):  # a local Minari dataset: resolved on each worker (MINARI_DATASETS_PATH)
+        return data
     path = Path(data).resolve()
     if check_paths and not path.exists():
         _fail(f"{where}.data", f"dataset {data!r} does not exist ({path})")

@@ -2,7 +2,14 @@
 
 A run directory holds ``config.json`` (the resolved config), ``metrics.csv`` (losses, every
 complexity term and evaluation returns over steps), ``checkpoint.npz`` (what ``evaluate``
-reloads and a killed run resumes from), ``curve.png`` and ``summary.json``.
+reloads and a killed run resumes from), ``curve.png`` and ``summary.json``; while a process
+trains into it, also ``.lock`` (that process's PID and host).
+
+Training calls end at multiples of ``steps_per_call`` and at ``steps`` (a second program is
+compiled for a shorter call only where one is needed), so a run resumed from any checkpoint
+retraces the uninterrupted run's calls; it evaluates and checkpoints at the first call boundary
+at or after each multiple of ``eval_every``. A NaN or an infinity in a call's losses or in the
+state stops training with :class:`NonFiniteError`, keeping the last good checkpoint.
 """
 
 from __future__ import annotations
@@ -10,16 +17,21 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
+import os
+import socket
 import time
+from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
 from pbomac.checkpoint import load_checkpoint, read_checkpoint_metadata, save_checkpoint
-from pbomac.errors import RunDirError
+from pbomac.errors import PbomacError, RunDirError
 from pbomac.io import write_json, write_text
 from pbomac.running.config import TrainConfig, config_from_json, to_dict
 from pbomac.running.learners import seed_from_key
@@ -27,19 +39,36 @@ from pbomac.running.rollout import random_policy, rollout
 from pbomac.running.setup import Setup
 
 CONFIG_FILE, METRICS_FILE, CHECKPOINT_FILE = "config.json", "metrics.csv", "checkpoint.npz"
-SUMMARY_FILE, CURVE_FILE = "summary.json", "curve.png"
+SUMMARY_FILE, CURVE_FILE, LOCK_FILE = "summary.json", "curve.png", ".lock"
 EVAL_COLUMNS = ("meta_test_return", "meta_train_return", "train_posterior_return")
 
 
-def evaluate_state(setup: Setup, state, key, adapt: str | None = None, num_evals: int | None = None) -> dict:
+class NonFiniteError(PbomacError):
+    """Training or evaluation produced a NaN or an infinity."""
+
+
+def say(log, message: str) -> None:
+    """``log(message)`` without tearing an active progress bar."""
+    with tqdm.external_write_mode():
+        log(message)
+
+
+def evaluate_state(setup: Setup, state, key, adapt: str | None = None, num_evals: int | None = None,
+                   log=None) -> dict:
     """Meta-test rollouts on the test tasks and, if configured, on the training tasks, plus the
-    algorithm's own per-task policies on the training tasks (where it has them)."""
+    algorithm's own per-task policies on the training tasks (where it has them); ``log`` gets a
+    line before each part."""
+    note = (lambda message: say(log, message)) if log else (lambda message: None)  # noqa: E731
+    episodes = num_evals or setup.cfg.pbomac.num_evals
+    how = f"adapting ({adapt or setup.cfg.adapt} data), then {episodes} episodes per task"
     k_test, k_train, k_post = jax.random.split(key, 3)
     learner = setup.learner
+    note(f"  meta-testing the {len(setup.test_tasks)} test tasks: {how}")
     out = {"meta_test": learner.meta_test(state, setup.test_tasks, k_test, adapt, num_evals)}
     if setup.cfg.eval_train_tasks:
+        note(f"  meta-testing the {len(setup.train_tasks)} training tasks: {how}")
         out["meta_train"] = learner.meta_test(state, setup.train_tasks, k_train, adapt, num_evals).rollouts
-        trained = learner.train_task_rollouts(state, num_evals or setup.cfg.pbomac.num_evals, seed_from_key(k_post))
+        trained = learner.train_task_rollouts(state, episodes, seed_from_key(k_post))
         if trained is not None:
             out["train_posterior"] = trained
     return out
@@ -63,7 +92,8 @@ class MetricsLog:
         with open(path, newline="") as fh:
             rows = [{k: (float(v) if v not in ("", None) else None) for k, v in row.items()}
                     for row in csv.DictReader(fh)]
-        return cls(path, [r for r in rows if r["step"] is not None and r["step"] <= max_step])
+        rows = [{**r, "step": int(r["step"])} for r in rows if r.get("step") is not None]
+        return cls(path, [r for r in rows if r["step"] <= max_step])
 
     def append(self, row: dict) -> None:
         self.rows.append(row)
@@ -89,13 +119,134 @@ class MetricsLog:
 
 def _resolved(cfg: TrainConfig) -> dict:
     d = to_dict(cfg)
-    d["data"] = str(Path(cfg.data).resolve()) if cfg.data else ""
+    from pbomac.data import resolve_data_ref
+
+    d["data"] = resolve_data_ref(cfg.data) if cfg.data else ""  # minari:NAME stays as it is
     return d
 
 
-def _same_run(a: dict, b: dict) -> bool:
-    strip = lambda d: {k: v for k, v in d.items() if k != "steps"}  # noqa: E731
-    return strip(a) == strip(b)
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[prefix + k] = v
+    return out
+
+
+def config_differences(old: dict, new: dict) -> list[str]:
+    """``"field: old -> new"`` for every (dotted) field but ``steps`` that differs."""
+    a, b = _flatten(old), _flatten(new)
+    missing = object()
+    shown = lambda v: "(missing)" if v is missing else json.dumps(v)  # noqa: E731
+    return [f"{k}: {shown(a.get(k, missing))} -> {shown(b.get(k, missing))}" for k in sorted(set(a) | set(b))
+            if k != "steps" and a.get(k, missing) != b.get(k, missing)]
+
+
+def _check_resumable(out: Path, meta: dict, resolved: dict) -> int:
+    """The checkpoint's step, if ``resolved`` may resume the run of checkpoint metadata ``meta``."""
+    diffs = config_differences(meta["config"], resolved)
+    if diffs:
+        listed = "; ".join(diffs[:6]) + (f"; and {len(diffs) - 6} more" if len(diffs) > 6 else "")
+        raise RunDirError(f"{out}: holds a run with a different config ({listed}); choose another --out or "
+                          f"remove it")
+    start = int(meta["step"])
+    if resolved["steps"] < start:
+        raise RunDirError(f"{out}: its checkpoint is at step {start}, beyond --steps {resolved['steps']}; "
+                          f"resume with --steps >= {start}, or choose another --out")
+    return start
+
+
+def _live_owner(path: Path) -> str | None:
+    """Who holds lock file ``path`` (``"PID 123"``), or ``None`` if its process is gone."""
+    try:
+        words = path.read_text().split()
+        age = time.time() - path.stat().st_mtime
+    except FileNotFoundError:
+        return None
+    if not words or not words[0].isdigit():
+        return "an unknown process" if age < 10 else None  # being written, or garbage left behind
+    pid, host = int(words[0]), words[1] if len(words) > 1 else socket.gethostname()
+    if host != socket.gethostname():
+        return f"PID {pid} on host {host}"  # cannot check another host: assume it runs
+    if pid == os.getpid():
+        return None  # left by an earlier process with this PID
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return None
+    except PermissionError:
+        pass  # alive, another user's
+    return f"PID {pid}"
+
+
+@contextmanager
+def run_lock(out: Path):
+    """Hold ``out/.lock`` (created with ``O_EXCL``, holding this PID and host) while training into
+    ``out``; a lock whose process is gone is taken over, a live one raises :class:`RunDirError`."""
+    path = out / LOCK_FILE
+    me = f"{os.getpid()} {socket.gethostname()}"
+    for _ in range(3):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            owner = _live_owner(path)
+            if owner:
+                raise RunDirError(f"{out}: {owner} is training into it (lock {path}); wait for it, or remove "
+                                  f"the lock if that process is gone") from None
+            path.unlink(missing_ok=True)  # stale
+            continue
+        with os.fdopen(fd, "w") as fh:
+            fh.write(me + "\n")
+        break
+    else:
+        raise RunDirError(f"{out}: could not take the lock {path}")
+    try:
+        yield
+    finally:
+        try:
+            if path.read_text().strip() == me:
+                path.unlink()
+        except FileNotFoundError:
+            pass
+
+
+def remove_stale_temp_files(out: Path) -> list[str]:
+    """Delete the temporary files (``.NAME.XXXX.tmp``, :func:`pbomac.io.atomic_path`) an interrupted
+    write left in ``out``; returns their names."""
+    stale = [p for p in out.iterdir() if p.name.startswith(".") and p.name.endswith(".tmp") and p.is_file()]
+    for p in stale:
+        p.unlink(missing_ok=True)
+    return [p.name for p in stale]
+
+
+def finiteness_check(template):
+    """``check(state) -> path | None``: the path of the first floating leaf of ``state`` holding a
+    NaN or an infinity (``template``'s structure), from one compiled reduction per call."""
+    flat, _ = jax.tree_util.tree_flatten_with_path(template)
+    keep = [i for i, (_, leaf) in enumerate(flat) if jnp.issubdtype(jnp.result_type(leaf), jnp.inexact)]
+    names = [jax.tree_util.keystr(flat[i][0]).lstrip(".") for i in keep]
+    flags = jax.jit(lambda leaves: jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+
+    def check(state):
+        leaves = jax.tree.leaves(state)
+        bad = np.flatnonzero(~np.asarray(flags([leaves[i] for i in keep])))
+        return names[bad[0]] if bad.size else None
+
+    return check
+
+
+def call_plan(start: int, steps: int, steps_per_call: int, eval_every: int) -> list[tuple[int, bool]]:
+    """``(end step, evaluate after it)`` of each training call from ``start`` to ``steps``: calls
+    end at the multiples of ``steps_per_call`` and at ``steps``; the first call ending at or after
+    a multiple of ``eval_every``, and the last call, evaluate (and checkpoint)."""
+    plan, step = [], start
+    while step < steps:
+        end = min(step - step % steps_per_call + steps_per_call, steps)
+        plan.append((end, end // eval_every > step // eval_every or end == steps))
+        step = end
+    return plan
 
 
 def _eval_key(cfg: TrainConfig, step: int):
@@ -120,60 +271,82 @@ def _eval_values(ev: dict) -> dict:
 def train(cfg: TrainConfig, out: str | Path, progress: bool = True, setup: Setup | None = None,
           log=print) -> dict:
     """Meta-train into run directory ``out`` (resuming from its checkpoint), meta-test, and
-    write ``summary.json``; returns the summary."""
+    write ``summary.json``; returns the summary. ``log`` gets a line per phase (evaluations,
+    compilation, the certificate), with or without the progress bar."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    with run_lock(out):
+        removed = remove_stale_temp_files(out)
+        if removed:
+            log(f"removed stale temporary files from {out}: {', '.join(removed)}")
+        return _train(cfg, out, progress, setup, log)
+
+
+def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, log) -> dict:
     resolved = _resolved(cfg)
     ckpt_path = out / CHECKPOINT_FILE
-    if (out / CONFIG_FILE).exists() and ckpt_path.exists():
-        previous = json.loads((out / CONFIG_FILE).read_text())
-        if not _same_run(previous, resolved):
-            raise RunDirError(f"{out}: holds a run with a different config; choose another --out or remove it")
-    setup = setup or Setup.build(cfg)
+    start = _check_resumable(out, read_checkpoint_metadata(ckpt_path), resolved) if ckpt_path.exists() else 0
+    if setup is None:
+        log(f"loading {cfg.env} data {cfg.data or '(default)'}")
+        setup = Setup.build(cfg)
     _, _, train_data = setup.train
     template = setup.learner.init_state(jax.random.PRNGKey(cfg.seed))
-    state, metrics, start = template, MetricsLog(out / METRICS_FILE), 0
+    state, metrics = template, MetricsLog(out / METRICS_FILE)
     if ckpt_path.exists():
-        state, meta = load_checkpoint(ckpt_path, template)
-        start = int(meta["step"])
+        state, _ = load_checkpoint(ckpt_path, template)
         metrics = MetricsLog.load(out / METRICS_FILE, start)
         log(f"resuming {out} from step {start}")
     write_json(out / CONFIG_FILE, resolved)
-    train_fn = setup.learner.make_train_fn(cfg.steps_per_call)
-    timed_steps, timed_seconds, first_call = 0, 0.0, True
+    check_finite = finiteness_check(template)
+    train_fns, saved = {}, start if ckpt_path.exists() else None
+    timed_steps, timed_seconds = 0, 0.0
     bar = tqdm(total=cfg.steps, initial=start, disable=not progress, unit="step", dynamic_ncols=True,
                desc=f"{cfg.algo} {cfg.env}")
     step = start
-    if start == 0 and cfg.steps > 0 and not metrics.rows:  # the curve starts at the untrained prior
-        metrics.append({"step": 0, **_eval_values(evaluate_state(setup, state, _eval_key(cfg, 0)))})
-    while step < cfg.steps:
-        t0 = time.perf_counter()
-        state, call_metrics = train_fn(state, train_data)
-        jax.block_until_ready(state)
-        dt = time.perf_counter() - t0
-        if not first_call:
-            timed_steps, timed_seconds = timed_steps + cfg.steps_per_call, timed_seconds + dt
-        first_call = False
-        step = int(state.step)
-        row = {"step": step, **{k: float(v) for k, v in call_metrics.items()},
-               "steps_per_s": cfg.steps_per_call / dt}
-        metrics.append(row)
-        metrics.write()  # losses visible while training
-        bar.update(cfg.steps_per_call)
-        if step % cfg.eval_every == 0 or step >= cfg.steps:
-            values = _eval_values(evaluate_state(setup, state, _eval_key(cfg, step)))
-            metrics.update_last(values)
-            bar.set_postfix({k.replace("_return", ""): f"{v:.2f}" for k, v in values.items()})
-            metrics.write()
-            save_checkpoint(ckpt_path, state, {"step": step, "config": resolved})
-    bar.close()
-    if step == start and not ckpt_path.exists():  # zero-step run: still leave a checkpoint
+    try:
+        if start == 0 and cfg.steps > 0 and not metrics.rows:  # the curve starts at the untrained prior
+            say(log, "step 0: evaluating the untrained prior")
+            metrics.append({"step": 0, **_eval_values(evaluate_state(setup, state, _eval_key(cfg, 0), log=log))})
+        for end, evaluate in call_plan(start, cfg.steps, cfg.steps_per_call, cfg.eval_every):
+            n = end - step
+            compiled = n in train_fns
+            if not compiled:
+                say(log, f"step {step}: compiling the {n}-step training call")
+                train_fns[n] = setup.learner.make_train_fn(n)
+            t0 = time.perf_counter()
+            new_state, call_metrics = train_fns[n](state, train_data)
+            jax.block_until_ready(new_state)
+            dt = time.perf_counter() - t0
+            values = {k: float(v) for k, v in call_metrics.items()}
+            bad = next((k for k, v in values.items() if not math.isfinite(v)), None) or check_finite(new_state)
+            if bad:
+                kept = f"the checkpoint at step {saved} is kept" if saved is not None else "no checkpoint was saved"
+                raise NonFiniteError(f"training diverged in steps {step}-{step + n}: {bad} is not finite; this "
+                                     f"state was not saved ({kept}); try a smaller --lr or check the data's rewards")
+            state, step = new_state, end
+            if compiled:
+                timed_steps, timed_seconds = timed_steps + n, timed_seconds + dt
+            metrics.append({"step": step, **values, "steps_per_s": n / dt})
+            metrics.write()  # losses visible while training
+            bar.update(n)
+            if evaluate:
+                say(log, f"step {step}: evaluating")
+                evaluated = _eval_values(evaluate_state(setup, state, _eval_key(cfg, step), log=log))
+                metrics.update_last(evaluated)
+                bar.set_postfix({k.replace("_return", ""): f"{v:.2f}" for k, v in evaluated.items()})
+                metrics.write()
+                save_checkpoint(ckpt_path, state, {"step": step, "config": resolved})
+                saved = step
+                say(log, f"step {step}: meta-test return {evaluated['meta_test_return']:.3f}; checkpoint saved")
+    finally:
+        bar.close()
+    if saved is None:  # zero-step run: still leave a checkpoint
         save_checkpoint(ckpt_path, state, {"step": step, "config": resolved})
     metrics.write()
     throughput = {"steps_per_s": timed_steps / timed_seconds if timed_seconds else None,
                   "timed_steps": timed_steps, "device": jax.devices()[0].device_kind,
-                  "note": "compiled meta-steps per second, first (compiling) call excluded"}
-    summary = summarize(setup, state, throughput)
+                  "note": "compiled meta-steps per second, the first (compiling) call of each length excluded"}
+    summary = summarize(setup, state, throughput, log=log)
     finish_run(out, summary, metrics)
     return summary
 
@@ -200,14 +373,17 @@ def _block(rollouts, tasks) -> dict:
 
 
 def summarize(setup: Setup, state, throughput: dict, adapt: str | None = None,
-              num_evals: int | None = None) -> dict:
-    """Final meta-test of ``state`` with every baseline and, for PBOMAC, the bound."""
+              num_evals: int | None = None, log=print) -> dict:
+    """Final meta-test of ``state`` with every baseline and, for PBOMAC, the bound (``log`` gets a
+    line per phase); a NaN or an infinity in it raises :class:`NonFiniteError`."""
     cfg = setup.cfg
     key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 2), int(state.step))
     k_eval, k_bound = jax.random.split(key)
-    ev = evaluate_state(setup, state, k_eval, adapt, num_evals)
+    say(log, f"final evaluation at step {int(state.step)}")
+    ev = evaluate_state(setup, state, k_eval, adapt, num_evals, log=log)
     test = ev["meta_test"]
     fam = setup.family
+    say(log, f"  random policy: {cfg.random_episodes} episodes on each of the {len(setup.test_tasks)} test tasks")
     rand = rollout(fam, setup.test_tasks, cfg.random_episodes, random_policy(setup.act_dim, cfg.seed,
                    -setup.max_action, setup.max_action), seed=cfg.seed + 3)
     behaviour = np.array([setup.dataset.tasks[k].trajectory_returns().mean() for k in setup.test_tasks])
@@ -231,6 +407,8 @@ def summarize(setup: Setup, state, throughput: dict, adapt: str | None = None,
         summary["behaviour"]["success_rate"] = _mean([rates[str(k)] for k in setup.test_tasks])
     summary["random"] = _block(rand, setup.test_tasks)
     if hasattr(setup.learner, "certificate"):
+        say(log, f"  certificates: {len(setup.test_tasks)} per-task bounds and the transfer bound "
+                 f"({cfg.certificate.cert_samples} posterior draws)")
         summary["bound"] = setup.learner.certificate(state, test, k_bound)
         summary["objective"] = {"sampler": setup.algo.sampler, "x_star_s": setup.algo.x_star_s,
                                 "x_star_d": setup.algo.x_star_d, "lambda_ratio": setup.algo.lambda_ratio,
@@ -239,7 +417,30 @@ def summarize(setup: Setup, state, throughput: dict, adapt: str | None = None,
                                 "adapt_objective": setup.algo.adapt_objective,
                                 "vs_bound": summary["bound"]["objective_vs_bound"]}
     summary["throughput"] = throughput
+    check_summary(summary)
     return summary
+
+
+def check_summary(summary: dict) -> None:
+    """Raise :class:`NonFiniteError` if a value of ``summary`` (but its throughput) is not finite."""
+    bad = first_non_finite({k: v for k, v in summary.items() if k != "throughput"})
+    if bad:
+        raise NonFiniteError(f"the evaluation at step {summary.get('steps')} gave {bad[0]} = {bad[1]}; "
+                             f"no summary or certificate written")
+
+
+def first_non_finite(tree, path: str = "") -> tuple[str, float] | None:
+    """``(dotted path, value)`` of the first NaN or infinity in nested dicts and lists, or ``None``."""
+    items = tree.items() if isinstance(tree, dict) else enumerate(tree) if isinstance(tree, (list, tuple)) else ()
+    for k, v in items:
+        where = f"{path}.{k}" if path else str(k)
+        if isinstance(v, (dict, list, tuple)):
+            found = first_non_finite(v, where)
+            if found:
+                return found
+        elif isinstance(v, (float, np.floating)) and not math.isfinite(v):
+            return where, float(v)
+    return None
 
 
 def finish_run(out: Path, summary: dict, metrics: MetricsLog) -> None:
@@ -279,11 +480,12 @@ def load_run(run: str | Path, data: str | None = None, adapt_steps: int | None =
 
 def evaluate_run(run: str | Path, adapt: str | None = None, num_evals: int | None = None,
                  data: str | None = None, adapt_steps: int | None = None, test_tasks: str | None = None,
-                 adapt_objective: str | None = None, certificate: dict | None = None) -> dict:
+                 adapt_objective: str | None = None, certificate: dict | None = None, log=print) -> dict:
     """Reload a run's checkpoint, meta-test (and certify) it again and rewrite ``summary.json``;
     with ``test_tasks`` (held in ``data``, or in the run's own data) the meta-test runs on those
     tasks instead, and with an ``adapt_objective`` other than the run's it adapts that way: both
-    write ``RUN/<test-TASKS>[-]<adapt-OBJECTIVE>/summary.json`` and ``certificate.json`` instead."""
+    write ``RUN/<test-TASKS>[-]<adapt-OBJECTIVE>/summary.json`` and ``certificate.json`` instead.
+    ``log`` gets a line per phase."""
     run = Path(run)
     setup, state, _ = load_run(run, data, adapt_steps, test_tasks, adapt_objective, certificate)
     trained = config_from_json(read_checkpoint_metadata(run / CHECKPOINT_FILE)["config"])
@@ -296,7 +498,7 @@ def evaluate_run(run: str | Path, adapt: str | None = None, num_evals: int | Non
     previous = {}
     if (run / SUMMARY_FILE).exists():
         previous = json.loads((run / SUMMARY_FILE).read_text())
-    summary = summarize(setup, state, previous.get("throughput", {}), adapt, num_evals)
+    summary = summarize(setup, state, previous.get("throughput", {}), adapt, num_evals, log=log)
     metrics = MetricsLog.load(run / METRICS_FILE, int(state.step))
     out = run
     if other:
