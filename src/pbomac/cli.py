@@ -486,7 +486,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--aggregate-only", action="store_true", help="only aggregate the finished trials")
     p.add_argument("--benchmarks", default="", metavar="ID,...",
                    help="run only these benchmarks of the spec (a later full run skips what they finished)")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no per-trial lines; still a line per phase (validation, selection, trials, aggregation)")
     p.set_defaults(fn=cmd_experiment)
 
     p = sub.add_parser("demo", help="collect expert data (cached), meta-train, meta-test, print a table")
@@ -494,7 +494,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=DEMO_STEPS)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--data-cache", default=None, help="where the expert data is cached")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars; still a line per phase")
     p.set_defaults(fn=cmd_demo)
     return parser
 

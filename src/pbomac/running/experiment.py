@@ -702,7 +702,7 @@ def _run_records(book: _Book, records: list[dict], what: str, exp_dir: Path, tri
     """Run the pending ``records`` (Ray or in-process), rewriting ``experiment.json`` as they end."""
     todo = [r for r in records if r["status"] == "pending"]
     skipped = sum(r["status"] == "skipped" for r in records)
-    _say(progress, f"{what}: {len(records)} trials, {skipped} finished before, {len(todo)} to run -> {exp_dir}")
+    _say(True, f"{what}: {len(records)} trials, {skipped} finished before, {len(todo)} to run -> {exp_dir}")
     for r in records:
         if r["status"] == "failed":
             _say(progress, f"FAILED  {r['id']}: {r['error']}")
@@ -755,7 +755,7 @@ def run_experiment(spec: str | os.PathLike | dict, out_root: str | os.PathLike, 
                      trial_fn, run_opts, progress)
         book.selection = choose(raw, book.select_records, exp_dir)
         for g in book.selection["groups"]:
-            _say(progress, f"selected for {g['algo']} on {g['benchmark']}: "
+            _say(True, f"selected for {g['algo']} on {g['benchmark']}: "
                            f"{g['chosen'] if g['chosen'] else 'nothing yet (validation trials unfinished)'}")
     book.records = _records(expand_spec(raw, data_fn=data_fn, selection=book.selection), exp_dir)
     book.write()
@@ -765,9 +765,9 @@ def run_experiment(spec: str | os.PathLike | dict, out_root: str | os.PathLike, 
 
         try:
             result = aggregate_experiment(exp_dir)
-            _say(progress, f"aggregated {result['finished']} finished trials: {', '.join(result['files'])}")
+            _say(True, f"aggregated {result['finished']} finished trials: {', '.join(result['files'])}")
         except PbomacError as exc:
-            _say(progress, f"aggregation skipped: {exc}")
+            _say(True, f"aggregation skipped: {exc}")
     unchosen = [g for g in (book.selection or {}).get("groups", []) if not g["chosen"]]
     return book.select_records + book.records + [
         {"id": f"{g['algo']}/{g['benchmark']}", "status": "failed", "algo": g["algo"], "benchmark": g["benchmark"],
