@@ -76,15 +76,7 @@ def load_every_task(path, env: str | None = None, n_tasks: int | None = None) ->
         raise ConfigError(f"{p}: the authors' layout does not name its benchmark: give --env")
     from pbomac.envs import get_family
 
-    family = get_family(env)
-    if n_tasks is not None and n_tasks != family.n_tasks:
-        if n_tasks < 1:
-            raise ConfigError(f"--n-tasks must be >= 1, got {n_tasks}")
-        options = {"n_tasks": n_tasks}
-        if family.n_train >= n_tasks:
-            options.update(n_train=n_tasks, test_on_train=True)
-        family = family.with_options(**options)
-    return load_any(p, family, partial=True)
+    return load_any(p, get_family(env).with_n_tasks(n_tasks), partial=True)
 
 
 def _present(path, tasks, family):

@@ -77,12 +77,7 @@ def family_for_check(env_id: str, n_tasks: int | None = None) -> TaskFamily:
     family = get_family(env_id)
     if n_tasks is None or n_tasks == family.n_tasks:
         return family
-    if n_tasks < 1:
-        raise ConfigError(f"--n-tasks must be >= 1, got {n_tasks}")
-    options = {"n_tasks": n_tasks}
-    if family.n_train >= n_tasks:
-        options.update(n_train=n_tasks, test_on_train=True)
-    family = family.with_options(**options)
+    family = family.with_n_tasks(n_tasks)
     try:
         family.task_params(n_tasks - 1)
     except ValueError as exc:

@@ -83,3 +83,15 @@ class TaskFamily:
         if unknown:
             raise ConfigError(f"{self.id}: unknown env option(s) {sorted(unknown)}; known: {sorted(names)}")
         return replace(self, **options)
+
+    def with_n_tasks(self, n_tasks: int | None) -> "TaskFamily":
+        """A copy with ``n_tasks`` tasks (``None``: this family); when they leave no meta-test
+        task, every task is a training task (the split does not matter to a data reader)."""
+        if n_tasks is None or n_tasks == self.n_tasks:
+            return self
+        if n_tasks < 1:
+            raise ConfigError(f"--n-tasks must be >= 1, got {n_tasks}")
+        options = {"n_tasks": n_tasks}
+        if self.n_train >= n_tasks:
+            options.update(n_train=n_tasks, test_on_train=True)
+        return self.with_options(**options)
