@@ -1,4 +1,4 @@
-"""PBOMAC: PAC-Bayesian offline meta-RL over TD3+BC agents (THEORY.md sections 1, 2, 5, 6).
+"""PBOMAC: PAC-Bayesian offline meta-RL over TD3+BC agents (docs/theory.md §1, §2, §5, §6).
 
 The actor and the twin critics each carry a prior ``P`` (a :class:`Gaussian` over weights, the
 mean ``theta_P_bar`` of the hyper-posterior) and per-task posteriors ``Q_i``, stored as one

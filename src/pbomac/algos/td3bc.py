@@ -1,4 +1,4 @@
-"""TD3+BC losses (Fujimoto & Gu 2021; THEORY.md section 2), as pure functions of network outputs."""
+"""TD3+BC losses (Fujimoto & Gu 2021; docs/theory.md §2), as pure functions of network outputs."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Closed-form KL terms and the Theorem-1 bound (THEORY.md section 4).
+"""Closed-form KL terms and the Theorem-1 bound (docs/theory.md §4).
 
 Notation: the prior ``P = N(mu_P, diag(exp(l_P)))`` has parameters ``theta_P = (mu_P, l_P)`` of
 dimension ``D = 2 * #weights``; the hyper-prior is ``HP = N(0, kappa_p^2 I)`` and the

@@ -1,5 +1,5 @@
 """DGOD: dependency graphs, exact proper fractional covers, ``X*`` and offline decomposition
-(THEORY.md section 3).
+(docs/theory.md §3).
 
 - graphs: :class:`WindowGraph` / :func:`window_graph` (sample level, ``k``-window model, kept
   structurally), :func:`task_graph` (task level), :func:`path_power`;

@@ -1,4 +1,4 @@
-"""Exact proper fractional covers and the fractional chromatic number ``X*`` (THEORY.md section 3).
+"""Exact proper fractional covers and the fractional chromatic number ``X*`` (docs/theory.md §3.2-§3.4).
 
 A cover is a list of ``(C_j, w_j)`` with ``C_j`` a frozenset of vertices. It is *proper* when
 every ``C_j`` is an independent set and ``w_j > 0``, and *exact* when every vertex ``v`` has

@@ -1,4 +1,4 @@
-"""Dependency graphs of offline data (THEORY.md section 3).
+"""Dependency graphs of offline data (docs/theory.md §3.1).
 
 Sample level: one vertex per transition. Under the ``k``-dependence window model two transitions
 ``u, v`` are dependent (an edge of ``Gamma(S)``) iff

@@ -1,4 +1,4 @@
-"""Offline decomposition and DGOD minibatch sampling (THEORY.md section 3).
+"""Offline decomposition and DGOD minibatch sampling (docs/theory.md §3.5).
 
 A cover ``{(C_j, w_j)}`` splits the data into sub-datasets ``S_j = {z_v : v in C_j}``, each i.i.d.
 under the dependency model. A minibatch is drawn from ONE sub-dataset, chosen with probability

@@ -1,4 +1,4 @@
-"""Mean-field Gaussian MLPs with the local reparameterisation trick (THEORY.md section 1).
+"""Mean-field Gaussian MLPs with the local reparameterisation trick (docs/theory.md §1).
 
 A distribution over the weights of an MLP is a :class:`Gaussian`: a pair of pytrees ``mean``
 and ``log_var`` of identical structure, each a list of layers ``{"w": (in, out), "b": (out,)}``.

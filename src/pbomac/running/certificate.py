@@ -1,4 +1,4 @@
-"""The certificates of a trained run (``docs/certificates.md``; THEORY.md sections 3, 4 and 7).
+"""The certificates of a trained run (``docs/certificates.md``; docs/theory.md §3, §4.4 and §7).
 
 ``certify_run`` returns one dict, written as ``certificate.json`` and as ``summary.json``'s ``bound``:
 

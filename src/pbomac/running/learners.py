@@ -60,7 +60,7 @@ def offline_meta_test(setup: Setup, tasks, key, num_evals: int | None, adapt_fn)
 
 
 class PBOMACLearner:
-    """PBOMAC and its ablations (THEORY.md sections 5-6)."""
+    """PBOMAC and its ablations (docs/theory.md §5, §6)."""
 
     def __init__(self, setup: Setup):
         self.setup = setup
