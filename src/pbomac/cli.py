@@ -435,7 +435,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_certificate_flags(p)
     p.set_defaults(fn=cmd_evaluate)
 
-    p = sub.add_parser("certify", help="evaluate Theorem 1 for a trained run and write certificate.json")
+    p = sub.add_parser("certify", help="the certificates of a trained run (per-task, transfer, Theorem 1 for comparison) into certificate.json")
     p.add_argument("run")
     p.add_argument("--window", type=int, default=None,
                    help="k of the dependency window (-1: whole trajectories; default: the run's dgod_window)")

@@ -3,8 +3,9 @@
 A learner builds the initial state (also the template a checkpoint is loaded onto), the
 compiled training call, meta-tests a state on a list of tasks (adapt, then roll out), and,
 where the algorithm has them, rolls out its per-task policies on the training tasks and
-computes the Theorem-1 certificate. Every learner meta-tests on the same data, with the same
-normalisation and adaptation budget (``snap_iter_nums``), so their returns compare.
+computes the certificates (per-task, transfer, and Theorem 1 for comparison). Every learner
+meta-tests on the same data (each test task's adaptation split), with the same normalisation and
+adaptation budget (``snap_iter_nums``), so their returns compare.
 """
 
 from __future__ import annotations
