@@ -24,10 +24,6 @@ TINY = {"env": "point-robot-wind", "steps": 50, "steps_per_call": 50, "eval_ever
         "pbomac": {"hidden": [16, 16], "batch_size": 32, "num_evals": 1, "snap_iter_nums": 4}}
 
 
-def has_registry() -> bool:
-    return ex._known_algos() is not None and "algo" in ex._train_fields()
-
-
 def spec(data, **kw) -> dict:
     base = {"name": "exp", "benchmarks": [{"id": "prw", "config": dict(TINY), "data": str(data)}],
             "algos": ["pbomac"], "seeds": [0, 1]}
@@ -64,7 +60,6 @@ def test_expansion_counts_ids_and_precedence(tmp_path):
     assert ex.trial_dir("/x", ids[0]) == Path("/x/trials/pbomac/prw/tasks=2/batch_size=32/seed0")
 
 
-@pytest.mark.skipif(not has_registry(), reason="no algorithm registry / TrainConfig.algo yet")
 def test_expansion_of_algorithms_and_example_specs(tmp_path):
     trials = ex.expand_spec(spec(PRESET, algos=["pbomac", "mt-td3bc"]))
     assert [t["id"] for t in trials] == ["pbomac/prw/seed0", "pbomac/prw/seed1", "mt-td3bc/prw/seed0",

@@ -11,6 +11,7 @@ import pytest
 
 from pbomac.algos import pbomac as pb
 from pbomac.checkpoint import load_checkpoint, save_checkpoint
+from pbomac.envs import get_family
 from pbomac.running.config import TrainConfig
 from pbomac.running.train import evaluate_run, load_run, train
 
@@ -29,6 +30,32 @@ def read_metrics(run):
         return list(csv.DictReader(fh))
 
 
+def theorem1_from_definition(p: dict) -> float:
+    """Theorem 1 (Sun et al. 2023) recomputed with NumPy from the inputs ``paper`` logs:
+    ``Lhat + X*(D) (KL_HQ + ln 2/delta) / n + X*(S) (KL_HQ + sum_i E KL_i + ln 2/delta) / (c n m)
+    + (1 + c) b^2 / 8``."""
+    log2d = np.log(2.0 / p["delta"])
+    c, n, m, b = p["lambda_ratio"], p["n"], p["m"], p["loss_range"][1] - p["loss_range"][0]
+    return float(p["terms"]["empirical"] + p["x_star_d"] * (p["kl_hyper"] + log2d) / n
+                 + p["x_star_s"] * (p["kl_hyper"] + p["kl_tasks_sum"] + log2d) / (c * n * m)
+                 + (1 + c) * b**2 / 8)
+
+
+def tightened_from_definition(p: dict, grid_size: int) -> float:
+    """The grid-``lambda`` form: per level ``min_lambda (A / lambda + lambda W b^2 / (8 K))`` over
+    ``lambda = (K / W) 2^g``, ``g = -G/2 .. G/2 - 1``, with ``ln(2G/delta)`` in ``A``."""
+    log_term = np.log(2.0 * grid_size / p["delta"])
+    b = p["loss_range"][1] - p["loss_range"][0]
+
+    def level(a, w, k):
+        lam = k / w * 2.0 ** (np.arange(grid_size) - grid_size // 2)
+        return np.min(a / lam + lam * w * b**2 / (8 * k))
+
+    n, m = p["n"], p["m"]
+    return float(p["terms"]["empirical"] + level(p["kl_hyper"] + log_term, p["x_star_d"], n)
+                 + level(p["kl_hyper"] + p["kl_tasks_sum"] + log_term, p["x_star_s"], n * m))
+
+
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory, scripted_data_path):
     run = tmp_path_factory.mktemp("runs") / "tiny"
@@ -36,7 +63,7 @@ def tiny_run(tmp_path_factory, scripted_data_path):
     return run, summary
 
 
-def test_run_directory_contents(tiny_run):
+def test_run_directory_contents(tiny_run, scripted_data):
     run, summary = tiny_run
     for name in ("config.json", "metrics.csv", "checkpoint.npz", "curve.png", "summary.json"):
         assert (run / name).is_file(), name
@@ -51,10 +78,22 @@ def test_run_directory_contents(tiny_run):
     bound = on_disk["bound"]
     paper = bound["paper"]
     assert set(paper["terms"]) == {"empirical", "task_complexity", "sample_complexity", "confidence"}
-    assert paper["value"] == pytest.approx(sum(paper["terms"].values()))
     assert isinstance(paper["vacuous"], bool) and paper["valid_as_stated"] is False
     assert paper["x_star_s"] == 20 and paper["x_star_d"] == 1  # whole 20-step trajectories are cliques
-    assert paper["tightened"]["value"] == pytest.approx(sum(paper["tightened"]["terms"].values()))
+    # the inputs of Theorem 1, from the data and the config rather than from the certificate code
+    train_tasks = get_family("point-robot-wind").train_tasks
+    assert paper["n"] == len(train_tasks) == 10
+    assert paper["m"] == min(len(scripted_data.tasks[k]) for k in train_tasks) == 200
+    assert paper["delta"] == bound["delta"]["paper"] and paper["lambda_ratio"] == 1.0
+    assert paper["loss_range"] == [0.0, 1.0] and 0 <= paper["terms"]["empirical"] <= 1
+    assert paper["kl_hyper"] > 0 and paper["kl_tasks_sum"] > 0
+    assert paper["value"] == pytest.approx(theorem1_from_definition(paper), rel=1e-9)
+    assert paper["tightened"]["grid_size"] == 32
+    tight = tightened_from_definition(paper, 32)
+    assert paper["tightened"]["value"] == pytest.approx(tight, rel=1e-9)
+    # the grid holds the paper's lambda, so the tightened form is at most Theorem 1 at ln(2G/delta)
+    assert tight <= theorem1_from_definition({**paper, "delta": paper["delta"] / 32}) * (1 + 1e-12)
+    assert paper["vacuous"] == (paper["value"] > 1) and paper["tightened"]["vacuous"] == (tight > 1)
     assert [r["task"] for r in bound["per_task"]] == list(range(10, 15))
     for r in bound["per_task"]:
         assert r["valid"] and 0 <= r["empirical"] <= r["empirical_upper"] <= r["value"] <= 1

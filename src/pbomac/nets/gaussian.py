@@ -62,12 +62,3 @@ def mean_forward(mean: list, x, out_act=None):
         if i < n - 1:
             x = jax.nn.relu(x)
     return x if out_act is None else out_act(x)
-
-
-def num_weights(tree) -> int:
-    """Number of scalar weights in one (unstacked) pytree."""
-    return sum(int(leaf.size) for leaf in jax.tree.leaves(tree))
-
-
-def layer_sizes(in_dim: int, hidden: Sequence[int], out_dim: int) -> list[int]:
-    return [in_dim, *hidden, out_dim]

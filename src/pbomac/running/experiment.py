@@ -62,6 +62,7 @@ import typing
 from pathlib import Path
 from typing import Callable
 
+from pbomac.algos.registry import ALGORITHMS
 from pbomac.errors import ConfigError, PbomacError
 from pbomac.io import read_json_object, write_json
 
@@ -114,15 +115,6 @@ def _train_fields() -> dict[str, typing.Any]:
     from pbomac.running.config import TrainConfig
 
     return {f.name: f for f in dataclasses.fields(TrainConfig)}
-
-
-def _known_algos() -> dict | None:
-    """The registry's ids, or ``None`` when this version has no registry."""
-    try:
-        from pbomac.algos.registry import ALGORITHMS
-    except ImportError:
-        return None
-    return ALGORITHMS
 
 
 def _config_part(value, where: str) -> dict:
@@ -247,13 +239,9 @@ def validate_spec(spec: dict) -> dict:
         _fail("algos", f"expected a non-empty list of algorithm ids, got {algos!r}")
     if len(set(algos)) != len(algos):
         _fail("algos", f"duplicate algorithm ids in {algos!r}")
-    known = _known_algos()
-    if known is not None:
-        bad = [a for a in algos if a not in known]
-        if bad:
-            _fail("algos", f"unknown algorithm id(s) {', '.join(map(repr, bad))}; known: {', '.join(known)}")
-    elif "algo" not in _train_fields() and algos != ["pbomac"]:
-        _fail("algos", "this version trains only 'pbomac' (no algorithm registry)")
+    bad = [a for a in algos if a not in ALGORITHMS]
+    if bad:
+        _fail("algos", f"unknown algorithm id(s) {', '.join(map(repr, bad))}; known: {', '.join(ALGORITHMS)}")
     for a in algos:
         if not _SAFE.match(a):
             _fail("algos", f"algorithm id {a!r} is not folder-safe")
@@ -421,7 +409,6 @@ def _trials(spec: dict, data_fn, check_paths: bool, prefix: tuple, grid: list[di
     config a trial starts from (``None``: the pair has no trials yet)."""
     from pbomac.running.config import merge
 
-    has_algo = "algo" in _train_fields()
     trials, ids = [], set()
     benches = list(_benchmarks(spec, data_fn, check_paths))
     for algo in algos:
@@ -433,7 +420,7 @@ def _trials(spec: dict, data_fn, check_paths: bool, prefix: tuple, grid: list[di
                 cfg = _apply(start, point)
                 for seed in seeds:
                     tid = "/".join([*prefix, algo, bench["id"], *_labels(point), f"seed{seed}"])
-                    trial_cfg = merge(cfg, {"seed": seed, "data": data, **({"algo": algo} if has_algo else {})})
+                    trial_cfg = merge(cfg, {"seed": seed, "data": data, "algo": algo})
                     if tid in ids:
                         raise ConfigError(f"experiment spec: two trials share the id {tid!r}")
                     ids.add(tid)

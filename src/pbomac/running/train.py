@@ -40,7 +40,6 @@ from pbomac.running.setup import Setup
 
 CONFIG_FILE, METRICS_FILE, CHECKPOINT_FILE = "config.json", "metrics.csv", "checkpoint.npz"
 SUMMARY_FILE, CURVE_FILE, LOCK_FILE = "summary.json", "curve.png", ".lock"
-EVAL_COLUMNS = ("meta_test_return", "meta_train_return", "train_posterior_return")
 
 
 class NonFiniteError(PbomacError):
