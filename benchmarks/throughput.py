@@ -63,8 +63,14 @@ def _mlp_flop(sizes) -> int:
     return sum(2 * a * b for a, b in zip(sizes[:-1], sizes[1:]))
 
 
-def flop_per_step(hidden, n_tasks: int = N_TASKS, batch: int = BATCH, obs_dim: int = OBS_DIM,
-                  act_dim: int = ACT_DIM, policy_freq: int = 2) -> dict:
+def flop_per_step(
+    hidden,
+    n_tasks: int = N_TASKS,
+    batch: int = BATCH,
+    obs_dim: int = OBS_DIM,
+    act_dim: int = ACT_DIM,
+    policy_freq: int = 2,
+) -> dict:
     """Analytic matmul FLOPs of one meta-step (all tasks); only matmuls are counted.
 
     A matmul of ``in -> out`` costs ``2 in out`` FLOPs per example forward. Its backward costs
@@ -92,14 +98,16 @@ def flop_per_step(hidden, n_tasks: int = N_TASKS, batch: int = BATCH, obs_dim: i
     fc, fa = _mlp_flop(c_sizes), _mlp_flop(a_sizes)
     fc1, fa1 = 2 * c_sizes[0] * c_sizes[1], 2 * a_sizes[0] * a_sizes[1]
     critic_targets = fa + 2 * fc
-    critic_online = 2 * (2 * fc) + 2 * (2 * fc + 2 * (fc - fc1))   # 2 twins x (fwd + bwd), 2 matmuls/layer
+    critic_online = 2 * (2 * fc) + 2 * (2 * fc + 2 * (fc - fc1))  # 2 twins x (fwd + bwd), 2 matmuls/layer
     actor_pi = 2 * fa + (2 * fa + 2 * (fa - fa1))
     actor_q1 = fc + fc
     per_ex = critic_targets + critic_online + (actor_pi + actor_q1) / policy_freq
     scale = batch * n_tasks
-    return {"gflop_per_step": per_ex * scale / 1e9,
-            "gflop_critic_step": (critic_targets + critic_online) * scale / 1e9,
-            "gflop_actor_step": (actor_pi + actor_q1) * scale / 1e9}
+    return {
+        "gflop_per_step": per_ex * scale / 1e9,
+        "gflop_critic_step": (critic_targets + critic_online) * scale / 1e9,
+        "gflop_actor_step": (actor_pi + actor_q1) * scale / 1e9,
+    }
 
 
 # --------------------------------------------------------------------------------------------
@@ -130,14 +138,19 @@ def _pt_fold_in(data, x):
     return jnp.concatenate([jnp.zeros((1,), jnp.uint32), _TF.fold_in(data[1:], x)])
 
 
-PASSTHROUGH = jxr.define_prng_impl(key_shape=(3,), seed=_pt_seed, split=_pt_split, random_bits=_pt_bits,
-                                   fold_in=_pt_fold_in, name="threefry_passthrough")
+PASSTHROUGH = jxr.define_prng_impl(
+    key_shape=(3,),
+    seed=_pt_seed,
+    split=_pt_split,
+    random_bits=_pt_bits,
+    fold_in=_pt_fold_in,
+    name="threefry_passthrough",
+)
 
 
 def passthrough_key(raw_threefry_key):
     """A key whose ``split(., 1)[0]`` is ``raw_threefry_key`` (then behaves as threefry)."""
-    return jax.random.wrap_key_data(jnp.concatenate([jnp.ones((1,), jnp.uint32), raw_threefry_key]),
-                                    impl=PASSTHROUGH)
+    return jax.random.wrap_key_data(jnp.concatenate([jnp.ones((1,), jnp.uint32), raw_threefry_key]), impl=PASSTHROUGH)
 
 
 # --------------------------------------------------------------------------------------------
@@ -149,7 +162,7 @@ def _threefry_mode(partitionable: bool | None):
 
 
 def _take(tree, i):
-    return jax.tree.map(lambda x: x[i:i + 1], tree)
+    return jax.tree.map(lambda x: x[i : i + 1], tree)
 
 
 def _cat(trees):
@@ -172,8 +185,9 @@ def _join_opt(task_states, prior_state):
     out = []
     for k, s in enumerate(prior_state):
         if hasattr(s, "mu") and hasattr(s, "nu"):
-            s = s._replace(mu=(_cat([t[k].mu for t in task_states]), s.mu),
-                           nu=(_cat([t[k].nu for t in task_states]), s.nu))
+            s = s._replace(
+                mu=(_cat([t[k].mu for t in task_states]), s.mu), nu=(_cat([t[k].nu for t in task_states]), s.nu)
+            )
         out.append(s)
     return tuple(out)
 
@@ -181,8 +195,9 @@ def _join_opt(task_states, prior_state):
 class LoopTrainer:
     """Per-task Python loop over jitted per-task functions, one Adam state per posterior and prior."""
 
-    def __init__(self, cfg: pb.PBOMACConfig, n: int, m: int, max_action: float,
-                 threefry_partitionable: bool | None = None):
+    def __init__(
+        self, cfg: pb.PBOMACConfig, n: int, m: int, max_action: float, threefry_partitionable: bool | None = None
+    ):
         self.cfg, self.n, self.pf = cfg, n, cfg.policy_freq
         # None: JAX's global setting; True/False: run the loop's calls under that threefry mode (to
         # match a compiled update that sets it for itself)
@@ -197,28 +212,55 @@ class LoopTrainer:
 
         def critic_grad(post, prior, a_targ, c_targ, batch, raw_key):
             def f(post, prior):
-                total, aux = pb.critic_objective(post, prior, a_targ, c_targ, batch, passthrough_key(raw_key),
-                                                 0.0, cfg, task_coefs, max_action, learn_prior=False)
+                total, aux = pb.critic_objective(
+                    post,
+                    prior,
+                    a_targ,
+                    c_targ,
+                    batch,
+                    passthrough_key(raw_key),
+                    0.0,
+                    cfg,
+                    task_coefs,
+                    max_action,
+                    learn_prior=False,
+                )
                 return inv_n * total, aux
+
             (_, aux), grads = jax.value_and_grad(f, argnums=(0, 1), has_aux=True)(post, prior)
             return grads, aux
 
         def actor_grad(post, prior, critic_post, batch, raw_key):
             def f(post, prior):
-                total, aux = pb.actor_objective(post, prior, critic_post, batch, passthrough_key(raw_key), 0.0,
-                                                cfg, task_coefs, max_action, learn_prior=False)
+                total, aux = pb.actor_objective(
+                    post,
+                    prior,
+                    critic_post,
+                    batch,
+                    passthrough_key(raw_key),
+                    0.0,
+                    cfg,
+                    task_coefs,
+                    max_action,
+                    learn_prior=False,
+                )
                 return inv_n * total, aux
+
             (_, aux), grads = jax.value_and_grad(f, argnums=(0, 1), has_aux=True)(post, prior)
             return grads, aux
 
         def meta_grad(prior, beta):
-            return jax.grad(lambda p: beta * coefs.meta * (kl_hyper(p.mean, p.log_var, cfg.kappa_prior,
-                                                                    cfg.kappa_post) + coefs.log_term))(prior)
+            return jax.grad(
+                lambda p: (
+                    beta * coefs.meta * (kl_hyper(p.mean, p.log_var, cfg.kappa_prior, cfg.kappa_post) + coefs.log_term)
+                )
+            )(prior)
 
         def adam(tx):
             def update(grads, opt_state, params):
                 updates, opt_state = tx.update(grads, opt_state, params)
                 return optax.apply_updates(params, updates), opt_state
+
             return jax.jit(update)
 
         def cycle_inputs(key, data):
@@ -246,22 +288,34 @@ class LoopTrainer:
     # state conversion ---------------------------------------------------------------------
     def from_state(self, s: pb.AgentState) -> dict:
         n = self.n
-        return {"actor_post": [_take(s.actor_post, i) for i in range(n)], "actor_prior": s.actor_prior,
-                "actor_target": [_take(s.actor_target, i) for i in range(n)],
-                "critic_post": [_take(s.critic_post, i) for i in range(n)], "critic_prior": s.critic_prior,
-                "critic_target": [_take(s.critic_target, i) for i in range(n)],
-                "actor_opt": [_split_opt(s.actor_opt, i) for i in range(n)],
-                "actor_prior_opt": _split_opt(s.actor_opt, None),
-                "critic_opt": [_split_opt(s.critic_opt, i) for i in range(n)],
-                "critic_prior_opt": _split_opt(s.critic_opt, None),
-                "step": int(s.step), "key": s.key}
+        return {
+            "actor_post": [_take(s.actor_post, i) for i in range(n)],
+            "actor_prior": s.actor_prior,
+            "actor_target": [_take(s.actor_target, i) for i in range(n)],
+            "critic_post": [_take(s.critic_post, i) for i in range(n)],
+            "critic_prior": s.critic_prior,
+            "critic_target": [_take(s.critic_target, i) for i in range(n)],
+            "actor_opt": [_split_opt(s.actor_opt, i) for i in range(n)],
+            "actor_prior_opt": _split_opt(s.actor_opt, None),
+            "critic_opt": [_split_opt(s.critic_opt, i) for i in range(n)],
+            "critic_prior_opt": _split_opt(s.critic_opt, None),
+            "step": int(s.step),
+            "key": s.key,
+        }
 
     def to_state(self, L: dict) -> pb.AgentState:
-        return pb.AgentState(L["actor_prior"], _cat(L["actor_post"]), _cat(L["actor_target"]), L["critic_prior"],
-                             _cat(L["critic_post"]), _cat(L["critic_target"]),
-                             _join_opt(L["actor_opt"], L["actor_prior_opt"]),
-                             _join_opt(L["critic_opt"], L["critic_prior_opt"]),
-                             jnp.asarray(L["step"], jnp.int32), L["key"])
+        return pb.AgentState(
+            L["actor_prior"],
+            _cat(L["actor_post"]),
+            _cat(L["actor_target"]),
+            L["critic_prior"],
+            _cat(L["critic_post"]),
+            _cat(L["critic_target"]),
+            _join_opt(L["actor_opt"], L["actor_prior_opt"]),
+            _join_opt(L["critic_opt"], L["critic_prior_opt"]),
+            jnp.asarray(L["step"], jnp.int32),
+            L["key"],
+        )
 
     # one TD3 cycle = policy_freq meta-steps --------------------------------------------------
     def cycle(self, L: dict, data: pb.TaskArrays, record: dict | None = None) -> dict:
@@ -271,28 +325,43 @@ class LoopTrainer:
     def _cycle(self, L: dict, data: pb.TaskArrays, record: dict | None) -> dict:
         n, cfg = self.n, self.cfg
         beta = jnp.float32(0.5 ** sum(L["step"] >= s for s in cfg.meta_schedule))
-        L = dict(L, actor_post=list(L["actor_post"]), critic_post=list(L["critic_post"]),
-                 actor_target=list(L["actor_target"]), critic_target=list(L["critic_target"]),
-                 actor_opt=list(L["actor_opt"]), critic_opt=list(L["critic_opt"]))
+        L = dict(
+            L,
+            actor_post=list(L["actor_post"]),
+            critic_post=list(L["critic_post"]),
+            actor_target=list(L["actor_target"]),
+            critic_target=list(L["critic_target"]),
+            actor_opt=list(L["actor_opt"]),
+            critic_opt=list(L["critic_opt"]),
+        )
         L["key"], batches, critic_keys, actor_keys, _ = self.cycle_inputs(L["key"], data)
         for j in range(self.pf):
             prior_grad = self.meta_grad(L["critic_prior"], beta)
             post_grads = []
             for i in range(n):
-                (g_post, g_prior), _ = self.critic_grad(L["critic_post"][i], L["critic_prior"], L["actor_target"][i],
-                                                        L["critic_target"][i], batches[j][i], critic_keys[j][i])
+                (g_post, g_prior), _ = self.critic_grad(
+                    L["critic_post"][i],
+                    L["critic_prior"],
+                    L["actor_target"][i],
+                    L["critic_target"][i],
+                    batches[j][i],
+                    critic_keys[j][i],
+                )
                 prior_grad = self.add(prior_grad, g_prior)
-                L["critic_post"][i], L["critic_opt"][i] = self.critic_adam(g_post, L["critic_opt"][i],
-                                                                           L["critic_post"][i])
+                L["critic_post"][i], L["critic_opt"][i] = self.critic_adam(
+                    g_post, L["critic_opt"][i], L["critic_post"][i]
+                )
                 post_grads.append(g_post)
-            L["critic_prior"], L["critic_prior_opt"] = self.critic_adam(prior_grad, L["critic_prior_opt"],
-                                                                        L["critic_prior"])
+            L["critic_prior"], L["critic_prior_opt"] = self.critic_adam(
+                prior_grad, L["critic_prior_opt"], L["critic_prior"]
+            )
             if record is not None and j == 0:
                 record["critic_grads"] = (_cat(post_grads), prior_grad)
         prior_grad = self.meta_grad(L["actor_prior"], beta)
         for i in range(n):
-            (g_post, g_prior), _ = self.actor_grad(L["actor_post"][i], L["actor_prior"], L["critic_post"][i],
-                                                   batches[-1][i], actor_keys[i])
+            (g_post, g_prior), _ = self.actor_grad(
+                L["actor_post"][i], L["actor_prior"], L["critic_post"][i], batches[-1][i], actor_keys[i]
+            )
             prior_grad = self.add(prior_grad, g_prior)
             L["actor_post"][i], L["actor_opt"][i] = self.actor_adam(g_post, L["actor_opt"][i], L["actor_post"][i])
         L["actor_prior"], L["actor_prior_opt"] = self.actor_adam(prior_grad, L["actor_prior_opt"], L["actor_prior"])
@@ -314,11 +383,14 @@ class LoopTrainer:
 
 def synthetic_data(key, n: int, m: int) -> pb.TaskArrays:
     ko, ka, kr, kn, kd = jax.random.split(key, 5)
-    return pb.TaskArrays(obs=jax.random.normal(ko, (n, m, OBS_DIM)),
-                         action=jnp.clip(jax.random.normal(ka, (n, m, ACT_DIM)), -MAX_ACTION, MAX_ACTION),
-                         reward=jax.random.normal(kr, (n, m)), next_obs=jax.random.normal(kn, (n, m, OBS_DIM)),
-                         done=(jax.random.uniform(kd, (n, m)) < 0.01).astype(jnp.float32),
-                         size=jnp.full((n,), m, jnp.int32))
+    return pb.TaskArrays(
+        obs=jax.random.normal(ko, (n, m, OBS_DIM)),
+        action=jnp.clip(jax.random.normal(ka, (n, m, ACT_DIM)), -MAX_ACTION, MAX_ACTION),
+        reward=jax.random.normal(kr, (n, m)),
+        next_obs=jax.random.normal(kn, (n, m, OBS_DIM)),
+        done=(jax.random.uniform(kd, (n, m)) < 0.01).astype(jnp.float32),
+        size=jnp.full((n,), m, jnp.int32),
+    )
 
 
 def _block(tree):
@@ -346,7 +418,7 @@ def check_loop_matches_compiled(tol: float = 1e-5) -> dict:
     data = synthetic_data(jax.random.PRNGKey(1, impl="threefry2x32"), n, m)
     state = pb.init_state(jax.random.PRNGKey(0, impl="threefry2x32"), cfg, n, OBS_DIM, ACT_DIM)
     train = pb.make_train_fn(cfg, n, m, MAX_ACTION, steps_per_call=cfg.policy_freq)
-    for _ in range(3):                       # train a little: Adam moments != 0, targets != posteriors
+    for _ in range(3):  # train a little: Adam moments != 0, targets != posteriors
         state, _ = train(state, data)
     ref, _ = train(state, data)
 
@@ -359,19 +431,36 @@ def check_loop_matches_compiled(tol: float = 1e-5) -> dict:
         with _threefry_mode(partitionable):
             _, batches, _, _, loss_keys = loop.cycle_inputs(state.key, data)
             beta = pb.meta_factor(state.step, cfg.meta_schedule)
-            full_grads = jax.jit(jax.grad(lambda post, prior, batch, key: pb.critic_objective(
-                post, prior, state.actor_target, state.critic_target, batch, key, beta, cfg,
-                pb.complexity_coefs(cfg, n, m), MAX_ACTION, True)[0], argnums=(0, 1)))(
-                state.critic_post, state.critic_prior, _cat(batches[0]), loss_keys[0])
+            full_grads = jax.jit(
+                jax.grad(
+                    lambda post, prior, batch, key: pb.critic_objective(
+                        post,
+                        prior,
+                        state.actor_target,
+                        state.critic_target,
+                        batch,
+                        key,
+                        beta,
+                        cfg,
+                        pb.complexity_coefs(cfg, n, m),
+                        MAX_ACTION,
+                        True,
+                    )[0],
+                    argnums=(0, 1),
+                )
+            )(state.critic_post, state.critic_prior, _cat(batches[0]), loss_keys[0])
         report, failures = {}, []
-        for name, a, b in [("critic_grads", record["critic_grads"], full_grads),
-                           ("actor_post", got.actor_post, ref.actor_post),
-                           ("actor_prior", got.actor_prior, ref.actor_prior),
-                           ("critic_post", got.critic_post, ref.critic_post),
-                           ("critic_prior", got.critic_prior, ref.critic_prior),
-                           ("actor_target", got.actor_target, ref.actor_target),
-                           ("critic_target", got.critic_target, ref.critic_target),
-                           ("actor_opt", got.actor_opt, ref.actor_opt), ("critic_opt", got.critic_opt, ref.critic_opt)]:
+        for name, a, b in [
+            ("critic_grads", record["critic_grads"], full_grads),
+            ("actor_post", got.actor_post, ref.actor_post),
+            ("actor_prior", got.actor_prior, ref.actor_prior),
+            ("critic_post", got.critic_post, ref.critic_post),
+            ("critic_prior", got.critic_prior, ref.critic_prior),
+            ("actor_target", got.actor_target, ref.actor_target),
+            ("critic_target", got.critic_target, ref.critic_target),
+            ("actor_opt", got.actor_opt, ref.actor_opt),
+            ("critic_opt", got.critic_opt, ref.critic_opt),
+        ]:
             diff, scale = _max_diff(a, b)
             report[name] = diff
             if diff > tol * max(1.0, scale):
@@ -386,12 +475,18 @@ def check_loop_matches_compiled(tol: float = 1e-5) -> dict:
     if failures:
         other, other_failures = attempt(not default)
         if other_failures:
-            raise AssertionError("the loop and the compiled step differ (make_step_fn's key schedule or losses "
-                                 "changed?): " + "; ".join(failures))
+            raise AssertionError(
+                "the loop and the compiled step differ (make_step_fn's key schedule or losses "
+                "changed?): " + "; ".join(failures)
+            )
         report, mode = other, not default
-    return {"max_abs_diff": report, "tol": tol, "threefry_partitionable": default if mode is None else mode,
-            "loop_threefry_mode": "global" if mode is None else mode,
-            "size": {"n": n, "m": m, "hidden": list(cfg.hidden), "batch_size": cfg.batch_size}}
+    return {
+        "max_abs_diff": report,
+        "tol": tol,
+        "threefry_partitionable": default if mode is None else mode,
+        "loop_threefry_mode": "global" if mode is None else mode,
+        "size": {"n": n, "m": m, "hidden": list(cfg.hidden), "batch_size": cfg.batch_size},
+    }
 
 
 def matmul_gflops(size: int = 1024, reps: int = 20) -> float:
@@ -424,7 +519,7 @@ def bench_size(name: str, hidden, target_s: float, reps: int, log, loop_threefry
 
     train = pb.make_train_fn(cfg, n, m, MAX_ACTION, steps_per_call=K)
     t = time.perf_counter()
-    state, _ = train(state0, data)          # compiles (called as training calls it) + one execution
+    state, _ = train(state0, data)  # compiles (called as training calls it) + one execution
     _block(state)
     compile_s = time.perf_counter() - t
     state, _ = train(state, data)
@@ -453,18 +548,33 @@ def bench_size(name: str, hidden, target_s: float, reps: int, log, loop_threefry
         log(f"  {name} rep {r + 1}/{reps}: compiled {comp_rates[-1]:.2f} steps/s, loop {loop_rates[-1]:.2f} steps/s")
 
     compiled = statistics.median(comp_rates)
-    return {"name": name, "hidden": list(cfg.hidden), "n_tasks": n, "batch_size": BATCH, "m": m,
-            "obs_dim": OBS_DIM, "act_dim": ACT_DIM,
-            "compiled_steps_per_s": compiled, "loop_steps_per_s": statistics.median(loop_rates),
-            "ratio": statistics.median(c / l for c, l in zip(comp_rates, loop_rates)),
-            "gflop_per_step": flops["gflop_per_step"], "achieved_gflops": flops["gflop_per_step"] * compiled,
-            # best rep of each (least disturbed by other jobs on a shared machine)
-            "compiled_steps_per_s_best": max(comp_rates), "loop_steps_per_s_best": max(loop_rates),
-            "ratio_best": max(comp_rates) / max(loop_rates),
-            "gflop_critic_step": flops["gflop_critic_step"], "gflop_actor_step": flops["gflop_actor_step"],
-            "steps_per_call": K, "loop_steps_per_rep": loop_steps, "reps": reps,
-            "compiled_reps_steps_per_s": comp_rates, "loop_reps_steps_per_s": loop_rates,
-            "compile_and_first_call_s": compile_s, "loop_warmup_s": loop_warmup_s}
+    return {
+        "name": name,
+        "hidden": list(cfg.hidden),
+        "n_tasks": n,
+        "batch_size": BATCH,
+        "m": m,
+        "obs_dim": OBS_DIM,
+        "act_dim": ACT_DIM,
+        "compiled_steps_per_s": compiled,
+        "loop_steps_per_s": statistics.median(loop_rates),
+        "ratio": statistics.median(c / loop for c, loop in zip(comp_rates, loop_rates)),
+        "gflop_per_step": flops["gflop_per_step"],
+        "achieved_gflops": flops["gflop_per_step"] * compiled,
+        # best rep of each (least disturbed by other jobs on a shared machine)
+        "compiled_steps_per_s_best": max(comp_rates),
+        "loop_steps_per_s_best": max(loop_rates),
+        "ratio_best": max(comp_rates) / max(loop_rates),
+        "gflop_critic_step": flops["gflop_critic_step"],
+        "gflop_actor_step": flops["gflop_actor_step"],
+        "steps_per_call": K,
+        "loop_steps_per_rep": loop_steps,
+        "reps": reps,
+        "compiled_reps_steps_per_s": comp_rates,
+        "loop_reps_steps_per_s": loop_rates,
+        "compile_and_first_call_s": compile_s,
+        "loop_warmup_s": loop_warmup_s,
+    }
 
 
 def _cpu_model() -> str:
@@ -486,12 +596,18 @@ def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--out", required=True, help="JSON file to write")
     p.add_argument("--quick", action="store_true", help="smoke test: fewer steps and repetitions")
-    p.add_argument("--cache-dir", default=os.environ.get("PBOMAC_JAX_CACHE", _default_cache_dir()),
-                   help="JAX persistent compilation cache (compile time is excluded from the rates anyway; "
-                        "the cache only makes repeated runs start faster); default $PBOMAC_JAX_CACHE or the "
-                        "CLI's %(default)s")
-    p.add_argument("--no-cache", action="store_true",
-                   help="do not use the persistent compilation cache (also: PBOMAC_NO_COMPILE_CACHE=1)")
+    p.add_argument(
+        "--cache-dir",
+        default=os.environ.get("PBOMAC_JAX_CACHE", _default_cache_dir()),
+        help="JAX persistent compilation cache (compile time is excluded from the rates anyway; "
+        "the cache only makes repeated runs start faster); default $PBOMAC_JAX_CACHE or the "
+        "CLI's %(default)s",
+    )
+    p.add_argument(
+        "--no-cache",
+        action="store_true",
+        help="do not use the persistent compilation cache (also: PBOMAC_NO_COMPILE_CACHE=1)",
+    )
     args = p.parse_args(argv)
     args.no_cache = args.no_cache or bool(os.environ.get("PBOMAC_NO_COMPILE_CACHE"))
     if not args.no_cache:
@@ -511,41 +627,65 @@ def main(argv=None) -> dict:
     gflops_mm = [matmul_gflops(reps=5 if args.quick else 20)]
     sizes = []
     for name, hidden, target_s, reps in plan:
-        sizes.append(bench_size(name, hidden, target_s, reps, log,
-                                loop_threefry=None if check["loop_threefry_mode"] == "global"
-                                else check["loop_threefry_mode"]))
+        sizes.append(
+            bench_size(
+                name,
+                hidden,
+                target_s,
+                reps,
+                log,
+                loop_threefry=None if check["loop_threefry_mode"] == "global" else check["loop_threefry_mode"],
+            )
+        )
         gflops_mm.append(matmul_gflops(reps=5 if args.quick else 20))
 
     dev = jax.devices()[0]
-    result = {"benchmark": "pbomac meta-training throughput (meta-steps/s)", "quick": args.quick,
-              "timestamp": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-              "jax_version": jax.__version__, "backend": jax.default_backend(), "device_kind": dev.device_kind,
-              "cpu_model": _cpu_model(), "cpu_count": os.cpu_count(),
-              "xla_flags": os.environ.get("XLA_FLAGS", ""), "prng_impl": str(jax.config.jax_default_prng_impl),
-              "threefry_partitionable": bool(jax.config.jax_threefry_partitionable),
-              "compilation_cache": None if args.no_cache else args.cache_dir,
-              "matmul_gflops": statistics.median(gflops_mm), "matmul_gflops_samples": gflops_mm,
-              "matmul_shape": [1024, 1024, 1024],
-              "methods": {"compiled": "make_train_fn(cfg, n, m, max_action=1.0, steps_per_call=K): one jitted "
-                                      "lax.scan call of K meta-steps, all tasks vmapped",
-                          "loop": "per meta-step a Python loop over tasks of jitted per-task gradient functions "
-                                  "(critic_objective/actor_objective on one-task slices), prior gradient "
-                                  "accumulated over tasks + meta-complexity gradient, optax Adam per posterior "
-                                  "and for the prior, per-task soft target updates"},
-              "correctness_check": check, "sizes": sizes,
-              "wall_s": time.perf_counter() - t0}
+    result = {
+        "benchmark": "pbomac meta-training throughput (meta-steps/s)",
+        "quick": args.quick,
+        "timestamp": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "jax_version": jax.__version__,
+        "backend": jax.default_backend(),
+        "device_kind": dev.device_kind,
+        "cpu_model": _cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "prng_impl": str(jax.config.jax_default_prng_impl),
+        "threefry_partitionable": bool(jax.config.jax_threefry_partitionable),
+        "compilation_cache": None if args.no_cache else args.cache_dir,
+        "matmul_gflops": statistics.median(gflops_mm),
+        "matmul_gflops_samples": gflops_mm,
+        "matmul_shape": [1024, 1024, 1024],
+        "methods": {
+            "compiled": "make_train_fn(cfg, n, m, max_action=1.0, steps_per_call=K): one jitted "
+            "lax.scan call of K meta-steps, all tasks vmapped",
+            "loop": "per meta-step a Python loop over tasks of jitted per-task gradient functions "
+            "(critic_objective/actor_objective on one-task slices), prior gradient "
+            "accumulated over tasks + meta-complexity gradient, optax Adam per posterior "
+            "and for the prior, per-task soft target updates",
+        },
+        "correctness_check": check,
+        "sizes": sizes,
+        "wall_s": time.perf_counter() - t0,
+    }
     write_json(args.out, result)
 
-    print(f"\ndevice {dev.device_kind} ({result['cpu_model']}, {os.cpu_count()} cores), jax {jax.__version__}, "
-          f"f32 matmul 1024^3: {result['matmul_gflops']:.1f} GFLOP/s")
-    hdr = f"{'size':<12} {'hidden':<16} {'compiled/s':>10} {'loop/s':>8} {'ratio':>6} {'GFLOP/step':>10} " \
-          f"{'GFLOP/s':>8} {'%matmul':>7}"
+    print(
+        f"\ndevice {dev.device_kind} ({result['cpu_model']}, {os.cpu_count()} cores), jax {jax.__version__}, "
+        f"f32 matmul 1024^3: {result['matmul_gflops']:.1f} GFLOP/s"
+    )
+    hdr = (
+        f"{'size':<12} {'hidden':<16} {'compiled/s':>10} {'loop/s':>8} {'ratio':>6} {'GFLOP/step':>10} "
+        f"{'GFLOP/s':>8} {'%matmul':>7}"
+    )
     print(hdr)
     print("-" * len(hdr))
     for s in sizes:
-        print(f"{s['name']:<12} {str(tuple(s['hidden'])):<16} {s['compiled_steps_per_s']:>10.2f} "
-              f"{s['loop_steps_per_s']:>8.2f} {s['ratio']:>6.2f} {s['gflop_per_step']:>10.2f} "
-              f"{s['achieved_gflops']:>8.1f} {100 * s['achieved_gflops'] / result['matmul_gflops']:>6.0f}%")
+        print(
+            f"{s['name']:<12} {str(tuple(s['hidden'])):<16} {s['compiled_steps_per_s']:>10.2f} "
+            f"{s['loop_steps_per_s']:>8.2f} {s['ratio']:>6.2f} {s['gflop_per_step']:>10.2f} "
+            f"{s['achieved_gflops']:>8.1f} {100 * s['achieved_gflops'] / result['matmul_gflops']:>6.0f}%"
+        )
     print(f"wrote {args.out} ({result['wall_s']:.0f} s)")
     return result
 

@@ -29,8 +29,7 @@ _enable_compile_cache()
 
 
 def needs_official(path: Path = POINT_ROBOT_DATA):
-    return pytest.mark.skipif(not path.is_dir(), reason=f"authors' data not found at {path} "
-                              f"(set PBOMAC_OFFICIAL_DATA)")
+    return pytest.mark.skipif(not path.is_dir(), reason=f"authors' data not found at {path} (set PBOMAC_OFFICIAL_DATA)")
 
 
 def scripted_dataset(n_trajectories: int = 10, noise: float = 0.3, seed: int = 0, tasks=None) -> MultiTaskDataset:
@@ -50,10 +49,19 @@ def scripted_dataset(n_trajectories: int = 10, noise: float = 0.3, seed: int = 0
                 rows.append((obs, a, r, nxt, term, trunc and not term, traj, t))
                 obs = nxt
         cols = list(zip(*rows))
-        out[k] = TaskData(np.stack(cols[0]), np.stack(cols[1]), np.array(cols[2]), np.stack(cols[3]),
-                          np.array(cols[4]), np.array(cols[5]), np.array(cols[6]), np.array(cols[7]))
-    return MultiTaskDataset("point-robot-wind", out, {k: family.task_params(k) for k in out},
-                            behaviour="scripted noisy expert", seed=seed)
+        out[k] = TaskData(
+            np.stack(cols[0]),
+            np.stack(cols[1]),
+            np.array(cols[2]),
+            np.stack(cols[3]),
+            np.array(cols[4]),
+            np.array(cols[5]),
+            np.array(cols[6]),
+            np.array(cols[7]),
+        )
+    return MultiTaskDataset(
+        "point-robot-wind", out, {k: family.task_params(k) for k in out}, behaviour="scripted noisy expert", seed=seed
+    )
 
 
 @pytest.fixture(scope="session")

@@ -16,29 +16,49 @@ NORMALISED_HEAD = "normalised (random 0, data 1)"
 
 def write_summary(run, seed, test, behaviour, random, train=None):
     run.mkdir(parents=True)
-    summary = {"seed": seed, "steps": 100, "meta_test": {"return_mean": test},
-               "behaviour": {"return_mean": behaviour}, "random": {"return_mean": random}}
+    summary = {
+        "seed": seed,
+        "steps": 100,
+        "meta_test": {"return_mean": test},
+        "behaviour": {"return_mean": behaviour},
+        "random": {"return_mean": random},
+    }
     if train is not None:
         summary["meta_train"] = {"return_mean": train}
     (run / "summary.json").write_text(json.dumps(summary))
 
 
 def selection(chosen=8, missing=()):
-    return {"metric": "meta_test_return", "sense": "max", "validation_tasks": 3,
-            "groups": [{"algo": "pbomac", "benchmark": "prw", "grid": {"pbomac.lambda_ratio": [1, 8, 64]},
-                        "chosen": None if chosen is None else {"pbomac.lambda_ratio": chosen},
-                        "validation_task_ids": [7, 8, 9],
-                        "scores": [{"point": {"pbomac.lambda_ratio": 1}, "mean": -1.23, "seeds": 1, "missing": []},
-                                   {"point": {"pbomac.lambda_ratio": 8}, "mean": -0.5, "seeds": 1, "missing": []},
-                                   {"point": {"pbomac.lambda_ratio": 64}, "mean": None, "seeds": 0,
-                                    "missing": list(missing)}]}],
-            "trials": []}
+    return {
+        "metric": "meta_test_return",
+        "sense": "max",
+        "validation_tasks": 3,
+        "groups": [
+            {
+                "algo": "pbomac",
+                "benchmark": "prw",
+                "grid": {"pbomac.lambda_ratio": [1, 8, 64]},
+                "chosen": None if chosen is None else {"pbomac.lambda_ratio": chosen},
+                "validation_task_ids": [7, 8, 9],
+                "scores": [
+                    {"point": {"pbomac.lambda_ratio": 1}, "mean": -1.23, "seeds": 1, "missing": []},
+                    {"point": {"pbomac.lambda_ratio": 8}, "mean": -0.5, "seeds": 1, "missing": []},
+                    {"point": {"pbomac.lambda_ratio": 64}, "mean": None, "seeds": 0, "missing": list(missing)},
+                ],
+            }
+        ],
+        "trials": [],
+    }
 
 
 def write_experiment(exp, with_selection):
     """Two algorithms on one benchmark, two seeds each: pbomac (tuned) and mt-td3bc (preset)."""
-    finals = {("pbomac", 0): (-4.0, -2.0, -10.0), ("pbomac", 1): (-6.0, -2.0, -10.0),  # normalised 0.75, 0.5
-              ("mt-td3bc", 0): (-8.0, -2.0, -10.0), ("mt-td3bc", 1): (-7.0, -4.0, -10.0)}
+    finals = {
+        ("pbomac", 0): (-4.0, -2.0, -10.0),
+        ("pbomac", 1): (-6.0, -2.0, -10.0),  # normalised 0.75, 0.5
+        ("mt-td3bc", 0): (-8.0, -2.0, -10.0),
+        ("mt-td3bc", 1): (-7.0, -4.0, -10.0),
+    }
     trials = []
     for (algo, seed), (test, behaviour, random) in finals.items():
         tid = f"{algo}/prw/seed{seed}"
@@ -71,8 +91,12 @@ def test_normalised_score_is_none_without_a_spread():
     assert agg.normalised_score(1.0, None, 0.0) is None
     assert agg.normalised_score(None, 1.0, 0.0) is None
     assert agg.normalised_score(1.0, math.inf, 0.0) is None
-    assert agg._final({"meta_test": {"return_mean": 1.0}, "behaviour": {"return_mean": 2.0},
-                       "random": {"return_mean": 2.0}})["normalised"] is None
+    assert (
+        agg._final(
+            {"meta_test": {"return_mean": 1.0}, "behaviour": {"return_mean": 2.0}, "random": {"return_mean": 2.0}}
+        )["normalised"]
+        is None
+    )
     assert agg._final({"meta_test": {"return_mean": 1.0}})["normalised"] is None
     assert agg.normalised_score(5.0, 10.0, 0.0) == pytest.approx(0.5)
 
@@ -86,7 +110,7 @@ def test_results_markdown_and_csv_have_the_normalised_score(tmp_path):
     cells = [c.strip() for c in head.strip("|").split("|")]
     assert cells[cells.index("meta-test return") + 1] == NORMALISED_HEAD
     assert "(meta-test - random) / (behaviour - random)" in md
-    half = T975_1 * math.sqrt(2 * 0.125 ** 2) / math.sqrt(2)
+    half = T975_1 * math.sqrt(2 * 0.125**2) / math.sqrt(2)
     assert f"| prw | pbomac | 2 | -5.00 ± {T975_1 * 1.0:.2f} | {0.625:.2f} ± {half:.2f} |" in md
     row = result["rows"][0]
     assert row["normalised_mean"] == pytest.approx(0.625) and row["normalised_ci95"] == pytest.approx(half)
@@ -97,8 +121,11 @@ def test_results_markdown_and_csv_have_the_normalised_score(tmp_path):
 
 
 def test_selection_markdown_marks_the_chosen_point_and_lists_untuned_groups():
-    groups = [{"benchmark": "prw", "algo": "pbomac"}, {"benchmark": "prw", "algo": "mt-td3bc"},
-              {"benchmark": "cheetah", "algo": "pbomac"}]
+    groups = [
+        {"benchmark": "prw", "algo": "pbomac"},
+        {"benchmark": "prw", "algo": "mt-td3bc"},
+        {"benchmark": "cheetah", "algo": "pbomac"},
+    ]
     md = agg.selection_markdown(selection(), groups)
     assert md.startswith("## How settings were chosen")
     assert "`pbomac.lambda_ratio` in {1, 8, 64}" in md and "max" in md and "`meta_test_return`" in md
@@ -139,8 +166,10 @@ def test_aggregate_experiment_writes_selection_csv_only_with_a_selection(tmp_pat
     with open(new / "selection.csv") as fh:
         rows = list(csv.DictReader(fh))
     assert [(r["benchmark"], r["algo"], r["pbomac.lambda_ratio"], r["seeds"], r["chosen"]) for r in rows] == [
-        ("prw", "pbomac", "1", "1", "false"), ("prw", "pbomac", "8", "1", "true"),
-        ("prw", "pbomac", "64", "0", "false")]
+        ("prw", "pbomac", "1", "1", "false"),
+        ("prw", "pbomac", "8", "1", "true"),
+        ("prw", "pbomac", "64", "0", "false"),
+    ]
     assert float(rows[0]["mean"]) == pytest.approx(-1.23) and rows[2]["mean"] == ""
     md = (new / "results.md").read_text()
     assert md.index("| benchmark") < md.index("## How settings were chosen") < md.index("### prw, pbomac")

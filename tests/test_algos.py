@@ -33,8 +33,14 @@ def test_registry_lists_every_required_algorithm():
 def _toy_arrays(n=3, M=40, obs_dim=3, act_dim=2, seed=0):
     rng = np.random.default_rng(seed)
     f = lambda *s: jnp.asarray(rng.standard_normal(s), jnp.float32)  # noqa: E731
-    return pb.TaskArrays(f(n, M, obs_dim), jnp.tanh(f(n, M, act_dim)), f(n, M), f(n, M, obs_dim),
-                         jnp.zeros((n, M)), jnp.full((n,), M, jnp.int32))
+    return pb.TaskArrays(
+        f(n, M, obs_dim),
+        jnp.tanh(f(n, M, act_dim)),
+        f(n, M),
+        f(n, M, obs_dim),
+        jnp.zeros((n, M)),
+        jnp.full((n,), M, jnp.int32),
+    )
 
 
 @pytest.mark.parametrize("switch", ["task_complexity", "meta_complexity"])
@@ -74,8 +80,9 @@ def test_a_larger_lambda_ratio_lets_adaptation_move_further_from_the_prior():
     data = _toy_arrays()
     cfg = pb.PBOMACConfig(hidden=(16,), batch_size=16, snap_iter_nums=60, lr=1e-2, log_var_init_mean=-8.0)
     state = pb.init_state(jax.random.PRNGKey(0), cfg, 3, 3, 2)
-    tight, loose = (_adapted_distance(pb.PBOMACConfig(**{**cfg.__dict__, "lambda_ratio": c}), data, state)
-                    for c in (1.0, 1e3))
+    tight, loose = (
+        _adapted_distance(pb.PBOMACConfig(**{**cfg.__dict__, "lambda_ratio": c}), data, state) for c in (1.0, 1e3)
+    )
     assert loose > 3 * tight > 0
 
 
@@ -90,8 +97,8 @@ def test_multitask_training_and_per_task_finetuning():
     tuned = multitask.make_finetune_fn(td3, 1.0)(trained, data, jax.random.PRNGKey(3))
     w = lambda tree: np.asarray(tree[0]["w"])  # noqa: E731
     assert w(tuned.actor).shape == (3,) + w(trained.actor).shape
-    assert not np.allclose(w(tuned.actor)[0], w(trained.actor))         # fine-tuning moved the actor
-    assert not np.allclose(w(tuned.actor)[0], w(tuned.actor)[1])        # each task on its own data
+    assert not np.allclose(w(tuned.actor)[0], w(trained.actor))  # fine-tuning moved the actor
+    assert not np.allclose(w(tuned.actor)[0], w(tuned.actor)[1])  # each task on its own data
     assert np.all(np.asarray(tuned.step) == 20)
     zero = pb.PBOMACConfig(**{**td3.__dict__, "snap_iter_nums": 0})
     same = multitask.make_finetune_fn(zero, 1.0)(trained, data, jax.random.PRNGKey(3))

@@ -60,8 +60,12 @@ def _check(out: Path, factors) -> dict:
 def test_quick_study_one_run_two_windows(tmp_path, scripted_data_path, capsys):
     """One trained run (the window factor only), certified at k = 0 and 19 after both adaptations."""
     out = tmp_path / "study"
-    assert _study().main(["--data", str(scripted_data_path), "--out", str(out), "--quick", "--steps", "50",
-                          "--factors", "k"]) == 0
+    assert (
+        _study().main(
+            ["--data", str(scripted_data_path), "--out", str(out), "--quick", "--steps", "50", "--factors", "k"]
+        )
+        == 0
+    )
     res = _check(out, ["k"])
     by_k = {r["k"]: r for r in res["settings"]}
     # the window changes only the certificates: the same run, adaptation and return

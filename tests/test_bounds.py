@@ -7,8 +7,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pbomac.bounds.pac_bayes import (expected_kl_posterior_prior, kl_hyper, linear_level_term, meta_complexity_coef,
-                                     theorem1, tightened_theorem1)
+from pbomac.bounds.pac_bayes import (
+    expected_kl_posterior_prior,
+    kl_hyper,
+    linear_level_term,
+    meta_complexity_coef,
+    theorem1,
+    tightened_theorem1,
+)
 
 
 def _diag_kl(mu_q, lv_q, mu_p, lv_p):
@@ -81,15 +87,22 @@ def test_theorem1_at_another_lambda_is_the_linear_level_term():
         t = theorem1(0.1, kl, ekl, n, m, delta, b, xs, 1.0, c)
         lam = c * n * m / xs
         assert t["sample_complexity"] + t["confidence"] - b**2 / 8 == pytest.approx(
-            linear_level_term(kl + ekl + log, xs, n * m, b, lam))
+            linear_level_term(kl + ekl + log, xs, n * m, b, lam)
+        )
     assert theorem1(0.1, kl, ekl, n, m, delta, b, xs) == theorem1(0.1, kl, ekl, n, m, delta, b, xs, 1.0, 1.0)
     with pytest.raises(ValueError, match="lambda_ratio"):
         theorem1(0.1, kl, ekl, n, m, delta, b, xs, 1.0, 0.0)
 
 
 @settings(max_examples=50, deadline=None)
-@given(kl=st.floats(0, 1e4), ekl=st.floats(0, 1e4), xs=st.floats(1, 50), xd=st.floats(1, 50),
-       delta=st.floats(0.01, 0.5), factor=st.floats(1.01, 10))
+@given(
+    kl=st.floats(0, 1e4),
+    ekl=st.floats(0, 1e4),
+    xs=st.floats(1, 50),
+    xd=st.floats(1, 50),
+    delta=st.floats(0.01, 0.5),
+    factor=st.floats(1.01, 10),
+)
 def test_bound_monotone_in_x_star_kl_and_inverse_delta(kl, ekl, xs, xd, delta, factor):
     base = theorem1(0.1, kl, ekl, 10, 100, delta, 1.0, xs, xd)["value"]
     assert theorem1(0.1, kl, ekl, 10, 100, delta, 1.0, xs * factor, xd)["value"] > base

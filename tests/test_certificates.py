@@ -13,12 +13,24 @@ from scipy.optimize import brentq
 
 from pbomac.algos import certified
 from pbomac.algos import pbomac as pb
-from pbomac.bounds.kl import (cover_log_xi, kl_bernoulli, kl_inverse, kl_inverse_jax, log_xi, monte_carlo_upper,
-                              pac_bayes_kl)
+from pbomac.bounds.kl import (
+    cover_log_xi,
+    kl_bernoulli,
+    kl_inverse,
+    kl_inverse_jax,
+    log_xi,
+    monte_carlo_upper,
+    pac_bayes_kl,
+)
 from pbomac.running.config import CertificateConfig, TrainConfig
 
-TINY = dict(steps_per_call=50, eval_every=50, random_episodes=2, eval_train_tasks=False,
-            pbomac=pb.PBOMACConfig(hidden=(16, 16), batch_size=32, num_evals=2, snap_iter_nums=4))
+TINY = dict(
+    steps_per_call=50,
+    eval_every=50,
+    random_episodes=2,
+    eval_train_tasks=False,
+    pbomac=pb.PBOMACConfig(hidden=(16, 16), batch_size=32, num_evals=2, snap_iter_nums=4),
+)
 
 
 def reference_kl_inverse(q, c):
@@ -127,8 +139,14 @@ def tiny(tmp_path_factory, scripted_data_path):
     from pbomac.running.train import load_run, train
 
     run = tmp_path_factory.mktemp("runs") / "cert"
-    cfg = TrainConfig(env="point-robot-wind", data=str(scripted_data_path), steps=100, seed=0,
-                      certificate=CertificateConfig(cert_samples=500), **TINY)
+    cfg = TrainConfig(
+        env="point-robot-wind",
+        data=str(scripted_data_path),
+        steps=100,
+        seed=0,
+        certificate=CertificateConfig(cert_samples=500),
+        **TINY,
+    )
     summary = train(cfg, run, progress=False)
     setup, state, _ = load_run(run)
     setup.run_dir = run
@@ -159,8 +177,10 @@ def test_certificate_reads_no_target_network(tiny):
     """Replacing every target network by random weights changes neither certificate."""
     setup, state, _ = tiny
     rand = lambda tree, k: jax.tree.map(lambda x: jax.random.normal(k, x.shape), tree)  # noqa: E731
-    scrambled = state._replace(actor_target=rand(state.actor_target, jax.random.PRNGKey(7)),
-                               critic_target=rand(state.critic_target, jax.random.PRNGKey(8)))
+    scrambled = state._replace(
+        actor_target=rand(state.actor_target, jax.random.PRNGKey(7)),
+        critic_target=rand(state.critic_target, jax.random.PRNGKey(8)),
+    )
     a, b = _certify(setup, state), _certify(setup, scrambled)
     # the adaptation (td3bc) reads the targets only through the critic; certify the same adapted
     # posteriors by adapting with the bound objective, which reads no critic at all
@@ -183,13 +203,19 @@ def _with(setup, **sections):
 def test_candidates_raise_the_bound_by_their_ln_k_share(tiny):
     setup, state, _ = tiny
     base = _certify(setup, state)
-    chosen = _certify(_with(setup, certificate={"choices": ({"name": "lambda_ratio", "candidates": 4,
-                                                             "chosen_on": "validation tasks"},)}), state)
+    chosen = _certify(
+        _with(
+            setup,
+            certificate={"choices": ({"name": "lambda_ratio", "candidates": 4, "chosen_on": "validation tasks"},)},
+        ),
+        state,
+    )
     assert chosen["choices"][0]["cost_nats"] == pytest.approx(math.log(4))
     for r0, r1 in zip(base["per_task"], chosen["per_task"]):
         assert r1["const"] == pytest.approx(r0["const"] + math.log(4))
-        assert r1["value"] == pytest.approx(kl_inverse(r0["empirical_upper"], (r0["kl"] + r0["const"] + math.log(4))
-                                                       / r0["m_eff"]), abs=1e-12)
+        assert r1["value"] == pytest.approx(
+            kl_inverse(r0["empirical_upper"], (r0["kl"] + r0["const"] + math.log(4)) / r0["m_eff"]), abs=1e-12
+        )
         assert r1["value"] > r0["value"]
     t0, t1 = base["transfer"], chosen["transfer"]
     assert t1["kl"] == pytest.approx(t0["kl"] + math.log(4))
@@ -217,10 +243,16 @@ def test_bound_objective_is_the_certified_expression(tiny):
         assert r["value"] >= r["bound_at_estimate"]  # the Monte-Carlo correction is the only difference
     # the objective moved the posteriors only where the bound gains: it is no larger than at the prior
     prior_setup = _with(setup, pbomac={"adapt_objective": "bound", "snap_iter_nums": 0})
-    at_prior = certify_run(prior_setup, state, prior_setup.learner.meta_test(state, tasks, jax.random.PRNGKey(0),
-                                                                             num_evals=1), jax.random.PRNGKey(1))
-    assert np.mean([r["bound_at_estimate"] for r in cert["per_task"]]) <= \
-        np.mean([r["bound_at_estimate"] for r in at_prior["per_task"]]) + 1e-3
+    at_prior = certify_run(
+        prior_setup,
+        state,
+        prior_setup.learner.meta_test(state, tasks, jax.random.PRNGKey(0), num_evals=1),
+        jax.random.PRNGKey(1),
+    )
+    assert (
+        np.mean([r["bound_at_estimate"] for r in cert["per_task"]])
+        <= np.mean([r["bound_at_estimate"] for r in at_prior["per_task"]]) + 1e-3
+    )
 
 
 def test_splits_are_disjoint_and_fixed_by_the_seed(scripted_data):

@@ -10,14 +10,26 @@ import pytest
 from conftest import OFFICIAL, needs_official
 from pbomac.cli import main
 from pbomac.data import MultiTaskDataset, TaskData, load_official, save_dataset
-from pbomac.data.check import (DEFAULT_TOLERANCES, angle_difference, check_dataset, family_for_check,
-                               load_for_check, recover_direction, recover_goal_velocity, recover_heading,
-                               select_transitions)
+from pbomac.data.check import (
+    DEFAULT_TOLERANCES,
+    angle_difference,
+    check_dataset,
+    family_for_check,
+    load_for_check,
+    recover_direction,
+    recover_goal_velocity,
+    recover_heading,
+    select_transitions,
+)
 from pbomac.envs import get_family
 from pbomac.errors import ConfigError, DatasetError
 
-FOLDERS = {"point-robot-wind": "point_robot_wind_norm", "cheetah-vel": "cheetah_vel_new_norm",
-           "cheetah-dir": "cheetah_dir_new_norm", "ant-dir": "ant_dir_norm"}
+FOLDERS = {
+    "point-robot-wind": "point_robot_wind_norm",
+    "cheetah-vel": "cheetah_vel_new_norm",
+    "cheetah-dir": "cheetah_dir_new_norm",
+    "ant-dir": "ant_dir_norm",
+}
 SAMPLE = 400  # transitions per task: two whole 200-step trajectories for the MuJoCo envs
 
 
@@ -58,15 +70,26 @@ def test_parameter_estimators_invert_the_reward_formulas():
     assert angle_difference(np.pi, -np.pi + 1e-4) == pytest.approx(1e-4)
 
 
-def test_scripted_point_robot_data_pass_and_perturbed_rewards_fail(scripted_data, scripted_data_path, tmp_path,
-                                                                   capsys):
+def test_scripted_point_robot_data_pass_and_perturbed_rewards_fail(scripted_data, scripted_data_path, tmp_path, capsys):
     fam = family_for_check("point-robot-wind")
     report = check_dataset(fam, scripted_data, limit=100)
     assert report["passed"], report["reason"]
     for row in report["tasks"]:
         assert row["parameter_error"] < 1e-6 and row["reward_residual_median"] < 1e-6
-    assert main(["check-data", "--env", "point-robot-wind", "--data", str(scripted_data_path.parent),
-                 "--transitions", "100"]) == 0
+    assert (
+        main(
+            [
+                "check-data",
+                "--env",
+                "point-robot-wind",
+                "--data",
+                str(scripted_data_path.parent),
+                "--transitions",
+                "100",
+            ]
+        )
+        == 0
+    )
     assert not (scripted_data_path.parent / "check.json").exists(), "check.json only with --out"
     bad = tmp_path / "bad"
     save_dataset(_perturbed(scripted_data.subset([0, 1, 2]), 1e-3), bad / "dataset.npz")
@@ -142,9 +165,23 @@ def test_cli_exits_1_on_authors_data_with_wrong_rewards(tmp_path):
     fam = get_family("cheetah-vel")
     data = load_official(OFFICIAL / FOLDERS["cheetah-vel"], "cheetah-vel", [3, 7], fam.horizon)
     save_dataset(_perturbed(data, 0.1), tmp_path / "dataset.npz")
-    proc = subprocess.run([sys.executable, "-m", "pbomac.cli", "check-data", "--env", "cheetah-vel",
-                           "--data", str(tmp_path), "--transitions", "200"],
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pbomac.cli",
+            "check-data",
+            "--env",
+            "cheetah-vel",
+            "--data",
+            str(tmp_path),
+            "--transitions",
+            "200",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 1, proc.stderr
     assert proc.stdout.count("FAIL") == 2
     lines = proc.stderr.strip().splitlines()

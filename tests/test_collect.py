@@ -20,11 +20,13 @@ TINY = sac.SACConfig(hidden=(32, 32), batch_size=32, updates_per_call=10)
 
 
 def _random_batch(rng, n_tasks, n_steps, batch_size, obs_dim, act_dim):
-    return {"obs": rng.normal(size=(n_tasks, n_steps, batch_size, obs_dim)).astype(np.float32),
-            "action": rng.uniform(-1, 1, (n_tasks, n_steps, batch_size, act_dim)).astype(np.float32),
-            "reward": rng.normal(size=(n_tasks, n_steps, batch_size)).astype(np.float32),
-            "next_obs": rng.normal(size=(n_tasks, n_steps, batch_size, obs_dim)).astype(np.float32),
-            "done": (rng.uniform(size=(n_tasks, n_steps, batch_size)) < 0.1).astype(np.float32)}
+    return {
+        "obs": rng.normal(size=(n_tasks, n_steps, batch_size, obs_dim)).astype(np.float32),
+        "action": rng.uniform(-1, 1, (n_tasks, n_steps, batch_size, act_dim)).astype(np.float32),
+        "reward": rng.normal(size=(n_tasks, n_steps, batch_size)).astype(np.float32),
+        "next_obs": rng.normal(size=(n_tasks, n_steps, batch_size, obs_dim)).astype(np.float32),
+        "done": (rng.uniform(size=(n_tasks, n_steps, batch_size)) < 0.1).astype(np.float32),
+    }
 
 
 def test_vmapped_update_changes_every_task_and_metrics_are_finite():
@@ -84,8 +86,16 @@ def _check_dataset(path, tasks, n_traj, horizon, obs_dim=2, act_dim=2):
 
 def test_tiny_collection_writes_a_valid_dataset_and_is_seeded(tmp_path):
     family = get_family("point-robot-wind")
-    kwargs = dict(seed=0, env_steps=120, n_trajectories=3, envs_per_task=2, progress=False,
-                  tasks=(0, 3, 7), config=TINY, warmup_steps=40)
+    kwargs = dict(
+        seed=0,
+        env_steps=120,
+        n_trajectories=3,
+        envs_per_task=2,
+        progress=False,
+        tasks=(0, 3, 7),
+        config=TINY,
+        warmup_steps=40,
+    )
     dataset, report = collect(family, tmp_path / "a", **kwargs)
     data = _check_dataset(tmp_path / "a" / "dataset.npz", (0, 3, 7), 3, family.horizon)
     assert (tmp_path / "a" / REPORT_FILE).exists()
@@ -111,8 +121,16 @@ class _Stop(Exception):
 
 def test_killed_collection_resumes_from_its_checkpoint(tmp_path):
     family = get_family("point-robot-wind")
-    kwargs = dict(seed=0, env_steps=160, n_trajectories=2, progress=False, tasks=(1, 2),
-                  config=TINY, warmup_steps=40, checkpoint_every=0.25)
+    kwargs = dict(
+        seed=0,
+        env_steps=160,
+        n_trajectories=2,
+        progress=False,
+        tasks=(1, 2),
+        config=TINY,
+        warmup_steps=40,
+        checkpoint_every=0.25,
+    )
     _, full = collect(family, tmp_path / "full", **kwargs)
 
     def kill(env_steps_done):
@@ -136,6 +154,7 @@ def test_killed_collection_resumes_from_its_checkpoint(tmp_path):
 
 
 # --- a generic family: early termination and an action box other than [-1, 1] -----------------
+
 
 class _LineEnv(gym.Env):
     """1-D walk ``x' = x + (a - 0.5) + drift`` with ``a`` in the box ``[-0.5, 1.5]``, reward
@@ -173,8 +192,17 @@ class _LineFamily(TaskFamily):
 
 
 def test_generic_family_with_termination_and_scaled_actions(tmp_path):
-    dataset, report = collect(_LineFamily(), tmp_path, seed=3, env_steps=150, n_trajectories=6,
-                              envs_per_task=3, progress=False, config=TINY, warmup_steps=50)
+    dataset, report = collect(
+        _LineFamily(),
+        tmp_path,
+        seed=3,
+        env_steps=150,
+        n_trajectories=6,
+        envs_per_task=3,
+        progress=False,
+        config=TINY,
+        warmup_steps=50,
+    )
     data = load_dataset(tmp_path / "dataset.npz", obs_dim=1, act_dim=1, env="line-test")
     assert data.task_params == {0: {"drift": 0.0}, 1: {"drift": 0.1}}
     for task in data.tasks.values():
@@ -190,7 +218,6 @@ def test_generic_family_with_termination_and_scaled_actions(tmp_path):
     assert any(t.terminal.any() for t in data.tasks.values())
     assert any(t.timeout.any() for t in data.tasks.values())
     assert report["env_steps_per_task"] == 150
-
 
 
 def test_vector_env_is_task_major_and_episode_limits_idle_the_envs():
@@ -252,8 +279,16 @@ def _check_mujoco_dataset(path, env_id, tasks, n_traj, obs_dim, act_dim):
 
 def test_tiny_cheetah_dir_collection_is_valid_and_resumes(tmp_path):
     family = get_family("cheetah-dir")
-    kwargs = dict(seed=0, env_steps=400, n_trajectories=2, envs_per_task=2, progress=False,
-                  config=TINY, warmup_steps=100, checkpoint_every=0.25)
+    kwargs = dict(
+        seed=0,
+        env_steps=400,
+        n_trajectories=2,
+        envs_per_task=2,
+        progress=False,
+        config=TINY,
+        warmup_steps=100,
+        checkpoint_every=0.25,
+    )
     _, full = collect(family, tmp_path / "full", **kwargs)
     data = _check_mujoco_dataset(tmp_path / "full" / "dataset.npz", "cheetah-dir", (0, 1), 2, 20, 6)
     for task in data.tasks.values():  # no termination: 200-step trajectories
@@ -281,8 +316,7 @@ def test_tiny_cheetah_dir_collection_is_valid_and_resumes(tmp_path):
 def test_ant_dir_collection_in_worker_processes_matches_the_synchronous_one(tmp_path):
     family = get_family("ant-dir")
     # random warm-up only (no SAC update to compile for ant-dir's shapes): the env side is tested
-    kwargs = dict(seed=1, env_steps=150, n_trajectories=3, progress=False, config=TINY,
-                  warmup_steps=150)
+    kwargs = dict(seed=1, env_steps=150, n_trajectories=3, progress=False, config=TINY, warmup_steps=150)
     sync, _ = collect(family, tmp_path / "sync", **kwargs)
     asyn, report = collect(family, tmp_path / "async", asynchronous=True, **kwargs)
     assert report["asynchronous"]

@@ -29,8 +29,9 @@ OBS, ACT, MAX_A = 2, 2, 1.0
 N, M_PAD, SIZES, B = 3, 40, (40, 31, 25), 8
 # small decay_step and meta_schedule: the lr schedule and beta_t both change within the run;
 # independent posteriors: the task-complexity gradients are far from zero from the first step
-CFG = pb.PBOMACConfig(hidden=(16, 16), batch_size=B, decay_step=4, meta_schedule=(2, 6),
-                      posterior_init="independent", lr=1e-3)
+CFG = pb.PBOMACConfig(
+    hidden=(16, 16), batch_size=B, decay_step=4, meta_schedule=(2, 6), posterior_init="independent", lr=1e-3
+)
 ADAM_B1, ADAM_B2, ADAM_EPS = 0.9, 0.999, 1e-8
 
 
@@ -38,14 +39,16 @@ ADAM_B1, ADAM_B2, ADAM_EPS = 0.9, 0.999, 1e-8
 def synthetic_data(key) -> pb.TaskArrays:
     """Three tasks of different lengths, padded with NaN (a padded row in a batch shows up)."""
     ko, ka, kr, kn, kd = jax.random.split(key, 5)
-    real = (np.arange(M_PAD)[None, :] < np.array(SIZES)[:, None])
+    real = np.arange(M_PAD)[None, :] < np.array(SIZES)[:, None]
     pad = lambda x: jnp.where(real.reshape(real.shape + (1,) * (x.ndim - 2)), x, jnp.nan)  # noqa: E731
-    return pb.TaskArrays(obs=pad(jax.random.normal(ko, (N, M_PAD, OBS))),
-                         action=pad(jnp.clip(jax.random.normal(ka, (N, M_PAD, ACT)), -MAX_A, MAX_A)),
-                         reward=pad(jax.random.normal(kr, (N, M_PAD))),
-                         next_obs=pad(jax.random.normal(kn, (N, M_PAD, OBS))),
-                         done=pad((jax.random.uniform(kd, (N, M_PAD)) < 0.1).astype(jnp.float32)),
-                         size=jnp.asarray(SIZES, jnp.int32))
+    return pb.TaskArrays(
+        obs=pad(jax.random.normal(ko, (N, M_PAD, OBS))),
+        action=pad(jnp.clip(jax.random.normal(ka, (N, M_PAD, ACT)), -MAX_A, MAX_A)),
+        reward=pad(jax.random.normal(kr, (N, M_PAD))),
+        next_obs=pad(jax.random.normal(kn, (N, M_PAD, OBS))),
+        done=pad((jax.random.uniform(kd, (N, M_PAD)) < 0.1).astype(jnp.float32)),
+        size=jnp.asarray(SIZES, jnp.int32),
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -156,14 +159,18 @@ class ReferenceLoop:
         self.task_coef = CFG.x_star_s / (CFG.lambda_ratio * N * m)
         self.meta_coef = CFG.x_star_s / (CFG.lambda_ratio * N * m) + CFG.x_star_d / N
         self.log_term = math.log(2 / CFG.delta)
-        self.p = {"actor_prior": state.actor_prior, "critic_prior": state.critic_prior,
-                  **{f"actor_{i}": take(state.actor_post, i) for i in range(N)},
-                  **{f"critic_{i}": take(state.critic_post, i) for i in range(N)}}
+        self.p = {
+            "actor_prior": state.actor_prior,
+            "critic_prior": state.critic_prior,
+            **{f"actor_{i}": take(state.actor_post, i) for i in range(N)},
+            **{f"critic_{i}": take(state.critic_post, i) for i in range(N)},
+        }
         self.targets = {f"actor_{i}": take(state.actor_target, i) for i in range(N)}
         self.targets |= {f"critic_{i}": take(state.critic_target, i) for i in range(N)}
         self.critic_adam = Adam({k: v for k, v in self.p.items() if k.startswith("critic")}, CFG.decay_step)
-        self.actor_adam = Adam({k: v for k, v in self.p.items() if k.startswith("actor")},
-                               max(1, CFG.decay_step // CFG.policy_freq))
+        self.actor_adam = Adam(
+            {k: v for k, v in self.p.items() if k.startswith("actor")}, max(1, CFG.decay_step // CFG.policy_freq)
+        )
         self.step, self.key = 0, state.key
         kp, kq = CFG.kappa_prior, CFG.kappa_post
 
@@ -173,12 +180,14 @@ class ReferenceLoop:
                 loss = loss_fn(post, *args)
                 ekl = expected_kl(post, prior, kq)
                 return loss / N + self.task_coef * ekl, (loss, ekl)
+
             return jax.jit(jax.grad(f, argnums=(0, 1), has_aux=True))
 
         self.critic_grad = task_share(critic_task_loss)
         self.actor_grad = task_share(actor_task_loss)
-        self.meta = jax.jit(jax.value_and_grad(
-            lambda prior, beta: beta * self.meta_coef * (kl_hyper(prior, kp, kq) + self.log_term)))
+        self.meta = jax.jit(
+            jax.value_and_grad(lambda prior, beta: beta * self.meta_coef * (kl_hyper(prior, kp, kq) + self.log_term))
+        )
         self.soft = jax.jit(lambda t, o: jax.tree.map(lambda x, y: (1 - CFG.tau) * x + CFG.tau * y, t, o))
 
     @staticmethod
@@ -203,21 +212,30 @@ class ReferenceLoop:
             meta, g_prior = self.meta(p["critic_prior"], beta)
             grads, losses, ekls = {}, [], []
             for i in range(N):
-                (g_post, g_p), (loss, ekl) = self.critic_grad(p[f"critic_{i}"], p["critic_prior"],
-                                                             self.targets[f"actor_{i}"], self.targets[f"critic_{i}"],
-                                                             batches[i], task_keys[i])
+                (g_post, g_p), (loss, ekl) = self.critic_grad(
+                    p[f"critic_{i}"],
+                    p["critic_prior"],
+                    self.targets[f"actor_{i}"],
+                    self.targets[f"critic_{i}"],
+                    batches[i],
+                    task_keys[i],
+                )
                 grads[f"critic_{i}"] = g_post
                 g_prior = jax.tree.map(jnp.add, g_prior, g_p)
                 losses.append(loss), ekls.append(ekl)
             grads["critic_prior"] = g_prior
             p |= self.critic_adam.step({k: p[k] for k in grads}, grads)
-            critic = {"critic_loss": np.mean(losses), "critic_task_complexity": self.task_coef * np.sum(ekls),
-                      "critic_meta_complexity": meta}
+            critic = {
+                "critic_loss": np.mean(losses),
+                "critic_task_complexity": self.task_coef * np.sum(ekls),
+                "critic_meta_complexity": meta,
+            }
         meta, g_prior = self.meta(p["actor_prior"], beta)
         grads, losses, ekls = {}, [], []
         for i, k in enumerate(jax.random.split(k_actor, N)):
-            (g_post, g_p), (loss, ekl) = self.actor_grad(p[f"actor_{i}"], p["actor_prior"], p[f"critic_{i}"].mean,
-                                                         batches[i], k)
+            (g_post, g_p), (loss, ekl) = self.actor_grad(
+                p[f"actor_{i}"], p["actor_prior"], p[f"critic_{i}"].mean, batches[i], k
+            )
             grads[f"actor_{i}"] = g_post
             g_prior = jax.tree.map(jnp.add, g_prior, g_p)
             losses.append(loss), ekls.append(ekl)
@@ -226,8 +244,13 @@ class ReferenceLoop:
         for name in self.targets:
             self.targets[name] = self.soft(self.targets[name], p[name].mean)
         self.step += CFG.policy_freq
-        return {**critic, "actor_loss": np.mean(losses), "actor_task_complexity": self.task_coef * np.sum(ekls),
-                "actor_meta_complexity": meta, "beta": beta}
+        return {
+            **critic,
+            "actor_loss": np.mean(losses),
+            "actor_task_complexity": self.task_coef * np.sum(ekls),
+            "actor_meta_complexity": meta,
+            "beta": beta,
+        }
 
 
 # --------------------------------------------------------------------------------------------
@@ -270,14 +293,16 @@ def test_compiled_meta_steps_equal_a_per_task_loop():
         assert_close("actor_post", state.actor_post, posts["actor"])
         assert_close("critic_post", state.critic_post, posts["critic"])
         for kind in ("actor", "critic"):
-            assert_close(f"{kind}_target", getattr(state, f"{kind}_target"),
-                         stack([ref.targets[f"{kind}_{i}"] for i in range(N)]))
+            assert_close(
+                f"{kind}_target",
+                getattr(state, f"{kind}_target"),
+                stack([ref.targets[f"{kind}_{i}"] for i in range(N)]),
+            )
             adam = getattr(ref, f"{kind}_adam")
             mu, nu = adam_moments(getattr(state, f"{kind}_opt"))
             for name, got, want in (("mu", mu, adam.mu), ("nu", nu, adam.nu)):
                 assert_close(f"{kind} Adam {name} (prior)", got[1], want[f"{kind}_prior"])
-                assert_close(f"{kind} Adam {name} (posteriors)", got[0],
-                             stack([want[f"{kind}_{i}"] for i in range(N)]))
+                assert_close(f"{kind} Adam {name} (posteriors)", got[0], stack([want[f"{kind}_{i}"] for i in range(N)]))
     # the run went through both lr decays and the beta_t halvings, with non-trivial KL terms
     assert ref.critic_adam.t == 8 and ref.actor_adam.t == 4 and cycles[-1]["beta"] == 0.25
     assert float(metrics["critic_task_complexity"]) > 1e-3 and float(metrics["actor_task_complexity"]) > 1e-3

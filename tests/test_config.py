@@ -38,23 +38,29 @@ def test_precedence_defaults_file_flags(tmp_path):
     assert cfg.pbomac.kappa_prior == TrainConfig().pbomac.kappa_prior
 
 
-@pytest.mark.parametrize("data,match", [
-    ({"stepz": 3}, "stepz"),
-    ({"steps": "many"}, "expected an integer"),
-    ({"pbomac": {"hidden": "64"}}, "pbomac.hidden"),
-    ({"steps": 333}, "multiple of policy_freq.*try 332 or 334"),
-    ({"adapt": "sideways"}, "adapt"),
-])
+@pytest.mark.parametrize(
+    "data,match",
+    [
+        ({"stepz": 3}, "stepz"),
+        ({"steps": "many"}, "expected an integer"),
+        ({"pbomac": {"hidden": "64"}}, "pbomac.hidden"),
+        ({"steps": 333}, "multiple of policy_freq.*try 332 or 334"),
+        ({"adapt": "sideways"}, "adapt"),
+    ],
+)
 def test_bad_configs_raise_config_error(data, match):
     with pytest.raises(ConfigError, match=match):
         config_from_json(data)
 
 
-@pytest.mark.parametrize("env, decay, schedule, num_evals, snap", [
-    ("cheetah-vel", 20000, (10000, 20000, 40000), 4, 3),
-    ("cheetah-dir", 50000, (2000, 10000, 20000, 40000), 10, 20),
-    ("ant-dir", 50000, (25000, 50000, 75000, 100000), 4, 20),
-])
+@pytest.mark.parametrize(
+    "env, decay, schedule, num_evals, snap",
+    [
+        ("cheetah-vel", 20000, (10000, 20000, 40000), 4, 3),
+        ("cheetah-dir", 50000, (2000, 10000, 20000, 40000), 10, 20),
+        ("ant-dir", 50000, (25000, 50000, 75000, 100000), 4, 20),
+    ],
+)
 def test_mujoco_paper_presets_have_the_authors_hyperparameters(env, decay, schedule, num_evals, snap):
     """BENCHMARKS.md 7.2: 400k meta-steps, (300, 300, 300) stochastic layers, per-env schedules."""
     folder = Path(CONFIGS[0]).parent
@@ -62,8 +68,15 @@ def test_mujoco_paper_presets_have_the_authors_hyperparameters(env, decay, sched
     p = cfg.pbomac
     assert cfg.env == env and cfg.steps == 400_000 and p.hidden == (300, 300, 300) and p.batch_size == 256
     assert (p.decay_step, p.meta_schedule, p.num_evals, p.snap_iter_nums) == (decay, schedule, num_evals, snap)
-    assert (p.lr, p.gamma, p.tau, p.alpha, p.kappa_prior, p.kappa_post, p.delta) == (3e-4, 0.99, 0.005, 0.1, 2000.0,
-                                                                                      1e-3, 0.1)
+    assert (p.lr, p.gamma, p.tau, p.alpha, p.kappa_prior, p.kappa_post, p.delta) == (
+        3e-4,
+        0.99,
+        0.005,
+        0.1,
+        2000.0,
+        1e-3,
+        0.1,
+    )
     assert p.lambda_ratio == 1.0  # Theorem 1 as the paper states it
     cpu = config_from_json(load_config_file(folder / f"{env}.json"))
     assert cpu.env == env and cpu.pbomac.decay_step == decay and cpu.pbomac.meta_schedule == schedule

@@ -48,8 +48,10 @@ def test_errors_name_the_file(tmp_path, scripted_data):
     bad = scripted_data.tasks[0]
     obs = bad.obs.copy()
     obs[5, 1] = np.nan
-    nan_ds = type(scripted_data)("point-robot-wind", {0: type(bad)(obs, bad.action, bad.reward, bad.next_obs,
-                                 bad.terminal, bad.timeout, bad.traj_id, bad.step)})
+    nan_ds = type(scripted_data)(
+        "point-robot-wind",
+        {0: type(bad)(obs, bad.action, bad.reward, bad.next_obs, bad.terminal, bad.timeout, bad.traj_id, bad.step)},
+    )
     with pytest.raises(DatasetError, match="NaN"):
         load_dataset(save_dataset(nan_ds, tmp_path / "nan.npz"))
 
@@ -106,9 +108,25 @@ def test_official_loader_errors(tmp_path):
 @needs_official()
 def test_cli_reports_dataset_error_in_one_line(tmp_path):
     root = _official_copy(tmp_path, tasks=range(12))
-    proc = subprocess.run([sys.executable, "-m", "pbomac.cli", "train", "--env", "point-robot-wind",
-                           "--data", str(root), "--out", str(tmp_path / "run"), "--steps", "0"],
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pbomac.cli",
+            "train",
+            "--env",
+            "point-robot-wind",
+            "--data",
+            str(root),
+            "--out",
+            str(tmp_path / "run"),
+            "--steps",
+            "0",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("pbomac: error:") and "missing" in lines[0], proc.stderr

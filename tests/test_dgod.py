@@ -16,10 +16,27 @@ from hypothesis import strategies as st
 from scipy import stats
 
 from pbomac.data.dataset import MultiTaskDataset, TaskData
-from pbomac.dgod import (CoverError, CoverSizeError, DGODSampler, WindowGraph, check_cover,
-                         check_window_cover, decompose, fractional_cover, greedy_cover, lemma2_sum,
-                         lp_cover, path_power, path_power_order, sample_task_indices, sub_dataset,
-                         task_graph, window_cover, window_graph, window_members)
+from pbomac.dgod import (
+    CoverError,
+    CoverSizeError,
+    DGODSampler,
+    WindowGraph,
+    check_cover,
+    check_window_cover,
+    decompose,
+    fractional_cover,
+    greedy_cover,
+    lemma2_sum,
+    lp_cover,
+    path_power,
+    path_power_order,
+    sample_task_indices,
+    sub_dataset,
+    task_graph,
+    window_cover,
+    window_graph,
+    window_members,
+)
 from pbomac.errors import PbomacError
 
 FAST = settings(max_examples=30, deadline=None)
@@ -33,16 +50,19 @@ def synthetic_dataset(lengths: dict[int, list[int]], first_step: int = 0) -> Mul
         step = np.concatenate([np.arange(n) + first_step for n in lens])
         m = len(step)
         obs = np.stack([np.full(m, task), traj, step], axis=1).astype(np.float32)
-        tasks[task] = TaskData(obs, np.zeros((m, 1)), np.zeros(m), obs, np.zeros(m, bool),
-                               np.zeros(m, bool), traj, step)
+        tasks[task] = TaskData(
+            obs, np.zeros((m, 1)), np.zeros(m), obs, np.zeros(m, bool), np.zeros(m, bool), traj, step
+        )
     return MultiTaskDataset("synthetic", tasks)
 
 
 def brute_force_dependent(wg: WindowGraph) -> set[tuple[int, int]]:
     """The window model's edge set straight from its definition."""
-    return {(u, v) for u, v in itertools.combinations(range(wg.n_vertices), 2)
-            if wg.task[u] == wg.task[v] and wg.traj[u] == wg.traj[v]
-            and abs(int(wg.step[u]) - int(wg.step[v])) <= wg.k}
+    return {
+        (u, v)
+        for u, v in itertools.combinations(range(wg.n_vertices), 2)
+        if wg.task[u] == wg.task[v] and wg.traj[u] == wg.traj[v] and abs(int(wg.step[u]) - int(wg.step[v])) <= wg.k
+    }
 
 
 # --------------------------------------------------------------------------------------------
@@ -67,14 +87,17 @@ def test_complete_graph(r):
     assert lp_cover(g)[0] == pytest.approx(r)
 
 
-@pytest.mark.parametrize("name, graph, expected", [
-    ("C5", nx.cycle_graph(5), Fraction(5, 2)),
-    ("C7", nx.cycle_graph(7), Fraction(7, 3)),
-    ("C9", nx.cycle_graph(9), Fraction(9, 4)),
-    ("Petersen = KG(5,2)", nx.petersen_graph(), Fraction(5, 2)),
-    ("KG(6,2)", nx.kneser_graph(6, 2), Fraction(3)),
-    ("KG(7,2)", nx.kneser_graph(7, 2), Fraction(7, 2)),
-])
+@pytest.mark.parametrize(
+    "name, graph, expected",
+    [
+        ("C5", nx.cycle_graph(5), Fraction(5, 2)),
+        ("C7", nx.cycle_graph(7), Fraction(7, 3)),
+        ("C9", nx.cycle_graph(9), Fraction(9, 4)),
+        ("Petersen = KG(5,2)", nx.petersen_graph(), Fraction(5, 2)),
+        ("KG(6,2)", nx.kneser_graph(6, 2), Fraction(3)),
+        ("KG(7,2)", nx.kneser_graph(7, 2), Fraction(7, 2)),
+    ],
+)
 @pytest.mark.parametrize("column_generation", [False, True])
 def test_lp_known_values(name, graph, expected, column_generation):
     kw = {"enumerate_limit": 0} if column_generation else {}
@@ -100,8 +123,7 @@ def test_path_power(T, k):
         perm = np.random.default_rng(T + k).permutation(T)
         h = nx.relabel_nodes(g, {i: f"v{p}" for i, p in enumerate(perm)})
         order, kk = path_power_order(h)
-        assert kk == k and all(abs(order.index(f"v{perm[u]}") - order.index(f"v{perm[v]}")) <= k
-                               for u, v in g.edges)
+        assert kk == k and all(abs(order.index(f"v{perm[u]}") - order.index(f"v{perm[v]}")) <= k for u, v in g.edges)
         x2, cover2 = fractional_cover(h)
         assert x2 == min(k + 1, T) and check_cover(h, cover2) == x2
     if T <= 12:
@@ -180,8 +202,7 @@ def test_greedy_cover_is_valid_and_never_below_x_star(g):
 @given(small_graphs(), st.data())
 def test_lemma2_identity(g, data):
     _, cover = fractional_cover(g)
-    t = data.draw(st.lists(st.floats(-1e3, 1e3), min_size=g.number_of_nodes(),
-                           max_size=g.number_of_nodes()))
+    t = data.draw(st.lists(st.floats(-1e3, 1e3), min_size=g.number_of_nodes(), max_size=g.number_of_nodes()))
     assert lemma2_sum(cover, t) == pytest.approx(sum(t), abs=1e-6)
     assert sum(w * len(c) for c, w in cover) == pytest.approx(g.number_of_nodes())  # K = sum_j w_j |C_j|
 
@@ -241,8 +262,9 @@ def test_window_graph_matches_definition_and_x_star(k):
     g = wg.to_networkx()
     assert {tuple(sorted(e)) for e in g.edges} == brute_force_dependent(wg)
     k_eff = 6 if k is None else k
-    assert wg.k == k_eff and (k is not None or all(len(c) == 1 or nx.density(g.subgraph(c)) == 1
-                                                   for c in nx.connected_components(g)))
+    assert wg.k == k_eff and (
+        k is not None or all(len(c) == 1 or nx.density(g.subgraph(c)) == 1 for c in nx.connected_components(g))
+    )
     wc = window_cover(wg)
     assert wc.x_star == min(k_eff + 1, 7) == fractional_cover(g)[0]
     assert check_window_cover(wg, wc) == wc.x_star == check_cover(g, wc.as_cover())
@@ -253,8 +275,10 @@ def test_window_graph_matches_definition_and_x_star(k):
 
 
 @FAST
-@given(st.lists(st.tuples(st.integers(0, 2), st.integers(0, 2), st.integers(0, 9)), min_size=1, max_size=25),
-       st.integers(0, 4))
+@given(
+    st.lists(st.tuples(st.integers(0, 2), st.integers(0, 2), st.integers(0, 9)), min_size=1, max_size=25),
+    st.integers(0, 4),
+)
 def test_window_cover_is_optimal_with_gaps_and_offsets(vertices, k):
     """Arbitrary (even repeated) steps: the rank-based cover stays proper, exact and optimal."""
     vertices = sorted(vertices)
@@ -272,7 +296,7 @@ def test_window_checker_rejects_bad_covers():
     wg = window_graph(synthetic_dataset({0: [6, 4]}), 2)
     wc = window_cover(wg)
     sets = [s.copy() for s in wc.sets]
-    sets[0] = np.append(sets[0], sets[1][0])      # vertex 1 (step 1) joins steps 0 and 3
+    sets[0] = np.append(sets[0], sets[1][0])  # vertex 1 (step 1) joins steps 0 and 3
     sets[1] = sets[1][1:]
     with pytest.raises(CoverError, match=r"not independent: .*steps 0 and 1\) are within the window k=2"):
         check_window_cover(wg, sets, wc.weights)
@@ -294,8 +318,7 @@ def test_window_cover_speed():
     t1 = time.perf_counter()
     assert check_window_cover(wg, wc) == k + 1
     t2 = time.perf_counter()
-    print(f"\nwindow cover of {wg.n_vertices} vertices: {1e3 * (t1 - t0):.1f} ms, check "
-          f"{1e3 * (t2 - t1):.1f} ms")
+    print(f"\nwindow cover of {wg.n_vertices} vertices: {1e3 * (t1 - t0):.1f} ms, check {1e3 * (t2 - t1):.1f} ms")
     assert t1 - t0 < 2.0 and t2 - t1 < 2.0
 
 
@@ -309,7 +332,7 @@ def test_lp_speed_on_a_40_vertex_graph():
         assert check_cover(g, cover) == pytest.approx(x)
         assert x == pytest.approx(5.2492753623, rel=1e-8)  # = 3622/690, the LP optimum
         assert x < greedy_cover(g)[0]
-    print(f"\nLP on G(40, 0.3): " + ", ".join(f"{k} {v:.2f} s" for k, v in times.items()))
+    print("\nLP on G(40, 0.3): " + ", ".join(f"{k} {v:.2f} s" for k, v in times.items()))
     assert max(times.values()) < 30
 
 
@@ -387,9 +410,9 @@ def test_jax_sampler_batches_are_independent_and_frequencies_match(window_case):
     assert (n_tasks, J) == (3, 3) and width == int(wm.sizes.max())
     sizes = np.asarray(wm.sizes)
     for i, task in enumerate(wg.task_ids):  # members[i, j] = the task's rows with step mod 3 = j
-        steps = wg.step[wg.offsets[i]:wg.offsets[i + 1]]
+        steps = wg.step[wg.offsets[i] : wg.offsets[i + 1]]
         for j in range(J):
-            assert np.array_equal(np.asarray(wm.members[i, j, :sizes[i, j]]), np.flatnonzero(steps % 3 == j))
+            assert np.array_equal(np.asarray(wm.members[i, j, : sizes[i, j]]), np.flatnonzero(steps % 3 == j))
     probs = np.asarray(wm.probs, np.float64)
     assert np.allclose(probs, sizes / sizes.sum(1, keepdims=True))
 
@@ -403,6 +426,6 @@ def test_jax_sampler_batches_are_independent_and_frequencies_match(window_case):
         assert stats.chisquare(counts, draws * probs[i] / probs[i].sum()).pvalue > 1e-3
         vertices = wg.vertex(task, idx[:, i, :])  # (draws, batch) global ids
         steps = wg.step[vertices]
-        assert np.all(steps % 3 == js[:, i:i + 1])  # every batch inside its sub-dataset
+        assert np.all(steps % 3 == js[:, i : i + 1])  # every batch inside its sub-dataset
         for d in range(0, draws, 97):
             _assert_pairwise_independent(wg, vertices[d])

@@ -19,14 +19,24 @@ from pbomac.running import experiment as ex
 REPO = Path(__file__).resolve().parents[1]
 PRESET = REPO / "configs" / "point-robot-wind.json"
 T975_2 = 4.302652729911275  # Student t quantile 0.975 at 2 degrees of freedom (3 seeds)
-TINY = {"env": "point-robot-wind", "steps": 50, "steps_per_call": 50, "eval_every": 50, "random_episodes": 1,
-        "eval_train_tasks": False,
-        "pbomac": {"hidden": [16, 16], "batch_size": 32, "num_evals": 1, "snap_iter_nums": 4}}
+TINY = {
+    "env": "point-robot-wind",
+    "steps": 50,
+    "steps_per_call": 50,
+    "eval_every": 50,
+    "random_episodes": 1,
+    "eval_train_tasks": False,
+    "pbomac": {"hidden": [16, 16], "batch_size": 32, "num_evals": 1, "snap_iter_nums": 4},
+}
 
 
 def spec(data, **kw) -> dict:
-    base = {"name": "exp", "benchmarks": [{"id": "prw", "config": dict(TINY), "data": str(data)}],
-            "algos": ["pbomac"], "seeds": [0, 1]}
+    base = {
+        "name": "exp",
+        "benchmarks": [{"id": "prw", "config": dict(TINY), "data": str(data)}],
+        "algos": ["pbomac"],
+        "seeds": [0, 1],
+    }
     return {**base, **kw}
 
 
@@ -37,12 +47,18 @@ def spec(data, **kw) -> dict:
 def test_expansion_counts_ids_and_precedence(tmp_path):
     data = tmp_path / "d.npz"
     data.write_bytes(b"")
-    s = {"name": "grid", "base": {"steps_per_call": 50, "eval_every": 100, "random_episodes": 3},
-         "benchmarks": [{"id": "prw", "config": {"env": "point-robot-wind", "eval_every": 50}, "data": str(data)},
-                        {"id": "prw-preset", "config": str(PRESET), "data": str(data)}],
-         "algos": ["pbomac"], "seeds": [0, 1, 2],
-         "vary": {"train_task_limit": [2, 5], "pbomac.batch_size": [32, 64]},
-         "overrides": {"steps": 500, "steps_per_call": 50}}
+    s = {
+        "name": "grid",
+        "base": {"steps_per_call": 50, "eval_every": 100, "random_episodes": 3},
+        "benchmarks": [
+            {"id": "prw", "config": {"env": "point-robot-wind", "eval_every": 50}, "data": str(data)},
+            {"id": "prw-preset", "config": str(PRESET), "data": str(data)},
+        ],
+        "algos": ["pbomac"],
+        "seeds": [0, 1, 2],
+        "vary": {"train_task_limit": [2, 5], "pbomac.batch_size": [32, 64]},
+        "overrides": {"steps": 500, "steps_per_call": 50},
+    }
     trials = ex.expand_spec(s)
     assert len(trials) == 1 * 2 * 2 * 2 * 3
     ids = [t["id"] for t in trials]
@@ -62,8 +78,12 @@ def test_expansion_counts_ids_and_precedence(tmp_path):
 
 def test_expansion_of_algorithms_and_example_specs(tmp_path):
     trials = ex.expand_spec(spec(PRESET, algos=["pbomac", "mt-td3bc"]))
-    assert [t["id"] for t in trials] == ["pbomac/prw/seed0", "pbomac/prw/seed1", "mt-td3bc/prw/seed0",
-                                         "mt-td3bc/prw/seed1"]
+    assert [t["id"] for t in trials] == [
+        "pbomac/prw/seed0",
+        "pbomac/prw/seed1",
+        "mt-td3bc/prw/seed0",
+        "mt-td3bc/prw/seed1",
+    ]
     assert [t["config"]["algo"] for t in trials] == ["pbomac", "pbomac", "mt-td3bc", "mt-td3bc"]
     folder = REPO / "configs" / "experiments"
     counts = {}
@@ -72,8 +92,14 @@ def test_expansion_of_algorithms_and_example_specs(tmp_path):
         counts[path.stem] = len(trials)
         assert all(t["config"]["data"] == f"/data/{t['config']['env']}" for t in trials)
     # figure3-cpu: 60 trials, of which the 12 of the selected pairs wait for their validation trials
-    assert counts == {"figure3-point-robot-wind": 18, "overfitting-point-robot-wind": 27, "figure3-mujoco": 36,
-                      "overfitting-cheetah-vel": 27, "figure3-cpu": 48, "overfitting-cheetah-vel-100": 54}
+    assert counts == {
+        "figure3-point-robot-wind": 18,
+        "overfitting-point-robot-wind": 27,
+        "figure3-mujoco": 36,
+        "overfitting-cheetah-vel": 27,
+        "figure3-cpu": 48,
+        "overfitting-cheetah-vel-100": 54,
+    }
     validation = ex.expand_selection(folder / "figure3-cpu.json", data_fn=lambda env: f"/data/{env}", check_paths=False)
     assert len(validation) == 3 + 6 + 2 + 3 and all(t["config"]["validation_tasks"] == 3 for t in validation)
     over = ex.expand_spec(folder / "overfitting-point-robot-wind.json", data_fn=str, check_paths=False)
@@ -140,10 +166,12 @@ def test_spec_file_errors(tmp_path):
 # --------------------------------------------------------------------------------------------
 # aggregation of hand-written run directories
 
-CURVES = {0: [(0, 0.0), (50, 1.0), (100, 3.0)],            # seed -> (step, meta-test return) rows
-          1: [(0, 1.0), (50, 2.0), (100, 5.0)],
-          2: [(0, 2.0), (50, 6.0), (100, 4.0), (150, 9.0)]}  # step 150: only seed 2, not common
-FINAL_TEST, FINAL_GAP = [1.0, 2.0, 4.0], [3.0, 3.0, 6.0]   # per seed
+CURVES = {
+    0: [(0, 0.0), (50, 1.0), (100, 3.0)],  # seed -> (step, meta-test return) rows
+    1: [(0, 1.0), (50, 2.0), (100, 5.0)],
+    2: [(0, 2.0), (50, 6.0), (100, 4.0), (150, 9.0)],
+}  # step 150: only seed 2, not common
+FINAL_TEST, FINAL_GAP = [1.0, 2.0, 4.0], [3.0, 3.0, 6.0]  # per seed
 
 
 def write_run(run: Path, seed: int, shift: float, with_summary: bool = True):
@@ -155,19 +183,34 @@ def write_run(run: Path, seed: int, shift: float, with_summary: bool = True):
     (run / "metrics.csv").write_text("\n".join(lines) + "\n")
     if with_summary:
         test = FINAL_TEST[seed] + shift
-        (run / "summary.json").write_text(json.dumps({
-            "env": "point-robot-wind", "seed": seed, "steps": 150 if seed == 2 else 100, "algo": "x",
-            "meta_test": {"return_mean": test, "return_std": 0.1}, "meta_train": {"return_mean": test + FINAL_GAP[seed],
-                                                                                   "tasks": [0, 1]},
-            "generalisation_gap": FINAL_GAP[seed], "behaviour": {"return_mean": -1.0 - seed},
-            "random": {"return_mean": -10.0}, "bound": {"value": 1.0, "vacuous": False}}))
+        (run / "summary.json").write_text(
+            json.dumps(
+                {
+                    "env": "point-robot-wind",
+                    "seed": seed,
+                    "steps": 150 if seed == 2 else 100,
+                    "algo": "x",
+                    "meta_test": {"return_mean": test, "return_std": 0.1},
+                    "meta_train": {"return_mean": test + FINAL_GAP[seed], "tasks": [0, 1]},
+                    "generalisation_gap": FINAL_GAP[seed],
+                    "behaviour": {"return_mean": -1.0 - seed},
+                    "random": {"return_mean": -10.0},
+                    "bound": {"value": 1.0, "vacuous": False},
+                }
+            )
+        )
 
 
 @pytest.fixture
 def synthetic_experiment(tmp_path):
     exp = tmp_path / "exp"
-    s = {"name": "exp", "benchmarks": [{"id": "prw", "config": {}, "data": ""}], "algos": ["pbomac", "mt-td3bc"],
-         "seeds": [0, 1, 2], "vary": {"train_task_limit": [2, 5]}}
+    s = {
+        "name": "exp",
+        "benchmarks": [{"id": "prw", "config": {}, "data": ""}],
+        "algos": ["pbomac", "mt-td3bc"],
+        "seeds": [0, 1, 2],
+        "vary": {"train_task_limit": [2, 5]},
+    }
     trials = []
     for a, algo in enumerate(s["algos"]):
         for tasks in (2, 5):
@@ -176,9 +219,17 @@ def synthetic_experiment(tmp_path):
                 # (mt-td3bc, 5 tasks) has one finished seed; seeds 1 and 2 stopped before summary.json
                 finished = not (algo == "mt-td3bc" and tasks == 5 and seed > 0)
                 write_run(ex.trial_dir(exp, tid), seed, shift=10 * a + tasks, with_summary=finished)
-                trials.append({"id": tid, "algo": algo, "benchmark": "prw", "seed": seed,
-                               "vary": {"train_task_limit": tasks}, "dir": f"trials/{tid}",
-                               "status": "done" if finished else "failed"})
+                trials.append(
+                    {
+                        "id": tid,
+                        "algo": algo,
+                        "benchmark": "prw",
+                        "seed": seed,
+                        "vary": {"train_task_limit": tasks},
+                        "dir": f"trials/{tid}",
+                        "status": "done" if finished else "failed",
+                    }
+                )
     (exp / "experiment.json").write_text(json.dumps({"name": "exp", "spec": s, "trials": trials}))
     return exp
 
@@ -220,14 +271,24 @@ def test_aggregation_of_synthetic_runs(synthetic_experiment):
 
     lone = groups[("mt-td3bc", 5)]  # shift 15, seed 0 only
     assert lone["n_seeds"] == 1 and len(lone["missing"]) == 2
-    assert lone["stats"]["meta_test"] == {"mean": 16.0, "ci95": 0.0, "lo": 16.0, "hi": 16.0, "n": 1,
-                                          "note": agg.ONE_SEED_NOTE}
+    assert lone["stats"]["meta_test"] == {
+        "mean": 16.0,
+        "ci95": 0.0,
+        "lo": 16.0,
+        "hi": 16.0,
+        "n": 1,
+        "note": agg.ONE_SEED_NOTE,
+    }
     assert lone["stats"]["curve"]["mean"] == [15.0, 16.0, 18.0]
 
     with open(exp / "results.csv") as fh:
         rows = list(csv.DictReader(fh))
     assert [(r["algo"], r["train_task_limit"], r["train_tasks"], r["n_seeds"]) for r in rows] == [
-        ("pbomac", "2", "2", "3"), ("pbomac", "5", "5", "3"), ("mt-td3bc", "2", "2", "3"), ("mt-td3bc", "5", "5", "1")]
+        ("pbomac", "2", "2", "3"),
+        ("pbomac", "5", "5", "3"),
+        ("mt-td3bc", "2", "2", "3"),
+        ("mt-td3bc", "5", "5", "1"),
+    ]
     assert float(rows[0]["meta_test_mean"]) == pytest.approx(7 / 3 + 2)
     assert float(rows[0]["gap_ci95"]) == pytest.approx(T975_2)
     assert rows[3]["n_missing"] == "2" and rows[3]["note"] == agg.ONE_SEED_NOTE
@@ -261,9 +322,14 @@ def fake_trial(config: dict, out: str) -> dict:
     run.mkdir(parents=True, exist_ok=True)
     (run / "config.json").write_text(json.dumps(config))
     (run / "metrics.csv").write_text(f"step,meta_test_return\n0,0\n50,{config['seed']}\n")
-    summary = {"env": config["env"], "seed": config["seed"], "steps": 50,
-               "meta_test": {"return_mean": float(config["seed"])}, "behaviour": {"return_mean": 1.0},
-               "random": {"return_mean": -1.0}}
+    summary = {
+        "env": config["env"],
+        "seed": config["seed"],
+        "steps": 50,
+        "meta_test": {"return_mean": float(config["seed"])},
+        "behaviour": {"return_mean": 1.0},
+        "random": {"return_mean": -1.0},
+    }
     (run / "summary.json").write_text(json.dumps(summary))
     return summary
 
@@ -289,8 +355,9 @@ def test_in_process_run_skips_finished_and_checks_configs(tmp_path):
     records = ex.run_experiment(s, tmp_path, trial_fn=counting, ray_mode=False, progress=False)
     assert len(calls) == 3 and [r["status"] for r in records] == ["skipped"] * 3
     # one more seed: only that one runs
-    records = ex.run_experiment({**s, "seeds": [0, 1, 2, 3]}, tmp_path, trial_fn=counting, ray_mode=False,
-                                progress=False)
+    records = ex.run_experiment(
+        {**s, "seeds": [0, 1, 2, 3]}, tmp_path, trial_fn=counting, ray_mode=False, progress=False
+    )
     assert calls[3:] == [3] and [r["status"] for r in records] == ["skipped"] * 3 + ["done"]
     # a finished trial whose config differs from the spec's is an error, not a cached result
     changed = _edit(s, "benchmarks.0.config.random_episodes", 7)
@@ -376,8 +443,13 @@ def test_every_algorithm_runs_through_the_runner(tmp_path, scripted_data_path):
     with a summary of its own algorithm and the table has one row per algorithm."""
     from pbomac.algos.registry import ALGORITHMS
 
-    s = spec(scripted_data_path, name="all", algos=list(ALGORITHMS), seeds=[0],
-             overrides={"focal": {"latent_dim": 4, "encoder_hidden": [16, 16], "context_size": 16}})
+    s = spec(
+        scripted_data_path,
+        name="all",
+        algos=list(ALGORITHMS),
+        seeds=[0],
+        overrides={"focal": {"latent_dim": 4, "encoder_hidden": [16, 16], "context_size": 16}},
+    )
     records = ex.run_experiment(s, tmp_path, ray_mode=False, progress=False)
     assert [r["status"] for r in records] == ["done"] * len(ALGORITHMS), [r["error"] for r in records]
     for algo in ALGORITHMS:

@@ -37,7 +37,7 @@ def separation(state, data, z):
     """Mean distance between task latents, and mean distance of real rows' embeddings to their task's latent."""
     q = np.asarray(focal.encoder_forward(state.encoder, data.obs, data.action, data.reward, data.next_obs))
     z = np.asarray(z)
-    spread = np.mean([np.linalg.norm(q[i, :int(data.size[i])] - z[i], axis=-1).mean() for i in range(len(z))])
+    spread = np.mean([np.linalg.norm(q[i, : int(data.size[i])] - z[i], axis=-1).mean() for i in range(len(z))])
     inter = np.mean([np.linalg.norm(z[i] - z[j]) for i, j in itertools.combinations(range(len(z)), 2)])
     return inter, spread
 
@@ -57,7 +57,7 @@ def _dml_reference(q, labels, beta, power, eps):
     for i in range(len(q)):
         for j in range(i + 1, len(q)):
             d = np.linalg.norm(q[i] - q[j])
-            terms.append(d ** 2 if labels[i] == labels[j] else beta / (d ** power + eps))
+            terms.append(d**2 if labels[i] == labels[j] else beta / (d**power + eps))
     return np.mean(terms)
 
 
@@ -87,7 +87,7 @@ def test_encoder_separates_tasks_by_reward(trained):
     assert inter > 3 * spread, (inter, spread)
     # the masked mean ignores the (garbage) padded rows: it is the mean over the real rows
     q = focal.encoder_forward(state.encoder, data.obs, data.action, data.reward, data.next_obs)
-    ref = np.stack([np.asarray(q[i, :int(data.size[i])]).mean(0) for i in range(3)])
+    ref = np.stack([np.asarray(q[i, : int(data.size[i])]).mean(0) for i in range(3)])
     np.testing.assert_allclose(np.asarray(z), ref, atol=1e-5)
     # a sampled context of real rows gives nearly the same latents
     sampled = focal.make_encode_fn(focal.FocalConfig(**{**CFG.__dict__, "adapt_context": 500}))
@@ -122,10 +122,21 @@ def test_encoder_is_trained_by_the_metric_loss_only(trained):
     assert not np.allclose(np.asarray(s_a.actor[0]["w"]), np.asarray(s_b.actor[0]["w"]))
 
 
-@pytest.mark.parametrize("field,value", [("latent_dim", 0), ("encoder_hidden", ()), ("encoder_hidden", (16, 0)),
-                                         ("context_size", 0), ("metric_beta", -1.0), ("metric_power", 0.0),
-                                         ("metric_eps", 0.0), ("encoder_lr", 0.0), ("adapt_context", 0),
-                                         ("adapt_context", -2)])
+@pytest.mark.parametrize(
+    "field,value",
+    [
+        ("latent_dim", 0),
+        ("encoder_hidden", ()),
+        ("encoder_hidden", (16, 0)),
+        ("context_size", 0),
+        ("metric_beta", -1.0),
+        ("metric_power", 0.0),
+        ("metric_eps", 0.0),
+        ("encoder_lr", 0.0),
+        ("adapt_context", 0),
+        ("adapt_context", -2),
+    ],
+)
 def test_config_rejects_bad_values(field, value):
     with pytest.raises(ConfigError, match=field):
         focal.FocalConfig(**{field: value})
@@ -135,8 +146,9 @@ def test_policy_shapes_bounds_and_per_env_task(trained):
     _, _, state, _, _ = trained
     rng = np.random.default_rng(0)
     z = jnp.asarray(rng.normal(size=(3, CFG.latent_dim)), jnp.float32)
-    stats = pb.ObsStats(jnp.asarray(rng.normal(size=(3, 2)), jnp.float32),
-                        jnp.asarray(rng.uniform(0.5, 2, size=(3, 2)), jnp.float32))
+    stats = pb.ObsStats(
+        jnp.asarray(rng.normal(size=(3, 2)), jnp.float32), jnp.asarray(rng.uniform(0.5, 2, size=(3, 2)), jnp.float32)
+    )
     policy = focal.make_policy(state, z, stats, max_action=2.0)
     obs = 10 * rng.normal(size=(5, 2))
     index = np.array([0, 2, 1, 1, 0])

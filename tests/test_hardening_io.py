@@ -31,9 +31,25 @@ from pbomac.io import write_json, write_text
 from pbomac.running.config import TrainConfig, to_dict
 from pbomac.running.setup import Setup
 
-TINY_FLAGS = ("--steps", "50", "--steps-per-call", "50", "--eval-every", "50", "--hidden", "16,16",
-              "--batch-size", "32", "--num-evals", "1", "--snap-iter-nums", "2", "--random-episodes", "1",
-              "--no-progress")
+TINY_FLAGS = (
+    "--steps",
+    "50",
+    "--steps-per-call",
+    "50",
+    "--eval-every",
+    "50",
+    "--hidden",
+    "16,16",
+    "--batch-size",
+    "32",
+    "--num-evals",
+    "1",
+    "--snap-iter-nums",
+    "2",
+    "--random-episodes",
+    "1",
+    "--no-progress",
+)
 
 
 def _one_line_error(returncode: int, stderr: str, expect: str) -> str:
@@ -47,8 +63,9 @@ def _one_line_error(returncode: int, stderr: str, expect: str) -> str:
 
 def cli_fails(*args, expect: str) -> str:
     """Run ``pbomac ARGS`` in a subprocess; it must fail with one ``pbomac: error:`` line holding ``expect``."""
-    proc = subprocess.run([sys.executable, "-m", "pbomac.cli", *map(str, args)], capture_output=True,
-                          text=True, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, "-m", "pbomac.cli", *map(str, args)], capture_output=True, text=True, timeout=600
+    )
     return _one_line_error(proc.returncode, proc.stderr, expect)
 
 
@@ -85,8 +102,12 @@ def fake_official(root, n_tasks=15, n_traj=2, horizon=20):
         for n in range(n_traj):
             arr = np.empty((horizon, 4), dtype=object)
             for t in range(horizon):
-                arr[t] = [rng.standard_normal(2), rng.uniform(-1, 1, 2), float(rng.standard_normal()),
-                          rng.standard_normal(2)]
+                arr[t] = [
+                    rng.standard_normal(2),
+                    rng.uniform(-1, 1, 2),
+                    float(rng.standard_normal()),
+                    rng.standard_normal(2),
+                ]
             np.save(folder / f"trj_evalsample{n}_step800000.npy", arr, allow_pickle=True)
     return root
 
@@ -94,13 +115,21 @@ def fake_official(root, n_tasks=15, n_traj=2, horizon=20):
 @pytest.fixture(scope="module")
 def run_template(tmp_path_factory, data_dir):
     """A run directory holding only the checkpoint of an untrained PBOMAC state (the flags of TINY_FLAGS)."""
-    cfg = TrainConfig(env="point-robot-wind", data=str(data_dir), steps=50, seed=0, steps_per_call=50,
-                      eval_every=50, random_episodes=1,
-                      pbomac=pb.PBOMACConfig(hidden=(16, 16), batch_size=32, num_evals=1, snap_iter_nums=2))
+    cfg = TrainConfig(
+        env="point-robot-wind",
+        data=str(data_dir),
+        steps=50,
+        seed=0,
+        steps_per_call=50,
+        eval_every=50,
+        random_episodes=1,
+        pbomac=pb.PBOMACConfig(hidden=(16, 16), batch_size=32, num_evals=1, snap_iter_nums=2),
+    )
     setup = Setup.build(cfg)
     run = tmp_path_factory.mktemp("runs") / "run"
-    save_checkpoint(run / "checkpoint.npz", setup.learner.init_state(jax.random.PRNGKey(0)),
-                    {"step": 0, "config": to_dict(cfg)})
+    save_checkpoint(
+        run / "checkpoint.npz", setup.learner.init_state(jax.random.PRNGKey(0)), {"step": 0, "config": to_dict(cfg)}
+    )
     return run
 
 
@@ -114,7 +143,7 @@ def flip_last_byte(npz, member):
     with zipfile.ZipFile(npz) as zf:
         info = zf.getinfo(member)
     raw = bytearray(npz.read_bytes())
-    name_len, extra_len = struct.unpack("<HH", raw[info.header_offset + 26:info.header_offset + 30])
+    name_len, extra_len = struct.unpack("<HH", raw[info.header_offset + 26 : info.header_offset + 30])
     raw[info.header_offset + 30 + name_len + extra_len + info.compress_size - 1] ^= 0xFF
     npz.write_bytes(bytes(raw))
 
@@ -128,8 +157,11 @@ def test_truncated_authors_file(tmp_path, command):
     root = fake_official(tmp_path / "official")
     f = root / "goal_idx3" / "trj_evalsample1_step800000.npy"
     f.write_bytes(f.read_bytes()[:1500])
-    args = (["train", "--env", "point-robot-wind", "--data", root, "--out", tmp_path / "run", *TINY_FLAGS]
-            if command == "train" else ["check-data", "--env", "point-robot-wind", "--data", root])
+    args = (
+        ["train", "--env", "point-robot-wind", "--data", root, "--out", tmp_path / "run", *TINY_FLAGS]
+        if command == "train"
+        else ["check-data", "--env", "point-robot-wind", "--data", root]
+    )
     line = cli_fails(*args, expect="trj_evalsample1_step800000.npy: unreadable or truncated")
     assert "goal_idx3" in line
 
@@ -144,14 +176,18 @@ def _nan_reward(arr):
     return arr
 
 
-@pytest.mark.parametrize("damage, expect", [
-    (lambda f, arr: f.write_bytes(os.urandom(800)), "unreadable or truncated"),
-    (lambda f, arr: f.write_bytes(b""), "unreadable or truncated"),
-    (lambda f, arr: f.write_bytes(pickle.dumps({"not": "an array"})), "not a .npy array file"),
-    (lambda f, arr: np.save(f, arr[:, :3], allow_pickle=True), "shape (T, 4)"),
-    (lambda f, arr: np.save(f, _ragged(arr), allow_pickle=True), "rows do not stack"),
-    (lambda f, arr: np.save(f, _nan_reward(arr), allow_pickle=True), "NaN"),
-], ids=["garbage", "empty", "pickled-dict", "three-columns", "ragged", "nan"])
+@pytest.mark.parametrize(
+    "damage, expect",
+    [
+        (lambda f, arr: f.write_bytes(os.urandom(800)), "unreadable or truncated"),
+        (lambda f, arr: f.write_bytes(b""), "unreadable or truncated"),
+        (lambda f, arr: f.write_bytes(pickle.dumps({"not": "an array"})), "not a .npy array file"),
+        (lambda f, arr: np.save(f, arr[:, :3], allow_pickle=True), "shape (T, 4)"),
+        (lambda f, arr: np.save(f, _ragged(arr), allow_pickle=True), "rows do not stack"),
+        (lambda f, arr: np.save(f, _nan_reward(arr), allow_pickle=True), "NaN"),
+    ],
+    ids=["garbage", "empty", "pickled-dict", "three-columns", "ragged", "nan"],
+)
 def test_damaged_authors_file(tmp_path, main_fails, damage, expect):
     root = fake_official(tmp_path / "official", n_tasks=3)
     f = root / "goal_idx1" / "trj_evalsample0_step800000.npy"
@@ -191,27 +227,47 @@ def _with(d, key, value):
     return {**d, key: value}
 
 
-@pytest.mark.parametrize("make, expect", [
-    (lambda p, a, m: p.write_bytes(_write_npz(p, a, m).read_bytes()[:1500]), "unreadable or truncated"),
-    (lambda p, a, m: flip_last_byte(_write_npz(p, a, m), "task1/obs.npy"), "unreadable or truncated"),
-    (lambda p, a, m: p.write_text("not a dataset"), "not an .npz archive"),
-    (lambda p, a, m: _write_npy(p, np.zeros(3)), "not an .npz archive"),
-    (lambda p, a, m: _write_npz(p, a), "no metadata"),
-    (lambda p, a, m: _write_npz(p, a, "{not json"), "invalid metadata (not JSON"),
-    (lambda p, a, m: _write_npz(p, a, [1, 2]), "invalid metadata (not a JSON object)"),
-    (lambda p, a, m: _write_npz(p, a, _with(m, "tasks", ["zero"])), "list of integer task ids"),
-    (lambda p, a, m: _write_npz(p, a, _without(m, "env")), "needs an env id"),
-    (lambda p, a, m: _write_npz(p, a, _with(m, "format_version", 7)), "format version 7"),
-    (lambda p, a, m: _write_npz(p, _without(a, "task1/reward"), m), "task 1 lacks field(s) ['reward']"),
-    (lambda p, a, m: _write_npz(p, _with(a, "task0/obs", a["task0/obs"][:, 0]), m), "'obs' has shape (20,)"),
-    (lambda p, a, m: _write_npz(p, _with(a, "task0/reward", a["task0/obs"]), m), "'reward' has shape (20, 2)"),
-    (lambda p, a, m: _write_npz(p, _with(a, "task0/action", a["task0/action"][:-1]), m), "expected 20 rows"),
-    (lambda p, a, m: _write_npz(p, _with(a, "task0/next_obs", np.zeros((20, 3))), m), "'next_obs' has shape"),
-    (lambda p, a, m: _write_npz(p, _with(a, "task1/step", np.array(["x"] * 20)), m), "wrong type"),
-    (lambda p, a, m: _write_npz(p, _with(a, "task1/reward", np.full(20, np.nan)), m), "'reward' contains NaN"),
-], ids=["truncated", "bad-crc", "text", "npy", "no-metadata", "metadata-not-json", "metadata-list",
-        "task-ids", "no-env", "version", "missing-field", "obs-1d", "reward-2d", "rows", "next-obs-dim",
-        "strings", "nan"])
+@pytest.mark.parametrize(
+    "make, expect",
+    [
+        (lambda p, a, m: p.write_bytes(_write_npz(p, a, m).read_bytes()[:1500]), "unreadable or truncated"),
+        (lambda p, a, m: flip_last_byte(_write_npz(p, a, m), "task1/obs.npy"), "unreadable or truncated"),
+        (lambda p, a, m: p.write_text("not a dataset"), "not an .npz archive"),
+        (lambda p, a, m: _write_npy(p, np.zeros(3)), "not an .npz archive"),
+        (lambda p, a, m: _write_npz(p, a), "no metadata"),
+        (lambda p, a, m: _write_npz(p, a, "{not json"), "invalid metadata (not JSON"),
+        (lambda p, a, m: _write_npz(p, a, [1, 2]), "invalid metadata (not a JSON object)"),
+        (lambda p, a, m: _write_npz(p, a, _with(m, "tasks", ["zero"])), "list of integer task ids"),
+        (lambda p, a, m: _write_npz(p, a, _without(m, "env")), "needs an env id"),
+        (lambda p, a, m: _write_npz(p, a, _with(m, "format_version", 7)), "format version 7"),
+        (lambda p, a, m: _write_npz(p, _without(a, "task1/reward"), m), "task 1 lacks field(s) ['reward']"),
+        (lambda p, a, m: _write_npz(p, _with(a, "task0/obs", a["task0/obs"][:, 0]), m), "'obs' has shape (20,)"),
+        (lambda p, a, m: _write_npz(p, _with(a, "task0/reward", a["task0/obs"]), m), "'reward' has shape (20, 2)"),
+        (lambda p, a, m: _write_npz(p, _with(a, "task0/action", a["task0/action"][:-1]), m), "expected 20 rows"),
+        (lambda p, a, m: _write_npz(p, _with(a, "task0/next_obs", np.zeros((20, 3))), m), "'next_obs' has shape"),
+        (lambda p, a, m: _write_npz(p, _with(a, "task1/step", np.array(["x"] * 20)), m), "wrong type"),
+        (lambda p, a, m: _write_npz(p, _with(a, "task1/reward", np.full(20, np.nan)), m), "'reward' contains NaN"),
+    ],
+    ids=[
+        "truncated",
+        "bad-crc",
+        "text",
+        "npy",
+        "no-metadata",
+        "metadata-not-json",
+        "metadata-list",
+        "task-ids",
+        "no-env",
+        "version",
+        "missing-field",
+        "obs-1d",
+        "reward-2d",
+        "rows",
+        "next-obs-dim",
+        "strings",
+        "nan",
+    ],
+)
 def test_damaged_dataset(tmp_path, main_fails, make, expect):
     arrays, meta = _good_arrays()
     path = tmp_path / "dataset.npz"
@@ -223,8 +279,17 @@ def test_damaged_dataset(tmp_path, main_fails, make, expect):
 def test_damaged_dataset_in_train(tmp_path):
     arrays, meta = _good_arrays()
     path = _write_npz(tmp_path / "dataset.npz", _with(arrays, "task1/reward", np.full(20, np.inf)), meta)
-    cli_fails("train", "--env", "point-robot-wind", "--data", path, "--out", tmp_path / "run", *TINY_FLAGS,
-              expect="contains NaN or inf")
+    cli_fails(
+        "train",
+        "--env",
+        "point-robot-wind",
+        "--data",
+        path,
+        "--out",
+        tmp_path / "run",
+        *TINY_FLAGS,
+        expect="contains NaN or inf",
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -245,8 +310,11 @@ CORRUPTIONS = {"truncated": (_truncate, "corrupt or truncated"), "not-a-zip": (_
 @pytest.mark.parametrize("command", ["certify", "evaluate", "train"])
 def test_bad_crc_checkpoint(run, command, data_dir):
     flip_last_byte(run / "checkpoint.npz", "leaf00000.npy")  # the metadata still reads
-    args = ([command, run] if command != "train"
-            else ["train", "--env", "point-robot-wind", "--data", data_dir, "--out", run, *TINY_FLAGS])
+    args = (
+        [command, run]
+        if command != "train"
+        else ["train", "--env", "point-robot-wind", "--data", data_dir, "--out", run, *TINY_FLAGS]
+    )
     line = cli_fails(*args, expect=f"{run / 'checkpoint.npz'}: corrupt or truncated checkpoint")
     assert "Bad CRC-32" in line and "delete it" in line
 
@@ -256,8 +324,11 @@ def test_bad_crc_checkpoint(run, command, data_dir):
 def test_unreadable_checkpoint(run, main_fails, command, corruption, data_dir):
     damage, expect = CORRUPTIONS[corruption]
     damage(run / "checkpoint.npz")
-    args = ([command, run] if command != "train"
-            else ["train", "--env", "point-robot-wind", "--data", data_dir, "--out", run, *TINY_FLAGS])
+    args = (
+        [command, run]
+        if command != "train"
+        else ["train", "--env", "point-robot-wind", "--data", data_dir, "--out", run, *TINY_FLAGS]
+    )
     line = main_fails(*args, expect=expect)
     assert str(run / "checkpoint.npz") in line and "delete it" in line
 
@@ -276,10 +347,16 @@ def test_checkpoint_without_metadata_or_of_another_version(run, main_fails):
 # config files and run directories
 
 
-@pytest.mark.parametrize("content, expect", [
-    ("{\"steps\": 5,", "invalid JSON"), ("[1, 2]", "holds one JSON object, not list"),
-    (b"\xff\xfe\x00binary", "not a text file"), (None, "cannot read the config file"),
-], ids=["invalid-json", "list", "binary", "directory"])
+@pytest.mark.parametrize(
+    "content, expect",
+    [
+        ('{"steps": 5,', "invalid JSON"),
+        ("[1, 2]", "holds one JSON object, not list"),
+        (b"\xff\xfe\x00binary", "not a text file"),
+        (None, "cannot read the config file"),
+    ],
+    ids=["invalid-json", "list", "binary", "directory"],
+)
 def test_bad_config_file(tmp_path, main_fails, data_dir, content, expect):
     config = tmp_path / "config.json"
     if content is None:
@@ -292,17 +369,31 @@ def test_bad_config_file(tmp_path, main_fails, data_dir, content, expect):
 
 
 def test_resume_with_invalid_config_json(run, main_fails, data_dir):
-    (run / "config.json").write_text("{\"env\": ")
-    main_fails("train", "--env", "point-robot-wind", "--data", data_dir, "--out", run, *TINY_FLAGS,
-              expect=f"{run / 'config.json'}: invalid JSON")
+    (run / "config.json").write_text('{"env": ')
+    main_fails(
+        "train",
+        "--env",
+        "point-robot-wind",
+        "--data",
+        data_dir,
+        "--out",
+        run,
+        *TINY_FLAGS,
+        expect=f"{run / 'config.json'}: invalid JSON",
+    )
 
 
-@pytest.mark.parametrize("name, content, expect", [
-    ("summary.json", "{oops", "invalid JSON"), ("summary.json", "3", "holds one JSON object"),
-    ("metrics.csv", "step,loss\n50,abc\n", "unreadable metrics"),
-    ("metrics.csv", "step,loss\ninf,1.0\n", "unreadable metrics"),
-    ("metrics.csv", "step,loss\n50,1.0,7\n", "unreadable metrics"),
-], ids=["summary-invalid", "summary-number", "metrics-text", "metrics-inf-step", "metrics-extra-field"])
+@pytest.mark.parametrize(
+    "name, content, expect",
+    [
+        ("summary.json", "{oops", "invalid JSON"),
+        ("summary.json", "3", "holds one JSON object"),
+        ("metrics.csv", "step,loss\n50,abc\n", "unreadable metrics"),
+        ("metrics.csv", "step,loss\ninf,1.0\n", "unreadable metrics"),
+        ("metrics.csv", "step,loss\n50,1.0,7\n", "unreadable metrics"),
+    ],
+    ids=["summary-invalid", "summary-number", "metrics-text", "metrics-inf-step", "metrics-extra-field"],
+)
 def test_evaluate_with_a_damaged_run_file(run, main_fails, name, content, expect):
     (run / name).write_text(content)
     assert str(run / name) in main_fails("evaluate", run, expect=expect)
@@ -323,16 +414,19 @@ def test_certify_delta_out_of_range(run):
     cli_fails("certify", run, "--delta", "5", expect="--delta must be in (0, 1), got 5.0")
 
 
-@pytest.mark.parametrize("args, expect", [
-    (("certify", "--delta", "0"), "--delta must be in (0, 1)"),
-    (("certify", "--delta", "nan"), "--delta must be in (0, 1)"),
-    (("certify", "--grid-size", "0"), "--grid-size must be >= 1"),
-    (("certify", "--cert-samples", "0"), "--cert-samples must be >= 1"),
-    (("certify", "--cert-epsilon", "7"), "--cert-epsilon must be in (0, 2]"),
-    (("evaluate", "--num-evals", "0"), "--num-evals must be >= 1"),
-    (("evaluate", "--adapt-steps", "-1"), "--adapt-steps must be >= 0"),
-    (("evaluate", "--cert-epsilon", "-1"), "--cert-epsilon must be in (0, 2]"),
-])
+@pytest.mark.parametrize(
+    "args, expect",
+    [
+        (("certify", "--delta", "0"), "--delta must be in (0, 1)"),
+        (("certify", "--delta", "nan"), "--delta must be in (0, 1)"),
+        (("certify", "--grid-size", "0"), "--grid-size must be >= 1"),
+        (("certify", "--cert-samples", "0"), "--cert-samples must be >= 1"),
+        (("certify", "--cert-epsilon", "7"), "--cert-epsilon must be in (0, 2]"),
+        (("evaluate", "--num-evals", "0"), "--num-evals must be >= 1"),
+        (("evaluate", "--adapt-steps", "-1"), "--adapt-steps must be >= 0"),
+        (("evaluate", "--cert-epsilon", "-1"), "--cert-epsilon must be in (0, 2]"),
+    ],
+)
 def test_bad_numeric_flag(run, main_fails, args, expect):
     main_fails(args[0], run, *args[1:], expect=expect)
 
@@ -344,28 +438,40 @@ def test_bad_numeric_flag(run, main_fails, args, expect):
 @pytest.mark.parametrize("command", ["train", "collect"])
 def test_out_under_a_file(tmp_path, data_dir, command):
     (tmp_path / "afile").write_text("x")
-    extra = (["--data", data_dir, *TINY_FLAGS] if command == "train"
-             else ["--budget", "10", "--trajectories", "1", "--no-progress"])
-    cli_fails(command, "--env", "point-robot-wind", "--out", tmp_path / "afile" / "out", *extra,
-              expect=f"{tmp_path / 'afile'} is a file, not a folder")
+    extra = (
+        ["--data", data_dir, *TINY_FLAGS]
+        if command == "train"
+        else ["--budget", "10", "--trajectories", "1", "--no-progress"]
+    )
+    cli_fails(
+        command,
+        "--env",
+        "point-robot-wind",
+        "--out",
+        tmp_path / "afile" / "out",
+        *extra,
+        expect=f"{tmp_path / 'afile'} is a file, not a folder",
+    )
 
 
 def test_out_is_a_file(tmp_path, main_fails, data_dir):
     afile = tmp_path / "afile"
     afile.write_text("x")
     main_fails("collect", "--env", "point-robot-wind", "--out", afile, "--budget", "10", expect="is a file")
-    main_fails("train", "--env", "point-robot-wind", "--data", data_dir, "--out", afile, *TINY_FLAGS,
-               expect="is a file")
-    main_fails("check-data", "--env", "point-robot-wind", "--data", data_dir, "--out", afile / "x",
-               expect="is a file")
+    main_fails(
+        "train", "--env", "point-robot-wind", "--data", data_dir, "--out", afile, *TINY_FLAGS, expect="is a file"
+    )
+    main_fails("check-data", "--env", "point-robot-wind", "--data", data_dir, "--out", afile / "x", expect="is a file")
     assert afile.read_text() == "x"
 
 
 def test_bad_collect_flags(tmp_path, main_fails):
-    for flags, expect in ((("--budget", "0"), "--budget must be >= 1"),
-                          (("--trajectories", "-2"), "--trajectories must be >= 1"),
-                          (("--envs-per-task", "0"), "--envs-per-task must be >= 1"),
-                          (("--action-noise", "-1"), "--action-noise must be a finite number >= 0")):
+    for flags, expect in (
+        (("--budget", "0"), "--budget must be >= 1"),
+        (("--trajectories", "-2"), "--trajectories must be >= 1"),
+        (("--envs-per-task", "0"), "--envs-per-task must be >= 1"),
+        (("--action-noise", "-1"), "--action-noise must be a finite number >= 0"),
+    ):
         main_fails("collect", "--env", "point-robot-wind", "--out", tmp_path / "c", *flags, expect=expect)
 
 
@@ -374,17 +480,36 @@ def test_bad_collect_flags(tmp_path, main_fails):
 
 
 def _collect(out, *flags):
-    return subprocess.run([sys.executable, "-m", "pbomac.cli", "collect", "--env", "point-robot-wind",
-                           "--out", str(out), "--trajectories", "1", "--no-progress", *flags],
-                          capture_output=True, text=True, timeout=600)
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pbomac.cli",
+            "collect",
+            "--env",
+            "point-robot-wind",
+            "--out",
+            str(out),
+            "--trajectories",
+            "1",
+            "--no-progress",
+            *flags,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
 
 
 def test_collect_refuses_to_redo_or_overwrite(tmp_path):
     out = tmp_path / "c"
     first = _collect(out, "--budget", "40")
     assert first.returncode == 0, first.stderr
-    for phase in ("training SAC experts: 15 point-robot-wind tasks x 1 envs, 40 env steps per task",
-                  "recording 1 trajectories per task", f"writing {out / 'dataset.npz'}"):
+    for phase in (
+        "training SAC experts: 15 point-robot-wind tasks x 1 envs, 40 env steps per task",
+        "recording 1 trajectories per task",
+        f"writing {out / 'dataset.npz'}",
+    ):
         assert phase in first.stdout, first.stdout
     dataset = out / "dataset.npz"
     before = (dataset.stat().st_mtime_ns, dataset.read_bytes())
@@ -407,18 +532,40 @@ def test_collect_refuses_to_redo_or_overwrite(tmp_path):
 
 def test_collect_refuses_a_dataset_of_unknown_arguments(tmp_path, main_fails):
     save_dataset(scripted_dataset(n_trajectories=1, tasks=[0]), tmp_path / "dataset.npz")
-    main_fails("collect", "--env", "point-robot-wind", "--out", tmp_path, "--budget", "10",
-               expect="collection arguments are not recorded; pass --force")
+    main_fails(
+        "collect",
+        "--env",
+        "point-robot-wind",
+        "--out",
+        tmp_path,
+        "--budget",
+        "10",
+        expect="collection arguments are not recorded; pass --force",
+    )
     (tmp_path / "dataset.npz").write_bytes(b"PK\x03\x04 broken")
-    main_fails("collect", "--env", "point-robot-wind", "--out", tmp_path, "--budget", "10",
-               expect="unreadable or truncated dataset")
+    main_fails(
+        "collect",
+        "--env",
+        "point-robot-wind",
+        "--out",
+        tmp_path,
+        "--budget",
+        "10",
+        expect="unreadable or truncated dataset",
+    )
 
 
 def test_recorded_arguments_of_another_collector(tmp_path):
     data = scripted_dataset(n_trajectories=1, tasks=[0])
     path = save_dataset(data, tmp_path / "dataset.npz")
-    arguments = {"expert": "scripted", "env": "point-robot-wind", "seed": 0, "trajectories": 1,
-                 "action_noise": 0.1, "tasks": (0,)}
+    arguments = {
+        "expert": "scripted",
+        "env": "point-robot-wind",
+        "seed": 0,
+        "trajectories": 1,
+        "action_noise": 0.1,
+        "tasks": (0,),
+    }
     record_arguments(dataclasses.replace(data, source=str(path)), arguments)
     assert finished_collection(tmp_path, arguments).tasks.keys() == {0}
     with pytest.raises(RunDirError, match="--action-noise: 0.1 in the dataset, 0.2 now"):

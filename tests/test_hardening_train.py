@@ -30,9 +30,17 @@ SMALL = pb.PBOMACConfig(hidden=(8,), batch_size=16, num_evals=1, snap_iter_nums=
 
 def small_config(data, steps=100, **kw):
     """Cheap runs: 5 test tasks, one episode each, no training-task evaluation, few posterior draws."""
-    base = dict(env="point-robot-wind", data=str(data), steps=steps, steps_per_call=50, eval_every=50,
-                random_episodes=1, eval_train_tasks=False, pbomac=SMALL,
-                certificate=CertificateConfig(cert_samples=20))
+    base = dict(
+        env="point-robot-wind",
+        data=str(data),
+        steps=steps,
+        steps_per_call=50,
+        eval_every=50,
+        random_episodes=1,
+        eval_train_tasks=False,
+        pbomac=SMALL,
+        certificate=CertificateConfig(cert_samples=20),
+    )
     return TrainConfig(**{**base, **kw})
 
 
@@ -50,21 +58,50 @@ def _rejects(cls, field, value, match):
         cls(**{field: value})
 
 
-@pytest.mark.parametrize("field,value", [
-    ("lr", NAN), ("lr", INF), ("lr", 0.0), ("lr", -1e-3), ("gamma", 1.0), ("gamma", -0.1), ("gamma", NAN),
-    ("tau", 0.0), ("tau", 1.5), ("alpha", -1.0), ("alpha", INF), ("policy_noise", -0.1), ("noise_clip", -1.0),
-    ("noise_clip", NAN),
-])
+@pytest.mark.parametrize(
+    "field,value",
+    [
+        ("lr", NAN),
+        ("lr", INF),
+        ("lr", 0.0),
+        ("lr", -1e-3),
+        ("gamma", 1.0),
+        ("gamma", -0.1),
+        ("gamma", NAN),
+        ("tau", 0.0),
+        ("tau", 1.5),
+        ("alpha", -1.0),
+        ("alpha", INF),
+        ("policy_noise", -0.1),
+        ("noise_clip", -1.0),
+        ("noise_clip", NAN),
+    ],
+)
 def test_td3bc_fields_are_finite_and_in_range(field, value):
     _rejects(pb.PBOMACConfig, field, value, rf"^{field} must be a finite number .*\(.+\), got ")
 
 
-@pytest.mark.parametrize("field,value", [
-    ("kappa_prior", 0.0), ("kappa_prior", INF), ("kappa_post", NAN), ("kappa_post", -1.0), ("delta", 0.0),
-    ("delta", 1.0), ("delta", NAN), ("loss_bound", 0.0), ("loss_bound", NAN), ("lambda_ratio", 0.0),
-    ("lambda_ratio", INF), ("x_star_s", 0.5), ("x_star_d", NAN), ("log_var_init_mean", INF),
-    ("log_var_init_std", -0.1), ("log_var_init_std", NAN),
-])
+@pytest.mark.parametrize(
+    "field,value",
+    [
+        ("kappa_prior", 0.0),
+        ("kappa_prior", INF),
+        ("kappa_post", NAN),
+        ("kappa_post", -1.0),
+        ("delta", 0.0),
+        ("delta", 1.0),
+        ("delta", NAN),
+        ("loss_bound", 0.0),
+        ("loss_bound", NAN),
+        ("lambda_ratio", 0.0),
+        ("lambda_ratio", INF),
+        ("x_star_s", 0.5),
+        ("x_star_d", NAN),
+        ("log_var_init_mean", INF),
+        ("log_var_init_std", -0.1),
+        ("log_var_init_std", NAN),
+    ],
+)
 def test_pbomac_bound_fields_are_finite_and_in_range(field, value):
     _rejects(pb.PBOMACConfig, field, value, rf"^{field} must be a finite number")
 
@@ -75,10 +112,20 @@ def test_nan_message_says_why():
     assert str(exc.value) == "lr must be a finite number > 0 (the Adam step size), got nan"
 
 
-@pytest.mark.parametrize("field,value", [
-    ("batch_size", 0), ("decay_step", 0), ("policy_freq", 0), ("snap_iter_nums", -1), ("snap_init_steps", -1),
-    ("num_evals", 0), ("dgod_window", -2), ("batch_size", 2.5), ("num_evals", True),
-])
+@pytest.mark.parametrize(
+    "field,value",
+    [
+        ("batch_size", 0),
+        ("decay_step", 0),
+        ("policy_freq", 0),
+        ("snap_iter_nums", -1),
+        ("snap_init_steps", -1),
+        ("num_evals", 0),
+        ("dgod_window", -2),
+        ("batch_size", 2.5),
+        ("num_evals", True),
+    ],
+)
 def test_pbomac_integer_fields(field, value):
     _rejects(pb.PBOMACConfig, field, value, rf"^{field} must be ")
 
@@ -88,27 +135,58 @@ def test_meta_schedule_is_increasing_and_non_negative(schedule):
     _rejects(pb.PBOMACConfig, "meta_schedule", schedule, "meta_schedule must be increasing meta-steps >= 0")
 
 
-@pytest.mark.parametrize("field,value", [
-    ("metric_beta", NAN), ("metric_beta", -1.0), ("metric_power", 0.0), ("metric_power", INF), ("metric_eps", INF),
-    ("metric_eps", 0.0), ("encoder_lr", NAN), ("encoder_lr", 0.0), ("latent_dim", 0), ("context_size", 0),
-    ("adapt_context", -2), ("adapt_context", 1.5),
-])
+@pytest.mark.parametrize(
+    "field,value",
+    [
+        ("metric_beta", NAN),
+        ("metric_beta", -1.0),
+        ("metric_power", 0.0),
+        ("metric_power", INF),
+        ("metric_eps", INF),
+        ("metric_eps", 0.0),
+        ("encoder_lr", NAN),
+        ("encoder_lr", 0.0),
+        ("latent_dim", 0),
+        ("context_size", 0),
+        ("adapt_context", -2),
+        ("adapt_context", 1.5),
+    ],
+)
 def test_focal_fields(field, value):
     _rejects(FocalConfig, field, value, rf"^{field} must be")
 
 
-@pytest.mark.parametrize("field,value", [
-    ("norm_fraction", NAN), ("heldout_fraction", 1.0), ("heldout_fraction", -0.1), ("cert_delta", NAN),
-    ("cert_delta", 1.0), ("cert_epsilon", INF), ("cert_epsilon", 0.0), ("cert_samples", 0), ("split_seed", -1),
-])
+@pytest.mark.parametrize(
+    "field,value",
+    [
+        ("norm_fraction", NAN),
+        ("heldout_fraction", 1.0),
+        ("heldout_fraction", -0.1),
+        ("cert_delta", NAN),
+        ("cert_delta", 1.0),
+        ("cert_epsilon", INF),
+        ("cert_epsilon", 0.0),
+        ("cert_samples", 0),
+        ("split_seed", -1),
+    ],
+)
 def test_certificate_fields(field, value):
     _rejects(CertificateConfig, field, value, rf"^{field} must be")
 
 
-@pytest.mark.parametrize("field,value", [
-    ("steps", -1), ("seed", -1), ("steps_per_call", 0), ("eval_every", 0), ("random_episodes", 0),
-    ("train_task_limit", -1), ("validation_tasks", -1), ("steps", 1.5),
-])
+@pytest.mark.parametrize(
+    "field,value",
+    [
+        ("steps", -1),
+        ("seed", -1),
+        ("steps_per_call", 0),
+        ("eval_every", 0),
+        ("random_episodes", 0),
+        ("train_task_limit", -1),
+        ("validation_tasks", -1),
+        ("steps", 1.5),
+    ],
+)
 def test_train_fields(field, value):
     _rejects(TrainConfig, field, value, rf"^{field} must be")
 
@@ -145,8 +223,8 @@ def test_random_episodes_0_is_caught_before_training(scripted_data_path):
 def test_call_plan():
     assert call_plan(0, 100, 50, 50) == [(50, True), (100, True)]
     assert call_plan(0, 130, 50, 100) == [(50, False), (100, True), (130, True)]
-    assert call_plan(0, 100, 50, 30) == [(50, True), (100, True)]    # first boundary at or after 30, 60 and 90
-    assert call_plan(40, 100, 50, 50) == [(50, True), (100, True)]   # a resumed run retraces the calls
+    assert call_plan(0, 100, 50, 30) == [(50, True), (100, True)]  # first boundary at or after 30, 60 and 90
+    assert call_plan(40, 100, 50, 50) == [(50, True), (100, True)]  # a resumed run retraces the calls
     assert call_plan(0, 40, 50, 50) == [(40, True)]
     assert call_plan(100, 100, 50, 50) == []
 
@@ -191,10 +269,16 @@ def test_metrics_steps_stay_integers_after_resume(resumed_runs):
 def test_progress_lines_for_every_phase(resumed_runs):
     _, _, logs = resumed_runs
     full = "\n".join(logs["full"])
-    for phase in ("step 0: evaluating the untrained prior", "meta-testing the 5 test tasks",
-                  "step 0: compiling the 50-step training call", "step 50: evaluating",
-                  "step 100: meta-test return", "final evaluation at step 100", "random policy: 1 episodes",
-                  "certificates: 5 per-task bounds"):
+    for phase in (
+        "step 0: evaluating the untrained prior",
+        "meta-testing the 5 test tasks",
+        "step 0: compiling the 50-step training call",
+        "step 50: evaluating",
+        "step 100: meta-test return",
+        "final evaluation at step 100",
+        "random policy: 1 episodes",
+        "certificates: 5 per-task bounds",
+    ):
         assert phase in full, phase
     resumed = "\n".join(logs["resumed"])
     assert "from step 40" in resumed and "step 40: compiling the 10-step training call" in resumed
@@ -243,11 +327,41 @@ def _pbomac_cli():
 
 def test_cli_divergence_is_one_line(tmp_path, scripted_data_path):
     run = tmp_path / "lr1e6"
-    proc = subprocess.run(_pbomac_cli() + [
-        "train", "--env", "point-robot-wind", "--data", str(scripted_data_path), "--out", str(run),
-        "--steps", "100", "--steps-per-call", "50", "--eval-every", "50", "--hidden", "8", "--batch-size", "16",
-        "--num-evals", "1", "--snap-iter-nums", "2", "--random-episodes", "1", "--no-eval-train-tasks",
-        "--lr", "1e6", "--no-progress"], capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        _pbomac_cli()
+        + [
+            "train",
+            "--env",
+            "point-robot-wind",
+            "--data",
+            str(scripted_data_path),
+            "--out",
+            str(run),
+            "--steps",
+            "100",
+            "--steps-per-call",
+            "50",
+            "--eval-every",
+            "50",
+            "--hidden",
+            "8",
+            "--batch-size",
+            "16",
+            "--num-evals",
+            "1",
+            "--snap-iter-nums",
+            "2",
+            "--random-episodes",
+            "1",
+            "--no-eval-train-tasks",
+            "--lr",
+            "1e6",
+            "--no-progress",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 2, proc.stderr
     assert proc.stderr.strip().count("\n") == 0 and "Traceback" not in proc.stderr, proc.stderr
     assert "training diverged in steps 0-50" in proc.stderr and "is not finite" in proc.stderr
@@ -264,18 +378,19 @@ def test_cli_divergence_is_one_line(tmp_path, scripted_data_path):
 
 def _fake_checkpoint(run, cfg, step):
     """A checkpoint whose metadata says ``step`` and ``cfg`` (the refusals read only that)."""
-    save_checkpoint(run / "checkpoint.npz", {"w": np.zeros(2, np.float32)},
-                    {"step": step, "config": train_mod._resolved(cfg)})
+    save_checkpoint(
+        run / "checkpoint.npz", {"w": np.zeros(2, np.float32)}, {"step": step, "config": train_mod._resolved(cfg)}
+    )
 
 
 def test_steps_below_the_checkpoint_are_refused(tmp_path, scripted_data_path):
     run = tmp_path / "r"
     run.mkdir()
     _fake_checkpoint(run, small_config(scripted_data_path, steps=100), 100)
-    (run / "config.json").write_text("{\"steps\": 100}")
+    (run / "config.json").write_text('{"steps": 100}')
     with pytest.raises(RunDirError, match=r"checkpoint is at step 100, beyond --steps 50; resume with --steps >= 100"):
         train(small_config(scripted_data_path, steps=50), run, progress=False)
-    assert (run / "config.json").read_text() == "{\"steps\": 100}"  # not rewritten
+    assert (run / "config.json").read_text() == '{"steps": 100}'  # not rewritten
     assert read_checkpoint_metadata(run / "checkpoint.npz")["step"] == 100
 
 
@@ -283,8 +398,9 @@ def test_different_config_names_the_fields(tmp_path, scripted_data_path):
     run = tmp_path / "r"
     run.mkdir()
     _fake_checkpoint(run, small_config(scripted_data_path, steps=50), 50)
-    other = small_config(scripted_data_path, steps=100, seed=3, pbomac=pb.PBOMACConfig(**{**SMALL.__dict__,
-                                                                                         "lr": 1e-3}))
+    other = small_config(
+        scripted_data_path, steps=100, seed=3, pbomac=pb.PBOMACConfig(**{**SMALL.__dict__, "lr": 1e-3})
+    )
     with pytest.raises(RunDirError, match=r"different config \(pbomac\.lr: 0\.0003 -> 0\.001; seed: 0 -> 3\)"):
         train(other, run, progress=False)
 

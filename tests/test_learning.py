@@ -9,14 +9,21 @@ from pbomac.running.train import train
 
 
 def test_short_run_beats_random_by_a_wide_margin(tmp_path, scripted_data_path):
-    cfg = TrainConfig(env="point-robot-wind", data=str(scripted_data_path), steps=1000, steps_per_call=250,
-                      eval_every=500, eval_train_tasks=False, random_episodes=5,
-                      pbomac=pb.PBOMACConfig(hidden=(64, 64), num_evals=2))
+    cfg = TrainConfig(
+        env="point-robot-wind",
+        data=str(scripted_data_path),
+        steps=1000,
+        steps_per_call=250,
+        eval_every=500,
+        eval_train_tasks=False,
+        random_episodes=5,
+        pbomac=pb.PBOMACConfig(hidden=(64, 64), num_evals=2),
+    )
     s = train(cfg, tmp_path / "run", progress=False)
     random, test = s["random"]["return_mean"], s["meta_test"]["return_mean"]
     assert random < -15
     assert test > random + 10, (test, random)
-    assert test > -4.0, test   # the scripted noisy expert itself scores about -7.3
+    assert test > -4.0, test  # the scripted noisy expert itself scores about -7.3
 
 
 @pytest.mark.slow
@@ -49,10 +56,18 @@ def test_default_budget_beats_data_from_pbomac_collect(tmp_path):
 def test_cheetah_dir_learns_from_the_authors_data(tmp_path):
     """A short MuJoCo check: 4,000 meta-steps on the authors' Half-Cheetah-Fwd-Back data take the
     meta-test return far above both the random policy and the untrained prior (about -6 and -2)."""
-    cfg = TrainConfig(env="cheetah-dir", data=str(OFFICIAL / "cheetah_dir_new_norm"), steps=4000,
-                      steps_per_call=500, eval_every=4000, eval_train_tasks=False, random_episodes=4,
-                      pbomac=pb.PBOMACConfig(hidden=(64, 64), num_evals=3, snap_iter_nums=200,
-                                             log_var_init_mean=-6.0, decay_step=50000))
+    cfg = TrainConfig(
+        env="cheetah-dir",
+        data=str(OFFICIAL / "cheetah_dir_new_norm"),
+        steps=4000,
+        steps_per_call=500,
+        eval_every=4000,
+        eval_train_tasks=False,
+        random_episodes=4,
+        pbomac=pb.PBOMACConfig(
+            hidden=(64, 64), num_evals=3, snap_iter_nums=200, log_var_init_mean=-6.0, decay_step=50000
+        ),
+    )
     s = train(cfg, tmp_path / "run", progress=False)
     test, random = s["meta_test"]["return_mean"], s["random"]["return_mean"]
     assert test > random + 150 and test > 150, (test, random)
@@ -71,9 +86,17 @@ def test_reach_success_rate_far_above_random(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         collect_scripted(get_family("metaworld-reach", **options), tmp_path / "data", n_trajectories=5, seed=0)
-        cfg = TrainConfig(env="metaworld-reach", env_options=options, data=str(tmp_path / "data"), steps=5000,
-                          steps_per_call=500, eval_every=5000, eval_train_tasks=False, random_episodes=4,
-                          pbomac=pb.PBOMACConfig(hidden=(64, 64), num_evals=4, snap_iter_nums=100))
+        cfg = TrainConfig(
+            env="metaworld-reach",
+            env_options=options,
+            data=str(tmp_path / "data"),
+            steps=5000,
+            steps_per_call=500,
+            eval_every=5000,
+            eval_train_tasks=False,
+            random_episodes=4,
+            pbomac=pb.PBOMACConfig(hidden=(64, 64), num_evals=4, snap_iter_nums=100),
+        )
         s = train(cfg, tmp_path / "run", progress=False)
     test, random = s["meta_test"], s["random"]
     assert test["success_rate"] >= random["success_rate"] + 0.5, (test["success_rate"], random["success_rate"])

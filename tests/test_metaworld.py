@@ -148,8 +148,22 @@ def test_cli_collects_metaworld_with_the_scripted_expert(tmp_path):
     from pbomac.envs import get_family
 
     assert get_family("metaworld-reach", horizon=20).horizon == 20
-    assert main(["collect", "--env", "metaworld-reach", "--out", str(tmp_path), "--trajectories", "1",
-                 "--action-noise", "0.2"]) == 0
+    assert (
+        main(
+            [
+                "collect",
+                "--env",
+                "metaworld-reach",
+                "--out",
+                str(tmp_path),
+                "--trajectories",
+                "1",
+                "--action-noise",
+                "0.2",
+            ]
+        )
+        == 0
+    )
     ds = load_dataset(tmp_path / "dataset.npz")
     assert ds.env == "metaworld-reach" and sorted(ds.tasks) == list(range(15))
     assert ds.extra["scripted_expert"] and ds.extra["action_noise"] == 0.2
@@ -189,9 +203,16 @@ def test_summary_reports_success_rates(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         collect_scripted(get_family("metaworld-reach", **options), tmp_path / "data", n_trajectories=2, seed=0)
-        cfg = TrainConfig(env="metaworld-reach", env_options=options, data=str(tmp_path / "data"), steps=50,
-                          steps_per_call=50, eval_every=50, random_episodes=2,
-                          pbomac=pb.PBOMACConfig(hidden=(16, 16), batch_size=32, num_evals=2, snap_iter_nums=4))
+        cfg = TrainConfig(
+            env="metaworld-reach",
+            env_options=options,
+            data=str(tmp_path / "data"),
+            steps=50,
+            steps_per_call=50,
+            eval_every=50,
+            random_episodes=2,
+            pbomac=pb.PBOMACConfig(hidden=(16, 16), batch_size=32, num_evals=2, snap_iter_nums=4),
+        )
         summary = train(cfg, tmp_path / "run", progress=False)
     for block in ("meta_test", "meta_train", "random"):
         assert 0.0 <= summary[block]["success_rate"] <= 1.0

@@ -82,9 +82,9 @@ def _irregular() -> MultiTaskDataset:
     n = 12
     obs = rng.standard_normal((n, 3)).astype(np.float32)
     next_obs = np.roll(obs, -1, axis=0).copy()
-    next_obs[4] += 1.0                       # break inside trajectory 7
+    next_obs[4] += 1.0  # break inside trajectory 7
     obs[2, 1] = 0.0
-    next_obs[1, 1] = -0.0                    # equal as floats, different bits
+    next_obs[1, 1] = -0.0  # equal as floats, different bits
     traj = np.array([7] * 6 + [2] * 4 + [9] * 2)
     step = np.array([3, 4, 5, 6, 7, 9, 0, 1, 2, 3, 0, 1])
     terminal = np.zeros(n, bool)
@@ -92,8 +92,15 @@ def _irregular() -> MultiTaskDataset:
     timeout = np.zeros(n, bool)
     timeout[5] = True
     task = TaskData(obs, rng.standard_normal((n, 2)), rng.standard_normal(n), next_obs, terminal, timeout, traj, step)
-    return MultiTaskDataset("cheetah-vel", {4: task}, {4: {"goal_velocity": 1.25}}, behaviour="hand-made",
-                            seed=None, source="memory", extra={"note": "irregular", "nested": {"a": [1, 2.5]}})
+    return MultiTaskDataset(
+        "cheetah-vel",
+        {4: task},
+        {4: {"goal_velocity": 1.25}},
+        behaviour="hand-made",
+        seed=None,
+        source="memory",
+        extra={"note": "irregular", "nested": {"a": [1, 2.5]}},
+    )
 
 
 @needs_minari
@@ -138,11 +145,15 @@ def test_plain_minari_dataset_is_rejected_in_one_line(capsys):
     from minari.data_collector import EpisodeBuffer
 
     space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
-    ep = EpisodeBuffer(observations=np.zeros((4, 2), np.float32), actions=np.zeros((3, 2), np.float32),
-                       rewards=[0.0, 1.0, 0.0], terminations=[False, False, True], truncations=[False] * 3)
+    ep = EpisodeBuffer(
+        observations=np.zeros((4, 2), np.float32),
+        actions=np.zeros((3, 2), np.float32),
+        rewards=[0.0, 1.0, 0.0],
+        terminations=[False, False, True],
+        truncations=[False] * 3,
+    )
     with pytest.warns(UserWarning):
-        minari.create_dataset_from_buffers("someone/plain-v0", [ep], observation_space=space,
-                                           action_space=space)
+        minari.create_dataset_from_buffers("someone/plain-v0", [ep], observation_space=space, action_space=space)
     for name in ("someone/plain-v0", "someone"):
         with pytest.raises(DatasetError, match="is a Minari dataset but not an offline meta-RL dataset") as exc:
             load_any(f"minari:{name}", get_family("point-robot-wind"), partial=True)
@@ -182,9 +193,10 @@ def test_failed_export_leaves_nothing(scripted_data, minari_root):
     bad = scripted_data.tasks[1]
     reward = bad.reward.copy()
     reward[5] = np.nan
-    broken = MultiTaskDataset(scripted_data.env, {0: scripted_data.tasks[0],
-                                                  1: TaskData(**{**{n: getattr(bad, n) for n in FIELDS},
-                                                                 "reward": reward})})
+    broken = MultiTaskDataset(
+        scripted_data.env,
+        {0: scripted_data.tasks[0], 1: TaskData(**{**{n: getattr(bad, n) for n in FIELDS}, "reward": reward})},
+    )
     with pytest.raises(DatasetError, match="NaN"):
         export_minari(broken, "new-ns/broken")
     assert not (minari_root / "new-ns").exists()

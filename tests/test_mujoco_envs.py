@@ -13,9 +13,11 @@ from pbomac.envs.half_cheetah import velocity_list
 from pbomac.errors import ConfigError
 
 MUJOCO = ("cheetah-vel", "cheetah-dir", "ant-dir")
-LAYOUT = {"cheetah-vel": (20, np.float32, 6, "cheetah_vel_new_norm"),
-          "cheetah-dir": (20, np.float32, 6, "cheetah_dir_new_norm"),
-          "ant-dir": (27, np.float64, 8, "ant_dir_norm")}
+LAYOUT = {
+    "cheetah-vel": (20, np.float32, 6, "cheetah_vel_new_norm"),
+    "cheetah-dir": (20, np.float32, 6, "cheetah_dir_new_norm"),
+    "ant-dir": (27, np.float64, 8, "ant_dir_norm"),
+}
 
 
 @pytest.mark.parametrize("env_id", MUJOCO)
@@ -64,8 +66,23 @@ def test_cheetah_torso_position_lags_one_substep():
 
 
 def test_velocity_list_is_the_seed_1337_draws():
-    first = [0.786074, 0.476052, 0.834380, 1.377951, 0.963002, 1.555178, 0.785829, 2.928256, 2.198444,
-             0.345823, 1.158825, 1.885504, 0.375174, 2.950646, 1.329675]
+    first = [
+        0.786074,
+        0.476052,
+        0.834380,
+        1.377951,
+        0.963002,
+        1.555178,
+        0.785829,
+        2.928256,
+        2.198444,
+        0.345823,
+        1.158825,
+        1.885504,
+        0.375174,
+        2.950646,
+        1.329675,
+    ]
     assert velocity_list(15) == pytest.approx(first, abs=1e-6)
     assert np.array_equal(velocity_list(100)[:15], velocity_list(15))
     big = get_family("cheetah-vel", n_tasks=100, n_train=80)
@@ -90,12 +107,13 @@ def test_cheetah_rewards_and_directions():
     _, r_back, *_, info_b = _step_from(back, 3.0, zero)
     _, r_fwd, *_, info_f = _step_from(fwd, 3.0, zero)
     assert info_f["x_velocity"] > 1 and r_fwd == pytest.approx(info_f["x_velocity"])
-    assert r_back == pytest.approx(-info_b["x_velocity"])     # task 0 runs backward
+    assert r_back == pytest.approx(-info_b["x_velocity"])  # task 0 runs backward
     vel = get_family("cheetah-vel").make(7).unwrapped
     a = np.full(6, 0.3, np.float32)
     _, r, term, trunc, info = _step_from(vel, 1.0, a)
-    assert r == pytest.approx(-abs(info["x_velocity"] - 2.928256) - 0.05 * float(np.sum(a.astype(np.float64) ** 2)),
-                              abs=1e-6)
+    assert r == pytest.approx(
+        -abs(info["x_velocity"] - 2.928256) - 0.05 * float(np.sum(a.astype(np.float64) ** 2)), abs=1e-6
+    )
     assert not term and not trunc
 
 
@@ -114,8 +132,8 @@ def test_ant_directions_and_survive_bonus():
     _, r_f, term, _, info_f = _step_from(fwd, 2.0, zero)
     _, r_b, _, _, info_b = _step_from(back, 2.0, zero)
     assert not term and info_f["x_velocity"] > 0.5
-    assert r_f - 1.0 == pytest.approx(info_f["x_velocity"], abs=1e-9)    # task 0 runs towards +x
-    assert r_b - 1.0 == pytest.approx(-info_b["x_velocity"], abs=1e-9)   # task 1 towards -x
+    assert r_f - 1.0 == pytest.approx(info_f["x_velocity"], abs=1e-9)  # task 0 runs towards +x
+    assert r_b - 1.0 == pytest.approx(-info_b["x_velocity"], abs=1e-9)  # task 1 towards -x
     a = np.full(8, 0.5, np.float32)
     _, r, _, _, info = fwd.step(a)
     assert r == pytest.approx(info["x_velocity"] - 0.5 * 8 * 0.25 + 1.0, abs=1e-6)
@@ -131,7 +149,7 @@ def test_ant_terminates_when_unhealthy_and_still_pays_the_bonus():
     env = get_family("ant-dir").make(0).unwrapped
     env.reset(seed=0)
     qpos = env.data.qpos.copy()
-    qpos[2] = 1.3   # torso above the healthy range [0.2, 1.0]
+    qpos[2] = 1.3  # torso above the healthy range [0.2, 1.0]
     env.set_state(qpos, np.zeros(env.model.nv))
     _, r, term, trunc, info = env.step(np.zeros(8, np.float32))
     assert term and not trunc
@@ -154,5 +172,5 @@ def test_authors_data_loads_for_every_benchmark(env_id):
         assert ends.sum() == 50 and (env_id == "ant-dir" or not t.terminal.any())
     if env_id == "cheetah-dir":  # task 0 runs backward in the data
         assert ds.tasks[0].next_obs[:, 8].mean() < -5 < 5 < ds.tasks[1].next_obs[:, 8].mean()
-    if env_id == "ant-dir":      # task 0 runs towards +x
+    if env_id == "ant-dir":  # task 0 runs towards +x
         assert ds.tasks[0].next_obs[:, 13].mean() > 2 > -2 > ds.tasks[1].next_obs[:, 13].mean()

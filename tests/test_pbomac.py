@@ -30,8 +30,9 @@ def test_posteriors_start_at_the_prior_with_task_axis():
             assert q.shape == (4,) + p.shape
             assert np.array_equal(np.asarray(q[2]), np.asarray(p))
     assert state.critic_prior.mean[0]["w"].shape == (2, 4, 16)  # twin axis, (obs + act) inputs
-    indep = pb.init_state(jax.random.PRNGKey(0), pb.PBOMACConfig(hidden=(16, 16), posterior_init="independent"),
-                          4, 2, 2)
+    indep = pb.init_state(
+        jax.random.PRNGKey(0), pb.PBOMACConfig(hidden=(16, 16), posterior_init="independent"), 4, 2, 2
+    )
     assert not np.array_equal(indep.actor_post.mean[0]["w"][0], indep.actor_prior.mean[0]["w"])
 
 
@@ -82,8 +83,13 @@ def test_meta_factor_schedule():
 
 
 def test_sampler_uses_only_real_rows():
-    data = pb.TaskArrays(*(jnp.zeros((2, 10, 1)) for _ in range(2)), jnp.zeros((2, 10)),
-                         jnp.zeros((2, 10, 1)), jnp.zeros((2, 10)), jnp.array([3, 10]))
+    data = pb.TaskArrays(
+        *(jnp.zeros((2, 10, 1)) for _ in range(2)),
+        jnp.zeros((2, 10)),
+        jnp.zeros((2, 10, 1)),
+        jnp.zeros((2, 10)),
+        jnp.array([3, 10]),
+    )
     data = data._replace(reward=jnp.tile(jnp.arange(10.0), (2, 1)))
     batch = pb.sample_batch(data, jax.random.PRNGKey(0), 500)
     assert float(batch.reward[0].max()) == 2.0 and float(batch.reward[1].max()) == 9.0

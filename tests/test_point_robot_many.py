@@ -53,8 +53,8 @@ def test_too_few_wind_draws_is_a_config_error():
 def test_first_15_winds_differ_from_the_15_task_familys_in_y_only():
     old = np.array([get_family("point-robot-wind").task_params(k)["wind"] for k in range(15)])
     new = np.array([get_family("point-robot-wind", **BIG).task_params(k)["wind"] for k in range(15)])
-    assert np.array_equal(old[:, 0], new[:, 0])          # x: the first 15 of the same stream
-    assert np.all(old[:, 1] != new[:, 1])                # y: draws 20-34 vs 200-214 of the stream
+    assert np.array_equal(old[:, 0], new[:, 0])  # x: the first 15 of the same stream
+    assert np.all(old[:, 1] != new[:, 1])  # y: draws 20-34 vs 200-214 of the stream
     # the 20-draw list's y-components are the 200-draw list's x-components 20-34
     assert np.array_equal(old[:, 1], wind_list(200, 200)[20:35, 0])
     assert np.all(np.abs(wind_list(200, 200)) <= 0.05)
@@ -124,16 +124,19 @@ def test_task_data_do_not_depend_on_the_other_tasks(tmp_path):
     assert not np.array_equal(alone.action, other.action)
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    ({"n_trajectories": 0}, "n_trajectories"),
-    ({"n_trajectories": 2.5}, "n_trajectories"),
-    ({"action_noise": -0.1}, "action_noise"),
-    ({"action_noise": "lots"}, "action_noise"),
-    ({"seed": -1}, "seed"),
-    ({"tasks": [0, 30]}, "tasks"),
-    ({"tasks": [1, 1]}, "tasks"),
-    ({"tasks": []}, "tasks"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"n_trajectories": 0}, "n_trajectories"),
+        ({"n_trajectories": 2.5}, "n_trajectories"),
+        ({"action_noise": -0.1}, "action_noise"),
+        ({"action_noise": "lots"}, "action_noise"),
+        ({"seed": -1}, "seed"),
+        ({"tasks": [0, 30]}, "tasks"),
+        ({"tasks": [1, 1]}, "tasks"),
+        ({"tasks": []}, "tasks"),
+    ],
+)
 def test_bad_arguments_raise_config_error(tmp_path, kwargs, match):
     with pytest.raises(ConfigError, match=match):
         collect_scripted_point(get_family("point-robot-wind", **SMALL), tmp_path, **kwargs)
@@ -199,7 +202,9 @@ def test_mismatching_scripted_cache_is_recollected(cache):
     path = default_dataset_for("point-robot-wind", SMALL, progress=False, log=logs.append)
     assert Path(path) == folder and "re-collecting" in logs[0] and "n_wind_draws=40" in logs[0]
     meta = load_dataset(folder / "dataset.npz")
-    assert meta.extra["n_wind_draws"] == 30 and meta.extra["n_trajectories"] == SCRIPTED_POINT_SETTINGS["n_trajectories"]
+    assert (
+        meta.extra["n_wind_draws"] == 30 and meta.extra["n_trajectories"] == SCRIPTED_POINT_SETTINGS["n_trajectories"]
+    )
     assert meta.task_params[5] == get_family("point-robot-wind", **SMALL).task_params(5)
     # too few tasks (e.g. a partial collection) is re-collected as well
     collect_scripted_point(get_family("point-robot-wind", **SMALL), folder, n_trajectories=2, tasks=[0, 1])

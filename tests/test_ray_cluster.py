@@ -16,9 +16,15 @@ import pytest
 
 from pbomac.running import experiment as ex
 
-TINY = {"env": "point-robot-wind", "steps": 50, "steps_per_call": 50, "eval_every": 50, "random_episodes": 1,
-        "eval_train_tasks": False, "pbomac": {"hidden": [16, 16], "batch_size": 32, "num_evals": 1,
-                                              "snap_iter_nums": 4}}
+TINY = {
+    "env": "point-robot-wind",
+    "steps": 50,
+    "steps_per_call": 50,
+    "eval_every": 50,
+    "random_episodes": 1,
+    "eval_train_tasks": False,
+    "pbomac": {"hidden": [16, 16], "batch_size": 32, "num_evals": 1, "snap_iter_nums": 4},
+}
 SECONDS_PER_TRIAL = 2.0
 
 
@@ -33,9 +39,15 @@ def node_trial(config: dict, out: str) -> dict:
     run.mkdir(parents=True, exist_ok=True)
     (run / "config.json").write_text(json.dumps(config))
     (run / "metrics.csv").write_text(f"step,meta_test_return\n0,0\n50,{config['seed']}\n")
-    summary = {"env": config["env"], "seed": config["seed"], "steps": 50, "node": node,
-               "meta_test": {"return_mean": float(config["seed"])}, "behaviour": {"return_mean": 1.0},
-               "random": {"return_mean": -1.0}}
+    summary = {
+        "env": config["env"],
+        "seed": config["seed"],
+        "steps": 50,
+        "node": node,
+        "meta_test": {"return_mean": float(config["seed"])},
+        "behaviour": {"return_mean": 1.0},
+        "random": {"return_mean": -1.0},
+    }
     (run / "summary.json").write_text(json.dumps(summary))
     return summary
 
@@ -48,8 +60,9 @@ def cluster(monkeypatch):
     monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "0")
     assert not ray.is_initialized()
     # no token auth: it would create ~/.ray/auth_token; no dashboard
-    c = Cluster(initialize_head=True, enable_token_auth=False,
-                head_node_args={"num_cpus": 1, "include_dashboard": False})
+    c = Cluster(
+        initialize_head=True, enable_token_auth=False, head_node_args={"num_cpus": 1, "include_dashboard": False}
+    )
     try:
         c.add_node(num_cpus=1, include_dashboard=False)
         c.wait_for_nodes()
@@ -65,11 +78,16 @@ def test_trials_run_on_both_nodes(cluster, scripted_data_path, tmp_path):
 
     # the trial function lives in this test module, which Ray workers cannot import: ship it by value
     ray.cloudpickle.register_pickle_by_value(__import__(node_trial.__module__))
-    spec = {"name": "cluster", "benchmarks": [{"id": "prw", "config": dict(TINY), "data": str(scripted_data_path)}],
-            "algos": ["pbomac"], "seeds": [0, 1, 2, 3]}
+    spec = {
+        "name": "cluster",
+        "benchmarks": [{"id": "prw", "config": dict(TINY), "data": str(scripted_data_path)}],
+        "algos": ["pbomac"],
+        "seeds": [0, 1, 2, 3],
+    }
     t0 = time.time()
-    records = ex.run_experiment(spec, tmp_path, address=cluster.address, cpus_per_trial=1, trial_fn=node_trial,
-                                progress=False)
+    records = ex.run_experiment(
+        spec, tmp_path, address=cluster.address, cpus_per_trial=1, trial_fn=node_trial, progress=False
+    )
     seconds = time.time() - t0
     assert not ray.is_initialized()  # run_experiment connected to the cluster and disconnected again
     assert ex.failed(records) == [] and len(records) == 4

@@ -15,10 +15,22 @@ from pbomac.envs import get_family
 from pbomac.running.config import TrainConfig
 from pbomac.running.train import evaluate_run, load_run, train
 
-TINY = dict(steps_per_call=50, eval_every=50, random_episodes=2,
-            pbomac=pb.PBOMACConfig(hidden=(16, 16), batch_size=32, num_evals=2, snap_iter_nums=4))
-TRAIN_COLUMNS = ("critic_loss", "actor_loss", "critic_task_complexity", "critic_meta_complexity",
-                 "actor_task_complexity", "actor_meta_complexity", "q_mean", "meta_test_return")
+TINY = dict(
+    steps_per_call=50,
+    eval_every=50,
+    random_episodes=2,
+    pbomac=pb.PBOMACConfig(hidden=(16, 16), batch_size=32, num_evals=2, snap_iter_nums=4),
+)
+TRAIN_COLUMNS = (
+    "critic_loss",
+    "actor_loss",
+    "critic_task_complexity",
+    "critic_meta_complexity",
+    "actor_task_complexity",
+    "actor_meta_complexity",
+    "q_mean",
+    "meta_test_return",
+)
 
 
 def tiny_config(data, steps=100, **kw):
@@ -36,9 +48,12 @@ def theorem1_from_definition(p: dict) -> float:
     + (1 + c) b^2 / 8``."""
     log2d = np.log(2.0 / p["delta"])
     c, n, m, b = p["lambda_ratio"], p["n"], p["m"], p["loss_range"][1] - p["loss_range"][0]
-    return float(p["terms"]["empirical"] + p["x_star_d"] * (p["kl_hyper"] + log2d) / n
-                 + p["x_star_s"] * (p["kl_hyper"] + p["kl_tasks_sum"] + log2d) / (c * n * m)
-                 + (1 + c) * b**2 / 8)
+    return float(
+        p["terms"]["empirical"]
+        + p["x_star_d"] * (p["kl_hyper"] + log2d) / n
+        + p["x_star_s"] * (p["kl_hyper"] + p["kl_tasks_sum"] + log2d) / (c * n * m)
+        + (1 + c) * b**2 / 8
+    )
 
 
 def tightened_from_definition(p: dict, grid_size: int) -> float:
@@ -52,8 +67,11 @@ def tightened_from_definition(p: dict, grid_size: int) -> float:
         return np.min(a / lam + lam * w * b**2 / (8 * k))
 
     n, m = p["n"], p["m"]
-    return float(p["terms"]["empirical"] + level(p["kl_hyper"] + log_term, p["x_star_d"], n)
-                 + level(p["kl_hyper"] + p["kl_tasks_sum"] + log_term, p["x_star_s"], n * m))
+    return float(
+        p["terms"]["empirical"]
+        + level(p["kl_hyper"] + log_term, p["x_star_d"], n)
+        + level(p["kl_hyper"] + p["kl_tasks_sum"] + log_term, p["x_star_s"], n * m)
+    )
 
 
 @pytest.fixture(scope="module")
@@ -101,13 +119,21 @@ def test_run_directory_contents(tiny_run, scripted_data):
     assert set(bound["transfer"]) >= {"value", "empirical", "heldout", "n_tasks", "kl"}
     assert bound["transfer"]["n_tasks"] == 5 and bound["transfer"]["value"] >= bound["transfer"]["floor"]
     d = bound["delta"]
-    assert d["paper"] + d["transfer_task_level"] + 5 * (d["per_task_sample_level"] + d["per_task_monte_carlo"]) \
-        == pytest.approx(d["total"])
+    assert d["paper"] + d["transfer_task_level"] + 5 * (
+        d["per_task_sample_level"] + d["per_task_monte_carlo"]
+    ) == pytest.approx(d["total"])
     assert bound["choices"] == []
     objective = dict(on_disk["objective"])
     assert objective.pop("vs_bound") == bound["objective_vs_bound"]
-    assert objective == {"sampler": "uniform", "x_star_s": 1.0, "x_star_d": 1.0, "lambda_ratio": 1.0,
-                         "task_complexity": True, "meta_complexity": True, "adapt_objective": "td3bc"}
+    assert objective == {
+        "sampler": "uniform",
+        "x_star_s": 1.0,
+        "x_star_d": 1.0,
+        "lambda_ratio": 1.0,
+        "task_complexity": True,
+        "meta_complexity": True,
+        "adapt_objective": "td3bc",
+    }
     assert not bound["objective_vs_bound"]["meta_training"]["same"]
     assert on_disk["throughput"]["steps_per_s"] > 0
     rows = read_metrics(run)
@@ -132,7 +158,7 @@ def test_checkpoint_round_trip(tmp_path):
 def test_resume_matches_uninterrupted_run(tmp_path, tiny_run, scripted_data_path):
     run_full, _ = tiny_run
     run = tmp_path / "resumed"
-    train(tiny_config(scripted_data_path, steps=50), run, progress=False)   # "killed" after step 50
+    train(tiny_config(scripted_data_path, steps=50), run, progress=False)  # "killed" after step 50
     train(tiny_config(scripted_data_path, steps=100), run, progress=False)  # resumes
     full, resumed = read_metrics(run_full), read_metrics(run)
     assert len(full) == len(resumed) == 3
@@ -162,16 +188,37 @@ def test_evaluate_reloads_the_checkpoint(tiny_run):
 
 
 def _cli(*args, timeout=600):
-    return subprocess.run([sys.executable, "-m", "pbomac.cli", *args], capture_output=True, text=True,
-                          timeout=timeout)
+    return subprocess.run([sys.executable, "-m", "pbomac.cli", *args], capture_output=True, text=True, timeout=timeout)
 
 
 def test_cli_train_and_evaluate(tmp_path, scripted_data_path):
     run = tmp_path / "cli"
-    proc = _cli("train", "--env", "point-robot-wind", "--data", str(scripted_data_path.parent), "--out", str(run),
-                "--steps", "100", "--steps-per-call", "50", "--eval-every", "50", "--hidden", "16,16",
-                "--batch-size", "32", "--num-evals", "2", "--snap-iter-nums", "4", "--random-episodes", "2",
-                "--no-progress")
+    proc = _cli(
+        "train",
+        "--env",
+        "point-robot-wind",
+        "--data",
+        str(scripted_data_path.parent),
+        "--out",
+        str(run),
+        "--steps",
+        "100",
+        "--steps-per-call",
+        "50",
+        "--eval-every",
+        "50",
+        "--hidden",
+        "16,16",
+        "--batch-size",
+        "32",
+        "--num-evals",
+        "2",
+        "--snap-iter-nums",
+        "4",
+        "--random-episodes",
+        "2",
+        "--no-progress",
+    )
     assert proc.returncode == 0, proc.stderr
     assert "meta-test return" in proc.stdout and "per-task certificates" in proc.stdout
     assert json.loads((run / "summary.json").read_text())["steps"] == 100
@@ -195,8 +242,9 @@ def test_online_adaptation(tiny_run):
     """--adapt online: the prior's mean policy collects snap_init_steps steps per test task."""
     run, _ = tiny_run
     setup, state, _ = load_run(run)
-    (returns, _, _), adapted, stats, data = setup.learner.meta_test(state, setup.test_tasks, jax.random.PRNGKey(0),
-                                                                   adapt="online", num_evals=2)
+    (returns, _, _), adapted, stats, data = setup.learner.meta_test(
+        state, setup.test_tasks, jax.random.PRNGKey(0), adapt="online", num_evals=2
+    )
     assert returns.shape == (5, 2) and np.isfinite(returns).all()
     assert data.reward.shape == (5, 600)  # 30 episodes of 20 steps
     assert np.allclose(stats.mean, setup.prior_stats.mean)
@@ -226,7 +274,10 @@ def test_certificate_kl_terms_match_numpy(tiny_run):
         lv_i = flat(jax.tree.map(lambda x: x[i], state.critic_post.log_var))
         ekl += 0.5 * np.sum(lv_p - lv_i - 1 + (np.exp(lv_i) + (mu_i - mu_p) ** 2 + kq**2) * np.exp(-lv_p + kq**2 / 2))
     assert cert["kl_tasks_sum"] == pytest.approx(ekl, rel=1e-4)
-    assert 0 <= cert["terms"]["empirical"] <= cfg.loss_bound and 0 <= cert["meta_test_surrogate_in_sample"] <= cfg.loss_bound
+    assert (
+        0 <= cert["terms"]["empirical"] <= cfg.loss_bound
+        and 0 <= cert["meta_test_surrogate_in_sample"] <= cfg.loss_bound
+    )
 
 
 def test_certificate_at_the_trained_lambda_ratio(tiny_run):
@@ -262,23 +313,45 @@ def test_cli_certify(tiny_run):
     assert set(cert) >= {"paper", "per_task", "transfer", "delta", "choices"}
     for word in ("heldout", "transfer", "Theorem 1", "delta"):
         assert word in proc.stdout
-    for flags, word in ((("--delta", "5"), "delta"), (("--choice", "eps"), "--choice"),
-                        (("--cert-epsilon", "7"), "cert-epsilon")):
+    for flags, word in (
+        (("--delta", "5"), "delta"),
+        (("--choice", "eps"), "--choice"),
+        (("--cert-epsilon", "7"), "cert-epsilon"),
+    ):
         bad = _cli("certify", str(run), *flags)
         assert bad.returncode != 0 and "Traceback" not in bad.stderr and word in bad.stderr, bad.stderr
     paid = _cli("certify", str(run), "--choice", "cert_epsilon=2:tried after 0.25")
     assert paid.returncode == 0, paid.stderr
     cert = json.loads((run / "certificate.json").read_text())
-    assert cert["choices"] == [{"name": "cert_epsilon", "candidates": 2, "chosen_on": "tried after 0.25",
-                                "cost_nats": pytest.approx(0.6931471805599453), "paid": "ln(candidates)"}]
+    assert cert["choices"] == [
+        {
+            "name": "cert_epsilon",
+            "candidates": 2,
+            "chosen_on": "tried after 0.25",
+            "cost_nats": pytest.approx(0.6931471805599453),
+            "paid": "ln(candidates)",
+        }
+    ]
 
 
 def test_dgod_sampler_trains_with_graph_x_star(tmp_path, scripted_data_path):
-    cfg = tiny_config(scripted_data_path, steps=50, eval_train_tasks=False,
-                      pbomac=pb.PBOMACConfig(hidden=(16, 16), batch_size=32, num_evals=2, snap_iter_nums=4,
-                                             sampler="dgod", dgod_window=3))
+    cfg = tiny_config(
+        scripted_data_path,
+        steps=50,
+        eval_train_tasks=False,
+        pbomac=pb.PBOMACConfig(
+            hidden=(16, 16), batch_size=32, num_evals=2, snap_iter_nums=4, sampler="dgod", dgod_window=3
+        ),
+    )
     s = train(cfg, tmp_path / "dgod", progress=False)
     objective = {k: v for k, v in s["objective"].items() if k != "vs_bound"}
-    assert objective == {"sampler": "dgod", "x_star_s": 4.0, "x_star_d": 1.0, "lambda_ratio": 1.0,
-                         "task_complexity": True, "meta_complexity": True, "adapt_objective": "td3bc"}
+    assert objective == {
+        "sampler": "dgod",
+        "x_star_s": 4.0,
+        "x_star_d": 1.0,
+        "lambda_ratio": 1.0,
+        "task_complexity": True,
+        "meta_complexity": True,
+        "adapt_objective": "td3bc",
+    }
     assert np.isfinite(s["meta_test"]["return_mean"])

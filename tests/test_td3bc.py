@@ -13,7 +13,9 @@ def test_losses_against_numpy_reference():
     y_ref = reward + 0.99 * (1 - done) * np.minimum(nq1, nq2)
     y = np.asarray(td3bc.td_target(reward, done, nq1, nq2, 0.99))
     assert y == pytest.approx(y_ref, rel=1e-5, abs=1e-6)
-    assert float(td3bc.critic_loss(q1, q2, y)) == pytest.approx(np.mean((q1 - y_ref) ** 2) + np.mean((q2 - y_ref) ** 2), rel=1e-5)
+    assert float(td3bc.critic_loss(q1, q2, y)) == pytest.approx(
+        np.mean((q1 - y_ref) ** 2) + np.mean((q2 - y_ref) ** 2), rel=1e-5
+    )
 
     next_pi = rng.uniform(-1, 1, (B, A))
     noise = rng.normal(0, 0.3, (B, A))

@@ -3,7 +3,6 @@ on validation tasks, which the meta-test certificates do not pay for."""
 
 import json
 import math
-from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -20,8 +19,12 @@ from pbomac.running.config import CertificateConfig, TrainConfig, config_from_js
 from pbomac.running.setup import Setup, merge_datasets, run_tasks
 from pbomac.running.train import train
 
-TINY = dict(steps_per_call=50, eval_every=50, random_episodes=2,
-            pbomac=pb.PBOMACConfig(hidden=(16, 16), batch_size=32, num_evals=2, snap_iter_nums=4))
+TINY = dict(
+    steps_per_call=50,
+    eval_every=50,
+    random_episodes=2,
+    pbomac=pb.PBOMACConfig(hidden=(16, 16), batch_size=32, num_evals=2, snap_iter_nums=4),
+)
 PRESETS = sorted(Path("configs").glob("*.json"))
 
 
@@ -35,10 +38,13 @@ def test_validation_tasks_are_the_last_training_tasks():
     assert limited == family.train_tasks[:2] and test2 == test
 
 
-@pytest.mark.parametrize("kw, match", [
-    (dict(validation_tasks=-1), "validation_tasks must be >= 0"),
-    (dict(validation_tasks=2, test_tasks="10-12"), "exclude each other"),
-])
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(validation_tasks=-1), "validation_tasks must be >= 0"),
+        (dict(validation_tasks=2, test_tasks="10-12"), "exclude each other"),
+    ],
+)
 def test_bad_validation_settings_are_config_errors(kw, match):
     with pytest.raises(ConfigError, match=match):
         TrainConfig(**kw)
@@ -56,8 +62,9 @@ def test_validation_tasks_are_never_trained_on(scripted_data, scripted_data_path
     """Replacing the validation tasks' data by other data leaves the meta-trained state unchanged."""
     from tests.conftest import scripted_dataset
 
-    cfg = TrainConfig(env="point-robot-wind", data=str(scripted_data_path), steps=100, seed=0,
-                      validation_tasks=3, **TINY)
+    cfg = TrainConfig(
+        env="point-robot-wind", data=str(scripted_data_path), steps=100, seed=0, validation_tasks=3, **TINY
+    )
     base = Setup.build(cfg)
     validation = base.test_tasks
     other = scripted_dataset(n_trajectories=10, noise=0.9, seed=7, tasks=list(validation))
@@ -77,8 +84,15 @@ def test_validation_tasks_are_never_trained_on(scripted_data, scripted_data_path
 
 
 def test_validation_run_reports_its_role(tmp_path, scripted_data_path):
-    cfg = TrainConfig(env="point-robot-wind", data=str(scripted_data_path), steps=50, seed=0,
-                      validation_tasks=2, eval_train_tasks=True, **TINY)
+    cfg = TrainConfig(
+        env="point-robot-wind",
+        data=str(scripted_data_path),
+        steps=50,
+        seed=0,
+        validation_tasks=2,
+        eval_train_tasks=True,
+        **TINY,
+    )
     summary = train(cfg, tmp_path / "run", progress=False)
     family = get_family("point-robot-wind")
     assert summary["meta_test"]["role"] == "validation"
@@ -107,9 +121,11 @@ def test_presets_are_unchanged_by_the_new_options_switched_off(preset):
 
 
 def test_a_choice_on_disjoint_tasks_is_free_and_on_the_certified_tasks_paid():
-    choices = ({"name": "lambda_ratio", "candidates": 4, "chosen_on": "validation", "tasks": [7, 8, 9]},
-               {"name": "snap_iter_nums", "candidates": 2, "chosen_on": "meta-test tasks", "tasks": [10, 11]},
-               {"name": "eps", "candidates": 3, "chosen_on": "unknown"})
+    choices = (
+        {"name": "lambda_ratio", "candidates": 4, "chosen_on": "validation", "tasks": [7, 8, 9]},
+        {"name": "snap_iter_nums", "candidates": 2, "chosen_on": "meta-test tasks", "tasks": [10, 11]},
+        {"name": "eps", "candidates": 3, "chosen_on": "unknown"},
+    )
     cfg = TrainConfig(certificate=CertificateConfig(choices=choices))
     rows, cost = choices_cost(SimpleNamespace(cfg=cfg, test_tasks=(10, 11, 12)))
     assert [r["cost_nats"] for r in rows] == [0.0, pytest.approx(math.log(2)), pytest.approx(math.log(3))]
@@ -131,10 +147,14 @@ def synthetic_trial(config: dict, out: str) -> dict:
     family = get_family(cfg.env, **cfg.env_options)
     _, tasks = run_tasks(cfg, family)
     c = cfg.pbomac.lambda_ratio
-    summary = {"seed": cfg.seed, "config": config,
-               "meta_test": {"return_mean": SCORE[c] + 0.1 * cfg.seed, "tasks": list(tasks)},
-               "behaviour": {"return_mean": 0.0}, "random": {"return_mean": -10.0},
-               "bound": {"per_task": [{"value": 1 / c}, {"value": 0.5 / c}]}}
+    summary = {
+        "seed": cfg.seed,
+        "config": config,
+        "meta_test": {"return_mean": SCORE[c] + 0.1 * cfg.seed, "tasks": list(tasks)},
+        "behaviour": {"return_mean": 0.0},
+        "random": {"return_mean": -10.0},
+        "bound": {"per_task": [{"value": 1 / c}, {"value": 0.5 / c}]},
+    }
     Path(out).mkdir(parents=True, exist_ok=True)
     (Path(out) / "config.json").write_text(json.dumps(config))
     (Path(out) / "summary.json").write_text(json.dumps(summary))
@@ -142,15 +162,23 @@ def synthetic_trial(config: dict, out: str) -> dict:
 
 
 def select_spec(**select):
-    return {"name": "sel", "benchmarks": [{"id": "prw", "config": "configs/point-robot-wind.json", "data": "/d"}],
-            "algos": ["pbomac", "mt-td3bc"], "seeds": [0, 1],
-            "select": {"vary": {"pbomac.lambda_ratio": [1, 8, 64]}, "validation_tasks": 3, "seeds": [0, 1],
-                       "algos": ["pbomac"], **select}}
+    return {
+        "name": "sel",
+        "benchmarks": [{"id": "prw", "config": "configs/point-robot-wind.json", "data": "/d"}],
+        "algos": ["pbomac", "mt-td3bc"],
+        "seeds": [0, 1],
+        "select": {
+            "vary": {"pbomac.lambda_ratio": [1, 8, 64]},
+            "validation_tasks": 3,
+            "seeds": [0, 1],
+            "algos": ["pbomac"],
+            **select,
+        },
+    }
 
 
 def run_select(tmp_path, spec):
-    return ex.run_experiment(spec, tmp_path, trial_fn=synthetic_trial, ray_mode=False, progress=False,
-                             data_fn=str)
+    return ex.run_experiment(spec, tmp_path, trial_fn=synthetic_trial, ray_mode=False, progress=False, data_fn=str)
 
 
 def test_select_picks_the_best_validation_setting(tmp_path, monkeypatch):
@@ -170,11 +198,16 @@ def test_select_picks_the_best_validation_setting(tmp_path, monkeypatch):
     final = exp["trials"]
     assert len(final) == 4 and all(t["config"]["validation_tasks"] == 0 for t in final)
     ours = [t for t in final if t["algo"] == "pbomac"]
-    assert all(t["config"]["pbomac"]["lambda_ratio"] == 8 and t["selected"] == {"pbomac.lambda_ratio": 8}
-               for t in ours)
+    assert all(t["config"]["pbomac"]["lambda_ratio"] == 8 and t["selected"] == {"pbomac.lambda_ratio": 8} for t in ours)
     choice = [c for c in ours[0]["config"]["certificate"]["choices"] if c["name"] == "lambda_ratio"]
-    assert choice == [{"name": "lambda_ratio", "candidates": 3, "tasks": validation_tasks,
-                       "chosen_on": f"validation tasks {validation_tasks} by meta_test_return (experiment select)"}]
+    assert choice == [
+        {
+            "name": "lambda_ratio",
+            "candidates": 3,
+            "tasks": validation_tasks,
+            "chosen_on": f"validation tasks {validation_tasks} by meta_test_return (experiment select)",
+        }
+    ]
     base = [t for t in final if t["algo"] == "mt-td3bc"]
     assert all("selected" not in t and t["config"]["pbomac"]["lambda_ratio"] != 8 for t in base)
     assert not ex.failed(records)
@@ -191,8 +224,15 @@ def test_select_blocks_choose_per_benchmark_and_algorithm(tmp_path, monkeypatch)
     """Two blocks: lambda_ratio for pbomac, snap_iter_nums for mt-td3bc, each on its own grid."""
     monkeypatch.setattr(ex, "_resolve_data", lambda bench, cfg, where, data_fn, check: "/d")
     spec = select_spec()
-    spec["select"] = [spec["select"], {"vary": {"pbomac.snap_iter_nums": [5, 50]}, "validation_tasks": 2,
-                                       "algos": ["mt-td3bc"], "metric": "per_task_bound"}]
+    spec["select"] = [
+        spec["select"],
+        {
+            "vary": {"pbomac.snap_iter_nums": [5, 50]},
+            "validation_tasks": 2,
+            "algos": ["mt-td3bc"],
+            "metric": "per_task_bound",
+        },
+    ]
     run_select(tmp_path, spec)
     exp = json.loads((tmp_path / "sel" / "experiment.json").read_text())
     groups = {g["algo"]: g for g in exp["selection"]["groups"]}
@@ -205,7 +245,8 @@ def test_select_blocks_choose_per_benchmark_and_algorithm(tmp_path, monkeypatch)
     # only one benchmark of a spec: the same trials, the blocks cut to it
     only = ex.only_benchmarks(spec, ["prw"])
     assert [t["id"] for t in ex.expand_selection(only, check_paths=False)] == [
-        t["id"] for t in ex.expand_selection(spec, check_paths=False)]
+        t["id"] for t in ex.expand_selection(spec, check_paths=False)
+    ]
 
 
 def test_select_resumes_and_waits_for_unfinished_validation(tmp_path, monkeypatch):
@@ -224,8 +265,14 @@ def test_select_resumes_and_waits_for_unfinished_validation(tmp_path, monkeypatc
     assert {t["algo"] for t in exp["trials"]} == {"mt-td3bc"}  # pbomac waits for its choice
     assert any(r["id"] == "pbomac/prw" and r["status"] == "failed" for r in records)
     calls.clear()
-    ex.run_experiment(select_spec(), tmp_path, trial_fn=lambda c, o: (calls.append(o), synthetic_trial(c, o))[1],
-                      ray_mode=False, progress=False, data_fn=str)
+    ex.run_experiment(
+        select_spec(),
+        tmp_path,
+        trial_fn=lambda c, o: (calls.append(o), synthetic_trial(c, o))[1],
+        ray_mode=False,
+        progress=False,
+        data_fn=str,
+    )
     # resumed: the failed validation trial and pbomac's two trials ran, nothing else
     assert len(calls) == 3 and sum("/select/" in c for c in calls) == 1
     exp = json.loads((tmp_path / "sel" / "experiment.json").read_text())
@@ -234,16 +281,24 @@ def test_select_resumes_and_waits_for_unfinished_validation(tmp_path, monkeypatc
     assert sum(t["status"] == "skipped" for t in exp["trials"]) == 2
 
 
-@pytest.mark.parametrize("select, match", [
-    ({"vary": {}, "validation_tasks": 3}, "non-empty grid"),
-    ({"vary": {"pbomac.lambda_ratio": [1, 8]}, "validation_tasks": 0}, "validation_tasks"),
-    ({"vary": {"pbomac.lambda_ratio": [1, 8]}, "validation_tasks": 3, "metric": "luck"}, "unknown metric"),
-    ({"vary": {"pbomac.lambda_ratio": [1, 8]}, "validation_tasks": 3, "algos": ["focal"]}, "select.algos"),
-    ({"vary": {"pbomac.lambda_ratio": [1, 8]}, "validation_tasks": 3, "grid": 1}, "unknown key"),
-    ({"vary": {"seed": [1, 2]}, "validation_tasks": 3}, "cannot be varied"),
-    ([{"vary": {"pbomac.lambda_ratio": [1, 8]}, "validation_tasks": 3},
-      {"vary": {"pbomac.alpha": [0.1, 2.5]}, "validation_tasks": 3, "algos": ["pbomac"]}], "already chosen"),
-])
+@pytest.mark.parametrize(
+    "select, match",
+    [
+        ({"vary": {}, "validation_tasks": 3}, "non-empty grid"),
+        ({"vary": {"pbomac.lambda_ratio": [1, 8]}, "validation_tasks": 0}, "validation_tasks"),
+        ({"vary": {"pbomac.lambda_ratio": [1, 8]}, "validation_tasks": 3, "metric": "luck"}, "unknown metric"),
+        ({"vary": {"pbomac.lambda_ratio": [1, 8]}, "validation_tasks": 3, "algos": ["focal"]}, "select.algos"),
+        ({"vary": {"pbomac.lambda_ratio": [1, 8]}, "validation_tasks": 3, "grid": 1}, "unknown key"),
+        ({"vary": {"seed": [1, 2]}, "validation_tasks": 3}, "cannot be varied"),
+        (
+            [
+                {"vary": {"pbomac.lambda_ratio": [1, 8]}, "validation_tasks": 3},
+                {"vary": {"pbomac.alpha": [0.1, 2.5]}, "validation_tasks": 3, "algos": ["pbomac"]},
+            ],
+            "already chosen",
+        ),
+    ],
+)
 def test_bad_select_blocks_are_one_line_errors(select, match):
     spec = {**select_spec(), "select": select}
     with pytest.raises(ConfigError, match=match):

@@ -51,8 +51,7 @@ def _read(path: Path, leaves: bool) -> tuple[dict, list[np.ndarray]]:
     except _UNREADABLE as exc:
         raise RunDirError(f"{path}: corrupt or truncated checkpoint ({exc}); {_REMEDY}") from None
     if meta.get("checkpoint_version") != CHECKPOINT_VERSION:
-        raise RunDirError(f"{path}: checkpoint version {meta.get('checkpoint_version')} is not "
-                          f"{CHECKPOINT_VERSION}")
+        raise RunDirError(f"{path}: checkpoint version {meta.get('checkpoint_version')} is not {CHECKPOINT_VERSION}")
     return meta, arrays
 
 

@@ -15,13 +15,15 @@ DEMO_STEPS = 4000
 
 def format_summary(summary: dict) -> str:
     """The short results table printed after training or evaluation."""
-    rows = [("meta-test return (tasks " + _span(summary["meta_test"]["tasks"]) + ")",
-             _pm(summary["meta_test"]))]
+    rows = [("meta-test return (tasks " + _span(summary["meta_test"]["tasks"]) + ")", _pm(summary["meta_test"]))]
     if "meta_train" in summary:
-        rows.append(("meta-train return (tasks " + _span(summary["meta_train"]["tasks"]) + ")",
-                     _pm(summary["meta_train"])))
-    rows += [("behaviour data return (test tasks)", _pm(summary["behaviour"])),
-             ("random policy return (test tasks)", _pm(summary["random"]))]
+        rows.append(
+            ("meta-train return (tasks " + _span(summary["meta_train"]["tasks"]) + ")", _pm(summary["meta_train"]))
+        )
+    rows += [
+        ("behaviour data return (test tasks)", _pm(summary["behaviour"])),
+        ("random policy return (test tasks)", _pm(summary["random"])),
+    ]
     for key, name in (("meta_test", "meta-test"), ("behaviour", "behaviour data"), ("random", "random policy")):
         if "success_rate" in summary.get(key, {}):
             rows.append((f"{name} success rate", f"{summary[key]['success_rate']:8.3f}"))
@@ -31,15 +33,21 @@ def format_summary(summary: dict) -> str:
         rows.append(("per-task certificates (max, test tasks)", f"{max(r['value'] for r in per_task):.4f}"))
         if all("heldout" in r for r in per_task):
             rows.append(("held-out certified loss (max)", f"{max(r['heldout'] for r in per_task):.4f}"))
-        rows.append(("transfer certificate", f"{bound['transfer']['value']:.4f}"
-                     + ("" if bound["transfer"]["valid"] else " (not valid: prior saw these tasks)")))
+        rows.append(
+            (
+                "transfer certificate",
+                f"{bound['transfer']['value']:.4f}"
+                + ("" if bound["transfer"]["valid"] else " (not valid: prior saw these tasks)"),
+            )
+        )
         rows.append(("paper's Theorem 1 (comparison)", f"{bound['paper']['value']:.4g}"))
     sps = summary.get("throughput", {}).get("steps_per_s")
     if sps:
         rows.append(("meta-steps / s", f"{sps:.1f}"))
     width = max(len(r[0]) for r in rows)
-    lines = [f"{summary.get('algo', 'pbomac')} on {summary['env']}, seed {summary['seed']}, "
-             f"{summary['steps']} meta-steps"]
+    lines = [
+        f"{summary.get('algo', 'pbomac')} on {summary['env']}, seed {summary['seed']}, {summary['steps']} meta-steps"
+    ]
     if summary.get("protocol", "").startswith("meta-test tasks = meta-train tasks"):
         lines.append(f"  note: {summary['protocol']}")
     lines += [f"  {name:<{width}}  {value}" for name, value in rows]
@@ -82,9 +90,20 @@ def cmd_algos(args) -> int:
     return 0
 
 
-def _collect(env: str, out: Path, seed: int, env_steps: int | None, n_trajectories: int,
-             env_options: dict | None = None, progress: bool = True, envs_per_task: int = 1,
-             asynchronous: bool = False, expert: str = "sac", action_noise: float = 0.1, force: bool = False):
+def _collect(
+    env: str,
+    out: Path,
+    seed: int,
+    env_steps: int | None,
+    n_trajectories: int,
+    env_options: dict | None = None,
+    progress: bool = True,
+    envs_per_task: int = 1,
+    asynchronous: bool = False,
+    expert: str = "sac",
+    action_noise: float = 0.1,
+    force: bool = False,
+):
     from pbomac.data.collect import collect, family_fields, finished_collection, record_arguments
     from pbomac.envs import get_family
 
@@ -92,31 +111,55 @@ def _collect(env: str, out: Path, seed: int, env_steps: int | None, n_trajectori
     if expert == "scripted":
         from pbomac.data.scripted import collect_scripted
 
-        arguments = {"expert": "scripted", "env": family.id, "family": family_fields(family),
-                     "tasks": list(family.all_tasks), "seed": seed, "trajectories": n_trajectories,
-                     "action_noise": action_noise}
+        arguments = {
+            "expert": "scripted",
+            "env": family.id,
+            "family": family_fields(family),
+            "tasks": list(family.all_tasks),
+            "seed": seed,
+            "trajectories": n_trajectories,
+            "action_noise": action_noise,
+        }
         dataset, report = finished_collection(out, arguments, force), None
         already = dataset is not None
         if already:
             print(f"{out / 'dataset.npz'} is already collected with these arguments (pass --force to collect again)")
         else:
-            print(f"rolling out the scripted expert: {len(family.all_tasks)} {family.id} tasks x "
-                  f"{n_trajectories} trajectories, action noise {action_noise}")
-            dataset = record_arguments(collect_scripted(family, out, n_trajectories=n_trajectories,
-                                                        action_noise=action_noise, seed=seed), arguments)
+            print(
+                f"rolling out the scripted expert: {len(family.all_tasks)} {family.id} tasks x "
+                f"{n_trajectories} trajectories, action noise {action_noise}"
+            )
+            dataset = record_arguments(
+                collect_scripted(family, out, n_trajectories=n_trajectories, action_noise=action_noise, seed=seed),
+                arguments,
+            )
     else:
-        dataset, report = collect(family, out, seed=seed, env_steps=env_steps, n_trajectories=n_trajectories,
-                                  progress=progress, tasks=family.all_tasks, envs_per_task=envs_per_task,
-                                  asynchronous=asynchronous, force=force, log=print)
+        dataset, report = collect(
+            family,
+            out,
+            seed=seed,
+            env_steps=env_steps,
+            n_trajectories=n_trajectories,
+            progress=progress,
+            tasks=family.all_tasks,
+            envs_per_task=envs_per_task,
+            asynchronous=asynchronous,
+            force=force,
+            log=print,
+        )
         already = report.get("already_collected", False)
-    print(f"{'kept' if already else 'wrote'} {out / 'dataset.npz'}: {len(dataset.tasks)} tasks x "
-          f"{n_trajectories} trajectories ({dataset.behaviour})")
+    print(
+        f"{'kept' if already else 'wrote'} {out / 'dataset.npz'}: {len(dataset.tasks)} tasks x "
+        f"{n_trajectories} trajectories ({dataset.behaviour})"
+    )
     rates = (report or {}).get("throughput") or {"env_steps_per_s": None}
     if rates["env_steps_per_s"]:
-        print(f"SAC: {report['env_steps_per_task']} env steps and {report['gradient_steps_per_task']} "
-              f"gradient steps per task; {rates['env_steps_per_s']:.0f} env steps/s, "
-              f"{rates['gradient_steps_per_s_per_task']:.1f} gradient steps/s per task "
-              f"({len(dataset.tasks)} tasks in parallel), {report['train_time_s']:.0f} s training")
+        print(
+            f"SAC: {report['env_steps_per_task']} env steps and {report['gradient_steps_per_task']} "
+            f"gradient steps per task; {rates['env_steps_per_s']:.0f} env steps/s, "
+            f"{rates['gradient_steps_per_s_per_task']:.1f} gradient steps/s per task "
+            f"({len(dataset.tasks)} tasks in parallel), {report['train_time_s']:.0f} s training"
+        )
     print("behaviour return per task (mean ± std over trajectories):")
     for k, t in dataset.tasks.items():
         r = t.trajectory_returns()
@@ -130,16 +173,28 @@ def _collect(env: str, out: Path, seed: int, env_steps: int | None, n_trajectori
 def cmd_collect(args) -> int:
     from pbomac.io import output_dir
 
-    for flag, value in (("--budget", args.budget), ("--trajectories", args.trajectories),
-                        ("--envs-per-task", args.envs_per_task)):
+    for flag, value in (
+        ("--budget", args.budget),
+        ("--trajectories", args.trajectories),
+        ("--envs-per-task", args.envs_per_task),
+    ):
         if value is not None and value < 1:
             raise PbomacError(f"{flag} must be >= 1, got {value}")
     if not args.action_noise >= 0 or args.action_noise == float("inf"):
         raise PbomacError(f"--action-noise must be a finite number >= 0, got {args.action_noise}")
-    _collect(args.env, output_dir(args.out), args.seed, args.budget, args.trajectories,
-             progress=not args.no_progress, envs_per_task=args.envs_per_task, asynchronous=args.async_envs,
-             expert=args.expert or ("scripted" if args.env.startswith("metaworld-") else "sac"),
-             action_noise=args.action_noise, force=args.force)
+    _collect(
+        args.env,
+        output_dir(args.out),
+        args.seed,
+        args.budget,
+        args.trajectories,
+        progress=not args.no_progress,
+        envs_per_task=args.envs_per_task,
+        asynchronous=args.async_envs,
+        expert=args.expert or ("scripted" if args.env.startswith("metaworld-") else "sac"),
+        action_noise=args.action_noise,
+        force=args.force,
+    )
     return 0
 
 
@@ -180,15 +235,22 @@ def _check_run_files(run: Path) -> None:
                     if row.get("step") not in ("", None):
                         int(float(row["step"]))
         except (ValueError, TypeError, OverflowError, csv.Error, UnicodeDecodeError) as exc:
-            raise RunDirError(f"{metrics}: unreadable metrics ({type(exc).__name__}: {exc}); delete or "
-                              f"repair it (it only holds the training curve)") from None
+            raise RunDirError(
+                f"{metrics}: unreadable metrics ({type(exc).__name__}: {exc}); delete or "
+                f"repair it (it only holds the training curve)"
+            ) from None
 
 
 def _check_numbers(args) -> None:
     """The numeric flags of ``evaluate`` and ``certify``, checked before the run is loaded."""
-    checks = (("delta", lambda v: 0 < v < 1, "in (0, 1)"), ("cert_epsilon", lambda v: 0 < v <= 2, "in (0, 2]"),
-              ("cert_samples", lambda v: v >= 1, ">= 1"), ("grid_size", lambda v: v >= 1, ">= 1"),
-              ("num_evals", lambda v: v >= 1, ">= 1"), ("adapt_steps", lambda v: v >= 0, ">= 0"))
+    checks = (
+        ("delta", lambda v: 0 < v < 1, "in (0, 1)"),
+        ("cert_epsilon", lambda v: 0 < v <= 2, "in (0, 2]"),
+        ("cert_samples", lambda v: v >= 1, ">= 1"),
+        ("grid_size", lambda v: v >= 1, ">= 1"),
+        ("num_evals", lambda v: v >= 1, ">= 1"),
+        ("adapt_steps", lambda v: v >= 0, ">= 0"),
+    )
     for name, ok, rule in checks:
         value = getattr(args, name, None)
         if value is not None and not ok(value):
@@ -200,9 +262,16 @@ def cmd_evaluate(args) -> int:
 
     _check_numbers(args)
     _check_run_files(Path(args.run))
-    summary = evaluate_run(args.run, adapt=args.adapt, num_evals=args.num_evals, data=args.data,
-                           adapt_steps=args.adapt_steps, test_tasks=args.test_tasks,
-                           adapt_objective=args.adapt_objective, certificate=_certificate_overrides(args))
+    summary = evaluate_run(
+        args.run,
+        adapt=args.adapt,
+        num_evals=args.num_evals,
+        data=args.data,
+        adapt_steps=args.adapt_steps,
+        test_tasks=args.test_tasks,
+        adapt_objective=args.adapt_objective,
+        certificate=_certificate_overrides(args),
+    )
     print(format_summary(summary))
     print(f"wrote {summary['out']}")
     return 0
@@ -211,27 +280,38 @@ def cmd_evaluate(args) -> int:
 def format_certificate(cert: dict) -> str:
     """The per-task and transfer certificates, the held-out loss beside each, and the paper's form."""
     d = cert["delta"]
-    lines = [f"Certificates ({cert['loss']})", f"  {cert['meaning']}",
-             f"  delta = {d['total']:g} in all: per task {d['per_task_sample_level']:.3g} (sample level) + "
-             f"{d['per_task_monte_carlo']:.3g} (Monte Carlo), transfer {d['transfer_task_level']:.3g}, "
-             f"paper {d['paper']:.3g}; adaptation objective: {cert['adapt_objective']}",
-             f"  {'task':>6} {'bound':>8} {'heldout':>8} {'empirical':>10} {'KL(Q||P)':>10} {'m_eff':>8}"]
+    lines = [
+        f"Certificates ({cert['loss']})",
+        f"  {cert['meaning']}",
+        f"  delta = {d['total']:g} in all: per task {d['per_task_sample_level']:.3g} (sample level) + "
+        f"{d['per_task_monte_carlo']:.3g} (Monte Carlo), transfer {d['transfer_task_level']:.3g}, "
+        f"paper {d['paper']:.3g}; adaptation objective: {cert['adapt_objective']}",
+        f"  {'task':>6} {'bound':>8} {'heldout':>8} {'empirical':>10} {'KL(Q||P)':>10} {'m_eff':>8}",
+    ]
     for r in cert["per_task"]:
         held = f"{r['heldout']:.4f}" if "heldout" in r else "-"
         flag = "" if r["valid"] else "  (not valid: " + r["why_not_valid"] + ")"
-        lines.append(f"  {r['task']:>6} {r['value']:>8.4f} {held:>8} {r['empirical']:>10.4f} {r['kl']:>10.4g} "
-                     f"{r['m_eff']:>8.4g}{flag}")
+        lines.append(
+            f"  {r['task']:>6} {r['value']:>8.4f} {held:>8} {r['empirical']:>10.4f} {r['kl']:>10.4g} "
+            f"{r['m_eff']:>8.4g}{flag}"
+        )
     t = cert["transfer"]
     held = f", held-out {t['heldout']:.4f}" if "heldout" in t else ""
-    lines.append(f"  transfer (new task from the task distribution, n = {t['n_tasks']}): {t['value']:.4f} "
-                 f"(floor {t['floor']:.4f}, mean per-task bound {t['per_task_mean']:.4f}{held})"
-                 + ("" if t["valid"] else "  (not valid: the prior saw these tasks)"))
+    lines.append(
+        f"  transfer (new task from the task distribution, n = {t['n_tasks']}): {t['value']:.4f} "
+        f"(floor {t['floor']:.4f}, mean per-task bound {t['per_task_mean']:.4f}{held})"
+        + ("" if t["valid"] else "  (not valid: the prior saw these tasks)")
+    )
     for c in cert["choices"]:
-        lines.append(f"  choice {c['name']}: {c['candidates']} candidates ({c.get('chosen_on', '')}), "
-                     f"{c['cost_nats']:.3g} nats in every bound")
+        lines.append(
+            f"  choice {c['name']}: {c['candidates']} candidates ({c.get('chosen_on', '')}), "
+            f"{c['cost_nats']:.3g} nats in every bound"
+        )
     p = cert["paper"]
-    lines.append(f"  paper's Theorem 1 (not valid as stated; comparison): {p['value']:.6g}, tightened "
-                 f"{p['tightened']['value']:.6g}, for {p['loss']}")
+    lines.append(
+        f"  paper's Theorem 1 (not valid as stated; comparison): {p['value']:.6g}, tightened "
+        f"{p['tightened']['value']:.6g}, for {p['loss']}"
+    )
     return "\n".join(lines)
 
 
@@ -252,12 +332,20 @@ def _certificate_overrides(args) -> dict:
 
 
 def _add_certificate_flags(p) -> None:
-    p.add_argument("--cert-epsilon", type=float, default=None,
-                   help="certified deviation, a share of max_action (default: the run's)")
+    p.add_argument(
+        "--cert-epsilon",
+        type=float,
+        default=None,
+        help="certified deviation, a share of max_action (default: the run's)",
+    )
     p.add_argument("--cert-samples", type=int, default=None, help="posterior draws of the Gibbs estimate")
-    p.add_argument("--choice", action="append", metavar="NAME=K[:WHY]",
-                   help="a setting chosen among K candidates after seeing these tasks (e.g. this --cert-epsilon): "
-                        "costs ln K in every bound; repeatable")
+    p.add_argument(
+        "--choice",
+        action="append",
+        metavar="NAME=K[:WHY]",
+        help="a setting chosen among K candidates after seeing these tasks (e.g. this --cert-epsilon): "
+        "costs ln K in every bound; repeatable",
+    )
 
 
 def cmd_certify(args) -> int:
@@ -267,8 +355,12 @@ def cmd_certify(args) -> int:
     from pbomac.running.train import load_run
 
     _check_numbers(args)
-    setup, state, _ = load_run(args.run, args.data, adapt_objective=args.adapt_objective,
-                               certificate={**_certificate_overrides(args), "cert_delta": args.delta})
+    setup, state, _ = load_run(
+        args.run,
+        args.data,
+        adapt_objective=args.adapt_objective,
+        certificate={**_certificate_overrides(args), "cert_delta": args.delta},
+    )
     if not hasattr(setup.learner, "certificate"):
         raise PbomacError(f"{args.run}: a {setup.cfg.algo} run has no PAC-Bayes posterior to certify")
     key = jax.random.fold_in(jax.random.PRNGKey(setup.cfg.seed + 4), int(state.step))
@@ -322,8 +414,10 @@ def cmd_data_export(args) -> int:
 
     dataset = load_every_task(args.dir, env=args.env, n_tasks=args.n_tasks)
     ids = export_minari(dataset, args.minari)
-    print(f"wrote {len(ids)} Minari datasets {ids[0]} .. {ids[-1]} ({dataset.env}, "
-          f"{sum(len(t) for t in dataset.tasks.values())} transitions) under {datasets_root()}")
+    print(
+        f"wrote {len(ids)} Minari datasets {ids[0]} .. {ids[-1]} ({dataset.env}, "
+        f"{sum(len(t) for t in dataset.tasks.values())} transitions) under {datasets_root()}"
+    )
     print(f"train on it with --data minari:{args.minari}")
     return 0
 
@@ -348,9 +442,15 @@ def cmd_experiment(args) -> int:
         return 0
     if args.benchmarks:
         spec = only_benchmarks(load_spec(spec), [b.strip() for b in args.benchmarks.split(",") if b.strip()])
-    records = run_experiment(spec, args.out, address=args.address, num_cpus=args.num_cpus,
-                             cpus_per_trial=args.cpus_per_trial, ray_mode=not args.local,
-                             progress=not args.no_progress)
+    records = run_experiment(
+        spec,
+        args.out,
+        address=args.address,
+        num_cpus=args.num_cpus,
+        cpus_per_trial=args.cpus_per_trial,
+        ray_mode=not args.local,
+        progress=not args.no_progress,
+    )
     bad = failed(records)
     for rec in bad:
         print(f"pbomac: trial {rec['id']} failed: {rec['error']}", file=sys.stderr)
@@ -369,8 +469,7 @@ def cmd_demo(args) -> int:
         print(f"using cached expert data {data_dir / 'dataset.npz'}")
     else:
         print(f"step 1/2: collecting expert data with per-task SAC into {data_dir}")
-        _collect("point-robot-wind", data_dir, seed=0, env_steps=None, n_trajectories=50,
-                 progress=not args.no_progress)
+        _collect("point-robot-wind", data_dir, seed=0, env_steps=None, n_trajectories=50, progress=not args.no_progress)
     print(f"step 2/2: meta-training PBOMAC for {args.steps} meta-steps into {args.out}")
     cfg = TrainConfig(env="point-robot-wind", data=str(data_dir), steps=args.steps, seed=args.seed)
     summary = train(cfg, args.out, progress=not args.no_progress)
@@ -398,17 +497,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--budget", type=int, default=None, help="SAC environment steps per task (default: per env)")
     p.add_argument("--trajectories", type=int, default=50, help="trajectories recorded per task")
-    p.add_argument("--envs-per-task", type=int, default=1,
-                   help="env copies per task in the vector env (the budget is split over them)")
-    p.add_argument("--async-envs", action="store_true",
-                   help="step the envs in worker processes (gymnasium AsyncVectorEnv)")
-    p.add_argument("--expert", choices=("sac", "scripted"), default=None,
-                   help="per-task SAC (default) or MetaWorld's scripted policies (default for metaworld-*)")
-    p.add_argument("--action-noise", type=float, default=0.1,
-                   help="std of the Gaussian noise on the scripted expert's actions")
-    p.add_argument("--force", action="store_true",
-                   help="collect again and overwrite a finished dataset in --out (by default a finished "
-                        "collection with the same arguments is kept, one with other arguments refused)")
+    p.add_argument(
+        "--envs-per-task",
+        type=int,
+        default=1,
+        help="env copies per task in the vector env (the budget is split over them)",
+    )
+    p.add_argument(
+        "--async-envs", action="store_true", help="step the envs in worker processes (gymnasium AsyncVectorEnv)"
+    )
+    p.add_argument(
+        "--expert",
+        choices=("sac", "scripted"),
+        default=None,
+        help="per-task SAC (default) or MetaWorld's scripted policies (default for metaworld-*)",
+    )
+    p.add_argument(
+        "--action-noise", type=float, default=0.1, help="std of the Gaussian noise on the scripted expert's actions"
+    )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="collect again and overwrite a finished dataset in --out (by default a finished "
+        "collection with the same arguments is kept, one with other arguments refused)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bars; still a line per phase")
     p.set_defaults(fn=cmd_collect)
 
@@ -423,60 +535,107 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run")
     p.add_argument("--adapt", choices=("offline", "online"), default=None)
     p.add_argument("--num-evals", type=int, default=None)
-    p.add_argument("--adapt-steps", type=int, default=None,
-                   help="meta-test adaptation steps (default: the run's snap_iter_nums)")
-    p.add_argument("--data", default=None,
-                   help="dataset path, if it moved since training; with --test-tasks the data holding those tasks "
-                        "(our format or the authors' layout)")
-    p.add_argument("--test-tasks", default=None,
-                   help="meta-test (and certify) on these tasks instead, e.g. 80-99; writes RUN/test-<tasks>/")
-    p.add_argument("--adapt-objective", choices=("td3bc", "bound"), default=None,
-                   help="adapt this way instead of the run's; writes RUN/adapt-<objective>/")
+    p.add_argument(
+        "--adapt-steps", type=int, default=None, help="meta-test adaptation steps (default: the run's snap_iter_nums)"
+    )
+    p.add_argument(
+        "--data",
+        default=None,
+        help="dataset path, if it moved since training; with --test-tasks the data holding those tasks "
+        "(our format or the authors' layout)",
+    )
+    p.add_argument(
+        "--test-tasks",
+        default=None,
+        help="meta-test (and certify) on these tasks instead, e.g. 80-99; writes RUN/test-<tasks>/",
+    )
+    p.add_argument(
+        "--adapt-objective",
+        choices=("td3bc", "bound"),
+        default=None,
+        help="adapt this way instead of the run's; writes RUN/adapt-<objective>/",
+    )
     _add_certificate_flags(p)
     p.set_defaults(fn=cmd_evaluate)
 
-    p = sub.add_parser("certify", help="the certificates of a trained run (per-task, transfer, Theorem 1 for comparison) into certificate.json")
+    p = sub.add_parser(
+        "certify",
+        help="the certificates of a trained run (per-task, transfer, Theorem 1 for comparison) into certificate.json",
+    )
     p.add_argument("run")
-    p.add_argument("--window", type=int, default=None,
-                   help="k of the dependency window (-1: whole trajectories; default: the run's dgod_window)")
-    p.add_argument("--delta", type=float, default=None,
-                   help="total confidence of the certificate, split over its statements (default: the run's cert_delta)")
-    p.add_argument("--adapt-objective", choices=("td3bc", "bound"), default=None,
-                   help="adaptation certified (default: the run's; choosing after seeing both costs ln 2)")
+    p.add_argument(
+        "--window",
+        type=int,
+        default=None,
+        help="k of the dependency window (-1: whole trajectories; default: the run's dgod_window)",
+    )
+    p.add_argument(
+        "--delta",
+        type=float,
+        default=None,
+        help="total confidence of the certificate, split over its statements (default: the run's cert_delta)",
+    )
+    p.add_argument(
+        "--adapt-objective",
+        choices=("td3bc", "bound"),
+        default=None,
+        help="adaptation certified (default: the run's; choosing after seeing both costs ln 2)",
+    )
     p.add_argument("--grid-size", type=int, default=32, help="lambda grid of the tightened bound")
     _add_certificate_flags(p)
     p.add_argument("--data", default=None, help="dataset path, if it moved since training")
     p.set_defaults(fn=cmd_certify)
 
-    p = sub.add_parser("check-data", help="re-simulate a dataset's transitions in our envs and check "
-                       "rewards and task parameters")
+    p = sub.add_parser(
+        "check-data", help="re-simulate a dataset's transitions in our envs and check rewards and task parameters"
+    )
     p.add_argument("--env", required=True, help="point-robot-wind, cheetah-vel, cheetah-dir or ant-dir")
     p.add_argument("--data", required=True, help="dataset: the authors' folder, a dataset.npz or its folder")
     p.add_argument("--n-tasks", type=int, default=None, help="the family's task count (e.g. 100 for cheetah-vel)")
-    p.add_argument("--transitions", type=int, default=2000,
-                   help="transitions checked per task, whole trajectories from the start (-1: all)")
-    p.add_argument("--reward-tol", "--tolerance", type=float, default=None,
-                   help="median |reward residual| allowed (default: 2e-2; point-robot-wind 1e-5)")
-    p.add_argument("--reward-p90-tol", type=float, default=None,
-                   help="90th-percentile |reward residual| allowed (default: 0.1; point-robot-wind 1e-5)")
-    p.add_argument("--param-tol", type=float, default=None,
-                   help="task-parameter error allowed (default: velocity 0.02, direction 0.05, "
-                        "heading 0.05 rad, wind 1e-6)")
+    p.add_argument(
+        "--transitions",
+        type=int,
+        default=2000,
+        help="transitions checked per task, whole trajectories from the start (-1: all)",
+    )
+    p.add_argument(
+        "--reward-tol",
+        "--tolerance",
+        type=float,
+        default=None,
+        help="median |reward residual| allowed (default: 2e-2; point-robot-wind 1e-5)",
+    )
+    p.add_argument(
+        "--reward-p90-tol",
+        type=float,
+        default=None,
+        help="90th-percentile |reward residual| allowed (default: 0.1; point-robot-wind 1e-5)",
+    )
+    p.add_argument(
+        "--param-tol",
+        type=float,
+        default=None,
+        help="task-parameter error allowed (default: velocity 0.02, direction 0.05, heading 0.05 rad, wind 1e-6)",
+    )
     p.add_argument("--out", default=None, help="folder to write check.json into")
     p.set_defaults(fn=cmd_check_data)
 
     p = sub.add_parser("data", help="convert datasets: 'data export DIR --minari NAME'")
     data_sub = p.add_subparsers(dest="data_command", required=True)
-    q = data_sub.add_parser("export", help="write a dataset as local Minari datasets NAME/task-<k>-v0 "
-                            "(MINARI_DATASETS_PATH; needs pbomac[minari]); read back with --data minari:NAME")
+    q = data_sub.add_parser(
+        "export",
+        help="write a dataset as local Minari datasets NAME/task-<k>-v0 "
+        "(MINARI_DATASETS_PATH; needs pbomac[minari]); read back with --data minari:NAME",
+    )
     q.add_argument("dir", help="dataset: a dataset.npz or its folder, the authors' folder, or minari:NAME")
     q.add_argument("--minari", required=True, metavar="NAME", help="Minari namespace to create, e.g. pbomac/prw-expert")
     q.add_argument("--env", default=None, help="benchmark of the authors' layout (our format names its own)")
     q.add_argument("--n-tasks", type=int, default=None, help="the family's task count for the authors' layout")
     q.set_defaults(fn=cmd_data_export)
 
-    p = sub.add_parser("experiment", help="run a grid of algorithms x benchmarks x seeds on Ray, then "
-                       "aggregate curves and tables")
+    p = sub.add_parser(
+        "experiment", help="run a grid of algorithms x benchmarks x seeds on Ray, then aggregate curves and tables"
+    )
     p.add_argument("name", help="an experiment in configs/experiments/ (e.g. figure3-point-robot-wind) or a spec file")
     p.add_argument("--out", default="runs/experiments", help="root folder; the experiment writes OUT/NAME/")
     p.add_argument("--address", default=None, help="address of an existing Ray cluster (default: local Ray)")
@@ -484,9 +643,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cpus-per-trial", type=float, default=1, help="CPUs Ray reserves per trial")
     p.add_argument("--local", action="store_true", help="run trials one by one in this process, without Ray")
     p.add_argument("--aggregate-only", action="store_true", help="only aggregate the finished trials")
-    p.add_argument("--benchmarks", default="", metavar="ID,...",
-                   help="run only these benchmarks of the spec (a later full run skips what they finished)")
-    p.add_argument("--no-progress", action="store_true", help="no per-trial lines; still a line per phase (validation, selection, trials, aggregation)")
+    p.add_argument(
+        "--benchmarks",
+        default="",
+        metavar="ID,...",
+        help="run only these benchmarks of the spec (a later full run skips what they finished)",
+    )
+    p.add_argument(
+        "--no-progress",
+        action="store_true",
+        help="no per-trial lines; still a line per phase (validation, selection, trials, aggregation)",
+    )
     p.set_defaults(fn=cmd_experiment)
 
     p = sub.add_parser("demo", help="collect expert data (cached), meta-train, meta-test, print a table")

@@ -32,6 +32,7 @@ def ramp_loss(dev, eps: float):
 
 def kl_gaussian(post: Gaussian, prior: Gaussian):
     """``KL(Q||P) = 1/2 sum_d [l_P - l_Q - 1 + (exp(l_Q) + (mu_Q - mu_P)^2) exp(-l_P)]`` for mean-field Gaussians."""
+
     def term(mq, lq, mp, lp):
         return 0.5 * jnp.sum(lp - lq - 1.0 + (jnp.exp(lq) + jnp.square(mq - mp)) * jnp.exp(-lp))
 
@@ -42,8 +43,9 @@ def sample_weights(dist: Gaussian, key) -> list:
     """One draw ``h ~ N(mean, diag(exp(log_var)))`` of every weight."""
     leaves, tree = jax.tree.flatten(dist.mean)
     keys = jax.tree.unflatten(tree, list(jax.random.split(key, len(leaves))))
-    return jax.tree.map(lambda m, lv, k: m + jnp.exp(0.5 * lv) * jax.random.normal(k, m.shape, m.dtype),
-                        dist.mean, dist.log_var, keys)
+    return jax.tree.map(
+        lambda m, lv, k: m + jnp.exp(0.5 * lv) * jax.random.normal(k, m.shape, m.dtype), dist.mean, dist.log_var, keys
+    )
 
 
 def policy_losses(actor_weights: list, obs, action, max_action: float, eps: float):
@@ -52,9 +54,9 @@ def policy_losses(actor_weights: list, obs, action, max_action: float, eps: floa
     return ramp_loss(deviation(pi, action, max_action), eps)
 
 
-def gibbs_losses(post: Gaussian, obs, action, mask, key, samples: int, max_action: float, eps: float,
-                 chunk: int = 50):
-    """``e_hat_S(h_l) = sum_rows mask g(h_l, z) / sum mask`` for ``samples`` draws ``h_l ~ Q`` (shape ``(samples,)``)."""
+def gibbs_losses(post: Gaussian, obs, action, mask, key, samples: int, max_action: float, eps: float, chunk: int = 50):
+    """``e_hat_S(h_l) = sum_rows mask g(h_l, z) / sum mask`` for ``samples`` draws ``h_l ~ Q``
+    (shape ``(samples,)``)."""
     keys = jax.random.split(key, samples)
     n = mask.sum()
 
@@ -64,8 +66,7 @@ def gibbs_losses(post: Gaussian, obs, action, mask, key, samples: int, max_actio
     return jax.lax.map(one, keys, batch_size=min(chunk, samples))
 
 
-def bound_objective(post: Gaussian, prior: Gaussian, obs, action, key, units, const, max_action: float,
-                    eps: float):
+def bound_objective(post: Gaussian, prior: Gaussian, obs, action, key, units, const, max_action: float, eps: float):
     """One task's per-task certificate as a function of ``Q``:
     ``kl^-1(e_hat(Q), (KL(Q||P) + const) / units)``, ``e_hat`` estimated on ``(obs, action)`` with one
     local-reparameterisation draw per row. Returns ``(value, e_hat, KL)``."""

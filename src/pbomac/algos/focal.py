@@ -38,14 +38,14 @@ from pbomac.nets.gaussian import init_gaussian_mlp, mean_forward
 class FocalConfig:
     """FOCAL-only hyperparameters; the shared TD3+BC ones come from :class:`PBOMACConfig`."""
 
-    latent_dim: int = 20                            # dimension of the task latent z
+    latent_dim: int = 20  # dimension of the task latent z
     encoder_hidden: tuple[int, ...] = (200, 200, 200)  # context encoder hidden widths
-    context_size: int = 64                          # transitions per task per meta-step for the metric loss and z
-    metric_beta: float = 1.0                        # weight beta of the inverse-distance term between tasks
-    metric_power: float = 2.0                       # power n in beta / (||q_i - q_j||^n + eps)
-    metric_eps: float = 0.1                         # eps in beta / (||q_i - q_j||^n + eps)
-    encoder_lr: float = 3e-4                        # Adam learning rate of the encoder (x0.1 every decay_step)
-    adapt_context: int = 1000                       # meta-test transitions encoded per task; -1 = all real rows
+    context_size: int = 64  # transitions per task per meta-step for the metric loss and z
+    metric_beta: float = 1.0  # weight beta of the inverse-distance term between tasks
+    metric_power: float = 2.0  # power n in beta / (||q_i - q_j||^n + eps)
+    metric_eps: float = 0.1  # eps in beta / (||q_i - q_j||^n + eps)
+    encoder_lr: float = 3e-4  # Adam learning rate of the encoder (x0.1 every decay_step)
+    adapt_context: int = 1000  # meta-test transitions encoded per task; -1 = all real rows
 
     def __post_init__(self):
         from pbomac.errors import ConfigError
@@ -111,8 +111,10 @@ def embedding_distances(q, labels):
     (0 where a kind of pair is absent)."""
     _, same, diff = _pair_masks(labels)
     d = jnp.sqrt(_sq_dists(q))
-    return (jnp.sum(jnp.where(same, d, 0.0)) / jnp.maximum(jnp.sum(same), 1),
-            jnp.sum(jnp.where(diff, d, 0.0)) / jnp.maximum(jnp.sum(diff), 1))
+    return (
+        jnp.sum(jnp.where(same, d, 0.0)) / jnp.maximum(jnp.sum(same), 1),
+        jnp.sum(jnp.where(diff, d, 0.0)) / jnp.maximum(jnp.sum(diff), 1),
+    )
 
 
 def transition_input(obs, action, reward, next_obs):
@@ -151,8 +153,11 @@ def _adam(lr: float, decay_step: int):
 
 def _optimizers(cfg: FocalConfig, td3: PBOMACConfig):
     """Encoder and critic update every critic step, the actor every ``policy_freq``-th."""
-    return (_adam(cfg.encoder_lr, td3.decay_step), _adam(td3.lr, max(1, td3.decay_step // td3.policy_freq)),
-            _adam(td3.lr, td3.decay_step))
+    return (
+        _adam(cfg.encoder_lr, td3.decay_step),
+        _adam(td3.lr, max(1, td3.decay_step // td3.policy_freq)),
+        _adam(td3.lr, td3.decay_step),
+    )
 
 
 def init_state(key, cfg: FocalConfig, td3: PBOMACConfig, obs_dim: int, act_dim: int) -> FocalState:
@@ -161,10 +166,21 @@ def init_state(key, cfg: FocalConfig, td3: PBOMACConfig, obs_dim: int, act_dim: 
     encoder = init_gaussian_mlp(k_enc, [2 * obs_dim + act_dim + 1, *cfg.encoder_hidden, cfg.latent_dim]).mean
     actor = init_gaussian_mlp(k_actor, [obs_dim + cfg.latent_dim, *td3.hidden, act_dim]).mean
     critic = jax.vmap(lambda k: init_gaussian_mlp(k, [obs_dim + cfg.latent_dim + act_dim, *td3.hidden, 1]).mean)(
-        jax.random.split(k_critic, 2))
+        jax.random.split(k_critic, 2)
+    )
     enc_tx, actor_tx, critic_tx = _optimizers(cfg, td3)
-    return FocalState(encoder, actor, critic, actor, critic, enc_tx.init(encoder), actor_tx.init(actor),
-                      critic_tx.init(critic), jnp.zeros((), jnp.int32), k_state)
+    return FocalState(
+        encoder,
+        actor,
+        critic,
+        actor,
+        critic,
+        enc_tx.init(encoder),
+        actor_tx.init(actor),
+        critic_tx.init(critic),
+        jnp.zeros((), jnp.int32),
+        k_state,
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -181,18 +197,27 @@ def encoder_objective(encoder: list, context: TaskArrays, cfg: FocalConfig):
     return loss, q
 
 
-def critic_objective(critic: list, actor_target: list, critic_target: list, batch: TaskArrays, z, key,
-                     td3: PBOMACConfig, max_action: float):
+def critic_objective(
+    critic: list,
+    actor_target: list,
+    critic_target: list,
+    batch: TaskArrays,
+    z,
+    key,
+    td3: PBOMACConfig,
+    max_action: float,
+):
     """Mean over tasks of the TD3 critic loss ``sum_j mean((Q_j(s,a,z) - y)^2)`` with
     ``y = r + gamma (1 - done) min_j Q_j,targ(s', a', z)``, ``a'`` the smoothed target action."""
     zb = z[:, None, :]
     noise = td3.policy_noise * max_action * jax.random.normal(key, batch.action.shape)
-    next_a = td3bc.target_action(actor_forward(actor_target, batch.next_obs, zb, max_action), noise, max_action,
-                                 td3.noise_clip * max_action)
-    nq = twin_q(critic_target, batch.next_obs, next_a, zb)                   # (2, n, B)
+    next_a = td3bc.target_action(
+        actor_forward(actor_target, batch.next_obs, zb, max_action), noise, max_action, td3.noise_clip * max_action
+    )
+    nq = twin_q(critic_target, batch.next_obs, next_a, zb)  # (2, n, B)
     y = td3bc.td_target(batch.reward, batch.done, nq[0], nq[1], td3.gamma)
     q = twin_q(critic, batch.obs, batch.action, zb)
-    losses = jax.vmap(td3bc.critic_loss)(q[0], q[1], y)                      # per task
+    losses = jax.vmap(td3bc.critic_loss)(q[0], q[1], y)  # per task
     return jnp.mean(losses), jnp.mean(q[0])
 
 
@@ -227,39 +252,51 @@ def make_train_fn(cfg: FocalConfig, td3: PBOMACConfig, n: int, max_action: float
         k_ctx, k_batch, k_noise = jax.random.split(key, 3)
         context = pb.sample_batch(data._replace(dgod=None), k_ctx, cfg.context_size)
         (m_loss, q), g_enc = jax.value_and_grad(encoder_objective, has_aux=True)(encoder, context, cfg)
-        z = jax.lax.stop_gradient(jnp.mean(q, axis=1))                       # (n, latent_dim)
+        z = jax.lax.stop_gradient(jnp.mean(q, axis=1))  # (n, latent_dim)
         batch = pb.sample_batch(data, k_batch, td3.batch_size)
         (c_loss, q_mean), g_critic = jax.value_and_grad(critic_objective, has_aux=True)(
-            critic, state.actor_target, state.critic_target, batch, z, k_noise, td3, max_action)
+            critic, state.actor_target, state.critic_target, batch, z, k_noise, td3, max_action
+        )
         updates, encoder_opt = enc_tx.update(g_enc, encoder_opt, encoder)
         encoder = optax.apply_updates(encoder, updates)
         updates, critic_opt = critic_tx.update(g_critic, critic_opt, critic)
         critic = optax.apply_updates(critic, updates)
         intra, inter = embedding_distances(q.reshape(-1, q.shape[-1]), jnp.repeat(jnp.arange(n), q.shape[1]))
-        metrics = {"critic_loss": c_loss, "q_mean": q_mean, "metric_loss": m_loss, "z_intra": intra,
-                   "z_inter": inter}
+        metrics = {"critic_loss": c_loss, "q_mean": q_mean, "metric_loss": m_loss, "z_intra": intra, "z_inter": inter}
         return (encoder, encoder_opt, critic, critic_opt, batch, z), metrics
 
     def cycle(state: FocalState, data: TaskArrays):
         key, k_critic = jax.random.split(state.key)
-        empty = pb.sample_batch(data, k_critic, td3.batch_size)             # shape template of the carry
+        empty = pb.sample_batch(data, k_critic, td3.batch_size)  # shape template of the carry
         z0 = jnp.zeros((n, cfg.latent_dim))
         (encoder, encoder_opt, critic, critic_opt, batch, z), c_metrics = jax.lax.scan(
             lambda c, k: critic_step(c, k, state, data),
             (state.encoder, state.encoder_opt, state.critic, state.critic_opt, empty, z0),
-            jax.random.split(k_critic, td3.policy_freq))
+            jax.random.split(k_critic, td3.policy_freq),
+        )
         (a_loss, bc), g_actor = jax.value_and_grad(actor_objective, has_aux=True)(
-            state.actor, jax.lax.stop_gradient(critic), batch, z, td3, max_action)
+            state.actor, jax.lax.stop_gradient(critic), batch, z, td3, max_action
+        )
         updates, actor_opt = actor_tx.update(g_actor, state.actor_opt, state.actor)
         actor = optax.apply_updates(state.actor, updates)
-        new = FocalState(encoder, actor, critic, _soft_update(state.actor_target, actor, td3.tau),
-                         _soft_update(state.critic_target, critic, td3.tau), encoder_opt, actor_opt, critic_opt,
-                         state.step + td3.policy_freq, key)
+        new = FocalState(
+            encoder,
+            actor,
+            critic,
+            _soft_update(state.actor_target, actor, td3.tau),
+            _soft_update(state.critic_target, critic, td3.tau),
+            encoder_opt,
+            actor_opt,
+            critic_opt,
+            state.step + td3.policy_freq,
+            key,
+        )
         return new, {**jax.tree.map(jnp.mean, c_metrics), "actor_loss": a_loss, "bc_mse": bc}
 
     def train(state: FocalState, data: TaskArrays):
-        state, metrics = jax.lax.scan(lambda s, _: cycle(s, data), state, None,
-                                      length=steps_per_call // td3.policy_freq)
+        state, metrics = jax.lax.scan(
+            lambda s, _: cycle(s, data), state, None, length=steps_per_call // td3.policy_freq
+        )
         return state, jax.tree.map(jnp.mean, metrics)
 
     return pb._compiled(train)

@@ -48,10 +48,12 @@ def init_state(key, td3: PBOMACConfig, obs_dim: int, act_dim: int) -> MultitaskS
     k_actor, k_critic, k_state = jax.random.split(key, 3)
     actor = init_gaussian_mlp(k_actor, [obs_dim, *td3.hidden, act_dim]).mean
     critic = jax.vmap(lambda k: init_gaussian_mlp(k, [obs_dim + act_dim, *td3.hidden, 1]).mean)(
-        jax.random.split(k_critic, 2))
+        jax.random.split(k_critic, 2)
+    )
     actor_tx, critic_tx = _optimizers(td3)
-    return MultitaskState(actor, critic, actor, critic, actor_tx.init(actor), critic_tx.init(critic),
-                          jnp.zeros((), jnp.int32), k_state)
+    return MultitaskState(
+        actor, critic, actor, critic, actor_tx.init(actor), critic_tx.init(critic), jnp.zeros((), jnp.int32), k_state
+    )
 
 
 def make_cycle(td3: PBOMACConfig, max_action: float):
@@ -64,7 +66,8 @@ def make_cycle(td3: PBOMACConfig, max_action: float):
         k_batch, k_noise = jax.random.split(key)
         batch = pb.sample_batch(data, k_batch, td3.batch_size)
         (loss, q_mean), grads = jax.value_and_grad(focal.critic_objective, has_aux=True)(
-            critic, state.actor_target, state.critic_target, batch, z, k_noise, td3, max_action)
+            critic, state.actor_target, state.critic_target, batch, z, k_noise, td3, max_action
+        )
         updates, critic_opt = critic_tx.update(grads, critic_opt, critic)
         return (optax.apply_updates(critic, updates), critic_opt, batch), {"critic_loss": loss, "q_mean": q_mean}
 
@@ -73,15 +76,25 @@ def make_cycle(td3: PBOMACConfig, max_action: float):
         key, k_critic = jax.random.split(state.key)
         empty = pb.sample_batch(data, k_critic, td3.batch_size)
         (critic, critic_opt, batch), c_metrics = jax.lax.scan(
-            lambda c, k: critic_step(c, k, state, data, z), (state.critic, state.critic_opt, empty),
-            jax.random.split(k_critic, td3.policy_freq))
+            lambda c, k: critic_step(c, k, state, data, z),
+            (state.critic, state.critic_opt, empty),
+            jax.random.split(k_critic, td3.policy_freq),
+        )
         (a_loss, bc), grads = jax.value_and_grad(focal.actor_objective, has_aux=True)(
-            state.actor, jax.lax.stop_gradient(critic), batch, z, td3, max_action)
+            state.actor, jax.lax.stop_gradient(critic), batch, z, td3, max_action
+        )
         updates, actor_opt = actor_tx.update(grads, state.actor_opt, state.actor)
         actor = optax.apply_updates(state.actor, updates)
-        new = MultitaskState(actor, critic, focal._soft_update(state.actor_target, actor, td3.tau),
-                             focal._soft_update(state.critic_target, critic, td3.tau), actor_opt, critic_opt,
-                             state.step + td3.policy_freq, key)
+        new = MultitaskState(
+            actor,
+            critic,
+            focal._soft_update(state.actor_target, actor, td3.tau),
+            focal._soft_update(state.critic_target, critic, td3.tau),
+            actor_opt,
+            critic_opt,
+            state.step + td3.policy_freq,
+            key,
+        )
         return new, {**jax.tree.map(jnp.mean, c_metrics), "actor_loss": a_loss, "bc_mse": bc}
 
     return cycle
@@ -94,8 +107,9 @@ def make_train_fn(td3: PBOMACConfig, max_action: float, steps_per_call: int):
     cycle = make_cycle(td3, max_action)
 
     def train(state: MultitaskState, data: TaskArrays):
-        state, metrics = jax.lax.scan(lambda s, _: cycle(s, data), state, None,
-                                      length=steps_per_call // td3.policy_freq)
+        state, metrics = jax.lax.scan(
+            lambda s, _: cycle(s, data), state, None, length=steps_per_call // td3.policy_freq
+        )
         return state, jax.tree.map(jnp.mean, metrics)
 
     return pb._compiled(train)
@@ -110,8 +124,12 @@ def make_finetune_fn(td3: PBOMACConfig, max_action: float):
     actor_tx, critic_tx = _optimizers(td3)
 
     def one(state: MultitaskState, task_data: TaskArrays, key):
-        fresh = state._replace(actor_opt=actor_tx.init(state.actor), critic_opt=critic_tx.init(state.critic),
-                               step=jnp.zeros((), jnp.int32), key=key)
+        fresh = state._replace(
+            actor_opt=actor_tx.init(state.actor),
+            critic_opt=critic_tx.init(state.critic),
+            step=jnp.zeros((), jnp.int32),
+            key=key,
+        )
         single = jax.tree.map(lambda x: x[None], task_data)
         return jax.lax.scan(lambda s, _: cycle(s, single), fresh, None, length=cycles)[0]
 

@@ -47,48 +47,49 @@ from pbomac.nets.gaussian import Gaussian, init_gaussian_mlp, mean_forward, mlp_
 class PBOMACConfig:
     """PBOMAC hyperparameters; defaults follow the authors' code except where noted."""
 
-    hidden: tuple[int, ...] = (64, 64)     # CPU default; the paper's size is (300, 300, 300) (preset)
-    batch_size: int = 256                  # transitions per task per meta-step
-    lr: float = 3e-4                       # Adam learning rate (actor and critic)
-    decay_step: int = 20_000               # lr x0.1 every decay_step meta-steps
-    gamma: float = 0.99                    # discount
-    tau: float = 0.005                     # soft target update rate
-    policy_noise: float = 0.1              # target policy smoothing std, x max_action
-    noise_clip: float = 0.5                # target noise clip, x max_action
-    policy_freq: int = 2                   # actor and target updates every policy_freq critic steps
-    alpha: float = 0.1                     # TD3+BC alpha (the authors' 0.1; TD3+BC's paper uses 2.5)
-    kappa_prior: float = 2000.0            # hyper-prior std kappa_p
-    kappa_post: float = 1e-3               # hyper-posterior std kappa_q
-    delta: float = 0.1                     # confidence parameter of the bound
-    log_var_init_mean: float = -10.0       # initial log-variance ~ N(mean, std^2)
-    log_var_init_std: float = 0.1
+    hidden: tuple[int, ...] = (64, 64)  # CPU default; the paper's size is (300, 300, 300) (preset)
+    batch_size: int = 256  # transitions per task per meta-step
+    lr: float = 3e-4  # Adam learning rate (actor and critic)
+    decay_step: int = 20_000  # lr x0.1 every decay_step meta-steps
+    gamma: float = 0.99  # discount
+    tau: float = 0.005  # soft target update rate
+    policy_noise: float = 0.1  # target policy smoothing std, x max_action
+    noise_clip: float = 0.5  # target noise clip, x max_action
+    policy_freq: int = 2  # actor and target updates every policy_freq critic steps
+    alpha: float = 0.1  # TD3+BC alpha (the authors' 0.1; TD3+BC's paper uses 2.5)
+    kappa_prior: float = 2000.0  # hyper-prior std kappa_p
+    kappa_post: float = 1e-3  # hyper-posterior std kappa_q
+    delta: float = 0.1  # confidence parameter of the bound
+    log_var_init_mean: float = -10.0  # initial log-variance ~ N(mean, std^2)
+    log_var_init_std: float = 0.1  # ... and its std
     meta_schedule: tuple[int, ...] = (10_000, 20_000, 40_000)  # beta_t halves at each of these steps
-    posterior_init: str = "prior"          # "prior" (ours: KL starts at 0) or "independent" (authors')
-    x_star_s: float = 1.0                  # fractional chromatic number of the sample graph X*(S)
-    x_star_d: float = 1.0                  # fractional chromatic number of the task graph X*(D)
-    lambda_ratio: float = 1.0              # c = lambda W / K of the sample-level inequality: 1 = Theorem 1 as stated; c > 1 divides the task KL weight by c
-    terminal_at_timeout: bool = True       # authors' loaders mark a trajectory's last row terminal
-    snap_iter_nums: int = 20               # meta-test adaptation steps
-    adapt_objective: str = "td3bc"         # meta-test adaptation: "td3bc" (Algorithm 2) or "bound" (the actor minimises its per-task certificate)
-    snap_init_steps: int = 600             # environment steps of online adaptation data
-    num_evals: int = 10                    # evaluation episodes per task
-    loss_bound: float = 1.0                # b of the bounded surrogate loss in [0, b] (certificate)
-    sampler: str = "uniform"               # minibatches: "uniform", or "dgod" (one i.i.d. sub-dataset each)
-    dgod_window: int = -1                  # k of the k-dependence window; -1 = whole trajectory (clique)
-    task_complexity: bool = True           # the task-complexity term X*(S) sum_i E KL(Q_i||P)/(n m) (ablations switch it off)
-    meta_complexity: bool = True           # the meta-complexity term beta_t (...)(KL(HQ||HP) + ln 2/delta) (ablations)
+    posterior_init: str = "prior"  # "prior" (ours: KL starts at 0) or "independent" (authors')
+    x_star_s: float = 1.0  # fractional chromatic number of the sample graph X*(S)
+    x_star_d: float = 1.0  # fractional chromatic number of the task graph X*(D)
+    lambda_ratio: float = 1.0  # c = lambda W / K (1: Theorem 1 as stated; c > 1 divides the task KL weight by c)
+    terminal_at_timeout: bool = True  # authors' loaders mark a trajectory's last row terminal
+    snap_iter_nums: int = 20  # meta-test adaptation steps
+    adapt_objective: str = "td3bc"  # meta-test adaptation: "td3bc" (Algorithm 2) or "bound" (its certificate)
+    snap_init_steps: int = 600  # environment steps of online adaptation data
+    num_evals: int = 10  # evaluation episodes per task
+    loss_bound: float = 1.0  # b of the bounded surrogate loss in [0, b] (certificate)
+    sampler: str = "uniform"  # minibatches: "uniform", or "dgod" (one i.i.d. sub-dataset each)
+    dgod_window: int = -1  # k of the k-dependence window; -1 = whole trajectory (clique)
+    task_complexity: bool = True  # the task-complexity term X*(S) sum_i E KL(Q_i||P)/(n m) (ablations switch it off)
+    meta_complexity: bool = True  # the meta-complexity term beta_t (...)(KL(HQ||HP) + ln 2/delta) (ablations)
 
     def __post_init__(self):
         from pbomac.errors import ConfigError
 
         check_widths("hidden", self.hidden)
-        for name, why in (("batch_size", "transitions per task per meta-step"),
-                          ("decay_step", "meta-steps between lr decays"),
-                          ("policy_freq", "critic steps per actor step")):
+        for name, why in (
+            ("batch_size", "transitions per task per meta-step"),
+            ("decay_step", "meta-steps between lr decays"),
+            ("policy_freq", "critic steps per actor step"),
+        ):
             check_int(name, getattr(self, name), 1, why)
         check_number("lr", self.lr, 0, why="the Adam step size", low_open=True)
-        check_number("gamma", self.gamma, 0, 1, "the discount; 1 lets the TD target grow without bound",
-                     high_open=True)
+        check_number("gamma", self.gamma, 0, 1, "the discount; 1 lets the TD target grow without bound", high_open=True)
         check_number("tau", self.tau, 0, 1, "the soft target update rate; 0 freezes the targets", low_open=True)
         check_number("policy_noise", self.policy_noise, 0, why="a noise std, a share of max_action")
         check_number("noise_clip", self.noise_clip, 0, why="a clip on the noise, a share of max_action")
@@ -99,10 +100,14 @@ class PBOMACConfig:
         check_number("log_var_init_mean", self.log_var_init_mean, why="the initial log-variance's mean")
         check_number("log_var_init_std", self.log_var_init_std, 0, why="the initial log-variance's std")
         schedule = self.meta_schedule
-        if not isinstance(schedule, (tuple, list)) or not all(is_int(s) and s >= 0 for s in schedule) \
-                or any(a >= b for a, b in zip(schedule, schedule[1:])):
-            raise ConfigError(f"meta_schedule must be increasing meta-steps >= 0 (beta_t halves at each), "
-                              f"got {self.meta_schedule}")
+        if (
+            not isinstance(schedule, (tuple, list))
+            or not all(is_int(s) and s >= 0 for s in schedule)
+            or any(a >= b for a, b in zip(schedule, schedule[1:]))
+        ):
+            raise ConfigError(
+                f"meta_schedule must be increasing meta-steps >= 0 (beta_t halves at each), got {self.meta_schedule}"
+            )
         if self.posterior_init not in ("prior", "independent"):
             raise ConfigError(f"posterior_init must be 'prior' or 'independent', got {self.posterior_init!r}")
         for name in ("x_star_s", "x_star_d"):
@@ -134,8 +139,15 @@ def check_int(name: str, value, low: int, why: str) -> None:
         raise ConfigError(f"{name} must be >= {low} ({why}), got {value!r}")
 
 
-def check_number(name: str, value, low: float | None = None, high: float | None = None, why: str = "",
-                 low_open: bool = False, high_open: bool = False) -> None:
+def check_number(
+    name: str,
+    value,
+    low: float | None = None,
+    high: float | None = None,
+    why: str = "",
+    low_open: bool = False,
+    high_open: bool = False,
+) -> None:
     """Raise :class:`ConfigError` unless ``value`` is a finite number in the range from ``low``
     to ``high`` (either may be ``None``; ``*_open``: the end itself is excluded)."""
     from pbomac.errors import ConfigError
@@ -172,7 +184,7 @@ class TaskArrays(NamedTuple):
     reward: jax.Array
     next_obs: jax.Array
     done: jax.Array
-    size: jax.Array        # (n,) number of real rows per task
+    size: jax.Array  # (n,) number of real rows per task
     dgod: WindowMembers | None = None  # the DGOD sub-datasets per task (sampler "dgod")
 
 
@@ -195,8 +207,9 @@ def dgod_window(cfg: PBOMACConfig) -> int | None:
     return None if cfg.dgod_window < 0 else cfg.dgod_window
 
 
-def task_arrays(dataset: MultiTaskDataset, tasks, stats: ObsStats, terminal_at_timeout: bool,
-                dgod_k: int | None | bool = False) -> TaskArrays:
+def task_arrays(
+    dataset: MultiTaskDataset, tasks, stats: ObsStats, terminal_at_timeout: bool, dgod_k: int | None | bool = False
+) -> TaskArrays:
     """Stack tasks ``tasks`` (normalised by ``stats``) into padded device arrays; with ``dgod_k``
     (an int, or ``None`` for whole trajectories) also the DGOD sub-datasets for the sampler."""
     sizes = [len(dataset.tasks[k]) for k in tasks]
@@ -215,8 +228,11 @@ def task_arrays(dataset: MultiTaskDataset, tasks, stats: ObsStats, terminal_at_t
         fields["reward"].append(pad(t.reward))
         fields["done"].append(pad(t.done(terminal_at_timeout).astype(np.float32)))
     members = None if dgod_k is False else window_members(window_graph(dataset, dgod_k, tasks))
-    return TaskArrays(**{k: jnp.asarray(np.stack(v), jnp.float32) for k, v in fields.items()},
-                      size=jnp.asarray(sizes, jnp.int32), dgod=members)
+    return TaskArrays(
+        **{k: jnp.asarray(np.stack(v), jnp.float32) for k, v in fields.items()},
+        size=jnp.asarray(sizes, jnp.int32),
+        dgod=members,
+    )
 
 
 class AgentState(NamedTuple):
@@ -236,8 +252,7 @@ class AgentState(NamedTuple):
 
 
 def _optimizer(cfg: PBOMACConfig, updates_per_decay: int):
-    schedule = optax.exponential_decay(cfg.lr, transition_steps=updates_per_decay, decay_rate=0.1,
-                                       staircase=True)
+    schedule = optax.exponential_decay(cfg.lr, transition_steps=updates_per_decay, decay_rate=0.1, staircase=True)
     return optax.adam(schedule)
 
 
@@ -250,8 +265,7 @@ def _init_nets(key, cfg: PBOMACConfig, obs_dim: int, act_dim: int):
     ka, kc = jax.random.split(key)
     lv = (cfg.log_var_init_mean, cfg.log_var_init_std)
     actor = init_gaussian_mlp(ka, [obs_dim, *cfg.hidden, act_dim], *lv)
-    critic = jax.vmap(lambda k: init_gaussian_mlp(k, [obs_dim + act_dim, *cfg.hidden, 1], *lv))(
-        jax.random.split(kc, 2))
+    critic = jax.vmap(lambda k: init_gaussian_mlp(k, [obs_dim + act_dim, *cfg.hidden, 1], *lv))(jax.random.split(kc, 2))
     return actor, critic
 
 
@@ -263,11 +277,22 @@ def init_state(key, cfg: PBOMACConfig, n_tasks: int, obs_dim: int, act_dim: int)
         actor_post, critic_post = stack_tasks(actor_prior, n_tasks), stack_tasks(critic_prior, n_tasks)
     else:
         actor_post, critic_post = jax.vmap(lambda k: _init_nets(k, cfg, obs_dim, act_dim))(
-            jax.random.split(k_post, n_tasks))
+            jax.random.split(k_post, n_tasks)
+        )
     actor_opt = _optimizer(cfg, max(1, cfg.decay_step // cfg.policy_freq)).init((actor_post, actor_prior))
     critic_opt = _optimizer(cfg, cfg.decay_step).init((critic_post, critic_prior))
-    return AgentState(actor_prior, actor_post, actor_post.mean, critic_prior, critic_post, critic_post.mean,
-                      actor_opt, critic_opt, jnp.zeros((), jnp.int32), k_state)
+    return AgentState(
+        actor_prior,
+        actor_post,
+        actor_post.mean,
+        critic_prior,
+        critic_post,
+        critic_post.mean,
+        actor_opt,
+        critic_opt,
+        jnp.zeros((), jnp.int32),
+        k_state,
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -314,61 +339,104 @@ def sample_batch(data: TaskArrays, key, batch_size: int) -> TaskArrays:
     def take(x):
         return jnp.take_along_axis(x, idx.reshape(idx.shape + (1,) * (x.ndim - 2)), axis=1)
 
-    return data._replace(obs=take(data.obs), action=take(data.action), reward=take(data.reward),
-                         next_obs=take(data.next_obs), done=take(data.done), dgod=None)
+    return data._replace(
+        obs=take(data.obs),
+        action=take(data.action),
+        reward=take(data.reward),
+        next_obs=take(data.next_obs),
+        done=take(data.done),
+        dgod=None,
+    )
 
 
 class Coefs(NamedTuple):
     """Weights of the complexity terms for ``n`` tasks of ``m`` samples (``c = lambda_ratio``)."""
 
-    task: float          # X*(S) / (c n m)
-    meta: float          # X*(S)/(c n m) + X*(D)/n
-    log_term: float      # ln(2/delta)
+    task: float  # X*(S) / (c n m)
+    meta: float  # X*(S)/(c n m) + X*(D)/n
+    log_term: float  # ln(2/delta)
 
 
 def complexity_coefs(cfg: PBOMACConfig, n: int, m: int) -> Coefs:
     c = cfg.lambda_ratio
-    return Coefs(cfg.x_star_s / (c * n * m), meta_complexity_coef(n, m, cfg.x_star_s, cfg.x_star_d, c),
-                 math.log(2 / cfg.delta))
+    return Coefs(
+        cfg.x_star_s / (c * n * m), meta_complexity_coef(n, m, cfg.x_star_s, cfg.x_star_d, c), math.log(2 / cfg.delta)
+    )
 
 
 def _complexity(post: Gaussian, prior: Gaussian, cfg: PBOMACConfig, coefs: Coefs, beta, learn_prior: bool):
     ekl = jax.vmap(expected_kl_posterior_prior, in_axes=(0, 0, None, None, None))(
-        post.mean, post.log_var, prior.mean, prior.log_var, cfg.kappa_post)
+        post.mean, post.log_var, prior.mean, prior.log_var, cfg.kappa_post
+    )
     task_term = coefs.task * jnp.sum(ekl) if cfg.task_complexity else 0.0
     kl_hq = kl_hyper(prior.mean, prior.log_var, cfg.kappa_prior, cfg.kappa_post)
     meta_term = beta * coefs.meta * (kl_hq + coefs.log_term) if learn_prior and cfg.meta_complexity else 0.0
     return task_term, meta_term, jnp.sum(ekl), kl_hq
 
 
-def critic_objective(critic_post, critic_prior, actor_target, critic_target, batch: TaskArrays, key,
-                     beta, cfg: PBOMACConfig, coefs: Coefs, max_action: float, learn_prior: bool):
+def critic_objective(
+    critic_post,
+    critic_prior,
+    actor_target,
+    critic_target,
+    batch: TaskArrays,
+    key,
+    beta,
+    cfg: PBOMACConfig,
+    coefs: Coefs,
+    max_action: float,
+    learn_prior: bool,
+):
     """``J`` of the critic and its parts."""
     n = batch.obs.shape[0]
 
     def task_loss(post, a_targ, c_targ, obs, action, reward, next_obs, done, k):
         k_noise, k_q = jax.random.split(k)
         noise = cfg.policy_noise * max_action * jax.random.normal(k_noise, action.shape)
-        next_a = td3bc.target_action(actor_mean(a_targ, next_obs, max_action), noise, max_action,
-                                     cfg.noise_clip * max_action)
+        next_a = td3bc.target_action(
+            actor_mean(a_targ, next_obs, max_action), noise, max_action, cfg.noise_clip * max_action
+        )
         nq = twin_q_mean(c_targ, next_obs, next_a)
         y = td3bc.td_target(reward, done, nq[0], nq[1], cfg.gamma)
         q = twin_q(post, obs, action, k_q)
         return td3bc.critic_loss(q[0], q[1], y), jnp.mean(q[0])
 
-    losses, q_means = jax.vmap(task_loss)(critic_post, actor_target, critic_target, batch.obs, batch.action,
-                                          batch.reward, batch.next_obs, batch.done,
-                                          jax.random.split(key, n))
+    losses, q_means = jax.vmap(task_loss)(
+        critic_post,
+        actor_target,
+        critic_target,
+        batch.obs,
+        batch.action,
+        batch.reward,
+        batch.next_obs,
+        batch.done,
+        jax.random.split(key, n),
+    )
     task_term, meta_term, ekl, kl_hq = _complexity(critic_post, critic_prior, cfg, coefs, beta, learn_prior)
     loss = jnp.mean(losses)
     total = loss + task_term + meta_term
-    return total, {"critic_loss": loss, "critic_task_complexity": task_term,
-                   "critic_meta_complexity": meta_term, "critic_kl_tasks": ekl, "critic_kl_hyper": kl_hq,
-                   "q_mean": jnp.mean(q_means)}
+    return total, {
+        "critic_loss": loss,
+        "critic_task_complexity": task_term,
+        "critic_meta_complexity": meta_term,
+        "critic_kl_tasks": ekl,
+        "critic_kl_hyper": kl_hq,
+        "q_mean": jnp.mean(q_means),
+    }
 
 
-def actor_objective(actor_post, actor_prior, critic_post, batch: TaskArrays, key, beta, cfg: PBOMACConfig,
-                    coefs: Coefs, max_action: float, learn_prior: bool):
+def actor_objective(
+    actor_post,
+    actor_prior,
+    critic_post,
+    batch: TaskArrays,
+    key,
+    beta,
+    cfg: PBOMACConfig,
+    coefs: Coefs,
+    max_action: float,
+    learn_prior: bool,
+):
     """``J`` of the actor and its parts."""
     n = batch.obs.shape[0]
 
@@ -377,13 +445,20 @@ def actor_objective(actor_post, actor_prior, critic_post, batch: TaskArrays, key
         q = twin_q_mean(critic_mean, obs, pi)[0]
         return td3bc.actor_loss(pi, action, q, cfg.alpha), jnp.mean(jnp.square(pi - action))
 
-    losses, bc = jax.vmap(task_loss)(actor_post, jax.lax.stop_gradient(critic_post.mean), batch.obs,
-                                     batch.action, jax.random.split(key, n))
+    losses, bc = jax.vmap(task_loss)(
+        actor_post, jax.lax.stop_gradient(critic_post.mean), batch.obs, batch.action, jax.random.split(key, n)
+    )
     task_term, meta_term, ekl, kl_hq = _complexity(actor_post, actor_prior, cfg, coefs, beta, learn_prior)
     loss = jnp.mean(losses)
     total = loss + task_term + meta_term
-    return total, {"actor_loss": loss, "bc_mse": jnp.mean(bc), "actor_task_complexity": task_term,
-                   "actor_meta_complexity": meta_term, "actor_kl_tasks": ekl, "actor_kl_hyper": kl_hq}
+    return total, {
+        "actor_loss": loss,
+        "bc_mse": jnp.mean(bc),
+        "actor_task_complexity": task_term,
+        "actor_meta_complexity": meta_term,
+        "actor_kl_tasks": ekl,
+        "actor_kl_hyper": kl_hq,
+    }
 
 
 def meta_factor(step, schedule: tuple[int, ...]):
@@ -425,8 +500,18 @@ def make_step_fn(cfg: PBOMACConfig, n: int, m: int, max_action: float, learn_pri
         k_batch, k_loss = jax.random.split(key)
         batch = sample_batch(data, k_batch, cfg.batch_size)
         (_, metrics), grads = jax.value_and_grad(critic_objective, argnums=argnums, has_aux=True)(
-            critic_post, critic_prior, state.actor_target, state.critic_target, batch, k_loss,
-            beta, cfg, coefs, max_action, learn_prior)
+            critic_post,
+            critic_prior,
+            state.actor_target,
+            state.critic_target,
+            batch,
+            k_loss,
+            beta,
+            cfg,
+            coefs,
+            max_action,
+            learn_prior,
+        )
         params = (critic_post, critic_prior) if learn_prior else critic_post
         updates, critic_opt = critic_tx.update(grads, critic_opt, params)
         params = optax.apply_updates(params, updates)
@@ -440,18 +525,28 @@ def make_step_fn(cfg: PBOMACConfig, n: int, m: int, max_action: float, learn_pri
         (critic_post, critic_prior, critic_opt, batch), c_metrics = jax.lax.scan(
             lambda c, k: critic_step(c, k, state, data, beta),
             (state.critic_post, state.critic_prior, state.critic_opt, empty),
-            jax.random.split(k_critic, cfg.policy_freq))
+            jax.random.split(k_critic, cfg.policy_freq),
+        )
         c_metrics = jax.tree.map(lambda x: x[-1], c_metrics)
         (_, a_metrics), grads = jax.value_and_grad(actor_objective, argnums=argnums, has_aux=True)(
-            state.actor_post, state.actor_prior, critic_post, batch, k_actor, beta, cfg, coefs, max_action,
-            learn_prior)
+            state.actor_post, state.actor_prior, critic_post, batch, k_actor, beta, cfg, coefs, max_action, learn_prior
+        )
         params = (state.actor_post, state.actor_prior) if learn_prior else state.actor_post
         updates, actor_opt = actor_tx.update(grads, state.actor_opt, params)
         params = optax.apply_updates(params, updates)
         actor_post, actor_prior = params if learn_prior else (params, state.actor_prior)
-        new = AgentState(actor_prior, actor_post, _soft_update(state.actor_target, actor_post.mean, cfg.tau),
-                         critic_prior, critic_post, _soft_update(state.critic_target, critic_post.mean, cfg.tau),
-                         actor_opt, critic_opt, state.step + cfg.policy_freq, key)
+        new = AgentState(
+            actor_prior,
+            actor_post,
+            _soft_update(state.actor_target, actor_post.mean, cfg.tau),
+            critic_prior,
+            critic_post,
+            _soft_update(state.critic_target, critic_post.mean, cfg.tau),
+            actor_opt,
+            critic_opt,
+            state.step + cfg.policy_freq,
+            key,
+        )
         return new, {**c_metrics, **a_metrics, "beta": jnp.asarray(beta, jnp.float32)}
 
     return step_fn
@@ -465,8 +560,9 @@ def make_train_fn(cfg: PBOMACConfig, n: int, m: int, max_action: float, steps_pe
     step_fn = make_step_fn(cfg, n, m, max_action, learn_prior=True)
 
     def train(state: AgentState, data: TaskArrays):
-        state, metrics = jax.lax.scan(lambda s, _: step_fn(s, data), state, None,
-                                      length=steps_per_call // cfg.policy_freq)
+        state, metrics = jax.lax.scan(
+            lambda s, _: step_fn(s, data), state, None, length=steps_per_call // cfg.policy_freq
+        )
         return state, jax.tree.map(jnp.mean, metrics)
 
     return _compiled(train)
@@ -477,8 +573,18 @@ def init_adapt_state(state: AgentState, cfg: PBOMACConfig, n_new: int, key) -> A
     actor_post, critic_post = stack_tasks(state.actor_prior, n_new), stack_tasks(state.critic_prior, n_new)
     actor_opt = _optimizer(cfg, max(1, cfg.decay_step // cfg.policy_freq)).init(actor_post)
     critic_opt = _optimizer(cfg, cfg.decay_step).init(critic_post)
-    return AgentState(state.actor_prior, actor_post, actor_post.mean, state.critic_prior, critic_post,
-                      critic_post.mean, actor_opt, critic_opt, jnp.zeros((), jnp.int32), key)
+    return AgentState(
+        state.actor_prior,
+        actor_post,
+        actor_post.mean,
+        state.critic_prior,
+        critic_post,
+        critic_post.mean,
+        actor_opt,
+        critic_opt,
+        jnp.zeros((), jnp.int32),
+        key,
+    )
 
 
 def make_adapt_fn(cfg: PBOMACConfig, n_new: int, m_new: int, max_action: float):
@@ -508,7 +614,8 @@ def make_bound_adapt_fn(cfg: PBOMACConfig, n_new: int, max_action: float, eps: f
 
     def total(post, prior, batch, key):
         values, _, _ = jax.vmap(certified.bound_objective, in_axes=(0, None, 0, 0, 0, 0, 0, None, None))(
-            post, prior, batch.obs, batch.action, jax.random.split(key, n_new), units, consts, max_action, eps)
+            post, prior, batch.obs, batch.action, jax.random.split(key, n_new), units, consts, max_action, eps
+        )
         return jnp.sum(values)
 
     def adapt(state: AgentState, data: TaskArrays, key):
@@ -522,8 +629,9 @@ def make_bound_adapt_fn(cfg: PBOMACConfig, n_new: int, max_action: float, eps: f
             updates, opt = tx.update(grads, opt, post)
             return (optax.apply_updates(post, updates), opt), None
 
-        (post, opt), _ = jax.lax.scan(step, (new.actor_post, tx.init(new.actor_post)),
-                                      jax.random.split(key, cfg.snap_iter_nums))
+        (post, opt), _ = jax.lax.scan(
+            step, (new.actor_post, tx.init(new.actor_post)), jax.random.split(key, cfg.snap_iter_nums)
+        )
         return new._replace(actor_post=post, actor_target=post.mean, actor_opt=opt)
 
     return _compiled(adapt)
@@ -566,7 +674,17 @@ def make_surrogate_fn(cfg: PBOMACConfig, max_action: float, mc_samples: int = 4)
             loss = jnp.mean(jax.vmap(one)(jax.random.split(k, mc_samples)), axis=0)
             return jnp.sum(loss * m) / jnp.sum(m)
 
-        return jax.vmap(task)(state.critic_post, state.actor_target, state.critic_target, data.obs, data.action,
-                              data.reward, data.next_obs, data.done, mask, jax.random.split(key, n))
+        return jax.vmap(task)(
+            state.critic_post,
+            state.actor_target,
+            state.critic_target,
+            data.obs,
+            data.action,
+            data.reward,
+            data.next_obs,
+            data.done,
+            mask,
+            jax.random.split(key, n),
+        )
 
     return surrogate

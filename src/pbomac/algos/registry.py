@@ -19,46 +19,67 @@ class AlgoSpec:
     """An algorithm id, the learner that trains it, and the PBOMAC switches it sets."""
 
     id: str
-    learner: str                 # "pbomac", "focal" or "multitask" (see pbomac.running.learners)
-    summary: str                 # one line for ``pbomac algos``
-    isolates: str                # what comparing it with PBOMAC shows
+    learner: str  # "pbomac", "focal" or "multitask" (see pbomac.running.learners)
+    summary: str  # one line for ``pbomac algos``
+    isolates: str  # what comparing it with PBOMAC shows
     pbomac_overrides: dict = field(default_factory=dict)
-    finetune: bool = False       # multitask learner: fine-tune on each test task at meta-test
+    finetune: bool = False  # multitask learner: fine-tune on each test task at meta-test
 
 
-ALGORITHMS: dict[str, AlgoSpec] = {spec.id: spec for spec in (
-    AlgoSpec("pbomac", "pbomac",
-             "PBOMAC: prior and per-task Gaussian posteriors trained on the Theorem 1 bound",
-             "the full method"),
-    AlgoSpec("pbomac-no-task-kl", "pbomac",
-             "PBOMAC without the task-complexity term E KL(Q_i||P)/(n m), in training and adaptation",
-             "the posterior-to-prior coupling: without it the prior learns nothing from the tasks, so "
-             "meta-test adapts an untrained prior (transfer through the learned prior)",
-             {"task_complexity": False}),
-    AlgoSpec("pbomac-no-meta-kl", "pbomac",
-             "PBOMAC without the meta-complexity term beta_t (...)(KL(HQ||HP) + ln 2/delta)",
-             "the hyper-prior regularisation of the prior (small gradients at kappa_p = 2000; "
-             "the bound still reports the term)",
-             {"meta_complexity": False}),
-    AlgoSpec("pbomac-no-bound", "pbomac",
-             "PBOMAC with both complexity terms off: independent Gaussian TD3+BC per task",
-             "the whole PAC-Bayes objective (what remains is per-task Bayesian TD3+BC and an "
-             "untrained prior)",
-             {"task_complexity": False, "meta_complexity": False}),
-    AlgoSpec("mt-td3bc", "multitask",
-             "multi-task TD3+BC: one deterministic policy trained on all training tasks, no adaptation",
-             "meta-learning itself: one policy for all tasks, task identity only through the per-task "
-             "observation normalisation"),
-    AlgoSpec("pretrain-finetune", "multitask",
-             "multi-task TD3+BC pre-trained on all tasks, fine-tuned on each test task's data for "
-             "snap_iter_nums steps",
-             "the PAC-Bayes prior against plain pre-training as the starting point of the same "
-             "adaptation budget",
-             finetune=True),
-    AlgoSpec("focal", "focal",
-             "FOCAL (Li et al. 2021): distance-metric context encoder + latent-conditioned TD3+BC",
-             "task inference from context (a metric-learned latent) against PBOMAC's per-task posteriors"),
-)}
+ALGORITHMS: dict[str, AlgoSpec] = {
+    spec.id: spec
+    for spec in (
+        AlgoSpec(
+            "pbomac",
+            "pbomac",
+            "PBOMAC: prior and per-task Gaussian posteriors trained on the Theorem 1 bound",
+            "the full method",
+        ),
+        AlgoSpec(
+            "pbomac-no-task-kl",
+            "pbomac",
+            "PBOMAC without the task-complexity term E KL(Q_i||P)/(n m), in training and adaptation",
+            "the posterior-to-prior coupling: without it the prior learns nothing from the tasks, so "
+            "meta-test adapts an untrained prior (transfer through the learned prior)",
+            {"task_complexity": False},
+        ),
+        AlgoSpec(
+            "pbomac-no-meta-kl",
+            "pbomac",
+            "PBOMAC without the meta-complexity term beta_t (...)(KL(HQ||HP) + ln 2/delta)",
+            "the hyper-prior regularisation of the prior (small gradients at kappa_p = 2000; "
+            "the bound still reports the term)",
+            {"meta_complexity": False},
+        ),
+        AlgoSpec(
+            "pbomac-no-bound",
+            "pbomac",
+            "PBOMAC with both complexity terms off: independent Gaussian TD3+BC per task",
+            "the whole PAC-Bayes objective (what remains is per-task Bayesian TD3+BC and an untrained prior)",
+            {"task_complexity": False, "meta_complexity": False},
+        ),
+        AlgoSpec(
+            "mt-td3bc",
+            "multitask",
+            "multi-task TD3+BC: one deterministic policy trained on all training tasks, no adaptation",
+            "meta-learning itself: one policy for all tasks, task identity only through the per-task "
+            "observation normalisation",
+        ),
+        AlgoSpec(
+            "pretrain-finetune",
+            "multitask",
+            "multi-task TD3+BC pre-trained on all tasks, fine-tuned on each test task's data for snap_iter_nums steps",
+            "the PAC-Bayes prior against plain pre-training as the starting point of the same adaptation budget",
+            finetune=True,
+        ),
+        AlgoSpec(
+            "focal",
+            "focal",
+            "FOCAL (Li et al. 2021): distance-metric context encoder + latent-conditioned TD3+BC",
+            "task inference from context (a metric-learned latent) against PBOMAC's per-task posteriors",
+        ),
+    )
+}
 
 
 def get_algo(algo_id: str) -> AlgoSpec:

@@ -43,34 +43,38 @@ class SACConfig:
     """SAC hyper-parameters (the paper's defaults)."""
 
     hidden: tuple[int, ...] = (256, 256)  # hidden-layer widths of the actor and of each critic
-    lr: float = 3e-4                      # Adam learning rate of actor, critics and temperature
-    gamma: float = 0.99                   # discount γ
-    tau: float = 0.005                    # soft target-update rate τ
-    batch_size: int = 256                 # transitions per gradient step, per task
-    init_temperature: float = 1.0         # α at initialisation
-    target_entropy: float | None = None   # H̄; None means -act_dim
-    updates_per_step: float = 1.0         # gradient steps per environment step (per task)
-    updates_per_call: int = 20            # gradient steps per compiled update call (lax.scan length)
-    buffer_size: int = 1_000_000          # replay capacity per task (oldest transitions overwritten)
+    lr: float = 3e-4  # Adam learning rate of actor, critics and temperature
+    gamma: float = 0.99  # discount γ
+    tau: float = 0.005  # soft target-update rate τ
+    batch_size: int = 256  # transitions per gradient step, per task
+    init_temperature: float = 1.0  # α at initialisation
+    target_entropy: float | None = None  # H̄; None means -act_dim
+    updates_per_step: float = 1.0  # gradient steps per environment step (per task)
+    updates_per_call: int = 20  # gradient steps per compiled update call (lax.scan length)
+    buffer_size: int = 1_000_000  # replay capacity per task (oldest transitions overwritten)
 
     def __post_init__(self):
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
 
 
-@partial(jax.tree_util.register_dataclass,
-         data_fields=["params", "target_critic", "opt_state", "step"], meta_fields=["config"])
+@partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["params", "target_critic", "opt_state", "step"],
+    meta_fields=["config"],
+)
 @dataclass(frozen=True)
 class SACState:
     """All tasks' agents; every array leaf has a leading task axis."""
 
-    params: dict           # {"actor": MLP, "critic": twin MLPs (axis 1 of size 2), "log_alpha": scalar}
-    target_critic: Any     # target copy of params["critic"]
-    opt_state: dict        # Adam states, keyed like params
-    step: jax.Array        # gradient steps done, shape (n_tasks,)
+    params: dict  # {"actor": MLP, "critic": twin MLPs (axis 1 of size 2), "log_alpha": scalar}
+    target_critic: Any  # target copy of params["critic"]
+    opt_state: dict  # Adam states, keyed like params
+    step: jax.Array  # gradient steps done, shape (n_tasks,)
     config: SACConfig = field(default_factory=SACConfig)  # static (part of the tree structure)
 
 
 # --- networks ----------------------------------------------------------------------------------
+
 
 def _mlp_init(key, sizes):
     """Dense layers with PyTorch's default init: ``W, b ~ U(±1/sqrt(fan_in))``.
@@ -80,7 +84,7 @@ def _mlp_init(key, sizes):
     u = jax.random.uniform(key, (sum((n_in + 1) * n_out for n_in, n_out in dims),), minval=-1.0, maxval=1.0)
     layers, start = [], 0
     for n_in, n_out in dims:
-        block = u[start:start + (n_in + 1) * n_out].reshape(n_in + 1, n_out) / math.sqrt(n_in)
+        block = u[start : start + (n_in + 1) * n_out].reshape(n_in + 1, n_out) / math.sqrt(n_in)
         layers.append({"w": block[:n_in], "b": block[n_in]})
         start += (n_in + 1) * n_out
     return layers
@@ -110,27 +114,29 @@ def _sample(actor, obs, key):
     u = mu + jnp.exp(log_std) * eps
     # log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), stable for large |u|
     log_det = 2.0 * (math.log(2.0) - u - jax.nn.softplus(-2.0 * u))
-    logp = jnp.sum(-0.5 * eps ** 2 - log_std - 0.5 * math.log(2.0 * math.pi) - log_det, axis=-1)
+    logp = jnp.sum(-0.5 * eps**2 - log_std - 0.5 * math.log(2.0 * math.pi) - log_det, axis=-1)
     return jnp.tanh(u), logp
 
 
 # --- init, update, act -------------------------------------------------------------------------
 
+
 def _init_task(key, obs_dim, act_dim, config):
     k_actor, k_critic = jax.random.split(key)
     actor = _mlp_init(k_actor, (obs_dim, *config.hidden, 2 * act_dim))
-    critic = jax.vmap(lambda k: _mlp_init(k, (obs_dim + act_dim, *config.hidden, 1)))(
-        jax.random.split(k_critic, 2))
-    params = {"actor": actor, "critic": critic,
-              "log_alpha": jnp.asarray(math.log(config.init_temperature), jnp.float32)}
+    critic = jax.vmap(lambda k: _mlp_init(k, (obs_dim + act_dim, *config.hidden, 1)))(jax.random.split(k_critic, 2))
+    params = {
+        "actor": actor,
+        "critic": critic,
+        "log_alpha": jnp.asarray(math.log(config.init_temperature), jnp.float32),
+    }
     opt = optax.adam(config.lr)
     opt_state = {name: opt.init(p) for name, p in params.items()}
     return SACState(params, critic, opt_state, jnp.zeros((), jnp.int32), config)
 
 
 @partial(jax.jit, static_argnums=(1, 2, 3, 4))
-def init(key: jax.Array, n_tasks: int, obs_dim: int, act_dim: int,
-         config: SACConfig = SACConfig()) -> SACState:
+def init(key: jax.Array, n_tasks: int, obs_dim: int, act_dim: int, config: SACConfig = SACConfig()) -> SACState:
     """Independently initialised agents for ``n_tasks`` tasks, stacked along a leading axis."""
     return jax.vmap(lambda k: _init_task(k, obs_dim, act_dim, config))(jax.random.split(key, n_tasks))
 
@@ -173,11 +179,21 @@ def _gradient_step(state: SACState, batch: dict, key: jax.Array):
     log_alpha, opt_alpha = _apply(opt, grads, state.opt_state["log_alpha"], p["log_alpha"])
 
     target = jax.tree.map(lambda t, c: (1.0 - cfg.tau) * t + cfg.tau * c, state.target_critic, critic)
-    new_state = SACState({"actor": actor, "critic": critic, "log_alpha": log_alpha}, target,
-                         {"actor": opt_actor, "critic": opt_critic, "log_alpha": opt_alpha},
-                         state.step + 1, cfg)
-    metrics = {"critic_loss": loss_q, "actor_loss": loss_pi, "alpha_loss": loss_alpha,
-               "alpha": alpha, "entropy": -jnp.mean(logp), "q": jnp.mean(q)}
+    new_state = SACState(
+        {"actor": actor, "critic": critic, "log_alpha": log_alpha},
+        target,
+        {"actor": opt_actor, "critic": opt_critic, "log_alpha": opt_alpha},
+        state.step + 1,
+        cfg,
+    )
+    metrics = {
+        "critic_loss": loss_q,
+        "actor_loss": loss_pi,
+        "alpha_loss": loss_alpha,
+        "alpha": alpha,
+        "entropy": -jnp.mean(logp),
+        "q": jnp.mean(q),
+    }
     return new_state, metrics
 
 

@@ -105,9 +105,13 @@ def log_xi(m: int) -> float:
     m = int(m)
     k = np.arange(m + 1, dtype=np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
-        log_terms = (gammaln(m + 1) - gammaln(k + 1) - gammaln(m - k + 1)
-                     + np.where(k > 0, k * np.log(k / m), 0.0)
-                     + np.where(k < m, (m - k) * np.log1p(-k / m), 0.0))
+        log_terms = (
+            gammaln(m + 1)
+            - gammaln(k + 1)
+            - gammaln(m - k + 1)
+            + np.where(k > 0, k * np.log(k / m), 0.0)
+            + np.where(k < m, (m - k) * np.log1p(-k / m), 0.0)
+        )
     top = log_terms.max()
     return float(top + np.log(np.exp(log_terms - top).sum()))
 

@@ -24,8 +24,7 @@ def kl_hyper(prior_mean, prior_log_var, kappa_p: float, kappa_q: float):
     the KL between isotropic Gaussians ``N(theta_P_bar, kappa_q^2 I)`` and ``N(0, kappa_p^2 I)``."""
     sq = _tree_sum(jnp.square, prior_mean) + _tree_sum(jnp.square, prior_log_var)
     dim = sum(leaf.size for leaf in jax.tree.leaves(prior_mean)) * 2
-    return ((sq + dim * kappa_q**2) / (2 * kappa_p**2)
-            + dim * math.log(kappa_p / kappa_q) - dim / 2)
+    return (sq + dim * kappa_q**2) / (2 * kappa_p**2) + dim * math.log(kappa_p / kappa_q) - dim / 2
 
 
 def expected_kl_posterior_prior(post_mean, post_log_var, prior_mean, prior_log_var, kappa_q: float):
@@ -34,21 +33,33 @@ def expected_kl_posterior_prior(post_mean, post_log_var, prior_mean, prior_log_v
     exact: ``mu_P ~ N(mubar_P, kappa_q^2)`` and ``l_P ~ N(lbar_P, kappa_q^2)`` independently."""
 
     def term(mu_i, l_i, mu_p, l_p):
-        return 0.5 * (l_p - l_i - 1.0 + (jnp.exp(l_i) + jnp.square(mu_i - mu_p) + kappa_q**2)
-                      * jnp.exp(-l_p + kappa_q**2 / 2))
+        return 0.5 * (
+            l_p - l_i - 1.0 + (jnp.exp(l_i) + jnp.square(mu_i - mu_p) + kappa_q**2) * jnp.exp(-l_p + kappa_q**2 / 2)
+        )
 
     return _tree_sum(term, post_mean, post_log_var, prior_mean, prior_log_var)
 
 
-def meta_complexity_coef(n: int, m: int, x_star_s: float = 1.0, x_star_d: float = 1.0,
-                         lambda_ratio: float = 1.0) -> float:
+def meta_complexity_coef(
+    n: int, m: int, x_star_s: float = 1.0, x_star_d: float = 1.0, lambda_ratio: float = 1.0
+) -> float:
     """The weight of ``KL(HQ||HP) + ln(2/delta)`` in the objective: ``X*(S)/(c n m) + X*(D)/n``
     (``c = lambda_ratio``, 1 in the paper)."""
     return x_star_s / (lambda_ratio * n * m) + x_star_d / n
 
 
-def theorem1(empirical_loss, kl_hq_hp, sum_expected_kl, n: int, m: int, delta: float,
-             loss_range: float, x_star_s: float = 1.0, x_star_d: float = 1.0, lambda_ratio: float = 1.0) -> dict:
+def theorem1(
+    empirical_loss,
+    kl_hq_hp,
+    sum_expected_kl,
+    n: int,
+    m: int,
+    delta: float,
+    loss_range: float,
+    x_star_s: float = 1.0,
+    x_star_d: float = 1.0,
+    lambda_ratio: float = 1.0,
+) -> dict:
     """Theorem 1 of Sun et al. (2023), every term by name::
 
         L(HQ, tau) <= Lhat + X*(D) (KL(HQ||HP) + ln(2/delta)) / n
@@ -90,21 +101,34 @@ def lambda_grid(count: int, weight: float, grid_size: int) -> list[float]:
     return [count / weight * 2.0 ** (g - grid_size // 2) for g in range(grid_size)]
 
 
-def tightened_theorem1(empirical_loss, kl_hq_hp, sum_expected_kl, n: int, m: int, delta: float,
-                       loss_range: float, x_star_s: float = 1.0, x_star_d: float = 1.0,
-                       grid_size: int = 32) -> dict:
+def tightened_theorem1(
+    empirical_loss,
+    kl_hq_hp,
+    sum_expected_kl,
+    n: int,
+    m: int,
+    delta: float,
+    loss_range: float,
+    x_star_s: float = 1.0,
+    x_star_d: float = 1.0,
+    grid_size: int = 32,
+) -> dict:
     """Theorem 1 with ``lambda`` chosen per level from a grid of ``G = grid_size`` values
     (:func:`lambda_grid`); the union bound over the ``2G`` events replaces ``ln(2/delta)`` by
     ``ln(2G/delta)``. Returns the terms, the chosen ``lambda`` per level and ``value``."""
     if grid_size < 1:
         raise ValueError(f"grid_size must be >= 1, got {grid_size}")
     log_term = math.log(2 * grid_size / delta)
-    levels = {"task_complexity": (kl_hq_hp + log_term, x_star_d, n),
-              "sample_complexity": (kl_hq_hp + sum_expected_kl + log_term, x_star_s, n * m)}
+    levels = {
+        "task_complexity": (kl_hq_hp + log_term, x_star_d, n),
+        "sample_complexity": (kl_hq_hp + sum_expected_kl + log_term, x_star_s, n * m),
+    }
     terms, lambdas = {"empirical": float(empirical_loss)}, {}
     for name, (kl_log, weight, count) in levels.items():
-        values = [(linear_level_term(kl_log, weight, count, loss_range, lam), lam)
-                  for lam in lambda_grid(count, weight, grid_size)]
+        values = [
+            (linear_level_term(kl_log, weight, count, loss_range, lam), lam)
+            for lam in lambda_grid(count, weight, grid_size)
+        ]
         terms[name], lambdas[name] = min(values)
     terms["value"] = sum(terms.values())
     return {"terms": terms, "lambda": lambdas, "grid_size": grid_size, "log_term": log_term}

@@ -2,8 +2,7 @@
 
 from pathlib import Path
 
-from pbomac.data.dataset import (FIELDS, FORMAT_VERSION, MultiTaskDataset, TaskData, load_dataset,
-                                 save_dataset)
+from pbomac.data.dataset import FIELDS, FORMAT_VERSION, MultiTaskDataset, TaskData, load_dataset, save_dataset
 from pbomac.data.official import is_official_layout, load_official, official_task_ids
 from pbomac.errors import ConfigError, DatasetError
 
@@ -31,7 +30,7 @@ def load_any(path, family, obs_dim=None, act_dim=None, partial: bool = False) ->
     if is_minari_ref(path):
         from pbomac.data.minari_io import load_minari
 
-        dataset = load_minari(path[len(MINARI_PREFIX):], obs_dim, act_dim, env=family.id)
+        dataset = load_minari(path[len(MINARI_PREFIX) :], obs_dim, act_dim, env=family.id)
         wanted = family.all_tasks
         if partial:
             wanted = _present(path, [k for k in sorted(dataset.tasks) if k in set(wanted)], family)
@@ -47,8 +46,9 @@ def load_any(path, family, obs_dim=None, act_dim=None, partial: bool = False) ->
         return load_official(path, family.id, wanted, family.horizon, obs_dim, act_dim, task_params=params)
     file = path / DATASET_FILE if path.is_dir() else path
     if path.is_dir() and not file.exists():
-        raise DatasetError(f"{path}: neither a pbomac dataset folder ({DATASET_FILE}) nor the authors' "
-                           f"layout (goal_idx<k>/ folders)")
+        raise DatasetError(
+            f"{path}: neither a pbomac dataset folder ({DATASET_FILE}) nor the authors' layout (goal_idx<k>/ folders)"
+        )
     dataset = load_dataset(file, obs_dim, act_dim, env=family.id)
     if partial:
         wanted = _present(file, [k for k in sorted(dataset.tasks) if k in set(wanted)], family)
@@ -62,15 +62,16 @@ def load_every_task(path, env: str | None = None, n_tasks: int | None = None) ->
     if is_minari_ref(path):
         from pbomac.data.minari_io import load_minari
 
-        return load_minari(path[len(MINARI_PREFIX):], env=env)
+        return load_minari(path[len(MINARI_PREFIX) :], env=env)
     p = Path(path)
     if not p.exists():
         raise DatasetError(f"{p}: no such data folder or file")
     if not is_official_layout(p):
         file = p / DATASET_FILE if p.is_dir() else p
         if p.is_dir() and not file.exists():
-            raise DatasetError(f"{p}: neither a pbomac dataset folder ({DATASET_FILE}) nor the authors' "
-                               f"layout (goal_idx<k>/ folders)")
+            raise DatasetError(
+                f"{p}: neither a pbomac dataset folder ({DATASET_FILE}) nor the authors' layout (goal_idx<k>/ folders)"
+            )
         return load_dataset(file, env=env)
     if env is None:
         raise ConfigError(f"{p}: the authors' layout does not name its benchmark: give --env")
@@ -85,6 +86,20 @@ def _present(path, tasks, family):
     return tuple(tasks)
 
 
-__all__ = ["FIELDS", "FORMAT_VERSION", "MultiTaskDataset", "TaskData", "load_dataset", "save_dataset",
-           "load_official", "is_official_layout", "load_any", "load_every_task", "is_minari_ref", "resolve_data_ref",
-           "MINARI_PREFIX", "DATASET_FILE", "DatasetError"]
+__all__ = [
+    "FIELDS",
+    "FORMAT_VERSION",
+    "MultiTaskDataset",
+    "TaskData",
+    "load_dataset",
+    "save_dataset",
+    "load_official",
+    "is_official_layout",
+    "load_any",
+    "load_every_task",
+    "is_minari_ref",
+    "resolve_data_ref",
+    "MINARI_PREFIX",
+    "DATASET_FILE",
+    "DatasetError",
+]

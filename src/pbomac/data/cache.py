@@ -20,14 +20,19 @@ from pathlib import Path
 
 from pbomac.errors import ConfigError, DatasetError
 
-OFFICIAL_FOLDERS = {"point-robot-wind": "point_robot_wind_norm", "cheetah-vel": "cheetah_vel_new_norm",
-                    "cheetah-dir": "cheetah_dir_new_norm", "ant-dir": "ant_dir_norm"}
+OFFICIAL_FOLDERS = {
+    "point-robot-wind": "point_robot_wind_norm",
+    "cheetah-vel": "cheetah_vel_new_norm",
+    "cheetah-dir": "cheetah_dir_new_norm",
+    "ant-dir": "ant_dir_norm",
+}
 AUTO_COLLECT = ("point-robot-wind",)
 
 
 def cache_dir() -> Path:
     base = os.environ.get("PBOMAC_CACHE") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "pbomac")
+        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "pbomac"
+    )
     return Path(base)
 
 
@@ -45,8 +50,10 @@ def default_dataset(env: str, progress: bool = True, log=print) -> str:
     if official and env in OFFICIAL_FOLDERS and (Path(official) / OFFICIAL_FOLDERS[env]).is_dir():
         return str(Path(official) / OFFICIAL_FOLDERS[env])
     if env not in AUTO_COLLECT:
-        raise ConfigError(f"no default dataset for {env}: run `pbomac collect --env {env} --out {cached}`, "
-                          f"set PBOMAC_OFFICIAL_DATA to the authors' data folder, or name the data explicitly")
+        raise ConfigError(
+            f"no default dataset for {env}: run `pbomac collect --env {env} --out {cached}`, "
+            f"set PBOMAC_OFFICIAL_DATA to the authors' data folder, or name the data explicitly"
+        )
     from pbomac.data.collect import collect
     from pbomac.envs import get_family
 
@@ -77,10 +84,17 @@ def point_robot_cache_name(family) -> str | None:
 
     default = PointRobotWindFamily()
     if (family.n_tasks, family.n_wind_draws, float(family.action_scale), family.horizon) == (
-            default.n_tasks, default.n_wind_draws, float(default.action_scale), default.horizon):
+        default.n_tasks,
+        default.n_wind_draws,
+        float(default.action_scale),
+        default.horizon,
+    ):
         return None
-    usual = {"n_wind_draws": max(default.n_wind_draws, family.n_tasks),
-             "action_scale": float(default.action_scale), "horizon": default.horizon}
+    usual = {
+        "n_wind_draws": max(default.n_wind_draws, family.n_tasks),
+        "action_scale": float(default.action_scale),
+        "horizon": default.horizon,
+    }
     parts = [f"{family.id}-{family.n_tasks}"]
     for name, value in usual.items():
         mine = float(getattr(family, name)) if name == "action_scale" else int(getattr(family, name))
@@ -96,8 +110,10 @@ def _cached_metadata(path: Path) -> dict:
         with np.load(path, allow_pickle=False) as npz:  # reads the metadata entry only
             return json.loads(str(npz["metadata"]))
     except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError, json.JSONDecodeError) as exc:
-        raise DatasetError(f"{path}: unreadable cached dataset ({type(exc).__name__}: {exc}); delete its folder "
-                           f"to re-collect it, or name the data explicitly") from None
+        raise DatasetError(
+            f"{path}: unreadable cached dataset ({type(exc).__name__}: {exc}); delete its folder "
+            f"to re-collect it, or name the data explicitly"
+        ) from None
 
 
 def _mismatch(meta: dict, family) -> str | None:
@@ -149,9 +165,11 @@ def default_dataset_for(env: str, env_options: dict, progress: bool = True, log=
         from pbomac.data.scripted_point import EXPERT_NAME
 
         if (meta.get("extra") or {}).get("behaviour_policy") != EXPERT_NAME:
-            raise DatasetError(f"{path}: cached data do not match the {family.n_tasks}-task {env} family ({why}) "
-                               f"and were not written by the scripted expert; delete the folder or name the data "
-                               f"explicitly")
+            raise DatasetError(
+                f"{path}: cached data do not match the {family.n_tasks}-task {env} family ({why}) "
+                f"and were not written by the scripted expert; delete the folder or name the data "
+                f"explicitly"
+            )
         log(f"re-collecting the {env} scripted-expert data in {folder}: the cached data do not match ({why})")
     else:
         log(f"collecting the {family.n_tasks}-task {env} scripted-expert data into {folder}")

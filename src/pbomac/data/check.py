@@ -41,8 +41,12 @@ SUPPORTED = ("point-robot-wind", "cheetah-vel", "cheetah-dir", "ant-dir")
 DEFAULT_TRANSITIONS = 2000
 # dims of the observation that are arbitrary global positions after setting the state
 GLOBAL_DIMS = {"cheetah-vel": (17,), "cheetah-dir": (17,)}
-PARAM_NAME = {"point-robot-wind": "wind", "cheetah-vel": "goal_velocity", "cheetah-dir": "direction",
-              "ant-dir": "heading"}
+PARAM_NAME = {
+    "point-robot-wind": "wind",
+    "cheetah-vel": "goal_velocity",
+    "cheetah-dir": "direction",
+    "ant-dir": "heading",
+}
 
 
 @dataclass(frozen=True)
@@ -187,10 +191,11 @@ def recover_goal_velocity(velocity: np.ndarray, speed_error: np.ndarray) -> floa
 
     lo, hi = min(v.min(), 0.0) - 1.0, max(v.max(), 3.0) + 1.0
     grid = np.arange(lo, hi, 1e-3)
-    losses = np.concatenate([loss(grid[s:s + 512]) for s in range(0, len(grid), 512)])
+    losses = np.concatenate([loss(grid[s : s + 512]) for s in range(0, len(grid), 512)])
     g0 = grid[int(np.argmin(losses))]
-    res = minimize_scalar(lambda g: float(loss(g)[0]), bounds=(g0 - 2e-3, g0 + 2e-3), method="bounded",
-                          options={"xatol": 1e-7})
+    res = minimize_scalar(
+        lambda g: float(loss(g)[0]), bounds=(g0 - 2e-3, g0 + 2e-3), method="bounded", options={"xatol": 1e-7}
+    )
     return float(res.x if res.fun <= losses.min() else g0)
 
 
@@ -227,8 +232,9 @@ def recover_parameter(family: TaskFamily, data: TaskData, rows: np.ndarray, sim:
         return recover_direction(sim["velocity"], r + CHEETAH_CTRL * a2)
     if family.id == "ant-dir":
         return recover_heading(sim["velocity"], r - ANT_SURVIVE + ANT_CTRL * a2)
-    return recover_wind(data.obs[rows], data.action[rows], data.next_obs[rows],
-                        getattr(family, "action_scale", 1.0)).tolist()
+    return recover_wind(
+        data.obs[rows], data.action[rows], data.next_obs[rows], getattr(family, "action_scale", 1.0)
+    ).tolist()
 
 
 def parameter_error(env_id: str, recovered, expected) -> float:
@@ -241,8 +247,13 @@ def parameter_error(env_id: str, recovered, expected) -> float:
 # the check
 
 
-def check_task(family: TaskFamily, task: int, data: TaskData, limit: int | None = DEFAULT_TRANSITIONS,
-               tol: Tolerances | None = None) -> dict:
+def check_task(
+    family: TaskFamily,
+    task: int,
+    data: TaskData,
+    limit: int | None = DEFAULT_TRANSITIONS,
+    tol: Tolerances | None = None,
+) -> dict:
     """One row of the report: residuals, next-obs error, recovered vs expected parameter, verdict."""
     tol = tol or DEFAULT_TOLERANCES[family.id]
     rows = select_transitions(data, limit)
@@ -254,14 +265,20 @@ def check_task(family: TaskFamily, task: int, data: TaskData, limit: int | None 
     expected = family.task_params(task)[name]
     recovered = recover_parameter(family, data, rows, sim)
     perr = parameter_error(family.id, recovered, expected)
-    row = {"task": int(task), "transitions": int(len(rows)),
-           "trajectories": int(len(np.unique(data.traj_id[rows]))),
-           "reward_residual_median": float(np.median(residual)),
-           "reward_residual_p90": float(np.percentile(residual, 90)),
-           "reward_residual_max": float(residual.max()),
-           "next_obs_error_median": float(np.median(obs_err)),
-           "next_obs_error_p90": float(np.percentile(obs_err, 90)),
-           "parameter": name, "recovered": recovered, "expected": expected, "parameter_error": perr}
+    row = {
+        "task": int(task),
+        "transitions": int(len(rows)),
+        "trajectories": int(len(np.unique(data.traj_id[rows]))),
+        "reward_residual_median": float(np.median(residual)),
+        "reward_residual_p90": float(np.percentile(residual, 90)),
+        "reward_residual_max": float(residual.max()),
+        "next_obs_error_median": float(np.median(obs_err)),
+        "next_obs_error_p90": float(np.percentile(obs_err, 90)),
+        "parameter": name,
+        "recovered": recovered,
+        "expected": expected,
+        "parameter_error": perr,
+    }
     failures = []
     if not row["reward_residual_median"] <= tol.reward_median:
         failures.append(f"median reward residual {row['reward_residual_median']:.3g} > {tol.reward_median:g}")
@@ -274,8 +291,12 @@ def check_task(family: TaskFamily, task: int, data: TaskData, limit: int | None 
     return row
 
 
-def check_dataset(family: TaskFamily, dataset: MultiTaskDataset, limit: int | None = DEFAULT_TRANSITIONS,
-                  tol: Tolerances | None = None) -> dict:
+def check_dataset(
+    family: TaskFamily,
+    dataset: MultiTaskDataset,
+    limit: int | None = DEFAULT_TRANSITIONS,
+    tol: Tolerances | None = None,
+) -> dict:
     """Check every task of ``dataset``; the report (JSON-ready) with ``passed`` and a one-line ``reason``."""
     tol = tol or DEFAULT_TOLERANCES[family.id]
     rows = [check_task(family, k, dataset.tasks[k], limit, tol) for k in sorted(dataset.tasks)]
@@ -283,12 +304,20 @@ def check_dataset(family: TaskFamily, dataset: MultiTaskDataset, limit: int | No
     reason = ""
     if failed:
         first = failed[0]
-        reason = (f"{len(failed)} of {len(rows)} tasks above tolerance; task {first['task']}: "
-                  + "; ".join(first["failures"]))
-    return {"env": family.id, "data": dataset.source, "n_tasks": family.n_tasks,
-            "tasks_checked": [r["task"] for r in rows],
-            "transitions_per_task": limit, "tolerances": asdict(tol), "tasks": rows,
-            "passed": not failed, "reason": reason}
+        reason = f"{len(failed)} of {len(rows)} tasks above tolerance; task {first['task']}: " + "; ".join(
+            first["failures"]
+        )
+    return {
+        "env": family.id,
+        "data": dataset.source,
+        "n_tasks": family.n_tasks,
+        "tasks_checked": [r["task"] for r in rows],
+        "transitions_per_task": limit,
+        "tolerances": asdict(tol),
+        "tasks": rows,
+        "passed": not failed,
+        "reason": reason,
+    }
 
 
 def _fmt(value) -> str:
@@ -302,18 +331,26 @@ def format_table(report: dict) -> str:
     name = report["tasks"][0]["parameter"] if report["tasks"] else "parameter"
     value = 22 if name == "wind" else 8
     w_rec, w_exp = max(value, len(name) + 10), max(value, 8)
-    head = (f"{'task':>4} {'checked':>7} {'rew|res| med':>12} {'p90':>9} {'next-obs err':>12} "
-            f"{name + ' recovered':>{w_rec}} {'expected':>{w_exp}} {'error':>9}  result")
-    lines = [f"re-simulation check of {report['data']} against {report['env']} "
-             f"({len(report['tasks'])} of its {report['n_tasks']} tasks are in the data; next-obs error: "
-             f"median max-abs over non-global dims, not failed on)", head]
+    head = (
+        f"{'task':>4} {'checked':>7} {'rew|res| med':>12} {'p90':>9} {'next-obs err':>12} "
+        f"{name + ' recovered':>{w_rec}} {'expected':>{w_exp}} {'error':>9}  result"
+    )
+    lines = [
+        f"re-simulation check of {report['data']} against {report['env']} "
+        f"({len(report['tasks'])} of its {report['n_tasks']} tasks are in the data; next-obs error: "
+        f"median max-abs over non-global dims, not failed on)",
+        head,
+    ]
     for r in report["tasks"]:
-        lines.append(f"{r['task']:>4} {r['transitions']:>7} {r['reward_residual_median']:>12.2e} "
-                     f"{r['reward_residual_p90']:>9.2e} {r['next_obs_error_median']:>12.2e} "
-                     f"{_fmt(r['recovered']):>{w_rec}} {_fmt(r['expected']):>{w_exp}} "
-                     f"{r['parameter_error']:>9.2e}  {'pass' if r['passed'] else 'FAIL'}")
+        lines.append(
+            f"{r['task']:>4} {r['transitions']:>7} {r['reward_residual_median']:>12.2e} "
+            f"{r['reward_residual_p90']:>9.2e} {r['next_obs_error_median']:>12.2e} "
+            f"{_fmt(r['recovered']):>{w_rec}} {_fmt(r['expected']):>{w_exp}} "
+            f"{r['parameter_error']:>9.2e}  {'pass' if r['passed'] else 'FAIL'}"
+        )
     t = report["tolerances"]
-    lines.append(f"tolerances: median |res| <= {t['reward_median']:g}, p90 |res| <= {t['reward_p90']:g}, "
-                 f"{name} error <= {t['param']:g}; "
-                 + ("all tasks pass" if report["passed"] else report["reason"]))
+    lines.append(
+        f"tolerances: median |res| <= {t['reward_median']:g}, p90 |res| <= {t['reward_p90']:g}, "
+        f"{name} error <= {t['param']:g}; " + ("all tasks pass" if report["passed"] else report["reason"])
+    )
     return "\n".join(lines)

@@ -51,8 +51,11 @@ DEFAULT_BUDGETS: dict[str, dict] = {
     # Point-Robot-Wind (horizon 20): 250 episodes per task; small networks and α_0 = 0.1 (α moves
     # by about lr per Adam step, so from 1.0 it would need ~10^4 steps to reach its working range)
     # give experts near the authors' (stochastic return about -2.3) in about 2 minutes on 2 cores.
-    "point-robot-wind": {"env_steps": 5000, "warmup_steps": 400,
-                         "config": sac.SACConfig(hidden=(64, 64), init_temperature=0.1)},
+    "point-robot-wind": {
+        "env_steps": 5000,
+        "warmup_steps": 400,
+        "config": sac.SACConfig(hidden=(64, 64), init_temperature=0.1),
+    },
     "cheetah-dir": {"env_steps": 300_000, "warmup_steps": 5000, "config": sac.SACConfig(hidden=(128, 128))},
     "ant-dir": {"env_steps": 300_000, "warmup_steps": 5000, "config": sac.SACConfig(hidden=(128, 128))},
     "cheetah-vel": {"env_steps": 150_000, "warmup_steps": 5000, "config": sac.SACConfig(hidden=(64, 64))},
@@ -88,11 +91,15 @@ def default_budget(family) -> dict:
     if family.id in DEFAULT_BUDGETS:
         return dict(DEFAULT_BUDGETS[family.id])
     config = sac.SACConfig()
-    return {"env_steps": max(10_000, 500 * family.horizon),
-            "warmup_steps": max(config.batch_size, 10 * family.horizon), "config": config}
+    return {
+        "env_steps": max(10_000, 500 * family.horizon),
+        "warmup_steps": max(config.batch_size, 10 * family.horizon),
+        "config": config,
+    }
 
 
 # --- replay buffers ----------------------------------------------------------------------------
+
 
 class _Replay:
     """Per-task circular replay buffers as NumPy arrays of shape ``(T, capacity, ...)``.
@@ -125,6 +132,7 @@ class _Replay:
 
 
 # --- envs --------------------------------------------------------------------------------------
+
 
 @dataclasses.dataclass(frozen=True)
 class _Box:
@@ -168,13 +176,19 @@ def _step(venv, box: _Box, actions: np.ndarray):
     done = np.logical_or(terminated, truncated)
     next_obs = step_observations(obs, done, info)
     flat = lambda x: np.asarray(x, np.float32).reshape(n, box.obs_dim)
-    return flat(obs), flat(next_obs), env_actions.reshape(n, -1), np.asarray(reward, np.float64), \
-        np.asarray(terminated, bool), np.asarray(truncated, bool)
+    return (
+        flat(obs),
+        flat(next_obs),
+        env_actions.reshape(n, -1),
+        np.asarray(reward, np.float64),
+        np.asarray(terminated, bool),
+        np.asarray(truncated, bool),
+    )
 
 
 def _reset_seeds(seed: int, phase: int, offset: int, shape) -> np.ndarray:
     """Deterministic env-reset seeds for a phase (0 training, 1 recording) and a resume offset."""
-    return np.random.default_rng([seed, phase, offset]).integers(0, 2 ** 31 - 1, size=shape)
+    return np.random.default_rng([seed, phase, offset]).integers(0, 2**31 - 1, size=shape)
 
 
 def _reset(venv, box: _Box, seeds: np.ndarray) -> np.ndarray:
@@ -184,17 +198,27 @@ def _reset(venv, box: _Box, seeds: np.ndarray) -> np.ndarray:
 
 # --- checkpoints -------------------------------------------------------------------------------
 
+
 def _save_checkpoint(path, fingerprint, state, replay, iteration, credit, key, rng, elapsed):
-    meta = {"fingerprint": fingerprint, "iteration": iteration, "credit": credit, "ptr": replay.ptr,
-            "size": replay.size, "rng": rng.bit_generator.state, "elapsed": elapsed}
+    meta = {
+        "fingerprint": fingerprint,
+        "iteration": iteration,
+        "credit": credit,
+        "ptr": replay.ptr,
+        "size": replay.size,
+        "rng": rng.bit_generator.state,
+        "elapsed": elapsed,
+    }
     save_checkpoint(path, (state, replay.data, key), meta)
 
 
 def _load_checkpoint(path, fingerprint, template, replay):
     """Restore onto ``template`` (a fresh state) and ``replay``; return the loop variables."""
     if read_checkpoint_metadata(path).get("fingerprint") != fingerprint:
-        raise ConfigError(f"{path}: checkpoint of a collection with other arguments; call collect "
-                          f"with the same arguments, pass --force, or delete the checkpoint")
+        raise ConfigError(
+            f"{path}: checkpoint of a collection with other arguments; call collect "
+            f"with the same arguments, pass --force, or delete the checkpoint"
+        )
     (state, data, key), meta = load_checkpoint(path, (template, replay.data, jax.random.PRNGKey(0)))
     for k in replay.data:
         replay.data[k][...] = np.asarray(data[k])
@@ -206,21 +230,35 @@ def _load_checkpoint(path, fingerprint, template, replay):
 
 # --- recording ---------------------------------------------------------------------------------
 
+
 def episode_quotas(n_trajectories: int, copies: int) -> np.ndarray:
     """Episodes recorded by each copy of a task: ``n // E`` each, the first ``n % E`` copies one more
     (fixed quotas, so short episodes are not favoured)."""
     return np.array([n_trajectories // copies + (e < n_trajectories % copies) for e in range(copies)])
 
 
-def _record(family, tasks, copies, params, key, n_trajectories: int, seeds: np.ndarray,
-            asynchronous: bool = False, progress: bool = False) -> list[TaskData]:
+def _record(
+    family,
+    tasks,
+    copies,
+    params,
+    key,
+    n_trajectories: int,
+    seeds: np.ndarray,
+    asynchronous: bool = False,
+    progress: bool = False,
+) -> list[TaskData]:
     """``n_trajectories`` full episodes per task from the stochastic policies, in one vector env
     whose copy ``e`` of each task runs exactly ``episode_quotas(...)[e]`` episodes."""
     n_tasks = len(tasks)
     quota = np.tile(episode_quotas(n_trajectories, copies), n_tasks)
     venv = make_vector_env(family, tasks, copies, max_episodes=quota, asynchronous=asynchronous)
-    bar = tqdm(total=int(quota.sum()), disable=not progress, unit="episode",
-               desc=f"recording {family.id} ({n_tasks} tasks x {copies} envs)")
+    bar = tqdm(
+        total=int(quota.sum()),
+        disable=not progress,
+        unit="episode",
+        desc=f"recording {family.id} ({n_tasks} tasks x {copies} envs)",
+    )
     try:
         box = _Box.of(venv, family.id)
         n = venv.num_envs
@@ -232,12 +270,21 @@ def _record(family, tasks, copies, params, key, n_trajectories: int, seeds: np.n
             if not active.size:
                 break
             key, k_act = jax.random.split(key)
-            actions = np.asarray(sac.act(params, obs.reshape(n_tasks, copies, -1), k_act,
-                                         deterministic=False)).reshape(n, -1)
+            actions = np.asarray(sac.act(params, obs.reshape(n_tasks, copies, -1), k_act, deterministic=False)).reshape(
+                n, -1
+            )
             next_start, next_obs, env_actions, reward, term, trunc = _step(venv, box, actions)
             for i in active:
-                current[i].append((obs[i], env_actions[i], float(reward[i]), next_obs[i], bool(term[i]),
-                                   bool(trunc[i] and not term[i])))
+                current[i].append(
+                    (
+                        obs[i],
+                        env_actions[i],
+                        float(reward[i]),
+                        next_obs[i],
+                        bool(term[i]),
+                        bool(trunc[i] and not term[i]),
+                    )
+                )
                 if term[i] or trunc[i]:
                     episodes[i].append(current[i])
                     current[i] = []
@@ -246,15 +293,23 @@ def _record(family, tasks, copies, params, key, n_trajectories: int, seeds: np.n
     finally:
         bar.close()
         venv.close()
-    return [TaskData.from_episodes([ep for e in range(copies) for ep in episodes[t * copies + e]])
-            for t in range(n_tasks)]
+    return [
+        TaskData.from_episodes([ep for e in range(copies) for ep in episodes[t * copies + e]]) for t in range(n_tasks)
+    ]
 
 
 # --- the collection record: refuse to redo or overwrite a finished dataset ---------------------
 
 ARGUMENTS_KEY = "collect_arguments"
-_FLAGS = {"expert": "--expert", "env": "--env", "seed": "--seed", "env_steps": "--budget",
-          "trajectories": "--trajectories", "envs_per_task": "--envs-per-task", "action_noise": "--action-noise"}
+_FLAGS = {
+    "expert": "--expert",
+    "env": "--env",
+    "seed": "--seed",
+    "env_steps": "--budget",
+    "trajectories": "--trajectories",
+    "envs_per_task": "--envs-per-task",
+    "action_noise": "--action-noise",
+}
 
 
 def family_fields(family):
@@ -292,12 +347,16 @@ def finished_collection(out_dir, arguments: dict, force: bool = False) -> MultiT
     except DatasetError as exc:
         raise RunDirError(f"{exc}; pass --force to collect it again, or choose another --out") from None
     if stored is None:
-        raise RunDirError(f"{path}: holds a finished dataset whose collection arguments are not recorded; "
-                          f"pass --force to overwrite it, or choose another --out")
+        raise RunDirError(
+            f"{path}: holds a finished dataset whose collection arguments are not recorded; "
+            f"pass --force to overwrite it, or choose another --out"
+        )
     differ = argument_differences(stored, json_ready(arguments))
     if differ:
-        raise RunDirError(f"{path}: holds a finished dataset collected with other arguments "
-                          f"({'; '.join(differ)}); pass --force to overwrite it, or choose another --out")
+        raise RunDirError(
+            f"{path}: holds a finished dataset collected with other arguments "
+            f"({'; '.join(differ)}); pass --force to overwrite it, or choose another --out"
+        )
     return load_dataset(path)
 
 
@@ -318,12 +377,25 @@ def _stored_report(out_dir: Path) -> dict:
 
 # --- collect -----------------------------------------------------------------------------------
 
-def collect(family, out_dir, *, seed: int = 0, env_steps: int | None = None, n_trajectories: int = 50,
-            envs_per_task: int = 1, progress: bool = True, tasks=None,
-            config: sac.SACConfig | None = None, warmup_steps: int | None = None,
-            checkpoint_every: float = 0.1, asynchronous: bool = False,
-            callback: Callable[[int], None] | None = None, force: bool = False,
-            log: Callable[[str], None] = lambda line: None) -> tuple[MultiTaskDataset, dict]:
+
+def collect(
+    family,
+    out_dir,
+    *,
+    seed: int = 0,
+    env_steps: int | None = None,
+    n_trajectories: int = 50,
+    envs_per_task: int = 1,
+    progress: bool = True,
+    tasks=None,
+    config: sac.SACConfig | None = None,
+    warmup_steps: int | None = None,
+    checkpoint_every: float = 0.1,
+    asynchronous: bool = False,
+    callback: Callable[[int], None] | None = None,
+    force: bool = False,
+    log: Callable[[str], None] = lambda line: None,
+) -> tuple[MultiTaskDataset, dict]:
     """Train per-task SAC experts on ``family``'s ``tasks`` (default ``family.all_tasks``) and record
     ``n_trajectories`` episodes per task of their stochastic policies.
 
@@ -350,30 +422,50 @@ def collect(family, out_dir, *, seed: int = 0, env_steps: int | None = None, n_t
     if not tasks or len(set(tasks)) != len(tasks):
         raise ConfigError(f"collect: tasks must be distinct and non-empty, got {tasks}")
     if env_steps < 1 or n_trajectories < 1 or envs_per_task < 1 or warmup_steps < 0:
-        raise ConfigError("collect: env_steps, n_trajectories and envs_per_task must be >= 1, "
-                          "warmup_steps >= 0")
+        raise ConfigError("collect: env_steps, n_trajectories and envs_per_task must be >= 1, warmup_steps >= 0")
     if not 0.0 < checkpoint_every <= 1.0:
         raise ConfigError(f"collect: checkpoint_every must be in (0, 1], got {checkpoint_every}")
 
     n_tasks, copies = len(tasks), envs_per_task
     n_iters = math.ceil(env_steps / copies)  # one iteration steps every env once
-    n_steps = n_iters * copies               # env steps per task actually taken
+    n_steps = n_iters * copies  # env steps per task actually taken
     ckpt_every = max(1, round(checkpoint_every * n_iters))
-    fingerprint = json.dumps({"family": family_fields(family), "tasks": tasks, "seed": seed,
-                              "env_steps": n_steps, "envs_per_task": copies,
-                              "warmup_steps": warmup_steps, "config": dataclasses.asdict(config)},
-                             sort_keys=True, default=str)
-    arguments = json_ready({"expert": "sac", "env": family.id, "family": family_fields(family), "tasks": tasks,
-                            "seed": seed, "env_steps": n_steps, "envs_per_task": copies,
-                            "warmup_steps": warmup_steps, "sac_config": dataclasses.asdict(config),
-                            "trajectories": n_trajectories})
+    fingerprint = json.dumps(
+        {
+            "family": family_fields(family),
+            "tasks": tasks,
+            "seed": seed,
+            "env_steps": n_steps,
+            "envs_per_task": copies,
+            "warmup_steps": warmup_steps,
+            "config": dataclasses.asdict(config),
+        },
+        sort_keys=True,
+        default=str,
+    )
+    arguments = json_ready(
+        {
+            "expert": "sac",
+            "env": family.id,
+            "family": family_fields(family),
+            "tasks": tasks,
+            "seed": seed,
+            "env_steps": n_steps,
+            "envs_per_task": copies,
+            "warmup_steps": warmup_steps,
+            "sac_config": dataclasses.asdict(config),
+            "trajectories": n_trajectories,
+        }
+    )
     existing = finished_collection(out_dir, arguments, force)
     if existing is not None:
         log(f"{out_dir / DATASET_FILE} is already collected with these arguments (pass --force to collect again)")
         return existing, {**_stored_report(out_dir), "already_collected": True}
-    behaviour = (f"SAC experts, stochastic policy (per-task SAC with automatic temperature, "
-                 f"{n_steps} env steps per task incl. {warmup_steps} random warm-up, "
-                 f"hidden {list(config.hidden)})")
+    behaviour = (
+        f"SAC experts, stochastic policy (per-task SAC with automatic temperature, "
+        f"{n_steps} env steps per task incl. {warmup_steps} random warm-up, "
+        f"hidden {list(config.hidden)})"
+    )
 
     venv = make_vector_env(family, tasks, copies, asynchronous=asynchronous)
     try:
@@ -389,8 +481,7 @@ def collect(family, out_dir, *, seed: int = 0, env_steps: int | None = None, n_t
             log(f"deleting {ckpt_path}: the checkpoint of a collection with other arguments (--force)")
             ckpt_path.unlink()
         if ckpt_path.exists():
-            state, iteration, credit, key, rng, elapsed_before = _load_checkpoint(
-                ckpt_path, fingerprint, state, replay)
+            state, iteration, credit, key, rng, elapsed_before = _load_checkpoint(ckpt_path, fingerprint, state, replay)
             resumed_from = iteration * copies
         what = f"{n_tasks} {family.id} tasks x {copies} envs, {n_steps} env steps per task"
         if resumed_from is None:
@@ -407,8 +498,13 @@ def collect(family, out_dir, *, seed: int = 0, env_steps: int | None = None, n_t
         timing = {"env_s": 0.0, "update_s": 0.0, "compile_s": 0.0}
         timed_updates = 0  # gradient steps per task inside timing["update_s"]
         compiled_act = compiled_update = False
-        bar = tqdm(total=n_steps, initial=iteration * copies, disable=not progress, unit="step",
-                   desc=f"SAC {family.id} ({n_tasks} tasks x {copies} envs)")
+        bar = tqdm(
+            total=n_steps,
+            initial=iteration * copies,
+            disable=not progress,
+            unit="step",
+            desc=f"SAC {family.id} ({n_tasks} tasks x {copies} envs)",
+        )
         train_start = time.perf_counter()
         while iteration < n_iters:
             t0 = time.perf_counter()
@@ -417,14 +513,20 @@ def collect(family, out_dir, *, seed: int = 0, env_steps: int | None = None, n_t
                 first_act = False
             else:
                 key, k_act = jax.random.split(key)
-                actions = np.asarray(sac.act(state.params, obs.reshape(n_tasks, copies, -1), k_act,
-                                             deterministic=False)).reshape(venv.num_envs, -1)
+                actions = np.asarray(
+                    sac.act(state.params, obs.reshape(n_tasks, copies, -1), k_act, deterministic=False)
+                ).reshape(venv.num_envs, -1)
                 first_act, compiled_act = not compiled_act, True
             t1 = time.perf_counter()
             next_start, next_obs, _, reward, term, trunc = _step(venv, box, actions)
             shaped = lambda x: x.reshape(n_tasks, copies, *x.shape[1:])
-            replay.add(obs=shaped(obs), action=shaped(actions), reward=shaped(reward),
-                       next_obs=shaped(next_obs), done=shaped(term.astype(np.float32)))
+            replay.add(
+                obs=shaped(obs),
+                action=shaped(actions),
+                reward=shaped(reward),
+                next_obs=shaped(next_obs),
+                done=shaped(term.astype(np.float32)),
+            )
             ep_return += reward
             for i in np.flatnonzero(term | trunc):
                 recent[i // copies].append(ep_return[i])
@@ -451,8 +553,17 @@ def collect(family, out_dir, *, seed: int = 0, env_steps: int | None = None, n_t
                         compiled_update = True
 
             if iteration % ckpt_every == 0 or iteration == n_iters:
-                _save_checkpoint(ckpt_path, fingerprint, state, replay, iteration, credit, key, rng,
-                                 elapsed_before + time.perf_counter() - start)
+                _save_checkpoint(
+                    ckpt_path,
+                    fingerprint,
+                    state,
+                    replay,
+                    iteration,
+                    credit,
+                    key,
+                    rng,
+                    elapsed_before + time.perf_counter() - start,
+                )
             bar.update(copies)
             if iteration % 20 == 0 or iteration == n_iters:
                 postfix = {}
@@ -472,36 +583,74 @@ def collect(family, out_dir, *, seed: int = 0, env_steps: int | None = None, n_t
     log(f"recording {n_trajectories} trajectories per task of the stochastic policies")
     t0 = time.perf_counter()
     key, k_rec = jax.random.split(key)
-    records = _record(family, tasks, copies, state.params, k_rec, n_trajectories,
-                      _reset_seeds(seed, 1, 0, (n_tasks, copies)), asynchronous, progress)
+    records = _record(
+        family,
+        tasks,
+        copies,
+        state.params,
+        k_rec,
+        n_trajectories,
+        _reset_seeds(seed, 1, 0, (n_tasks, copies)),
+        asynchronous,
+        progress,
+    )
     record_time = time.perf_counter() - t0
 
     path = out_dir / DATASET_FILE
-    extra = {"collector": "pbomac.data.collect", "env_steps_per_task": n_steps,
-             "warmup_steps": warmup_steps, "envs_per_task": copies, "stochastic_policy": True,
-             "sac_config": dataclasses.asdict(config), ARGUMENTS_KEY: arguments}
-    dataset = MultiTaskDataset(env=family.id, tasks=dict(zip(tasks, records)),
-                               task_params={k: family.task_params(k) for k in tasks},
-                               behaviour=behaviour, seed=seed, source=str(path), extra=extra)
+    extra = {
+        "collector": "pbomac.data.collect",
+        "env_steps_per_task": n_steps,
+        "warmup_steps": warmup_steps,
+        "envs_per_task": copies,
+        "stochastic_policy": True,
+        "sac_config": dataclasses.asdict(config),
+        ARGUMENTS_KEY: arguments,
+    }
+    dataset = MultiTaskDataset(
+        env=family.id,
+        tasks=dict(zip(tasks, records)),
+        task_params={k: family.task_params(k) for k in tasks},
+        behaviour=behaviour,
+        seed=seed,
+        source=str(path),
+        extra=extra,
+    )
     per_task = {}
     for k, data in dataset.tasks.items():
         returns = data.trajectory_returns()
-        per_task[str(k)] = {"mean_return": float(returns.mean()), "std_return": float(returns.std()),
-                            "n_trajectories": int(len(returns)), "n_transitions": len(data)}
+        per_task[str(k)] = {
+            "mean_return": float(returns.mean()),
+            "std_return": float(returns.std()),
+            "n_trajectories": int(len(returns)),
+            "n_transitions": len(data),
+        }
     grad_steps = int(np.asarray(state.step)[0])
     env_steps_run = (iteration - first_iteration) * copies  # per task, in this call
     wall = time.perf_counter() - start
-    report = {"env": family.id, "behaviour": behaviour, "seed": seed, "tasks": list(tasks),
-              "env_steps_per_task": n_steps, "warmup_steps": warmup_steps,
-              "envs_per_task": copies, "asynchronous": asynchronous,
-              "gradient_steps_per_task": grad_steps,
-              "n_trajectories": n_trajectories, "sac_config": dataclasses.asdict(config), "arguments": arguments,
-              "mean_return": float(np.mean([v["mean_return"] for v in per_task.values()])),
-              "per_task": per_task, "resumed_from_env_step": resumed_from,
-              "throughput": throughput(n_tasks, env_steps_run, grad_steps - grad_steps_before,
-                                       train_time, timing, timed_updates),
-              "train_time_s": train_time, "record_time_s": record_time, "wall_time_s": wall,
-              "total_wall_time_s": elapsed_before + wall}
+    report = {
+        "env": family.id,
+        "behaviour": behaviour,
+        "seed": seed,
+        "tasks": list(tasks),
+        "env_steps_per_task": n_steps,
+        "warmup_steps": warmup_steps,
+        "envs_per_task": copies,
+        "asynchronous": asynchronous,
+        "gradient_steps_per_task": grad_steps,
+        "n_trajectories": n_trajectories,
+        "sac_config": dataclasses.asdict(config),
+        "arguments": arguments,
+        "mean_return": float(np.mean([v["mean_return"] for v in per_task.values()])),
+        "per_task": per_task,
+        "resumed_from_env_step": resumed_from,
+        "throughput": throughput(
+            n_tasks, env_steps_run, grad_steps - grad_steps_before, train_time, timing, timed_updates
+        ),
+        "train_time_s": train_time,
+        "record_time_s": record_time,
+        "wall_time_s": wall,
+        "total_wall_time_s": elapsed_before + wall,
+    }
     log(f"writing {path} and {out_dir / REPORT_FILE}")
     save_dataset(dataset, path)
     write_json(out_dir / REPORT_FILE, report)
@@ -509,17 +658,22 @@ def collect(family, out_dir, *, seed: int = 0, env_steps: int | None = None, n_t
     return dataset, report
 
 
-def throughput(n_tasks: int, env_steps: int, grad_steps: int, train_time: float, timing: dict,
-               timed_updates: int) -> dict:
+def throughput(
+    n_tasks: int, env_steps: int, grad_steps: int, train_time: float, timing: dict, timed_updates: int
+) -> dict:
     """Rates of one training call. ``env_steps`` and ``grad_steps`` are per task (all tasks run in
     parallel); ``*_per_s`` rates divide by the whole training time, ``env_steps_per_env_s`` by the
     time spent acting and stepping envs and ``gradient_steps_per_update_s`` by the time spent in
     SAC updates, both without the first (compiling) calls (``compile_s``)."""
     rate = lambda a, b: a / b if b > 0 else None
-    return {"env_steps_per_s": rate(n_tasks * env_steps, train_time),
-            "env_steps_per_s_per_task": rate(env_steps, train_time),
-            "gradient_steps_per_s_per_task": rate(grad_steps, train_time),
-            "gradient_steps_per_s": rate(n_tasks * grad_steps, train_time),
-            "env_steps_per_env_s": rate(n_tasks * env_steps, timing["env_s"]),
-            "gradient_steps_per_update_s_per_task": rate(timed_updates, timing["update_s"]),
-            "env_s": timing["env_s"], "update_s": timing["update_s"], "compile_s": timing["compile_s"]}
+    return {
+        "env_steps_per_s": rate(n_tasks * env_steps, train_time),
+        "env_steps_per_s_per_task": rate(env_steps, train_time),
+        "gradient_steps_per_s_per_task": rate(grad_steps, train_time),
+        "gradient_steps_per_s": rate(n_tasks * grad_steps, train_time),
+        "env_steps_per_env_s": rate(n_tasks * env_steps, timing["env_s"]),
+        "gradient_steps_per_update_s_per_task": rate(timed_updates, timing["update_s"]),
+        "env_s": timing["env_s"],
+        "update_s": timing["update_s"],
+        "compile_s": timing["compile_s"],
+    }

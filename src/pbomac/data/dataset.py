@@ -21,8 +21,16 @@ from pbomac.io import atomic_path
 FORMAT_VERSION = 1
 FIELDS = ("obs", "action", "reward", "next_obs", "terminal", "timeout", "traj_id", "step")
 _UNREADABLE = (zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError)
-_DTYPES = {"obs": np.float32, "action": np.float32, "reward": np.float32, "next_obs": np.float32,
-           "terminal": np.bool_, "timeout": np.bool_, "traj_id": np.int32, "step": np.int32}
+_DTYPES = {
+    "obs": np.float32,
+    "action": np.float32,
+    "reward": np.float32,
+    "next_obs": np.float32,
+    "terminal": np.bool_,
+    "timeout": np.bool_,
+    "traj_id": np.int32,
+    "step": np.int32,
+}
 
 
 @dataclass(frozen=True)
@@ -55,10 +63,16 @@ class TaskData:
         """Build from episodes, each a list of ``(obs, action, reward, next_obs, terminal, timeout)``
         rows; ``traj_id`` is the episode's index and ``step`` the row's position in it."""
         cols = list(zip(*[row for ep in episodes for row in ep]))
-        return cls(obs=np.stack(cols[0]), action=np.stack(cols[1]), reward=np.array(cols[2]),
-                   next_obs=np.stack(cols[3]), terminal=np.array(cols[4]), timeout=np.array(cols[5]),
-                   traj_id=np.concatenate([np.full(len(ep), i) for i, ep in enumerate(episodes)]),
-                   step=np.concatenate([np.arange(len(ep)) for ep in episodes]))
+        return cls(
+            obs=np.stack(cols[0]),
+            action=np.stack(cols[1]),
+            reward=np.array(cols[2]),
+            next_obs=np.stack(cols[3]),
+            terminal=np.array(cols[4]),
+            timeout=np.array(cols[5]),
+            traj_id=np.concatenate([np.full(len(ep), i) for i, ep in enumerate(episodes)]),
+            step=np.concatenate([np.arange(len(ep)) for ep in episodes]),
+        )
 
     @property
     def n_trajectories(self) -> int:
@@ -103,11 +117,18 @@ class MultiTaskDataset:
         """The dataset restricted to ``task_ids`` (each must be present)."""
         missing = [k for k in task_ids if k not in self.tasks]
         if missing:
-            raise DatasetError(f"{self.source or 'dataset'}: tasks {missing} are missing "
-                               f"(present: {sorted(self.tasks)})")
-        return MultiTaskDataset(self.env, {k: self.tasks[k] for k in task_ids},
-                                {k: self.task_params.get(k, {}) for k in task_ids},
-                                self.behaviour, self.seed, self.source, self.extra)
+            raise DatasetError(
+                f"{self.source or 'dataset'}: tasks {missing} are missing (present: {sorted(self.tasks)})"
+            )
+        return MultiTaskDataset(
+            self.env,
+            {k: self.tasks[k] for k in task_ids},
+            {k: self.task_params.get(k, {}) for k in task_ids},
+            self.behaviour,
+            self.seed,
+            self.source,
+            self.extra,
+        )
 
     def mean_return(self, task_ids=None) -> float:
         """Mean trajectory return over the given tasks (all by default), each trajectory weighted equally per task."""
@@ -115,9 +136,15 @@ class MultiTaskDataset:
         return float(np.mean([self.tasks[k].trajectory_returns().mean() for k in task_ids]))
 
     def metadata(self) -> dict:
-        return {"format_version": FORMAT_VERSION, "env": self.env, "tasks": sorted(self.tasks),
-                "task_params": {str(k): v for k, v in self.task_params.items()},
-                "behaviour": self.behaviour, "seed": self.seed, "extra": self.extra}
+        return {
+            "format_version": FORMAT_VERSION,
+            "env": self.env,
+            "tasks": sorted(self.tasks),
+            "task_params": {str(k): v for k, v in self.task_params.items()},
+            "behaviour": self.behaviour,
+            "seed": self.seed,
+            "extra": self.extra,
+        }
 
 
 def validate_task(task: TaskData, where: str, obs_dim: int | None = None, act_dim: int | None = None) -> None:
@@ -165,12 +192,18 @@ def _parse_metadata(path: Path, raw) -> dict:
     if meta.get("format_version") != FORMAT_VERSION:
         raise DatasetError(f"{path}: format version {meta.get('format_version')} is not {FORMAT_VERSION}")
     tasks, params = meta.get("tasks"), meta.get("task_params", {})
-    if not isinstance(meta.get("env"), str) or not isinstance(tasks, list) \
-            or not all(isinstance(k, int) and not isinstance(k, bool) for k in tasks) \
-            or not isinstance(params, dict) or not all(k.lstrip("-").isdigit() for k in params) \
-            or not isinstance(meta.get("extra", {}), dict):
-        raise DatasetError(f"{path}: invalid metadata (needs an env id, a list of integer task ids, "
-                           f"task_params by task id and an extra object)")
+    if (
+        not isinstance(meta.get("env"), str)
+        or not isinstance(tasks, list)
+        or not all(isinstance(k, int) and not isinstance(k, bool) for k in tasks)
+        or not isinstance(params, dict)
+        or not all(k.lstrip("-").isdigit() for k in params)
+        or not isinstance(meta.get("extra", {}), dict)
+    ):
+        raise DatasetError(
+            f"{path}: invalid metadata (needs an env id, a list of integer task ids, "
+            f"task_params by task id and an extra object)"
+        )
     return meta
 
 
@@ -200,8 +233,9 @@ def read_dataset_metadata(path: str | Path) -> dict:
     return _parse_metadata(path, _read_entries(path, metadata_only=True)["metadata"])
 
 
-def load_dataset(path: str | Path, obs_dim: int | None = None, act_dim: int | None = None,
-                 env: str | None = None) -> MultiTaskDataset:
+def load_dataset(
+    path: str | Path, obs_dim: int | None = None, act_dim: int | None = None, env: str | None = None
+) -> MultiTaskDataset:
     """Load and validate a dataset written by :func:`save_dataset`; a truncated or corrupt file,
     missing fields, wrong shapes or types and NaN values raise :class:`DatasetError`."""
     path = Path(path)
@@ -222,7 +256,12 @@ def load_dataset(path: str | Path, obs_dim: int | None = None, act_dim: int | No
         tasks[int(k)] = task
     if not tasks:
         raise DatasetError(f"{path}: no tasks")
-    return MultiTaskDataset(env=meta["env"], tasks=tasks,
-                            task_params={int(k): v for k, v in meta.get("task_params", {}).items()},
-                            behaviour=meta.get("behaviour", "unknown"), seed=meta.get("seed"),
-                            source=str(path), extra=meta.get("extra", {}))
+    return MultiTaskDataset(
+        env=meta["env"],
+        tasks=tasks,
+        task_params={int(k): v for k, v in meta.get("task_params", {}).items()},
+        behaviour=meta.get("behaviour", "unknown"),
+        seed=meta.get("seed"),
+        source=str(path),
+        extra=meta.get("extra", {}),
+    )

@@ -86,8 +86,10 @@ def datasets_root() -> Path:
 
 def _check_name(name: str) -> None:
     if not _NAME_RE.fullmatch(name) or "//" in name or name.endswith("/"):
-        raise DatasetError(f"minari:{name}: not a valid Minari namespace (letters, digits, '-', '_', "
-                           f"'/' between parts, at least 2 characters)")
+        raise DatasetError(
+            f"minari:{name}: not a valid Minari namespace (letters, digits, '-', '_', "
+            f"'/' between parts, at least 2 characters)"
+        )
 
 
 def _segments(task: TaskData) -> list[tuple[int, int]]:
@@ -96,21 +98,33 @@ def _segments(task: TaskData) -> list[tuple[int, int]]:
     obs_bits = task.obs.view(np.uint32)
     next_bits = task.next_obs.view(np.uint32)
     cut = np.ones(n, dtype=bool)
-    cut[1:] = ((task.traj_id[1:] != task.traj_id[:-1]) | (task.step[1:] != task.step[:-1] + 1)
-               | np.any(obs_bits[1:] != next_bits[:-1], axis=1))
+    cut[1:] = (
+        (task.traj_id[1:] != task.traj_id[:-1])
+        | (task.step[1:] != task.step[:-1] + 1)
+        | np.any(obs_bits[1:] != next_bits[:-1], axis=1)
+    )
     starts = np.flatnonzero(cut)
     return list(zip(starts.tolist(), np.append(starts[1:], n).tolist()))
 
 
 def _block(dataset: MultiTaskDataset, name: str) -> dict:
-    return {"kind": KIND, "format_version": FORMAT_VERSION, "name": name, "env": dataset.env,
-            "gym_id": f"pbomac/{dataset.env}-v0", "tasks": sorted(dataset.tasks),
-            "behaviour": dataset.behaviour, "seed": dataset.seed, "source": dataset.source,
-            "extra": dataset.extra}
+    return {
+        "kind": KIND,
+        "format_version": FORMAT_VERSION,
+        "name": name,
+        "env": dataset.env,
+        "gym_id": f"pbomac/{dataset.env}-v0",
+        "tasks": sorted(dataset.tasks),
+        "behaviour": dataset.behaviour,
+        "seed": dataset.seed,
+        "source": dataset.source,
+        "extra": dataset.extra,
+    }
 
 
-def export_minari(dataset: MultiTaskDataset, name: str, description: str | None = None,
-                  author: str | None = None) -> list[str]:
+def export_minari(
+    dataset: MultiTaskDataset, name: str, description: str | None = None, author: str | None = None
+) -> list[str]:
     """Write ``dataset`` as the local Minari datasets ``NAME/task-<k>-v0`` and return their ids.
 
     Raises :class:`DatasetError` if Minari is missing, ``name`` is malformed or taken (delete it
@@ -131,38 +145,59 @@ def export_minari(dataset: MultiTaskDataset, name: str, description: str | None 
         if parent == root:
             break
         if parent.exists() and (parent == target or (parent / "data").is_dir()):
-            raise DatasetError(f"minari:{name}: {parent} exists already (remove it with `minari delete` "
-                               f"or choose another name)")
+            raise DatasetError(
+                f"minari:{name}: {parent} exists already (remove it with `minari delete` or choose another name)"
+            )
     created = [p for p in [target, *target.parents] if p.is_relative_to(root) and p != root and not p.exists()]
     block = _block(dataset, name)
     obs_space = gym.spaces.Box(-np.inf, np.inf, (dataset.obs_dim,), np.float32)
     act_space = gym.spaces.Box(-np.inf, np.inf, (dataset.act_dim,), np.float32)
     ids = []
     try:
-        create_namespace(name, description=f"pbomac offline meta-RL data: {dataset.env}, "
-                         f"{len(dataset.tasks)} tasks (one dataset per task)", pbomac=block)
+        create_namespace(
+            name,
+            description=f"pbomac offline meta-RL data: {dataset.env}, "
+            f"{len(dataset.tasks)} tasks (one dataset per task)",
+            pbomac=block,
+        )
         for k in sorted(dataset.tasks):
             task = dataset.tasks[k]
             validate_task(task, f"{dataset.source or 'dataset'} (task {k})")
             segments = _segments(task)
-            buffers = [EpisodeBuffer(observations=np.concatenate([task.obs[a:b], task.next_obs[b - 1:b]]),
-                                     actions=task.action[a:b], rewards=task.reward[a:b],
-                                     terminations=task.terminal[a:b], truncations=task.timeout[a:b],
-                                     infos={})
-                       for a, b in segments]
+            buffers = [
+                EpisodeBuffer(
+                    observations=np.concatenate([task.obs[a:b], task.next_obs[b - 1 : b]]),
+                    actions=task.action[a:b],
+                    rewards=task.reward[a:b],
+                    terminations=task.terminal[a:b],
+                    truncations=task.timeout[a:b],
+                    infos={},
+                )
+                for a, b in segments
+            ]
             dataset_id = task_dataset_id(name, k)
             params = dataset.task_params.get(k, {})
-            text = description or (f"pbomac offline meta-RL data: {dataset.env} task {k} {params}, "
-                                   f"one of tasks {block['tasks']} (namespace {name})")
+            text = description or (
+                f"pbomac offline meta-RL data: {dataset.env} task {k} {params}, "
+                f"one of tasks {block['tasks']} (namespace {name})"
+            )
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", UserWarning)  # unset author, code link, env spec
                 out = minari.create_dataset_from_buffers(
-                    dataset_id, buffers, observation_space=obs_space, action_space=act_space,
-                    algorithm_name=dataset.behaviour, description=text, author=author,
-                    data_format="hdf5", jpeg_encoding=False)
+                    dataset_id,
+                    buffers,
+                    observation_space=obs_space,
+                    action_space=act_space,
+                    algorithm_name=dataset.behaviour,
+                    description=text,
+                    author=author,
+                    data_format="hdf5",
+                    jpeg_encoding=False,
+                )
             out.storage.update_episode_metadata(
-                [{"pbomac_traj_id": int(task.traj_id[a]), "pbomac_step0": int(task.step[a])}
-                 for a, _ in segments], range(len(segments)))
+                [{"pbomac_traj_id": int(task.traj_id[a]), "pbomac_step0": int(task.step[a])} for a, _ in segments],
+                range(len(segments)),
+            )
             out.storage.update_metadata({"pbomac": {**block, "task": k, "task_params": params}})
             ids.append(dataset_id)
     except BaseException as exc:
@@ -174,8 +209,9 @@ def export_minari(dataset: MultiTaskDataset, name: str, description: str | None 
     return ids
 
 
-def load_minari(name: str, obs_dim: int | None = None, act_dim: int | None = None,
-                env: str | None = None) -> MultiTaskDataset:
+def load_minari(
+    name: str, obs_dim: int | None = None, act_dim: int | None = None, env: str | None = None
+) -> MultiTaskDataset:
     """Read back an export of :func:`export_minari`: ``name`` is its namespace (every task) or
     one task's id ``NAME/task-<k>-v0``. Raises :class:`DatasetError` for a missing name, a Minari
     dataset that is not an offline meta-RL dataset written by pbomac, an incomplete export, or
@@ -189,8 +225,9 @@ def load_minari(name: str, obs_dim: int | None = None, act_dim: int | None = Non
     root = datasets_root()
     path = root / name
     if not path.is_dir():
-        raise DatasetError(f"{where}: no local Minari dataset or namespace {name!r} under {root} "
-                           f"(MINARI_DATASETS_PATH)")
+        raise DatasetError(
+            f"{where}: no local Minari dataset or namespace {name!r} under {root} (MINARI_DATASETS_PATH)"
+        )
     if (path / "data").is_dir():
         ids = [name]
     else:
@@ -207,20 +244,27 @@ def load_minari(name: str, obs_dim: int | None = None, act_dim: int | None = Non
             raise DatasetError(f"{where}: unreadable Minari dataset {dataset_id} ({exc})") from None
         block = meta.get("pbomac")
         if not isinstance(block, dict) or block.get("kind") != KIND:
-            raise DatasetError(f"{where}: {dataset_id} is a Minari dataset but not an offline meta-RL dataset "
-                               f"(no pbomac task metadata; write one with `pbomac data export DIR --minari NAME`)")
+            raise DatasetError(
+                f"{where}: {dataset_id} is a Minari dataset but not an offline meta-RL dataset "
+                f"(no pbomac task metadata; write one with `pbomac data export DIR --minari NAME`)"
+            )
         if block.get("format_version") != FORMAT_VERSION:
-            raise DatasetError(f"{where}: {dataset_id} has pbomac format version {block.get('format_version')}, "
-                               f"not {FORMAT_VERSION}")
+            raise DatasetError(
+                f"{where}: {dataset_id} has pbomac format version {block.get('format_version')}, not {FORMAT_VERSION}"
+            )
         if not _valid_block(block):
-            raise DatasetError(f"{where}: {dataset_id} has invalid pbomac metadata (needs name, env, task, tasks, "
-                               f"task_params and extra)")
+            raise DatasetError(
+                f"{where}: {dataset_id} has invalid pbomac metadata (needs name, env, task, tasks, "
+                f"task_params and extra)"
+            )
         blocks[dataset_id] = block
     first = next(iter(blocks.values()))
     for dataset_id, block in blocks.items():
         if block["env"] != first["env"] or block["name"] != first["name"]:
-            raise DatasetError(f"{where}: {dataset_id} belongs to export {block['name']!r} ({block['env']}), "
-                               f"not {first['name']!r} ({first['env']})")
+            raise DatasetError(
+                f"{where}: {dataset_id} belongs to export {block['name']!r} ({block['env']}), "
+                f"not {first['name']!r} ({first['env']})"
+            )
     if env is not None and first["env"] != env:
         raise DatasetError(f"{where}: dataset is for env {first['env']!r}, not {env!r}")
     by_task = {}
@@ -237,22 +281,35 @@ def load_minari(name: str, obs_dim: int | None = None, act_dim: int | None = Non
         try:
             task = _read_task(minari.load_dataset(dataset_id), f"{where} ({dataset_id})")
         except (ValueError, KeyError, OSError, TypeError) as exc:
-            raise DatasetError(f"{where}: unreadable Minari dataset {dataset_id} ({type(exc).__name__}: {exc})") from None
+            raise DatasetError(
+                f"{where}: unreadable Minari dataset {dataset_id} ({type(exc).__name__}: {exc})"
+            ) from None
         validate_task(task, f"{where} (task {k})", obs_dim, act_dim)
         tasks[int(k)] = task
-    return MultiTaskDataset(env=first["env"], tasks=tasks,
-                            task_params={int(k): blocks[by_task[k]].get("task_params", {}) for k in tasks},
-                            behaviour=first.get("behaviour", "unknown"), seed=first.get("seed"),
-                            source=where, extra=first.get("extra", {}))
+    return MultiTaskDataset(
+        env=first["env"],
+        tasks=tasks,
+        task_params={int(k): blocks[by_task[k]].get("task_params", {}) for k in tasks},
+        behaviour=first.get("behaviour", "unknown"),
+        seed=first.get("seed"),
+        source=where,
+        extra=first.get("extra", {}),
+    )
 
 
 def _valid_block(block: dict) -> bool:
     def is_int(x):
         return isinstance(x, int) and not isinstance(x, bool)
 
-    return (isinstance(block.get("name"), str) and isinstance(block.get("env"), str) and is_int(block.get("task"))
-            and isinstance(block.get("tasks"), list) and all(is_int(k) for k in block["tasks"])
-            and isinstance(block.get("task_params", {}), dict) and isinstance(block.get("extra", {}), dict))
+    return (
+        isinstance(block.get("name"), str)
+        and isinstance(block.get("env"), str)
+        and is_int(block.get("task"))
+        and isinstance(block.get("tasks"), list)
+        and all(is_int(k) for k in block["tasks"])
+        and isinstance(block.get("task_params", {}), dict)
+        and isinstance(block.get("extra", {}), dict)
+    )
 
 
 def _read_task(data, where: str) -> TaskData:
@@ -263,8 +320,9 @@ def _read_task(data, where: str) -> TaskData:
         obs = np.asarray(ep["observations"])
         n = len(ep["rewards"])
         if obs.ndim != 2 or len(obs) != n + 1 or "pbomac_traj_id" not in meta:
-            raise DatasetError(f"{where}: episode {ep['id']} is not a pbomac episode (observations {obs.shape}, "
-                               f"{n} steps)")
+            raise DatasetError(
+                f"{where}: episode {ep['id']} is not a pbomac episode (observations {obs.shape}, {n} steps)"
+            )
         cols["obs"].append(obs[:-1])
         cols["next_obs"].append(obs[1:])
         cols["action"].append(np.asarray(ep["actions"]))

@@ -34,8 +34,7 @@ def _load_trajectory(file: Path, obs_dim: int | None, act_dim: int | None):
     try:
         arr = np.load(file, allow_pickle=True)
     except Exception as exc:  # noqa: BLE001  (a damaged pickle can raise almost any error)
-        raise DatasetError(f"{file}: unreadable or truncated trajectory file "
-                           f"({type(exc).__name__}: {exc})") from None
+        raise DatasetError(f"{file}: unreadable or truncated trajectory file ({type(exc).__name__}: {exc})") from None
     if not isinstance(arr, np.ndarray):
         raise DatasetError(f"{file}: not a .npy array file (got {type(arr).__name__})")
     if arr.ndim != 2 or arr.shape[1] != 4 or arr.shape[0] == 0:
@@ -56,9 +55,16 @@ def _load_trajectory(file: Path, obs_dim: int | None, act_dim: int | None):
     return obs, act, rew, nxt
 
 
-def load_official(path: str | Path, env: str, tasks, horizon: int, obs_dim: int | None = None,
-                  act_dim: int | None = None, step: int | None = None,
-                  task_params: dict[int, dict] | None = None) -> MultiTaskDataset:
+def load_official(
+    path: str | Path,
+    env: str,
+    tasks,
+    horizon: int,
+    obs_dim: int | None = None,
+    act_dim: int | None = None,
+    step: int | None = None,
+    task_params: dict[int, dict] | None = None,
+) -> MultiTaskDataset:
     """Load tasks ``tasks`` from the authors' folder ``path``.
 
     ``step`` selects the checkpoint suffix ``_step<S>`` (any if ``None``; the shipped data has
@@ -70,8 +76,10 @@ def load_official(path: str | Path, env: str, tasks, horizon: int, obs_dim: int 
     present = official_task_ids(root)
     missing = [k for k in tasks if k not in present]
     if missing:
-        raise DatasetError(f"{root}: needs tasks {list(tasks)} but goal_idx folders for {missing} are missing "
-                           f"(found {len(present)} task folders)")
+        raise DatasetError(
+            f"{root}: needs tasks {list(tasks)} but goal_idx folders for {missing} are missing "
+            f"(found {len(present)} task folders)"
+        )
     out = {}
     for k in tasks:
         task_dir = root / f"goal_idx{k}"
@@ -82,8 +90,7 @@ def load_official(path: str | Path, env: str, tasks, horizon: int, obs_dim: int 
                 files.append((int(m.group(1)), p))
         if not files:
             raise DatasetError(f"{task_dir}: no trj_evalsample<n>_step<S>.npy files")
-        parts = {name: [] for name in ("obs", "action", "reward", "next_obs", "terminal", "timeout",
-                                       "traj_id", "step")}
+        parts = {name: [] for name in ("obs", "action", "reward", "next_obs", "terminal", "timeout", "traj_id", "step")}
         for traj, (n, file) in enumerate(sorted(files)):
             obs, act, rew, nxt = _load_trajectory(file, obs_dim, act_dim)
             T = len(rew)
@@ -103,6 +110,10 @@ def load_official(path: str | Path, env: str, tasks, horizon: int, obs_dim: int 
         validate_task(task, str(task_dir), obs_dim, act_dim)
         out[k] = task
     params = {k: (task_params or {}).get(k, {}) for k in tasks}
-    return MultiTaskDataset(env=env, tasks=out, task_params=params,
-                            behaviour="authors' per-task SAC experts (step800000, stochastic policy)",
-                            source=str(root))
+    return MultiTaskDataset(
+        env=env,
+        tasks=out,
+        task_params=params,
+        behaviour="authors' per-task SAC experts (step800000, stochastic policy)",
+        source=str(root),
+    )

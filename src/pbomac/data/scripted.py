@@ -32,7 +32,9 @@ SCRIPTED_POLICIES = {
 def scripted_policy(family):
     """MetaWorld's scripted policy for ``family`` (a MetaWorld task family)."""
     if family.id not in SCRIPTED_POLICIES:
-        raise ConfigError(f"no scripted expert for env {family.id!r}; available: {', '.join(sorted(SCRIPTED_POLICIES))}")
+        raise ConfigError(
+            f"no scripted expert for env {family.id!r}; available: {', '.join(sorted(SCRIPTED_POLICIES))}"
+        )
     import metaworld.policies
 
     return getattr(metaworld.policies, SCRIPTED_POLICIES[family.id])()
@@ -54,8 +56,9 @@ def _rollout(env, policy, rng: np.random.Generator, action_noise: float, reset_s
             return rows, success, bool(info["success"])
 
 
-def collect_scripted(family, out_dir, n_trajectories: int = 50, action_noise: float = 0.1, seed: int = 0,
-                     tasks=None) -> MultiTaskDataset:
+def collect_scripted(
+    family, out_dir, n_trajectories: int = 50, action_noise: float = 0.1, seed: int = 0, tasks=None
+) -> MultiTaskDataset:
     """Roll out MetaWorld's scripted expert ``n_trajectories`` times per task (all of the family's
     tasks by default) and write ``out_dir/dataset.npz``; returns the dataset.
 
@@ -93,13 +96,22 @@ def collect_scripted(family, out_dir, n_trajectories: int = 50, action_noise: fl
         success_rate[str(k)] = float(np.mean(successes))
         final_success_rate[str(k)] = float(np.mean(finals))
 
-    behaviour = (f"MetaWorld scripted expert metaworld.policies.{policy_name}, Gaussian action noise "
-                 f"std {noise} (clipped to [-1, 1])")
-    extra = {"behaviour_policy": f"metaworld.policies.{policy_name}", "scripted_expert": True,
-             "action_noise": noise, "n_trajectories": int(n_trajectories),
-             "horizon": family.horizon, "family_seed": family.seed, "goal_observable": family.goal_observable,
-             "success_rate": success_rate, "final_success_rate": final_success_rate,
-             "mean_success_rate": float(np.mean(list(success_rate.values())))}
+    behaviour = (
+        f"MetaWorld scripted expert metaworld.policies.{policy_name}, Gaussian action noise "
+        f"std {noise} (clipped to [-1, 1])"
+    )
+    extra = {
+        "behaviour_policy": f"metaworld.policies.{policy_name}",
+        "scripted_expert": True,
+        "action_noise": noise,
+        "n_trajectories": int(n_trajectories),
+        "horizon": family.horizon,
+        "family_seed": family.seed,
+        "goal_observable": family.goal_observable,
+        "success_rate": success_rate,
+        "final_success_rate": final_success_rate,
+        "mean_success_rate": float(np.mean(list(success_rate.values()))),
+    }
     return write_expert_dataset(family, out_dir, records, behaviour, seed, extra)
 
 
@@ -109,8 +121,14 @@ def write_expert_dataset(family, out_dir, records: dict, behaviour: str, seed: i
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / DATASET_FILE
-    dataset = MultiTaskDataset(env=family.id, tasks=records,
-                               task_params={k: family.task_params(k) for k in records},
-                               behaviour=behaviour, seed=seed, source=str(path), extra=extra)
+    dataset = MultiTaskDataset(
+        env=family.id,
+        tasks=records,
+        task_params={k: family.task_params(k) for k in records},
+        behaviour=behaviour,
+        seed=seed,
+        source=str(path),
+        extra=extra,
+    )
     save_dataset(dataset, path)
     return dataset

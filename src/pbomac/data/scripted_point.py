@@ -31,8 +31,9 @@ DATA_FIELDS = ("n_tasks", "n_wind_draws", "action_scale", "horizon")
 
 def expert_action(state, wind, action_scale: float = 1.0) -> np.ndarray:
     """The noiseless expert's action ``clip((g - s - w) / action_scale, -1, 1)``."""
-    return np.clip((GOAL - np.asarray(state, dtype=np.float64) - np.asarray(wind, dtype=np.float64))
-                   / action_scale, -1.0, 1.0)
+    return np.clip(
+        (GOAL - np.asarray(state, dtype=np.float64) - np.asarray(wind, dtype=np.float64)) / action_scale, -1.0, 1.0
+    )
 
 
 def family_signature(family: PointRobotWindFamily) -> dict:
@@ -45,8 +46,10 @@ def family_signature(family: PointRobotWindFamily) -> dict:
 
 def _check_args(family, n_trajectories, action_noise, seed, tasks) -> tuple[float, list[int]]:
     if not isinstance(family, PointRobotWindFamily):
-        raise ConfigError(f"the scripted Point-Robot-Wind expert needs a point-robot-wind family, "
-                          f"got {getattr(family, 'id', family)!r}")
+        raise ConfigError(
+            f"the scripted Point-Robot-Wind expert needs a point-robot-wind family, "
+            f"got {getattr(family, 'id', family)!r}"
+        )
     if isinstance(n_trajectories, bool) or not isinstance(n_trajectories, numbers.Integral) or n_trajectories < 1:
         raise ConfigError(f"n_trajectories must be a positive integer, got {n_trajectories!r}")
     try:
@@ -58,8 +61,9 @@ def _check_args(family, n_trajectories, action_noise, seed, tasks) -> tuple[floa
     if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
         raise ConfigError(f"seed must be an integer >= 0, got {seed!r}")
     tasks = list(family.all_tasks if tasks is None else tasks)
-    bad = [k for k in tasks if isinstance(k, bool) or not isinstance(k, numbers.Integral)
-           or not 0 <= k < family.n_tasks]
+    bad = [
+        k for k in tasks if isinstance(k, bool) or not isinstance(k, numbers.Integral) or not 0 <= k < family.n_tasks
+    ]
     if bad or not tasks or len(set(tasks)) != len(tasks):
         raise ConfigError(f"{family.id}: tasks must be distinct indices in [0, {family.n_tasks}), got {tasks}")
     return noise, [int(k) for k in tasks]
@@ -96,13 +100,27 @@ def _collect_task(family: PointRobotWindFamily, k: int, n_trajectories: int, noi
                 raise RuntimeError(f"{family.id} task {k}: an episode did not last exactly horizon={h} steps")
     finally:
         env.close()
-    return TaskData(obs=obs, action=act, reward=rew, next_obs=nxt, terminal=term, timeout=tout,
-                    traj_id=np.repeat(np.arange(n_trajectories), h), step=np.tile(np.arange(h), n_trajectories))
+    return TaskData(
+        obs=obs,
+        action=act,
+        reward=rew,
+        next_obs=nxt,
+        terminal=term,
+        timeout=tout,
+        traj_id=np.repeat(np.arange(n_trajectories), h),
+        step=np.tile(np.arange(h), n_trajectories),
+    )
 
 
-def collect_scripted_point(family: PointRobotWindFamily, out_dir, n_trajectories: int = 50,
-                           action_noise: float = 0.1, seed: int = 0, tasks=None,
-                           progress: bool = False) -> MultiTaskDataset:
+def collect_scripted_point(
+    family: PointRobotWindFamily,
+    out_dir,
+    n_trajectories: int = 50,
+    action_noise: float = 0.1,
+    seed: int = 0,
+    tasks=None,
+    progress: bool = False,
+) -> MultiTaskDataset:
     """Roll out the scripted expert ``n_trajectories`` times on each task of ``family`` (all of
     its tasks by default) and write ``out_dir/dataset.npz`` atomically; returns the dataset."""
     noise, tasks = _check_args(family, n_trajectories, action_noise, seed, tasks)
@@ -112,13 +130,22 @@ def collect_scripted_point(family: PointRobotWindFamily, out_dir, n_trajectories
     for k in tqdm(tasks, disable=not progress, unit="task", desc=f"{family.id} scripted expert"):
         records[k] = _collect_task(family, k, int(n_trajectories), noise, int(seed))
     returns = {str(k): float(records[k].trajectory_returns().mean()) for k in tasks}
-    behaviour = (f"Point-Robot-Wind scripted expert: one-step optimal action clip((g - s - w_k) / action_scale, "
-                 f"-1, 1) plus Gaussian action noise std {noise} (clipped to [-1, 1]), {int(n_trajectories)} "
-                 f"trajectories per task, {family.n_tasks}-task family with n_wind_draws={family.n_wind_draws}")
-    extra = {"behaviour_policy": EXPERT_NAME, "scripted_expert": True, "action_noise": noise,
-             "n_trajectories": int(n_trajectories), **family_signature(family), "n_train": family.n_train,
-             "goal": GOAL.tolist(), "return_mean": returns,
-             "mean_return": float(np.mean(list(returns.values())))}
+    behaviour = (
+        f"Point-Robot-Wind scripted expert: one-step optimal action clip((g - s - w_k) / action_scale, "
+        f"-1, 1) plus Gaussian action noise std {noise} (clipped to [-1, 1]), {int(n_trajectories)} "
+        f"trajectories per task, {family.n_tasks}-task family with n_wind_draws={family.n_wind_draws}"
+    )
+    extra = {
+        "behaviour_policy": EXPERT_NAME,
+        "scripted_expert": True,
+        "action_noise": noise,
+        "n_trajectories": int(n_trajectories),
+        **family_signature(family),
+        "n_train": family.n_train,
+        "goal": GOAL.tolist(),
+        "return_mean": returns,
+        "mean_return": float(np.mean(list(returns.values()))),
+    }
     from pbomac.data.scripted import write_expert_dataset
 
     return write_expert_dataset(family, out_dir, records, behaviour, int(seed), extra)

@@ -22,7 +22,7 @@ SPLITS = ("norm", "adapt", "heldout")
 
 
 class TaskSplit(NamedTuple):
-    norm: TaskData | None     # None: no normaliser split (the normaliser comes from ``adapt``)
+    norm: TaskData | None  # None: no normaliser split (the normaliser comes from ``adapt``)
     adapt: TaskData
     heldout: TaskData | None  # None: nothing held out
 
@@ -37,8 +37,10 @@ def split_counts(n_trajectories: int, norm_fraction: float, heldout_fraction: fl
     n_norm = max(1, round(norm_fraction * n)) if norm_fraction > 0 and n - n_held >= 2 else 0
     n_adapt = n - n_norm - n_held
     if n_adapt < 1:
-        raise ConfigError(f"a task with {n_trajectories} trajectories leaves none to adapt on after "
-                          f"norm_fraction={norm_fraction} and heldout_fraction={heldout_fraction}")
+        raise ConfigError(
+            f"a task with {n_trajectories} trajectories leaves none to adapt on after "
+            f"norm_fraction={norm_fraction} and heldout_fraction={heldout_fraction}"
+        )
     return n_norm, n_adapt, n_held
 
 
@@ -47,12 +49,12 @@ def check_fractions(norm_fraction: float, heldout_fraction: float) -> None:
         if not 0 <= f < 1:
             raise ConfigError(f"{name} must be in [0, 1), got {f}")
     if norm_fraction + heldout_fraction >= 1:
-        raise ConfigError(f"norm_fraction + heldout_fraction must be < 1 (the rest adapts), got "
-                          f"{norm_fraction} + {heldout_fraction}")
+        raise ConfigError(
+            f"norm_fraction + heldout_fraction must be < 1 (the rest adapts), got {norm_fraction} + {heldout_fraction}"
+        )
 
 
-def split_task(task: TaskData, task_id: int, norm_fraction: float, heldout_fraction: float,
-               seed: int = 0) -> TaskSplit:
+def split_task(task: TaskData, task_id: int, norm_fraction: float, heldout_fraction: float, seed: int = 0) -> TaskSplit:
     """Split ``task``'s trajectories into norm / adapt / held-out parts (see the module docstring)."""
     ids = np.unique(task.traj_id)
     n_norm, n_adapt, _ = split_counts(len(ids), norm_fraction, heldout_fraction)

@@ -51,9 +51,9 @@ from pbomac.errors import PbomacError
 
 Cover = list[tuple[frozenset, float]]
 
-LP_MAX_VERTICES = 100      # lp_cover refuses larger graphs: seconds at 40-60 vertices, minutes at 100
-ENUMERATE_LIMIT = 5_000    # maximal independent sets enumerated up front before column generation
-_EPS = 1e-12               # weights below this are zero
+LP_MAX_VERTICES = 100  # lp_cover refuses larger graphs: seconds at 40-60 vertices, minutes at 100
+ENUMERATE_LIMIT = 5_000  # maximal independent sets enumerated up front before column generation
+_EPS = 1e-12  # weights below this are zero
 
 
 class CoverError(PbomacError):
@@ -93,8 +93,9 @@ def check_cover(graph: nx.Graph, cover: Iterable, tol: float = 1e-9) -> float:
         weight += w
     for v, total in totals.items():
         if abs(total - 1.0) > tol:
-            raise CoverError(f"cover is not exact: vertex {v!r} has total weight {total:.12g} "
-                             f"(must be 1 within {tol:g})")
+            raise CoverError(
+                f"cover is not exact: vertex {v!r} has total weight {total:.12g} (must be 1 within {tol:g})"
+            )
     return weight
 
 
@@ -124,7 +125,7 @@ def path_power_cover(order: Sequence, k: int) -> tuple[float, Cover]:
     """``P_T^k`` with vertices ``order[0..T-1]`` along the path: ``X* = min(k+1, T)``, attained by
     ``C_j = {order[t] : t mod (k+1) = j}``, ``w_j = 1`` (two members of ``C_j`` are > k apart)."""
     n_sets = min(k + 1, len(order))
-    return float(n_sets), [(frozenset(order[j::k + 1]), 1.0) for j in range(n_sets)]
+    return float(n_sets), [(frozenset(order[j :: k + 1]), 1.0) for j in range(n_sets)]
 
 
 def greedy_cover(graph: nx.Graph, strategy: str = "largest_first") -> tuple[float, Cover]:
@@ -244,9 +245,15 @@ def fractional_cover(graph: nx.Graph, method: str = "auto", **lp_kw) -> tuple[fl
 # the linear programme
 
 
-def lp_cover(graph: nx.Graph, *, max_vertices: int = LP_MAX_VERTICES,
-             enumerate_limit: int = ENUMERATE_LIMIT, max_rounds: int = 2_000, tol: float = 1e-7,
-             info: dict | None = None) -> tuple[float, Cover]:
+def lp_cover(
+    graph: nx.Graph,
+    *,
+    max_vertices: int = LP_MAX_VERTICES,
+    enumerate_limit: int = ENUMERATE_LIMIT,
+    max_rounds: int = 2_000,
+    tol: float = 1e-7,
+    info: dict | None = None,
+) -> tuple[float, Cover]:
     """``(X*, cover)`` from the LP ``min sum_I w_I s.t. sum_{I ∋ v} w_I >= 1, w >= 0`` over
     independent sets, solved with HiGHS, made exact (see the module docstring).
 
@@ -263,9 +270,11 @@ def lp_cover(graph: nx.Graph, *, max_vertices: int = LP_MAX_VERTICES,
     if n == 0:
         return 0.0, []
     if n > max_vertices:
-        raise CoverSizeError(f"the exact fractional-cover LP is limited to {max_vertices} vertices "
-                             f"(got {n}); use greedy_cover for an upper bound, or window_cover "
-                             f"for window-model dependency graphs")
+        raise CoverSizeError(
+            f"the exact fractional-cover LP is limited to {max_vertices} vertices "
+            f"(got {n}); use greedy_cover for an upper bound, or window_cover "
+            f"for window-model dependency graphs"
+        )
     index = {v: i for i, v in enumerate(nodes)}
     adj = [set() for _ in range(n)]
     for u, v in graph.edges:
@@ -301,14 +310,12 @@ def lp_cover(graph: nx.Graph, *, max_vertices: int = LP_MAX_VERTICES,
         seen.add(col)
         columns.append(col)
     else:
-        raise CoverError(f"column generation did not converge in {max_rounds} rounds "
-                         f"(gap {res.fun - lower:.3g})")
+        raise CoverError(f"column generation did not converge in {max_rounds} rounds (gap {res.fun - lower:.3g})")
     keep = np.flatnonzero(res.x > _EPS)
     cover = _make_exact(range(n), [columns[j] for j in keep], res.x[keep])
     if info is not None:
         info.update(columns=len(columns), rounds=rounds, enumerated=enumerated, lower_bound=float(lower))
-    return (float(sum(w for _, w in cover)),
-            [(frozenset(nodes[i] for i in s), w) for s, w in cover])
+    return (float(sum(w for _, w in cover)), [(frozenset(nodes[i] for i in s), w) for s, w in cover])
 
 
 def _solve_master(columns: list[frozenset], n: int):
@@ -469,16 +476,20 @@ def check_window_cover(wg: WindowGraph, cover, weights=None, tol: float = 1e-9) 
         bad = np.flatnonzero(same & (gap <= wg.k))
         if len(bad):  # sorted by step: the closest pair of a trajectory is adjacent in the order
             u, v = int(o[bad[0]]), int(o[bad[0] + 1])
-            raise CoverError(f"set {j} is not independent: vertices {u} and {v} (task "
-                             f"{wg.task_ids[wg.task[u]]}, trajectory {wg.traj[u]}, steps {wg.step[u]} "
-                             f"and {wg.step[v]}) are within the window k={wg.k}")
+            raise CoverError(
+                f"set {j} is not independent: vertices {u} and {v} (task "
+                f"{wg.task_ids[wg.task[u]]}, trajectory {wg.traj[u]}, steps {wg.step[u]} "
+                f"and {wg.step[v]}) are within the window k={wg.k}"
+            )
     sizes = [len(c) for c in sets]
     ids = np.concatenate(sets) if sets else np.zeros(0, np.int64)
     totals = np.bincount(ids, weights=np.repeat(weights, sizes), minlength=n)
     bad = np.flatnonzero(np.abs(totals - 1.0) > tol)
     if len(bad):
         v = int(bad[0])
-        raise CoverError(f"cover is not exact: vertex {v} (task {wg.task_ids[wg.task[v]]}, trajectory "
-                         f"{wg.traj[v]}, step {wg.step[v]}) has total weight {totals[v]:.12g} "
-                         f"({len(bad)} vertices off 1 by more than {tol:g})")
+        raise CoverError(
+            f"cover is not exact: vertex {v} (task {wg.task_ids[wg.task[v]]}, trajectory "
+            f"{wg.traj[v]}, step {wg.step[v]}) has total weight {totals[v]:.12g} "
+            f"({len(bad)} vertices off 1 by more than {tol:g})"
+        )
     return float(weights.sum())

@@ -48,13 +48,13 @@ class WindowGraph:
     k: int
 
     def __post_init__(self):
-        for name, dtype in (("offsets", np.int64), ("task", np.int32), ("traj", np.int64),
-                            ("step", np.int64)):
+        for name, dtype in (("offsets", np.int64), ("task", np.int32), ("traj", np.int64), ("step", np.int64)):
             object.__setattr__(self, name, np.ascontiguousarray(getattr(self, name), dtype=dtype))
         n = len(self.step)
         if not (len(self.task) == len(self.traj) == n):
-            raise ValueError(f"task, traj and step must have one entry per vertex "
-                             f"({len(self.task)}, {len(self.traj)}, {n})")
+            raise ValueError(
+                f"task, traj and step must have one entry per vertex ({len(self.task)}, {len(self.traj)}, {n})"
+            )
         if self.k < 0:
             raise ValueError(f"the dependence window k must be >= 0, got {self.k}")
         if len(self.offsets) != len(self.task_ids) + 1 or self.offsets[0] != 0 or self.offsets[-1] != n:
@@ -95,8 +95,12 @@ class WindowGraph:
     def dependent(self, u, v) -> np.ndarray:
         """Whether vertices ``u`` and ``v`` (arrays, broadcast) are joined by an edge (``u != v``)."""
         u, v = np.asarray(u), np.asarray(v)
-        return ((u != v) & (self.task[u] == self.task[v]) & (self.traj[u] == self.traj[v])
-                & (np.abs(self.step[u] - self.step[v]) <= self.k))
+        return (
+            (u != v)
+            & (self.task[u] == self.task[v])
+            & (self.traj[u] == self.traj[v])
+            & (np.abs(self.step[u] - self.step[v]) <= self.k)
+        )
 
     def sorted_order(self) -> np.ndarray:
         """Vertex ids sorted by (task, trajectory, step)."""
@@ -119,11 +123,15 @@ class WindowGraph:
         """The graph as a :class:`networkx.Graph` on ``0..n-1`` (node attributes task, traj,
         step); refuses beyond ``max_vertices`` (use :func:`pbomac.dgod.window_cover` instead)."""
         if self.n_vertices > max_vertices:
-            raise ValueError(f"refusing to materialise {self.n_vertices} vertices (limit "
-                             f"{max_vertices}); work on the WindowGraph structure instead")
+            raise ValueError(
+                f"refusing to materialise {self.n_vertices} vertices (limit "
+                f"{max_vertices}); work on the WindowGraph structure instead"
+            )
         g = nx.Graph(k=self.k)
-        g.add_nodes_from((v, {"task": self.task_ids[self.task[v]], "traj": int(self.traj[v]),
-                              "step": int(self.step[v])}) for v in range(self.n_vertices))
+        g.add_nodes_from(
+            (v, {"task": self.task_ids[self.task[v]], "traj": int(self.traj[v]), "step": int(self.step[v])})
+            for v in range(self.n_vertices)
+        )
         g.add_edges_from(map(tuple, self.edges().tolist()))
         return g
 

@@ -75,10 +75,16 @@ def decompose(wg: WindowGraph, cover=None) -> list[dict[int, np.ndarray]]:
 
 def sub_dataset(dataset: MultiTaskDataset, rows_by_task: dict[int, np.ndarray]) -> MultiTaskDataset:
     """The dataset restricted to the given rows of each task (one ``S_j`` of :func:`decompose`)."""
-    tasks = {k: TaskData(**{f: getattr(dataset.tasks[k], f)[rows] for f in FIELDS})
-             for k, rows in rows_by_task.items()}
-    return MultiTaskDataset(dataset.env, tasks, {k: dataset.task_params.get(k, {}) for k in tasks},
-                            dataset.behaviour, dataset.seed, dataset.source, dataset.extra)
+    tasks = {k: TaskData(**{f: getattr(dataset.tasks[k], f)[rows] for f in FIELDS}) for k, rows in rows_by_task.items()}
+    return MultiTaskDataset(
+        dataset.env,
+        tasks,
+        {k: dataset.task_params.get(k, {}) for k in tasks},
+        dataset.behaviour,
+        dataset.seed,
+        dataset.source,
+        dataset.extra,
+    )
 
 
 class DGODSampler:
@@ -95,7 +101,7 @@ class DGODSampler:
             raise ValueError("cover weights must be finite and > 0")
         self.sizes = np.array([len(s) for s in self.members], np.int64)
         mass = self.weights * self.sizes
-        self.K = float(mass.sum())   # = number of samples for an exact cover (Lemma 2)
+        self.K = float(mass.sum())  # = number of samples for an exact cover (Lemma 2)
         if self.K <= 0:
             raise ValueError("the cover is empty")
         self.probs = mass / self.K
@@ -111,8 +117,9 @@ class DGODSampler:
         if replace:
             return j, members[rng.integers(0, len(members), batch_size)]
         if batch_size > len(members):
-            raise ValueError(f"sub-dataset {j} has {len(members)} samples, fewer than batch_size="
-                             f"{batch_size} without replacement")
+            raise ValueError(
+                f"sub-dataset {j} has {len(members)} samples, fewer than batch_size={batch_size} without replacement"
+            )
         return j, members[rng.choice(len(members), batch_size, replace=False)]
 
 
@@ -123,9 +130,9 @@ class WindowMembers(NamedTuple):
     ``S_j`` restricted to task ``i`` (padding: 0), ``probs[i, j] = w_j |C_j ∩ S_i| / m_i``.
     """
 
-    members: jax.Array   # (n_tasks, J, max_size) int32
-    sizes: jax.Array     # (n_tasks, J) int32
-    probs: jax.Array     # (n_tasks, J) float32
+    members: jax.Array  # (n_tasks, J, max_size) int32
+    sizes: jax.Array  # (n_tasks, J) int32
+    probs: jax.Array  # (n_tasks, J) float32
 
 
 def window_members(wg: WindowGraph, cover: WindowCover | None = None) -> WindowMembers:
@@ -136,7 +143,7 @@ def window_members(wg: WindowGraph, cover: WindowCover | None = None) -> WindowM
     n_tasks, n_sets = len(wg.task_ids), len(cover.sets)
     per_task = []
     for i in range(n_tasks):
-        labels = cover.labels[wg.offsets[i]:wg.offsets[i + 1]]
+        labels = cover.labels[wg.offsets[i] : wg.offsets[i + 1]]
         order = np.argsort(labels, kind="stable")
         counts = np.bincount(labels, minlength=n_sets)
         per_task.append((np.split(order, np.cumsum(counts)[:-1]), counts))
@@ -145,7 +152,7 @@ def window_members(wg: WindowGraph, cover: WindowCover | None = None) -> WindowM
     sizes = np.zeros((n_tasks, n_sets), np.int32)
     for i, (rows, counts) in enumerate(per_task):
         for j, r in enumerate(rows):
-            members[i, j, :len(r)] = r
+            members[i, j, : len(r)] = r
         sizes[i] = counts
     mass = sizes * np.asarray(cover.weights)[None, :]
     probs = mass / np.maximum(mass.sum(axis=1, keepdims=True), 1e-300)

@@ -38,7 +38,9 @@ DESCRIPTIONS = {
     "ant-dir": "Ant, task 0 +x, task 1 -x, health termination; 200 steps; meta-tests on the training tasks",
     "metaworld-reach": "MetaWorld reach-v3, seed-1234 goals (goal hidden); 500 steps; tasks 0-9 train, 10-14 test",
     "metaworld-door-close": "MetaWorld door-close-v3, seed-1234 door positions; 500 steps; tasks 0-9 train, 10-14 test",
-    "metaworld-drawer-open": "MetaWorld drawer-open-v3, seed-1234 drawer positions; 500 steps; tasks 0-9 train, 10-14 test",
+    "metaworld-drawer-open": (
+        "MetaWorld drawer-open-v3, seed-1234 drawer positions; 500 steps; tasks 0-9 train, 10-14 test"
+    ),
 }
 
 
@@ -47,8 +49,12 @@ def register_all() -> None:
     for env_id, entry_point in _ENTRY_POINTS.items():
         gym_id = f"pbomac/{env_id}-v0"
         if gym_id not in gym.registry:
-            gym.register(id=gym_id, entry_point=entry_point, disable_env_checker=True,
-                         max_episode_steps=FAMILIES[env_id]().horizon)
+            gym.register(
+                id=gym_id,
+                entry_point=entry_point,
+                disable_env_checker=True,
+                max_episode_steps=FAMILIES[env_id]().horizon,
+            )
 
 
 def get_family(env_id: str, **options) -> TaskFamily:
@@ -60,6 +66,18 @@ def get_family(env_id: str, **options) -> TaskFamily:
 
 register_all()
 
-__all__ = ["FAMILIES", "DESCRIPTIONS", "TaskFamily", "PointRobotWindEnv", "PointRobotWindFamily",
-           "CheetahVelEnv", "CheetahVelFamily", "CheetahDirEnv", "CheetahDirFamily", "AntDirEnv",
-           "AntDirFamily", "get_family", "register_all"]
+__all__ = [
+    "FAMILIES",
+    "DESCRIPTIONS",
+    "TaskFamily",
+    "PointRobotWindEnv",
+    "PointRobotWindFamily",
+    "CheetahVelEnv",
+    "CheetahVelFamily",
+    "CheetahDirEnv",
+    "CheetahDirFamily",
+    "AntDirEnv",
+    "AntDirFamily",
+    "get_family",
+    "register_all",
+]

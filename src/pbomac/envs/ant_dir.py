@@ -40,8 +40,13 @@ class AntDirEnv(AntEnv):
         self.task = int(task)
         self.heading = HEADINGS[self.task]
         self.direction = np.array([np.cos(self.heading), np.sin(self.heading)])
-        super().__init__(ctrl_cost_weight=CTRL_COST_WEIGHT, contact_cost_weight=contact_cost_weight,
-                         healthy_reward=SURVIVE_REWARD, include_cfrc_ext_in_observation=False, **kwargs)
+        super().__init__(
+            ctrl_cost_weight=CTRL_COST_WEIGHT,
+            contact_cost_weight=contact_cost_weight,
+            healthy_reward=SURVIVE_REWARD,
+            include_cfrc_ext_in_observation=False,
+            **kwargs,
+        )
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(OBS_DIM,), dtype=np.float64)
         self._torso = self.model.body("torso").id
 
@@ -54,9 +59,17 @@ class AntDirEnv(AntEnv):
         contact = float(self.contact_cost) if self._contact_cost_weight else 0.0
         reward = forward - ctrl - contact + SURVIVE_REWARD
         terminated = not self.is_healthy
-        info = {"task": self.task, "x_position": self.data.qpos[0], "y_position": self.data.qpos[1],
-                "x_velocity": xy_velocity[0], "y_velocity": xy_velocity[1], "reward_forward": forward,
-                "reward_ctrl": -ctrl, "reward_contact": -contact, "reward_survive": SURVIVE_REWARD}
+        info = {
+            "task": self.task,
+            "x_position": self.data.qpos[0],
+            "y_position": self.data.qpos[1],
+            "x_velocity": xy_velocity[0],
+            "y_velocity": xy_velocity[1],
+            "reward_forward": forward,
+            "reward_ctrl": -ctrl,
+            "reward_contact": -contact,
+            "reward_survive": SURVIVE_REWARD,
+        }
         return self._get_obs(), float(reward), bool(terminated), False, info
 
     def _get_reset_info(self):

@@ -21,7 +21,7 @@ class TaskFamily:
     """
 
     FIXED_N_TASKS: ClassVar[int | None] = None  # benchmarks with a fixed task list (e.g. two directions)
-    HAS_SUCCESS: ClassVar[bool] = False         # the env reports ``info["success"]`` (MetaWorld)
+    HAS_SUCCESS: ClassVar[bool] = False  # the env reports ``info["success"]`` (MetaWorld)
 
     id: str = ""
     n_tasks: int = 1

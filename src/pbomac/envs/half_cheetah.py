@@ -71,8 +71,13 @@ class _TaskCheetahEnv(HalfCheetahEnv):
         velocity = (self.data.qpos[0] - x_before) / self.dt
         forward = self.forward_reward(velocity)
         ctrl = float(self.control_cost(np.asarray(action, np.float64)))  # float64 (NumPy 2 keeps float32)
-        info = {"task": self.task, "x_position": self.data.qpos[0], "x_velocity": velocity,
-                "reward_forward": forward, "reward_ctrl": -ctrl}
+        info = {
+            "task": self.task,
+            "x_position": self.data.qpos[0],
+            "x_velocity": velocity,
+            "reward_forward": forward,
+            "reward_ctrl": -ctrl,
+        }
         return self._get_obs(), float(forward - ctrl), False, False, info
 
     def _get_reset_info(self):

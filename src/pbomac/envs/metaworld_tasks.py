@@ -53,15 +53,27 @@ ACT_DIM = 4
 # Per benchmark: MetaWorld env name, reset-space bounds (the class's _random_reset_space), and how
 # the object and goal positions follow from a drawn vector.
 _SPECS = {
-    "reach-v3": {"low": (-0.1, 0.6, 0.02, -0.1, 0.8, 0.05), "high": (0.1, 0.7, 0.02, 0.1, 0.9, 0.3),
-                 "object": lambda v: v[:3], "goal": lambda v: v[3:],
-                 "accept": lambda v: np.linalg.norm(v[:2] - v[3:5]) >= 0.15},
-    "door-close-v3": {"low": (0.0, 0.85, 0.15), "high": (0.1, 0.95, 0.15),
-                      "object": lambda v: v, "goal": lambda v: v + np.array([0.2, -0.2, 0.0]),
-                      "accept": lambda v: True},
-    "drawer-open-v3": {"low": (-0.1, 0.9, 0.0), "high": (0.1, 0.9, 0.0),
-                       "object": lambda v: v, "goal": lambda v: v + np.array([0.0, -0.36, 0.09]),
-                       "accept": lambda v: True},
+    "reach-v3": {
+        "low": (-0.1, 0.6, 0.02, -0.1, 0.8, 0.05),
+        "high": (0.1, 0.7, 0.02, 0.1, 0.9, 0.3),
+        "object": lambda v: v[:3],
+        "goal": lambda v: v[3:],
+        "accept": lambda v: np.linalg.norm(v[:2] - v[3:5]) >= 0.15,
+    },
+    "door-close-v3": {
+        "low": (0.0, 0.85, 0.15),
+        "high": (0.1, 0.95, 0.15),
+        "object": lambda v: v,
+        "goal": lambda v: v + np.array([0.2, -0.2, 0.0]),
+        "accept": lambda v: True,
+    },
+    "drawer-open-v3": {
+        "low": (-0.1, 0.9, 0.0),
+        "high": (0.1, 0.9, 0.0),
+        "object": lambda v: v,
+        "goal": lambda v: v + np.array([0.0, -0.36, 0.09]),
+        "accept": lambda v: True,
+    },
 }
 
 
@@ -113,8 +125,14 @@ class MetaWorldTaskEnv(gym.Env):
     metadata = {"render_modes": []}
     ENV_NAME: ClassVar[str] = ""
 
-    def __init__(self, task: int = 0, n_tasks: int = 15, seed: int = TASK_SEED,
-                 horizon: int = MAX_PATH_LENGTH, goal_observable: bool = False):
+    def __init__(
+        self,
+        task: int = 0,
+        n_tasks: int = 15,
+        seed: int = TASK_SEED,
+        horizon: int = MAX_PATH_LENGTH,
+        goal_observable: bool = False,
+    ):
         if not 0 <= task < n_tasks:
             raise ConfigError(f"{self.ENV_NAME}: task must be in [0, {n_tasks}), got {task}")
         if horizon < 1:
@@ -148,8 +166,13 @@ class MetaWorldTaskEnv(gym.Env):
     def step(self, action):
         a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         obs, reward, terminated, truncated, info = self.mw_env.step(a)
-        return (np.asarray(obs, dtype=np.float64), float(reward), bool(terminated), bool(truncated),
-                {**info, "task": self.task})
+        return (
+            np.asarray(obs, dtype=np.float64),
+            float(reward),
+            bool(terminated),
+            bool(truncated),
+            {**info, "task": self.task},
+        )
 
     def close(self):
         self.mw_env.close()
@@ -190,8 +213,12 @@ class MetaWorldFamily(TaskFamily):
         super().__post_init__()
 
     def env_kwargs(self) -> dict:
-        return {"n_tasks": self.n_tasks, "seed": self.seed, "horizon": self.horizon,
-                "goal_observable": self.goal_observable}
+        return {
+            "n_tasks": self.n_tasks,
+            "seed": self.seed,
+            "horizon": self.horizon,
+            "goal_observable": self.goal_observable,
+        }
 
     def _check_task(self, task: int) -> None:
         if not 0 <= task < self.n_tasks:

@@ -57,8 +57,9 @@ class PointRobotWindEnv(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, task: int = 0, n_tasks: int = 15, n_wind_draws: int = 20,
-                 action_scale: float = 1.0, horizon: int = 20):
+    def __init__(
+        self, task: int = 0, n_tasks: int = 15, n_wind_draws: int = 20, action_scale: float = 1.0, horizon: int = 20
+    ):
         if not 0 <= task < n_tasks:
             raise ValueError(f"task must be in [0, {n_tasks}), got {task}")
         if horizon < 1:
@@ -106,20 +107,33 @@ class PointRobotWindFamily(TaskFamily):
     def __post_init__(self):
         # checked here so that a bad option fails when the family is built, with a one-line
         # ConfigError, not later inside gym.make
-        if isinstance(self.n_wind_draws, bool) or not isinstance(self.n_wind_draws, numbers.Integral) \
-                or self.n_wind_draws < self.n_tasks:
-            raise ConfigError(f"{self.id}: n_tasks={self.n_tasks} needs n_wind_draws >= n_tasks (an integer), "
-                              f"got n_wind_draws={self.n_wind_draws!r}")
-        if isinstance(self.action_scale, bool) or not isinstance(self.action_scale, numbers.Real) \
-                or not math.isfinite(self.action_scale) or self.action_scale <= 0:
+        if (
+            isinstance(self.n_wind_draws, bool)
+            or not isinstance(self.n_wind_draws, numbers.Integral)
+            or self.n_wind_draws < self.n_tasks
+        ):
+            raise ConfigError(
+                f"{self.id}: n_tasks={self.n_tasks} needs n_wind_draws >= n_tasks (an integer), "
+                f"got n_wind_draws={self.n_wind_draws!r}"
+            )
+        if (
+            isinstance(self.action_scale, bool)
+            or not isinstance(self.action_scale, numbers.Real)
+            or not math.isfinite(self.action_scale)
+            or self.action_scale <= 0
+        ):
             raise ConfigError(f"{self.id}: action_scale must be a finite number > 0, got {self.action_scale!r}")
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, numbers.Integral) or self.horizon < 1:
             raise ConfigError(f"{self.id}: horizon must be an integer >= 1, got {self.horizon!r}")
         super().__post_init__()
 
     def env_kwargs(self) -> dict:
-        return {"n_tasks": self.n_tasks, "n_wind_draws": self.n_wind_draws,
-                "action_scale": self.action_scale, "horizon": self.horizon}
+        return {
+            "n_tasks": self.n_tasks,
+            "n_wind_draws": self.n_wind_draws,
+            "action_scale": self.action_scale,
+            "horizon": self.horizon,
+        }
 
     def task_params(self, task: int) -> dict:
         wx, wy = wind_list(self.n_tasks, self.n_wind_draws)[task]

@@ -67,10 +67,16 @@ def _make_one(family, task: int, max_episodes: int | None) -> gym.Env:
     return env
 
 
-def make_vector_env(family, tasks: Sequence[int], copies: int = 1, *, asynchronous: bool = False,
-                    max_episodes: int | Sequence[int] | None = None,
-                    autoreset_mode: AutoresetMode = AutoresetMode.SAME_STEP,
-                    context: str | None = "spawn") -> VectorEnv:
+def make_vector_env(
+    family,
+    tasks: Sequence[int],
+    copies: int = 1,
+    *,
+    asynchronous: bool = False,
+    max_episodes: int | Sequence[int] | None = None,
+    autoreset_mode: AutoresetMode = AutoresetMode.SAME_STEP,
+    context: str | None = "spawn",
+) -> VectorEnv:
     """A vector env of ``len(tasks) * copies`` sub-envs, copy-minor (see the module docstring).
 
     ``max_episodes`` (one int for all, or one per sub-env) caps the episodes each sub-env runs.
@@ -81,8 +87,9 @@ def make_vector_env(family, tasks: Sequence[int], copies: int = 1, *, asynchrono
     """
     tasks = [int(k) for k in tasks]
     if not tasks or copies < 1:
-        raise ConfigError(f"vector env: needs at least one task and copies >= 1, got {len(tasks)} tasks, "
-                          f"copies={copies}")
+        raise ConfigError(
+            f"vector env: needs at least one task and copies >= 1, got {len(tasks)} tasks, copies={copies}"
+        )
     n = len(tasks) * copies
     if max_episodes is None or np.ndim(max_episodes) == 0:
         limits = [max_episodes] * n

@@ -20,17 +20,24 @@ class Gaussian(NamedTuple):
     log_var: list
 
 
-def init_gaussian_mlp(key, sizes: Sequence[int], log_var_mean: float = -10.0,
-                      log_var_std: float = 0.1) -> Gaussian:
+def init_gaussian_mlp(key, sizes: Sequence[int], log_var_mean: float = -10.0, log_var_std: float = 0.1) -> Gaussian:
     """Means ``U(-1/sqrt(fan_in), 1/sqrt(fan_in))``, log-variances ``N(log_var_mean, log_var_std^2)``."""
     mean, log_var = [], []
     for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
         key, kw, kb, klw, klb = jax.random.split(key, 5)
         bound = 1.0 / jnp.sqrt(fan_in)
-        mean.append({"w": jax.random.uniform(kw, (fan_in, fan_out), minval=-bound, maxval=bound),
-                     "b": jax.random.uniform(kb, (fan_out,), minval=-bound, maxval=bound)})
-        log_var.append({"w": log_var_mean + log_var_std * jax.random.normal(klw, (fan_in, fan_out)),
-                        "b": log_var_mean + log_var_std * jax.random.normal(klb, (fan_out,))})
+        mean.append(
+            {
+                "w": jax.random.uniform(kw, (fan_in, fan_out), minval=-bound, maxval=bound),
+                "b": jax.random.uniform(kb, (fan_out,), minval=-bound, maxval=bound),
+            }
+        )
+        log_var.append(
+            {
+                "w": log_var_mean + log_var_std * jax.random.normal(klw, (fan_in, fan_out)),
+                "b": log_var_mean + log_var_std * jax.random.normal(klb, (fan_out,)),
+            }
+        )
     return Gaussian(mean, log_var)
 
 

@@ -68,8 +68,11 @@ def read_curve(run_dir: str | Path, column: str = "meta_test_return") -> list[tu
         return []
     with open(path, newline="") as fh:
         rows = list(csv.DictReader(fh))
-    return [(int(float(r["step"])), float(r[column])) for r in rows
-            if r.get(column) not in (None, "") and r.get("step") not in (None, "")]
+    return [
+        (int(float(r["step"])), float(r[column]))
+        for r in rows
+        if r.get(column) not in (None, "") and r.get("step") not in (None, "")
+    ]
 
 
 def curve_stats(curves: list[list[tuple[int, float]]]) -> dict:
@@ -107,18 +110,27 @@ def _final(summary: dict) -> dict:
     gap = summary.get("generalisation_gap")
     if gap is None and test is not None and train is not None:
         gap = train - test
-    return {"meta_test": test, "meta_train": train, "gap": gap, "behaviour": behaviour, "random": random,
-            "normalised": normalised_score(test, behaviour, random),
-            "steps": summary.get("steps"), "n_train_tasks": len(summary.get("meta_train", {}).get("tasks", [])) or None}
+    return {
+        "meta_test": test,
+        "meta_train": train,
+        "gap": gap,
+        "behaviour": behaviour,
+        "random": random,
+        "normalised": normalised_score(test, behaviour, random),
+        "steps": summary.get("steps"),
+        "n_train_tasks": len(summary.get("meta_train", {}).get("tasks", [])) or None,
+    }
 
 
 def group_stats(run_dirs: list[str | Path]) -> dict:
     """Everything aggregated over one group's finished run directories."""
     summaries = [json.loads((Path(d) / SUMMARY_FILE).read_text()) for d in run_dirs]
     finals = [_final(s) for s in summaries]
-    out = {"seeds": [s.get("seed") for s in summaries],
-           "curve": curve_stats([read_curve(d) for d in run_dirs]),
-           "train_curve": curve_stats([read_curve(d, "meta_train_return") for d in run_dirs])}
+    out = {
+        "seeds": [s.get("seed") for s in summaries],
+        "curve": curve_stats([read_curve(d) for d in run_dirs]),
+        "train_curve": curve_stats([read_curve(d, "meta_train_return") for d in run_dirs]),
+    }
     for key in ("meta_test", "meta_train", "gap", "behaviour", "random", "normalised"):
         out[key] = mean_ci([f[key] for f in finals])
     steps = [f["steps"] for f in finals if f["steps"] is not None]
@@ -148,9 +160,16 @@ def aggregate_trials(trials: list[dict], exp_dir: str | Path, spec: dict | None 
     unfinished = []
     for t in trials:
         key = (t["benchmark"], t["algo"], _vary_key(t.get("vary", {}), vary_keys))
-        g = groups.setdefault(key, {"benchmark": t["benchmark"], "algo": t["algo"],
-                                    "vary": {k: t.get("vary", {}).get(k) for k in vary_keys},
-                                    "dirs": [], "missing": []})
+        g = groups.setdefault(
+            key,
+            {
+                "benchmark": t["benchmark"],
+                "algo": t["algo"],
+                "vary": {k: t.get("vary", {}).get(k) for k in vary_keys},
+                "dirs": [],
+                "missing": [],
+            },
+        )
         run = exp_dir / t["dir"]
         if (run / SUMMARY_FILE).is_file():
             g["dirs"].append(run)
@@ -160,22 +179,39 @@ def aggregate_trials(trials: list[dict], exp_dir: str | Path, spec: dict | None 
     out_groups = []
     for g in groups.values():
         stats = group_stats(g["dirs"]) if g["dirs"] else None
-        out_groups.append({"benchmark": g["benchmark"], "algo": g["algo"], "vary": g["vary"],
-                           "n_seeds": len(g["dirs"]), "missing": g["missing"], "stats": stats,
-                           "dirs": [str(d.relative_to(exp_dir)) for d in g["dirs"]]})
+        out_groups.append(
+            {
+                "benchmark": g["benchmark"],
+                "algo": g["algo"],
+                "vary": g["vary"],
+                "n_seeds": len(g["dirs"]),
+                "missing": g["missing"],
+                "stats": stats,
+                "dirs": [str(d.relative_to(exp_dir)) for d in g["dirs"]],
+            }
+        )
     bench_order = [b["id"] for b in spec.get("benchmarks", [])]
     algo_order = list(spec.get("algos", []))
 
     def order(g):
         b = bench_order.index(g["benchmark"]) if g["benchmark"] in bench_order else len(bench_order)
         a = algo_order.index(g["algo"]) if g["algo"] in algo_order else len(algo_order)
-        v = tuple((spec.get("vary") or {}).get(k, []).index(g["vary"][k])
-                  if g["vary"][k] in (spec.get("vary") or {}).get(k, []) else 0 for k in vary_keys)
+        v = tuple(
+            (spec.get("vary") or {}).get(k, []).index(g["vary"][k])
+            if g["vary"][k] in (spec.get("vary") or {}).get(k, [])
+            else 0
+            for k in vary_keys
+        )
         return (b, g["benchmark"], a, g["algo"], v)
 
     out_groups.sort(key=order)
-    return {"groups": out_groups, "rows": table_rows(out_groups, vary_keys), "vary_keys": vary_keys,
-            "finished": sum(g["n_seeds"] for g in out_groups), "unfinished": unfinished}
+    return {
+        "groups": out_groups,
+        "rows": table_rows(out_groups, vary_keys),
+        "vary_keys": vary_keys,
+        "finished": sum(g["n_seeds"] for g in out_groups),
+        "unfinished": unfinished,
+    }
 
 
 def _train_tasks(group: dict) -> int | None:
@@ -188,9 +224,22 @@ def _train_tasks(group: dict) -> int | None:
     return (group["stats"] or {}).get("n_train_tasks")
 
 
-CSV_COLUMNS = ("n_seeds", "n_missing", "final_step", "meta_test_mean", "meta_test_ci95", "normalised_mean",
-               "normalised_ci95", "meta_train_mean", "meta_train_ci95", "gap_mean", "gap_ci95", "behaviour_mean",
-               "random_mean", "note")
+CSV_COLUMNS = (
+    "n_seeds",
+    "n_missing",
+    "final_step",
+    "meta_test_mean",
+    "meta_test_ci95",
+    "normalised_mean",
+    "normalised_ci95",
+    "meta_train_mean",
+    "meta_train_ci95",
+    "gap_mean",
+    "gap_ci95",
+    "behaviour_mean",
+    "random_mean",
+    "note",
+)
 
 
 def table_rows(groups: list[dict], vary_keys: list[str]) -> list[dict]:
@@ -230,22 +279,42 @@ def _fmt(mean, ci=None, n=None) -> str:
 def results_markdown(rows: list[dict], vary_keys: list[str], title: str = "") -> str:
     extra = [k for k in vary_keys if k != TASKS_KEY] + (["train_tasks"] if TASKS_KEY in vary_keys else [])
     names = {"train_tasks": "meta-training tasks"}
-    head = ["benchmark", "algorithm", *[names.get(k, k) for k in extra], "seeds", "meta-test return",
-            "normalised (random 0, data 1)", "meta-train return", "gap (train - test)", "behaviour", "random"]
-    lines = [f"# {title}\n" if title else "",
-             "Final returns (each run's summary.json): mean ± half-width of the 95% Student-t "
-             "interval across seeds; with 1 seed there is no interval. Gap = meta-train - meta-test "
-             "return, per seed. Normalised = (meta-test - random) / (behaviour - random) from each seed's "
-             "own summary.json (random policy 0, behaviour data 1), then mean ± 95% interval across seeds.\n",
-             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    head = [
+        "benchmark",
+        "algorithm",
+        *[names.get(k, k) for k in extra],
+        "seeds",
+        "meta-test return",
+        "normalised (random 0, data 1)",
+        "meta-train return",
+        "gap (train - test)",
+        "behaviour",
+        "random",
+    ]
+    lines = [
+        f"# {title}\n" if title else "",
+        "Final returns (each run's summary.json): mean ± half-width of the 95% Student-t "
+        "interval across seeds; with 1 seed there is no interval. Gap = meta-train - meta-test "
+        "return, per seed. Normalised = (meta-test - random) / (behaviour - random) from each seed's "
+        "own summary.json (random policy 0, behaviour data 1), then mean ± 95% interval across seeds.\n",
+        "| " + " | ".join(head) + " |",
+        "|" + "---|" * len(head),
+    ]
     for r in rows:
         n = r["n_seeds"]
         seeds = f"{n}" + (f" ({r['n_missing']} unfinished)" if r["n_missing"] else "")
-        cells = [r["benchmark"], r["algo"], *[("all" if k == "train_tasks" and r[k] is None else str(r[k]))
-                                             for k in extra], seeds,
-                 _fmt(r["meta_test_mean"], r["meta_test_ci95"], n), _fmt(r["normalised_mean"], r["normalised_ci95"], n),
-                 _fmt(r["meta_train_mean"], r["meta_train_ci95"], n),
-                 _fmt(r["gap_mean"], r["gap_ci95"], n), _fmt(r["behaviour_mean"]), _fmt(r["random_mean"])]
+        cells = [
+            r["benchmark"],
+            r["algo"],
+            *[("all" if k == "train_tasks" and r[k] is None else str(r[k])) for k in extra],
+            seeds,
+            _fmt(r["meta_test_mean"], r["meta_test_ci95"], n),
+            _fmt(r["normalised_mean"], r["normalised_ci95"], n),
+            _fmt(r["meta_train_mean"], r["meta_train_ci95"], n),
+            _fmt(r["gap_mean"], r["gap_ci95"], n),
+            _fmt(r["behaviour_mean"]),
+            _fmt(r["random_mean"]),
+        ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(line for line in lines if line != "") + "\n"
 
@@ -276,12 +345,15 @@ def _selection_group_markdown(g: dict, metric: str, sense: str, k_default) -> li
     keys = list(g.get("grid", {}))
     ids = list(g.get("validation_task_ids") or [])
     k = len(ids) or k_default
-    grid = "; ".join(f"`{key}` in {{{', '.join(_show(v) for v in values)}}}"
-                     for key, values in g.get("grid", {}).items())
-    lines = [f"### {g['benchmark']}, {g['algo']}\n",
-             f"Grid: {grid}. Chosen by the {sense} of the mean `{metric}` across seeds on validation tasks "
-             f"{', '.join(str(i) for i in ids) or 'n/a'} (the last {k} training tasks, never meta-trained on "
-             f"in the validation runs).\n"]
+    grid = "; ".join(
+        f"`{key}` in {{{', '.join(_show(v) for v in values)}}}" for key, values in g.get("grid", {}).items()
+    )
+    lines = [
+        f"### {g['benchmark']}, {g['algo']}\n",
+        f"Grid: {grid}. Chosen by the {sense} of the mean `{metric}` across seeds on validation tasks "
+        f"{', '.join(str(i) for i in ids) or 'n/a'} (the last {k} training tasks, never meta-trained on "
+        f"in the validation runs).\n",
+    ]
     chosen = g.get("chosen")
     head = [*keys, f"mean {metric}", "seeds", "chosen"]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -307,8 +379,12 @@ def selection_markdown(selection: dict | None, groups: list[dict]) -> str:
     metric, sense = selection.get("metric", "meta_test_return"), selection.get("sense", "max")
     lines = []
     for g in sel_groups:  # each group may carry its own block's metric
-        lines += _selection_group_markdown(g, g.get("metric", metric), g.get("sense", sense),
-                                           g.get("validation_tasks", selection.get("validation_tasks")))
+        lines += _selection_group_markdown(
+            g,
+            g.get("metric", metric),
+            g.get("sense", sense),
+            g.get("validation_tasks", selection.get("validation_tasks")),
+        )
     tuned = {(g["benchmark"], g["algo"]) for g in sel_groups}
     untuned = [p for p in dict.fromkeys((g["benchmark"], g["algo"]) for g in groups) if p not in tuned]
     if untuned:
@@ -324,17 +400,24 @@ def selection_csv(selection: dict) -> str:
     groups = selection.get("groups", [])
     keys = list(dict.fromkeys(k for g in groups for k in g.get("grid", {})))
     buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=["benchmark", "algo", *keys, "mean", "seeds", "chosen"],
-                            restval="", extrasaction="ignore")
+    writer = csv.DictWriter(
+        buf, fieldnames=["benchmark", "algo", *keys, "mean", "seeds", "chosen"], restval="", extrasaction="ignore"
+    )
     writer.writeheader()
     for g in groups:
         chosen = g.get("chosen")
         for score in g.get("scores", []):
             point = score.get("point", {})
-            writer.writerow({"benchmark": g["benchmark"], "algo": g["algo"],
-                             **{k: _show(v) for k, v in point.items()},
-                             "mean": "" if score.get("mean") is None else score["mean"], "seeds": score.get("seeds", 0),
-                             "chosen": "true" if chosen is not None and point == chosen else "false"})
+            writer.writerow(
+                {
+                    "benchmark": g["benchmark"],
+                    "algo": g["algo"],
+                    **{k: _show(v) for k, v in point.items()},
+                    "mean": "" if score.get("mean") is None else score["mean"],
+                    "seeds": score.get("seeds", 0),
+                    "chosen": "true" if chosen is not None and point == chosen else "false",
+                }
+            )
     return buf.getvalue()
 
 
@@ -390,11 +473,14 @@ def plot_curves(groups: list[dict], path: str | Path, title: str = "") -> bool:
         for key, color in (("behaviour", "tab:green"), ("random", "tab:red")):
             if key in baselines:
                 name = "behaviour data" if key == "behaviour" else "random policy"
-                ax.axhline(baselines[key], ls="--", lw=1, color=color, alpha=0.7,
-                           label=f"{name} ({baselines[key]:.3g})")
+                ax.axhline(
+                    baselines[key], ls="--", lw=1, color=color, alpha=0.7, label=f"{name} ({baselines[key]:.3g})"
+                )
         if trained:  # zoom on the trained part: the untrained first evaluations can be far off
-            lo, hi = min(trained + [baselines.get("behaviour", trained[0])]), max(trained + [baselines.get(
-                "behaviour", trained[0])])
+            lo, hi = (
+                min(trained + [baselines.get("behaviour", trained[0])]),
+                max(trained + [baselines.get("behaviour", trained[0])]),
+            )
             pad = 0.1 * (hi - lo) or 1.0
             ax.set_ylim(lo - pad, hi + pad)
         ax.set_title(bench)
@@ -402,7 +488,7 @@ def plot_curves(groups: list[dict], path: str | Path, title: str = "") -> bool:
         ax.set_ylabel("meta-test return")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-    for ax in list(axes.flat)[len(benches):]:
+    for ax in list(axes.flat)[len(benches) :]:
         ax.set_visible(False)
     fig.suptitle((title + "\n" if title else "") + "mean and 95% interval over seeds", fontsize=9)
     fig.tight_layout()
@@ -423,16 +509,25 @@ def plot_overfitting(groups: list[dict], path: str | Path, title: str = "") -> b
     colors = {lab: plt.get_cmap("tab10")(i % 10) for i, lab in enumerate(labels)}
     for row, bench in zip(axes, benches):
         for lab in labels:
-            members = sorted((g for g in groups if g["benchmark"] == bench and _label(g, skip=(TASKS_KEY,)) == lab),
-                             key=_train_tasks)
+            members = sorted(
+                (g for g in groups if g["benchmark"] == bench and _label(g, skip=(TASKS_KEY,)) == lab), key=_train_tasks
+            )
             if not members:
                 continue
             x = [_train_tasks(g) for g in members]
             for ax, key in zip(row, ("meta_train", "meta_test", "gap")):
                 pts = [(xi, g["stats"][key]) for xi, g in zip(x, members) if g["stats"][key]["mean"] is not None]
                 if pts:
-                    ax.errorbar([p[0] for p in pts], [p[1]["mean"] for p in pts], yerr=[p[1]["ci95"] for p in pts],
-                                fmt="-o", capsize=3, markersize=4, color=colors[lab], label=lab)
+                    ax.errorbar(
+                        [p[0] for p in pts],
+                        [p[1]["mean"] for p in pts],
+                        yerr=[p[1]["ci95"] for p in pts],
+                        fmt="-o",
+                        capsize=3,
+                        markersize=4,
+                        color=colors[lab],
+                        label=lab,
+                    )
         ticks = sorted({_train_tasks(g) for g in groups if g["benchmark"] == bench})
         for ax, name in zip(row, ("meta-train return", "meta-test return", "gap (meta-train - meta-test)")):
             ax.set_xticks(ticks)

@@ -38,9 +38,11 @@ from pbomac.errors import PbomacError
 
 # shares of the certificate's total delta (``certificate.cert_delta``)
 DELTA_SHARES = {"paper": 0.1, "transfer_task_level": 0.3, "per_task_sample_level": 0.5, "per_task_monte_carlo": 0.1}
-MEANING = ("a value v means: with probability at least 1 - delta over the data, on at most a share v of "
-           "the expert's states of a task (in expectation over the posterior's weights) does the adapted "
-           "policy's action differ from the expert's by epsilon * max_action or more in some coordinate")
+MEANING = (
+    "a value v means: with probability at least 1 - delta over the data, on at most a share v of "
+    "the expert's states of a task (in expectation over the posterior's weights) does the adapted "
+    "policy's action differ from the expert's by epsilon * max_action or more in some coordinate"
+)
 
 
 def checked_window_cover(dataset, tasks, k: int | None):
@@ -57,9 +59,13 @@ def checked_window_cover(dataset, tasks, k: int | None):
 def sample_x_star(dataset, tasks, k: int | None) -> dict:
     """``X*(S)`` of the window graph of ``tasks``' transitions, with its checked optimal cover."""
     graph, cover = checked_window_cover(dataset, tasks, k)
-    return {"x_star": cover.x_star, "window": graph.k, "vertices": graph.n_vertices,
-            "sets": len(cover.sets), "model": "k-dependence window within trajectories, "
-            "trajectories and tasks independent"}
+    return {
+        "x_star": cover.x_star,
+        "window": graph.k,
+        "vertices": graph.n_vertices,
+        "sets": len(cover.sets),
+        "model": "k-dependence window within trajectories, trajectories and tasks independent",
+    }
 
 
 def task_x_star(tasks) -> dict:
@@ -78,8 +84,16 @@ def x_stars(setup, window: int | None | bool = False) -> tuple[dict, dict]:
     return sample_x_star(setup.dataset, tasks, k), task_x_star(tasks)
 
 
-def theorem1_section(setup, state: pb.AgentState, adapted_test: pb.AgentState, test_data: pb.TaskArrays, key,
-                     window: int | None | bool = False, delta: float | None = None, grid_size: int = 32) -> dict:
+def theorem1_section(
+    setup,
+    state: pb.AgentState,
+    adapted_test: pb.AgentState,
+    test_data: pb.TaskArrays,
+    key,
+    window: int | None | bool = False,
+    delta: float | None = None,
+    grid_size: int = 32,
+) -> dict:
     """Every term of Theorem 1 (at the training objective's ``lambda_ratio``, also at the paper's
     ``lambda_ratio = 1`` when it differs, and the tightened grid-``lambda`` form) for the critic's
     bounded surrogate loss, with the same surrogate measured on the meta-test tasks' adaptation data
@@ -95,9 +109,17 @@ def theorem1_section(setup, state: pb.AgentState, adapted_test: pb.AgentState, t
     empirical = float(jnp.mean(surrogate(state, train_data, k1)))
     held_out = float(jnp.mean(surrogate(adapted_test, test_data, k2)))
     kl_hq = float(kl_hyper(state.critic_prior.mean, state.critic_prior.log_var, cfg.kappa_prior, cfg.kappa_post))
-    ekl = float(jnp.sum(jax.vmap(expected_kl_posterior_prior, in_axes=(0, 0, None, None, None))(
-        state.critic_post.mean, state.critic_post.log_var, state.critic_prior.mean, state.critic_prior.log_var,
-        cfg.kappa_post)))
+    ekl = float(
+        jnp.sum(
+            jax.vmap(expected_kl_posterior_prior, in_axes=(0, 0, None, None, None))(
+                state.critic_post.mean,
+                state.critic_post.log_var,
+                state.critic_prior.mean,
+                state.critic_prior.log_var,
+                cfg.kappa_post,
+            )
+        )
+    )
     b = cfg.loss_bound
     c = cfg.lambda_ratio
     paper = theorem1(empirical, kl_hq, ekl, n, m, delta, b, xs, xd, c)
@@ -114,15 +136,20 @@ def theorem1_section(setup, state: pb.AgentState, adapted_test: pb.AgentState, t
         "loss": f"critic squared TD error (Q1(s,a) - y)^2 clipped to [0, {b}], y from the target networks",
         "valid_as_stated": False,
         "why_not_valid": "the TD targets y come from target networks trained on the certified data and the "
-                         "observation normaliser is fit on it, so the loss is not a fixed function g(h, z)",
+        "observation normaliser is fit on it, so the loss is not a fixed function g(h, z)",
         "loss_range": [0.0, b],
         "meta_test_surrogate_in_sample": held_out,
-        "kl_hyper": kl_hq, "kl_tasks_sum": ekl,
-        "n": n, "m": m, "delta": delta,
-        "x_star_s": xs, "x_star_d": xd,
-        "sample_graph": graph_s, "task_graph": graph_d,
+        "kl_hyper": kl_hq,
+        "kl_tasks_sum": ekl,
+        "n": n,
+        "m": m,
+        "delta": delta,
+        "x_star_s": xs,
+        "x_star_d": xd,
+        "sample_graph": graph_s,
+        "task_graph": graph_d,
         "assumption": f"dependency graphs: X*(S) = {xs:g} ({graph_s['model']}, k = {graph_s['window']}), "
-                      f"X*(D) = {xd:g} ({graph_d['model']})",
+        f"X*(D) = {xd:g} ({graph_d['model']})",
     }
 
 
@@ -137,11 +164,15 @@ def delta_split(delta: float, n_tasks: int) -> dict:
     if not 0 < delta < 1:
         raise PbomacError(f"delta must be in (0, 1), got {delta}")
     n = max(1, n_tasks)
-    return {"total": delta, "shares": dict(DELTA_SHARES), "n_tasks": n_tasks,
-            "paper": DELTA_SHARES["paper"] * delta,
-            "transfer_task_level": DELTA_SHARES["transfer_task_level"] * delta,
-            "per_task_sample_level": DELTA_SHARES["per_task_sample_level"] * delta / n,
-            "per_task_monte_carlo": DELTA_SHARES["per_task_monte_carlo"] * delta / n}
+    return {
+        "total": delta,
+        "shares": dict(DELTA_SHARES),
+        "n_tasks": n_tasks,
+        "paper": DELTA_SHARES["paper"] * delta,
+        "transfer_task_level": DELTA_SHARES["transfer_task_level"] * delta,
+        "per_task_sample_level": DELTA_SHARES["per_task_sample_level"] * delta / n,
+        "per_task_monte_carlo": DELTA_SHARES["per_task_monte_carlo"] * delta / n,
+    }
 
 
 def choices_cost(setup, tasks=None) -> tuple[list[dict], float]:
@@ -154,8 +185,13 @@ def choices_cost(setup, tasks=None) -> tuple[list[dict], float]:
     for c in setup.cfg.certificate.choices:
         seen = c.get("tasks")
         free = bool(seen) and not certified & set(seen)
-        rows.append({**c, "cost_nats": 0.0 if free else math.log(c["candidates"]),
-                     "paid": "no: chosen on tasks disjoint from the certified ones" if free else "ln(candidates)"})
+        rows.append(
+            {
+                **c,
+                "cost_nats": 0.0 if free else math.log(c["candidates"]),
+                "paid": "no: chosen on tasks disjoint from the certified ones" if free else "ln(candidates)",
+            }
+        )
     return rows, float(sum(r["cost_nats"] for r in rows))
 
 
@@ -164,8 +200,13 @@ def cover_units(part: MultiTaskDataset, task: int, k: int | None) -> dict:
     the independent units ``K / X*`` and ``ln sum_j (w_j / W) xi(|C_j|)``."""
     graph, cover = checked_window_cover(part, [task], k)
     sizes = np.array([len(c) for c in cover.sets])
-    return {"samples": graph.n_vertices, "x_star": float(cover.x_star), "window": graph.k,
-            "units": graph.n_vertices / cover.x_star, "log_xi": cover_log_xi(sizes, cover.weights)}
+    return {
+        "samples": graph.n_vertices,
+        "x_star": float(cover.x_star),
+        "window": graph.k,
+        "units": graph.n_vertices / cover.x_star,
+        "log_xi": cover_log_xi(sizes, cover.weights),
+    }
 
 
 def per_task_constants(setup, tasks, window: int | None | bool = False, delta: float | None = None):
@@ -187,12 +228,16 @@ def _task_slice(tree, i: int):
 
 @functools.lru_cache(maxsize=16)
 def _gibbs_fn(samples: int, max_action: float, eps: float):
-    return jax.jit(lambda post, obs, action, mask, key: certified.gibbs_losses(
-        post, obs, action, mask, key, samples, max_action, eps))
+    return jax.jit(
+        lambda post, obs, action, mask, key: certified.gibbs_losses(
+            post, obs, action, mask, key, samples, max_action, eps
+        )
+    )
 
 
-def per_task_section(setup, state: pb.AgentState, test, tasks, key,
-                     window: int | None | bool = False, delta: float | None = None) -> dict:
+def per_task_section(
+    setup, state: pb.AgentState, test, tasks, key, window: int | None | bool = False, delta: float | None = None
+) -> dict:
     """Certificate (A) for each of ``tasks`` (``test``: their :class:`~pbomac.running.learners.MetaTest`;
     adapted posteriors ``test.adapted.actor_post``, prior ``state.actor_prior`` frozen), with the
     held-out loss, and the split of ``delta`` used."""
@@ -214,10 +259,21 @@ def per_task_section(setup, state: pb.AgentState, test, tasks, key,
         upper = monte_carlo_upper(estimate, cfg.cert_samples, split["per_task_monte_carlo"])
         at_estimate = kl_inverse(estimate, (kl + const) / u["units"])
         value = kl_inverse(upper, (kl + const) / u["units"])
-        row = {"task": int(task), "value": value, "empirical": estimate, "empirical_upper": upper,
-               "bound_at_estimate": at_estimate, "kl": kl, "m_eff": u["units"], "samples": u["samples"],
-               "x_star": u["x_star"], "window": u["window"], "log_xi": u["log_xi"], "const": const,
-               "valid": task not in seen and setup.split(task).norm is not None}
+        row = {
+            "task": int(task),
+            "value": value,
+            "empirical": estimate,
+            "empirical_upper": upper,
+            "bound_at_estimate": at_estimate,
+            "kl": kl,
+            "m_eff": u["units"],
+            "samples": u["samples"],
+            "x_star": u["x_star"],
+            "window": u["window"],
+            "log_xi": u["log_xi"],
+            "const": const,
+            "valid": task not in seen and setup.split(task).norm is not None,
+        }
         if heldout is not None:
             hmask = (jnp.arange(heldout.obs.shape[1]) < heldout.size[i]).astype(jnp.float32)
             row["heldout"] = float(jnp.mean(gibbs(post, heldout.obs[i], heldout.action[i], hmask, k_held)))
@@ -239,13 +295,19 @@ def transfer_section(per_task: list[dict], n_tasks: int, delta_task_level: float
     n = n_tasks
     mean_u = float(np.mean([r["value"] for r in per_task]))
     c = (hyper_kl + math.log(1 / delta_task_level)) / n
-    out = {"value": kl_inverse(mean_u, c), "per_task_mean": mean_u,
-           "empirical": float(np.mean([r["empirical"] for r in per_task])),
-           "n_tasks": n, "kl": hyper_kl, "floor": kl_inverse(0.0, c), "delta": delta_task_level,
-           "valid": all(r["valid"] for r in per_task),
-           "hyper_prior": "point mass on the meta-learned prior, fixed before these tasks were seen "
-                          "(KL = the choices' ln(candidates) only)",
-           "form": "kl^-1(mean per-task bound, (ln K + ln(1/delta)) / n_tasks): Chernoff in kl form over the tasks"}
+    out = {
+        "value": kl_inverse(mean_u, c),
+        "per_task_mean": mean_u,
+        "empirical": float(np.mean([r["empirical"] for r in per_task])),
+        "n_tasks": n,
+        "kl": hyper_kl,
+        "floor": kl_inverse(0.0, c),
+        "delta": delta_task_level,
+        "valid": all(r["valid"] for r in per_task),
+        "hyper_prior": "point mass on the meta-learned prior, fixed before these tasks were seen "
+        "(KL = the choices' ln(candidates) only)",
+        "form": "kl^-1(mean per-task bound, (ln K + ln(1/delta)) / n_tasks): Chernoff in kl form over the tasks",
+    }
     if all("heldout" in r for r in per_task):
         out["heldout"] = float(np.mean([r["heldout"] for r in per_task]))
     return out
@@ -254,51 +316,79 @@ def transfer_section(per_task: list[dict], n_tasks: int, delta_task_level: float
 def objective_vs_bound(setup, per_task_tasks: list[dict], window: int | None | bool = False) -> dict:
     """Where the run's objectives and the certified expressions differ, exactly."""
     algo, c = setup.algo, setup.cfg.certificate
-    n, m = len(setup.train_tasks), setup.m(setup.train_tasks)
     x_cert = sample_x_star(setup.dataset, setup.train_tasks, pb.dgod_window(algo))["x_star"]
-    meta = {"certified_expression": "Theorem 1 (section paper) at lambda = lambda_ratio n m / X*(S)",
-            "objective_x_star_s": algo.x_star_s, "certificate_x_star_s": x_cert,
-            "objective_lambda_ratio": algo.lambda_ratio, "sampler": algo.sampler,
-            "meta_schedule": list(algo.meta_schedule),
-            "same": bool(algo.x_star_s == x_cert and not algo.meta_schedule and algo.task_complexity
-                         and algo.meta_complexity),
-            "differences": []}
+    meta = {
+        "certified_expression": "Theorem 1 (section paper) at lambda = lambda_ratio n m / X*(S)",
+        "objective_x_star_s": algo.x_star_s,
+        "certificate_x_star_s": x_cert,
+        "objective_lambda_ratio": algo.lambda_ratio,
+        "sampler": algo.sampler,
+        "meta_schedule": list(algo.meta_schedule),
+        "same": bool(
+            algo.x_star_s == x_cert and not algo.meta_schedule and algo.task_complexity and algo.meta_complexity
+        ),
+        "differences": [],
+    }
     if algo.x_star_s != x_cert:
-        meta["differences"].append(f"the objective weighs the sample level with X*(S) = {algo.x_star_s:g}, "
-                                   f"the certificate with X*(S) = {x_cert:g} (the objective's lambda is "
-                                   f"{x_cert / algo.x_star_s:g} times the certified one)")
+        meta["differences"].append(
+            f"the objective weighs the sample level with X*(S) = {algo.x_star_s:g}, "
+            f"the certificate with X*(S) = {x_cert:g} (the objective's lambda is "
+            f"{x_cert / algo.x_star_s:g} times the certified one)"
+        )
     if algo.meta_schedule:
-        meta["differences"].append(f"the objective multiplies the meta complexity by beta_t, halved at steps "
-                                   f"{list(algo.meta_schedule)}; the bound has beta = 1")
-    meta["differences"].append("the objective's loss is the unclipped TD3+BC loss; the paper section certifies "
-                               "the clipped TD error")
+        meta["differences"].append(
+            f"the objective multiplies the meta complexity by beta_t, halved at steps "
+            f"{list(algo.meta_schedule)}; the bound has beta = 1"
+        )
+    meta["differences"].append(
+        "the objective's loss is the unclipped TD3+BC loss; the paper section certifies the clipped TD error"
+    )
     if algo.adapt_objective == "bound":
         units = [r["m_eff"] for r in per_task_tasks]
-        adapt = {"objective": "bound", "same": True,
-                 "expression": "kl^-1(e_hat(Q), (KL(Q||P) + const_i) / m_eff_i), the same m_eff_i, const_i "
-                               "and epsilon as per_task",
-                 "differences": [f"the objective estimates e_hat on minibatches of {algo.batch_size} rows of the "
-                                 f"adaptation split with one local-reparameterisation draw per row; the certificate "
-                                 f"uses every row and {c.cert_samples} weight draws, then adds the Monte-Carlo "
-                                 f"correction (empirical_upper)"],
-                 "m_eff": units}
+        adapt = {
+            "objective": "bound",
+            "same": True,
+            "expression": "kl^-1(e_hat(Q), (KL(Q||P) + const_i) / m_eff_i), the same m_eff_i, const_i "
+            "and epsilon as per_task",
+            "differences": [
+                f"the objective estimates e_hat on minibatches of {algo.batch_size} rows of the "
+                f"adaptation split with one local-reparameterisation draw per row; the certificate "
+                f"uses every row and {c.cert_samples} weight draws, then adds the Monte-Carlo "
+                f"correction (empirical_upper)"
+            ],
+            "m_eff": units,
+        }
         trained_window = pb.dgod_window(algo)
         if window is not False and window != trained_window:
             adapt["same"] = False
-            adapt["differences"].append(f"the adaptation used the dependency window {trained_window} (None: whole "
-                                        f"trajectories), the certificate the window {window}")
+            adapt["differences"].append(
+                f"the adaptation used the dependency window {trained_window} (None: whole "
+                f"trajectories), the certificate the window {window}"
+            )
     else:
         kl_weight = algo.x_star_s / algo.lambda_ratio
-        adapt = {"objective": "td3bc", "same": False,
-                 "differences": [f"adaptation minimises the TD3+BC losses + {kl_weight:g} KL(Q||P) / m (m = "
-                                 f"transitions of the adaptation split) for actor and critic; the certificate is "
-                                 f"kl^-1(e_hat, (KL + const) / m_eff) for the actor's certified loss "
-                                 f"(adapt_objective 'bound' makes them the same)"]}
+        adapt = {
+            "objective": "td3bc",
+            "same": False,
+            "differences": [
+                f"adaptation minimises the TD3+BC losses + {kl_weight:g} KL(Q||P) / m (m = "
+                f"transitions of the adaptation split) for actor and critic; the certificate is "
+                f"kl^-1(e_hat, (KL + const) / m_eff) for the actor's certified loss "
+                f"(adapt_objective 'bound' makes them the same)"
+            ],
+        }
     return {"meta_training": meta, "adaptation": adapt}
 
 
-def certify_run(setup, state: pb.AgentState, test, key, window: int | None | bool = False,
-                delta: float | None = None, grid_size: int = 32) -> dict:
+def certify_run(
+    setup,
+    state: pb.AgentState,
+    test,
+    key,
+    window: int | None | bool = False,
+    delta: float | None = None,
+    grid_size: int = 32,
+) -> dict:
     """Every section of ``certificate.json`` for meta-test ``test`` (a
     :class:`~pbomac.running.learners.MetaTest` of ``setup.test_tasks``) of ``state``."""
     cfg = setup.cfg.certificate
@@ -312,9 +402,11 @@ def certify_run(setup, state: pb.AgentState, test, key, window: int | None | boo
     transfer = transfer_section(per_task, len(tasks), split["transfer_task_level"], cost)
     held = [r for r in per_task if "heldout" in r]
     return {
-        "loss": (f"certified loss of the actor: clip((d - eps/2) / (eps/2), 0, 1), d = ||pi(s) - a||_inf / "
-                 f"max_action, eps = {cfg.cert_epsilon} (between 1{{d >= eps}} and 1{{d > eps/2}}); Gibbs "
-                 f"posterior over the actor's weights"),
+        "loss": (
+            f"certified loss of the actor: clip((d - eps/2) / (eps/2), 0, 1), d = ||pi(s) - a||_inf / "
+            f"max_action, eps = {cfg.cert_epsilon} (between 1{{d >= eps}} and 1{{d > eps/2}}); Gibbs "
+            f"posterior over the actor's weights"
+        ),
         "meaning": MEANING,
         "epsilon": cfg.cert_epsilon,
         "per_task": per_task,
@@ -323,8 +415,12 @@ def certify_run(setup, state: pb.AgentState, test, key, window: int | None | boo
         "paper": paper,
         "delta": split,
         "choices": choices,
-        "splits": {"norm_fraction": cfg.norm_fraction, "heldout_fraction": cfg.heldout_fraction,
-                   "split_seed": cfg.split_seed, "by": "trajectories, fixed before training"},
+        "splits": {
+            "norm_fraction": cfg.norm_fraction,
+            "heldout_fraction": cfg.heldout_fraction,
+            "split_seed": cfg.split_seed,
+            "by": "trajectories, fixed before training",
+        },
         "objective_vs_bound": objective_vs_bound(setup, per_task, window),
         "adapt_objective": setup.algo.adapt_objective,
     }

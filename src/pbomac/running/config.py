@@ -24,13 +24,13 @@ from pbomac.errors import ConfigError
 class CertificateConfig:
     """The per-task and transfer certificates (``docs/certificates.md``), fixed before training."""
 
-    norm_fraction: float = 0.1             # share of each task's trajectories that only fits its observation normaliser
-    heldout_fraction: float = 0.2          # share held out from adaptation and certificate (the measured loss)
-    split_seed: int = 0                    # seed of the trajectory splits (independent of the data's content)
-    cert_delta: float = 0.05               # total confidence of certificate.json, split over its statements
-    cert_epsilon: float = 0.5              # certified deviation: ||pi(s) - a||_inf >= epsilon * max_action counts as an error
-    cert_samples: int = 2000               # posterior weight draws of the Gibbs estimate
-    choices: tuple[dict, ...] = ()         # data-dependent choices: {"name", "candidates", "chosen_on"[, "tasks"]}; each costs ln(candidates) unless its "tasks" are disjoint from the certified ones
+    norm_fraction: float = 0.1  # share of each task's trajectories that only fits its observation normaliser
+    heldout_fraction: float = 0.2  # share held out from adaptation and certificate (the measured loss)
+    split_seed: int = 0  # seed of the trajectory splits (independent of the data's content)
+    cert_delta: float = 0.05  # total confidence of certificate.json, split over its statements
+    cert_epsilon: float = 0.5  # certified deviation: ||pi(s) - a||_inf >= epsilon * max_action counts as an error
+    cert_samples: int = 2000  # posterior weight draws of the Gibbs estimate
+    choices: tuple[dict, ...] = ()  # data-dependent choices {name, candidates, chosen_on[, tasks]}: ln(candidates) each
 
     def __post_init__(self):
         from pbomac.data.splits import check_fractions
@@ -40,42 +40,50 @@ class CertificateConfig:
         check_fractions(self.norm_fraction, self.heldout_fraction)
         check_int("split_seed", self.split_seed, 0, "a NumPy seed")
         check_number("cert_delta", self.cert_delta, 0, 1, "a confidence", low_open=True, high_open=True)
-        check_number("cert_epsilon", self.cert_epsilon, 0, 2, "a share of max_action; actions span 2 max_action",
-                     low_open=True)
+        check_number(
+            "cert_epsilon", self.cert_epsilon, 0, 2, "a share of max_action; actions span 2 max_action", low_open=True
+        )
         check_int("cert_samples", self.cert_samples, 1, "posterior draws of the Gibbs estimate")
         for choice in self.choices:
             tasks = choice.get("tasks", []) if isinstance(choice, dict) else None
-            if not isinstance(choice, dict) or set(choice) - {"name", "candidates", "chosen_on", "tasks"} \
-                    or not isinstance(choice.get("name"), str) or isinstance(choice.get("candidates"), bool) \
-                    or not isinstance(choice.get("candidates"), int) or choice["candidates"] < 1 \
-                    or not isinstance(tasks, (list, tuple)) \
-                    or not all(isinstance(t, int) and not isinstance(t, bool) for t in tasks):
-                raise ConfigError(f"each of certificate.choices must be {{\"name\": str, \"candidates\": int >= 1, "
-                                  f"\"chosen_on\": str[, \"tasks\": [the task ids the choice looked at]]}}, "
-                                  f"got {choice!r}")
+            if (
+                not isinstance(choice, dict)
+                or set(choice) - {"name", "candidates", "chosen_on", "tasks"}
+                or not isinstance(choice.get("name"), str)
+                or isinstance(choice.get("candidates"), bool)
+                or not isinstance(choice.get("candidates"), int)
+                or choice["candidates"] < 1
+                or not isinstance(tasks, (list, tuple))
+                or not all(isinstance(t, int) and not isinstance(t, bool) for t in tasks)
+            ):
+                raise ConfigError(
+                    f'each of certificate.choices must be {{"name": str, "candidates": int >= 1, '
+                    f'"chosen_on": str[, "tasks": [the task ids the choice looked at]]}}, '
+                    f"got {choice!r}"
+                )
 
 
 @dataclass(frozen=True)
 class TrainConfig:
     """One meta-training run."""
 
-    algo: str = "pbomac"                   # algorithm id (``pbomac algos`` lists them)
-    env: str = "point-robot-wind"          # benchmark id (``pbomac envs`` lists them)
+    algo: str = "pbomac"  # algorithm id (``pbomac algos`` lists them)
+    env: str = "point-robot-wind"  # benchmark id (``pbomac envs`` lists them)
     env_options: dict = field(default_factory=dict)  # task-family options, e.g. {"action_scale": 0.1}
-    data: str = ""                         # dataset: our .npz / folder, or the authors' goal_idx<k> folder
-    steps: int = 4000                      # meta-steps (critic updates)
-    seed: int = 0                          # seed of initialisation, minibatches and evaluation
-    steps_per_call: int = 250              # meta-steps compiled into one call (the last call runs the remainder)
-    eval_every: int = 1000                 # meta-steps between evaluations and checkpoints (at the first call boundary at or after each multiple)
-    adapt: str = "offline"                 # meta-test adaptation data: "offline" (task data) or "online"
-    eval_train_tasks: bool = True          # also meta-test the training tasks (meta-overfitting gap)
-    random_episodes: int = 10              # episodes per task of the uniform random baseline
-    train_task_limit: int = 0              # meta-train on the first k training tasks only (0: all)
-    validation_tasks: int = 0              # hold the last K training tasks out of meta-training and meta-test on them (for choosing settings)
-    test_tasks: str = ""                   # meta-test tasks "A-B" or "a,b,c" (default: the family's)
-    test_data: str = ""                    # dataset holding the meta-test tasks, if not --data (pbomac evaluate --test-tasks)
+    data: str = ""  # dataset: our .npz / folder, or the authors' goal_idx<k> folder
+    steps: int = 4000  # meta-steps (critic updates)
+    seed: int = 0  # seed of initialisation, minibatches and evaluation
+    steps_per_call: int = 250  # meta-steps compiled into one call (the last call runs the remainder)
+    eval_every: int = 1000  # meta-steps between evaluations and checkpoints (at the first call boundary after each)
+    adapt: str = "offline"  # meta-test adaptation data: "offline" (task data) or "online"
+    eval_train_tasks: bool = True  # also meta-test the training tasks (meta-overfitting gap)
+    random_episodes: int = 10  # episodes per task of the uniform random baseline
+    train_task_limit: int = 0  # meta-train on the first k training tasks only (0: all)
+    validation_tasks: int = 0  # hold the last K training tasks out of meta-training, meta-test on them (to choose)
+    test_tasks: str = ""  # meta-test tasks "A-B" or "a,b,c" (default: the family's)
+    test_data: str = ""  # dataset holding the meta-test tasks, if not --data (pbomac evaluate --test-tasks)
     pbomac: PBOMACConfig = field(default_factory=PBOMACConfig)  # PBOMAC, and the TD3+BC settings every algorithm shares
-    focal: FocalConfig = field(default_factory=FocalConfig)     # FOCAL's own settings (--algo focal)
+    focal: FocalConfig = field(default_factory=FocalConfig)  # FOCAL's own settings (--algo focal)
     certificate: CertificateConfig = field(default_factory=CertificateConfig)  # data splits and the certificates
 
     def __post_init__(self):
@@ -88,14 +96,20 @@ class TrainConfig:
         check_int("validation_tasks", self.validation_tasks, 0, "0: no validation tasks")
         pf = self.pbomac.policy_freq
         if self.steps_per_call % pf:
-            raise ConfigError(f"steps_per_call={self.steps_per_call} must be a multiple of policy_freq={pf} "
-                              f"(a call runs whole actor cycles); try {_nearest_multiples(self.steps_per_call, pf)}")
+            raise ConfigError(
+                f"steps_per_call={self.steps_per_call} must be a multiple of policy_freq={pf} "
+                f"(a call runs whole actor cycles); try {_nearest_multiples(self.steps_per_call, pf)}"
+            )
         if self.steps % pf:
-            raise ConfigError(f"steps={self.steps} must be a multiple of policy_freq={pf} (training runs whole "
-                              f"actor cycles); try {_nearest_multiples(self.steps, pf)}")
+            raise ConfigError(
+                f"steps={self.steps} must be a multiple of policy_freq={pf} (training runs whole "
+                f"actor cycles); try {_nearest_multiples(self.steps, pf)}"
+            )
         if self.validation_tasks and self.test_tasks:
-            raise ConfigError("validation_tasks and test_tasks exclude each other: a validation run meta-tests on "
-                              "its held-out training tasks")
+            raise ConfigError(
+                "validation_tasks and test_tasks exclude each other: a validation run meta-tests on "
+                "its held-out training tasks"
+            )
         from pbomac.algos.registry import get_algo
 
         get_algo(self.algo)  # unknown ids raise ConfigError listing the known ones
@@ -159,8 +173,9 @@ def from_dict(cls, data: dict, where: str = ""):
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)
     if unknown:
-        raise ConfigError(f"unknown config field(s) {', '.join(where + u for u in unknown)}; "
-                          f"known: {', '.join(sorted(names))}")
+        raise ConfigError(
+            f"unknown config field(s) {', '.join(where + u for u in unknown)}; known: {', '.join(sorted(names))}"
+        )
     kwargs = {k: _coerce(cls, k, hints[k], v, where) for k, v in data.items()}
     return cls(**kwargs)
 
@@ -182,10 +197,25 @@ def load_config_file(path: str | Path) -> dict:
 # --------------------------------------------------------------------------------------------
 # command-line flags generated from the dataclasses
 
-SECTIONS = {"pbomac": PBOMACConfig, "focal": FocalConfig, "certificate": CertificateConfig}  # nested sections; each field gets a flag
+SECTIONS = {
+    "pbomac": PBOMACConfig,
+    "focal": FocalConfig,
+    "certificate": CertificateConfig,
+}  # nested sections; each field gets a flag
 _FLAG_FIELDS = {  # TrainConfig fields that get a flag; every section field gets one too
-    "algo", "env", "data", "steps", "seed", "steps_per_call", "eval_every", "adapt", "eval_train_tasks",
-    "random_episodes", "train_task_limit", "validation_tasks", "test_tasks",
+    "algo",
+    "env",
+    "data",
+    "steps",
+    "seed",
+    "steps_per_call",
+    "eval_every",
+    "adapt",
+    "eval_train_tasks",
+    "random_episodes",
+    "train_task_limit",
+    "validation_tasks",
+    "test_tasks",
 }
 
 
@@ -204,9 +234,11 @@ def field_comments(cls) -> dict[str, str]:
 
 def add_config_flags(parser: argparse.ArgumentParser, skip: set[str] = frozenset()) -> None:
     """Add one flag per config field (defaults ``None``: unset flags do not override)."""
-    titles = {"pbomac": "PBOMAC hyperparameters (TD3+BC ones shared by every algorithm)",
-              "focal": "FOCAL hyperparameters (--algo focal)",
-              "certificate": "data splits and certificates"}
+    titles = {
+        "pbomac": "PBOMAC hyperparameters (TD3+BC ones shared by every algorithm)",
+        "focal": "FOCAL hyperparameters (--algo focal)",
+        "certificate": "data splits and certificates",
+    }
     sections = [(TrainConfig, "", _FLAG_FIELDS)] + [(cls, name + ".", None) for name, cls in SECTIONS.items()]
     for cls, prefix, names in sections:
         hints = typing.get_type_hints(cls)
@@ -222,12 +254,23 @@ def add_config_flags(parser: argparse.ArgumentParser, skip: set[str] = frozenset
             dest = prefix + f.name
             default = f.default if f.default is not dataclasses.MISSING else None
             if tp is bool:
-                group.add_argument(flag, dest=dest, action=argparse.BooleanOptionalAction, default=None,
-                                   help=f"{comments.get(f.name, '')} (default {default})".replace("%", "%%"))
+                group.add_argument(
+                    flag,
+                    dest=dest,
+                    action=argparse.BooleanOptionalAction,
+                    default=None,
+                    help=f"{comments.get(f.name, '')} (default {default})".replace("%", "%%"),
+                )
             else:
                 shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
-                group.add_argument(flag, dest=dest, type=_flag_type(tp), default=None, metavar="V",
-                                   help=f"{comments.get(f.name, '')} (default {shown})".replace("%", "%%"))
+                group.add_argument(
+                    flag,
+                    dest=dest,
+                    type=_flag_type(tp),
+                    default=None,
+                    metavar="V",
+                    help=f"{comments.get(f.name, '')} (default {shown})".replace("%", "%%"),
+                )
 
 
 def resolve(args: argparse.Namespace, base: dict | None = None) -> TrainConfig:
@@ -250,4 +293,3 @@ def resolve(args: argparse.Namespace, base: dict | None = None) -> TrainConfig:
 
 def config_from_json(data: dict) -> TrainConfig:
     return from_dict(TrainConfig, data)
-

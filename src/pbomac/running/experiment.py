@@ -70,10 +70,10 @@ EXPERIMENT_FILE, TRIALS_DIR, LOG_FILE = "experiment.json", "trials", "trial.log"
 SUMMARY_FILE, CONFIG_FILE = "summary.json", "config.json"
 SPEC_KEYS = ("name", "description", "base", "benchmarks", "algos", "seeds", "vary", "overrides", "select")
 SELECT_KEYS = ("vary", "validation_tasks", "metric", "seeds", "algos", "benchmarks")
-SELECT_DIR = "select"                             # validation trials: trials/select/<algo>/<benchmark>/...
+SELECT_DIR = "select"  # validation trials: trials/select/<algo>/<benchmark>/...
 BENCHMARK_KEYS = ("id", "config", "data", "overrides")
-FIXED_KEYS = ("algo", "seed", "env", "data")      # set by their own spec entries, never varied
-VARY_LABELS = {"train_task_limit": "tasks"}       # short names of vary keys in trial ids
+FIXED_KEYS = ("algo", "seed", "env", "data")  # set by their own spec entries, never varied
+VARY_LABELS = {"train_task_limit": "tasks"}  # short names of vary keys in trial ids
 STATUSES = ("pending", "done", "skipped", "failed", "interrupted")
 _SAFE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+-]*$")
 
@@ -181,8 +181,10 @@ def only_benchmarks(spec: dict, ids: list[str]) -> dict:
     known = [b.get("id") for b in spec.get("benchmarks", []) if isinstance(b, dict)]
     unknown = [i for i in ids if i not in known]
     if unknown:
-        raise ConfigError(f"no benchmark(s) {', '.join(unknown)} in experiment {spec.get('name')!r}; "
-                          f"it has {', '.join(map(str, known))}")
+        raise ConfigError(
+            f"no benchmark(s) {', '.join(unknown)} in experiment {spec.get('name')!r}; "
+            f"it has {', '.join(map(str, known))}"
+        )
     out = {**spec, "benchmarks": [b for b in spec["benchmarks"] if b.get("id") in ids]}
     if "select" in spec:
         blocks = spec["select"] if isinstance(spec["select"], list) else [spec["select"]]
@@ -212,7 +214,7 @@ def validate_spec(spec: dict) -> dict:
 
     benchmarks = spec.get("benchmarks")
     if not isinstance(benchmarks, list) or not benchmarks:
-        _fail("benchmarks", f"expected a non-empty list of {{\"id\", \"config\", \"data\"}}, got {benchmarks!r}")
+        _fail("benchmarks", f'expected a non-empty list of {{"id", "config", "data"}}, got {benchmarks!r}')
     seen = set()
     for i, b in enumerate(benchmarks):
         w = f"benchmarks[{i}]"
@@ -230,7 +232,7 @@ def validate_spec(spec: dict) -> dict:
         if "config" in b and not isinstance(b["config"], (dict, str)):
             _fail(f"{w}.config", f"expected a config object or a path, got {b['config']!r}")
         if not isinstance(b.get("data", ""), str):
-            _fail(f"{w}.data", f"expected a dataset path or \"\", got {b['data']!r}")
+            _fail(f"{w}.data", f'expected a dataset path or "", got {b["data"]!r}')
         if not isinstance(b.get("overrides", {}), dict) or {"algo", "seed"} & set(b.get("overrides", {})):
             _fail(f"{w}.overrides", f"expected a config object without algo or seed, got {b['overrides']!r}")
 
@@ -247,8 +249,11 @@ def validate_spec(spec: dict) -> dict:
             _fail("algos", f"algorithm id {a!r} is not folder-safe")
 
     seeds = spec.get("seeds")
-    if (not isinstance(seeds, list) or not seeds
-            or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds)):
+    if (
+        not isinstance(seeds, list)
+        or not seeds
+        or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds)
+    ):
         _fail("seeds", f"expected a non-empty list of integers >= 0, got {seeds!r}")
     if len(set(seeds)) != len(seeds):
         _fail("seeds", f"duplicate seeds in {seeds!r}")
@@ -264,8 +269,14 @@ def validate_spec(spec: dict) -> dict:
         _fail("base", f"expected a config object or a path to a config file, got {base!r}")
     vary = _validate_vary(spec.get("vary"))
     select = _validate_select(spec.get("select"), vary, algos, seeds, [b["id"] for b in benchmarks])
-    return {**spec, "description": spec.get("description", ""), "base": base, "overrides": overrides, "vary": vary,
-            "select": select}
+    return {
+        **spec,
+        "description": spec.get("description", ""),
+        "base": base,
+        "overrides": overrides,
+        "vary": vary,
+        "select": select,
+    }
 
 
 def _normalised(summary: dict):
@@ -324,18 +335,30 @@ def _validate_block(block, w: str, vary: dict, algos: list, seeds: list, benchma
     if metric not in METRICS:
         _fail(f"{w}.metric", f"unknown metric {metric!r}; known: {', '.join(METRICS)}")
     sel_seeds = block.get("seeds", seeds[:1])
-    if (not isinstance(sel_seeds, list) or not sel_seeds or len(set(sel_seeds)) != len(sel_seeds)
-            or not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in sel_seeds)):
+    if (
+        not isinstance(sel_seeds, list)
+        or not sel_seeds
+        or len(set(sel_seeds)) != len(sel_seeds)
+        or not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in sel_seeds)
+    ):
         _fail(f"{w}.seeds", f"expected a non-empty list of distinct integers >= 0, got {sel_seeds!r}")
     sel_algos = block.get("algos", list(algos))
     if not isinstance(sel_algos, list) or not sel_algos or not set(sel_algos) <= set(algos):
         _fail(f"{w}.algos", f"expected a non-empty list of the spec's algos {algos}, got {sel_algos!r}")
     sel_benchmarks = block.get("benchmarks", list(benchmarks))
     if not isinstance(sel_benchmarks, list) or not sel_benchmarks or not set(sel_benchmarks) <= set(benchmarks):
-        _fail(f"{w}.benchmarks", f"expected a non-empty list of the spec's benchmark ids {benchmarks}, "
-                                 f"got {sel_benchmarks!r}")
-    return {"vary": grid, "validation_tasks": k, "metric": metric, "seeds": sel_seeds, "algos": sel_algos,
-            "benchmarks": sel_benchmarks}
+        _fail(
+            f"{w}.benchmarks",
+            f"expected a non-empty list of the spec's benchmark ids {benchmarks}, got {sel_benchmarks!r}",
+        )
+    return {
+        "vary": grid,
+        "validation_tasks": k,
+        "metric": metric,
+        "seeds": sel_seeds,
+        "algos": sel_algos,
+        "benchmarks": sel_benchmarks,
+    }
 
 
 # --------------------------------------------------------------------------------------------
@@ -403,8 +426,16 @@ def _labels(point: dict) -> list[str]:
     return [f"{VARY_LABELS.get(k, k.split('.')[-1])}={_label_value(v)}" for k, v in point.items()]
 
 
-def _trials(spec: dict, data_fn, check_paths: bool, prefix: tuple, grid: list[dict], seeds: list, algos: list,
-            extra: Callable[[str, str, dict], "dict | None"]) -> list[dict]:
+def _trials(
+    spec: dict,
+    data_fn,
+    check_paths: bool,
+    prefix: tuple,
+    grid: list[dict],
+    seeds: list,
+    algos: list,
+    extra: Callable[[str, str, dict], "dict | None"],
+) -> list[dict]:
     """Trials ``prefix/<algo>/<benchmark>/<point>/seed<S>``; ``extra(algo, benchmark, cfg)`` gives the
     config a trial starts from (``None``: the pair has no trials yet)."""
     from pbomac.running.config import merge
@@ -424,18 +455,28 @@ def _trials(spec: dict, data_fn, check_paths: bool, prefix: tuple, grid: list[di
                     if tid in ids:
                         raise ConfigError(f"experiment spec: two trials share the id {tid!r}")
                     ids.add(tid)
-                    trials.append({"id": tid, "algo": algo, "benchmark": bench["id"], "seed": seed,
-                                   "vary": dict(point), "config": _check_trial(tid, trial_cfg)})
+                    trials.append(
+                        {
+                            "id": tid,
+                            "algo": algo,
+                            "benchmark": bench["id"],
+                            "seed": seed,
+                            "vary": dict(point),
+                            "config": _check_trial(tid, trial_cfg),
+                        }
+                    )
     return trials
 
 
-def expand_selection(spec: str | os.PathLike | dict, data_fn: Callable[[str], str] | None = None,
-                     check_paths: bool = True) -> list[dict]:
+def expand_selection(
+    spec: str | os.PathLike | dict, data_fn: Callable[[str], str] | None = None, check_paths: bool = True
+) -> list[dict]:
     """The validation trials of the spec's ``select`` blocks (none without one): every grid point
     and select seed of each selected (algorithm, benchmark), with ``validation_tasks = K``."""
     spec = validate_spec(load_spec(spec))
     trials = []
     for block in spec["select"]:
+
         def start(algo, bench, cfg, block=block):
             from pbomac.running.config import merge
 
@@ -443,8 +484,16 @@ def expand_selection(spec: str | os.PathLike | dict, data_fn: Callable[[str], st
                 return None
             return merge(cfg, {"validation_tasks": block["validation_tasks"], "test_tasks": "", "test_data": ""})
 
-        trials += _trials(spec, data_fn or default_data, check_paths, (SELECT_DIR,), _grid(block["vary"]),
-                          block["seeds"], block["algos"], start)
+        trials += _trials(
+            spec,
+            data_fn or default_data,
+            check_paths,
+            (SELECT_DIR,),
+            _grid(block["vary"]),
+            block["seeds"],
+            block["algos"],
+            start,
+        )
     return trials
 
 
@@ -462,8 +511,7 @@ def choose(spec: dict, records: list[dict], exp_dir: str | os.PathLike) -> dict 
             for bench in (b["id"] for b in spec["benchmarks"] if b["id"] in block["benchmarks"]):
                 scores, tasks = [], None
                 for point in _grid(block["vary"]):
-                    recs = [r for r in records
-                            if r["algo"] == algo and r["benchmark"] == bench and r["vary"] == point]
+                    recs = [r for r in records if r["algo"] == algo and r["benchmark"] == bench and r["vary"] == point]
                     values, missing = [], []
                     for r in recs:
                         summary = _summary(Path(exp_dir) / r["dir"])
@@ -473,19 +521,38 @@ def choose(spec: dict, records: list[dict], exp_dir: str | os.PathLike) -> dict 
                         else:
                             values.append(float(value))
                             tasks = summary.get("meta_test", {}).get("tasks", tasks)
-                    scores.append({"point": point, "mean": sum(values) / len(values) if values else None,
-                                   "seeds": len(values), "missing": missing})
+                    scores.append(
+                        {
+                            "point": point,
+                            "mean": sum(values) / len(values) if values else None,
+                            "seeds": len(values),
+                            "missing": missing,
+                        }
+                    )
                 complete = all(not sc["missing"] and sc["seeds"] for sc in scores)
                 pick = min if sense == "min" else max
                 best = pick(scores, key=lambda sc: sc["mean"]) if complete else None
-                groups.append({"algo": algo, "benchmark": bench, "grid": block["vary"],
-                               "metric": block["metric"], "sense": sense,
-                               "validation_tasks": block["validation_tasks"], "seeds": block["seeds"],
-                               "chosen": dict(best["point"]) if best else None,
-                               "validation_task_ids": list(tasks or []), "scores": scores})
+                groups.append(
+                    {
+                        "algo": algo,
+                        "benchmark": bench,
+                        "grid": block["vary"],
+                        "metric": block["metric"],
+                        "sense": sense,
+                        "validation_tasks": block["validation_tasks"],
+                        "seeds": block["seeds"],
+                        "chosen": dict(best["point"]) if best else None,
+                        "validation_task_ids": list(tasks or []),
+                        "scores": scores,
+                    }
+                )
     first = spec["select"][0]
-    return {"metric": first["metric"], "sense": METRICS[first["metric"]][0],
-            "validation_tasks": first["validation_tasks"], "groups": groups}
+    return {
+        "metric": first["metric"],
+        "sense": METRICS[first["metric"]][0],
+        "validation_tasks": first["validation_tasks"],
+        "groups": groups,
+    }
 
 
 def _summary(run: Path) -> dict | None:
@@ -503,14 +570,24 @@ def _with_choice(cfg: dict, group: dict, metric: str) -> dict:
     names = {k.split(".")[-1] for k in group["chosen"]}
     old = [c for c in cfg.get("certificate", {}).get("choices", []) if c.get("name") not in names]
     ids = group["validation_task_ids"]
-    new = [{"name": k.split(".")[-1], "candidates": len(values), "tasks": list(ids),
-            "chosen_on": f"validation tasks {ids} by {metric} (experiment select)"}
-           for k, values in group["grid"].items()]
+    new = [
+        {
+            "name": k.split(".")[-1],
+            "candidates": len(values),
+            "tasks": list(ids),
+            "chosen_on": f"validation tasks {ids} by {metric} (experiment select)",
+        }
+        for k, values in group["grid"].items()
+    ]
     return merge(_apply(cfg, group["chosen"]), {"certificate": {"choices": old + new}})
 
 
-def expand_spec(spec: str | os.PathLike | dict, data_fn: Callable[[str], str] | None = None,
-                check_paths: bool = True, selection: dict | None = None) -> list[dict]:
+def expand_spec(
+    spec: str | os.PathLike | dict,
+    data_fn: Callable[[str], str] | None = None,
+    check_paths: bool = True,
+    selection: dict | None = None,
+) -> list[dict]:
     """The spec's trials, each ``{"id", "algo", "benchmark", "seed", "vary", "config"}`` (plus
     ``"selected"`` where a setting was chosen), with every config validated (``config`` is the
     resolved TrainConfig as a JSON dict).
@@ -529,8 +606,9 @@ def expand_spec(spec: str | os.PathLike | dict, data_fn: Callable[[str], str] | 
         group = chosen.get((algo, bench))
         return _with_choice(cfg, group, group["metric"]) if group else None
 
-    trials = _trials(spec, data_fn or default_data, check_paths, (), _grid(spec["vary"]), spec["seeds"],
-                     spec["algos"], start)
+    trials = _trials(
+        spec, data_fn or default_data, check_paths, (), _grid(spec["vary"]), spec["seeds"], spec["algos"], start
+    )
     for t in trials:
         group = chosen.get((t["algo"], t["benchmark"]))
         if group:
@@ -559,6 +637,7 @@ def run_trial(config: dict, out: str) -> dict:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     with open(out / LOG_FILE, "a") as fh:
+
         def log(message):
             fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {message}\n")
             fh.flush()
@@ -584,8 +663,7 @@ def _execute(trial_fn: TrialFn, config: dict, out: str) -> dict:
                 fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} FAILED\n{tb}")
         except OSError:
             pass
-        return {"ok": False, "seconds": time.time() - t0, "error": f"{type(exc).__name__}: {exc}",
-                "traceback": tb}
+        return {"ok": False, "seconds": time.time() - t0, "error": f"{type(exc).__name__}: {exc}", "traceback": tb}
     value = None
     if isinstance(summary, dict):
         value = summary.get("meta_test", {}).get("return_mean")
@@ -602,8 +680,10 @@ def _finished_conflict(run: Path, config: dict) -> str | None:
         return None  # not a config we can compare: trust summary.json
     if previous != config:
         diff = sorted(k for k in set(previous) | set(config) if previous.get(k) != config.get(k))
-        return (f"{run} is finished with a different config (fields {', '.join(diff)}); remove it "
-                f"or choose another experiment name")
+        return (
+            f"{run} is finished with a different config (fields {', '.join(diff)}); remove it "
+            f"or choose another experiment name"
+        )
     return None
 
 
@@ -618,8 +698,13 @@ class _Book:
 
     def write(self) -> None:
         counts = {s: sum(r["status"] == s for r in self.records) for s in STATUSES}
-        record = {"name": self.spec["name"], "spec": self.spec, "updated": time.strftime("%Y-%m-%dT%H:%M:%S"),
-                  "counts": {k: v for k, v in counts.items() if v}, "trials": self.records}
+        record = {
+            "name": self.spec["name"],
+            "spec": self.spec,
+            "updated": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            "counts": {k: v for k, v in counts.items() if v},
+            "trials": self.records,
+        }
         if self.select_records:
             record["selection"] = {**(self.selection or {}), "trials": self.select_records}
         write_json(self.exp_dir / EXPERIMENT_FILE, record)
@@ -653,12 +738,12 @@ def _init_ray(address: str | None, num_cpus: int | None, cpus_per_trial: float, 
     try:
         import ray
     except ImportError:
-        raise ConfigError("Ray is not installed (pip install 'ray[tune]'); or run the experiment in-process "
-                          "(ray_mode=False)") from None
+        raise ConfigError(
+            "Ray is not installed (pip install 'ray[tune]'); or run the experiment in-process (ray_mode=False)"
+        ) from None
     if ray.is_initialized():
         return ray, False
-    kwargs = dict(include_dashboard=False, log_to_driver=False, configure_logging=True,
-                  logging_level="WARNING")
+    kwargs = dict(include_dashboard=False, log_to_driver=False, configure_logging=True, logging_level="WARNING")
     if address is None:
         num_cpus = int(num_cpus or os.cpu_count() or 1)
         if cpus_per_trial > num_cpus:
@@ -666,8 +751,7 @@ def _init_ray(address: str | None, num_cpus: int | None, cpus_per_trial: float, 
         ray.init(num_cpus=num_cpus, **kwargs)
     else:
         ray.init(address=address, **kwargs)
-    _say(progress, f"ray: {ray.cluster_resources().get('CPU', 0):g} CPUs"
-                   f"{' at ' + address if address else ' (local)'}")
+    _say(progress, f"ray: {ray.cluster_resources().get('CPU', 0):g} CPUs{' at ' + address if address else ' (local)'}")
     return ray, True
 
 
@@ -684,8 +768,9 @@ def _records(trials: list[dict], exp_dir: Path) -> list[dict]:
     return records
 
 
-def _run_records(book: _Book, records: list[dict], what: str, exp_dir: Path, trial_fn: TrialFn, run_opts: dict,
-                 progress: bool) -> None:
+def _run_records(
+    book: _Book, records: list[dict], what: str, exp_dir: Path, trial_fn: TrialFn, run_opts: dict, progress: bool
+) -> None:
     """Run the pending ``records`` (Ray or in-process), rewriting ``experiment.json`` as they end."""
     todo = [r for r in records if r["status"] == "pending"]
     skipped = sum(r["status"] == "skipped" for r in records)
@@ -695,8 +780,16 @@ def _run_records(book: _Book, records: list[dict], what: str, exp_dir: Path, tri
             _say(progress, f"FAILED  {r['id']}: {r['error']}")
     try:
         if todo and run_opts["ray_mode"]:
-            _run_ray(book, todo, exp_dir, trial_fn, run_opts["address"], run_opts["num_cpus"],
-                     run_opts["cpus_per_trial"], progress)
+            _run_ray(
+                book,
+                todo,
+                exp_dir,
+                trial_fn,
+                run_opts["address"],
+                run_opts["num_cpus"],
+                run_opts["cpus_per_trial"],
+                progress,
+            )
         else:
             for k, rec in enumerate(todo, 1):
                 _say(progress, f"[{k}/{len(todo)}] running {rec['id']}")
@@ -709,10 +802,18 @@ def _run_records(book: _Book, records: list[dict], what: str, exp_dir: Path, tri
         book.write()
 
 
-def run_experiment(spec: str | os.PathLike | dict, out_root: str | os.PathLike, address: str | None = None,
-                   num_cpus: int | None = None, cpus_per_trial: float = 1, trial_fn: TrialFn | None = None,
-                   progress: bool = True, ray_mode: bool = True, data_fn: Callable[[str], str] | None = None,
-                   aggregate: bool = True) -> list[dict]:
+def run_experiment(
+    spec: str | os.PathLike | dict,
+    out_root: str | os.PathLike,
+    address: str | None = None,
+    num_cpus: int | None = None,
+    cpus_per_trial: float = 1,
+    trial_fn: TrialFn | None = None,
+    progress: bool = True,
+    ray_mode: bool = True,
+    data_fn: Callable[[str], str] | None = None,
+    aggregate: bool = True,
+) -> list[dict]:
     """Run every unfinished trial of ``spec`` into ``out_root/NAME/trials/<id>/``; returns the
     trial records (``status``: ``"done"``, ``"skipped"`` (finished before: not submitted) or
     ``"failed"`` (with ``error``)); with a ``select`` block the validation trials come first
@@ -738,12 +839,22 @@ def run_experiment(spec: str | os.PathLike | dict, out_root: str | os.PathLike, 
     if validation:
         book.select_records = _records(validation, exp_dir)
         book.write()
-        _run_records(book, book.select_records, f"experiment {raw['name']}, validation (select)", exp_dir,
-                     trial_fn, run_opts, progress)
+        _run_records(
+            book,
+            book.select_records,
+            f"experiment {raw['name']}, validation (select)",
+            exp_dir,
+            trial_fn,
+            run_opts,
+            progress,
+        )
         book.selection = choose(raw, book.select_records, exp_dir)
         for g in book.selection["groups"]:
-            _say(True, f"selected for {g['algo']} on {g['benchmark']}: "
-                           f"{g['chosen'] if g['chosen'] else 'nothing yet (validation trials unfinished)'}")
+            _say(
+                True,
+                f"selected for {g['algo']} on {g['benchmark']}: "
+                f"{g['chosen'] if g['chosen'] else 'nothing yet (validation trials unfinished)'}",
+            )
     book.records = _records(expand_spec(raw, data_fn=data_fn, selection=book.selection), exp_dir)
     book.write()
     _run_records(book, book.records, f"experiment {raw['name']}", exp_dir, trial_fn, run_opts, progress)
@@ -756,13 +867,25 @@ def run_experiment(spec: str | os.PathLike | dict, out_root: str | os.PathLike, 
         except PbomacError as exc:
             _say(True, f"aggregation skipped: {exc}")
     unchosen = [g for g in (book.selection or {}).get("groups", []) if not g["chosen"]]
-    return book.select_records + book.records + [
-        {"id": f"{g['algo']}/{g['benchmark']}", "status": "failed", "algo": g["algo"], "benchmark": g["benchmark"],
-         "error": "no setting chosen: its validation trials did not all finish"} for g in unchosen]
+    return (
+        book.select_records
+        + book.records
+        + [
+            {
+                "id": f"{g['algo']}/{g['benchmark']}",
+                "status": "failed",
+                "algo": g["algo"],
+                "benchmark": g["benchmark"],
+                "error": "no setting chosen: its validation trials did not all finish",
+            }
+            for g in unchosen
+        ]
+    )
 
 
-def _run_ray(book: _Book, todo: list[dict], exp_dir: Path, trial_fn: TrialFn, address, num_cpus,
-             cpus_per_trial, progress: bool) -> None:
+def _run_ray(
+    book: _Book, todo: list[dict], exp_dir: Path, trial_fn: TrialFn, address, num_cpus, cpus_per_trial, progress: bool
+) -> None:
     ray, started = _init_ray(address, num_cpus, cpus_per_trial, progress)
     try:
         remote = ray.remote(num_cpus=cpus_per_trial, max_retries=0)(_execute)
@@ -798,5 +921,6 @@ def load_experiment(exp_dir: str | os.PathLike) -> dict:
     """``experiment.json`` of an experiment folder."""
     from pbomac.errors import RunDirError
 
-    return read_json_object(Path(exp_dir) / EXPERIMENT_FILE, "experiment record (not an experiment folder?)",
-                            RunDirError)
+    return read_json_object(
+        Path(exp_dir) / EXPERIMENT_FILE, "experiment record (not an experiment folder?)", RunDirError
+    )

@@ -55,8 +55,9 @@ def offline_meta_test(setup: Setup, tasks, key, num_evals: int | None, adapt_fn)
     tasks = tuple(tasks)
     stats, data, _ = offline_adaptation_data(setup, tasks)
     policy, adapted = adapt_fn(stats, data)
-    rollouts = rollout(setup.family, tasks, num_evals or setup.cfg.pbomac.num_evals, policy,
-                       seed=seed_from_key(key) + 1)
+    rollouts = rollout(
+        setup.family, tasks, num_evals or setup.cfg.pbomac.num_evals, policy, seed=seed_from_key(key) + 1
+    )
     return MetaTest(rollouts, adapted, stats, data)
 
 
@@ -88,11 +89,13 @@ class PBOMACLearner:
             s = self.setup
             units, consts, _ = per_task_constants(s, tasks)
             self._adapt_cache[("bound", tasks)] = pb.make_bound_adapt_fn(
-                s.algo, len(tasks), s.max_action, s.cfg.certificate.cert_epsilon, [u["units"] for u in units], consts)
+                s.algo, len(tasks), s.max_action, s.cfg.certificate.cert_epsilon, [u["units"] for u in units], consts
+            )
         return self._adapt_cache[("bound", tasks)]
 
-    def meta_test(self, state: pb.AgentState, tasks, key, adapt: str | None = None,
-                  num_evals: int | None = None) -> MetaTest:
+    def meta_test(
+        self, state: pb.AgentState, tasks, key, adapt: str | None = None, num_evals: int | None = None
+    ) -> MetaTest:
         """Algorithm 2 on ``tasks``: posteriors start at the prior, adapt on the task's offline data
         (or on ``snap_init_steps`` online steps of the prior's mean policy), then the posterior mean
         policy is rolled out for ``num_evals`` episodes."""
@@ -103,10 +106,12 @@ class PBOMACLearner:
         tasks = tuple(tasks)
         seed = seed_from_key(key)
         if adapt == "online":
-            stats = pb.ObsStats(jnp.repeat(setup.prior_stats.mean, len(tasks), 0),
-                                jnp.repeat(setup.prior_stats.std, len(tasks), 0))
-            prior_policy = pb.make_mean_policy(pb.stack_tasks(state.actor_prior.mean, len(tasks)), stats,
-                                               setup.max_action)
+            stats = pb.ObsStats(
+                jnp.repeat(setup.prior_stats.mean, len(tasks), 0), jnp.repeat(setup.prior_stats.std, len(tasks), 0)
+            )
+            prior_policy = pb.make_mean_policy(
+                pb.stack_tasks(state.actor_prior.mean, len(tasks)), stats, setup.max_action
+            )
             episodes = max(1, math.ceil(cfg.snap_init_steps / setup.family.horizon))
             online = rollout(setup.family, tasks, episodes, prior_policy, seed=seed, record=True).data
             data = setup.arrays(tasks, stats, MultiTaskDataset(setup.family.id, dict(zip(tasks, online))))

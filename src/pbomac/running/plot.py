@@ -15,14 +15,18 @@ from pbomac.io import atomic_path  # noqa: E402
 def plot_curve(rows: list[dict], summary: dict, path: str | Path) -> None:
     """Plot the evaluation rows of ``metrics.csv`` and the summary's baselines, atomically."""
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=110)
-    for column, label, style in (("meta_test_return", "meta-test tasks (adapted)", "-o"),
-                                 ("meta_train_return", "meta-train tasks (adapted)", "-s"),
-                                 ("train_posterior_return", "meta-train posteriors", ":")):
+    for column, label, style in (
+        ("meta_test_return", "meta-test tasks (adapted)", "-o"),
+        ("meta_train_return", "meta-train tasks (adapted)", "-s"),
+        ("train_posterior_return", "meta-train posteriors", ":"),
+    ):
         pts = [(r["step"], r[column]) for r in rows if r.get(column) is not None]
         if pts:
             ax.plot(*zip(*pts), style, label=label, markersize=3)
-    for key, label, color in (("behaviour", "behaviour data (test tasks)", "tab:green"),
-                              ("random", "random policy", "tab:red")):
+    for key, label, color in (
+        ("behaviour", "behaviour data (test tasks)", "tab:green"),
+        ("random", "random policy", "tab:red"),
+    ):
         if key in summary:
             ax.axhline(summary[key]["return_mean"], ls="--", color=color, label=label, lw=1)
     ax.set_xlabel("meta-steps")

@@ -21,12 +21,19 @@ class Rollouts(NamedTuple):
     """Episode returns and success flags, shapes ``(len(tasks), episodes)``, and the recorded data."""
 
     returns: np.ndarray
-    success: np.ndarray | None          # 1.0 if the env's ``info["success"]`` was set at any step
+    success: np.ndarray | None  # 1.0 if the env's ``info["success"]`` was set at any step
     data: list[TaskData] | None = None  # one TaskData per task (``record=True``)
 
 
-def rollout(family: TaskFamily, tasks, episodes: int, policy: Callable[[np.ndarray, np.ndarray], np.ndarray],
-            seed: int = 0, record: bool = False, asynchronous: bool = False):
+def rollout(
+    family: TaskFamily,
+    tasks,
+    episodes: int,
+    policy: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    seed: int = 0,
+    record: bool = False,
+    asynchronous: bool = False,
+):
     """Run ``episodes`` episodes in each of ``tasks``.
 
     ``policy(obs, env_task_index)`` maps raw observations ``(E, obs_dim)`` of all ``E`` envs and
@@ -54,8 +61,16 @@ def rollout(family: TaskFamily, tasks, episodes: int, policy: Callable[[np.ndarr
                 success[active] = np.maximum(success[active], step_info(info, "success", done)[active])
             if record:
                 for i in np.flatnonzero(active):
-                    logs[i].append((obs[i], actions[i], float(reward[i]), next_obs[i], bool(terminated[i]),
-                                    bool(truncated[i] and not terminated[i])))
+                    logs[i].append(
+                        (
+                            obs[i],
+                            actions[i],
+                            float(reward[i]),
+                            next_obs[i],
+                            bool(terminated[i]),
+                            bool(truncated[i] and not terminated[i]),
+                        )
+                    )
             active &= ~done
             obs = step_obs
     finally:
@@ -63,7 +78,7 @@ def rollout(family: TaskFamily, tasks, episodes: int, policy: Callable[[np.ndarr
     shape = (len(tasks), episodes)
     data = None
     if record:
-        data = [TaskData.from_episodes(logs[j * episodes:(j + 1) * episodes]) for j in range(len(tasks))]
+        data = [TaskData.from_episodes(logs[j * episodes : (j + 1) * episodes]) for j in range(len(tasks))]
     return Rollouts(returns.reshape(shape), success.reshape(shape) if family.HAS_SUCCESS else None, data)
 
 

@@ -99,8 +99,15 @@ class Setup:
             parts[k] = getattr(split, name) if getattr(split, name) is not None or name != "norm" else split.adapt
         if any(v is None for v in parts.values()):
             raise ConfigError(f"no {name} split: set certificate.heldout_fraction > 0")
-        return MultiTaskDataset(self.dataset.env, parts, {k: self.dataset.task_params.get(k, {}) for k in tasks},
-                                self.dataset.behaviour, self.dataset.seed, self.dataset.source, self.dataset.extra)
+        return MultiTaskDataset(
+            self.dataset.env,
+            parts,
+            {k: self.dataset.task_params.get(k, {}) for k in tasks},
+            self.dataset.behaviour,
+            self.dataset.seed,
+            self.dataset.source,
+            self.dataset.extra,
+        )
 
     def adaptation_data(self, tasks) -> tuple[pb.ObsStats, pb.TaskArrays, int]:
         """What a new task adapts on: its ``adapt`` split, normalised with statistics of its ``norm``
@@ -168,13 +175,16 @@ def run_tasks(cfg: TrainConfig, family: TaskFamily) -> tuple[tuple[int, ...], tu
     held = cfg.validation_tasks
     if held:
         if held >= len(train):
-            raise ConfigError(f"validation_tasks={held} leaves none of the {len(train)} training tasks of "
-                              f"{cfg.env} to meta-train on")
+            raise ConfigError(
+                f"validation_tasks={held} leaves none of the {len(train)} training tasks of {cfg.env} to meta-train on"
+            )
         train, validation = train[:-held], train[-held:]
     limit = cfg.train_task_limit
     if limit > len(train):
-        raise ConfigError(f"train_task_limit={limit} exceeds the {len(train)} training tasks of {cfg.env}"
-                          + (f" left after {held} validation tasks" if held else ""))
+        raise ConfigError(
+            f"train_task_limit={limit} exceeds the {len(train)} training tasks of {cfg.env}"
+            + (f" left after {held} validation tasks" if held else "")
+        )
     train = train[:limit] if limit else train
     if held:
         return train, validation
@@ -189,15 +199,24 @@ def run_tasks(cfg: TrainConfig, family: TaskFamily) -> tuple[tuple[int, ...], tu
 
 def merge_datasets(a: MultiTaskDataset, b: MultiTaskDataset) -> MultiTaskDataset:
     """The tasks of ``a`` and ``b`` (``b`` wins where both hold a task)."""
-    return MultiTaskDataset(a.env, {**a.tasks, **b.tasks}, {**a.task_params, **b.task_params}, a.behaviour, a.seed,
-                            f"{a.source} + {b.source}", a.extra)
+    return MultiTaskDataset(
+        a.env,
+        {**a.tasks, **b.tasks},
+        {**a.task_params, **b.task_params},
+        a.behaviour,
+        a.seed,
+        f"{a.source} + {b.source}",
+        a.extra,
+    )
 
 
 def _present(dataset: MultiTaskDataset, tasks, path, role: str) -> tuple[int, ...]:
     missing = [k for k in tasks if k not in dataset.tasks]
     if missing:
-        raise DatasetError(f"{path}: the {role} task(s) {_span(missing)} are missing; name data that hold them "
-                           f"(for meta-test tasks kept elsewhere: pbomac evaluate RUN --data DIR --test-tasks A-B)")
+        raise DatasetError(
+            f"{path}: the {role} task(s) {_span(missing)} are missing; name data that hold them "
+            f"(for meta-test tasks kept elsewhere: pbomac evaluate RUN --data DIR --test-tasks A-B)"
+        )
     return tuple(tasks)
 
 

@@ -52,8 +52,7 @@ def say(log, message: str) -> None:
         log(message)
 
 
-def evaluate_state(setup: Setup, state, key, adapt: str | None = None, num_evals: int | None = None,
-                   log=None) -> dict:
+def evaluate_state(setup: Setup, state, key, adapt: str | None = None, num_evals: int | None = None, log=None) -> dict:
     """Meta-test rollouts on the test tasks and, if configured, on the training tasks, plus the
     algorithm's own per-task policies on the training tasks (where it has them); ``log`` gets a
     line before each part."""
@@ -89,8 +88,9 @@ class MetricsLog:
         if not path.exists():
             return cls(path)
         with open(path, newline="") as fh:
-            rows = [{k: (float(v) if v not in ("", None) else None) for k, v in row.items()}
-                    for row in csv.DictReader(fh)]
+            rows = [
+                {k: (float(v) if v not in ("", None) else None) for k, v in row.items()} for row in csv.DictReader(fh)
+            ]
         rows = [{**r, "step": int(r["step"])} for r in rows if r.get("step") is not None]
         return cls(path, [r for r in rows if r["step"] <= max_step])
 
@@ -139,8 +139,11 @@ def config_differences(old: dict, new: dict) -> list[str]:
     a, b = _flatten(old), _flatten(new)
     missing = object()
     shown = lambda v: "(missing)" if v is missing else json.dumps(v)  # noqa: E731
-    return [f"{k}: {shown(a.get(k, missing))} -> {shown(b.get(k, missing))}" for k in sorted(set(a) | set(b))
-            if k != "steps" and a.get(k, missing) != b.get(k, missing)]
+    return [
+        f"{k}: {shown(a.get(k, missing))} -> {shown(b.get(k, missing))}"
+        for k in sorted(set(a) | set(b))
+        if k != "steps" and a.get(k, missing) != b.get(k, missing)
+    ]
 
 
 def _check_resumable(out: Path, meta: dict, resolved: dict) -> int:
@@ -148,12 +151,13 @@ def _check_resumable(out: Path, meta: dict, resolved: dict) -> int:
     diffs = config_differences(meta["config"], resolved)
     if diffs:
         listed = "; ".join(diffs[:6]) + (f"; and {len(diffs) - 6} more" if len(diffs) > 6 else "")
-        raise RunDirError(f"{out}: holds a run with a different config ({listed}); choose another --out or "
-                          f"remove it")
+        raise RunDirError(f"{out}: holds a run with a different config ({listed}); choose another --out or remove it")
     start = int(meta["step"])
     if resolved["steps"] < start:
-        raise RunDirError(f"{out}: its checkpoint is at step {start}, beyond --steps {resolved['steps']}; "
-                          f"resume with --steps >= {start}, or choose another --out")
+        raise RunDirError(
+            f"{out}: its checkpoint is at step {start}, beyond --steps {resolved['steps']}; "
+            f"resume with --steps >= {start}, or choose another --out"
+        )
     return start
 
 
@@ -192,8 +196,10 @@ def run_lock(out: Path):
         except FileExistsError:
             owner = _live_owner(path)
             if owner:
-                raise RunDirError(f"{out}: {owner} is training into it (lock {path}); wait for it, or remove "
-                                  f"the lock if that process is gone") from None
+                raise RunDirError(
+                    f"{out}: {owner} is training into it (lock {path}); wait for it, or remove "
+                    f"the lock if that process is gone"
+                ) from None
             path.unlink(missing_ok=True)  # stale
             continue
         with os.fdopen(fd, "w") as fh:
@@ -267,8 +273,7 @@ def _eval_values(ev: dict) -> dict:
     return values
 
 
-def train(cfg: TrainConfig, out: str | Path, progress: bool = True, setup: Setup | None = None,
-          log=print) -> dict:
+def train(cfg: TrainConfig, out: str | Path, progress: bool = True, setup: Setup | None = None, log=print) -> dict:
     """Meta-train into run directory ``out`` (resuming from its checkpoint), meta-test, and
     write ``summary.json``; returns the summary. ``log`` gets a line per phase (evaluations,
     compilation, the certificate), with or without the progress bar."""
@@ -299,8 +304,14 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, log
     check_finite = finiteness_check(template)
     train_fns, saved = {}, start if ckpt_path.exists() else None
     timed_steps, timed_seconds = 0, 0.0
-    bar = tqdm(total=cfg.steps, initial=start, disable=not progress, unit="step", dynamic_ncols=True,
-               desc=f"{cfg.algo} {cfg.env}")
+    bar = tqdm(
+        total=cfg.steps,
+        initial=start,
+        disable=not progress,
+        unit="step",
+        dynamic_ncols=True,
+        desc=f"{cfg.algo} {cfg.env}",
+    )
     step = start
     try:
         if start == 0 and cfg.steps > 0 and not metrics.rows:  # the curve starts at the untrained prior
@@ -320,8 +331,10 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, log
             bad = next((k for k, v in values.items() if not math.isfinite(v)), None) or check_finite(new_state)
             if bad:
                 kept = f"the checkpoint at step {saved} is kept" if saved is not None else "no checkpoint was saved"
-                raise NonFiniteError(f"training diverged in steps {step}-{step + n}: {bad} is not finite; this "
-                                     f"state was not saved ({kept}); try a smaller --lr or check the data's rewards")
+                raise NonFiniteError(
+                    f"training diverged in steps {step}-{step + n}: {bad} is not finite; this "
+                    f"state was not saved ({kept}); try a smaller --lr or check the data's rewards"
+                )
             state, step = new_state, end
             if compiled:
                 timed_steps, timed_seconds = timed_steps + n, timed_seconds + dt
@@ -342,9 +355,12 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, log
     if saved is None:  # zero-step run: still leave a checkpoint
         save_checkpoint(ckpt_path, state, {"step": step, "config": resolved})
     metrics.write()
-    throughput = {"steps_per_s": timed_steps / timed_seconds if timed_seconds else None,
-                  "timed_steps": timed_steps, "device": jax.devices()[0].device_kind,
-                  "note": "compiled meta-steps per second, the first (compiling) call of each length excluded"}
+    throughput = {
+        "steps_per_s": timed_steps / timed_seconds if timed_seconds else None,
+        "timed_steps": timed_steps,
+        "device": jax.devices()[0].device_kind,
+        "note": "compiled meta-steps per second, the first (compiling) call of each length excluded",
+    }
     summary = summarize(setup, state, throughput, log=log)
     finish_run(out, summary, metrics)
     return summary
@@ -353,8 +369,10 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, log
 def protocol(setup) -> str:
     """How a run's meta-test tasks relate to its meta-training tasks (summary.json's ``protocol``)."""
     if setup.cfg.validation_tasks:
-        return (f"validation: meta-test tasks {list(setup.test_tasks)} are the last {setup.cfg.validation_tasks} "
-                f"training tasks, held out of meta-training; for choosing settings, not for reporting")
+        return (
+            f"validation: meta-test tasks {list(setup.test_tasks)} are the last {setup.cfg.validation_tasks} "
+            f"training tasks, held out of meta-training; for choosing settings, not for reporting"
+        )
     if setup.family.test_on_train:
         return "meta-test tasks = meta-train tasks (the paper's protocol for this benchmark)"
     return "meta-test tasks disjoint from meta-train tasks"
@@ -362,17 +380,22 @@ def protocol(setup) -> str:
 
 def _block(rollouts, tasks) -> dict:
     returns = rollouts.returns
-    block = {"return_mean": _mean(returns), "return_std": float(np.std(returns)),
-             "per_task": {str(k): float(r) for k, r in zip(tasks, returns.mean(axis=1))},
-             "tasks": list(tasks), "episodes_per_task": int(returns.shape[1])}
+    block = {
+        "return_mean": _mean(returns),
+        "return_std": float(np.std(returns)),
+        "per_task": {str(k): float(r) for k, r in zip(tasks, returns.mean(axis=1))},
+        "tasks": list(tasks),
+        "episodes_per_task": int(returns.shape[1]),
+    }
     if rollouts.success is not None:
         block["success_rate"] = _mean(rollouts.success)
         block["per_task_success"] = {str(k): float(r) for k, r in zip(tasks, rollouts.success.mean(axis=1))}
     return block
 
 
-def summarize(setup: Setup, state, throughput: dict, adapt: str | None = None,
-              num_evals: int | None = None, log=print) -> dict:
+def summarize(
+    setup: Setup, state, throughput: dict, adapt: str | None = None, num_evals: int | None = None, log=print
+) -> dict:
     """Final meta-test of ``state`` with every baseline and, for PBOMAC, the bound (``log`` gets a
     line per phase); a NaN or an infinity in it raises :class:`NonFiniteError`."""
     cfg = setup.cfg
@@ -383,38 +406,60 @@ def summarize(setup: Setup, state, throughput: dict, adapt: str | None = None,
     test = ev["meta_test"]
     fam = setup.family
     say(log, f"  random policy: {cfg.random_episodes} episodes on each of the {len(setup.test_tasks)} test tasks")
-    rand = rollout(fam, setup.test_tasks, cfg.random_episodes, random_policy(setup.act_dim, cfg.seed,
-                   -setup.max_action, setup.max_action), seed=cfg.seed + 3)
+    rand = rollout(
+        fam,
+        setup.test_tasks,
+        cfg.random_episodes,
+        random_policy(setup.act_dim, cfg.seed, -setup.max_action, setup.max_action),
+        seed=cfg.seed + 3,
+    )
     behaviour = np.array([setup.dataset.tasks[k].trajectory_returns().mean() for k in setup.test_tasks])
     summary = {
-        "env": cfg.env, "seed": cfg.seed, "steps": int(state.step), "algo": cfg.algo,
+        "env": cfg.env,
+        "seed": cfg.seed,
+        "steps": int(state.step),
+        "algo": cfg.algo,
         "data": cfg.data,
         "protocol": protocol(setup),
-        "meta_test": {**_block(test.rollouts, setup.test_tasks), "adapt": adapt or cfg.adapt,
-                      "adapt_steps": cfg.pbomac.snap_iter_nums,
-                      "role": "validation" if cfg.validation_tasks else "test"},
+        "meta_test": {
+            **_block(test.rollouts, setup.test_tasks),
+            "adapt": adapt or cfg.adapt,
+            "adapt_steps": cfg.pbomac.snap_iter_nums,
+            "role": "validation" if cfg.validation_tasks else "test",
+        },
     }
     if "meta_train" in ev:
         summary["meta_train"] = _block(ev["meta_train"], setup.train_tasks)
         if "train_posterior" in ev:
             summary["meta_train"]["posterior_return_mean"] = _mean(ev["train_posterior"].returns)
         summary["generalisation_gap"] = summary["meta_train"]["return_mean"] - summary["meta_test"]["return_mean"]
-    summary["behaviour"] = {"return_mean": float(behaviour.mean()), "return_std": float(behaviour.std()),
-                            "tasks": list(setup.test_tasks), "source": setup.dataset.behaviour}
+    summary["behaviour"] = {
+        "return_mean": float(behaviour.mean()),
+        "return_std": float(behaviour.std()),
+        "tasks": list(setup.test_tasks),
+        "source": setup.dataset.behaviour,
+    }
     rates = setup.dataset.extra.get("success_rate")
     if isinstance(rates, dict) and all(str(k) in rates for k in setup.test_tasks):  # the test tasks' data
         summary["behaviour"]["success_rate"] = _mean([rates[str(k)] for k in setup.test_tasks])
     summary["random"] = _block(rand, setup.test_tasks)
     if hasattr(setup.learner, "certificate"):
-        say(log, f"  certificates: {len(setup.test_tasks)} per-task bounds and the transfer bound "
-                 f"({cfg.certificate.cert_samples} posterior draws)")
+        say(
+            log,
+            f"  certificates: {len(setup.test_tasks)} per-task bounds and the transfer bound "
+            f"({cfg.certificate.cert_samples} posterior draws)",
+        )
         summary["bound"] = setup.learner.certificate(state, test, k_bound)
-        summary["objective"] = {"sampler": setup.algo.sampler, "x_star_s": setup.algo.x_star_s,
-                                "x_star_d": setup.algo.x_star_d, "lambda_ratio": setup.algo.lambda_ratio,
-                                "task_complexity": setup.algo.task_complexity,
-                                "meta_complexity": setup.algo.meta_complexity,
-                                "adapt_objective": setup.algo.adapt_objective,
-                                "vs_bound": summary["bound"]["objective_vs_bound"]}
+        summary["objective"] = {
+            "sampler": setup.algo.sampler,
+            "x_star_s": setup.algo.x_star_s,
+            "x_star_d": setup.algo.x_star_d,
+            "lambda_ratio": setup.algo.lambda_ratio,
+            "task_complexity": setup.algo.task_complexity,
+            "meta_complexity": setup.algo.meta_complexity,
+            "adapt_objective": setup.algo.adapt_objective,
+            "vs_bound": summary["bound"]["objective_vs_bound"],
+        }
     summary["throughput"] = throughput
     check_summary(summary)
     return summary
@@ -424,8 +469,9 @@ def check_summary(summary: dict) -> None:
     """Raise :class:`NonFiniteError` if a value of ``summary`` (but its throughput) is not finite."""
     bad = first_non_finite({k: v for k, v in summary.items() if k != "throughput"})
     if bad:
-        raise NonFiniteError(f"the evaluation at step {summary.get('steps')} gave {bad[0]} = {bad[1]}; "
-                             f"no summary or certificate written")
+        raise NonFiniteError(
+            f"the evaluation at step {summary.get('steps')} gave {bad[0]} = {bad[1]}; no summary or certificate written"
+        )
 
 
 def first_non_finite(tree, path: str = "") -> tuple[str, float] | None:
@@ -449,9 +495,14 @@ def finish_run(out: Path, summary: dict, metrics: MetricsLog) -> None:
     plot_curve(metrics.rows, summary, out / CURVE_FILE)
 
 
-def load_run(run: str | Path, data: str | None = None, adapt_steps: int | None = None,
-             test_tasks: str | None = None, adapt_objective: str | None = None,
-             certificate: dict | None = None) -> tuple[Setup, object, dict]:
+def load_run(
+    run: str | Path,
+    data: str | None = None,
+    adapt_steps: int | None = None,
+    test_tasks: str | None = None,
+    adapt_objective: str | None = None,
+    certificate: dict | None = None,
+) -> tuple[Setup, object, dict]:
     """Rebuild a run's setup and its checkpointed state from the run directory alone
     (``data``: the dataset's new path, or with ``test_tasks`` the data holding those meta-test
     tasks; ``adapt_steps``: another meta-test adaptation budget)."""
@@ -477,9 +528,17 @@ def load_run(run: str | Path, data: str | None = None, adapt_steps: int | None =
     return setup, state, meta
 
 
-def evaluate_run(run: str | Path, adapt: str | None = None, num_evals: int | None = None,
-                 data: str | None = None, adapt_steps: int | None = None, test_tasks: str | None = None,
-                 adapt_objective: str | None = None, certificate: dict | None = None, log=print) -> dict:
+def evaluate_run(
+    run: str | Path,
+    adapt: str | None = None,
+    num_evals: int | None = None,
+    data: str | None = None,
+    adapt_steps: int | None = None,
+    test_tasks: str | None = None,
+    adapt_objective: str | None = None,
+    certificate: dict | None = None,
+    log=print,
+) -> dict:
     """Reload a run's checkpoint, meta-test (and certify) it again and rewrite ``summary.json``;
     with ``test_tasks`` (held in ``data``, or in the run's own data) the meta-test runs on those
     tasks instead, and with an ``adapt_objective`` other than the run's it adapts that way: both
