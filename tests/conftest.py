@@ -32,6 +32,18 @@ def needs_official(path: Path = POINT_ROBOT_DATA):
     return pytest.mark.skipif(not path.is_dir(), reason=f"authors' data not found at {path} (set PBOMAC_OFFICIAL_DATA)")
 
 
+# the smallest config a real trial of an experiment spec trains with (Point-Robot-Wind, seconds)
+TINY_TRIAL = {
+    "env": "point-robot-wind",
+    "steps": 50,
+    "steps_per_call": 50,
+    "eval_every": 50,
+    "random_episodes": 1,
+    "eval_train_tasks": False,
+    "pbomac": {"hidden": [16, 16], "batch_size": 32, "num_evals": 1, "snap_iter_nums": 4},
+}
+
+
 def scripted_dataset(n_trajectories: int = 10, noise: float = 0.3, seed: int = 0, tasks=None) -> MultiTaskDataset:
     """Point-Robot-Wind data from a noisy scripted expert ``a = clip(g - s - w + noise)``."""
     family = get_family("point-robot-wind")

@@ -15,19 +15,11 @@ import pytest
 from pbomac.errors import ConfigError
 from pbomac.running import aggregate as agg
 from pbomac.running import experiment as ex
+from tests.conftest import TINY_TRIAL as TINY
 
 REPO = Path(__file__).resolve().parents[1]
 PRESET = REPO / "configs" / "point-robot-wind.json"
 T975_2 = 4.302652729911275  # Student t quantile 0.975 at 2 degrees of freedom (3 seeds)
-TINY = {
-    "env": "point-robot-wind",
-    "steps": 50,
-    "steps_per_call": 50,
-    "eval_every": 50,
-    "random_episodes": 1,
-    "eval_train_tasks": False,
-    "pbomac": {"hidden": [16, 16], "batch_size": 32, "num_evals": 1, "snap_iter_nums": 4},
-}
 
 
 def spec(data, **kw) -> dict:

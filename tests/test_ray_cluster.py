@@ -15,16 +15,8 @@ from pathlib import Path
 import pytest
 
 from pbomac.running import experiment as ex
+from tests.conftest import TINY_TRIAL as TINY
 
-TINY = {
-    "env": "point-robot-wind",
-    "steps": 50,
-    "steps_per_call": 50,
-    "eval_every": 50,
-    "random_episodes": 1,
-    "eval_train_tasks": False,
-    "pbomac": {"hidden": [16, 16], "batch_size": 32, "num_evals": 1, "snap_iter_nums": 4},
-}
 SECONDS_PER_TRIAL = 2.0
 
 

@@ -430,32 +430,19 @@ def collect(
     n_iters = math.ceil(env_steps / copies)  # one iteration steps every env once
     n_steps = n_iters * copies  # env steps per task actually taken
     ckpt_every = max(1, round(checkpoint_every * n_iters))
-    fingerprint = json.dumps(
-        {
-            "family": family_fields(family),
-            "tasks": tasks,
-            "seed": seed,
-            "env_steps": n_steps,
-            "envs_per_task": copies,
-            "warmup_steps": warmup_steps,
-            "config": dataclasses.asdict(config),
-        },
-        sort_keys=True,
-        default=str,
-    )
+    settings = {
+        "family": family_fields(family),
+        "tasks": tasks,
+        "seed": seed,
+        "env_steps": n_steps,
+        "envs_per_task": copies,
+        "warmup_steps": warmup_steps,
+    }
+    sac_config = dataclasses.asdict(config)
+    # the checkpoint's identity (what training depends on), and what the finished dataset records
+    fingerprint = json.dumps({**settings, "config": sac_config}, sort_keys=True, default=str)
     arguments = json_ready(
-        {
-            "expert": "sac",
-            "env": family.id,
-            "family": family_fields(family),
-            "tasks": tasks,
-            "seed": seed,
-            "env_steps": n_steps,
-            "envs_per_task": copies,
-            "warmup_steps": warmup_steps,
-            "sac_config": dataclasses.asdict(config),
-            "trajectories": n_trajectories,
-        }
+        {"expert": "sac", "env": family.id, **settings, "sac_config": sac_config, "trajectories": n_trajectories}
     )
     existing = finished_collection(out_dir, arguments, force)
     if existing is not None:

@@ -117,9 +117,9 @@ class MetricsLog:
 
 
 def _resolved(cfg: TrainConfig) -> dict:
-    d = to_dict(cfg)
     from pbomac.data import resolve_data_ref
 
+    d = to_dict(cfg)
     d["data"] = resolve_data_ref(cfg.data) if cfg.data else ""  # minari:NAME stays as it is
     return d
 
