@@ -27,18 +27,31 @@ so both draw identical local-reparameterisation and target-policy noise.
 Rates exclude compilation (two warm-up calls of the compiled update, one warm-up cycle for the
 loop). The machine may be shared: compare ``ratio`` (median of per-rep compiled/loop ratios), not
 absolute numbers across runs.
+
+``--authors`` also times the authors' PyTorch code at each size in the same run, through the shared
+harness (``../shared/tools/authors-bench``: ``setup.sh`` builds its venv on first use,
+``time_authors.py`` times ``MetaLearner.train`` on their Point-Robot-Wind config with 1 and 2 torch
+threads), and reports ``authors_steps_per_s`` (the faster thread count) and ``vs_authors`` (compiled
+over authors) per size. ``--memory`` runs ``pbomac train`` on Point-Robot-Wind at each size in a child
+process and reports its peak resident memory (``train_peak_rss_mb``, the same measure as the harness's
+``peak_rss_mb``: the whole process, data loading included).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import contextlib
 import datetime as _dt
 import os
 import platform
+import resource
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import jax
 import jax.extend.random as jxr
@@ -577,6 +590,66 @@ def bench_size(name: str, hidden, target_s: float, reps: int, log, loop_threefry
     }
 
 
+# --------------------------------------------------------------------------------------------
+# side by side: the authors' code, and the peak memory of a real run
+
+
+def default_authors_bench() -> Path:
+    """The shared harness: ``$PBOMAC_AUTHORS_BENCH``, else ``../shared/tools/authors-bench`` beside
+    the repository."""
+    env = os.environ.get("PBOMAC_AUTHORS_BENCH")
+    return Path(env) if env else Path(__file__).resolve().parents[2] / "shared" / "tools" / "authors-bench"
+
+
+def authors_python(bench: Path, log) -> str:
+    """The harness venv's python, built by its ``setup.sh`` when missing (CPU torch from the registry)."""
+    venv = Path(os.environ.get("AUTHORS_BENCH_VENV", Path.home() / ".cache" / "authors-bench-venv"))
+    if not (bench / "time_authors.py").is_file():
+        raise SystemExit(f"--authors: no harness at {bench} (set PBOMAC_AUTHORS_BENCH to its folder)")
+    if not (venv / "bin" / "python").exists() or not (venv / "authors-bench-freeze.txt").exists():
+        log(f"building the authors' bench venv with {bench / 'setup.sh'} (first use)")
+        subprocess.run(["bash", str(bench / "setup.sh")], check=True, stdout=sys.stderr)
+    return str(venv / "bin" / "python")
+
+
+def time_authors(python: str, bench: Path, hidden, iters: int, warmup: int, log) -> dict:
+    """Meta-steps/s of the authors' code at ``hidden``, with 1 and with 2 torch threads (their config:
+    10 tasks, batch 256); ``steps_per_s`` is the faster."""
+    runs = {}
+    for threads in (1, 2):
+        out = subprocess.run(
+            [python, str(bench / "time_authors.py"), "--hidden", ",".join(map(str, hidden))]
+            + ["--threads", str(threads), "--iters", str(iters), "--warmup", str(warmup)],
+            check=True,
+            capture_output=True,
+            text=True,
+        )
+        runs[threads] = json.loads(out.stdout.strip().splitlines()[-1])
+        log(f"  authors {tuple(hidden)} {threads} thread(s): {runs[threads]['steps_per_s']:.2f} steps/s")
+    best = max(runs.values(), key=lambda r: r["steps_per_s"])
+    return {
+        "steps_per_s": best["steps_per_s"],
+        "threads": best["threads"],
+        "peak_rss_mb": max(r["peak_rss_mb"] for r in runs.values()),
+        "runs": list(runs.values()),
+    }
+
+
+def train_peak_rss_mb(hidden, steps: int, log) -> float:
+    """Peak resident memory (MB) of ``pbomac train`` on Point-Robot-Wind at ``hidden`` for ``steps``
+    meta-steps, in a child process (``ru_maxrss`` of the waited child)."""
+    with tempfile.TemporaryDirectory() as out:
+        cmd = [sys.executable, "-m", "pbomac.cli", "train", "--env", "point-robot-wind", "--out", out]
+        cmd += ["--hidden", ",".join(map(str, hidden)), "--steps", str(steps), "--eval-every", str(steps)]
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        _, status, usage = os.wait4(proc.pid, 0)
+        if os.waitstatus_to_exitcode(status) != 0:
+            raise SystemExit(f"--memory: {' '.join(cmd)} failed: {proc.stderr.read()[-2000:]}")
+    peak = usage.ru_maxrss / 1024  # KiB on Linux
+    log(f"  pbomac train {tuple(hidden)} {steps} steps: peak RSS {peak:.0f} MB")
+    return peak
+
+
 def _cpu_model() -> str:
     try:
         with open("/proc/cpuinfo") as f:
@@ -608,6 +681,17 @@ def main(argv=None) -> dict:
         action="store_true",
         help="do not use the persistent compilation cache (also: PBOMAC_NO_COMPILE_CACHE=1)",
     )
+    p.add_argument(
+        "--authors",
+        nargs="?",
+        const=str(default_authors_bench()),
+        default=None,
+        metavar="HARNESS",
+        help="also time the authors' PyTorch code at each size (the shared harness folder; default %(const)s)",
+    )
+    p.add_argument(
+        "--memory", action="store_true", help="peak resident memory of `pbomac train` at each size (child process)"
+    )
     args = p.parse_args(argv)
     args.no_cache = args.no_cache or bool(os.environ.get("PBOMAC_NO_COMPILE_CACHE"))
     if not args.no_cache:
@@ -638,6 +722,21 @@ def main(argv=None) -> dict:
             )
         )
         gflops_mm.append(matmul_gflops(reps=5 if args.quick else 20))
+    if args.authors:
+        bench = Path(args.authors)
+        python = authors_python(bench, log)
+        for size in sizes:
+            iters, warmup = (20, 4) if args.quick else ((200, 20) if len(size["hidden"]) > 2 else (600, 40))
+            a = time_authors(python, bench, size["hidden"], iters, warmup, log)
+            size.update(
+                authors_steps_per_s=a["steps_per_s"],
+                vs_authors=size["compiled_steps_per_s"] / a["steps_per_s"],
+                authors_peak_rss_mb=a["peak_rss_mb"],
+                authors=a,
+            )
+    if args.memory:
+        for size in sizes:
+            size["train_peak_rss_mb"] = train_peak_rss_mb(size["hidden"], 20 if args.quick else 250, log)
 
     dev = jax.devices()[0]
     result = {
@@ -665,6 +764,7 @@ def main(argv=None) -> dict:
             "and for the prior, per-task soft target updates",
         },
         "correctness_check": check,
+        "benchmark_peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "sizes": sizes,
         "wall_s": time.perf_counter() - t0,
     }
@@ -676,15 +776,21 @@ def main(argv=None) -> dict:
     )
     hdr = (
         f"{'size':<12} {'hidden':<16} {'compiled/s':>10} {'loop/s':>8} {'ratio':>6} {'GFLOP/step':>10} "
-        f"{'GFLOP/s':>8} {'%matmul':>7}"
+        f"{'GFLOP/s':>8} {'%matmul':>7} {'authors/s':>9} {'vs auth':>7} {'RSS MB':>6} {'auth MB':>7}"
     )
     print(hdr)
     print("-" * len(hdr))
+
+    def cell(s, key, fmt):
+        return format(s[key], fmt) if key in s else "-"
+
     for s in sizes:
         print(
             f"{s['name']:<12} {str(tuple(s['hidden'])):<16} {s['compiled_steps_per_s']:>10.2f} "
             f"{s['loop_steps_per_s']:>8.2f} {s['ratio']:>6.2f} {s['gflop_per_step']:>10.2f} "
-            f"{s['achieved_gflops']:>8.1f} {100 * s['achieved_gflops'] / result['matmul_gflops']:>6.0f}%"
+            f"{s['achieved_gflops']:>8.1f} {100 * s['achieved_gflops'] / result['matmul_gflops']:>6.0f}% "
+            f"{cell(s, 'authors_steps_per_s', '.2f'):>9} {cell(s, 'vs_authors', '.1f'):>7} "
+            f"{cell(s, 'train_peak_rss_mb', '.0f'):>6} {cell(s, 'authors_peak_rss_mb', '.0f'):>7}"
         )
     print(f"wrote {args.out} ({result['wall_s']:.0f} s)")
     return result

@@ -83,13 +83,14 @@ def test_expansion_of_algorithms_and_example_specs(tmp_path):
         trials = ex.expand_spec(path, data_fn=lambda env: f"/data/{env}", check_paths=False)
         counts[path.stem] = len(trials)
         assert all(t["config"]["data"] == f"/data/{t['config']['env']}" for t in trials)
-    # figure3-cpu: 60 trials, of which the 12 of the selected pairs wait for their validation trials
+    # figure3-cpu: 60 trials, of which the 24 of the selected pairs (pbomac on 5 benchmarks, pretrain-finetune
+    # on 3; Fwd-Back's take Half-Cheetah-Vel's choice) wait for their validation trials
     assert counts == {
         "figure3-point-robot-wind": 18,
         "overfitting-point-robot-wind": 27,
         "figure3-mujoco": 36,
         "overfitting-cheetah-vel": 27,
-        "figure3-cpu": 48,
+        "figure3-cpu": 36,
         "overfitting-cheetah-vel-100": 54,
     }
     validation = ex.expand_selection(folder / "figure3-cpu.json", data_fn=lambda env: f"/data/{env}", check_paths=False)

@@ -148,6 +148,7 @@ def synthetic_trial(config: dict, out: str) -> dict:
     _, tasks = run_tasks(cfg, family)
     c = cfg.pbomac.lambda_ratio
     summary = {
+        "env": cfg.env,
         "seed": cfg.seed,
         "config": config,
         "meta_test": {"return_mean": SCORE[c] + 0.1 * cfg.seed, "tasks": list(tasks)},
@@ -301,5 +302,55 @@ def test_select_resumes_and_waits_for_unfinished_validation(tmp_path, monkeypatc
 )
 def test_bad_select_blocks_are_one_line_errors(select, match):
     spec = {**select_spec(), "select": select}
+    with pytest.raises(ConfigError, match=match):
+        ex.expand_selection(spec, check_paths=False, data_fn=str)
+
+
+def test_a_choice_applied_to_a_benchmark_without_validation_tasks(tmp_path, monkeypatch):
+    """``apply_to``: Fwd-Back has no held-out task, so it takes the point chosen on another
+    benchmark's validation tasks; its certificates do not pay for a choice on another family."""
+    monkeypatch.setattr(ex, "_resolve_data", lambda bench, cfg, where, data_fn, check: "/d")
+    spec = select_spec(apply_to=["cd"])
+    spec["benchmarks"].append({"id": "cd", "config": "configs/cheetah-dir.json", "data": "/d"})
+    run_select(tmp_path, spec)
+    exp = json.loads((tmp_path / "sel" / "experiment.json").read_text())
+    groups = {g["benchmark"]: g for g in exp["selection"]["groups"]}
+    assert groups["cd"]["applied_from"] == "prw" and groups["cd"]["chosen"] == {"pbomac.lambda_ratio": 8}
+    assert all("/prw/" in t["id"] for t in exp["selection"]["trials"])  # no validation trial on cd
+    (target,) = [t for t in exp["trials"] if t["algo"] == "pbomac" and t["benchmark"] == "cd" and t["seed"] == 0]
+    assert target["config"]["pbomac"]["lambda_ratio"] == 8
+    (choice,) = [c for c in target["config"]["certificate"]["choices"] if c["name"] == "lambda_ratio"]
+    assert choice["env"] == "point-robot-wind" and "of prw" in choice["chosen_on"]
+    cfg = config_from_json(target["config"])
+    rows, cost = choices_cost(SimpleNamespace(cfg=cfg, test_tasks=tuple(choice["tasks"])))  # same ids, other family
+    assert cost == 0.0 and "another benchmark" in rows[-1]["paid"]
+    same_family = {**choice, "env": cfg.env}
+    cfg2 = TrainConfig(env=cfg.env, certificate=CertificateConfig(choices=(same_family,)))
+    assert choices_cost(SimpleNamespace(cfg=cfg2, test_tasks=tuple(choice["tasks"])))[1] == pytest.approx(math.log(3))
+    base = [t for t in exp["trials"] if t["algo"] == "mt-td3bc" and t["benchmark"] == "cd"]
+    assert base and all("selected" not in t for t in base)
+    # running the target alone would lose its source's validation trials
+    with pytest.raises(ConfigError, match="add prw to --benchmarks"):
+        ex.only_benchmarks(spec, ["cd"])
+    assert len(ex.expand_selection(ex.only_benchmarks(spec, ["prw", "cd"]), check_paths=False)) == 6
+    from pbomac.running.aggregate import selection_csv, selection_markdown
+
+    text = selection_markdown(exp["selection"], [])
+    assert "### cd, pbomac" in text and "takes the choice made on prw, `pbomac.lambda_ratio=8`" in text
+    assert selection_csv(exp["selection"]).count(",prw,") == 6  # 3 grid rows each for prw and cd
+
+
+@pytest.mark.parametrize(
+    "apply_to, benchmarks, match",
+    [
+        (["nope"], ["prw"], "apply_to"),
+        (["prw"], ["prw"], "apply_to"),
+        (["cd"], ["prw", "cd2"], "made on one benchmark"),
+    ],
+)
+def test_bad_apply_to_is_a_one_line_error(apply_to, benchmarks, match):
+    spec = select_spec(apply_to=apply_to, benchmarks=benchmarks)
+    for bench in ("cd", "cd2"):
+        spec["benchmarks"].append({"id": bench, "config": "configs/cheetah-dir.json", "data": "/d"})
     with pytest.raises(ConfigError, match=match):
         ex.expand_selection(spec, check_paths=False, data_fn=str)

@@ -1,4 +1,4 @@
-"""The ``pbomac`` command line: ``envs``, ``algos``, ``collect``, ``train``, ``evaluate``, ``certify``,
+"""The ``pbomac`` command line: ``envs``, ``presets``, ``algos``, ``collect``, ``train``, ``evaluate``, ``certify``,
 ``check-data``, ``data export``, ``experiment``, ``demo``."""
 
 from __future__ import annotations
@@ -76,6 +76,24 @@ def cmd_envs(args) -> int:
 
     for env_id in FAMILIES:
         print(f"{env_id:<22} {'pbomac/' + env_id + '-v0':<31} {DESCRIPTIONS.get(env_id, '')}")
+    return 0
+
+
+def cmd_presets(args) -> int:
+    import json
+
+    from pbomac.presets import config_path, experiment_specs, spec_path, train_presets
+
+    print(f"train presets (pbomac train --config NAME), in {config_path(train_presets()[0]).parent}:")
+    width = max(map(len, train_presets() + experiment_specs()))
+    for name in train_presets():
+        data = json.loads(config_path(name).read_text())
+        print(f"  {name:<{width}}  {data.get('env', '?')}, {data.get('steps', 'default')} meta-steps")
+    print("experiments (pbomac experiment NAME):")
+    for name in experiment_specs():
+        data = json.loads(spec_path(name).read_text())
+        benchmarks = ", ".join(str(b.get("id")) for b in data.get("benchmarks", []))
+        print(f"  {name:<{width}}  {len(data.get('algos', []))} algorithms x {benchmarks}")
     return 0
 
 
@@ -422,20 +440,16 @@ def cmd_data_export(args) -> int:
     return 0
 
 
-def _spec_path(name: str) -> Path:
-    path = Path(name)
-    if path.suffix == ".json" or path.exists():
-        return path
-    return Path("configs") / "experiments" / f"{name}.json"
-
-
 def cmd_experiment(args) -> int:
+    from pbomac.presets import spec_path
     from pbomac.running.aggregate import aggregate_experiment
     from pbomac.running.experiment import failed, load_spec, only_benchmarks, run_experiment
 
-    spec = _spec_path(args.name)
-    if not spec.exists():
-        raise PbomacError(f"no experiment {args.name!r}: {spec} does not exist (configs/experiments/ lists them)")
+    spec = spec_path(args.name)
+    if not spec.is_file():
+        raise PbomacError(
+            f"no experiment {args.name!r}: {spec} does not exist (pbomac presets lists the packaged ones)"
+        )
     if args.aggregate_only:
         result = aggregate_experiment(Path(args.out) / load_spec(spec)["name"])
         print(f"aggregated {result['finished']} finished trials: {', '.join(result['files'])}")
@@ -487,6 +501,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("envs", help="list the registered benchmarks")
     p.set_defaults(fn=cmd_envs)
 
+    p = sub.add_parser("presets", help="list the packaged train presets and experiment specs")
+    p.set_defaults(fn=cmd_presets)
+
     p = sub.add_parser("algos", help="list the algorithms (pbomac train --algo ID)")
     p.add_argument("-v", "--verbose", action="store_true", help="also say what each comparison isolates")
     p.set_defaults(fn=cmd_algos)
@@ -526,7 +543,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train", help="meta-train an algorithm (default PBOMAC), meta-test it, write a run directory")
     p.add_argument("--out", required=True, help="run directory (resumed if it holds a checkpoint)")
-    p.add_argument("--config", help="JSON config file (flags override it)")
+    p.add_argument(
+        "--config", help="a packaged preset's name (pbomac presets lists them) or a JSON config file; flags override it"
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar; still a line per phase")
     add_config_flags(p)
     p.set_defaults(fn=cmd_train)
@@ -636,7 +655,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "experiment", help="run a grid of algorithms x benchmarks x seeds on Ray, then aggregate curves and tables"
     )
-    p.add_argument("name", help="an experiment in configs/experiments/ (e.g. figure3-point-robot-wind) or a spec file")
+    p.add_argument(
+        "name", help="a packaged experiment (pbomac presets lists them, e.g. figure3-point-robot-wind) or a spec file"
+    )
     p.add_argument("--out", default="runs/experiments", help="root folder; the experiment writes OUT/NAME/")
     p.add_argument("--address", default=None, help="address of an existing Ray cluster (default: local Ray)")
     p.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray instance (default: all)")

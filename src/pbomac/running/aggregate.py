@@ -342,6 +342,13 @@ def _point(point: dict) -> str:
 
 
 def _selection_group_markdown(g: dict, metric: str, sense: str, k_default) -> list[str]:
+    if g.get("applied_from"):
+        chosen = g.get("chosen")
+        return [
+            f"### {g['benchmark']}, {g['algo']}\n",
+            f"No tasks to validate on here: takes the choice made on {g['applied_from']}, "
+            + (f"{_point(chosen)}.\n" if chosen is not None else "not yet chosen.\n"),
+        ]
     keys = list(g.get("grid", {}))
     ids = list(g.get("validation_task_ids") or [])
     k = len(ids) or k_default
@@ -401,7 +408,10 @@ def selection_csv(selection: dict) -> str:
     keys = list(dict.fromkeys(k for g in groups for k in g.get("grid", {})))
     buf = io.StringIO()
     writer = csv.DictWriter(
-        buf, fieldnames=["benchmark", "algo", *keys, "mean", "seeds", "chosen"], restval="", extrasaction="ignore"
+        buf,
+        fieldnames=["benchmark", "algo", "chosen_on", *keys, "mean", "seeds", "chosen"],
+        restval="",
+        extrasaction="ignore",
     )
     writer.writeheader()
     for g in groups:
@@ -412,6 +422,7 @@ def selection_csv(selection: dict) -> str:
                 {
                     "benchmark": g["benchmark"],
                     "algo": g["algo"],
+                    "chosen_on": g.get("applied_from", g["benchmark"]),
                     **{k: _show(v) for k, v in point.items()},
                     "mean": "" if score.get("mean") is None else score["mean"],
                     "seeds": score.get("seeds", 0),

@@ -179,17 +179,27 @@ def choices_cost(setup, tasks=None) -> tuple[list[dict], float]:
     """The config's data-dependent choices and their total cost in the bounds of ``tasks`` (default
     the meta-test tasks). A choice costs ``ln(candidates)`` nats (a union bound over the
     candidates), unless it names the ``tasks`` it looked at and they are disjoint from the
-    certified ones: the certified data are then independent of the choice, which is free."""
+    certified ones, or belong to another benchmark (``env``): the certified data are then
+    independent of the choice, which is free."""
     certified = set(setup.test_tasks if tasks is None else tasks)
     rows = []
     for c in setup.cfg.certificate.choices:
         seen = c.get("tasks")
-        free = bool(seen) and not certified & set(seen)
+        elsewhere = c.get("env", setup.cfg.env) != setup.cfg.env
+        free = bool(seen) and (elsewhere or not certified & set(seen))
         rows.append(
             {
                 **c,
                 "cost_nats": 0.0 if free else math.log(c["candidates"]),
-                "paid": "no: chosen on tasks disjoint from the certified ones" if free else "ln(candidates)",
+                "paid": (
+                    (
+                        "no: chosen on another benchmark's tasks"
+                        if elsewhere
+                        else "no: chosen on tasks disjoint from the certified ones"
+                    )
+                    if free
+                    else "ln(candidates)"
+                ),
             }
         )
     return rows, float(sum(r["cost_nats"] for r in rows))

@@ -1,7 +1,8 @@
 """Run configuration: frozen dataclasses, JSON files and command-line flags generated from them.
 
-Precedence: dataclass defaults < ``--config FILE`` < command-line flags. The resolved config is
-written into every run directory as ``config.json`` and is enough to rebuild the run.
+Precedence: dataclass defaults < ``--config FILE`` (or a packaged preset's name) < command-line
+flags. The resolved config is written into every run directory as ``config.json`` and is enough
+to rebuild the run.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ class CertificateConfig:
     cert_delta: float = 0.05  # total confidence of certificate.json, split over its statements
     cert_epsilon: float = 0.5  # certified deviation: ||pi(s) - a||_inf >= epsilon * max_action counts as an error
     cert_samples: int = 2000  # posterior weight draws of the Gibbs estimate
-    choices: tuple[dict, ...] = ()  # data-dependent choices {name, candidates, chosen_on[, tasks]}: ln(candidates) each
+    choices: tuple[dict, ...] = ()  # data-dependent choices {name, candidates, chosen_on[, tasks, env]}: ln(K) each
 
     def __post_init__(self):
         from pbomac.data.splits import check_fractions
@@ -48,8 +49,9 @@ class CertificateConfig:
             tasks = choice.get("tasks", []) if isinstance(choice, dict) else None
             if (
                 not isinstance(choice, dict)
-                or set(choice) - {"name", "candidates", "chosen_on", "tasks"}
+                or set(choice) - {"name", "candidates", "chosen_on", "tasks", "env"}
                 or not isinstance(choice.get("name"), str)
+                or not isinstance(choice.get("env", ""), str)
                 or isinstance(choice.get("candidates"), bool)
                 or not isinstance(choice.get("candidates"), int)
                 or choice["candidates"] < 1
@@ -58,7 +60,8 @@ class CertificateConfig:
             ):
                 raise ConfigError(
                     f'each of certificate.choices must be {{"name": str, "candidates": int >= 1, '
-                    f'"chosen_on": str[, "tasks": [the task ids the choice looked at]]}}, '
+                    f'"chosen_on": str[, "tasks": [the task ids the choice looked at]][, "env": their '
+                    f"benchmark, if another]}}, "
                     f"got {choice!r}"
                 )
 
@@ -274,10 +277,13 @@ def add_config_flags(parser: argparse.ArgumentParser, skip: set[str] = frozenset
 
 
 def resolve(args: argparse.Namespace, base: dict | None = None) -> TrainConfig:
-    """TrainConfig from defaults, ``args.config`` (a JSON file) and the flags set in ``args``."""
+    """TrainConfig from defaults, ``args.config`` (a packaged preset's name or a JSON file, see
+    :func:`pbomac.presets.config_path`) and the flags set in ``args``."""
+    from pbomac.presets import config_path
+
     data = dict(base or {})
     if getattr(args, "config", None):
-        data = merge(data, load_config_file(args.config))
+        data = merge(data, load_config_file(config_path(args.config)))
     flags: dict = {}
     for dest, value in vars(args).items():
         section, _, name = dest.partition(".")

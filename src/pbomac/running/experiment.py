@@ -1,14 +1,14 @@
 """Experiments: a JSON spec expanded into trials (algorithms x benchmarks x vary-grid x seeds),
 each trained into its own ordinary run directory, in parallel through Ray or in-process.
 
-Spec format (``configs/experiments/*.json``)::
+Spec format (``src/pbomac/presets/experiments/*.json``, linked as ``configs/experiments/``)::
 
     {
       "name": "overfitting-point-robot-wind",          # folder name under OUT_ROOT
       "description": "...",                            # optional, free text
-      "base": {...} | "configs/x.json",                # optional: defaults under every benchmark
+      "base": {...} | "x" | "x.json",                  # optional: defaults under every benchmark
       "benchmarks": [{"id": "point-robot-wind",        # label in trial ids, tables and figures
-                      "config": "configs/point-robot-wind.json",   # preset path or config dict
+                      "config": "point-robot-wind",  # preset name, path or config dict
                       "data": "",                      # dataset path; "" = default_data(env)
                       "overrides": {"steps": 20000}}], # optional: this benchmark's own overrides
       "algos": ["pbomac", "mt-td3bc"],                 # algorithm ids (pbomac.algos.registry)
@@ -38,10 +38,16 @@ with it and meta-test once on the meta-test tasks. Each chosen key is recorded i
 tasks, so the certificates do not pay for it). Validation trials live under ``trials/select/``;
 ``experiment.json`` holds them and the choice under ``selection``.
 
-Relative paths in a spec (``base``, benchmark ``config`` and ``data``) resolve against the
-current working directory, not the spec file's folder: run experiments from the repository root,
-where ``configs/...`` lives. Trial configs hold absolute paths, so Ray workers with another
-working directory read the same files.
+A benchmark without tasks to validate on (Fwd-Back meta-tests on its two training tasks) can take
+the choice of a block with one benchmark: ``"apply_to": ["cheetah-dir"]`` gives the block's
+algorithms there the point chosen on the block's benchmark. The choice then looked at another
+task family's data only (``certificate.choices`` names its ``env``), so it is free as well.
+
+A ``base`` or benchmark ``config`` that is a name (no ``/``, no ``.json``) is the packaged train
+preset of that name (:mod:`pbomac.presets`); a relative path resolves against the current working
+directory, or else against the spec file's folder. A relative ``data`` path resolves against the
+current working directory. Trial configs hold absolute paths, so Ray workers with another working
+directory read the same files.
 
 Layout of ``OUT_ROOT/NAME``: ``experiment.json`` (the spec, every trial's config, folder and
 status, rewritten atomically as trials finish), ``trials/<trial id>/`` (one run directory per
@@ -69,7 +75,7 @@ from pbomac.io import read_json_object, write_json
 EXPERIMENT_FILE, TRIALS_DIR, LOG_FILE = "experiment.json", "trials", "trial.log"
 SUMMARY_FILE, CONFIG_FILE = "summary.json", "config.json"
 SPEC_KEYS = ("name", "description", "base", "benchmarks", "algos", "seeds", "vary", "overrides", "select")
-SELECT_KEYS = ("vary", "validation_tasks", "metric", "seeds", "algos", "benchmarks")
+SELECT_KEYS = ("vary", "validation_tasks", "metric", "seeds", "algos", "benchmarks", "apply_to")
 SELECT_DIR = "select"  # validation trials: trials/select/<algo>/<benchmark>/...
 BENCHMARK_KEYS = ("id", "config", "data", "overrides")
 FIXED_KEYS = ("algo", "seed", "env", "data")  # set by their own spec entries, never varied
@@ -102,10 +108,13 @@ def _fail(where: str, message: str):
 
 
 def load_spec(spec: str | os.PathLike | dict) -> dict:
-    """The spec as a dict (a path is read as JSON); ``_path`` records where it came from."""
+    """The spec as a dict (a path is read as JSON, a name is the packaged spec of that name:
+    :func:`pbomac.presets.spec_path`); ``_path`` records where it came from."""
     if isinstance(spec, dict):
         return dict(spec)
-    path = Path(spec)
+    from pbomac.presets import spec_path
+
+    path = spec_path(spec)
     data = read_json_object(path, "experiment spec", ConfigError)
     data["_path"] = str(path)
     return data
@@ -117,18 +126,21 @@ def _train_fields() -> dict[str, typing.Any]:
     return {f.name: f for f in dataclasses.fields(TrainConfig)}
 
 
-def _config_part(value, where: str) -> dict:
-    """A config dict, or the JSON preset at a path (relative to the working directory)."""
+def _config_part(value, where: str, spec: dict) -> dict:
+    """A config dict, or the JSON preset it names: a packaged preset's name, or a path relative to
+    the working directory or else to the spec file's folder."""
     if isinstance(value, dict):
         return dict(value)
     if isinstance(value, str) and value:
+        from pbomac.presets import config_path
         from pbomac.running.config import load_config_file
 
+        folder = Path(spec["_path"]).parent if spec.get("_path") else None
         try:
-            return load_config_file(Path(value).resolve())
+            return load_config_file(config_path(value, folder).resolve())
         except ConfigError as exc:
             _fail(where, str(exc))
-    _fail(where, f"expected a config object or a path to a config file, got {value!r}")
+    _fail(where, f"expected a config object, a preset name or a path to a config file, got {value!r}")
 
 
 def _label_value(value) -> str:
@@ -190,6 +202,15 @@ def only_benchmarks(spec: dict, ids: list[str]) -> dict:
         blocks = spec["select"] if isinstance(spec["select"], list) else [spec["select"]]
         kept = []
         for block in blocks:
+            if isinstance(block, dict) and isinstance(block.get("apply_to"), list):
+                targets = [b for b in block["apply_to"] if b in ids]
+                source = block.get("benchmarks", [b for b in known if b not in block["apply_to"]])
+                if targets and isinstance(source, list) and not set(source) <= set(ids):
+                    raise ConfigError(
+                        f"{', '.join(targets)} take(s) settings chosen on {', '.join(map(str, source))}: "
+                        f"add {', '.join(map(str, source))} to --benchmarks"
+                    )
+                block = {**block, "apply_to": targets}
             if isinstance(block, dict) and isinstance(block.get("benchmarks"), list):
                 block = {**block, "benchmarks": [b for b in block["benchmarks"] if b in ids]}
                 if not block["benchmarks"]:
@@ -309,7 +330,7 @@ def _validate_select(select, vary: dict, algos: list, seeds: list, benchmarks: l
     for i, block in enumerate(blocks):
         w = f"select[{i}]" if isinstance(select, list) else "select"
         out.append(_validate_block(block, w, vary, algos, seeds, benchmarks))
-        for pair in itertools.product(out[-1]["algos"], out[-1]["benchmarks"]):
+        for pair in itertools.product(out[-1]["algos"], out[-1]["benchmarks"] + out[-1]["apply_to"]):
             if pair in owner:
                 _fail(w, f"{pair[0]} on {pair[1]} is already chosen by {owner[pair]}")
             owner[pair] = w
@@ -345,12 +366,21 @@ def _validate_block(block, w: str, vary: dict, algos: list, seeds: list, benchma
     sel_algos = block.get("algos", list(algos))
     if not isinstance(sel_algos, list) or not sel_algos or not set(sel_algos) <= set(algos):
         _fail(f"{w}.algos", f"expected a non-empty list of the spec's algos {algos}, got {sel_algos!r}")
-    sel_benchmarks = block.get("benchmarks", list(benchmarks))
+    apply_to = block.get("apply_to", [])
+    default = [b for b in benchmarks if not isinstance(apply_to, list) or b not in apply_to]
+    sel_benchmarks = block.get("benchmarks", default)
     if not isinstance(sel_benchmarks, list) or not sel_benchmarks or not set(sel_benchmarks) <= set(benchmarks):
         _fail(
             f"{w}.benchmarks",
             f"expected a non-empty list of the spec's benchmark ids {benchmarks}, got {sel_benchmarks!r}",
         )
+    if not isinstance(apply_to, list) or not set(apply_to) <= set(benchmarks) or set(apply_to) & set(sel_benchmarks):
+        _fail(
+            f"{w}.apply_to",
+            f"expected a list of the spec's other benchmark ids (not in {w}.benchmarks), got {apply_to!r}",
+        )
+    if apply_to and len(sel_benchmarks) != 1:
+        _fail(f"{w}.apply_to", f"a choice applied to other benchmarks is made on one benchmark, not {sel_benchmarks}")
     return {
         "vary": grid,
         "validation_tasks": k,
@@ -358,6 +388,7 @@ def _validate_block(block, w: str, vary: dict, algos: list, seeds: list, benchma
         "seeds": sel_seeds,
         "algos": sel_algos,
         "benchmarks": sel_benchmarks,
+        "apply_to": list(apply_to),
     }
 
 
@@ -402,10 +433,10 @@ def _benchmarks(spec: dict, data_fn, check_paths: bool):
     """``(benchmark entry, its config without trial keys, its dataset path)`` for each benchmark."""
     from pbomac.running.config import merge
 
-    base = _config_part(spec["base"], "base") if spec["base"] else {}
+    base = _config_part(spec["base"], "base", spec) if spec["base"] else {}
     for i, bench in enumerate(spec["benchmarks"]):
         where = f"benchmarks[{i}]"
-        bench_cfg = _config_part(bench["config"], f"{where}.config") if "config" in bench else {}
+        bench_cfg = _config_part(bench["config"], f"{where}.config", spec) if "config" in bench else {}
         common = merge(merge(merge(base, bench_cfg), spec["overrides"]), bench.get("overrides", {}))
         yield bench, common, _resolve_data(bench, common, where, data_fn, check_paths)
 
@@ -509,7 +540,7 @@ def choose(spec: dict, records: list[dict], exp_dir: str | os.PathLike) -> dict 
         sense, value_of = METRICS[block["metric"]]
         for algo in block["algos"]:
             for bench in (b["id"] for b in spec["benchmarks"] if b["id"] in block["benchmarks"]):
-                scores, tasks = [], None
+                scores, tasks, env = [], None, None
                 for point in _grid(block["vary"]):
                     recs = [r for r in records if r["algo"] == algo and r["benchmark"] == bench and r["vary"] == point]
                     values, missing = [], []
@@ -521,6 +552,7 @@ def choose(spec: dict, records: list[dict], exp_dir: str | os.PathLike) -> dict 
                         else:
                             values.append(float(value))
                             tasks = summary.get("meta_test", {}).get("tasks", tasks)
+                            env = summary.get("env", env)
                     scores.append(
                         {
                             "point": point,
@@ -532,20 +564,22 @@ def choose(spec: dict, records: list[dict], exp_dir: str | os.PathLike) -> dict 
                 complete = all(not sc["missing"] and sc["seeds"] for sc in scores)
                 pick = min if sense == "min" else max
                 best = pick(scores, key=lambda sc: sc["mean"]) if complete else None
-                groups.append(
-                    {
-                        "algo": algo,
-                        "benchmark": bench,
-                        "grid": block["vary"],
-                        "metric": block["metric"],
-                        "sense": sense,
-                        "validation_tasks": block["validation_tasks"],
-                        "seeds": block["seeds"],
-                        "chosen": dict(best["point"]) if best else None,
-                        "validation_task_ids": list(tasks or []),
-                        "scores": scores,
-                    }
-                )
+                group = {
+                    "algo": algo,
+                    "benchmark": bench,
+                    "env": env,
+                    "grid": block["vary"],
+                    "metric": block["metric"],
+                    "sense": sense,
+                    "validation_tasks": block["validation_tasks"],
+                    "seeds": block["seeds"],
+                    "chosen": dict(best["point"]) if best else None,
+                    "validation_task_ids": list(tasks or []),
+                    "scores": scores,
+                }
+                groups.append(group)
+                # a benchmark without tasks to validate on takes the choice made here
+                groups += [{**group, "benchmark": target, "applied_from": bench} for target in block["apply_to"]]
     first = spec["select"][0]
     return {
         "metric": first["metric"],
@@ -570,12 +604,15 @@ def _with_choice(cfg: dict, group: dict, metric: str) -> dict:
     names = {k.split(".")[-1] for k in group["chosen"]}
     old = [c for c in cfg.get("certificate", {}).get("choices", []) if c.get("name") not in names]
     ids = group["validation_task_ids"]
+    source = group.get("applied_from")
+    where = f"validation tasks {ids} of {source}" if source else f"validation tasks {ids}"
     new = [
         {
             "name": k.split(".")[-1],
             "candidates": len(values),
             "tasks": list(ids),
-            "chosen_on": f"validation tasks {ids} by {metric} (experiment select)",
+            **({"env": group["env"]} if source and group.get("env") else {}),
+            "chosen_on": f"{where} by {metric} (experiment select)",
         }
         for k, values in group["grid"].items()
     ]
@@ -597,7 +634,7 @@ def expand_spec(
     for benchmarks with ``"data": ""``; ``check_paths=False`` skips the check that every dataset
     exists."""
     spec = validate_spec(load_spec(spec))
-    selected = {pair for b in spec["select"] for pair in itertools.product(b["algos"], b["benchmarks"])}
+    selected = {pair for b in spec["select"] for pair in itertools.product(b["algos"], b["benchmarks"] + b["apply_to"])}
     chosen = {(g["algo"], g["benchmark"]): g for g in (selection or {}).get("groups", []) if g["chosen"]}
 
     def start(algo, bench, cfg):

@@ -286,7 +286,15 @@ def train(cfg: TrainConfig, out: str | Path, progress: bool = True, setup: Setup
         return _train(cfg, out, progress, setup, log)
 
 
+def compile_ahead(fn, *args):
+    """``fn`` compiled for ``args``'s shapes now (``jit(...).lower(...).compile()``), so that its
+    first call is timed like any other; a function that is not a ``jax.jit`` is returned as is."""
+    lower = getattr(fn, "lower", None)
+    return lower(*args).compile() if lower is not None else fn
+
+
 def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, log) -> dict:
+    started = time.perf_counter()
     resolved = _resolved(cfg)
     ckpt_path = out / CHECKPOINT_FILE
     start = _check_resumable(out, read_checkpoint_metadata(ckpt_path), resolved) if ckpt_path.exists() else 0
@@ -303,7 +311,7 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, log
     write_json(out / CONFIG_FILE, resolved)
     check_finite = finiteness_check(template)
     train_fns, saved = {}, start if ckpt_path.exists() else None
-    timed_steps, timed_seconds = 0, 0.0
+    timed_steps, timed_seconds, compile_seconds, first_step_s = 0, 0.0, 0.0, None
     bar = tqdm(
         total=cfg.steps,
         initial=start,
@@ -319,10 +327,13 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, log
             metrics.append({"step": 0, **_eval_values(evaluate_state(setup, state, _eval_key(cfg, 0), log=log))})
         for end, evaluate in call_plan(start, cfg.steps, cfg.steps_per_call, cfg.eval_every):
             n = end - step
-            compiled = n in train_fns
-            if not compiled:
+            if n not in train_fns:
                 say(log, f"step {step}: compiling the {n}-step training call")
-                train_fns[n] = setup.learner.make_train_fn(n)
+                t0 = time.perf_counter()
+                train_fns[n] = compile_ahead(setup.learner.make_train_fn(n), state, train_data)
+                compile_seconds += time.perf_counter() - t0
+            if first_step_s is None:
+                first_step_s = time.perf_counter() - started
             t0 = time.perf_counter()
             new_state, call_metrics = train_fns[n](state, train_data)
             jax.block_until_ready(new_state)
@@ -336,8 +347,7 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, log
                     f"state was not saved ({kept}); try a smaller --lr or check the data's rewards"
                 )
             state, step = new_state, end
-            if compiled:
-                timed_steps, timed_seconds = timed_steps + n, timed_seconds + dt
+            timed_steps, timed_seconds = timed_steps + n, timed_seconds + dt
             metrics.append({"step": step, **values, "steps_per_s": n / dt})
             metrics.write()  # losses visible while training
             bar.update(n)
@@ -358,8 +368,11 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, log
     throughput = {
         "steps_per_s": timed_steps / timed_seconds if timed_seconds else None,
         "timed_steps": timed_steps,
+        "compile_s": compile_seconds,
+        "first_step_s": first_step_s,
         "device": jax.devices()[0].device_kind,
-        "note": "compiled meta-steps per second, the first (compiling) call of each length excluded",
+        "note": "meta-steps per second of every training call (each call length compiled ahead of time, "
+        "compile_s); first_step_s: from the start of train() to the first training call",
     }
     summary = summarize(setup, state, throughput, log=log)
     finish_run(out, summary, metrics)

@@ -1,0 +1,134 @@
+"""Presets ship inside the package (pbomac.presets): train presets and experiment specs by name,
+from any working directory; paths keep working as paths."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from fnmatch import fnmatch
+from importlib import resources
+from pathlib import Path
+
+import pytest
+
+from pbomac import cli
+from pbomac.errors import ConfigError
+from pbomac.presets import config_path, experiment_specs, spec_path, train_presets
+from pbomac.running import experiment as ex
+from pbomac.running.config import resolve
+
+REPO = Path(__file__).resolve().parents[1]
+PRESETS = REPO / "src" / "pbomac" / "presets"
+
+
+def fake_data(env: str) -> str:
+    return f"/data/{env}"
+
+
+def test_the_package_holds_the_presets_and_configs_links_to_them():
+    root = resources.files("pbomac.presets")
+    names = {p.name for p in root.iterdir()}
+    assert {"point-robot-wind.json", "cheetah-vel.json", "experiments"} <= names
+    assert {"figure3-point-robot-wind.json", "figure3-cpu.json"} <= {
+        p.name for p in root.joinpath("experiments").iterdir()
+    }
+    assert "point-robot-wind" in train_presets() and "figure3-point-robot-wind" in experiment_specs()
+    # the wheel carries what pyproject's package-data globs match: every preset and spec
+    globs = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["pbomac.presets"]
+    files = [p.relative_to(PRESETS).as_posix() for p in PRESETS.rglob("*.json")]
+    assert len(files) == len(train_presets()) + len(experiment_specs())
+    assert all(any(fnmatch(f, g) and f.count("/") == g.count("/") for g in globs) for f in files)
+    # configs/ is no copy: a link, so configs/NAME.json paths (docs, results) keep working
+    link = REPO / "configs"
+    assert link.is_symlink() and link.resolve() == PRESETS.resolve()
+
+
+def test_train_preset_by_name_from_any_folder(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    args = cli.build_parser().parse_args(["train", "--out", "run", "--config", "point-robot-wind", "--steps", "8"])
+    cfg = resolve(args)
+    assert (cfg.env, cfg.steps, cfg.pbomac.hidden) == ("point-robot-wind", 8, (64, 64))
+    assert config_path("cheetah-vel") == PRESETS / "cheetah-vel.json"
+
+
+def test_paths_stay_paths(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    # a .json suffix or a slash makes a path, even if a preset has that stem
+    assert config_path("point-robot-wind.json") == Path("point-robot-wind.json")
+    assert config_path("sub/point-robot-wind") == Path("sub/point-robot-wind")
+    # an existing file of a preset's name wins over the preset
+    (tmp_path / "point-robot-wind").write_text(json.dumps({"env": "point-robot-wind", "steps": 4}))
+    assert config_path("point-robot-wind") == Path("point-robot-wind")
+    args = cli.build_parser().parse_args(["train", "--out", "run", "--config", "point-robot-wind"])
+    assert resolve(args).steps == 4
+    # a folder of a preset's name (a run directory, say) does not hide the preset
+    (tmp_path / "cheetah-vel").mkdir()
+    assert config_path("cheetah-vel") == PRESETS / "cheetah-vel.json"
+    # the repository's link still works as a path from the repository root
+    monkeypatch.chdir(REPO)
+    assert config_path("configs/point-robot-wind.json").read_text() == config_path("point-robot-wind").read_text()
+
+
+def test_unknown_names_give_one_clear_line(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ConfigError, match=r"no train preset 'nosuch' .*cheetah-vel, .*point-robot-wind"):
+        config_path("nosuch")
+    with pytest.raises(ConfigError, match=r"no experiment spec 'nosuch' .*figure3-point-robot-wind"):
+        spec_path("nosuch")
+    assert cli.main(["train", "--out", "run", "--config", "nosuch"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("pbomac: error: no train preset 'nosuch'") and "ant-dir" in err
+    assert cli.main(["experiment", "nosuch", "--aggregate-only"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "figure3-cpu" in err
+    spec = {"name": "x", "benchmarks": [{"id": "b", "config": "nosuch"}], "algos": ["pbomac"], "seeds": [0]}
+    with pytest.raises(ConfigError, match=r"benchmarks\[0\]\.config: no train preset 'nosuch'"):
+        ex.expand_spec(spec, data_fn=fake_data, check_paths=False)
+
+
+def test_every_packaged_spec_expands_by_name_from_any_folder(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    for name in experiment_specs():
+        raw = ex.load_spec(name)
+        assert raw["_path"] == str(PRESETS / "experiments" / f"{name}.json")
+        # the shipped specs name their train presets
+        assert all(b["config"] in train_presets() for b in raw["benchmarks"]), name
+        trials = ex.expand_spec(name, data_fn=fake_data, check_paths=False)
+        assert trials and all(t["config"]["data"] == fake_data(t["config"]["env"]) for t in trials)
+        ex.expand_selection(name, data_fn=fake_data, check_paths=False)
+    trials = ex.expand_spec("figure3-point-robot-wind", data_fn=fake_data, check_paths=False)
+    assert len(trials) == 18 and trials[0]["config"]["steps"] == 4000
+
+
+def test_spec_paths_resolve_against_the_cwd_then_the_spec_folder(tmp_path, monkeypatch):
+    folder = tmp_path / "specs"
+    (folder / "sub").mkdir(parents=True)
+    (folder / "sub" / "mine.json").write_text(json.dumps({"env": "point-robot-wind", "steps": 10}))
+    spec = {
+        "name": "mine",
+        "base": "point-robot-wind",
+        "benchmarks": [{"id": "b", "config": "sub/mine.json"}],
+        "algos": ["pbomac"],
+        "seeds": [0],
+    }
+    (folder / "spec.json").write_text(json.dumps(spec))
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    [trial] = ex.expand_spec(folder / "spec.json", data_fn=fake_data, check_paths=False)
+    assert trial["config"]["steps"] == 10 and trial["config"]["pbomac"]["hidden"] == [64, 64]  # base: the preset
+    # a file of that relative path under the working directory comes first (as before)
+    (elsewhere / "sub").mkdir()
+    (elsewhere / "sub" / "mine.json").write_text(json.dumps({"env": "point-robot-wind", "steps": 12}))
+    [trial] = ex.expand_spec(folder / "spec.json", data_fn=fake_data, check_paths=False)
+    assert trial["config"]["steps"] == 12
+    # a spec given as a dict has no folder: its relative paths resolve against the working directory only
+    (elsewhere / "sub" / "mine.json").unlink()
+    with pytest.raises(ConfigError, match=r"benchmarks\[0\]\.config: .*no such config file"):
+        ex.expand_spec(spec, data_fn=fake_data, check_paths=False)
+
+
+def test_presets_command_lists_both_kinds(capsys):
+    assert cli.main(["presets"]) == 0
+    out = capsys.readouterr().out
+    assert all(name in out for name in train_presets() + experiment_specs())
