@@ -31,9 +31,10 @@ from pathlib import Path
 
 import numpy as np
 
-from pbomac.io import atomic_path, write_text
+from pbomac.errors import RunDirError
+from pbomac.io import atomic_path, read_json_object, write_text
 
-METRICS_FILE, SUMMARY_FILE = "metrics.csv", "summary.json"
+EXPERIMENT_FILE, METRICS_FILE, SUMMARY_FILE = "experiment.json", "metrics.csv", "summary.json"
 RESULTS_MD, RESULTS_CSV, CURVES_PNG, OVERFITTING_PNG = "results.md", "results.csv", "curves.png", "overfitting.png"
 SELECTION_CSV = "selection.csv"
 TASKS_KEY = "train_task_limit"
@@ -557,6 +558,13 @@ def plot_overfitting(groups: list[dict], path: str | Path, title: str = "") -> b
 # the whole experiment folder
 
 
+def load_experiment(exp_dir: str | Path) -> dict:
+    """``experiment.json`` of an experiment folder."""
+    return read_json_object(
+        Path(exp_dir) / EXPERIMENT_FILE, "experiment record (not an experiment folder?)", RunDirError
+    )
+
+
 def aggregate_experiment(exp_dir: str | Path) -> dict:
     """Aggregate the experiment folder ``exp_dir`` (``OUT_ROOT/NAME``) from its files alone:
     writes results.md, results.csv, curves.png, (with a ``train_task_limit`` vary) overfitting.png and
@@ -564,8 +572,6 @@ def aggregate_experiment(exp_dir: str | Path) -> dict:
 
     Returns :func:`aggregate_trials`'s dict plus ``"files"`` (the names written)."""
     exp_dir = Path(exp_dir)
-    from pbomac.running.experiment import load_experiment
-
     exp = load_experiment(exp_dir)
     spec = exp.get("spec", {})
     name = exp.get("name", exp_dir.name)

@@ -69,10 +69,11 @@ from pathlib import Path
 from typing import Callable
 
 from pbomac.algos.registry import ALGORITHMS
+from pbomac.running.aggregate import EXPERIMENT_FILE, aggregate_experiment
 from pbomac.errors import ConfigError, PbomacError
 from pbomac.io import read_json_object, write_json
 
-EXPERIMENT_FILE, TRIALS_DIR, LOG_FILE = "experiment.json", "trials", "trial.log"
+TRIALS_DIR, LOG_FILE = "trials", "trial.log"
 SUMMARY_FILE, CONFIG_FILE = "summary.json", "config.json"
 SPEC_KEYS = ("name", "description", "base", "benchmarks", "algos", "seeds", "vary", "overrides", "select")
 SELECT_KEYS = ("vary", "validation_tasks", "metric", "seeds", "algos", "benchmarks", "apply_to")
@@ -896,8 +897,6 @@ def run_experiment(
     book.write()
     _run_records(book, book.records, f"experiment {raw['name']}", exp_dir, trial_fn, run_opts, progress)
     if aggregate:
-        from pbomac.running.aggregate import aggregate_experiment
-
         try:
             result = aggregate_experiment(exp_dir)
             _say(True, f"aggregated {result['finished']} finished trials: {', '.join(result['files'])}")
@@ -952,12 +951,3 @@ def _run_ray(
 def failed(records: list[dict]) -> list[dict]:
     """The failed trials (a command running an experiment exits non-zero when there are any)."""
     return [r for r in records if r["status"] != "done" and r["status"] != "skipped"]
-
-
-def load_experiment(exp_dir: str | os.PathLike) -> dict:
-    """``experiment.json`` of an experiment folder."""
-    from pbomac.errors import RunDirError
-
-    return read_json_object(
-        Path(exp_dir) / EXPERIMENT_FILE, "experiment record (not an experiment folder?)", RunDirError
-    )
