@@ -140,6 +140,10 @@ def test_run_directory_contents(tiny_run, scripted_data):
     assert [int(float(r["step"])) for r in rows] == [0, 50, 100]
     assert rows[0]["meta_test_return"] != "" and rows[0]["critic_loss"] == ""
     assert all(r[c] != "" for r in rows[1:] for c in TRAIN_COLUMNS)
+    # one final evaluation: the curve's last point is the summary's meta-test
+    assert float(rows[-1]["meta_test_return"]) == pytest.approx(on_disk["meta_test"]["return_mean"], rel=1e-6)
+    assert float(rows[-1]["meta_train_return"]) == pytest.approx(on_disk["meta_train"]["return_mean"], rel=1e-6)
+    assert on_disk["throughput"]["timed_steps"] == 100 and on_disk["throughput"]["compile_s"] > 0
     config = json.loads((run / "config.json").read_text())
     assert config["pbomac"]["hidden"] == [16, 16] and config["steps"] == 100
 

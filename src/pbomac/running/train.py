@@ -312,6 +312,7 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, log
     check_finite = finiteness_check(template)
     train_fns, saved = {}, start if ckpt_path.exists() else None
     timed_steps, timed_seconds, compile_seconds, first_step_s = 0, 0.0, 0.0, None
+    last_eval = None  # (step, evaluate_state's result): the final one is the summary's too
     bar = tqdm(
         total=cfg.steps,
         initial=start,
@@ -353,7 +354,8 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, log
             bar.update(n)
             if evaluate:
                 say(log, f"step {step}: evaluating")
-                evaluated = _eval_values(evaluate_state(setup, state, _eval_key(cfg, step), log=log))
+                last_eval = (step, evaluate_state(setup, state, _eval_key(cfg, step), log=log))
+                evaluated = _eval_values(last_eval[1])
                 metrics.update_last(evaluated)
                 bar.set_postfix({k.replace("_return", ""): f"{v:.2f}" for k, v in evaluated.items()})
                 metrics.write()
@@ -374,7 +376,8 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, log
         "note": "meta-steps per second of every training call (each call length compiled ahead of time, "
         "compile_s); first_step_s: from the start of train() to the first training call",
     }
-    summary = summarize(setup, state, throughput, log=log)
+    final = last_eval[1] if last_eval and last_eval[0] == step else None
+    summary = summarize(setup, state, throughput, log=log, evaluation=final)
     finish_run(out, summary, metrics)
     return summary
 
@@ -407,15 +410,27 @@ def _block(rollouts, tasks) -> dict:
 
 
 def summarize(
-    setup: Setup, state, throughput: dict, adapt: str | None = None, num_evals: int | None = None, log=print
+    setup: Setup,
+    state,
+    throughput: dict,
+    adapt: str | None = None,
+    num_evals: int | None = None,
+    log=print,
+    evaluation: dict | None = None,
 ) -> dict:
     """Final meta-test of ``state`` with every baseline and, for PBOMAC, the bound (``log`` gets a
-    line per phase); a NaN or an infinity in it raises :class:`NonFiniteError`."""
+    line per phase); a NaN or an infinity in it raises :class:`NonFiniteError`. ``evaluation`` is
+    training's last :func:`evaluate_state` of this very state (the curve's last point), reused so
+    that the run is evaluated once at its end; without it the state is evaluated here."""
     cfg = setup.cfg
     key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 2), int(state.step))
-    k_eval, k_bound = jax.random.split(key)
-    say(log, f"final evaluation at step {int(state.step)}")
-    ev = evaluate_state(setup, state, k_eval, adapt, num_evals, log=log)
+    _, k_bound = jax.random.split(key)
+    if evaluation is None:  # the key of training's evaluation at this step: the same rollouts
+        say(log, f"final evaluation at step {int(state.step)}")
+        ev = evaluate_state(setup, state, _eval_key(cfg, int(state.step)), adapt, num_evals, log=log)
+    else:
+        say(log, f"final evaluation at step {int(state.step)}: the last training evaluation")
+        ev = evaluation
     test = ev["meta_test"]
     fam = setup.family
     say(log, f"  random policy: {cfg.random_episodes} episodes on each of the {len(setup.test_tasks)} test tasks")
