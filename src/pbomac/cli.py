@@ -370,6 +370,7 @@ def cmd_certify(args) -> int:
     import jax
 
     from pbomac.io import write_json
+    from pbomac.running.streams import stream_key
     from pbomac.running.train import load_run
 
     _check_numbers(args)
@@ -381,8 +382,7 @@ def cmd_certify(args) -> int:
     )
     if not hasattr(setup.learner, "certificate"):
         raise PbomacError(f"{args.run}: a {setup.cfg.algo} run has no PAC-Bayes posterior to certify")
-    key = jax.random.fold_in(jax.random.PRNGKey(setup.cfg.seed + 4), int(state.step))
-    k_adapt, k_cert = jax.random.split(key)
+    k_adapt, k_cert = jax.random.split(stream_key(setup.cfg.seed, "certify", int(state.step)))
     test = setup.learner.meta_test(state, setup.test_tasks, k_adapt, num_evals=1)
     # --window absent: the run's dgod_window; negative: whole trajectories (None); else k
     window = False if args.window is None else (None if args.window < 0 else args.window)

@@ -37,6 +37,7 @@ from pbomac.running.config import TrainConfig, config_from_json, to_dict
 from pbomac.running.learners import seed_from_key
 from pbomac.running.rollout import random_policy, rollout
 from pbomac.running.setup import Setup
+from pbomac.running.streams import stream_key, stream_seed
 
 CONFIG_FILE, METRICS_FILE, CHECKPOINT_FILE = "config.json", "metrics.csv", "checkpoint.npz"
 SUMMARY_FILE, CURVE_FILE, LOCK_FILE = "summary.json", "curve.png", ".lock"
@@ -255,7 +256,7 @@ def call_plan(start: int, steps: int, steps_per_call: int, eval_every: int) -> l
 
 
 def _eval_key(cfg: TrainConfig, step: int):
-    return jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 1), step)
+    return stream_key(cfg.seed, "evaluation", step)
 
 
 def _mean(x) -> float:
@@ -302,7 +303,7 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, log
         log(f"loading {cfg.env} data {cfg.data or '(default)'}")
         setup = Setup.build(cfg)
     _, _, train_data = setup.train
-    template = setup.learner.init_state(jax.random.PRNGKey(cfg.seed))
+    template = setup.learner.init_state(stream_key(cfg.seed, "init"))
     state, metrics = template, MetricsLog(out / METRICS_FILE)
     if ckpt_path.exists():
         state, _ = load_checkpoint(ckpt_path, template)
@@ -423,8 +424,7 @@ def summarize(
     training's last :func:`evaluate_state` of this very state (the curve's last point), reused so
     that the run is evaluated once at its end; without it the state is evaluated here."""
     cfg = setup.cfg
-    key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 2), int(state.step))
-    _, k_bound = jax.random.split(key)
+    _, k_bound = jax.random.split(stream_key(cfg.seed, "certificate", int(state.step)))
     if evaluation is None:  # the key of training's evaluation at this step: the same rollouts
         say(log, f"final evaluation at step {int(state.step)}")
         ev = evaluate_state(setup, state, _eval_key(cfg, int(state.step)), adapt, num_evals, log=log)
@@ -439,7 +439,7 @@ def summarize(
         setup.test_tasks,
         cfg.random_episodes,
         random_policy(setup.act_dim, cfg.seed, -setup.max_action, setup.max_action),
-        seed=cfg.seed + 3,
+        seed=stream_seed(cfg.seed, "random_policy"),
     )
     behaviour = np.array([setup.dataset.tasks[k].trajectory_returns().mean() for k in setup.test_tasks])
     summary = {
@@ -552,7 +552,7 @@ def load_run(
         rest = {k: v for k, v in certificate.items() if k != "choices" and v is not None}
         cfg = replace(cfg, certificate=replace(cfg.certificate, **rest, choices=cfg.certificate.choices + extra))
     setup = Setup.build(cfg)
-    state, meta = load_checkpoint(run / CHECKPOINT_FILE, setup.learner.init_state(jax.random.PRNGKey(cfg.seed)))
+    state, meta = load_checkpoint(run / CHECKPOINT_FILE, setup.learner.init_state(stream_key(cfg.seed, "init")))
     return setup, state, meta
 
 
