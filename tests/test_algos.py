@@ -10,6 +10,7 @@ import pytest
 
 from pbomac.algos import multitask
 from pbomac.algos import pbomac as pb
+from pbomac.algos import td3bc
 from pbomac.algos.registry import ALGORITHMS, get_algo
 from pbomac.errors import ConfigError
 from pbomac.running.config import TrainConfig
@@ -33,7 +34,7 @@ def test_registry_lists_every_required_algorithm():
 def _toy_arrays(n=3, M=40, obs_dim=3, act_dim=2, seed=0):
     rng = np.random.default_rng(seed)
     f = lambda *s: jnp.asarray(rng.standard_normal(s), jnp.float32)  # noqa: E731
-    return pb.TaskArrays(
+    return td3bc.TaskArrays(
         f(n, M, obs_dim),
         jnp.tanh(f(n, M, act_dim)),
         f(n, M),
@@ -50,7 +51,7 @@ def test_ablation_switch_removes_exactly_its_term(switch):
     off = pb.PBOMACConfig(**{**cfg.__dict__, switch: False})
     state = pb.init_state(jax.random.PRNGKey(0), cfg, 3, 3, 2)
     coefs = pb.complexity_coefs(cfg, 3, 40)
-    batch = pb.sample_batch(data, jax.random.PRNGKey(1), 16)
+    batch = td3bc.sample_batch(data, jax.random.PRNGKey(1), 16)
     args = (state.critic_prior, state.actor_target, state.critic_target, batch, jax.random.PRNGKey(2), 1.0)
     total_on, m_on = pb.critic_objective(state.critic_post, *args, cfg, coefs, 1.0, True)
     total_off, m_off = pb.critic_objective(state.critic_post, *args, off, coefs, 1.0, True)

@@ -24,6 +24,7 @@ import numpy as np
 import pytest
 
 from pbomac.algos import pbomac as pb
+from pbomac.algos import td3bc
 
 OBS, ACT, MAX_A = 2, 2, 1.0
 N, M_PAD, SIZES, B = 3, 40, (40, 31, 25), 8
@@ -36,12 +37,12 @@ ADAM_B1, ADAM_B2, ADAM_EPS = 0.9, 0.999, 1e-8
 
 
 @jax.jit
-def synthetic_data(key) -> pb.TaskArrays:
+def synthetic_data(key) -> td3bc.TaskArrays:
     """Three tasks of different lengths, padded with NaN (a padded row in a batch shows up)."""
     ko, ka, kr, kn, kd = jax.random.split(key, 5)
     real = np.arange(M_PAD)[None, :] < np.array(SIZES)[:, None]
     pad = lambda x: jnp.where(real.reshape(real.shape + (1,) * (x.ndim - 2)), x, jnp.nan)  # noqa: E731
-    return pb.TaskArrays(
+    return td3bc.TaskArrays(
         obs=pad(jax.random.normal(ko, (N, M_PAD, OBS))),
         action=pad(jnp.clip(jax.random.normal(ka, (N, M_PAD, ACT)), -MAX_A, MAX_A)),
         reward=pad(jax.random.normal(kr, (N, M_PAD))),

@@ -7,6 +7,7 @@ import pytest
 
 from pbomac.algos import focal
 from pbomac.algos import pbomac as pb
+from pbomac.algos import td3bc
 from pbomac.errors import ConfigError
 
 CFG = focal.FocalConfig(latent_dim=4, encoder_hidden=(16, 16), context_size=16, encoder_lr=3e-3, adapt_context=-1)
@@ -16,7 +17,7 @@ STEPS = 1000
 W = np.array([[1.0, -1.0, 0.5, 1.0], [-1.0, 1.0, -0.5, 0.0], [0.0, 0.5, 1.0, -1.0]])
 
 
-def toy_tasks(M: int = 400, seed: int = 0) -> pb.TaskArrays:
+def toy_tasks(M: int = 400, seed: int = 0) -> td3bc.TaskArrays:
     """3 tasks, random (s, a), shared dynamics s' = s + 0.1 a, r = W_k [s, a, 1]; padded rows are garbage."""
     rng = np.random.default_rng(seed)
     n = len(W)
@@ -30,7 +31,7 @@ def toy_tasks(M: int = 400, seed: int = 0) -> pb.TaskArrays:
         x[pad] = 1e3
     rew[pad] = 1e3
     arrays = [jnp.asarray(x, jnp.float32) for x in (obs, act, rew, nxt, np.zeros((n, M)))]
-    return pb.TaskArrays(*arrays, size=jnp.asarray(size, jnp.int32))
+    return td3bc.TaskArrays(*arrays, size=jnp.asarray(size, jnp.int32))
 
 
 def separation(state, data, z):
@@ -146,7 +147,7 @@ def test_policy_shapes_bounds_and_per_env_task(trained):
     _, _, state, _, _ = trained
     rng = np.random.default_rng(0)
     z = jnp.asarray(rng.normal(size=(3, CFG.latent_dim)), jnp.float32)
-    stats = pb.ObsStats(
+    stats = td3bc.ObsStats(
         jnp.asarray(rng.normal(size=(3, 2)), jnp.float32), jnp.asarray(rng.uniform(0.5, 2, size=(3, 2)), jnp.float32)
     )
     policy = focal.make_policy(state, z, stats, max_action=2.0)

@@ -1,11 +1,15 @@
-"""The learning algorithms: PBOMAC, the baselines it is compared with, and their shared parts.
+"""The learning algorithms: PBOMAC, the baselines it is compared with, and the TD3+BC core they share.
 
-- :mod:`~pbomac.algos.pbomac`: PBOMAC, a Gaussian prior and per-task Gaussian posteriors over
-  TD3+BC actor-critics trained on the Theorem-1 objective, and its compiled update;
-- :mod:`~pbomac.algos.td3bc`: the TD3+BC losses, as pure functions of network outputs;
+- :mod:`~pbomac.algos.td3bc`: the core: tasks' data on device and their minibatches, the deterministic
+  actor and twin critics, the TD3+BC losses, Adam with the staircase schedule, and one TD3 cycle
+  (``policy_freq`` critic steps, one actor step, the soft target updates) under ``lax.scan``;
+- :mod:`~pbomac.algos.pbomac`: PBOMAC, a Gaussian prior and per-task Gaussian posteriors over the
+  actor-critic, trained by the core's cycle on the Theorem-1 objective (the complexity terms);
+- :mod:`~pbomac.algos.focal`: FOCAL, a context encoder whose latent conditions the core's actor-critic;
+- :mod:`~pbomac.algos.multitask`: multi-task TD3+BC (the core as it is), with optional per-task
+  fine-tuning;
 - :mod:`~pbomac.algos.certified`: the actor's certified loss and the per-task bound objective;
-- :mod:`~pbomac.algos.focal`: FOCAL (context encoder + latent-conditioned TD3+BC);
-- :mod:`~pbomac.algos.multitask`: multi-task TD3+BC (with optional per-task fine-tuning);
+- :mod:`~pbomac.algos.checks`: the validators of the algorithms' configs;
 - :mod:`~pbomac.algos.registry`: the algorithm ids ``pbomac train --algo`` accepts;
 - :mod:`~pbomac.algos.sac`: SAC vectorised over tasks, which collects behaviour data
   (:mod:`pbomac.data.collect`).

@@ -8,10 +8,10 @@ task, labelled by task), and ``z`` enters the actor and the critics through ``st
 task inference is decoupled from control, as in the paper.
 
 One actor ``pi(s, z) = max_action tanh(MLP([s, z]))`` and one pair of critics ``Q_j(s, a, z)``
-(with target networks) are shared by all tasks. Our choice: they are trained with TD3+BC
-(``td3bc``: target policy smoothing, clipped double-Q targets, delayed actor and target updates,
-behaviour-cloning regulariser with ``alpha``) rather than the paper's BRAC, so that the
-actor-critic and its regulariser are PBOMAC's and a comparison isolates task inference. Each
+(with target networks) are shared by all tasks. Our choice: they are trained with TD3+BC, the
+core's objectives and cycle (:mod:`~pbomac.algos.td3bc`) on observations with ``z`` appended
+(:func:`conditioned`), rather than the paper's BRAC, so that the actor-critic and its regulariser
+are PBOMAC's and a comparison isolates task inference; the encoder step joins the critic step. Each
 meta-step draws ``batch_size`` transitions per task for the actor-critic and a separate context of
 ``context_size`` transitions per task (uniformly from its real rows) for the encoder and ``z``;
 losses are means over tasks. At meta-test :func:`make_encode_fn` infers each new task's ``z``
@@ -28,9 +28,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from pbomac.algos import pbomac as pb
 from pbomac.algos import td3bc
-from pbomac.algos.pbomac import ObsStats, PBOMACConfig, TaskArrays
+from pbomac.algos.checks import check_int, check_number, check_widths, is_int
+from pbomac.algos.pbomac import PBOMACConfig
+from pbomac.algos.td3bc import ObsStats, TaskArrays, TD3State
+from pbomac.errors import ConfigError
 from pbomac.nets.gaussian import init_gaussian_mlp, mean_forward
 
 
@@ -48,16 +50,14 @@ class FocalConfig:
     adapt_context: int = 1000  # meta-test transitions encoded per task; -1 = all real rows
 
     def __post_init__(self):
-        from pbomac.errors import ConfigError
-
-        pb.check_int("latent_dim", self.latent_dim, 1, "the dimension of z")
-        pb.check_widths("encoder_hidden", self.encoder_hidden)
-        pb.check_int("context_size", self.context_size, 1, "transitions per task per meta-step")
-        pb.check_number("metric_beta", self.metric_beta, 0, why="the weight of the inverse-distance term")
-        pb.check_number("metric_power", self.metric_power, 0, why="the power n of the distance", low_open=True)
-        pb.check_number("metric_eps", self.metric_eps, 0, why="it keeps beta / (d^n + eps) finite", low_open=True)
-        pb.check_number("encoder_lr", self.encoder_lr, 0, why="the encoder's Adam step size", low_open=True)
-        if not (pb.is_int(self.adapt_context) and (self.adapt_context >= 1 or self.adapt_context == -1)):
+        check_int("latent_dim", self.latent_dim, 1, "the dimension of z")
+        check_widths("encoder_hidden", self.encoder_hidden)
+        check_int("context_size", self.context_size, 1, "transitions per task per meta-step")
+        check_number("metric_beta", self.metric_beta, 0, why="the weight of the inverse-distance term")
+        check_number("metric_power", self.metric_power, 0, why="the power n of the distance", low_open=True)
+        check_number("metric_eps", self.metric_eps, 0, why="it keeps beta / (d^n + eps) finite", low_open=True)
+        check_number("encoder_lr", self.encoder_lr, 0, why="the encoder's Adam step size", low_open=True)
+        if not (is_int(self.adapt_context) and (self.adapt_context >= 1 or self.adapt_context == -1)):
             raise ConfigError(f"adapt_context must be >= 1, or -1 for all real rows, got {self.adapt_context!r}")
 
 
@@ -134,48 +134,35 @@ def _with_z(obs, z):
 
 def actor_forward(actor: list, obs, z, max_action: float):
     """``pi(s, z) = max_action tanh(MLP([s, z]))``."""
-    return pb.actor_mean(actor, _with_z(obs, z), max_action)
+    return td3bc.actor(actor, _with_z(obs, z), max_action)
 
 
-def twin_q(critic: list, obs, action, z):
-    """``Q_j(s, a, z)`` of both critics, shape ``(2, ...)``."""
-    return pb.twin_q_mean(critic, _with_z(obs, z), action)
+def conditioned(batch: TaskArrays, z) -> TaskArrays:
+    """``batch`` (leading axes ``(n, B)``) with each task's ``z`` (``(n, latent_dim)``) appended to
+    ``s`` and ``s'``: the TD3+BC core's objectives on it are FOCAL's, ``pi(s, z)`` and ``Q_j(s, a, z)``."""
+    zb = z[:, None, :]
+    return batch._replace(obs=_with_z(batch.obs, zb), next_obs=_with_z(batch.next_obs, zb))
 
 
 # --------------------------------------------------------------------------------------------
-# state and optimisers
-
-
-def _adam(lr: float, decay_step: int):
-    """Adam with the learning rate x0.1 every ``decay_step`` updates (as PBOMAC's optimisers)."""
-    return optax.adam(optax.exponential_decay(lr, transition_steps=decay_step, decay_rate=0.1, staircase=True))
-
-
-def _optimizers(cfg: FocalConfig, td3: PBOMACConfig):
-    """Encoder and critic update every critic step, the actor every ``policy_freq``-th."""
-    return (
-        _adam(cfg.encoder_lr, td3.decay_step),
-        _adam(td3.lr, max(1, td3.decay_step // td3.policy_freq)),
-        _adam(td3.lr, td3.decay_step),
-    )
+# state
 
 
 def init_state(key, cfg: FocalConfig, td3: PBOMACConfig, obs_dim: int, act_dim: int) -> FocalState:
     """Networks from PBOMAC's initialisation (``U(+-1/sqrt(fan_in))``), targets equal to them."""
     k_enc, k_actor, k_critic, k_state = jax.random.split(key, 4)
     encoder = init_gaussian_mlp(k_enc, [2 * obs_dim + act_dim + 1, *cfg.encoder_hidden, cfg.latent_dim]).mean
-    actor = init_gaussian_mlp(k_actor, [obs_dim + cfg.latent_dim, *td3.hidden, act_dim]).mean
-    critic = jax.vmap(lambda k: init_gaussian_mlp(k, [obs_dim + cfg.latent_dim + act_dim, *td3.hidden, 1]).mean)(
-        jax.random.split(k_critic, 2)
+    actor, critic = (
+        net.mean for net in td3bc.init_networks(k_actor, k_critic, obs_dim + cfg.latent_dim, act_dim, td3.hidden)
     )
-    enc_tx, actor_tx, critic_tx = _optimizers(cfg, td3)
+    actor_tx, critic_tx = td3bc.optimizers(td3)
     return FocalState(
         encoder,
         actor,
         critic,
         actor,
         critic,
-        enc_tx.init(encoder),
+        _encoder_tx(cfg, td3).init(encoder),
         actor_tx.init(actor),
         critic_tx.init(critic),
         jnp.zeros((), jnp.int32),
@@ -183,8 +170,26 @@ def init_state(key, cfg: FocalConfig, td3: PBOMACConfig, obs_dim: int, act_dim: 
     )
 
 
+def _encoder_tx(cfg: FocalConfig, td3: PBOMACConfig):
+    """The encoder's Adam: it updates with the critic, so its lr decays every ``decay_step`` steps."""
+    return td3bc.adam(cfg.encoder_lr, td3.decay_step)
+
+
+def _as_td3(s: FocalState) -> TD3State:
+    """The TD3 cycle's view: the encoder updates with the critic, so it shares the critic's slot."""
+    critic, critic_opt = (s.critic, s.encoder), (s.critic_opt, s.encoder_opt)
+    return TD3State(s.actor, critic, s.actor_target, s.critic_target, s.actor_opt, critic_opt, s.step, s.key)
+
+
+def _from_td3(t: TD3State) -> FocalState:
+    (critic, encoder), (critic_opt, encoder_opt) = t.critic, t.critic_opt
+    return FocalState(
+        encoder, t.actor, critic, t.actor_target, t.critic_target, encoder_opt, t.actor_opt, critic_opt, t.step, t.key
+    )
+
+
 # --------------------------------------------------------------------------------------------
-# objectives
+# objective and compiled loops
 
 
 def encoder_objective(encoder: list, context: TaskArrays, cfg: FocalConfig):
@@ -197,109 +202,40 @@ def encoder_objective(encoder: list, context: TaskArrays, cfg: FocalConfig):
     return loss, q
 
 
-def critic_objective(
-    critic: list,
-    actor_target: list,
-    critic_target: list,
-    batch: TaskArrays,
-    z,
-    key,
-    td3: PBOMACConfig,
-    max_action: float,
-):
-    """Mean over tasks of the TD3 critic loss ``sum_j mean((Q_j(s,a,z) - y)^2)`` with
-    ``y = r + gamma (1 - done) min_j Q_j,targ(s', a', z)``, ``a'`` the smoothed target action."""
-    zb = z[:, None, :]
-    noise = td3.policy_noise * max_action * jax.random.normal(key, batch.action.shape)
-    next_a = td3bc.target_action(
-        actor_forward(actor_target, batch.next_obs, zb, max_action), noise, max_action, td3.noise_clip * max_action
-    )
-    nq = twin_q(critic_target, batch.next_obs, next_a, zb)  # (2, n, B)
-    y = td3bc.td_target(batch.reward, batch.done, nq[0], nq[1], td3.gamma)
-    q = twin_q(critic, batch.obs, batch.action, zb)
-    losses = jax.vmap(td3bc.critic_loss)(q[0], q[1], y)  # per task
-    return jnp.mean(losses), jnp.mean(q[0])
-
-
-def actor_objective(actor: list, critic: list, batch: TaskArrays, z, td3: PBOMACConfig, max_action: float):
-    """Mean over tasks of ``td3bc.actor_loss`` with ``Q_1(s, pi(s, z), z)``; aux: ``mean (pi - a)^2``."""
-    zb = z[:, None, :]
-    pi = actor_forward(actor, batch.obs, zb, max_action)
-    q = twin_q(critic, batch.obs, pi, zb)[0]
-    losses = jax.vmap(lambda p, a, qq: td3bc.actor_loss(p, a, qq, td3.alpha))(pi, batch.action, q)
-    return jnp.mean(losses), jnp.mean(jnp.square(pi - batch.action))
-
-
-# --------------------------------------------------------------------------------------------
-# compiled loops
-
-
-def _soft_update(target, online, tau: float):
-    return jax.tree.map(lambda t, o: (1 - tau) * t + tau * o, target, online)
-
-
 def make_train_fn(cfg: FocalConfig, td3: PBOMACConfig, n: int, max_action: float, steps_per_call: int):
     """``train(state, data) -> (state, metrics)``: ``steps_per_call`` meta-steps (critic steps) in
     one compiled call. A meta-step updates the encoder on ``L_dml`` of a fresh context and the
     critics given ``z = stop_gradient(mean_c E_phi(x_c))`` of that context; every ``policy_freq``
     meta-steps the actor (on the last batch and ``z``) and the targets follow. Metrics are means."""
-    if steps_per_call % td3.policy_freq:
-        raise ValueError(f"steps_per_call={steps_per_call} must be a multiple of policy_freq={td3.policy_freq}")
-    enc_tx, actor_tx, critic_tx = _optimizers(cfg, td3)
+    enc_tx = _encoder_tx(cfg, td3)
+    actor_tx, critic_tx = td3bc.optimizers(td3)
 
-    def critic_step(carry, key, state: FocalState, data: TaskArrays):
-        encoder, encoder_opt, critic, critic_opt, _, _ = carry
+    def critic_update(state: TD3State, critic_and_encoder, opt_states, data: TaskArrays, key):
+        (critic, encoder), (critic_opt, encoder_opt) = critic_and_encoder, opt_states
         k_ctx, k_batch, k_noise = jax.random.split(key, 3)
-        context = pb.sample_batch(data._replace(dgod=None), k_ctx, cfg.context_size)
-        (m_loss, q), g_enc = jax.value_and_grad(encoder_objective, has_aux=True)(encoder, context, cfg)
-        z = jax.lax.stop_gradient(jnp.mean(q, axis=1))  # (n, latent_dim)
-        batch = pb.sample_batch(data, k_batch, td3.batch_size)
-        (c_loss, q_mean), g_critic = jax.value_and_grad(critic_objective, has_aux=True)(
-            critic, state.actor_target, state.critic_target, batch, z, k_noise, td3, max_action
+        context = td3bc.sample_batch(data._replace(dgod=None), k_ctx, cfg.context_size)
+        encoder, encoder_opt, (m_loss, q) = td3bc.gradient_step(
+            enc_tx, encoder_objective, encoder, encoder_opt, context, cfg
         )
-        updates, encoder_opt = enc_tx.update(g_enc, encoder_opt, encoder)
-        encoder = optax.apply_updates(encoder, updates)
-        updates, critic_opt = critic_tx.update(g_critic, critic_opt, critic)
-        critic = optax.apply_updates(critic, updates)
+        z = jax.lax.stop_gradient(jnp.mean(q, axis=1))  # (n, latent_dim), from the encoder before its step
+        batch = conditioned(td3bc.sample_batch(data, k_batch, td3.batch_size), z)
+        critic, critic_opt, metrics = td3bc.critic_step(
+            critic_tx, state, critic, critic_opt, batch, k_noise, td3, max_action
+        )
         intra, inter = embedding_distances(q.reshape(-1, q.shape[-1]), jnp.repeat(jnp.arange(n), q.shape[1]))
-        metrics = {"critic_loss": c_loss, "q_mean": q_mean, "metric_loss": m_loss, "z_intra": intra, "z_inter": inter}
-        return (encoder, encoder_opt, critic, critic_opt, batch, z), metrics
+        metrics = {**metrics, "metric_loss": m_loss, "z_intra": intra, "z_inter": inter}
+        return (critic, encoder), (critic_opt, encoder_opt), batch, metrics
 
-    def cycle(state: FocalState, data: TaskArrays):
-        key, k_critic = jax.random.split(state.key)
-        empty = pb.sample_batch(data, k_critic, td3.batch_size)  # shape template of the carry
-        z0 = jnp.zeros((n, cfg.latent_dim))
-        (encoder, encoder_opt, critic, critic_opt, batch, z), c_metrics = jax.lax.scan(
-            lambda c, k: critic_step(c, k, state, data),
-            (state.encoder, state.encoder_opt, state.critic, state.critic_opt, empty, z0),
-            jax.random.split(k_critic, td3.policy_freq),
-        )
-        (a_loss, bc), g_actor = jax.value_and_grad(actor_objective, has_aux=True)(
-            state.actor, jax.lax.stop_gradient(critic), batch, z, td3, max_action
-        )
-        updates, actor_opt = actor_tx.update(g_actor, state.actor_opt, state.actor)
-        actor = optax.apply_updates(state.actor, updates)
-        new = FocalState(
-            encoder,
-            actor,
-            critic,
-            _soft_update(state.actor_target, actor, td3.tau),
-            _soft_update(state.critic_target, critic, td3.tau),
-            encoder_opt,
-            actor_opt,
-            critic_opt,
-            state.step + td3.policy_freq,
-            key,
-        )
-        return new, {**jax.tree.map(jnp.mean, c_metrics), "actor_loss": a_loss, "bc_mse": bc}
+    def actor_update(state: TD3State, critic_and_encoder, batch: TaskArrays, _):
+        return td3bc.actor_step(actor_tx, state, critic_and_encoder[0], batch, td3, max_action)
 
-    def train(state: FocalState, data: TaskArrays):
-        state, metrics = jax.lax.scan(
-            lambda s, _: cycle(s, data), state, None, length=steps_per_call // td3.policy_freq
-        )
-        return state, jax.tree.map(jnp.mean, metrics)
+    cycle = td3bc.make_cycle(critic_update, actor_update, td3, tracked=lambda actor, critic: (actor, critic[0]))
 
-    return pb._compiled(train)
+    def focal_cycle(state: FocalState, data: TaskArrays):
+        new, metrics = cycle(_as_td3(state), data)
+        return _from_td3(new), metrics
+
+    return td3bc.make_train_fn(focal_cycle, td3, steps_per_call)
 
 
 def make_encode_fn(cfg: FocalConfig):
@@ -309,7 +245,7 @@ def make_encode_fn(cfg: FocalConfig):
 
     def encode(state: FocalState, data: TaskArrays, key):
         if cfg.adapt_context > 0:
-            ctx = pb.sample_batch(data._replace(dgod=None), key, cfg.adapt_context)
+            ctx = td3bc.sample_batch(data._replace(dgod=None), key, cfg.adapt_context)
             q = encoder_forward(state.encoder, ctx.obs, ctx.action, ctx.reward, ctx.next_obs)
             return jnp.mean(q, axis=1)
         M = data.reward.shape[1]
@@ -322,7 +258,7 @@ def make_encode_fn(cfg: FocalConfig):
 
         return jax.lax.map(task, (data.obs, data.action, data.reward, data.next_obs, data.size))
 
-    return pb._compiled(encode)
+    return td3bc.compiled(encode)
 
 
 def make_policy(state: FocalState, z, stats: ObsStats, max_action: float):

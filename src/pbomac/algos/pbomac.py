@@ -8,10 +8,11 @@ stacked :class:`Gaussian` with a leading task axis. One meta-step takes a gradie
         + beta_t (X*(S)/(n m) + X*(D)/n) (KL(HQ||HP) + ln(2/delta))
 
 jointly in the posteriors and the prior, for the critic at every step and for the actor every
-``policy_freq`` steps (followed by the soft target update). :func:`make_train_fn` compiles many
-meta-steps into one call with ``lax.scan``; :func:`make_adapt_fn` is meta-testing's inner loop
-(Algorithm 2): posteriors of new tasks start at the prior and take ``snap_iter_nums`` steps on
-``lhat(Q_new) + X*(S) E KL(Q_new||P) / m_new`` with the prior held fixed.
+``policy_freq`` steps (followed by the soft target update): the TD3 cycle of the TD3+BC core
+(:mod:`~pbomac.algos.td3bc`) with the posteriors and the prior in its actor and critic slots.
+:func:`make_train_fn` compiles many meta-steps into one call with ``lax.scan``; :func:`make_adapt_fn`
+is meta-testing's inner loop (Algorithm 2): posteriors of new tasks start at the prior and take
+``snap_iter_nums`` steps on ``lhat(Q_new) + X*(S) E KL(Q_new||P) / m_new`` with the prior held fixed.
 
 Our choices (the paper leaves them open): posteriors start equal to the prior
 (``posterior_init="prior"``); target networks keep only means and are evaluated as mean networks;
@@ -27,20 +28,22 @@ and multiplies the sample level's constant ``(b-a)^2/8`` by ``c`` in the certifi
 from __future__ import annotations
 
 import math
-import numbers
 from dataclasses import dataclass
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 
 from pbomac.algos import td3bc
+from pbomac.algos.checks import check_int, check_number, check_widths, is_int
+
+# TaskArrays, ObsStats, obs_stats, task_arrays and sample_batch live in the TD3+BC core; the names stay
+# importable from here for running/setup.py, running/certificate.py, benchmarks/ and tests/test_pbomac.py.
+from pbomac.algos.td3bc import ObsStats, TaskArrays, obs_stats, sample_batch, stack_tasks, task_arrays  # noqa: F401
 from pbomac.bounds.pac_bayes import expected_kl_posterior_prior, kl_hyper, meta_complexity_coef
-from pbomac.data.dataset import MultiTaskDataset
-from pbomac.dgod import WindowMembers, sample_task_indices, window_graph, window_members
-from pbomac.nets.gaussian import Gaussian, init_gaussian_mlp, mean_forward, mlp_forward
+from pbomac.errors import ConfigError
+from pbomac.nets.gaussian import Gaussian, mlp_forward
 
 
 @dataclass(frozen=True)
@@ -79,8 +82,6 @@ class PBOMACConfig:
     meta_complexity: bool = True  # the meta-complexity term beta_t (...)(KL(HQ||HP) + ln 2/delta) (ablations)
 
     def __post_init__(self):
-        from pbomac.errors import ConfigError
-
         check_widths("hidden", self.hidden)
         for name, why in (
             ("batch_size", "transitions per task per meta-step"),
@@ -124,115 +125,9 @@ class PBOMACConfig:
         check_int("dgod_window", self.dgod_window, -1, "the window k; -1 = whole trajectories")
 
 
-def is_int(value) -> bool:
-    """Whether ``value`` is an integer (not a bool)."""
-    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
-
-
-def check_int(name: str, value, low: int, why: str) -> None:
-    """Raise :class:`ConfigError` unless ``value`` is an int ``>= low`` (``why``: what it is)."""
-    from pbomac.errors import ConfigError
-
-    if not is_int(value):
-        raise ConfigError(f"{name} must be an integer ({why}), got {value!r}")
-    if value < low:
-        raise ConfigError(f"{name} must be >= {low} ({why}), got {value!r}")
-
-
-def check_number(
-    name: str,
-    value,
-    low: float | None = None,
-    high: float | None = None,
-    why: str = "",
-    low_open: bool = False,
-    high_open: bool = False,
-) -> None:
-    """Raise :class:`ConfigError` unless ``value`` is a finite number in the range from ``low``
-    to ``high`` (either may be ``None``; ``*_open``: the end itself is excluded)."""
-    from pbomac.errors import ConfigError
-
-    ok = not isinstance(value, bool) and isinstance(value, numbers.Real) and math.isfinite(value)
-    ok = ok and (low is None or (value > low if low_open else value >= low))
-    ok = ok and (high is None or (value < high if high_open else value <= high))
-    if not ok:
-        if low is not None and high is not None:
-            span = f"in {'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
-        elif low is not None:
-            span = f"{'>' if low_open else '>='} {low:g}"
-        elif high is not None:
-            span = f"{'<' if high_open else '<='} {high:g}"
-        else:
-            span = ""
-        words = " ".join(w for w in ("must be a finite number", span, f"({why})" if why else "") if w)
-        raise ConfigError(f"{name} {words}, got {value!r}")
-
-
-def check_widths(name: str, widths) -> None:
-    """Raise :class:`ConfigError` unless ``widths`` is a non-empty list of positive ints."""
-    from pbomac.errors import ConfigError
-
-    if not isinstance(widths, (tuple, list)) or not widths or not all(is_int(w) and w >= 1 for w in widths):
-        raise ConfigError(f"{name} must be a non-empty list of positive widths, got {widths}")
-
-
-class TaskArrays(NamedTuple):
-    """A multi-task dataset on device, padded to a common length ``M``: leading axes ``(n, M)``."""
-
-    obs: jax.Array
-    action: jax.Array
-    reward: jax.Array
-    next_obs: jax.Array
-    done: jax.Array
-    size: jax.Array  # (n,) number of real rows per task
-    dgod: WindowMembers | None = None  # the DGOD sub-datasets per task (sampler "dgod")
-
-
-class ObsStats(NamedTuple):
-    """Per-task observation normalisation ``(s - mean) / std``, shapes ``(n, obs_dim)``."""
-
-    mean: jax.Array
-    std: jax.Array
-
-
-def obs_stats(dataset: MultiTaskDataset, tasks, eps: float = 1e-3) -> ObsStats:
-    """Mean and ``std + eps`` of each task's observations (real rows only)."""
-    mean = np.stack([dataset.tasks[k].obs.mean(0) for k in tasks])
-    std = np.stack([dataset.tasks[k].obs.std(0) + eps for k in tasks])
-    return ObsStats(jnp.asarray(mean, jnp.float32), jnp.asarray(std, jnp.float32))
-
-
 def dgod_window(cfg: PBOMACConfig) -> int | None:
     """The window ``k`` of the dependency model (``None``: whole trajectories are cliques)."""
     return None if cfg.dgod_window < 0 else cfg.dgod_window
-
-
-def task_arrays(
-    dataset: MultiTaskDataset, tasks, stats: ObsStats, terminal_at_timeout: bool, dgod_k: int | None | bool = False
-) -> TaskArrays:
-    """Stack tasks ``tasks`` (normalised by ``stats``) into padded device arrays; with ``dgod_k``
-    (an int, or ``None`` for whole trajectories) also the DGOD sub-datasets for the sampler."""
-    sizes = [len(dataset.tasks[k]) for k in tasks]
-    M = max(sizes)
-
-    def pad(x):
-        return np.concatenate([x, np.zeros((M - len(x),) + x.shape[1:], x.dtype)])
-
-    fields = {"obs": [], "action": [], "reward": [], "next_obs": [], "done": []}
-    for i, k in enumerate(tasks):
-        t = dataset.tasks[k]
-        mean, std = np.asarray(stats.mean[i]), np.asarray(stats.std[i])
-        fields["obs"].append(pad((t.obs - mean) / std))
-        fields["next_obs"].append(pad((t.next_obs - mean) / std))
-        fields["action"].append(pad(t.action))
-        fields["reward"].append(pad(t.reward))
-        fields["done"].append(pad(t.done(terminal_at_timeout).astype(np.float32)))
-    members = None if dgod_k is False else window_members(window_graph(dataset, dgod_k, tasks))
-    return TaskArrays(
-        **{k: jnp.asarray(np.stack(v), jnp.float32) for k, v in fields.items()},
-        size=jnp.asarray(sizes, jnp.int32),
-        dgod=members,
-    )
 
 
 class AgentState(NamedTuple):
@@ -251,22 +146,9 @@ class AgentState(NamedTuple):
     key: jax.Array
 
 
-def _optimizer(cfg: PBOMACConfig, updates_per_decay: int):
-    schedule = optax.exponential_decay(cfg.lr, transition_steps=updates_per_decay, decay_rate=0.1, staircase=True)
-    return optax.adam(schedule)
-
-
-def stack_tasks(tree, n: int):
-    """``n`` copies of ``tree`` along a new leading task axis."""
-    return jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), tree)
-
-
 def _init_nets(key, cfg: PBOMACConfig, obs_dim: int, act_dim: int):
-    ka, kc = jax.random.split(key)
     lv = (cfg.log_var_init_mean, cfg.log_var_init_std)
-    actor = init_gaussian_mlp(ka, [obs_dim, *cfg.hidden, act_dim], *lv)
-    critic = jax.vmap(lambda k: init_gaussian_mlp(k, [obs_dim + act_dim, *cfg.hidden, 1], *lv))(jax.random.split(kc, 2))
-    return actor, critic
+    return td3bc.init_networks(*jax.random.split(key), obs_dim, act_dim, cfg.hidden, lv)
 
 
 def init_state(key, cfg: PBOMACConfig, n_tasks: int, obs_dim: int, act_dim: int) -> AgentState:
@@ -279,8 +161,7 @@ def init_state(key, cfg: PBOMACConfig, n_tasks: int, obs_dim: int, act_dim: int)
         actor_post, critic_post = jax.vmap(lambda k: _init_nets(k, cfg, obs_dim, act_dim))(
             jax.random.split(k_post, n_tasks)
         )
-    actor_opt = _optimizer(cfg, max(1, cfg.decay_step // cfg.policy_freq)).init((actor_post, actor_prior))
-    critic_opt = _optimizer(cfg, cfg.decay_step).init((critic_post, critic_prior))
+    actor_tx, critic_tx = td3bc.optimizers(cfg)
     return AgentState(
         actor_prior,
         actor_post,
@@ -288,65 +169,30 @@ def init_state(key, cfg: PBOMACConfig, n_tasks: int, obs_dim: int, act_dim: int)
         critic_prior,
         critic_post,
         critic_post.mean,
-        actor_opt,
-        critic_opt,
+        actor_tx.init((actor_post, actor_prior)),
+        critic_tx.init((critic_post, critic_prior)),
         jnp.zeros((), jnp.int32),
         k_state,
     )
 
 
 # --------------------------------------------------------------------------------------------
-# forward passes
+# forward passes with weights drawn from a posterior (docs/theory.md §1)
 
 
-def actor_forward(actor: Gaussian, obs, max_action: float, key=None):
-    """``max_action * tanh(f(s))``, sampled (``key``) or the mean network (``key=None``)."""
+def actor_forward(actor: Gaussian, obs, max_action: float, key):
+    """``max_action * tanh(f(s))`` through the local reparameterisation trick."""
     return max_action * mlp_forward(actor, obs, key, out_act=jnp.tanh)
 
 
-def actor_mean(actor_mean_tree: list, obs, max_action: float):
-    return max_action * mean_forward(actor_mean_tree, obs, out_act=jnp.tanh)
-
-
-def twin_q(critic: Gaussian, obs, action, key=None):
-    """Both critics, shape ``(2, B)``; sampled with ``key``, mean networks without."""
+def twin_q(critic: Gaussian, obs, action, key):
+    """Both critics through the local reparameterisation trick, shape ``(2, B)``."""
     x = jnp.concatenate([obs, action], axis=-1)
-    if key is None:
-        return jax.vmap(lambda m: mean_forward(m, x)[..., 0])(critic.mean)
     return jax.vmap(lambda p, k: mlp_forward(p, x, k)[..., 0])(critic, jax.random.split(key, 2))
 
 
-def twin_q_mean(critic_mean: list, obs, action):
-    x = jnp.concatenate([obs, action], axis=-1)
-    return jax.vmap(lambda m: mean_forward(m, x)[..., 0])(critic_mean)
-
-
 # --------------------------------------------------------------------------------------------
-# objectives
-
-
-def sample_batch(data: TaskArrays, key, batch_size: int) -> TaskArrays:
-    """``batch_size`` rows per task: leading axes ``(n, B)``. Uniformly from each task's real rows,
-    or, with DGOD sub-datasets, from one sub-dataset ``S_j`` per task drawn with probability
-    ``w_j |C_j| / K`` (so a batch holds no two dependent transitions)."""
-    n = data.size.shape[0]
-    if data.dgod is not None:
-        _, idx = sample_task_indices(key, data.dgod, batch_size)
-    else:
-        u = jax.random.uniform(key, (n, batch_size))
-        idx = jnp.minimum((u * data.size[:, None]).astype(jnp.int32), data.size[:, None] - 1)
-
-    def take(x):
-        return jnp.take_along_axis(x, idx.reshape(idx.shape + (1,) * (x.ndim - 2)), axis=1)
-
-    return data._replace(
-        obs=take(data.obs),
-        action=take(data.action),
-        reward=take(data.reward),
-        next_obs=take(data.next_obs),
-        done=take(data.done),
-        dgod=None,
-    )
+# objectives (docs/theory.md §5)
 
 
 class Coefs(NamedTuple):
@@ -394,9 +240,9 @@ def critic_objective(
         k_noise, k_q = jax.random.split(k)
         noise = cfg.policy_noise * max_action * jax.random.normal(k_noise, action.shape)
         next_a = td3bc.target_action(
-            actor_mean(a_targ, next_obs, max_action), noise, max_action, cfg.noise_clip * max_action
+            td3bc.actor(a_targ, next_obs, max_action), noise, max_action, cfg.noise_clip * max_action
         )
-        nq = twin_q_mean(c_targ, next_obs, next_a)
+        nq = td3bc.twin_q(c_targ, next_obs, next_a)
         y = td3bc.td_target(reward, done, nq[0], nq[1], cfg.gamma)
         q = twin_q(post, obs, action, k_q)
         return td3bc.critic_loss(q[0], q[1], y), jnp.mean(q[0])
@@ -442,7 +288,7 @@ def actor_objective(
 
     def task_loss(post, critic_mean, obs, action, k):
         pi = actor_forward(post, obs, max_action, k)
-        q = twin_q_mean(critic_mean, obs, pi)[0]
+        q = td3bc.twin_q(critic_mean, obs, pi)[0]
         return td3bc.actor_loss(pi, action, q, cfg.alpha), jnp.mean(jnp.square(pi - action))
 
     losses, bc = jax.vmap(task_loss)(
@@ -472,82 +318,73 @@ def meta_factor(step, schedule: tuple[int, ...]):
 # compiled update loops
 
 
-def _compiled(fn):
-    """``jax.jit`` with XLA:CPU's YNNPACK fusions off: on jaxlib 0.10.2 they take the reductions
-    over the task axis (the prior's KL gradients) and cost 1.25-1.33x at the paper's size
-    (``benchmarks/throughput.py``). The option is experimental: re-check it when upgrading jaxlib."""
-    options = {"xla_cpu_experimental_ynn_fusion_type": ""} if jax.default_backend() == "cpu" else None
-    return jax.jit(fn, compiler_options=options)
-
-
-def _soft_update(target, online_mean, tau: float):
-    return jax.tree.map(lambda t, o: (1 - tau) * t + tau * o, target, online_mean)
+def _td3_view(state: AgentState, learn_prior: bool) -> td3bc.TD3State:
+    """The TD3 cycle's view of ``state``: the optimisers update the posteriors, and the prior with
+    them unless it is held fixed (``learn_prior=False``)."""
+    actor, critic = state.actor_post, state.critic_post
+    if learn_prior:
+        actor, critic = (state.actor_post, state.actor_prior), (state.critic_post, state.critic_prior)
+    return td3bc.TD3State(
+        actor, critic, state.actor_target, state.critic_target, state.actor_opt, state.critic_opt, state.step, state.key
+    )
 
 
 def make_step_fn(cfg: PBOMACConfig, n: int, m: int, max_action: float, learn_prior: bool = True):
-    """One TD3 cycle: ``policy_freq`` critic steps, then one actor step and the target update.
+    """One TD3 cycle (:func:`td3bc.make_cycle`): ``policy_freq`` critic steps, then one actor step
+    and the soft target update of the posterior means, each step a gradient step on ``J``.
 
-    With ``learn_prior=False`` the prior is held fixed (meta-test adaptation): the optimiser
-    states then cover the posteriors only.
+    With ``learn_prior=False`` (meta-test adaptation) the prior is held fixed and the optimiser
+    states cover the posteriors only.
     """
     coefs = complexity_coefs(cfg, n, m)
-    actor_tx = _optimizer(cfg, max(1, cfg.decay_step // cfg.policy_freq))
-    critic_tx = _optimizer(cfg, cfg.decay_step)
-    argnums = (0, 1) if learn_prior else 0
-
-    def critic_step(carry, key, state: AgentState, data: TaskArrays, beta):
-        critic_post, critic_prior, critic_opt, _ = carry
-        k_batch, k_loss = jax.random.split(key)
-        batch = sample_batch(data, k_batch, cfg.batch_size)
-        (_, metrics), grads = jax.value_and_grad(critic_objective, argnums=argnums, has_aux=True)(
-            critic_post,
-            critic_prior,
-            state.actor_target,
-            state.critic_target,
-            batch,
-            k_loss,
-            beta,
-            cfg,
-            coefs,
-            max_action,
-            learn_prior,
-        )
-        params = (critic_post, critic_prior) if learn_prior else critic_post
-        updates, critic_opt = critic_tx.update(grads, critic_opt, params)
-        params = optax.apply_updates(params, updates)
-        critic_post, critic_prior = params if learn_prior else (params, critic_prior)
-        return (critic_post, critic_prior, critic_opt, batch), metrics
+    actor_tx, critic_tx = td3bc.optimizers(cfg)
 
     def step_fn(state: AgentState, data: TaskArrays):
-        key, k_critic, k_actor = jax.random.split(state.key, 3)
         beta = meta_factor(state.step, cfg.meta_schedule) if learn_prior else jnp.zeros(())
-        empty = sample_batch(data, k_critic, cfg.batch_size)  # shape template of the carried batch
-        (critic_post, critic_prior, critic_opt, batch), c_metrics = jax.lax.scan(
-            lambda c, k: critic_step(c, k, state, data, beta),
-            (state.critic_post, state.critic_prior, state.critic_opt, empty),
-            jax.random.split(k_critic, cfg.policy_freq),
+
+        def split(params, prior):
+            """``(posterior, prior)`` from what an optimiser updates."""
+            return params if learn_prior else (params, prior)
+
+        def critic_update(td3: td3bc.TD3State, params, opt_state, data: TaskArrays, key):
+            k_batch, k_loss = jax.random.split(key)
+            batch = td3bc.sample_batch(data, k_batch, cfg.batch_size)
+            args = (td3.actor_target, td3.critic_target, batch, k_loss, beta, cfg, coefs, max_action, learn_prior)
+            params, opt_state, (_, metrics) = td3bc.gradient_step(
+                critic_tx, lambda p: critic_objective(*split(p, state.critic_prior), *args), params, opt_state
+            )
+            return params, opt_state, batch, metrics
+
+        def actor_update(td3: td3bc.TD3State, critic, batch: TaskArrays, key):
+            args = (split(critic, state.critic_prior)[0], batch, key, beta, cfg, coefs, max_action, learn_prior)
+            params, opt_state, (_, metrics) = td3bc.gradient_step(
+                actor_tx, lambda p: actor_objective(*split(p, state.actor_prior), *args), td3.actor, td3.actor_opt
+            )
+            return params, opt_state, metrics
+
+        def posterior_means(actor, critic):
+            return split(actor, state.actor_prior)[0].mean, split(critic, state.critic_prior)[0].mean
+
+        # PBOMAC's actor step draws its own key, and its critic metrics are the cycle's last step's
+        cycle = td3bc.make_cycle(
+            critic_update, actor_update, cfg, posterior_means, actor_key=True, critic_metrics=lambda x: x[-1]
         )
-        c_metrics = jax.tree.map(lambda x: x[-1], c_metrics)
-        (_, a_metrics), grads = jax.value_and_grad(actor_objective, argnums=argnums, has_aux=True)(
-            state.actor_post, state.actor_prior, critic_post, batch, k_actor, beta, cfg, coefs, max_action, learn_prior
-        )
-        params = (state.actor_post, state.actor_prior) if learn_prior else state.actor_post
-        updates, actor_opt = actor_tx.update(grads, state.actor_opt, params)
-        params = optax.apply_updates(params, updates)
-        actor_post, actor_prior = params if learn_prior else (params, state.actor_prior)
-        new = AgentState(
+        new, metrics = cycle(_td3_view(state, learn_prior), data)
+        actor_post, actor_prior = split(new.actor, state.actor_prior)
+        critic_post, critic_prior = split(new.critic, state.critic_prior)
+        new_state = AgentState(
             actor_prior,
             actor_post,
-            _soft_update(state.actor_target, actor_post.mean, cfg.tau),
+            new.actor_target,
             critic_prior,
             critic_post,
-            _soft_update(state.critic_target, critic_post.mean, cfg.tau),
-            actor_opt,
-            critic_opt,
-            state.step + cfg.policy_freq,
-            key,
+            new.critic_target,
+            new.actor_opt,
+            new.critic_opt,
+            new.step,
+            new.key,
         )
-        return new, {**c_metrics, **a_metrics, "beta": jnp.asarray(beta, jnp.float32)}
+        return new_state, {**metrics, "beta": jnp.asarray(beta, jnp.float32)}
 
     return step_fn
 
@@ -555,24 +392,13 @@ def make_step_fn(cfg: PBOMACConfig, n: int, m: int, max_action: float, learn_pri
 def make_train_fn(cfg: PBOMACConfig, n: int, m: int, max_action: float, steps_per_call: int):
     """``train(state, data) -> (state, metrics)`` running ``steps_per_call`` meta-steps (critic
     steps) in one compiled call; metrics are means over the call."""
-    if steps_per_call % cfg.policy_freq:
-        raise ValueError(f"steps_per_call={steps_per_call} must be a multiple of policy_freq={cfg.policy_freq}")
-    step_fn = make_step_fn(cfg, n, m, max_action, learn_prior=True)
-
-    def train(state: AgentState, data: TaskArrays):
-        state, metrics = jax.lax.scan(
-            lambda s, _: step_fn(s, data), state, None, length=steps_per_call // cfg.policy_freq
-        )
-        return state, jax.tree.map(jnp.mean, metrics)
-
-    return _compiled(train)
+    return td3bc.make_train_fn(make_step_fn(cfg, n, m, max_action, learn_prior=True), cfg, steps_per_call)
 
 
 def init_adapt_state(state: AgentState, cfg: PBOMACConfig, n_new: int, key) -> AgentState:
     """Posteriors of ``n_new`` new tasks equal to the prior, fresh optimisers over the posteriors."""
     actor_post, critic_post = stack_tasks(state.actor_prior, n_new), stack_tasks(state.critic_prior, n_new)
-    actor_opt = _optimizer(cfg, max(1, cfg.decay_step // cfg.policy_freq)).init(actor_post)
-    critic_opt = _optimizer(cfg, cfg.decay_step).init(critic_post)
+    actor_tx, critic_tx = td3bc.optimizers(cfg)
     return AgentState(
         state.actor_prior,
         actor_post,
@@ -580,8 +406,8 @@ def init_adapt_state(state: AgentState, cfg: PBOMACConfig, n_new: int, key) -> A
         state.critic_prior,
         critic_post,
         critic_post.mean,
-        actor_opt,
-        critic_opt,
+        actor_tx.init(actor_post),
+        critic_tx.init(critic_post),
         jnp.zeros((), jnp.int32),
         key,
     )
@@ -592,14 +418,11 @@ def make_adapt_fn(cfg: PBOMACConfig, n_new: int, m_new: int, max_action: float):
     ``data`` start at ``state``'s prior and take ``snap_iter_nums`` critic steps (and the
     interleaved actor steps) on ``lhat(Q_new) + X*(S) E KL(Q_new||P) / m_new``."""
     step_fn = make_step_fn(cfg, n_new, m_new, max_action, learn_prior=False)
-    cycles = -(-cfg.snap_iter_nums // cfg.policy_freq)
 
     def adapt(state: AgentState, data: TaskArrays, key):
-        new = init_adapt_state(state, cfg, n_new, key)
-        new, _ = jax.lax.scan(lambda s, _: step_fn(s, data), new, None, length=cycles)
-        return new
+        return td3bc.run_cycles(step_fn, init_adapt_state(state, cfg, n_new, key), data, td3bc.adapt_cycles(cfg))[0]
 
-    return _compiled(adapt)
+    return td3bc.compiled(adapt)
 
 
 def make_bound_adapt_fn(cfg: PBOMACConfig, n_new: int, max_action: float, eps: float, units, consts):
@@ -610,7 +433,7 @@ def make_bound_adapt_fn(cfg: PBOMACConfig, n_new: int, max_action: float, eps: f
     from pbomac.algos import certified
 
     units, consts = jnp.asarray(units, jnp.float32), jnp.asarray(consts, jnp.float32)
-    tx = _optimizer(cfg, max(1, cfg.decay_step // cfg.policy_freq))
+    tx = td3bc.optimizers(cfg)[0]
 
     def total(post, prior, batch, key):
         values, _, _ = jax.vmap(certified.bound_objective, in_axes=(0, None, 0, 0, 0, 0, 0, None, None))(
@@ -624,7 +447,7 @@ def make_bound_adapt_fn(cfg: PBOMACConfig, n_new: int, max_action: float, eps: f
         def step(carry, k):
             post, opt = carry
             kb, kl = jax.random.split(k)
-            batch = sample_batch(data, kb, cfg.batch_size)
+            batch = td3bc.sample_batch(data, kb, cfg.batch_size)
             grads = jax.grad(total)(post, state.actor_prior, batch, kl)
             updates, opt = tx.update(grads, opt, post)
             return (optax.apply_updates(post, updates), opt), None
@@ -634,20 +457,7 @@ def make_bound_adapt_fn(cfg: PBOMACConfig, n_new: int, max_action: float, eps: f
         )
         return new._replace(actor_post=post, actor_target=post.mean, actor_opt=opt)
 
-    return _compiled(adapt)
-
-
-def make_mean_policy(actor_post_mean: list, stats: ObsStats, max_action: float):
-    """``policy(obs, index)`` acting with task ``index``'s posterior mean network on normalised
-    observations (one jitted call for all envs)."""
-
-    @jax.jit
-    def act(obs, index):
-        params = jax.tree.map(lambda x: x[index], actor_post_mean)
-        norm = (obs - stats.mean[index]) / stats.std[index]
-        return jax.vmap(lambda p, o: actor_mean(p, o, max_action))(params, norm)
-
-    return lambda obs, index: np.asarray(act(jnp.asarray(obs, jnp.float32), jnp.asarray(index)))
+    return td3bc.compiled(adapt)
 
 
 def make_surrogate_fn(cfg: PBOMACConfig, max_action: float, mc_samples: int = 4):
@@ -662,9 +472,8 @@ def make_surrogate_fn(cfg: PBOMACConfig, max_action: float, mc_samples: int = 4)
         mask = (jnp.arange(M)[None, :] < data.size[:, None]).astype(jnp.float32)
 
         def task(post, a_targ, c_targ, obs, action, reward, next_obs, done, m, k):
-            next_a = actor_mean(a_targ, next_obs, max_action)
-            nq = twin_q_mean(c_targ, next_obs, next_a)
-            y = reward + cfg.gamma * (1.0 - done) * jnp.minimum(nq[0], nq[1])
+            nq = td3bc.twin_q(c_targ, next_obs, td3bc.actor(a_targ, next_obs, max_action))
+            y = td3bc.td_target(reward, done, nq[0], nq[1], cfg.gamma)
             x = jnp.concatenate([obs, action], axis=-1)
             first = jax.tree.map(lambda leaf: leaf[0], post)
 

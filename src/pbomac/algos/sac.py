@@ -35,6 +35,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from pbomac.nets.gaussian import mean_forward
+
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # the actor's log σ is clipped to this range
 
 
@@ -90,20 +92,14 @@ def _mlp_init(key, sizes):
     return layers
 
 
-def _mlp(layers, x):
-    for layer in layers[:-1]:
-        x = jax.nn.relu(x @ layer["w"] + layer["b"])
-    return x @ layers[-1]["w"] + layers[-1]["b"]
-
-
 def _q(critic, obs, action):
     """Both critics' values, shape ``(2, ...)``."""
     sa = jnp.concatenate([obs, action], axis=-1)
-    return jax.vmap(_mlp, in_axes=(0, None))(critic, sa)[..., 0]
+    return jax.vmap(mean_forward, in_axes=(0, None))(critic, sa)[..., 0]
 
 
 def _actor_dist(actor, obs):
-    mu, log_std = jnp.split(_mlp(actor, obs), 2, axis=-1)
+    mu, log_std = jnp.split(mean_forward(actor, obs), 2, axis=-1)
     return mu, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
 
 
@@ -178,7 +174,7 @@ def _gradient_step(state: SACState, batch: dict, key: jax.Array):
     loss_alpha, grads = jax.value_and_grad(lambda la: -jnp.mean(la * gap))(p["log_alpha"])
     log_alpha, opt_alpha = _apply(opt, grads, state.opt_state["log_alpha"], p["log_alpha"])
 
-    target = jax.tree.map(lambda t, c: (1.0 - cfg.tau) * t + cfg.tau * c, state.target_critic, critic)
+    target = optax.incremental_update(state.target_critic, critic, 1.0 - cfg.tau)  # as td3bc.soft_update
     new_state = SACState(
         {"actor": actor, "critic": critic, "log_alpha": log_alpha},
         target,

@@ -16,7 +16,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from pbomac.algos import focal, multitask
+from pbomac.algos import focal, multitask, td3bc
 from pbomac.algos import pbomac as pb
 from pbomac.algos.registry import get_algo
 from pbomac.data.dataset import MultiTaskDataset
@@ -30,8 +30,8 @@ class MetaTest(NamedTuple):
 
     rollouts: Rollouts
     adapted: Any
-    stats: pb.ObsStats
-    data: pb.TaskArrays
+    stats: td3bc.ObsStats
+    data: td3bc.TaskArrays
 
     @property
     def returns(self):
@@ -43,7 +43,7 @@ def seed_from_key(key) -> int:
     return int(jax.random.randint(key, (), 0, 2**31 - 1))
 
 
-def offline_adaptation_data(setup: Setup, tasks) -> tuple[pb.ObsStats, pb.TaskArrays, int]:
+def offline_adaptation_data(setup: Setup, tasks) -> tuple[td3bc.ObsStats, td3bc.TaskArrays, int]:
     """Each task's adaptation split, normalised with its normaliser split, and ``m = min_i m_i``
     (:meth:`Setup.adaptation_data`); the same for every learner."""
     return setup.adaptation_data(tasks)
@@ -106,11 +106,11 @@ class PBOMACLearner:
         tasks = tuple(tasks)
         seed = seed_from_key(key)
         if adapt == "online":
-            stats = pb.ObsStats(
+            stats = td3bc.ObsStats(
                 jnp.repeat(setup.prior_stats.mean, len(tasks), 0), jnp.repeat(setup.prior_stats.std, len(tasks), 0)
             )
-            prior_policy = pb.make_mean_policy(
-                pb.stack_tasks(state.actor_prior.mean, len(tasks)), stats, setup.max_action
+            prior_policy = td3bc.make_policy(
+                td3bc.stack_tasks(state.actor_prior.mean, len(tasks)), stats, setup.max_action
             )
             episodes = max(1, math.ceil(cfg.snap_init_steps / setup.family.horizon))
             online = rollout(setup.family, tasks, episodes, prior_policy, seed=seed, record=True).data
@@ -122,13 +122,13 @@ class PBOMACLearner:
             adapted = self._bound_adapt_fn(tasks)(state, data, key)
         else:
             adapted = self._adapt_fn(len(tasks), m)(state, data, key)
-        policy = pb.make_mean_policy(adapted.actor_post.mean, stats, setup.max_action)
+        policy = td3bc.make_policy(adapted.actor_post.mean, stats, setup.max_action)
         return MetaTest(rollout(setup.family, tasks, num_evals, policy, seed=seed + 1), adapted, stats, data)
 
     def train_task_rollouts(self, state: pb.AgentState, num_evals: int, seed: int) -> Rollouts:
         """The meta-trained posteriors themselves on their training tasks."""
         tasks, stats, _ = self.setup.train
-        policy = pb.make_mean_policy(state.actor_post.mean, stats, self.setup.max_action)
+        policy = td3bc.make_policy(state.actor_post.mean, stats, self.setup.max_action)
         return rollout(self.setup.family, tasks, num_evals, policy, seed=seed)
 
     def certificate(self, state: pb.AgentState, test: MetaTest, key, **options) -> dict:
@@ -181,8 +181,8 @@ class MultitaskLearner:
     def meta_test(self, state: multitask.MultitaskState, tasks, key, adapt=None, num_evals=None) -> MetaTest:
         def finetune(stats, data):
             adapted = self._finetune(state, data, key) if self.finetune else None
-            actors = adapted.actor if self.finetune else pb.stack_tasks(state.actor, data.size.shape[0])
-            return multitask.make_policy(actors, stats, self.setup.max_action), adapted
+            actors = adapted.actor if self.finetune else td3bc.stack_tasks(state.actor, data.size.shape[0])
+            return td3bc.make_policy(actors, stats, self.setup.max_action), adapted
 
         return offline_meta_test(self.setup, tasks, key, num_evals, finetune)
 
