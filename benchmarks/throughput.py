@@ -59,6 +59,7 @@ import jax.numpy as jnp
 import optax
 
 from pbomac.algos import pbomac as pb
+from pbomac.algos import td3bc
 from pbomac.bounds.pac_bayes import kl_hyper
 from pbomac.io import write_json
 
@@ -219,8 +220,7 @@ class LoopTrainer:
         # One-task slice: mean(losses) is task i's loss; (1/n) * [loss_i + n c_task EKL_i] is task i's
         # share of J, and the meta term (learn_prior=False: 0 here) is added once, below.
         task_coefs = pb.Coefs(task=n * coefs.task, meta=0.0, log_term=0.0)
-        self.critic_tx = pb._optimizer(cfg, cfg.decay_step)
-        self.actor_tx = pb._optimizer(cfg, max(1, cfg.decay_step // cfg.policy_freq))
+        self.actor_tx, self.critic_tx = td3bc.optimizers(cfg)
         inv_n = 1.0 / n
 
         def critic_grad(post, prior, a_targ, c_targ, batch, raw_key):
@@ -284,7 +284,7 @@ class LoopTrainer:
             batches, critic_keys, loss_keys = [], [], []
             for k in jax.random.split(k_critic, self.pf):
                 k_batch, k_loss = jax.random.split(k)
-                b = pb.sample_batch(data, k_batch, cfg.batch_size)
+                b = td3bc.sample_batch(data, k_batch, cfg.batch_size)
                 batches.append([_take(b, i) for i in range(n)])
                 critic_keys.append(list(jax.random.split(k_loss, n)))
                 loss_keys.append(k_loss)
@@ -331,11 +331,11 @@ class LoopTrainer:
         )
 
     # one TD3 cycle = policy_freq meta-steps --------------------------------------------------
-    def cycle(self, L: dict, data: pb.TaskArrays, record: dict | None = None) -> dict:
+    def cycle(self, L: dict, data: td3bc.TaskArrays, record: dict | None = None) -> dict:
         with _threefry_mode(self.threefry_partitionable):
             return self._cycle(L, data, record)
 
-    def _cycle(self, L: dict, data: pb.TaskArrays, record: dict | None) -> dict:
+    def _cycle(self, L: dict, data: td3bc.TaskArrays, record: dict | None) -> dict:
         n, cfg = self.n, self.cfg
         beta = jnp.float32(0.5 ** sum(L["step"] >= s for s in cfg.meta_schedule))
         L = dict(
@@ -394,9 +394,9 @@ class LoopTrainer:
 # helpers
 
 
-def synthetic_data(key, n: int, m: int) -> pb.TaskArrays:
+def synthetic_data(key, n: int, m: int) -> td3bc.TaskArrays:
     ko, ka, kr, kn, kd = jax.random.split(key, 5)
-    return pb.TaskArrays(
+    return td3bc.TaskArrays(
         obs=jax.random.normal(ko, (n, m, OBS_DIM)),
         action=jnp.clip(jax.random.normal(ka, (n, m, ACT_DIM)), -MAX_ACTION, MAX_ACTION),
         reward=jax.random.normal(kr, (n, m)),

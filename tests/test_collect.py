@@ -7,7 +7,7 @@ import jax
 import numpy as np
 import pytest
 
-from pbomac.algos import sac
+from pbomac.data import sac
 from pbomac.data import load_dataset
 from pbomac.data.collect import CHECKPOINT_FILE, DEFAULT_BUDGETS, REPORT_FILE, collect, episode_quotas
 from pbomac.envs import get_family

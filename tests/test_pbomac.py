@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from pbomac.algos import pbomac as pb
+from pbomac.algos import td3bc
 from pbomac.envs import get_family
 from pbomac.errors import ConfigError
 
@@ -14,8 +15,8 @@ CFG = pb.PBOMACConfig(hidden=(16, 16), batch_size=32)
 def setup(scripted_data):
     fam = get_family("point-robot-wind")
     tasks = fam.train_tasks
-    stats = pb.obs_stats(scripted_data, tasks)
-    data = pb.task_arrays(scripted_data, tasks, stats, CFG.terminal_at_timeout)
+    stats = td3bc.obs_stats(scripted_data, tasks)
+    data = td3bc.task_arrays(scripted_data, tasks, stats, CFG.terminal_at_timeout)
     return tasks, stats, data
 
 
@@ -83,7 +84,7 @@ def test_meta_factor_schedule():
 
 
 def test_sampler_uses_only_real_rows():
-    data = pb.TaskArrays(
+    data = td3bc.TaskArrays(
         *(jnp.zeros((2, 10, 1)) for _ in range(2)),
         jnp.zeros((2, 10)),
         jnp.zeros((2, 10, 1)),
@@ -91,7 +92,7 @@ def test_sampler_uses_only_real_rows():
         jnp.array([3, 10]),
     )
     data = data._replace(reward=jnp.tile(jnp.arange(10.0), (2, 1)))
-    batch = pb.sample_batch(data, jax.random.PRNGKey(0), 500)
+    batch = td3bc.sample_batch(data, jax.random.PRNGKey(0), 500)
     assert float(batch.reward[0].max()) == 2.0 and float(batch.reward[1].max()) == 9.0
 
 

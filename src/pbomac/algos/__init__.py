@@ -11,6 +11,6 @@
 - :mod:`~pbomac.algos.certified`: the actor's certified loss and the per-task bound objective;
 - :mod:`~pbomac.algos.checks`: the validators of the algorithms' configs;
 - :mod:`~pbomac.algos.registry`: the algorithm ids ``pbomac train --algo`` accepts;
-- :mod:`~pbomac.algos.sac`: SAC vectorised over tasks, which collects behaviour data
+- (the SAC experts that collect behaviour data are :mod:`pbomac.data.sac`, beside the collection)
   (:mod:`pbomac.data.collect`).
 """

@@ -37,10 +37,8 @@ import optax
 
 from pbomac.algos import td3bc
 from pbomac.algos.checks import check_int, check_number, check_widths, is_int
+from pbomac.algos.td3bc import TaskArrays, stack_tasks
 
-# TaskArrays, ObsStats, obs_stats, task_arrays and sample_batch live in the TD3+BC core; the names stay
-# importable from here for running/setup.py, running/certificate.py, benchmarks/ and tests/test_pbomac.py.
-from pbomac.algos.td3bc import ObsStats, TaskArrays, obs_stats, sample_batch, stack_tasks, task_arrays  # noqa: F401
 from pbomac.bounds.pac_bayes import expected_kl_posterior_prior, kl_hyper, meta_complexity_coef
 from pbomac.errors import ConfigError
 from pbomac.nets.gaussian import Gaussian, mlp_forward

@@ -3,8 +3,8 @@ trajectories of the stochastic policies.
 
 :func:`collect` builds ONE Gymnasium vector env over all (task, copy) pairs
 (:func:`pbomac.envs.vector.make_vector_env`, ``envs_per_task`` copies per task), acts uniformly
-at random for a warm-up, then alternates vector-env steps (one batched :func:`pbomac.algos.sac.act`
-call for all envs) and SAC gradient steps (one :func:`pbomac.algos.sac.update` call vmapped over
+at random for a warm-up, then alternates vector-env steps (one batched :func:`pbomac.data.sac.act`
+call for all envs) and SAC gradient steps (one :func:`pbomac.data.sac.update` call vmapped over
 tasks, each task sampling its own replay buffer). Afterwards it records ``n_trajectories`` full
 episodes per task with sampled actions, again in one vector env, and writes ``dataset.npz`` and
 ``collect.json``. A checkpoint (``collect_checkpoint.npz``: agents, replay buffers, step counter,
@@ -35,7 +35,7 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
-from pbomac.algos import sac
+from pbomac.data import sac
 from pbomac.checkpoint import load_checkpoint, read_checkpoint_metadata, save_checkpoint
 from pbomac.data import DATASET_FILE
 from pbomac.data.dataset import MultiTaskDataset, TaskData, load_dataset, read_dataset_metadata, save_dataset

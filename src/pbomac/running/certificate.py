@@ -30,6 +30,7 @@ import numpy as np
 
 from pbomac.algos import certified
 from pbomac.algos import pbomac as pb
+from pbomac.algos import td3bc
 from pbomac.bounds.kl import cover_log_xi, kl_inverse, monte_carlo_upper
 from pbomac.bounds.pac_bayes import expected_kl_posterior_prior, kl_hyper, theorem1, tightened_theorem1
 from pbomac.data.dataset import MultiTaskDataset
@@ -88,7 +89,7 @@ def theorem1_section(
     setup,
     state: pb.AgentState,
     adapted_test: pb.AgentState,
-    test_data: pb.TaskArrays,
+    test_data: td3bc.TaskArrays,
     key,
     window: int | None | bool = False,
     delta: float | None = None,

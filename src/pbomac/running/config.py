@@ -17,7 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from pbomac.algos.focal import FocalConfig
-from pbomac.algos.pbomac import PBOMACConfig, check_int, check_number
+from pbomac.algos.checks import check_int, check_number
+from pbomac.algos.pbomac import PBOMACConfig
 from pbomac.errors import ConfigError
 
 

@@ -11,7 +11,7 @@ adaptation budget (``snap_iter_nums``), so their returns compare.
 from __future__ import annotations
 
 import math
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -22,7 +22,9 @@ from pbomac.algos.registry import get_algo
 from pbomac.data.dataset import MultiTaskDataset
 from pbomac.errors import ConfigError
 from pbomac.running.rollout import Rollouts, rollout
-from pbomac.running.setup import Setup
+
+if TYPE_CHECKING:  # annotations only: Setup builds its learner (no import cycle)
+    from pbomac.running.setup import Setup
 
 
 class MetaTest(NamedTuple):

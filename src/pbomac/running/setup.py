@@ -6,6 +6,7 @@ from dataclasses import dataclass, replace
 from functools import cached_property
 
 from pbomac.algos import pbomac as pb
+from pbomac.algos import td3bc
 from pbomac.algos.registry import get_algo
 from pbomac.data import load_any
 from pbomac.data.cache import default_dataset_for
@@ -60,15 +61,15 @@ class Setup:
     def max_action(self) -> float:
         return self.spaces[2]
 
-    def stats(self, tasks) -> pb.ObsStats:
-        return pb.obs_stats(self.dataset, tasks)
+    def stats(self, tasks) -> td3bc.ObsStats:
+        return td3bc.obs_stats(self.dataset, tasks)
 
-    def arrays(self, tasks, stats: pb.ObsStats, dataset: MultiTaskDataset | None = None) -> pb.TaskArrays:
+    def arrays(self, tasks, stats: td3bc.ObsStats, dataset: MultiTaskDataset | None = None) -> td3bc.TaskArrays:
         """Device arrays of ``tasks`` (of ``dataset``, default the setup's), with the DGOD
         sub-datasets when the sampler is ``"dgod"``."""
         cfg = self.cfg.pbomac
         dgod_k = pb.dgod_window(cfg) if cfg.sampler == "dgod" else False
-        return pb.task_arrays(dataset or self.dataset, tasks, stats, cfg.terminal_at_timeout, dgod_k)
+        return td3bc.task_arrays(dataset or self.dataset, tasks, stats, cfg.terminal_at_timeout, dgod_k)
 
     @cached_property
     def algo(self) -> pb.PBOMACConfig:
@@ -109,12 +110,12 @@ class Setup:
             self.dataset.extra,
         )
 
-    def adaptation_data(self, tasks) -> tuple[pb.ObsStats, pb.TaskArrays, int]:
+    def adaptation_data(self, tasks) -> tuple[td3bc.ObsStats, td3bc.TaskArrays, int]:
         """What a new task adapts on: its ``adapt`` split, normalised with statistics of its ``norm``
         split, and ``m = min_i m_i`` of the adaptation splits."""
         tasks = tuple(tasks)
         adapt = self.part(tasks, "adapt")
-        stats = pb.obs_stats(self.part(tasks, "norm"), tasks)
+        stats = td3bc.obs_stats(self.part(tasks, "norm"), tasks)
         return stats, self.arrays(tasks, stats, adapt), min(len(adapt.tasks[k]) for k in tasks)
 
     def m(self, tasks) -> int:
@@ -146,10 +147,10 @@ class Setup:
         return tasks, stats, self.arrays(tasks, stats)
 
     @cached_property
-    def prior_stats(self) -> pb.ObsStats:
+    def prior_stats(self) -> td3bc.ObsStats:
         """Normalisation for tasks without offline data (online adaptation): the training tasks' average."""
         stats = self.train[1]
-        return pb.ObsStats(stats.mean.mean(0, keepdims=True), stats.std.mean(0, keepdims=True))
+        return td3bc.ObsStats(stats.mean.mean(0, keepdims=True), stats.std.mean(0, keepdims=True))
 
 
 def parse_tasks(spec: str, n_tasks: int) -> tuple[int, ...]:
