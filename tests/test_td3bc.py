@@ -164,3 +164,21 @@ def test_multitask_cycles_equal_the_equations_written_out():
             a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
             assert np.max(np.abs(a - b)) <= 1e-5 * max(1.0, np.max(np.abs(b))), name
     assert set(metrics) == {"critic_loss", "q_mean", "actor_loss", "bc_mse"}
+
+
+def test_policies_compile_once_and_act_with_their_own_weights():
+    """A policy takes its weights as arguments: a second set of weights of the same shapes reuses
+    the compiled program, and each policy acts with its own task's actor and normaliser."""
+    obs_dim, act_dim, n = 3, 2, 2
+    stats = td3bc.ObsStats(jnp.zeros((n, obs_dim)), jnp.ones((n, obs_dim)))
+    obs, index = np.ones((4, obs_dim), np.float32), np.array([0, 1, 0, 1])
+    acts = []
+    for seed in (0, 1):
+        gaussian, _ = td3bc.init_networks(jax.random.PRNGKey(seed), jax.random.PRNGKey(9), obs_dim, act_dim, (8, 8))
+        actor = gaussian.mean
+        actors = td3bc.stack_tasks(actor, n)
+        acts.append(td3bc.make_policy(actors, stats, 1.0)(obs, index))
+        expected = np.asarray(td3bc.actor(actor, jnp.asarray(obs), 1.0))
+        np.testing.assert_allclose(acts[-1], expected, rtol=1e-6, atol=1e-6)
+    assert not np.allclose(acts[0], acts[1])
+    assert td3bc.act_per_task._cache_size() == 1

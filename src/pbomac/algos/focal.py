@@ -20,6 +20,7 @@ from ``adapt_context`` of its offline transitions; no network is fine-tuned.
 
 from __future__ import annotations
 
+from functools import partial
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -264,11 +265,13 @@ def make_encode_fn(cfg: FocalConfig):
 def make_policy(state: FocalState, z, stats: ObsStats, max_action: float):
     """``policy(obs, index)``: ``pi(s_norm, z[index])`` with ``s_norm = (s - mean[index]) / std[index]``
     for ``E`` envs at once (one jitted call); ``obs`` raw ``(E, obs_dim)``, ``index`` ``(E,)``."""
-    actor, z = state.actor, jnp.asarray(z, jnp.float32)
+    z = jnp.asarray(z, jnp.float32)
+    return lambda obs, index: np.asarray(
+        _act(state.actor, z, stats.mean, stats.std, jnp.asarray(obs, jnp.float32), jnp.asarray(index), max_action)
+    )
 
-    @jax.jit
-    def act(obs, index):
-        norm = (obs - stats.mean[index]) / stats.std[index]
-        return actor_forward(actor, norm, z[index], max_action)
 
-    return lambda obs, index: np.asarray(act(jnp.asarray(obs, jnp.float32), jnp.asarray(index)))
+@partial(jax.jit, static_argnums=6)
+def _act(actor, z, mean, std, obs, index, max_action: float):
+    """:func:`make_policy`'s actions, compiled once per shape (the weights are arguments)."""
+    return actor_forward(actor, (obs - mean[index]) / std[index], z[index], max_action)

@@ -15,6 +15,7 @@ prior in the actor and critic slots, FOCAL its encoder next to the critic.
 
 from __future__ import annotations
 
+from functools import partial
 from typing import TYPE_CHECKING, Any, Callable, NamedTuple
 
 import jax
@@ -143,17 +144,21 @@ def twin_q(critic: list, obs, action):
     return jax.vmap(lambda m: mean_forward(m, x)[..., 0])(critic)
 
 
+@partial(jax.jit, static_argnums=5)
+def act_per_task(actors: list, mean, std, obs, index, max_action: float):
+    """Actions of ``E`` envs: env ``e`` acts with task ``index[e]``'s actor (``actors`` stacked over
+    tasks) on its observation normalised by that task's statistics. Compiled once per shape: the
+    weights are arguments, not constants."""
+    params = jax.tree.map(lambda x: x[index], actors)
+    norm = (obs - mean[index]) / std[index]
+    return jax.vmap(lambda p, o: actor(p, o, max_action))(params, norm)
+
+
 def make_policy(actors: list, stats: ObsStats, max_action: float):
-    """``policy(obs, index)`` acting with task ``index``'s actor (``actors`` stacked over tasks) on
-    observations normalised by task ``index``'s statistics (one jitted call for all envs)."""
-
-    @jax.jit
-    def act(obs, index):
-        params = jax.tree.map(lambda x: x[index], actors)
-        norm = (obs - stats.mean[index]) / stats.std[index]
-        return jax.vmap(lambda p, o: actor(p, o, max_action))(params, norm)
-
-    return lambda obs, index: np.asarray(act(jnp.asarray(obs, jnp.float32), jnp.asarray(index)))
+    """``policy(obs, index)`` of :func:`act_per_task` for these ``actors`` and ``stats`` (NumPy in and out)."""
+    return lambda obs, index: np.asarray(
+        act_per_task(actors, stats.mean, stats.std, jnp.asarray(obs, jnp.float32), jnp.asarray(index), max_action)
+    )
 
 
 # --------------------------------------------------------------------------------------------
