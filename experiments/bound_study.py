@@ -64,6 +64,7 @@ from pbomac.envs import get_family
 from pbomac.io import atomic_path, write_json, write_text
 from pbomac.running.certificate import certify_run
 from pbomac.running.config import CertificateConfig, TrainConfig, to_dict
+from pbomac.running.learners import make_learner
 from pbomac.running.setup import Setup
 from pbomac.running.train import CHECKPOINT_FILE, CONFIG_FILE, SUMMARY_FILE, train
 
@@ -172,7 +173,7 @@ def get_run(run_dir: Path, cfg: TrainConfig, m: int, full: MultiTaskDataset, fam
         train(cfg, run_dir, progress=False, setup=setup, log=lambda s: print("  " + s))
         saved = {**marker, "train_wall_s": round(time.perf_counter() - t0, 1)}
         write_json(run_dir / STUDY_FILE, saved)
-    state, _ = load_checkpoint(run_dir / CHECKPOINT_FILE, setup.learner.init_state(jax.random.PRNGKey(cfg.seed)))
+    state, _ = load_checkpoint(run_dir / CHECKPOINT_FILE, make_learner(setup).init_state(jax.random.PRNGKey(cfg.seed)))
     summary = json.loads((run_dir / SUMMARY_FILE).read_text())
     return setup, state, summary, saved.get("train_wall_s"), reused
 
@@ -277,7 +278,7 @@ def certify(setup: Setup, state, test, key, k: int, args) -> dict | str:
     bad = non_finite_tasks(test, setup.test_tasks)
     if bad:
         return (
-            f"adapted posteriors not finite on tasks {bad} (adapt_objective {setup.algo.adapt_objective}, window {k})"
+            f"adapted posteriors not finite on tasks {bad} (adapt_objective {setup.pbomac.adapt_objective}, window {k})"
         )
     return certify_run(setup, state, test, key, window=k, delta=args.delta, grid_size=args.grid_size)
 
@@ -717,14 +718,14 @@ def main(argv=None, dataset: MultiTaskDataset | None = None) -> int:
         tasks = setup.test_tasks
         num_evals = cfg.pbomac.num_evals
         td3bc = with_objective(setup, "td3bc", 0)
-        test_td3bc = td3bc.learner.meta_test(state, tasks, k_adapt, num_evals=num_evals)  # the same for every k
+        test_td3bc = make_learner(td3bc).meta_test(state, tasks, k_adapt, num_evals=num_evals)  # the same for every k
         D, D_actor = n_params(state.critic_prior), n_params(state.actor_prior)
         done: dict[int, dict] = {}
         for row in trained[(n, m, hidden)]:
             k = row["k"]
             if k not in done:
                 bound = with_objective(setup, "bound", k)
-                test_bound = bound.learner.meta_test(state, tasks, k_adapt, num_evals=num_evals)
+                test_bound = make_learner(bound).meta_test(state, tasks, k_adapt, num_evals=num_evals)
                 certs = {
                     "td3bc": certify(td3bc, state, test_td3bc, k_cert, k, args),
                     "bound": certify(bound, state, test_bound, k_cert, k, args),

@@ -148,16 +148,29 @@ def tiny(tmp_path_factory, scripted_data_path):
         **TINY,
     )
     summary = train(cfg, run, progress=False)
-    setup, state, _ = load_run(run)
+    learner, state, _ = load_run(run)
+    setup = learner.setup
     setup.run_dir = run
+    _LEARNERS[id(setup)] = setup, learner
     return setup, state, summary
+
+
+_LEARNERS: dict = {}  # id(setup) -> (setup, its learner): one learner (and its compiled adaptation) per setup
+
+
+def _learner(setup):
+    from pbomac.running.learners import make_learner
+
+    if id(setup) not in _LEARNERS or _LEARNERS[id(setup)][0] is not setup:
+        _LEARNERS[id(setup)] = setup, make_learner(setup)
+    return _LEARNERS[id(setup)][1]
 
 
 def _certify(setup, state, key=1):
     from pbomac.running.certificate import certify_run
 
-    test = setup.learner.meta_test(state, setup.test_tasks, jax.random.PRNGKey(0), num_evals=1)
-    return certify_run(setup, state, test, jax.random.PRNGKey(key))
+    adaptation = _learner(setup).adapt(state, setup.test_tasks, jax.random.PRNGKey(0))
+    return certify_run(setup, state, adaptation, jax.random.PRNGKey(key))
 
 
 def test_the_bound_lies_above_the_heldout_loss_on_every_test_task(tiny):
@@ -229,7 +242,7 @@ def test_bound_objective_is_the_certified_expression(tiny):
     setup, state, _ = tiny
     bound_setup = _with(setup, pbomac={"adapt_objective": "bound", "snap_iter_nums": 30})
     tasks = tuple(bound_setup.test_tasks)
-    test = bound_setup.learner.meta_test(state, tasks, jax.random.PRNGKey(0), num_evals=1)
+    test = _learner(bound_setup).adapt(state, tasks, jax.random.PRNGKey(0))
     from pbomac.running.certificate import certify_run
 
     cert = certify_run(bound_setup, state, test, jax.random.PRNGKey(1))
@@ -246,7 +259,7 @@ def test_bound_objective_is_the_certified_expression(tiny):
     at_prior = certify_run(
         prior_setup,
         state,
-        prior_setup.learner.meta_test(state, tasks, jax.random.PRNGKey(0), num_evals=1),
+        _learner(prior_setup).adapt(state, tasks, jax.random.PRNGKey(0)),
         jax.random.PRNGKey(1),
     )
     assert (

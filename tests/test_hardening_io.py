@@ -29,6 +29,7 @@ from pbomac.data.collect import finished_collection, record_arguments
 from pbomac.errors import RunDirError
 from pbomac.io import write_json, write_text
 from pbomac.running.config import TrainConfig, to_dict
+from pbomac.running.learners import make_learner
 from pbomac.running.setup import Setup
 
 TINY_FLAGS = (
@@ -128,7 +129,9 @@ def run_template(tmp_path_factory, data_dir):
     setup = Setup.build(cfg)
     run = tmp_path_factory.mktemp("runs") / "run"
     save_checkpoint(
-        run / "checkpoint.npz", setup.learner.init_state(jax.random.PRNGKey(0)), {"step": 0, "config": to_dict(cfg)}
+        run / "checkpoint.npz",
+        make_learner(setup).init_state(jax.random.PRNGKey(0)),
+        {"step": 0, "config": to_dict(cfg)},
     )
     return run
 

@@ -21,6 +21,7 @@ from pbomac.checkpoint import load_checkpoint, read_checkpoint_metadata, save_ch
 from pbomac.errors import ConfigError, RunDirError
 from pbomac.running import train as train_mod
 from pbomac.running.config import CertificateConfig, TrainConfig, add_config_flags, resolve
+from pbomac.running.learners import make_learner
 from pbomac.running.setup import Setup
 from pbomac.running.train import NonFiniteError, call_plan, load_run, train
 
@@ -235,10 +236,10 @@ def resumed_runs(tmp_path_factory, scripted_data_path):
     root = tmp_path_factory.mktemp("any-steps")
     logs = {"full": [], "resumed": []}
     cfg = small_config(scripted_data_path, steps=100)
-    setup = Setup.build(cfg)  # shared by the two runs of this config (its compiled functions too)
-    train(cfg, root / "full", progress=False, setup=setup, log=logs["full"].append)
+    learner = make_learner(Setup.build(cfg))  # shared by the two runs of this config (its compiled functions too)
+    train(cfg, root / "full", progress=False, learner=learner, log=logs["full"].append)
     train(small_config(scripted_data_path, steps=40), root / "resumed", progress=False)
-    train(cfg, root / "resumed", progress=False, setup=setup, log=logs["resumed"].append)
+    train(cfg, root / "resumed", progress=False, learner=learner, log=logs["resumed"].append)
     return root / "full", root / "resumed", logs
 
 
@@ -290,8 +291,8 @@ def test_progress_lines_for_every_phase(resumed_runs):
 
 def test_nan_injection_stops_and_keeps_the_last_good_checkpoint(tmp_path, scripted_data_path):
     cfg = small_config(scripted_data_path, steps=40, steps_per_call=10, eval_every=10)
-    setup = Setup.build(cfg)
-    make = setup.learner.make_train_fn
+    learner = make_learner(Setup.build(cfg))
+    make = learner.make_train_fn
 
     def poisoned(n):  # the second call puts a NaN into the critic prior's weights
         fn = make(n)
@@ -304,11 +305,11 @@ def test_nan_injection_stops_and_keeps_the_last_good_checkpoint(tmp_path, script
 
         return call
 
-    setup.learner.make_train_fn = poisoned
+    learner.make_train_fn = poisoned
     run = tmp_path / "nan"
     with pytest.raises(NonFiniteError, match=r"steps 10-20: critic_prior\.\S+ is not finite.*checkpoint at step 10"):
-        train(cfg, run, progress=False, setup=setup, log=lambda _: None)
-    state, meta = load_checkpoint(run / "checkpoint.npz", setup.learner.init_state(jax.random.PRNGKey(0)))
+        train(cfg, run, progress=False, learner=learner, log=lambda _: None)
+    state, meta = load_checkpoint(run / "checkpoint.npz", learner.init_state(jax.random.PRNGKey(0)))
     assert meta["step"] == 10 and all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(state))
     assert not (run / "summary.json").exists() and not (run / ".lock").exists()
     assert [r["step"] for r in read_metrics(run)] == ["0", "10"]

@@ -245,8 +245,9 @@ def test_cli_bad_config_is_one_line(tmp_path, scripted_data_path):
 def test_online_adaptation(tiny_run):
     """--adapt online: the prior's mean policy collects snap_init_steps steps per test task."""
     run, _ = tiny_run
-    setup, state, _ = load_run(run)
-    (returns, _, _), adapted, stats, data = setup.learner.meta_test(
+    learner, state, _ = load_run(run)
+    setup = learner.setup
+    (returns, _, _), adapted, stats, data = learner.meta_test(
         state, setup.test_tasks, jax.random.PRNGKey(0), adapt="online", num_evals=2
     )
     assert returns.shape == (5, 2) and np.isfinite(returns).all()
@@ -261,9 +262,10 @@ def test_certificate_kl_terms_match_numpy(tiny_run):
     from pbomac.running.certificate import theorem1_section
 
     run, _ = tiny_run
-    setup, state, _ = load_run(run)
+    learner, state, _ = load_run(run)
+    setup = learner.setup
     cfg = setup.cfg.pbomac
-    _, adapted, _, data = setup.learner.meta_test(state, setup.test_tasks, jax.random.PRNGKey(0), num_evals=1)
+    adapted, _, data = learner.adapt(state, setup.test_tasks, jax.random.PRNGKey(0))
     cert = theorem1_section(setup, state, adapted, data, jax.random.PRNGKey(1), window=0)
     assert cert["x_star_s"] == 1.0  # k = 0: transitions i.i.d.
     flat = lambda tree: np.concatenate([np.asarray(x, np.float64).ravel() for x in jax.tree.leaves(tree)])  # noqa: E731
@@ -293,8 +295,9 @@ def test_certificate_at_the_trained_lambda_ratio(tiny_run):
     from pbomac.running.setup import Setup
 
     run, _ = tiny_run
-    setup, state, _ = load_run(run)
-    test = setup.learner.meta_test(state, setup.test_tasks, jax.random.PRNGKey(0), num_evals=1)
+    learner, state, _ = load_run(run)
+    setup = learner.setup
+    test = learner.adapt(state, setup.test_tasks, jax.random.PRNGKey(0))
     paper = certificate(setup, state, test.adapted, test.data, jax.random.PRNGKey(1))
     tempered_setup = Setup.build(replace(setup.cfg, pbomac=replace(setup.cfg.pbomac, lambda_ratio=8.0)))
     tempered = certificate(tempered_setup, state, test.adapted, test.data, jax.random.PRNGKey(1))
@@ -336,6 +339,30 @@ def test_cli_certify(tiny_run):
             "paid": "ln(candidates)",
         }
     ]
+
+
+def test_certify_adapts_without_rollouts(tiny_run, monkeypatch):
+    """``pbomac certify`` rolls out no episode (it adapts only) and certifies exactly what a
+    meta-test's adaptation with the same key certifies."""
+    from pbomac import cli
+    from pbomac.running import learners
+    from pbomac.running.streams import stream_key
+
+    run, _ = tiny_run
+    learner, state, _ = load_run(run)
+    setup = learner.setup
+    k_adapt, k_cert = jax.random.split(stream_key(setup.cfg.seed, "certify", int(state.step)))
+    test = learner.meta_test(state, setup.test_tasks, k_adapt, num_evals=1)
+    expected = learner.certificate(state, test.adaptation, k_cert)
+
+    def no_rollout(*args, **kwargs):
+        raise AssertionError("certify rolled out episodes")
+
+    monkeypatch.setattr(learners, "rollout", no_rollout)
+    args = cli.build_parser().parse_args(["certify", str(run)])
+    assert args.fn(args) == 0
+    cert = json.loads((run / "certificate.json").read_text())
+    assert {k: cert[k] for k in expected} == json.loads(json.dumps(expected))
 
 
 def test_dgod_sampler_trains_with_graph_x_star(tmp_path, scripted_data_path):

@@ -16,6 +16,7 @@ from pbomac.errors import ConfigError
 from pbomac.running import experiment as ex
 from pbomac.running.certificate import choices_cost
 from pbomac.running.config import CertificateConfig, TrainConfig, config_from_json, load_config_file, to_dict
+from pbomac.running.learners import make_learner
 from pbomac.running.setup import Setup, merge_datasets, run_tasks
 from pbomac.running.train import train
 
@@ -72,10 +73,11 @@ def test_validation_tasks_are_never_trained_on(scripted_data, scripted_data_path
     assert not np.allclose(swapped.dataset.tasks[validation[0]].action, base.dataset.tasks[validation[0]].action)
 
     def trained(setup):
-        state = setup.learner.init_state(jax.random.PRNGKey(0))
-        fn = setup.learner.make_train_fn(50)
+        learner = make_learner(setup)
+        state = learner.init_state(jax.random.PRNGKey(0))
+        fn = learner.make_train_fn(50)
         for _ in range(2):
-            state, _ = fn(state, setup.train[2])
+            state, _ = fn(state, setup.training_data.arrays)
         return jax.tree_util.tree_leaves(state)
 
     for a, b in zip(trained(base), trained(swapped)):

@@ -370,23 +370,25 @@ def cmd_certify(args) -> int:
     import jax
 
     from pbomac.io import write_json
+    from pbomac.running.learners import is_certified
     from pbomac.running.streams import stream_key
     from pbomac.running.train import load_run
 
     _check_numbers(args)
-    setup, state, _ = load_run(
+    learner, state, _ = load_run(
         args.run,
         args.data,
         adapt_objective=args.adapt_objective,
         certificate={**_certificate_overrides(args), "cert_delta": args.delta},
     )
-    if not hasattr(setup.learner, "certificate"):
+    setup = learner.setup
+    if not is_certified(learner):
         raise PbomacError(f"{args.run}: a {setup.cfg.algo} run has no PAC-Bayes posterior to certify")
     k_adapt, k_cert = jax.random.split(stream_key(setup.cfg.seed, "certify", int(state.step)))
-    test = setup.learner.meta_test(state, setup.test_tasks, k_adapt, num_evals=1)
+    adaptation = learner.adapt(state, setup.test_tasks, k_adapt)  # the adaptation only: no rollouts
     # --window absent: the run's dgod_window; negative: whole trajectories (None); else k
     window = False if args.window is None else (None if args.window < 0 else args.window)
-    cert = setup.learner.certificate(state, test, k_cert, window=window, grid_size=args.grid_size)
+    cert = learner.certificate(state, adaptation, k_cert, window=window, grid_size=args.grid_size)
     cert["run"] = str(args.run)
     cert["steps"] = int(state.step)
     write_json(Path(args.run) / "certificate.json", cert)

@@ -9,6 +9,7 @@ from pbomac.envs.family import TaskFamily
 from pbomac.envs.half_cheetah import CheetahDirEnv, CheetahDirFamily, CheetahVelEnv, CheetahVelFamily
 from pbomac.envs.metaworld_tasks import MetaWorldDoorCloseFamily, MetaWorldDrawerOpenFamily, MetaWorldReachFamily
 from pbomac.envs.point_robot_wind import PointRobotWindEnv, PointRobotWindFamily
+from pbomac.envs.probe import ProbeEnv, ProbeFamily
 from pbomac.errors import ConfigError
 
 FAMILIES: dict[str, type[TaskFamily]] = {
@@ -19,6 +20,7 @@ FAMILIES: dict[str, type[TaskFamily]] = {
     "metaworld-reach": MetaWorldReachFamily,
     "metaworld-door-close": MetaWorldDoorCloseFamily,
     "metaworld-drawer-open": MetaWorldDrawerOpenFamily,
+    "probe": ProbeFamily,
 }
 
 _ENTRY_POINTS = {
@@ -29,6 +31,7 @@ _ENTRY_POINTS = {
     "metaworld-reach": "pbomac.envs.metaworld_tasks:MetaWorldReachEnv",
     "metaworld-door-close": "pbomac.envs.metaworld_tasks:MetaWorldDoorCloseEnv",
     "metaworld-drawer-open": "pbomac.envs.metaworld_tasks:MetaWorldDrawerOpenEnv",
+    "probe": "pbomac.envs.probe:ProbeEnv",
 }
 
 DESCRIPTIONS = {
@@ -41,6 +44,7 @@ DESCRIPTIONS = {
     "metaworld-drawer-open": (
         "MetaWorld drawer-open-v3, seed-1234 drawer positions; 500 steps; tasks 0-9 train, 10-14 test"
     ),
+    "probe": "test probe: one step, hidden per-task target g_k, best action g_k - s; tasks 0-7 train, 8-11 test",
 }
 
 
@@ -78,6 +82,8 @@ __all__ = [
     "CheetahDirFamily",
     "AntDirEnv",
     "AntDirFamily",
+    "ProbeEnv",
+    "ProbeFamily",
     "get_family",
     "register_all",
 ]

@@ -101,7 +101,7 @@ def theorem1_section(
     (in-sample for the adapted posteriors: not a held-out loss)."""
     cfg = setup.cfg.pbomac
     delta = cfg.delta if delta is None else delta
-    tasks, _, train_data = setup.train
+    tasks, _, train_data = setup.training_data
     n, m = len(tasks), setup.m(tasks)
     graph_s, graph_d = x_stars(setup, window)
     xs, xd = graph_s["x_star"], graph_d["x_star"]
@@ -247,15 +247,16 @@ def _gibbs_fn(samples: int, max_action: float, eps: float):
 
 
 def per_task_section(
-    setup, state: pb.AgentState, test, tasks, key, window: int | None | bool = False, delta: float | None = None
+    setup, state: pb.AgentState, adaptation, tasks, key, window: int | None | bool = False, delta: float | None = None
 ) -> dict:
-    """Certificate (A) for each of ``tasks`` (``test``: their :class:`~pbomac.running.learners.MetaTest`;
-    adapted posteriors ``test.adapted.actor_post``, prior ``state.actor_prior`` frozen), with the
-    held-out loss, and the split of ``delta`` used."""
+    """Certificate (A) for each of ``tasks`` (``adaptation``: their
+    :class:`~pbomac.running.learners.Adaptation`, or a ``MetaTest``, which carries the same fields;
+    adapted posteriors ``adaptation.adapted.actor_post``, prior ``state.actor_prior`` frozen), with
+    the held-out loss, and the split of ``delta`` used."""
     cfg = setup.cfg.certificate
     tasks = tuple(tasks)
     units, consts, split = per_task_constants(setup, tasks, window, delta)
-    adapted = test.adapted
+    adapted = adaptation.adapted
     stats, data, _ = setup.adaptation_data(tasks)  # the offline split, also after online adaptation
     heldout = setup.arrays(tasks, stats, setup.part(tasks, "heldout")) if cfg.heldout_fraction > 0 else None
     gibbs = _gibbs_fn(cfg.cert_samples, setup.max_action, cfg.cert_epsilon)
@@ -326,7 +327,7 @@ def transfer_section(per_task: list[dict], n_tasks: int, delta_task_level: float
 
 def objective_vs_bound(setup, per_task_tasks: list[dict], window: int | None | bool = False) -> dict:
     """Where the run's objectives and the certified expressions differ, exactly."""
-    algo, c = setup.algo, setup.cfg.certificate
+    algo, c = setup.pbomac, setup.cfg.certificate
     x_cert = sample_x_star(setup.dataset, setup.train_tasks, pb.dgod_window(algo))["x_star"]
     meta = {
         "certified_expression": "Theorem 1 (section paper) at lambda = lambda_ratio n m / X*(S)",
@@ -394,22 +395,26 @@ def objective_vs_bound(setup, per_task_tasks: list[dict], window: int | None | b
 def certify_run(
     setup,
     state: pb.AgentState,
-    test,
+    adaptation,
     key,
     window: int | None | bool = False,
     delta: float | None = None,
     grid_size: int = 32,
 ) -> dict:
-    """Every section of ``certificate.json`` for meta-test ``test`` (a
-    :class:`~pbomac.running.learners.MetaTest` of ``setup.test_tasks``) of ``state``."""
+    """Every section of ``certificate.json`` for ``adaptation`` (an
+    :class:`~pbomac.running.learners.Adaptation` of ``setup.test_tasks``, what ``learner.adapt``
+    returns, or a ``MetaTest``, which carries the same fields: the adapted posteriors
+    ``adapted`` and the adaptation arrays ``data``) of ``state``."""
     cfg = setup.cfg.certificate
     delta = cfg.cert_delta if delta is None else delta
     tasks = tuple(setup.test_tasks)
     k_paper, k_task = jax.random.split(key)
     split = delta_split(delta, len(tasks))
-    paper = theorem1_section(setup, state, test.adapted, test.data, k_paper, window, split["paper"], grid_size)
+    paper = theorem1_section(
+        setup, state, adaptation.adapted, adaptation.data, k_paper, window, split["paper"], grid_size
+    )
     choices, cost = choices_cost(setup, tasks)
-    per_task = per_task_section(setup, state, test, tasks, k_task, window, delta)["tasks"]
+    per_task = per_task_section(setup, state, adaptation, tasks, k_task, window, delta)["tasks"]
     transfer = transfer_section(per_task, len(tasks), split["transfer_task_level"], cost)
     held = [r for r in per_task if "heldout" in r]
     return {
@@ -433,5 +438,5 @@ def certify_run(
             "by": "trajectories, fixed before training",
         },
         "objective_vs_bound": objective_vs_bound(setup, per_task, window),
-        "adapt_objective": setup.algo.adapt_objective,
+        "adapt_objective": setup.pbomac.adapt_objective,
     }

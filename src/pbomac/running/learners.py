@@ -1,17 +1,23 @@
 """Learners: what the run loop (:mod:`pbomac.running.train`) needs from each algorithm.
 
-A learner builds the initial state (also the template a checkpoint is loaded onto), the
-compiled training call, meta-tests a state on a list of tasks (adapt, then roll out), and,
-where the algorithm has them, rolls out its per-task policies on the training tasks and
-computes the certificates (per-task, transfer, and Theorem 1 for comparison). Every learner
-meta-tests on the same data (each test task's adaptation split), with the same normalisation and
-adaptation budget (``snap_iter_nums``), so their returns compare.
+Every learner implements :class:`Learner`: it builds the initial state (also the template a
+checkpoint is loaded onto) and the compiled training call, adapts a state to a list of tasks
+(:meth:`Learner.adapt`: the adaptation only), meta-tests it (:meth:`Learner.meta_test`: adapt,
+then roll out the adapted policy) and, where the algorithm has them, rolls out its per-task
+policies on the training tasks. A :class:`CertifiedLearner` (PBOMAC: ``certified = True``) also
+computes the certificates of an adaptation (per-task, transfer, and Theorem 1 for comparison).
+Every learner meta-tests on the same data (each test task's adaptation split), with the same
+normalisation and adaptation budget (``snap_iter_nums``), so their returns compare.
+
+The caller builds a run's learner once, ``learner = make_learner(setup)``; the
+:class:`~pbomac.running.setup.Setup` it reads is a passive record of the run's data.
 """
 
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any, NamedTuple
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple, Protocol, TypeGuard
 
 import jax
 import jax.numpy as jnp
@@ -23,8 +29,20 @@ from pbomac.data.dataset import MultiTaskDataset
 from pbomac.errors import ConfigError
 from pbomac.running.rollout import Rollouts, rollout
 
-if TYPE_CHECKING:  # annotations only: Setup builds its learner (no import cycle)
+if TYPE_CHECKING:  # annotations only: the learners read a Setup, Setup imports no learner
     from pbomac.running.setup import Setup
+
+Policy = Callable[[Any, Any], Any]  # ``policy(obs, index) -> actions`` for ``E`` envs at once (NumPy)
+
+
+class Adaptation(NamedTuple):
+    """A state adapted to ``tasks``: the adapted state (PBOMAC: the posteriors; FOCAL: the tasks'
+    latents; fine-tuned multi-task TD3+BC: the per-task copies; plain multi-task: ``None``), and
+    the normaliser and arrays it adapted on (what the certificate reads)."""
+
+    adapted: Any
+    stats: td3bc.ObsStats
+    data: td3bc.TaskArrays
 
 
 class MetaTest(NamedTuple):
@@ -39,6 +57,57 @@ class MetaTest(NamedTuple):
     def returns(self):
         return self.rollouts.returns
 
+    @property
+    def adaptation(self) -> Adaptation:
+        """The adaptation these rollouts came from."""
+        return Adaptation(self.adapted, self.stats, self.data)
+
+
+class Learner(Protocol):
+    """What the run loop needs from an algorithm (``--algo``)."""
+
+    setup: Setup
+    certified: ClassVar[bool]  # True: a CertifiedLearner (it has ``certificate``)
+
+    def init_state(self, key) -> Any:
+        """The initial state; also the template a checkpoint is loaded onto."""
+        ...
+
+    def make_train_fn(self, steps_per_call: int) -> Callable[[Any, td3bc.TaskArrays], tuple[Any, dict]]:
+        """``train(state, data) -> (state, metrics)``: ``steps_per_call`` meta-steps in one compiled call."""
+        ...
+
+    def adapt(self, state, tasks, key, adapt: str | None = None) -> Adaptation:
+        """``state`` adapted to ``tasks`` (``adapt``: ``"offline"`` or ``"online"`` data, default the
+        run's); no rollouts of the adapted policy."""
+        ...
+
+    def policy(self, state, adaptation: Adaptation) -> Policy:
+        """The adapted policy of ``adaptation``'s tasks."""
+        ...
+
+    def meta_test(self, state, tasks, key, adapt: str | None = None, num_evals: int | None = None) -> MetaTest:
+        """:meth:`adapt`, then ``num_evals`` episodes per task of the adapted policy."""
+        ...
+
+    def train_task_rollouts(self, state, num_evals: int, seed: int) -> Rollouts | None:
+        """The algorithm's own per-task policies on the training tasks, or ``None`` if it has none."""
+        ...
+
+
+class CertifiedLearner(Learner, Protocol):
+    """A learner whose adapted policies have PAC-Bayes certificates (PBOMAC)."""
+
+    def certificate(self, state, adaptation: Adaptation, key, **options) -> dict:
+        """Every certificate of ``adaptation`` (of the setup's test tasks) of ``state``
+        (:func:`pbomac.running.certificate.certify_run`)."""
+        ...
+
+
+def is_certified(learner: Learner) -> TypeGuard[CertifiedLearner]:
+    """Whether ``learner`` computes certificates (its class says so: ``certified = True``)."""
+    return learner.certified
+
 
 def seed_from_key(key) -> int:
     """An environment seed drawn from a JAX key."""
@@ -51,23 +120,41 @@ def offline_adaptation_data(setup: Setup, tasks) -> tuple[td3bc.ObsStats, td3bc.
     return setup.adaptation_data(tasks)
 
 
-def offline_meta_test(setup: Setup, tasks, key, num_evals: int | None, adapt_fn) -> MetaTest:
-    """Meta-test ``tasks`` from their offline data: ``adapt_fn(stats, data) -> (policy, adapted)``
-    adapts to them, then the policy is rolled out for ``num_evals`` episodes per task."""
-    tasks = tuple(tasks)
-    stats, data, _ = offline_adaptation_data(setup, tasks)
-    policy, adapted = adapt_fn(stats, data)
-    rollouts = rollout(
-        setup.family, tasks, num_evals or setup.cfg.pbomac.num_evals, policy, seed=seed_from_key(key) + 1
-    )
-    return MetaTest(rollouts, adapted, stats, data)
+class _Learner:
+    """What every learner shares: its setup and meta-testing as adaptation, then rollouts."""
 
-
-class PBOMACLearner:
-    """PBOMAC and its ablations (docs/theory.md §5, §6)."""
+    certified: ClassVar[bool] = False
 
     def __init__(self, setup: Setup):
         self.setup = setup
+
+    def adapt(self, state, tasks, key, adapt: str | None = None) -> Adaptation:
+        raise NotImplementedError
+
+    def policy(self, state, adaptation: Adaptation) -> Policy:
+        raise NotImplementedError
+
+    def meta_test(self, state, tasks, key, adapt: str | None = None, num_evals: int | None = None) -> MetaTest:
+        """:meth:`adapt` with ``key``, then ``num_evals`` episodes per task of the adapted policy
+        (environment seed ``seed_from_key(key) + 1``)."""
+        tasks = tuple(tasks)
+        adaptation = self.adapt(state, tasks, key, adapt)
+        episodes = num_evals or self.setup.cfg.pbomac.num_evals
+        policy = self.policy(state, adaptation)
+        rollouts = rollout(self.setup.family, tasks, episodes, policy, seed=seed_from_key(key) + 1)
+        return MetaTest(rollouts, *adaptation)
+
+    def train_task_rollouts(self, state, num_evals: int, seed: int) -> Rollouts | None:
+        return None
+
+
+class PBOMACLearner(_Learner):
+    """PBOMAC and its ablations (docs/theory.md §5, §6)."""
+
+    certified: ClassVar[bool] = True
+
+    def __init__(self, setup: Setup):
+        super().__init__(setup)
         self._adapt_cache: dict = {}
 
     def init_state(self, key) -> pb.AgentState:
@@ -76,11 +163,11 @@ class PBOMACLearner:
 
     def make_train_fn(self, steps_per_call: int):
         s = self.setup
-        return pb.make_train_fn(s.algo, len(s.train_tasks), s.m(s.train_tasks), s.max_action, steps_per_call)
+        return pb.make_train_fn(s.pbomac, len(s.train_tasks), s.m(s.train_tasks), s.max_action, steps_per_call)
 
     def _adapt_fn(self, n_new: int, m_new: int):
         if (n_new, m_new) not in self._adapt_cache:
-            self._adapt_cache[(n_new, m_new)] = pb.make_adapt_fn(self.setup.algo, n_new, m_new, self.setup.max_action)
+            self._adapt_cache[(n_new, m_new)] = pb.make_adapt_fn(self.setup.pbomac, n_new, m_new, self.setup.max_action)
         return self._adapt_cache[(n_new, m_new)]
 
     def _bound_adapt_fn(self, tasks):
@@ -91,109 +178,105 @@ class PBOMACLearner:
             s = self.setup
             units, consts, _ = per_task_constants(s, tasks)
             self._adapt_cache[("bound", tasks)] = pb.make_bound_adapt_fn(
-                s.algo, len(tasks), s.max_action, s.cfg.certificate.cert_epsilon, [u["units"] for u in units], consts
+                s.pbomac, len(tasks), s.max_action, s.cfg.certificate.cert_epsilon, [u["units"] for u in units], consts
             )
         return self._adapt_cache[("bound", tasks)]
 
-    def meta_test(
-        self, state: pb.AgentState, tasks, key, adapt: str | None = None, num_evals: int | None = None
-    ) -> MetaTest:
-        """Algorithm 2 on ``tasks``: posteriors start at the prior, adapt on the task's offline data
-        (or on ``snap_init_steps`` online steps of the prior's mean policy), then the posterior mean
-        policy is rolled out for ``num_evals`` episodes."""
+    def adapt(self, state: pb.AgentState, tasks, key, adapt: str | None = None) -> Adaptation:
+        """Algorithm 2 on ``tasks``: posteriors start at the prior and adapt on the task's offline
+        data (or on ``snap_init_steps`` online steps of the prior's mean policy, environment seed
+        ``seed_from_key(key)``)."""
         setup = self.setup
-        cfg = setup.cfg.pbomac
         adapt = adapt or setup.cfg.adapt
-        num_evals = num_evals or cfg.num_evals
         tasks = tuple(tasks)
-        seed = seed_from_key(key)
         if adapt == "online":
-            stats = td3bc.ObsStats(
-                jnp.repeat(setup.prior_stats.mean, len(tasks), 0), jnp.repeat(setup.prior_stats.std, len(tasks), 0)
-            )
+            prior = setup.prior_stats
+            stats = td3bc.ObsStats(jnp.repeat(prior.mean, len(tasks), 0), jnp.repeat(prior.std, len(tasks), 0))
             prior_policy = td3bc.make_policy(
                 td3bc.stack_tasks(state.actor_prior.mean, len(tasks)), stats, setup.max_action
             )
-            episodes = max(1, math.ceil(cfg.snap_init_steps / setup.family.horizon))
-            online = rollout(setup.family, tasks, episodes, prior_policy, seed=seed, record=True).data
+            episodes = max(1, math.ceil(setup.cfg.pbomac.snap_init_steps / setup.family.horizon))
+            online = rollout(setup.family, tasks, episodes, prior_policy, seed=seed_from_key(key), record=True).data
             data = setup.arrays(tasks, stats, MultiTaskDataset(setup.family.id, dict(zip(tasks, online))))
             m = min(len(t) for t in online)
         else:
             stats, data, m = offline_adaptation_data(setup, tasks)
-        if adapt == "offline" and setup.algo.adapt_objective == "bound":
+        if adapt == "offline" and setup.pbomac.adapt_objective == "bound":
             adapted = self._bound_adapt_fn(tasks)(state, data, key)
         else:
             adapted = self._adapt_fn(len(tasks), m)(state, data, key)
-        policy = td3bc.make_policy(adapted.actor_post.mean, stats, setup.max_action)
-        return MetaTest(rollout(setup.family, tasks, num_evals, policy, seed=seed + 1), adapted, stats, data)
+        return Adaptation(adapted, stats, data)
+
+    def policy(self, state: pb.AgentState, adaptation: Adaptation) -> Policy:
+        """The adapted posteriors' mean policies."""
+        return td3bc.make_policy(adaptation.adapted.actor_post.mean, adaptation.stats, self.setup.max_action)
 
     def train_task_rollouts(self, state: pb.AgentState, num_evals: int, seed: int) -> Rollouts:
         """The meta-trained posteriors themselves on their training tasks."""
-        tasks, stats, _ = self.setup.train
-        policy = td3bc.make_policy(state.actor_post.mean, stats, self.setup.max_action)
-        return rollout(self.setup.family, tasks, num_evals, policy, seed=seed)
+        training = self.setup.training_data
+        policy = td3bc.make_policy(state.actor_post.mean, training.stats, self.setup.max_action)
+        return rollout(self.setup.family, training.tasks, num_evals, policy, seed=seed)
 
-    def certificate(self, state: pb.AgentState, test: MetaTest, key, **options) -> dict:
+    def certificate(self, state: pb.AgentState, adaptation: Adaptation, key, **options) -> dict:
         from pbomac.running.certificate import certify_run
 
-        return certify_run(self.setup, state, test, key, **options)
+        return certify_run(self.setup, state, adaptation, key, **options)
 
 
-class FocalLearner:
-    """FOCAL: meta-test infers each task's latent from its offline transitions; no fine-tuning."""
+class FocalLearner(_Learner):
+    """FOCAL: meta-test infers each task's latent from its offline transitions; no fine-tuning.
+    One policy for all training tasks: its meta-train rollouts are its training-task returns."""
 
     def __init__(self, setup: Setup):
-        self.setup = setup
+        super().__init__(setup)
         self._encode = focal.make_encode_fn(setup.cfg.focal)
 
     def init_state(self, key) -> focal.FocalState:
         s = self.setup
-        return focal.init_state(key, s.cfg.focal, s.algo, s.obs_dim, s.act_dim)
+        return focal.init_state(key, s.cfg.focal, s.pbomac, s.obs_dim, s.act_dim)
 
     def make_train_fn(self, steps_per_call: int):
         s = self.setup
-        return focal.make_train_fn(s.cfg.focal, s.algo, len(s.train_tasks), s.max_action, steps_per_call)
+        return focal.make_train_fn(s.cfg.focal, s.pbomac, len(s.train_tasks), s.max_action, steps_per_call)
 
-    def meta_test(self, state: focal.FocalState, tasks, key, adapt=None, num_evals=None) -> MetaTest:
-        def encode(stats, data):
-            z = self._encode(state, data, key)
-            return focal.make_policy(state, z, stats, self.setup.max_action), z
+    def adapt(self, state: focal.FocalState, tasks, key, adapt: str | None = None) -> Adaptation:
+        """Each task's latent ``z`` inferred from its offline adaptation split."""
+        stats, data, _ = offline_adaptation_data(self.setup, tuple(tasks))
+        return Adaptation(self._encode(state, data, key), stats, data)
 
-        return offline_meta_test(self.setup, tasks, key, num_evals, encode)
-
-    def train_task_rollouts(self, state, num_evals: int, seed: int) -> None:
-        return None  # one policy for all tasks: the meta-train rollouts are its training-task returns
+    def policy(self, state: focal.FocalState, adaptation: Adaptation) -> Policy:
+        return focal.make_policy(state, adaptation.adapted, adaptation.stats, self.setup.max_action)
 
 
-class MultitaskLearner:
+class MultitaskLearner(_Learner):
     """Multi-task TD3+BC (``mt-td3bc``), optionally fine-tuned per test task (``pretrain-finetune``)."""
 
     def __init__(self, setup: Setup, finetune: bool):
-        self.setup = setup
+        super().__init__(setup)
         self.finetune = finetune
-        self._finetune = multitask.make_finetune_fn(setup.algo, setup.max_action) if finetune else None
+        self._finetune = multitask.make_finetune_fn(setup.pbomac, setup.max_action) if finetune else None
 
     def init_state(self, key) -> multitask.MultitaskState:
         s = self.setup
-        return multitask.init_state(key, s.algo, s.obs_dim, s.act_dim)
+        return multitask.init_state(key, s.pbomac, s.obs_dim, s.act_dim)
 
     def make_train_fn(self, steps_per_call: int):
-        return multitask.make_train_fn(self.setup.algo, self.setup.max_action, steps_per_call)
+        return multitask.make_train_fn(self.setup.pbomac, self.setup.max_action, steps_per_call)
 
-    def meta_test(self, state: multitask.MultitaskState, tasks, key, adapt=None, num_evals=None) -> MetaTest:
-        def finetune(stats, data):
-            adapted = self._finetune(state, data, key) if self.finetune else None
-            actors = adapted.actor if self.finetune else td3bc.stack_tasks(state.actor, data.size.shape[0])
-            return td3bc.make_policy(actors, stats, self.setup.max_action), adapted
+    def adapt(self, state: multitask.MultitaskState, tasks, key, adapt: str | None = None) -> Adaptation:
+        """Per-task copies fine-tuned on each task's offline adaptation split (``pretrain-finetune``),
+        or no adaptation (``None``, ``mt-td3bc``)."""
+        stats, data, _ = offline_adaptation_data(self.setup, tuple(tasks))
+        return Adaptation(self._finetune(state, data, key) if self.finetune else None, stats, data)
 
-        return offline_meta_test(self.setup, tasks, key, num_evals, finetune)
+    def policy(self, state: multitask.MultitaskState, adaptation: Adaptation) -> Policy:
+        n_tasks = adaptation.data.size.shape[0]
+        actors = adaptation.adapted.actor if self.finetune else td3bc.stack_tasks(state.actor, n_tasks)
+        return td3bc.make_policy(actors, adaptation.stats, self.setup.max_action)
 
-    def train_task_rollouts(self, state, num_evals: int, seed: int) -> None:
-        return None
 
-
-def make_learner(setup: Setup):
-    """The learner of ``setup.cfg.algo``."""
+def make_learner(setup: Setup) -> Learner:
+    """The learner of ``setup.cfg.algo``; build it once per run."""
     spec = get_algo(setup.cfg.algo)
     if spec.learner == "pbomac":
         return PBOMACLearner(setup)

@@ -1,9 +1,15 @@
-"""A run's benchmark, data and device arrays, shared by every algorithm's learner."""
+"""A run's benchmark, data and device arrays, shared by every algorithm's learner.
+
+:class:`Setup` is a passive record: the config, the task family, the dataset and what is derived
+from them (task lists, splits, statistics, device arrays, the PBOMAC config as trained). It builds
+no learner; the caller does, once per run (:func:`pbomac.running.learners.make_learner`).
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from functools import cached_property
+from typing import NamedTuple
 
 from pbomac.algos import pbomac as pb
 from pbomac.algos import td3bc
@@ -17,6 +23,14 @@ from pbomac.envs.family import TaskFamily
 from pbomac.errors import ConfigError, DatasetError
 from pbomac.running.certificate import sample_x_star
 from pbomac.running.config import TrainConfig
+
+
+class TrainingData(NamedTuple):
+    """The meta-training tasks, their observation statistics and their padded device arrays."""
+
+    tasks: tuple[int, ...]
+    stats: td3bc.ObsStats
+    arrays: td3bc.TaskArrays
 
 
 @dataclass
@@ -72,10 +86,10 @@ class Setup:
         return td3bc.task_arrays(dataset or self.dataset, tasks, stats, cfg.terminal_at_timeout, dgod_k)
 
     @cached_property
-    def algo(self) -> pb.PBOMACConfig:
-        """The PBOMAC config as trained: the algorithm's switches (``--algo``) applied, and with
-        the DGOD sampler ``X*(S)`` of the objective set to the training data's fractional
-        chromatic number under the window model."""
+    def pbomac(self) -> pb.PBOMACConfig:
+        """``cfg.pbomac`` as trained: the algorithm's switches (``--algo``) applied, and with the
+        DGOD sampler ``X*(S)`` of the objective set to the training data's fractional chromatic
+        number under the window model. Every learner reads its TD3+BC settings from it."""
         cfg = replace(self.cfg.pbomac, **get_algo(self.cfg.algo).pbomac_overrides)
         if cfg.sampler != "dgod":
             return cfg
@@ -134,22 +148,16 @@ class Setup:
         return run_tasks(self.cfg, self.family)[1]
 
     @cached_property
-    def learner(self):
-        """The algorithm's learner (``cfg.algo``, see :mod:`pbomac.running.learners`)."""
-        from pbomac.running.learners import make_learner
-
-        return make_learner(self)
-
-    @cached_property
-    def train(self):
+    def training_data(self) -> TrainingData:
+        """The meta-training tasks, their statistics and device arrays (what training calls take)."""
         tasks = self.train_tasks
         stats = self.stats(tasks)
-        return tasks, stats, self.arrays(tasks, stats)
+        return TrainingData(tasks, stats, self.arrays(tasks, stats))
 
     @cached_property
     def prior_stats(self) -> td3bc.ObsStats:
         """Normalisation for tasks without offline data (online adaptation): the training tasks' average."""
-        stats = self.train[1]
+        stats = self.training_data.stats
         return td3bc.ObsStats(stats.mean.mean(0, keepdims=True), stats.std.mean(0, keepdims=True))
 
 

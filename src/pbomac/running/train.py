@@ -34,7 +34,7 @@ from pbomac.checkpoint import load_checkpoint, read_checkpoint_metadata, save_ch
 from pbomac.errors import PbomacError, RunDirError
 from pbomac.io import write_json, write_text
 from pbomac.running.config import TrainConfig, config_from_json, to_dict
-from pbomac.running.learners import seed_from_key
+from pbomac.running.learners import Learner, is_certified, make_learner, seed_from_key
 from pbomac.running.rollout import random_policy, rollout
 from pbomac.running.setup import Setup
 from pbomac.running.streams import stream_key, stream_seed
@@ -53,15 +53,17 @@ def say(log, message: str) -> None:
         log(message)
 
 
-def evaluate_state(setup: Setup, state, key, adapt: str | None = None, num_evals: int | None = None, log=None) -> dict:
+def evaluate_state(
+    learner: Learner, state, key, adapt: str | None = None, num_evals: int | None = None, log=None
+) -> dict:
     """Meta-test rollouts on the test tasks and, if configured, on the training tasks, plus the
     algorithm's own per-task policies on the training tasks (where it has them); ``log`` gets a
     line before each part."""
     note = (lambda message: say(log, message)) if log else (lambda message: None)  # noqa: E731
+    setup = learner.setup
     episodes = num_evals or setup.cfg.pbomac.num_evals
     how = f"adapting ({adapt or setup.cfg.adapt} data), then {episodes} episodes per task"
     k_test, k_train, k_post = jax.random.split(key, 3)
-    learner = setup.learner
     note(f"  meta-testing the {len(setup.test_tasks)} test tasks: {how}")
     out = {"meta_test": learner.meta_test(state, setup.test_tasks, k_test, adapt, num_evals)}
     if setup.cfg.eval_train_tasks:
@@ -274,17 +276,27 @@ def _eval_values(ev: dict) -> dict:
     return values
 
 
-def train(cfg: TrainConfig, out: str | Path, progress: bool = True, setup: Setup | None = None, log=print) -> dict:
+def train(
+    cfg: TrainConfig,
+    out: str | Path,
+    progress: bool = True,
+    setup: Setup | None = None,
+    log=print,
+    learner: Learner | None = None,
+) -> dict:
     """Meta-train into run directory ``out`` (resuming from its checkpoint), meta-test, and
     write ``summary.json``; returns the summary. ``log`` gets a line per phase (evaluations,
-    compilation, the certificate), with or without the progress bar."""
+    compilation, the certificate), with or without the progress bar. ``setup`` (built from
+    ``cfg`` when absent) is the run's data; ``learner`` (of ``setup``, or of ``learner.setup``
+    when ``setup`` is absent; built when absent) trains on it: pass one to reuse its compiled
+    functions across runs of one config."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     with run_lock(out):
         removed = remove_stale_temp_files(out)
         if removed:
             log(f"removed stale temporary files from {out}: {', '.join(removed)}")
-        return _train(cfg, out, progress, setup, log)
+        return _train(cfg, out, progress, setup, learner, log)
 
 
 def compile_ahead(fn, *args):
@@ -294,16 +306,22 @@ def compile_ahead(fn, *args):
     return lower(*args).compile() if lower is not None else fn
 
 
-def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, log) -> dict:
+def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, learner: Learner | None, log) -> dict:
     started = time.perf_counter()
     resolved = _resolved(cfg)
     ckpt_path = out / CHECKPOINT_FILE
     start = _check_resumable(out, read_checkpoint_metadata(ckpt_path), resolved) if ckpt_path.exists() else 0
+    if setup is None and learner is not None:
+        setup = learner.setup
     if setup is None:
         log(f"loading {cfg.env} data {cfg.data or '(default)'}")
         setup = Setup.build(cfg)
-    _, _, train_data = setup.train
-    template = setup.learner.init_state(stream_key(cfg.seed, "init"))
+    if learner is None:
+        learner = make_learner(setup)
+    elif learner.setup is not setup:
+        raise ValueError("train: the learner was built on another setup")
+    train_data = setup.training_data.arrays
+    template = learner.init_state(stream_key(cfg.seed, "init"))
     state, metrics = template, MetricsLog(out / METRICS_FILE)
     if ckpt_path.exists():
         state, _ = load_checkpoint(ckpt_path, template)
@@ -326,13 +344,13 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, log
     try:
         if start == 0 and cfg.steps > 0 and not metrics.rows:  # the curve starts at the untrained prior
             say(log, "step 0: evaluating the untrained prior")
-            metrics.append({"step": 0, **_eval_values(evaluate_state(setup, state, _eval_key(cfg, 0), log=log))})
+            metrics.append({"step": 0, **_eval_values(evaluate_state(learner, state, _eval_key(cfg, 0), log=log))})
         for end, evaluate in call_plan(start, cfg.steps, cfg.steps_per_call, cfg.eval_every):
             n = end - step
             if n not in train_fns:
                 say(log, f"step {step}: compiling the {n}-step training call")
                 t0 = time.perf_counter()
-                train_fns[n] = compile_ahead(setup.learner.make_train_fn(n), state, train_data)
+                train_fns[n] = compile_ahead(learner.make_train_fn(n), state, train_data)
                 compile_seconds += time.perf_counter() - t0
             if first_step_s is None:
                 first_step_s = time.perf_counter() - started
@@ -355,7 +373,7 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, log
             bar.update(n)
             if evaluate:
                 say(log, f"step {step}: evaluating")
-                last_eval = (step, evaluate_state(setup, state, _eval_key(cfg, step), log=log))
+                last_eval = (step, evaluate_state(learner, state, _eval_key(cfg, step), log=log))
                 evaluated = _eval_values(last_eval[1])
                 metrics.update_last(evaluated)
                 bar.set_postfix({k.replace("_return", ""): f"{v:.2f}" for k, v in evaluated.items()})
@@ -378,7 +396,7 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, log
         "compile_s); first_step_s: from the start of train() to the first training call",
     }
     final = last_eval[1] if last_eval and last_eval[0] == step else None
-    summary = summarize(setup, state, throughput, log=log, evaluation=final)
+    summary = summarize(learner, state, throughput, log=log, evaluation=final)
     finish_run(out, summary, metrics)
     return summary
 
@@ -411,7 +429,7 @@ def _block(rollouts, tasks) -> dict:
 
 
 def summarize(
-    setup: Setup,
+    learner: Learner,
     state,
     throughput: dict,
     adapt: str | None = None,
@@ -423,11 +441,12 @@ def summarize(
     line per phase); a NaN or an infinity in it raises :class:`NonFiniteError`. ``evaluation`` is
     training's last :func:`evaluate_state` of this very state (the curve's last point), reused so
     that the run is evaluated once at its end; without it the state is evaluated here."""
+    setup = learner.setup
     cfg = setup.cfg
     _, k_bound = jax.random.split(stream_key(cfg.seed, "certificate", int(state.step)))
     if evaluation is None:  # the key of training's evaluation at this step: the same rollouts
         say(log, f"final evaluation at step {int(state.step)}")
-        ev = evaluate_state(setup, state, _eval_key(cfg, int(state.step)), adapt, num_evals, log=log)
+        ev = evaluate_state(learner, state, _eval_key(cfg, int(state.step)), adapt, num_evals, log=log)
     else:
         say(log, f"final evaluation at step {int(state.step)}: the last training evaluation")
         ev = evaluation
@@ -471,21 +490,22 @@ def summarize(
     if isinstance(rates, dict) and all(str(k) in rates for k in setup.test_tasks):  # the test tasks' data
         summary["behaviour"]["success_rate"] = _mean([rates[str(k)] for k in setup.test_tasks])
     summary["random"] = _block(rand, setup.test_tasks)
-    if hasattr(setup.learner, "certificate"):
+    if is_certified(learner):
         say(
             log,
             f"  certificates: {len(setup.test_tasks)} per-task bounds and the transfer bound "
             f"({cfg.certificate.cert_samples} posterior draws)",
         )
-        summary["bound"] = setup.learner.certificate(state, test, k_bound)
-        summary["objective"] = {
-            "sampler": setup.algo.sampler,
-            "x_star_s": setup.algo.x_star_s,
-            "x_star_d": setup.algo.x_star_d,
-            "lambda_ratio": setup.algo.lambda_ratio,
-            "task_complexity": setup.algo.task_complexity,
-            "meta_complexity": setup.algo.meta_complexity,
-            "adapt_objective": setup.algo.adapt_objective,
+        summary["bound"] = learner.certificate(state, test.adaptation, k_bound)
+        trained = setup.pbomac
+        summary["objective"] = {  # as trained: X*, lambda, and switches (task_/meta_complexity: the term on or off)
+            "sampler": trained.sampler,
+            "x_star_s": trained.x_star_s,
+            "x_star_d": trained.x_star_d,
+            "lambda_ratio": trained.lambda_ratio,
+            "task_complexity": trained.task_complexity,
+            "meta_complexity": trained.meta_complexity,
+            "adapt_objective": trained.adapt_objective,
             "vs_bound": summary["bound"]["objective_vs_bound"],
         }
     summary["throughput"] = throughput
@@ -530,10 +550,11 @@ def load_run(
     test_tasks: str | None = None,
     adapt_objective: str | None = None,
     certificate: dict | None = None,
-) -> tuple[Setup, object, dict]:
-    """Rebuild a run's setup and its checkpointed state from the run directory alone
-    (``data``: the dataset's new path, or with ``test_tasks`` the data holding those meta-test
-    tasks; ``adapt_steps``: another meta-test adaptation budget)."""
+) -> tuple[Learner, object, dict]:
+    """Rebuild a run's learner (``learner.setup``: its setup), its checkpointed state and the
+    checkpoint's metadata from the run directory alone (``data``: the dataset's new path, or with
+    ``test_tasks`` the data holding those meta-test tasks; ``adapt_steps``: another meta-test
+    adaptation budget)."""
     run = Path(run)
     if not (run / CHECKPOINT_FILE).exists():
         raise RunDirError(f"{run}: not a run directory (no {CHECKPOINT_FILE})")
@@ -551,9 +572,9 @@ def load_run(
         extra = tuple(certificate.get("choices", ()))
         rest = {k: v for k, v in certificate.items() if k != "choices" and v is not None}
         cfg = replace(cfg, certificate=replace(cfg.certificate, **rest, choices=cfg.certificate.choices + extra))
-    setup = Setup.build(cfg)
-    state, meta = load_checkpoint(run / CHECKPOINT_FILE, setup.learner.init_state(stream_key(cfg.seed, "init")))
-    return setup, state, meta
+    learner = make_learner(Setup.build(cfg))
+    state, meta = load_checkpoint(run / CHECKPOINT_FILE, learner.init_state(stream_key(cfg.seed, "init")))
+    return learner, state, meta
 
 
 def evaluate_run(
@@ -573,7 +594,8 @@ def evaluate_run(
     write ``RUN/<test-TASKS>[-]<adapt-OBJECTIVE>/summary.json`` and ``certificate.json`` instead.
     ``log`` gets a line per phase."""
     run = Path(run)
-    setup, state, _ = load_run(run, data, adapt_steps, test_tasks, adapt_objective, certificate)
+    learner, state, _ = load_run(run, data, adapt_steps, test_tasks, adapt_objective, certificate)
+    setup = learner.setup
     trained = config_from_json(read_checkpoint_metadata(run / CHECKPOINT_FILE)["config"])
     other = [f"test-{test_tasks.replace(',', '_')}"] if test_tasks else []
     if adapt_objective and adapt_objective != trained.pbomac.adapt_objective:
@@ -584,7 +606,7 @@ def evaluate_run(
     previous = {}
     if (run / SUMMARY_FILE).exists():
         previous = json.loads((run / SUMMARY_FILE).read_text())
-    summary = summarize(setup, state, previous.get("throughput", {}), adapt, num_evals, log=log)
+    summary = summarize(learner, state, previous.get("throughput", {}), adapt, num_evals, log=log)
     metrics = MetricsLog.load(run / METRICS_FILE, int(state.step))
     out = run
     if other:
