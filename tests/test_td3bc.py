@@ -172,13 +172,14 @@ def test_policies_compile_once_and_act_with_their_own_weights():
     obs_dim, act_dim, n = 3, 2, 2
     stats = td3bc.ObsStats(jnp.zeros((n, obs_dim)), jnp.ones((n, obs_dim)))
     obs, index = np.ones((4, obs_dim), np.float32), np.array([0, 1, 0, 1])
-    acts = []
+    acts, cache_sizes = [], []
     for seed in (0, 1):
         gaussian, _ = td3bc.init_networks(jax.random.PRNGKey(seed), jax.random.PRNGKey(9), obs_dim, act_dim, (8, 8))
         actor = gaussian.mean
         actors = td3bc.stack_tasks(actor, n)
         acts.append(td3bc.make_policy(actors, stats, 1.0)(obs, index))
+        cache_sizes.append(td3bc.act_per_task._cache_size())  # other tests may have compiled other shapes
         expected = np.asarray(td3bc.actor(actor, jnp.asarray(obs), 1.0))
         np.testing.assert_allclose(acts[-1], expected, rtol=1e-6, atol=1e-6)
     assert not np.allclose(acts[0], acts[1])
-    assert td3bc.act_per_task._cache_size() == 1
+    assert cache_sizes[1] == cache_sizes[0]  # the second policy reused the first one's program
