@@ -601,6 +601,23 @@ def default_authors_bench() -> Path:
     return Path(env) if env else Path(__file__).resolve().parents[2] / "shared" / "tools" / "authors-bench"
 
 
+# A child forked from this (large) process would report this process's peak as its own
+# (``ru_maxrss`` survives fork and exec on Linux), so children run under a small wrapper process
+# that reports its own child's peak: a fresh interpreter's few MB, not ours.
+_MEASURED = (
+    "import resource, subprocess, sys; r = subprocess.run(sys.argv[1:]); "
+    "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, file=sys.stderr); sys.exit(r.returncode)"
+)
+
+
+def run_measured(cmd: list[str]) -> tuple[str, float]:
+    """Run ``cmd`` under the wrapper: ``(its stdout, its peak resident memory in MB)``."""
+    out = subprocess.run([sys.executable, "-c", _MEASURED, *cmd], capture_output=True, text=True)
+    if out.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed:\n{out.stderr[-2000:]}")
+    return out.stdout, int(out.stderr.strip().splitlines()[-1]) / 1024  # KiB on Linux
+
+
 def authors_python(bench: Path, log) -> str:
     """The harness venv's python, built by its ``setup.sh`` when missing (CPU torch from the registry)."""
     venv = Path(os.environ.get("AUTHORS_BENCH_VENV", Path.home() / ".cache" / "authors-bench-venv"))
@@ -617,14 +634,11 @@ def time_authors(python: str, bench: Path, hidden, iters: int, warmup: int, log)
     10 tasks, batch 256); ``steps_per_s`` is the faster."""
     runs = {}
     for threads in (1, 2):
-        out = subprocess.run(
+        stdout, peak = run_measured(
             [python, str(bench / "time_authors.py"), "--hidden", ",".join(map(str, hidden))]
-            + ["--threads", str(threads), "--iters", str(iters), "--warmup", str(warmup)],
-            check=True,
-            capture_output=True,
-            text=True,
+            + ["--threads", str(threads), "--iters", str(iters), "--warmup", str(warmup)]
         )
-        runs[threads] = json.loads(out.stdout.strip().splitlines()[-1])
+        runs[threads] = {**json.loads(stdout.strip().splitlines()[-1]), "peak_rss_mb": peak}
         log(f"  authors {tuple(hidden)} {threads} thread(s): {runs[threads]['steps_per_s']:.2f} steps/s")
     best = max(runs.values(), key=lambda r: r["steps_per_s"])
     return {
@@ -637,15 +651,11 @@ def time_authors(python: str, bench: Path, hidden, iters: int, warmup: int, log)
 
 def train_peak_rss_mb(hidden, steps: int, log) -> float:
     """Peak resident memory (MB) of ``pbomac train`` on Point-Robot-Wind at ``hidden`` for ``steps``
-    meta-steps, in a child process (``ru_maxrss`` of the waited child)."""
+    meta-steps, in a child process under :func:`run_measured`."""
     with tempfile.TemporaryDirectory() as out:
         cmd = [sys.executable, "-m", "pbomac.cli", "train", "--env", "point-robot-wind", "--out", out]
         cmd += ["--hidden", ",".join(map(str, hidden)), "--steps", str(steps), "--eval-every", str(steps)]
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        _, status, usage = os.wait4(proc.pid, 0)
-        if os.waitstatus_to_exitcode(status) != 0:
-            raise SystemExit(f"--memory: {' '.join(cmd)} failed: {proc.stderr.read()[-2000:]}")
-    peak = usage.ru_maxrss / 1024  # KiB on Linux
+        _, peak = run_measured(cmd + ["--no-progress"])
     log(f"  pbomac train {tuple(hidden)} {steps} steps: peak RSS {peak:.0f} MB")
     return peak
 
