@@ -188,6 +188,13 @@ def _validate_vary(vary, where: str = "vary") -> dict[str, list]:
     return out
 
 
+def _block_benchmarks(block: dict, known: list):
+    """The benchmarks a select block chooses on: its own list, by default every benchmark it does not
+    hand its choice to (``apply_to``)."""
+    apply_to = block.get("apply_to", [])
+    return block.get("benchmarks", [b for b in known if not isinstance(apply_to, list) or b not in apply_to])
+
+
 def only_benchmarks(spec: dict, ids: list[str]) -> dict:
     """``spec`` restricted to the benchmarks ``ids`` (same trial ids and configs, so a later run of
     the whole spec skips what this one finished)."""
@@ -205,7 +212,7 @@ def only_benchmarks(spec: dict, ids: list[str]) -> dict:
         for block in blocks:
             if isinstance(block, dict) and isinstance(block.get("apply_to"), list):
                 targets = [b for b in block["apply_to"] if b in ids]
-                source = block.get("benchmarks", [b for b in known if b not in block["apply_to"]])
+                source = _block_benchmarks(block, known)
                 if targets and isinstance(source, list) and not set(source) <= set(ids):
                     raise ConfigError(
                         f"{', '.join(targets)} take(s) settings chosen on {', '.join(map(str, source))}: "
@@ -368,8 +375,7 @@ def _validate_block(block, w: str, vary: dict, algos: list, seeds: list, benchma
     if not isinstance(sel_algos, list) or not sel_algos or not set(sel_algos) <= set(algos):
         _fail(f"{w}.algos", f"expected a non-empty list of the spec's algos {algos}, got {sel_algos!r}")
     apply_to = block.get("apply_to", [])
-    default = [b for b in benchmarks if not isinstance(apply_to, list) or b not in apply_to]
-    sel_benchmarks = block.get("benchmarks", default)
+    sel_benchmarks = _block_benchmarks(block, benchmarks)
     if not isinstance(sel_benchmarks, list) or not sel_benchmarks or not set(sel_benchmarks) <= set(benchmarks):
         _fail(
             f"{w}.benchmarks",
