@@ -6,7 +6,7 @@ One *meta-step* is one critic update of every task's posterior and of the prior;
 prior and the soft target updates run every ``policy_freq`` (= 2) meta-steps, as in
 :func:`pbomac.algos.pbomac.make_train_fn`. Two implementations are timed, interleaved rep by rep:
 
-1. *compiled*: ``make_train_fn(cfg, n, m, max_action=1.0, steps_per_call=K)``, one jitted
+1. *compiled*: ``make_train_fn(td3, cfg, n, m, max_action=1.0, steps_per_call=K)``, one jitted
    ``lax.scan`` call running K meta-steps for all tasks at once (posteriors stacked on a task axis,
    losses vmapped);
 2. *loop*: the way the authors' PyTorch code works. Every meta-step runs a Python loop over the
@@ -60,6 +60,7 @@ import optax
 
 from pbomac.algos import pbomac as pb
 from pbomac.algos import td3bc
+from pbomac.algos.td3bc import TD3BCConfig
 from pbomac.bounds.pac_bayes import kl_hyper
 from pbomac.io import write_json
 
@@ -210,9 +211,15 @@ class LoopTrainer:
     """Per-task Python loop over jitted per-task functions, one Adam state per posterior and prior."""
 
     def __init__(
-        self, cfg: pb.PBOMACConfig, n: int, m: int, max_action: float, threefry_partitionable: bool | None = None
+        self,
+        td3: TD3BCConfig,
+        cfg: pb.PBOMACConfig,
+        n: int,
+        m: int,
+        max_action: float,
+        threefry_partitionable: bool | None = None,
     ):
-        self.cfg, self.n, self.pf = cfg, n, cfg.policy_freq
+        self.cfg, self.n, self.pf = cfg, n, td3.policy_freq
         # None: JAX's global setting; True/False: run the loop's calls under that threefry mode (to
         # match a compiled update that sets it for itself)
         self.threefry_partitionable = threefry_partitionable
@@ -220,7 +227,7 @@ class LoopTrainer:
         # One-task slice: mean(losses) is task i's loss; (1/n) * [loss_i + n c_task EKL_i] is task i's
         # share of J, and the meta term (learn_prior=False: 0 here) is added once, below.
         task_coefs = pb.Coefs(task=n * coefs.task, meta=0.0, log_term=0.0)
-        self.actor_tx, self.critic_tx = td3bc.optimizers(cfg)
+        self.actor_tx, self.critic_tx = td3bc.optimizers(td3)
         inv_n = 1.0 / n
 
         def critic_grad(post, prior, a_targ, c_targ, batch, raw_key):
@@ -233,6 +240,7 @@ class LoopTrainer:
                     batch,
                     passthrough_key(raw_key),
                     0.0,
+                    td3,
                     cfg,
                     task_coefs,
                     max_action,
@@ -252,6 +260,7 @@ class LoopTrainer:
                     batch,
                     passthrough_key(raw_key),
                     0.0,
+                    td3,
                     cfg,
                     task_coefs,
                     max_action,
@@ -284,7 +293,7 @@ class LoopTrainer:
             batches, critic_keys, loss_keys = [], [], []
             for k in jax.random.split(k_critic, self.pf):
                 k_batch, k_loss = jax.random.split(k)
-                b = td3bc.sample_batch(data, k_batch, cfg.batch_size)
+                b = td3bc.sample_batch(data, k_batch, td3.batch_size)
                 batches.append([_take(b, i) for i in range(n)])
                 critic_keys.append(list(jax.random.split(k_loss, n)))
                 loss_keys.append(k_loss)
@@ -295,7 +304,7 @@ class LoopTrainer:
         self.meta_grad = jax.jit(meta_grad)
         self.critic_adam, self.actor_adam = adam(self.critic_tx), adam(self.actor_tx)
         self.add = jax.jit(lambda a, b: jax.tree.map(jnp.add, a, b))
-        self.soft = jax.jit(lambda t, o: jax.tree.map(lambda x, y: (1 - cfg.tau) * x + cfg.tau * y, t, o))
+        self.soft = jax.jit(lambda t, o: jax.tree.map(lambda x, y: (1 - td3.tau) * x + td3.tau * y, t, o))
         self.cycle_inputs = jax.jit(cycle_inputs)
 
     # state conversion ---------------------------------------------------------------------
@@ -426,17 +435,17 @@ def check_loop_matches_compiled(tol: float = 1e-5) -> dict:
     The loop first runs under JAX's global threefry mode, then, if that does not match, under the other
     one (in case ``make_train_fn`` sets its own); the mode that matches is used for the timed loop.
     """
-    cfg = pb.PBOMACConfig(hidden=(32, 32), batch_size=16)
+    td3, cfg = TD3BCConfig(hidden=(32, 32), batch_size=16), pb.PBOMACConfig()
     n, m = 3, 50
     data = synthetic_data(jax.random.PRNGKey(1, impl="threefry2x32"), n, m)
-    state = pb.init_state(jax.random.PRNGKey(0, impl="threefry2x32"), cfg, n, OBS_DIM, ACT_DIM)
-    train = pb.make_train_fn(cfg, n, m, MAX_ACTION, steps_per_call=cfg.policy_freq)
+    state = pb.init_state(jax.random.PRNGKey(0, impl="threefry2x32"), td3, cfg, n, OBS_DIM, ACT_DIM)
+    train = pb.make_train_fn(td3, cfg, n, m, MAX_ACTION, steps_per_call=td3.policy_freq)
     for _ in range(3):  # train a little: Adam moments != 0, targets != posteriors
         state, _ = train(state, data)
     ref, _ = train(state, data)
 
     def attempt(partitionable):
-        loop = LoopTrainer(cfg, n, m, MAX_ACTION, threefry_partitionable=partitionable)
+        loop = LoopTrainer(td3, cfg, n, m, MAX_ACTION, threefry_partitionable=partitionable)
         L0 = loop.from_state(state)
         assert _max_diff(loop.to_state(L0), state)[0] == 0.0, "state conversion is not lossless"
         record = {}
@@ -454,6 +463,7 @@ def check_loop_matches_compiled(tol: float = 1e-5) -> dict:
                         batch,
                         key,
                         beta,
+                        td3,
                         cfg,
                         pb.complexity_coefs(cfg, n, m),
                         MAX_ACTION,
@@ -498,7 +508,7 @@ def check_loop_matches_compiled(tol: float = 1e-5) -> dict:
         "tol": tol,
         "threefry_partitionable": default if mode is None else mode,
         "loop_threefry_mode": "global" if mode is None else mode,
-        "size": {"n": n, "m": m, "hidden": list(cfg.hidden), "batch_size": cfg.batch_size},
+        "size": {"n": n, "m": m, "hidden": list(td3.hidden), "batch_size": td3.batch_size},
     }
 
 
@@ -523,14 +533,14 @@ def bench_size(name: str, hidden, target_s: float, reps: int, log, loop_threefry
     """Interleaved reps of one compiled call (K meta-steps) and ``loop_steps`` loop meta-steps, each
     sized to take about ``target_s`` seconds (K from the FLOP count at ~30 GFLOP/s, fixed before
     compiling; ``loop_steps`` from a timed warm loop cycle)."""
-    cfg = pb.PBOMACConfig(hidden=tuple(hidden), batch_size=BATCH)
+    td3, cfg = TD3BCConfig(hidden=tuple(hidden), batch_size=BATCH), pb.PBOMACConfig()
     n, m = N_TASKS, M_PER_TASK
-    flops = flop_per_step(cfg.hidden, n, BATCH, OBS_DIM, ACT_DIM, cfg.policy_freq)
+    flops = flop_per_step(td3.hidden, n, BATCH, OBS_DIM, ACT_DIM, td3.policy_freq)
     K = _even(target_s * 30.0 / flops["gflop_per_step"], lo=4)
     data = synthetic_data(jax.random.PRNGKey(1, impl="threefry2x32"), n, m)
-    state0 = pb.init_state(jax.random.PRNGKey(0, impl="threefry2x32"), cfg, n, OBS_DIM, ACT_DIM)
+    state0 = pb.init_state(jax.random.PRNGKey(0, impl="threefry2x32"), td3, cfg, n, OBS_DIM, ACT_DIM)
 
-    train = pb.make_train_fn(cfg, n, m, MAX_ACTION, steps_per_call=K)
+    train = pb.make_train_fn(td3, cfg, n, m, MAX_ACTION, steps_per_call=K)
     t = time.perf_counter()
     state, _ = train(state0, data)  # compiles (called as training calls it) + one execution
     _block(state)
@@ -538,15 +548,15 @@ def bench_size(name: str, hidden, target_s: float, reps: int, log, loop_threefry
     state, _ = train(state, data)
     _block(state)
 
-    loop = LoopTrainer(cfg, n, m, MAX_ACTION, threefry_partitionable=loop_threefry)
+    loop = LoopTrainer(td3, cfg, n, m, MAX_ACTION, threefry_partitionable=loop_threefry)
     t = time.perf_counter()
-    L = loop.run(loop.from_state(state0), data, cfg.policy_freq)  # compiles the per-task functions
+    L = loop.run(loop.from_state(state0), data, td3.policy_freq)  # compiles the per-task functions
     _block(L)
     loop_warmup_s = time.perf_counter() - t
     t = time.perf_counter()
-    L = loop.run(L, data, cfg.policy_freq)
+    L = loop.run(L, data, td3.policy_freq)
     _block(L)
-    loop_steps = _even(target_s * cfg.policy_freq / (time.perf_counter() - t))
+    loop_steps = _even(target_s * td3.policy_freq / (time.perf_counter() - t))
 
     comp_rates, loop_rates = [], []
     for r in range(reps):
@@ -563,7 +573,7 @@ def bench_size(name: str, hidden, target_s: float, reps: int, log, loop_threefry
     compiled = statistics.median(comp_rates)
     return {
         "name": name,
-        "hidden": list(cfg.hidden),
+        "hidden": list(td3.hidden),
         "n_tasks": n,
         "batch_size": BATCH,
         "m": m,
@@ -715,7 +725,7 @@ def main(argv=None) -> dict:
     check = check_loop_matches_compiled()
     log(f"check: loop == compiled step (max |diff| {max(check['max_abs_diff'].values()):.2g})")
     # (name, hidden, seconds per timed call, reps)
-    plan = [("cpu_default", pb.PBOMACConfig().hidden, 1.5, 6), ("paper", PAPER_HIDDEN, 2.0, 5)]
+    plan = [("cpu_default", TD3BCConfig().hidden, 1.5, 6), ("paper", PAPER_HIDDEN, 2.0, 5)]
     if args.quick:
         plan = [(nm, h, 0.3, 1) for nm, h, *_ in plan]
     gflops_mm = [matmul_gflops(reps=5 if args.quick else 20)]
@@ -766,7 +776,7 @@ def main(argv=None) -> dict:
         "matmul_gflops_samples": gflops_mm,
         "matmul_shape": [1024, 1024, 1024],
         "methods": {
-            "compiled": "make_train_fn(cfg, n, m, max_action=1.0, steps_per_call=K): one jitted "
+            "compiled": "make_train_fn(td3, cfg, n, m, max_action=1.0, steps_per_call=K): one jitted "
             "lax.scan call of K meta-steps, all tasks vmapped",
             "loop": "per meta-step a Python loop over tasks of jitted per-task gradient functions "
             "(critic_objective/actor_objective on one-task slices), prior gradient "

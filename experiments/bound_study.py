@@ -57,13 +57,13 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from pbomac.algos.pbomac import PBOMACConfig
+from pbomac.algos.td3bc import TD3BCConfig
 from pbomac.checkpoint import load_checkpoint
 from pbomac.data.dataset import MultiTaskDataset
 from pbomac.envs import get_family
 from pbomac.io import atomic_path, write_json, write_text
 from pbomac.running.certificate import certify_run
-from pbomac.running.config import CertificateConfig, TrainConfig, to_dict
+from pbomac.running.config import CertificateConfig, MetaTestConfig, TrainConfig, config_from_json, to_dict
 from pbomac.running.learners import make_learner
 from pbomac.running.setup import Setup
 from pbomac.running.train import CHECKPOINT_FILE, CONFIG_FILE, SUMMARY_FILE, train
@@ -132,9 +132,9 @@ def steps_per_call(steps: int) -> int:
 
 def train_config(data: str, n: int, hidden, steps: int, seed: int, options: dict) -> TrainConfig:
     spc = steps_per_call(steps) if steps else 250
-    algo = {k: options[k] for k in ("batch_size", "num_evals") if k in options}
+    td3 = {k: options[k] for k in ("batch_size",) if k in options}
     cert = {k: options[k] for k in ("cert_samples",) if k in options}
-    run = {k: options[k] for k in ("eval_train_tasks", "random_episodes") if k in options}
+    meta_test = {k: options[k] for k in ("eval_train_tasks", "random_episodes", "num_evals") if k in options}
     return TrainConfig(
         env=ENV,
         env_options={"n_tasks": N_TASKS, "n_train": n},
@@ -143,8 +143,8 @@ def train_config(data: str, n: int, hidden, steps: int, seed: int, options: dict
         seed=seed,
         steps_per_call=spc,
         eval_every=steps or spc,
-        **run,
-        pbomac=PBOMACConfig(hidden=tuple(hidden), **algo),
+        td3bc=TD3BCConfig(hidden=tuple(hidden), **td3),
+        meta_test=MetaTestConfig(**meta_test),
         certificate=CertificateConfig(**cert),
     )
 
@@ -156,7 +156,7 @@ def _comparable(cfg: dict) -> dict:
 def get_run(run_dir: Path, cfg: TrainConfig, m: int, full: MultiTaskDataset, family) -> tuple:
     """Train the run (or reuse a finished one); returns its setup on the cut data, the trained
     state, its summary, the training wall time and whether it was reused."""
-    marker = {"m_trajectories": m, "n": cfg.env_options["n_train"], "hidden": list(cfg.pbomac.hidden)}
+    marker = {"m_trajectories": m, "n": cfg.env_options["n_train"], "hidden": list(cfg.td3bc.hidden)}
     setup = Setup(cfg, family, first_trajectories(full, m))
     reused = (run_dir / SUMMARY_FILE).exists()
     t0 = time.perf_counter()
@@ -166,7 +166,8 @@ def get_run(run_dir: Path, cfg: TrainConfig, m: int, full: MultiTaskDataset, fam
             sys.exit(
                 f"{run_dir}: holds a different setting ({run_dir / STUDY_FILE}); remove it or choose another --out"
             )
-        if _comparable(json.loads((run_dir / CONFIG_FILE).read_text())) != _comparable(to_dict(cfg)):
+        saved_cfg = to_dict(config_from_json(json.loads((run_dir / CONFIG_FILE).read_text())))  # any layout
+        if _comparable(saved_cfg) != _comparable(to_dict(cfg)):
             sys.exit(f"{run_dir}: its config differs from this study's setting; remove it or choose another --out")
     else:
         write_json(run_dir / STUDY_FILE, marker)
@@ -186,11 +187,13 @@ def n_params(tree) -> int:
 def with_objective(setup: Setup, objective: str, k: int) -> Setup:
     """The run's setup (same data, family and config) adapting with ``objective``; the ``bound``
     objective minimises the per-task certificate at window ``k``, the one it is certified at."""
-    algo = setup.cfg.pbomac
-    if objective == "td3bc" and algo.adapt_objective == "td3bc":
+    cfg = setup.cfg
+    if objective == "td3bc" and cfg.meta_test.adapt_objective == "td3bc":
         return setup
-    algo = replace(algo, adapt_objective=objective, **({"dgod_window": k} if objective == "bound" else {}))
-    return Setup(replace(setup.cfg, pbomac=algo), setup.family, setup.dataset)
+    cfg = replace(cfg, meta_test=replace(cfg.meta_test, adapt_objective=objective))
+    if objective == "bound":
+        cfg = replace(cfg, dataset=replace(cfg.dataset, dgod_window=k))
+    return Setup(cfg, setup.family, setup.dataset)
 
 
 # --------------------------------------------------------------------------------------------
@@ -278,7 +281,8 @@ def certify(setup: Setup, state, test, key, k: int, args) -> dict | str:
     bad = non_finite_tasks(test, setup.test_tasks)
     if bad:
         return (
-            f"adapted posteriors not finite on tasks {bad} (adapt_objective {setup.pbomac.adapt_objective}, window {k})"
+            f"adapted posteriors not finite on tasks {bad} "
+            f"(adapt_objective {setup.cfg.meta_test.adapt_objective}, window {k})"
         )
     return certify_run(setup, state, test, key, window=k, delta=args.delta, grid_size=args.grid_size)
 
@@ -716,7 +720,7 @@ def main(argv=None, dataset: MultiTaskDataset | None = None) -> int:
         key = jax.random.fold_in(jax.random.PRNGKey(args.seed + 4), int(state.step))
         k_adapt, k_cert = jax.random.split(key)
         tasks = setup.test_tasks
-        num_evals = cfg.pbomac.num_evals
+        num_evals = cfg.meta_test.num_evals
         td3bc = with_objective(setup, "td3bc", 0)
         test_td3bc = make_learner(td3bc).meta_test(state, tasks, k_adapt, num_evals=num_evals)  # the same for every k
         D, D_actor = n_params(state.critic_prior), n_params(state.actor_prior)

@@ -38,9 +38,8 @@ TINY_TRIAL = {
     "steps": 50,
     "steps_per_call": 50,
     "eval_every": 50,
-    "random_episodes": 1,
-    "eval_train_tasks": False,
-    "pbomac": {"hidden": [16, 16], "batch_size": 32, "num_evals": 1, "snap_iter_nums": 4},
+    "td3bc": {"hidden": [16, 16], "batch_size": 32},
+    "meta_test": {"random_episodes": 1, "eval_train_tasks": False, "num_evals": 1, "adapt_steps": 4},
 }
 
 

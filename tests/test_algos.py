@@ -1,6 +1,7 @@
 """The algorithm registry, PBOMAC's ablation switches and the multi-task baselines."""
 
 import subprocess
+from dataclasses import replace
 import sys
 
 import jax
@@ -11,6 +12,7 @@ import pytest
 from pbomac.algos import multitask
 from pbomac.algos import pbomac as pb
 from pbomac.algos import td3bc
+from pbomac.algos.td3bc import TD3BCConfig
 from pbomac.algos.registry import ALGORITHMS, get_algo
 from pbomac.errors import ConfigError
 from pbomac.running.config import TrainConfig
@@ -44,19 +46,19 @@ def _toy_arrays(n=3, M=40, obs_dim=3, act_dim=2, seed=0):
     )
 
 
-@pytest.mark.parametrize("switch", ["task_complexity", "meta_complexity"])
+@pytest.mark.parametrize("switch", ["task_kl_term", "meta_kl_term"])
 def test_ablation_switch_removes_exactly_its_term(switch):
     data = _toy_arrays()
-    cfg = pb.PBOMACConfig(hidden=(8,), batch_size=16, posterior_init="independent")
-    off = pb.PBOMACConfig(**{**cfg.__dict__, switch: False})
-    state = pb.init_state(jax.random.PRNGKey(0), cfg, 3, 3, 2)
+    td3, cfg = TD3BCConfig(hidden=(8,), batch_size=16), pb.PBOMACConfig(posterior_init="independent")
+    off = replace(cfg, **{switch: False})
+    state = pb.init_state(jax.random.PRNGKey(0), td3, cfg, 3, 3, 2)
     coefs = pb.complexity_coefs(cfg, 3, 40)
     batch = td3bc.sample_batch(data, jax.random.PRNGKey(1), 16)
     args = (state.critic_prior, state.actor_target, state.critic_target, batch, jax.random.PRNGKey(2), 1.0)
-    total_on, m_on = pb.critic_objective(state.critic_post, *args, cfg, coefs, 1.0, True)
-    total_off, m_off = pb.critic_objective(state.critic_post, *args, off, coefs, 1.0, True)
-    name = "critic_task_complexity" if switch == "task_complexity" else "critic_meta_complexity"
-    other = "critic_meta_complexity" if switch == "task_complexity" else "critic_task_complexity"
+    total_on, m_on = pb.critic_objective(state.critic_post, *args, td3, cfg, coefs, 1.0, True)
+    total_off, m_off = pb.critic_objective(state.critic_post, *args, td3, off, coefs, 1.0, True)
+    name = "critic_task_kl_term" if switch == "task_kl_term" else "critic_meta_kl_term"
+    other = "critic_meta_kl_term" if switch == "task_kl_term" else "critic_task_kl_term"
     assert float(m_on[name]) > 0 and float(m_off[name]) == 0.0
     assert float(m_off[other]) == pytest.approx(float(m_on[other]))
     assert float(total_on - total_off) == pytest.approx(float(m_on[name]), rel=1e-4)
@@ -71,36 +73,33 @@ def test_lambda_ratio_divides_the_sample_level_weights():
         pb.PBOMACConfig(lambda_ratio=0.0)
 
 
-def _adapted_distance(cfg, data, state):
-    adapted = pb.make_adapt_fn(cfg, 3, 40, 1.0)(state, data, jax.random.PRNGKey(5))
+def _adapted_distance(td3, cfg, data, state):
+    adapted = pb.make_adapt_fn(td3, cfg, 3, 40, 1.0, 60)(state, data, jax.random.PRNGKey(5))
     d = jax.tree.map(lambda q, p: q - p[None], adapted.actor_post.mean, state.actor_prior.mean)
     return float(sum(jnp.sum(jnp.square(x)) for x in jax.tree.leaves(d)))
 
 
 def test_a_larger_lambda_ratio_lets_adaptation_move_further_from_the_prior():
     data = _toy_arrays()
-    cfg = pb.PBOMACConfig(hidden=(16,), batch_size=16, snap_iter_nums=60, lr=1e-2, log_var_init_mean=-8.0)
-    state = pb.init_state(jax.random.PRNGKey(0), cfg, 3, 3, 2)
-    tight, loose = (
-        _adapted_distance(pb.PBOMACConfig(**{**cfg.__dict__, "lambda_ratio": c}), data, state) for c in (1.0, 1e3)
-    )
+    td3, cfg = TD3BCConfig(hidden=(16,), batch_size=16, lr=1e-2), pb.PBOMACConfig(log_var_init_mean=-8.0)
+    state = pb.init_state(jax.random.PRNGKey(0), td3, cfg, 3, 3, 2)
+    tight, loose = (_adapted_distance(td3, replace(cfg, lambda_ratio=c), data, state) for c in (1.0, 1e3))
     assert loose > 3 * tight > 0
 
 
 def test_multitask_training_and_per_task_finetuning():
     data = _toy_arrays()
-    td3 = pb.PBOMACConfig(hidden=(16, 16), batch_size=16, snap_iter_nums=20, lr=1e-3)
+    td3 = TD3BCConfig(hidden=(16, 16), batch_size=16, lr=1e-3)
     state = multitask.init_state(jax.random.PRNGKey(0), td3, 3, 2)
     train = multitask.make_train_fn(td3, 1.0, 100)
     first, m0 = train(state, data)
     trained, m1 = train(first, data)
     assert int(trained.step) == 200 and float(m1["critic_loss"]) < float(m0["critic_loss"])
-    tuned = multitask.make_finetune_fn(td3, 1.0)(trained, data, jax.random.PRNGKey(3))
+    tuned = multitask.make_finetune_fn(td3, 1.0, 20)(trained, data, jax.random.PRNGKey(3))
     w = lambda tree: np.asarray(tree[0]["w"])  # noqa: E731
     assert w(tuned.actor).shape == (3,) + w(trained.actor).shape
     assert not np.allclose(w(tuned.actor)[0], w(trained.actor))  # fine-tuning moved the actor
     assert not np.allclose(w(tuned.actor)[0], w(tuned.actor)[1])  # each task on its own data
     assert np.all(np.asarray(tuned.step) == 20)
-    zero = pb.PBOMACConfig(**{**td3.__dict__, "snap_iter_nums": 0})
-    same = multitask.make_finetune_fn(zero, 1.0)(trained, data, jax.random.PRNGKey(3))
+    same = multitask.make_finetune_fn(td3, 1.0, 0)(trained, data, jax.random.PRNGKey(3))
     np.testing.assert_allclose(w(same.actor)[2], w(trained.actor))

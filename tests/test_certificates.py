@@ -11,6 +11,8 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
+from pbomac.algos.td3bc import TD3BCConfig
+from pbomac.running.config import MetaTestConfig
 from pbomac.algos import certified
 from pbomac.algos import pbomac as pb
 from pbomac.bounds.kl import (
@@ -27,9 +29,8 @@ from pbomac.running.config import CertificateConfig, TrainConfig
 TINY = dict(
     steps_per_call=50,
     eval_every=50,
-    random_episodes=2,
-    eval_train_tasks=False,
-    pbomac=pb.PBOMACConfig(hidden=(16, 16), batch_size=32, num_evals=2, snap_iter_nums=4),
+    td3bc=TD3BCConfig(hidden=(16, 16), batch_size=32),
+    meta_test=MetaTestConfig(random_episodes=2, eval_train_tasks=False, num_evals=2, adapt_steps=4),
 )
 
 
@@ -121,8 +122,9 @@ def test_certified_loss_is_a_ramp_between_two_indicators():
 
 
 def test_kl_gaussian_matches_numpy():
-    q = pb.init_state(jax.random.PRNGKey(0), pb.PBOMACConfig(hidden=(8,)), 1, 2, 2).actor_prior
-    p = pb.init_state(jax.random.PRNGKey(1), pb.PBOMACConfig(hidden=(8,), log_var_init_mean=-6), 1, 2, 2).actor_prior
+    td3 = TD3BCConfig(hidden=(8,))
+    q = pb.init_state(jax.random.PRNGKey(0), td3, pb.PBOMACConfig(), 1, 2, 2).actor_prior
+    p = pb.init_state(jax.random.PRNGKey(1), td3, pb.PBOMACConfig(log_var_init_mean=-6), 1, 2, 2).actor_prior
     flat = lambda t: np.concatenate([np.asarray(x, np.float64).ravel() for x in jax.tree.leaves(t)])  # noqa: E731
     mq, lq, mp, lp = flat(q.mean), flat(q.log_var), flat(p.mean), flat(p.log_var)
     ref = 0.5 * np.sum(lp - lq - 1 + (np.exp(lq) + (mq - mp) ** 2) * np.exp(-lp))
@@ -198,7 +200,7 @@ def test_certificate_reads_no_target_network(tiny):
     # the adaptation (td3bc) reads the targets only through the critic; certify the same adapted
     # posteriors by adapting with the bound objective, which reads no critic at all
     assert a["paper"]["value"] != b["paper"]["value"]  # the paper's loss does read them
-    bound_setup = _with(setup, pbomac={"adapt_objective": "bound"})
+    bound_setup = _with(setup, meta_test={"adapt_objective": "bound"})
     a, b = _certify(bound_setup, state), _certify(bound_setup, scrambled)
     assert [r["value"] for r in a["per_task"]] == [r["value"] for r in b["per_task"]]
     assert a["transfer"]["value"] == b["transfer"]["value"]
@@ -240,7 +242,7 @@ def test_bound_objective_is_the_certified_expression(tiny):
     from pbomac.running.certificate import per_task_constants
 
     setup, state, _ = tiny
-    bound_setup = _with(setup, pbomac={"adapt_objective": "bound", "snap_iter_nums": 30})
+    bound_setup = _with(setup, meta_test={"adapt_objective": "bound", "adapt_steps": 30})
     tasks = tuple(bound_setup.test_tasks)
     test = _learner(bound_setup).adapt(state, tasks, jax.random.PRNGKey(0))
     from pbomac.running.certificate import certify_run
@@ -255,7 +257,7 @@ def test_bound_objective_is_the_certified_expression(tiny):
         assert float(value) == pytest.approx(r["bound_at_estimate"], abs=1e-6)
         assert r["value"] >= r["bound_at_estimate"]  # the Monte-Carlo correction is the only difference
     # the objective moved the posteriors only where the bound gains: it is no larger than at the prior
-    prior_setup = _with(setup, pbomac={"adapt_objective": "bound", "snap_iter_nums": 0})
+    prior_setup = _with(setup, meta_test={"adapt_objective": "bound", "adapt_steps": 0})
     at_prior = certify_run(
         prior_setup,
         state,

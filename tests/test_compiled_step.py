@@ -25,14 +25,14 @@ import pytest
 
 from pbomac.algos import pbomac as pb
 from pbomac.algos import td3bc
+from pbomac.algos.td3bc import TD3BCConfig
 
 OBS, ACT, MAX_A = 2, 2, 1.0
 N, M_PAD, SIZES, B = 3, 40, (40, 31, 25), 8
 # small decay_step and meta_schedule: the lr schedule and beta_t both change within the run;
 # independent posteriors: the task-complexity gradients are far from zero from the first step
-CFG = pb.PBOMACConfig(
-    hidden=(16, 16), batch_size=B, decay_step=4, meta_schedule=(2, 6), posterior_init="independent", lr=1e-3
-)
+TD3 = TD3BCConfig(hidden=(16, 16), batch_size=B, decay_step=4, lr=1e-3)
+CFG = pb.PBOMACConfig(meta_schedule=(2, 6), posterior_init="independent")
 ADAM_B1, ADAM_B2, ADAM_EPS = 0.9, 0.999, 1e-8
 
 
@@ -105,12 +105,12 @@ def critic_task_loss(post, a_targ, c_targ, batch, key):
     """Task ``i``'s twin-critic TD3 loss on its batch (``post``, targets: task ``i``'s)."""
     obs, action, reward, next_obs, done = batch
     k_noise, k_q = jax.random.split(key)
-    c = CFG.noise_clip * MAX_A
-    noise = jnp.clip(CFG.policy_noise * MAX_A * jax.random.normal(k_noise, action.shape), -c, c)
+    c = TD3.noise_clip * MAX_A
+    noise = jnp.clip(TD3.policy_noise * MAX_A * jax.random.normal(k_noise, action.shape), -c, c)
     next_a = jnp.clip(MAX_A * mean_mlp(a_targ, next_obs, jnp.tanh) + noise, -MAX_A, MAX_A)
     x_next = jnp.concatenate([next_obs, next_a], -1)
     q_next = [mean_mlp(take(c_targ, t), x_next)[:, 0] for t in range(2)]
-    y = jax.lax.stop_gradient(reward + CFG.gamma * (1 - done) * jnp.minimum(*q_next))
+    y = jax.lax.stop_gradient(reward + TD3.gamma * (1 - done) * jnp.minimum(*q_next))
     x = jnp.concatenate([obs, action], -1)
     k_twins = jax.random.split(k_q, 2)
     q = [sampled_mlp(take(post.mean, t), take(post.log_var, t), x, k_twins[t])[:, 0] for t in range(2)]
@@ -121,7 +121,7 @@ def actor_task_loss(post, critic_mean, batch, key):
     obs, action = batch[0], batch[1]
     pi = MAX_A * sampled_mlp(post.mean, post.log_var, obs, key, jnp.tanh)
     q1 = mean_mlp(take(jax.lax.stop_gradient(critic_mean), 0), jnp.concatenate([obs, pi], -1))[:, 0]
-    lam = CFG.alpha / jax.lax.stop_gradient(jnp.mean(jnp.abs(q1)))
+    lam = TD3.alpha / jax.lax.stop_gradient(jnp.mean(jnp.abs(q1)))
     return -lam * jnp.mean(q1) + jnp.mean((pi - action) ** 2)
 
 
@@ -144,7 +144,7 @@ class Adam:
         return jax.tree.map(lambda p, m, v: p - lr * (m / c1) / (jnp.sqrt(v / c2) + ADAM_EPS), params, mu, nu), mu, nu
 
     def step(self, params: dict, grads: dict) -> dict:
-        lr = CFG.lr * 0.1 ** (self.t // self.decay)
+        lr = TD3.lr * 0.1 ** (self.t // self.decay)
         c1, c2 = 1 - ADAM_B1 ** (self.t + 1), 1 - ADAM_B2 ** (self.t + 1)
         out = {}
         for k in params:
@@ -168,9 +168,9 @@ class ReferenceLoop:
         }
         self.targets = {f"actor_{i}": take(state.actor_target, i) for i in range(N)}
         self.targets |= {f"critic_{i}": take(state.critic_target, i) for i in range(N)}
-        self.critic_adam = Adam({k: v for k, v in self.p.items() if k.startswith("critic")}, CFG.decay_step)
+        self.critic_adam = Adam({k: v for k, v in self.p.items() if k.startswith("critic")}, TD3.decay_step)
         self.actor_adam = Adam(
-            {k: v for k, v in self.p.items() if k.startswith("actor")}, max(1, CFG.decay_step // CFG.policy_freq)
+            {k: v for k, v in self.p.items() if k.startswith("actor")}, max(1, TD3.decay_step // TD3.policy_freq)
         )
         self.step, self.key = 0, state.key
         kp, kq = CFG.kappa_prior, CFG.kappa_post
@@ -189,7 +189,7 @@ class ReferenceLoop:
         self.meta = jax.jit(
             jax.value_and_grad(lambda prior, beta: beta * self.meta_coef * (kl_hyper(prior, kp, kq) + self.log_term))
         )
-        self.soft = jax.jit(lambda t, o: jax.tree.map(lambda x, y: (1 - CFG.tau) * x + CFG.tau * y, t, o))
+        self.soft = jax.jit(lambda t, o: jax.tree.map(lambda x, y: (1 - TD3.tau) * x + TD3.tau * y, t, o))
 
     @staticmethod
     @jax.jit
@@ -207,7 +207,7 @@ class ReferenceLoop:
         p = self.p
         beta = 0.5 ** sum(self.step >= s for s in CFG.meta_schedule)
         self.key, k_critic, k_actor = jax.random.split(self.key, 3)
-        for k in jax.random.split(k_critic, CFG.policy_freq):
+        for k in jax.random.split(k_critic, TD3.policy_freq):
             k_batch, k_loss = jax.random.split(k)
             batches, task_keys = self.batch(data, k_batch), jax.random.split(k_loss, N)
             meta, g_prior = self.meta(p["critic_prior"], beta)
@@ -228,8 +228,8 @@ class ReferenceLoop:
             p |= self.critic_adam.step({k: p[k] for k in grads}, grads)
             critic = {
                 "critic_loss": np.mean(losses),
-                "critic_task_complexity": self.task_coef * np.sum(ekls),
-                "critic_meta_complexity": meta,
+                "critic_task_kl_term": self.task_coef * np.sum(ekls),
+                "critic_meta_kl_term": meta,
             }
         meta, g_prior = self.meta(p["actor_prior"], beta)
         grads, losses, ekls = {}, [], []
@@ -244,12 +244,12 @@ class ReferenceLoop:
         p |= self.actor_adam.step({k: p[k] for k in grads}, grads)
         for name in self.targets:
             self.targets[name] = self.soft(self.targets[name], p[name].mean)
-        self.step += CFG.policy_freq
+        self.step += TD3.policy_freq
         return {
             **critic,
             "actor_loss": np.mean(losses),
-            "actor_task_complexity": self.task_coef * np.sum(ekls),
-            "actor_meta_complexity": meta,
+            "actor_task_kl_term": self.task_coef * np.sum(ekls),
+            "actor_meta_kl_term": meta,
             "beta": beta,
         }
 
@@ -275,14 +275,14 @@ def adam_moments(opt_state):
 
 def test_compiled_meta_steps_equal_a_per_task_loop():
     data = synthetic_data(jax.random.PRNGKey(1))
-    state = jax.jit(pb.init_state, static_argnums=(1, 2, 3, 4))(jax.random.PRNGKey(0), CFG, N, OBS, ACT)
+    state = jax.jit(pb.init_state, static_argnums=(1, 2, 3, 4, 5))(jax.random.PRNGKey(0), TD3, CFG, N, OBS, ACT)
     m = min(SIZES)
     ref = ReferenceLoop(state, m)
     steps_per_call, calls = 4, 2
-    train = pb.make_train_fn(CFG, N, m, MAX_A, steps_per_call=steps_per_call)
+    train = pb.make_train_fn(TD3, CFG, N, m, MAX_A, steps_per_call=steps_per_call)
     for call in range(calls):
         state, metrics = train(state, data)
-        cycles = [ref.cycle(data) for _ in range(steps_per_call // CFG.policy_freq)]
+        cycles = [ref.cycle(data) for _ in range(steps_per_call // TD3.policy_freq)]
         assert int(state.step) == ref.step == (call + 1) * steps_per_call
         assert np.array_equal(np.asarray(state.key), np.asarray(ref.key))
         for k in cycles[0]:  # the call's metrics: means over its cycles (critic: each cycle's last step)
@@ -306,4 +306,4 @@ def test_compiled_meta_steps_equal_a_per_task_loop():
                 assert_close(f"{kind} Adam {name} (posteriors)", got[0], stack([want[f"{kind}_{i}"] for i in range(N)]))
     # the run went through both lr decays and the beta_t halvings, with non-trivial KL terms
     assert ref.critic_adam.t == 8 and ref.actor_adam.t == 4 and cycles[-1]["beta"] == 0.25
-    assert float(metrics["critic_task_complexity"]) > 1e-3 and float(metrics["actor_task_complexity"]) > 1e-3
+    assert float(metrics["critic_task_kl_term"]) > 1e-3 and float(metrics["actor_task_kl_term"]) > 1e-3

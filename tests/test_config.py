@@ -1,4 +1,6 @@
 import argparse
+import dataclasses
+import itertools
 import json
 from pathlib import Path
 
@@ -19,7 +21,7 @@ def test_every_preset_loads(path):
 
 def test_paper_preset_has_the_paper_size():
     cfg = config_from_json(load_config_file(Path(CONFIGS[0]).parent / "point-robot-wind-paper.json"))
-    assert cfg.pbomac.hidden == (300, 300, 300) and cfg.pbomac.batch_size == 256
+    assert cfg.td3bc.hidden == (300, 300, 300) and cfg.td3bc.batch_size == 256
 
 
 def _parse(argv):
@@ -31,11 +33,71 @@ def _parse(argv):
 
 def test_precedence_defaults_file_flags(tmp_path):
     f = tmp_path / "c.json"
-    f.write_text(json.dumps({"steps": 500, "pbomac": {"alpha": 0.5, "hidden": [8, 8]}}))
+    f.write_text(json.dumps({"steps": 500, "td3bc": {"alpha": 0.5, "hidden": [8, 8]}}))
     cfg = resolve(_parse(["--config", str(f), "--hidden", "4,4", "--no-eval-train-tasks"]))
-    assert cfg.steps == 500 and cfg.pbomac.alpha == 0.5 and cfg.pbomac.hidden == (4, 4)
-    assert cfg.eval_train_tasks is False
+    assert cfg.steps == 500 and cfg.td3bc.alpha == 0.5 and cfg.td3bc.hidden == (4, 4)
+    assert cfg.meta_test.eval_train_tasks is False
     assert cfg.pbomac.kappa_prior == TrainConfig().pbomac.kappa_prior
+
+
+# a config file of the earlier layout: one "pbomac" section for TD3+BC, data, meta-test and
+# certificate settings, and the meta-test's switches at the top level
+LEGACY = {
+    "steps": 500,
+    "adapt": "online",
+    "random_episodes": 3,
+    "pbomac": {
+        "hidden": [8, 8],
+        "alpha": 2.5,
+        "lambda_ratio": 8,
+        "snap_iter_nums": 200,
+        "snap_init_steps": 100,
+        "loss_bound": 2.0,
+        "sampler": "dgod",
+    },
+    "certificate": {"choices": [{"name": "snap_iter_nums", "candidates": 2, "chosen_on": "validation"}]},
+}
+
+
+def test_a_config_file_of_the_earlier_layout_loads_into_the_sections():
+    cfg = config_from_json(LEGACY)
+    assert cfg.td3bc.hidden == (8, 8) and cfg.td3bc.alpha == 2.5 and cfg.pbomac.lambda_ratio == 8.0
+    assert (cfg.meta_test.adapt_steps, cfg.meta_test.online_steps, cfg.meta_test.adapt_data) == (200, 100, "online")
+    assert cfg.meta_test.random_episodes == 3 and cfg.certificate.loss_bound == 2.0 and cfg.dataset.sampler == "dgod"
+    assert cfg.certificate.choices[0]["name"] == "adapt_steps"  # the choice's name follows its field
+    assert to_dict(cfg)["pbomac"].keys() == to_dict(TrainConfig())["pbomac"].keys()  # written in the new layout
+    assert config_from_json(to_dict(cfg)) == cfg
+
+
+def test_a_field_given_in_both_layouts_with_different_values_names_both():
+    with pytest.raises(ConfigError, match=r"pbomac.hidden is now td3bc.hidden.*keep td3bc.hidden"):
+        config_from_json({"pbomac": {"hidden": [8]}, "td3bc": {"hidden": [16]}})
+    assert config_from_json({"pbomac": {"hidden": [8]}, "td3bc": {"hidden": [8]}}).td3bc.hidden == (8,)
+
+
+def test_flags_of_renamed_fields_keep_working(tmp_path):
+    f = tmp_path / "old.json"
+    f.write_text(json.dumps(LEGACY))
+    cfg = resolve(_parse(["--config", str(f), "--snap-iter-nums", "7", "--adapt", "offline", "--snap-init-steps", "9"]))
+    assert (cfg.meta_test.adapt_steps, cfg.meta_test.adapt_data, cfg.meta_test.online_steps) == (7, "offline", 9)
+    new = resolve(_parse(["--adapt-steps", "5", "--adapt-data", "online", "--online-steps", "3"]))
+    assert (new.meta_test.adapt_steps, new.meta_test.adapt_data, new.meta_test.online_steps) == (5, "online", 3)
+
+
+def test_each_section_holds_only_its_concern():
+    """The learners take only what they use: no TD3+BC field in the PBOMAC section, no meta-test
+    or data field in either (the split this layout was made for)."""
+    from pbomac.algos.pbomac import PBOMACConfig
+    from pbomac.algos.td3bc import TD3BCConfig
+    from pbomac.running.config import SECTIONS
+
+    names = {section: {f.name for f in dataclasses.fields(cls)} for section, cls in SECTIONS.items()}
+    for a, b in itertools.combinations(names, 2):
+        assert not names[a] & names[b], (a, b, names[a] & names[b])  # one flag per field, no clash
+    assert {"hidden", "alpha", "policy_freq"} <= {f.name for f in dataclasses.fields(TD3BCConfig)}
+    assert {"kappa_prior", "lambda_ratio", "delta"} <= {f.name for f in dataclasses.fields(PBOMACConfig)}
+    top = {f.name for f in dataclasses.fields(TrainConfig)}
+    assert not top & set().union(*names.values())
 
 
 @pytest.mark.parametrize(
@@ -43,9 +105,11 @@ def test_precedence_defaults_file_flags(tmp_path):
     [
         ({"stepz": 3}, "stepz"),
         ({"steps": "many"}, "expected an integer"),
-        ({"pbomac": {"hidden": "64"}}, "pbomac.hidden"),
+        ({"td3bc": {"hidden": "64"}}, "td3bc.hidden"),
+        ({"pbomac": {"hidden": "64"}}, "td3bc.hidden"),
         ({"steps": 333}, "multiple of policy_freq.*try 332 or 334"),
-        ({"adapt": "sideways"}, "adapt"),
+        ({"adapt": "sideways"}, "adapt_data"),
+        ({"meta_test": {"adapt_steps": -1}}, "adapt_steps must be >= 0"),
     ],
 )
 def test_bad_configs_raise_config_error(data, match):
@@ -65,10 +129,10 @@ def test_mujoco_paper_presets_have_the_authors_hyperparameters(env, decay, sched
     """BENCHMARKS.md 7.2: 400k meta-steps, (300, 300, 300) stochastic layers, per-env schedules."""
     folder = Path(CONFIGS[0]).parent
     cfg = config_from_json(load_config_file(folder / f"{env}-paper.json"))
-    p = cfg.pbomac
-    assert cfg.env == env and cfg.steps == 400_000 and p.hidden == (300, 300, 300) and p.batch_size == 256
-    assert (p.decay_step, p.meta_schedule, p.num_evals, p.snap_iter_nums) == (decay, schedule, num_evals, snap)
-    assert (p.lr, p.gamma, p.tau, p.alpha, p.kappa_prior, p.kappa_post, p.delta) == (
+    p, t, mt = cfg.pbomac, cfg.td3bc, cfg.meta_test
+    assert cfg.env == env and cfg.steps == 400_000 and t.hidden == (300, 300, 300) and t.batch_size == 256
+    assert (t.decay_step, p.meta_schedule, mt.num_evals, mt.adapt_steps) == (decay, schedule, num_evals, snap)
+    assert (t.lr, t.gamma, t.tau, t.alpha, p.kappa_prior, p.kappa_post, p.delta) == (
         3e-4,
         0.99,
         0.005,
@@ -79,7 +143,7 @@ def test_mujoco_paper_presets_have_the_authors_hyperparameters(env, decay, sched
     )
     assert p.lambda_ratio == 1.0  # Theorem 1 as the paper states it
     cpu = config_from_json(load_config_file(folder / f"{env}.json"))
-    assert cpu.env == env and cpu.pbomac.decay_step == decay and cpu.pbomac.meta_schedule == schedule
+    assert cpu.env == env and cpu.td3bc.decay_step == decay and cpu.pbomac.meta_schedule == schedule
     assert cpu.pbomac.lambda_ratio == {"cheetah-vel": 64.0}.get(env, 1.0)  # results/mujoco/README.md
 
 
@@ -91,5 +155,5 @@ def test_metaworld_presets_load(task):
     paper = config_from_json(load_config_file(folder / f"metaworld-{task}-paper.json"))
     cpu = config_from_json(load_config_file(folder / f"metaworld-{task}.json"))
     assert paper.env == cpu.env == f"metaworld-{task}"
-    assert paper.steps == 400_000 and paper.pbomac.hidden == (300, 300, 300) and paper.pbomac.snap_iter_nums == 20
-    assert cpu.pbomac.hidden == (64, 64) and cpu.steps <= 50_000 and cpu.pbomac.num_evals >= 3
+    assert paper.steps == 400_000 and paper.td3bc.hidden == (300, 300, 300) and paper.meta_test.adapt_steps == 20
+    assert cpu.td3bc.hidden == (64, 64) and cpu.steps <= 50_000 and cpu.meta_test.num_evals >= 3

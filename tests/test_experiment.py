@@ -39,7 +39,7 @@ def spec(data, **kw) -> dict:
 def test_expansion_counts_ids_and_precedence(tmp_path):
     data = tmp_path / "d.npz"
     data.write_bytes(b"")
-    s = {
+    s = {  # random_episodes and pbomac.batch_size: fields of the earlier layout, moved on loading
         "name": "grid",
         "base": {"steps_per_call": 50, "eval_every": 100, "random_episodes": 3},
         "benchmarks": [
@@ -59,12 +59,14 @@ def test_expansion_counts_ids_and_precedence(tmp_path):
     assert ids[-1] == "pbomac/prw-preset/tasks=5/batch_size=64/seed2"
     by_id = {t["id"]: t for t in trials}
     c = by_id["pbomac/prw/tasks=5/batch_size=64/seed1"]["config"]
-    assert (c["seed"], c["train_task_limit"], c["pbomac"]["batch_size"]) == (1, 5, 64)
+    assert (c["seed"], c["train_task_limit"], c["td3bc"]["batch_size"]) == (1, 5, 64)
     assert c["data"] == str(data.resolve())
-    assert c["steps"] == 500 and c["eval_every"] == 50 and c["random_episodes"] == 3  # override > bench > base
+    assert (
+        c["steps"] == 500 and c["eval_every"] == 50 and c["meta_test"]["random_episodes"] == 3
+    )  # override > bench > base
     p = by_id["pbomac/prw-preset/tasks=2/batch_size=32/seed0"]["config"]
-    assert p["pbomac"]["hidden"] == [64, 64] and p["eval_every"] == 1000  # from the preset file
-    assert by_id["pbomac/prw/tasks=2/batch_size=32/seed2"]["vary"] == {"train_task_limit": 2, "pbomac.batch_size": 32}
+    assert p["td3bc"]["hidden"] == [64, 64] and p["eval_every"] == 1000  # from the preset file
+    assert by_id["pbomac/prw/tasks=2/batch_size=32/seed2"]["vary"] == {"train_task_limit": 2, "td3bc.batch_size": 32}
     assert ex.trial_dir("/x", ids[0]) == Path("/x/trials/pbomac/prw/tasks=2/batch_size=32/seed0")
 
 
@@ -353,9 +355,11 @@ def test_in_process_run_skips_finished_and_checks_configs(tmp_path):
     )
     assert calls[3:] == [3] and [r["status"] for r in records] == ["skipped"] * 3 + ["done"]
     # a finished trial whose config differs from the spec's is an error, not a cached result
-    changed = _edit(s, "benchmarks.0.config.random_episodes", 7)
+    changed = _edit(s, "benchmarks.0.config.meta_test.random_episodes", 7)
     records = ex.run_experiment(changed, tmp_path, trial_fn=counting, ray_mode=False, progress=False)
-    assert len(calls) == 4 and all(r["status"] == "failed" and "random_episodes" in r["error"] for r in records)
+    assert len(calls) == 4 and all(
+        r["status"] == "failed" and "meta_test.random_episodes" in r["error"] for r in records
+    )
     doc = json.loads((tmp_path / "exp" / "experiment.json").read_text())
     assert [t["status"] for t in doc["trials"]] == ["failed"] * 3
 

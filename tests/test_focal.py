@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 
 from pbomac.algos import focal
-from pbomac.algos import pbomac as pb
+from pbomac.algos.td3bc import TD3BCConfig
 from pbomac.algos import td3bc
 from pbomac.errors import ConfigError
 
 CFG = focal.FocalConfig(latent_dim=4, encoder_hidden=(16, 16), context_size=16, encoder_lr=3e-3, adapt_context=-1)
-TD3 = pb.PBOMACConfig(hidden=(16, 16), batch_size=32, lr=1e-3, gamma=0.5)
+TD3 = TD3BCConfig(hidden=(16, 16), batch_size=32, lr=1e-3, gamma=0.5)
 STEPS = 1000
 # reward weights on [s1, s2, a, 1]: the toy tasks differ only in their reward function
 W = np.array([[1.0, -1.0, 0.5, 1.0], [-1.0, 1.0, -0.5, 0.0], [0.0, 0.5, 1.0, -1.0]])
@@ -115,7 +115,7 @@ def test_train_fn_metrics_steps_and_critic_learning(trained):
 def test_encoder_is_trained_by_the_metric_loss_only(trained):
     """z enters control through stop_gradient: a different actor-critic leaves the encoder unchanged."""
     data, state0, _, _, _ = trained
-    other = pb.PBOMACConfig(hidden=(16, 16), batch_size=16, lr=1e-2, gamma=0.9, alpha=5.0)
+    other = TD3BCConfig(hidden=(16, 16), batch_size=16, lr=1e-2, gamma=0.9, alpha=5.0)
     s_a, _ = focal.make_train_fn(CFG, TD3, 3, 1.0, 20)(state0, data)
     s_b, _ = focal.make_train_fn(CFG, other, 3, 1.0, 20)(state0, data)
     for x, y in zip(jax.tree.leaves(s_a.encoder), jax.tree.leaves(s_b.encoder)):

@@ -21,7 +21,8 @@ import numpy as np
 import pytest
 
 from conftest import scripted_dataset
-from pbomac.algos import pbomac as pb
+from pbomac.algos.td3bc import TD3BCConfig
+from pbomac.running.config import MetaTestConfig
 from pbomac.checkpoint import save_checkpoint
 from pbomac.cli import main
 from pbomac.data import FIELDS, save_dataset
@@ -123,8 +124,8 @@ def run_template(tmp_path_factory, data_dir):
         seed=0,
         steps_per_call=50,
         eval_every=50,
-        random_episodes=1,
-        pbomac=pb.PBOMACConfig(hidden=(16, 16), batch_size=32, num_evals=1, snap_iter_nums=2),
+        td3bc=TD3BCConfig(hidden=(16, 16), batch_size=32),
+        meta_test=MetaTestConfig(random_episodes=1, num_evals=1, adapt_steps=2),
     )
     setup = Setup.build(cfg)
     run = tmp_path_factory.mktemp("runs") / "run"

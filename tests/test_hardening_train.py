@@ -3,6 +3,7 @@ directory's lock, stale temporary files, resume refusals and progress lines."""
 
 import argparse
 import csv
+import dataclasses
 import json
 import os
 import socket
@@ -15,8 +16,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from pbomac.running.config import MetaTestConfig
 from pbomac.algos import pbomac as pb
 from pbomac.algos.focal import FocalConfig
+from pbomac.algos.td3bc import TD3BCConfig
 from pbomac.checkpoint import load_checkpoint, read_checkpoint_metadata, save_checkpoint
 from pbomac.errors import ConfigError, RunDirError
 from pbomac.running import train as train_mod
@@ -26,7 +29,7 @@ from pbomac.running.setup import Setup
 from pbomac.running.train import NonFiniteError, call_plan, load_run, train
 
 NAN, INF = float("nan"), float("inf")
-SMALL = pb.PBOMACConfig(hidden=(8,), batch_size=16, num_evals=1, snap_iter_nums=2)
+SMALL = TD3BCConfig(hidden=(8,), batch_size=16)
 
 
 def small_config(data, steps=100, **kw):
@@ -37,9 +40,8 @@ def small_config(data, steps=100, **kw):
         steps=steps,
         steps_per_call=50,
         eval_every=50,
-        random_episodes=1,
-        eval_train_tasks=False,
-        pbomac=SMALL,
+        td3bc=SMALL,
+        meta_test=MetaTestConfig(random_episodes=1, eval_train_tasks=False, num_evals=1, adapt_steps=2),
         certificate=CertificateConfig(cert_samples=20),
     )
     return TrainConfig(**{**base, **kw})
@@ -57,6 +59,13 @@ def read_metrics(run):
 def _rejects(cls, field, value, match):
     with pytest.raises(ConfigError, match=match):
         cls(**{field: value})
+
+
+def _holder(field):
+    """The config class (TrainConfig or one of its sections) that holds ``field``."""
+    from pbomac.running.config import SECTIONS
+
+    return next(c for c in (TrainConfig, *SECTIONS.values()) if field in {f.name for f in dataclasses.fields(c)})
 
 
 @pytest.mark.parametrize(
@@ -79,7 +88,7 @@ def _rejects(cls, field, value, match):
     ],
 )
 def test_td3bc_fields_are_finite_and_in_range(field, value):
-    _rejects(pb.PBOMACConfig, field, value, rf"^{field} must be a finite number .*\(.+\), got ")
+    _rejects(TD3BCConfig, field, value, rf"^{field} must be a finite number .*\(.+\), got ")
 
 
 @pytest.mark.parametrize(
@@ -104,12 +113,12 @@ def test_td3bc_fields_are_finite_and_in_range(field, value):
     ],
 )
 def test_pbomac_bound_fields_are_finite_and_in_range(field, value):
-    _rejects(pb.PBOMACConfig, field, value, rf"^{field} must be a finite number")
+    _rejects(_holder(field), field, value, rf"^{field} must be a finite number")
 
 
 def test_nan_message_says_why():
     with pytest.raises(ConfigError) as exc:
-        pb.PBOMACConfig(lr=NAN)
+        TD3BCConfig(lr=NAN)
     assert str(exc.value) == "lr must be a finite number > 0 (the Adam step size), got nan"
 
 
@@ -119,8 +128,8 @@ def test_nan_message_says_why():
         ("batch_size", 0),
         ("decay_step", 0),
         ("policy_freq", 0),
-        ("snap_iter_nums", -1),
-        ("snap_init_steps", -1),
+        ("adapt_steps", -1),
+        ("online_steps", -1),
         ("num_evals", 0),
         ("dgod_window", -2),
         ("batch_size", 2.5),
@@ -128,7 +137,7 @@ def test_nan_message_says_why():
     ],
 )
 def test_pbomac_integer_fields(field, value):
-    _rejects(pb.PBOMACConfig, field, value, rf"^{field} must be ")
+    _rejects(_holder(field), field, value, rf"^{field} must be ")
 
 
 @pytest.mark.parametrize("schedule", [(10, 5), (5, 5), (-1, 10), (1.5,)])
@@ -189,7 +198,7 @@ def test_certificate_fields(field, value):
     ],
 )
 def test_train_fields(field, value):
-    _rejects(TrainConfig, field, value, rf"^{field} must be")
+    _rejects(_holder(field), field, value, rf"^{field} must be")
 
 
 def test_policy_freq_multiples_suggest_valid_values():
@@ -255,7 +264,7 @@ def test_any_steps_resumed_equals_uninterrupted(resumed_runs):
     assert list(rows_full) == ["0", "50", "100"] and list(rows_res) == ["0", "40", "50", "100"]
     for step in ("0", "50", "100"):  # evaluations at the same steps, with the same keys
         assert rows_full[step]["meta_test_return"] == rows_res[step]["meta_test_return"]
-    for column in ("critic_loss", "actor_loss", "q_mean", "critic_task_complexity"):  # the same last call
+    for column in ("critic_loss", "actor_loss", "q_mean", "critic_task_kl_term"):  # the same last call
         assert rows_full["100"][column] == rows_res["100"][column]
     s1, s2 = (json.loads((run / "summary.json").read_text()) for run in (full, resumed))
     assert s1["meta_test"] == s2["meta_test"] and s1["bound"]["per_task"] == s2["bound"]["per_task"]
@@ -399,10 +408,8 @@ def test_different_config_names_the_fields(tmp_path, scripted_data_path):
     run = tmp_path / "r"
     run.mkdir()
     _fake_checkpoint(run, small_config(scripted_data_path, steps=50), 50)
-    other = small_config(
-        scripted_data_path, steps=100, seed=3, pbomac=pb.PBOMACConfig(**{**SMALL.__dict__, "lr": 1e-3})
-    )
-    with pytest.raises(RunDirError, match=r"different config \(pbomac\.lr: 0\.0003 -> 0\.001; seed: 0 -> 3\)"):
+    other = small_config(scripted_data_path, steps=100, seed=3, td3bc=TD3BCConfig(**{**SMALL.__dict__, "lr": 1e-3}))
+    with pytest.raises(RunDirError, match=r"different config \(seed: 0 -> 3; td3bc\.lr: 0\.0003 -> 0\.001\)"):
         train(other, run, progress=False)
 
 

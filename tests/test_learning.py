@@ -3,6 +3,8 @@
 import pytest
 
 from conftest import OFFICIAL, POINT_ROBOT_DATA, needs_official
+from pbomac.algos.td3bc import TD3BCConfig
+from pbomac.running.config import MetaTestConfig
 from pbomac.algos import pbomac as pb
 from pbomac.running.config import TrainConfig
 from pbomac.running.train import train
@@ -15,9 +17,8 @@ def test_short_run_beats_random_by_a_wide_margin(tmp_path, scripted_data_path):
         steps=1000,
         steps_per_call=250,
         eval_every=500,
-        eval_train_tasks=False,
-        random_episodes=5,
-        pbomac=pb.PBOMACConfig(hidden=(64, 64), num_evals=2),
+        td3bc=TD3BCConfig(hidden=(64, 64)),
+        meta_test=MetaTestConfig(eval_train_tasks=False, random_episodes=5, num_evals=2),
     )
     s = train(cfg, tmp_path / "run", progress=False)
     random, test = s["random"]["return_mean"], s["meta_test"]["return_mean"]
@@ -62,11 +63,9 @@ def test_cheetah_dir_learns_from_the_authors_data(tmp_path):
         steps=4000,
         steps_per_call=500,
         eval_every=4000,
-        eval_train_tasks=False,
-        random_episodes=4,
-        pbomac=pb.PBOMACConfig(
-            hidden=(64, 64), num_evals=3, snap_iter_nums=200, log_var_init_mean=-6.0, decay_step=50000
-        ),
+        td3bc=TD3BCConfig(hidden=(64, 64), decay_step=50000),
+        pbomac=pb.PBOMACConfig(log_var_init_mean=-6.0),
+        meta_test=MetaTestConfig(eval_train_tasks=False, random_episodes=4, num_evals=3, adapt_steps=200),
     )
     s = train(cfg, tmp_path / "run", progress=False)
     test, random = s["meta_test"]["return_mean"], s["random"]["return_mean"]
@@ -93,9 +92,8 @@ def test_reach_success_rate_far_above_random(tmp_path):
             steps=5000,
             steps_per_call=500,
             eval_every=5000,
-            eval_train_tasks=False,
-            random_episodes=4,
-            pbomac=pb.PBOMACConfig(hidden=(64, 64), num_evals=4, snap_iter_nums=100),
+            td3bc=TD3BCConfig(hidden=(64, 64)),
+            meta_test=MetaTestConfig(eval_train_tasks=False, random_episodes=4, num_evals=4, adapt_steps=100),
         )
         s = train(cfg, tmp_path / "run", progress=False)
     test, random = s["meta_test"], s["random"]

@@ -9,6 +9,8 @@ import pytest
 
 pytest.importorskip("metaworld")
 
+from pbomac.algos.td3bc import TD3BCConfig
+from pbomac.running.config import MetaTestConfig
 from pbomac.data import load_dataset  # noqa: E402
 from pbomac.data.scripted import collect_scripted, scripted_policy  # noqa: E402
 from pbomac.envs import get_family  # noqa: E402
@@ -195,7 +197,6 @@ def test_rollout_success_rates_come_from_metaworlds_flag():
 
 def test_summary_reports_success_rates(tmp_path):
     """A tiny PBOMAC run on MetaWorld: meta-test, behaviour and random blocks carry success rates."""
-    from pbomac.algos import pbomac as pb
     from pbomac.running.config import TrainConfig
     from pbomac.running.train import train
 
@@ -210,8 +211,8 @@ def test_summary_reports_success_rates(tmp_path):
             steps=50,
             steps_per_call=50,
             eval_every=50,
-            random_episodes=2,
-            pbomac=pb.PBOMACConfig(hidden=(16, 16), batch_size=32, num_evals=2, snap_iter_nums=4),
+            td3bc=TD3BCConfig(hidden=(16, 16), batch_size=32),
+            meta_test=MetaTestConfig(random_episodes=2, num_evals=2, adapt_steps=4),
         )
         summary = train(cfg, tmp_path / "run", progress=False)
     for block in ("meta_test", "meta_train", "random"):

@@ -5,10 +5,11 @@ import pytest
 
 from pbomac.algos import pbomac as pb
 from pbomac.algos import td3bc
+from pbomac.algos.td3bc import TD3BCConfig
 from pbomac.envs import get_family
 from pbomac.errors import ConfigError
 
-CFG = pb.PBOMACConfig(hidden=(16, 16), batch_size=32)
+TD3, CFG = TD3BCConfig(hidden=(16, 16), batch_size=32), pb.PBOMACConfig()
 
 
 @pytest.fixture(scope="module")
@@ -16,7 +17,7 @@ def setup(scripted_data):
     fam = get_family("point-robot-wind")
     tasks = fam.train_tasks
     stats = td3bc.obs_stats(scripted_data, tasks)
-    data = td3bc.task_arrays(scripted_data, tasks, stats, CFG.terminal_at_timeout)
+    data = td3bc.task_arrays(scripted_data, tasks, stats, terminal_at_timeout=True)
     return tasks, stats, data
 
 
@@ -25,22 +26,20 @@ def _leaves_equal(a, b):
 
 
 def test_posteriors_start_at_the_prior_with_task_axis():
-    state = pb.init_state(jax.random.PRNGKey(0), CFG, 4, 2, 2)
+    state = pb.init_state(jax.random.PRNGKey(0), TD3, CFG, 4, 2, 2)
     for prior, post in ((state.actor_prior, state.actor_post), (state.critic_prior, state.critic_post)):
         for p, q in zip(jax.tree.leaves(prior), jax.tree.leaves(post)):
             assert q.shape == (4,) + p.shape
             assert np.array_equal(np.asarray(q[2]), np.asarray(p))
     assert state.critic_prior.mean[0]["w"].shape == (2, 4, 16)  # twin axis, (obs + act) inputs
-    indep = pb.init_state(
-        jax.random.PRNGKey(0), pb.PBOMACConfig(hidden=(16, 16), posterior_init="independent"), 4, 2, 2
-    )
+    indep = pb.init_state(jax.random.PRNGKey(0), TD3, pb.PBOMACConfig(posterior_init="independent"), 4, 2, 2)
     assert not np.array_equal(indep.actor_post.mean[0]["w"][0], indep.actor_prior.mean[0]["w"])
 
 
 def test_train_call_updates_all_parts(setup):
     tasks, _, data = setup
-    state = pb.init_state(jax.random.PRNGKey(0), CFG, len(tasks), 2, 2)
-    train = pb.make_train_fn(CFG, len(tasks), int(data.size.min()), 1.0, steps_per_call=20)
+    state = pb.init_state(jax.random.PRNGKey(0), TD3, CFG, len(tasks), 2, 2)
+    train = pb.make_train_fn(TD3, CFG, len(tasks), int(data.size.min()), 1.0, steps_per_call=20)
     new, metrics = train(state, data)
     assert int(new.step) == 20
     assert all(np.isfinite(float(v)) for v in metrics.values())
@@ -49,14 +48,14 @@ def test_train_call_updates_all_parts(setup):
     # each task's posterior follows its own data: the posteriors are no longer identical
     w = np.asarray(new.actor_post.mean[-1]["w"])
     assert not np.allclose(w[0], w[1])
-    assert metrics["critic_task_complexity"] > 0 and metrics["critic_meta_complexity"] > 0
+    assert metrics["critic_task_kl_term"] > 0 and metrics["critic_meta_kl_term"] > 0
     assert float(metrics["beta"]) == 1.0
 
 
 def test_same_seed_same_result_and_different_seed_differs(setup):
     tasks, _, data = setup
-    train = pb.make_train_fn(CFG, len(tasks), int(data.size.min()), 1.0, steps_per_call=10)
-    runs = [train(pb.init_state(jax.random.PRNGKey(s), CFG, len(tasks), 2, 2), data) for s in (3, 3, 4)]
+    train = pb.make_train_fn(TD3, CFG, len(tasks), int(data.size.min()), 1.0, steps_per_call=10)
+    runs = [train(pb.init_state(jax.random.PRNGKey(s), TD3, CFG, len(tasks), 2, 2), data) for s in (3, 3, 4)]
     assert _leaves_equal(runs[0][0], runs[1][0])
     assert {k: float(v) for k, v in runs[0][1].items()} == {k: float(v) for k, v in runs[1][1].items()}
     assert not _leaves_equal(runs[0][0].actor_post, runs[2][0].actor_post)
@@ -64,13 +63,12 @@ def test_same_seed_same_result_and_different_seed_differs(setup):
 
 def test_adaptation_starts_at_prior_and_keeps_it_fixed(setup):
     tasks, _, data = setup
-    cfg = pb.PBOMACConfig(hidden=(16, 16), batch_size=32, snap_iter_nums=6)
-    state = pb.init_state(jax.random.PRNGKey(0), cfg, len(tasks), 2, 2)
-    state, _ = pb.make_train_fn(cfg, len(tasks), 100, 1.0, 10)(state, data)
-    start = pb.init_adapt_state(state, cfg, 3, jax.random.PRNGKey(1))
+    state = pb.init_state(jax.random.PRNGKey(0), TD3, CFG, len(tasks), 2, 2)
+    state, _ = pb.make_train_fn(TD3, CFG, len(tasks), 100, 1.0, 10)(state, data)
+    start = pb.init_adapt_state(state, TD3, 3, jax.random.PRNGKey(1))
     assert np.array_equal(start.actor_post.mean[0]["w"][1], state.actor_prior.mean[0]["w"])
     sub = jax.tree.map(lambda x: x[:3], data)
-    adapted = pb.make_adapt_fn(cfg, 3, 100, 1.0)(state, sub, jax.random.PRNGKey(1))
+    adapted = pb.make_adapt_fn(TD3, CFG, 3, 100, 1.0, 6)(state, sub, jax.random.PRNGKey(1))
     assert int(adapted.step) == 6
     assert _leaves_equal(adapted.actor_prior, state.actor_prior)
     assert _leaves_equal(adapted.critic_prior, state.critic_prior)

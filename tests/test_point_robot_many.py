@@ -242,8 +242,8 @@ def test_200_task_preset():
     raw = load_config_file(PRESET)
     assert "data" not in raw
     cfg = from_dict(TrainConfig, raw)
-    assert cfg.env == "point-robot-wind" and cfg.env_options == BIG and cfg.eval_train_tasks is False
-    assert cfg.pbomac.hidden == (64, 64) and cfg.steps == 4000 and cfg.eval_every == 1000
+    assert cfg.env == "point-robot-wind" and cfg.env_options == BIG and cfg.meta_test.eval_train_tasks is False
+    assert cfg.td3bc.hidden == (64, 64) and cfg.steps == 4000 and cfg.eval_every == 1000
     assert cfg.steps % cfg.steps_per_call == 0
     fam = get_family(cfg.env, **cfg.env_options)
     assert len(fam.train_tasks) == 160 and len(fam.test_tasks) == 40

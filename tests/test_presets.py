@@ -47,7 +47,7 @@ def test_train_preset_by_name_from_any_folder(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     args = cli.build_parser().parse_args(["train", "--out", "run", "--config", "point-robot-wind", "--steps", "8"])
     cfg = resolve(args)
-    assert (cfg.env, cfg.steps, cfg.pbomac.hidden) == ("point-robot-wind", 8, (64, 64))
+    assert (cfg.env, cfg.steps, cfg.td3bc.hidden) == ("point-robot-wind", 8, (64, 64))
     assert config_path("cheetah-vel") == PRESETS / "cheetah-vel.json"
 
 
@@ -116,7 +116,7 @@ def test_spec_paths_resolve_against_the_cwd_then_the_spec_folder(tmp_path, monke
     elsewhere.mkdir()
     monkeypatch.chdir(elsewhere)
     [trial] = ex.expand_spec(folder / "spec.json", data_fn=fake_data, check_paths=False)
-    assert trial["config"]["steps"] == 10 and trial["config"]["pbomac"]["hidden"] == [64, 64]  # base: the preset
+    assert trial["config"]["steps"] == 10 and trial["config"]["td3bc"]["hidden"] == [64, 64]  # base: the preset
     # a file of that relative path under the working directory comes first (as before)
     (elsewhere / "sub").mkdir()
     (elsewhere / "sub" / "mine.json").write_text(json.dumps({"env": "point-robot-wind", "steps": 12}))

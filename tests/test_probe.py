@@ -18,6 +18,8 @@ import json
 import numpy as np
 import pytest
 
+from pbomac.algos.td3bc import TD3BCConfig
+from pbomac.running.config import MetaTestConfig
 from pbomac.algos import pbomac as pb
 from pbomac.algos import td3bc
 from pbomac.data import save_dataset
@@ -107,20 +109,11 @@ def probe_config(data, algo: str = "pbomac") -> TrainConfig:
         data=str(data),
         steps=STEPS,
         steps_per_call=250,
-        eval_every=STEPS,  # evaluations at step 0 (the untrained prior) and at the end
-        eval_train_tasks=False,
-        random_episodes=20,
+        eval_every=STEPS,
+        td3bc=TD3BCConfig(hidden=(32, 32), batch_size=64, lr=1e-3),
+        pbomac=pb.PBOMACConfig(log_var_init_mean=-6.0),
+        meta_test=MetaTestConfig(eval_train_tasks=False, random_episodes=20, num_evals=20, adapt_steps=300),
         certificate=CertificateConfig(cert_samples=200),
-        pbomac=pb.PBOMACConfig(
-            hidden=(32, 32),
-            batch_size=64,
-            lr=1e-3,
-            num_evals=20,
-            # adaptation must move the posterior far from the prior (about 0.6 in action space):
-            # 300 steps at lr 1e-3, and a weight variance whose KL(Q||P) does not pin Q to P
-            snap_iter_nums=300,
-            log_var_init_mean=-6.0,
-        ),
     )
 
 

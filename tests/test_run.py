@@ -9,6 +9,8 @@ import jax
 import numpy as np
 import pytest
 
+from pbomac.algos.td3bc import TD3BCConfig
+from pbomac.running.config import DatasetConfig, MetaTestConfig
 from pbomac.algos import pbomac as pb
 from pbomac.checkpoint import load_checkpoint, save_checkpoint
 from pbomac.envs import get_family
@@ -18,16 +20,16 @@ from pbomac.running.train import evaluate_run, load_run, train
 TINY = dict(
     steps_per_call=50,
     eval_every=50,
-    random_episodes=2,
-    pbomac=pb.PBOMACConfig(hidden=(16, 16), batch_size=32, num_evals=2, snap_iter_nums=4),
+    td3bc=TD3BCConfig(hidden=(16, 16), batch_size=32),
+    meta_test=MetaTestConfig(random_episodes=2, num_evals=2, adapt_steps=4),
 )
 TRAIN_COLUMNS = (
     "critic_loss",
     "actor_loss",
-    "critic_task_complexity",
-    "critic_meta_complexity",
-    "actor_task_complexity",
-    "actor_meta_complexity",
+    "critic_task_kl_term",
+    "critic_meta_kl_term",
+    "actor_task_kl_term",
+    "actor_meta_kl_term",
     "q_mean",
     "meta_test_return",
 )
@@ -130,8 +132,8 @@ def test_run_directory_contents(tiny_run, scripted_data):
         "x_star_s": 1.0,
         "x_star_d": 1.0,
         "lambda_ratio": 1.0,
-        "task_complexity": True,
-        "meta_complexity": True,
+        "task_kl_term": True,
+        "meta_kl_term": True,
         "adapt_objective": "td3bc",
     }
     assert not bound["objective_vs_bound"]["meta_training"]["same"]
@@ -145,13 +147,13 @@ def test_run_directory_contents(tiny_run, scripted_data):
     assert float(rows[-1]["meta_train_return"]) == pytest.approx(on_disk["meta_train"]["return_mean"], rel=1e-6)
     assert on_disk["throughput"]["timed_steps"] == 100 and on_disk["throughput"]["compile_s"] > 0
     config = json.loads((run / "config.json").read_text())
-    assert config["pbomac"]["hidden"] == [16, 16] and config["steps"] == 100
+    assert config["td3bc"]["hidden"] == [16, 16] and config["steps"] == 100
 
 
 def test_checkpoint_round_trip(tmp_path):
-    state = pb.init_state(jax.random.PRNGKey(5), TINY["pbomac"], 3, 2, 2)
+    state = pb.init_state(jax.random.PRNGKey(5), TINY["td3bc"], pb.PBOMACConfig(), 3, 2, 2)
     save_checkpoint(tmp_path / "c.npz", state, {"step": 7})
-    template = pb.init_state(jax.random.PRNGKey(0), TINY["pbomac"], 3, 2, 2)
+    template = pb.init_state(jax.random.PRNGKey(0), TINY["td3bc"], pb.PBOMACConfig(), 3, 2, 2)
     back, meta = load_checkpoint(tmp_path / "c.npz", template)
     assert meta["step"] == 7
     assert jax.tree.structure(back) == jax.tree.structure(state)
@@ -281,8 +283,8 @@ def test_certificate_kl_terms_match_numpy(tiny_run):
         ekl += 0.5 * np.sum(lv_p - lv_i - 1 + (np.exp(lv_i) + (mu_i - mu_p) ** 2 + kq**2) * np.exp(-lv_p + kq**2 / 2))
     assert cert["kl_tasks_sum"] == pytest.approx(ekl, rel=1e-4)
     assert (
-        0 <= cert["terms"]["empirical"] <= cfg.loss_bound
-        and 0 <= cert["meta_test_surrogate_in_sample"] <= cfg.loss_bound
+        0 <= cert["terms"]["empirical"] <= setup.cfg.certificate.loss_bound
+        and 0 <= cert["meta_test_surrogate_in_sample"] <= setup.cfg.certificate.loss_bound
     )
 
 
@@ -304,7 +306,7 @@ def test_certificate_at_the_trained_lambda_ratio(tiny_run):
     assert "paper_lambda" not in paper and paper["lambda_ratio"] == 1.0 and tempered["lambda_ratio"] == 8.0
     assert tempered["paper_lambda"]["value"] == pytest.approx(paper["value"])
     assert tempered["terms"]["sample_complexity"] == pytest.approx(paper["terms"]["sample_complexity"] / 8)
-    b = setup.cfg.pbomac.loss_bound
+    b = setup.cfg.certificate.loss_bound
     assert tempered["terms"]["confidence"] == pytest.approx(9 * b**2 / 8)
     assert tempered["terms"]["task_complexity"] == pytest.approx(paper["terms"]["task_complexity"])
     assert tempered["tightened"]["value"] == pytest.approx(paper["tightened"]["value"])  # lambda-free
@@ -369,10 +371,9 @@ def test_dgod_sampler_trains_with_graph_x_star(tmp_path, scripted_data_path):
     cfg = tiny_config(
         scripted_data_path,
         steps=50,
-        eval_train_tasks=False,
-        pbomac=pb.PBOMACConfig(
-            hidden=(16, 16), batch_size=32, num_evals=2, snap_iter_nums=4, sampler="dgod", dgod_window=3
-        ),
+        td3bc=TD3BCConfig(hidden=(16, 16), batch_size=32),
+        dataset=DatasetConfig(sampler="dgod", dgod_window=3),
+        meta_test=MetaTestConfig(eval_train_tasks=False, num_evals=2, adapt_steps=4),
     )
     s = train(cfg, tmp_path / "dgod", progress=False)
     objective = {k: v for k, v in s["objective"].items() if k != "vs_bound"}
@@ -381,8 +382,8 @@ def test_dgod_sampler_trains_with_graph_x_star(tmp_path, scripted_data_path):
         "x_star_s": 4.0,
         "x_star_d": 1.0,
         "lambda_ratio": 1.0,
-        "task_complexity": True,
-        "meta_complexity": True,
+        "task_kl_term": True,
+        "meta_kl_term": True,
         "adapt_objective": "td3bc",
     }
     assert np.isfinite(s["meta_test"]["return_mean"])

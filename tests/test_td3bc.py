@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from pbomac.algos import multitask, td3bc
-from pbomac.algos.pbomac import PBOMACConfig
+from pbomac.algos.td3bc import TD3BCConfig
 
 
 def test_losses_against_numpy_reference():
@@ -64,7 +64,7 @@ def _lr_trace(tx, updates: int):
 
 
 def test_actor_and_critic_lr_decay_at_the_same_meta_step():
-    cfg = PBOMACConfig(lr=1e-2, decay_step=6, policy_freq=3)
+    cfg = TD3BCConfig(lr=1e-2, decay_step=6, policy_freq=3)
     actor_tx, critic_tx = td3bc.optimizers(cfg)
     critic, actor = _lr_trace(critic_tx, 12), _lr_trace(actor_tx, 4)  # 12 meta-steps
     np.testing.assert_allclose(critic, 1e-2 * 0.1 ** (np.arange(12) // 6), rtol=1e-4)
@@ -72,7 +72,7 @@ def test_actor_and_critic_lr_decay_at_the_same_meta_step():
 
 
 OBS, ACT, N, M, B = 3, 2, 3, 30, 8
-CFG = PBOMACConfig(hidden=(8,), batch_size=B, lr=1e-3, decay_step=4, policy_freq=2, alpha=2.5)
+CFG = TD3BCConfig(hidden=(8,), batch_size=B, lr=1e-3, decay_step=4, policy_freq=2, alpha=2.5)
 
 
 def _toy_arrays():

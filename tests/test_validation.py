@@ -1,6 +1,7 @@
 """The validation protocol: ``validation_tasks``, the experiment ``select`` block, and choices made
 on validation tasks, which the meta-test certificates do not pay for."""
 
+from dataclasses import replace
 import json
 import math
 from pathlib import Path
@@ -10,7 +11,8 @@ import jax
 import numpy as np
 import pytest
 
-from pbomac.algos import pbomac as pb
+from pbomac.algos.td3bc import TD3BCConfig
+from pbomac.running.config import MetaTestConfig
 from pbomac.envs import get_family
 from pbomac.errors import ConfigError
 from pbomac.running import experiment as ex
@@ -23,8 +25,8 @@ from pbomac.running.train import train
 TINY = dict(
     steps_per_call=50,
     eval_every=50,
-    random_episodes=2,
-    pbomac=pb.PBOMACConfig(hidden=(16, 16), batch_size=32, num_evals=2, snap_iter_nums=4),
+    td3bc=TD3BCConfig(hidden=(16, 16), batch_size=32),
+    meta_test=MetaTestConfig(random_episodes=2, num_evals=2, adapt_steps=4),
 )
 PRESETS = sorted(Path("configs").glob("*.json"))
 
@@ -92,8 +94,7 @@ def test_validation_run_reports_its_role(tmp_path, scripted_data_path):
         steps=50,
         seed=0,
         validation_tasks=2,
-        eval_train_tasks=True,
-        **TINY,
+        **{**TINY, "meta_test": replace(TINY["meta_test"], eval_train_tasks=True)},
     )
     summary = train(cfg, tmp_path / "run", progress=False)
     family = get_family("point-robot-wind")
@@ -224,7 +225,8 @@ def test_select_by_the_certificate_minimises_it(tmp_path, monkeypatch):
 
 
 def test_select_blocks_choose_per_benchmark_and_algorithm(tmp_path, monkeypatch):
-    """Two blocks: lambda_ratio for pbomac, snap_iter_nums for mt-td3bc, each on its own grid."""
+    """Two blocks: lambda_ratio for pbomac, the adaptation steps for mt-td3bc, each on its own grid
+    (given by the earlier layout's name, pbomac.snap_iter_nums: it varies meta_test.adapt_steps)."""
     monkeypatch.setattr(ex, "_resolve_data", lambda bench, cfg, where, data_fn, check: "/d")
     spec = select_spec()
     spec["select"] = [
@@ -240,11 +242,11 @@ def test_select_blocks_choose_per_benchmark_and_algorithm(tmp_path, monkeypatch)
     exp = json.loads((tmp_path / "sel" / "experiment.json").read_text())
     groups = {g["algo"]: g for g in exp["selection"]["groups"]}
     assert groups["pbomac"]["chosen"] == {"pbomac.lambda_ratio": 8}
-    assert groups["mt-td3bc"]["chosen"] == {"pbomac.snap_iter_nums": 5}  # ties: the first grid point
+    assert groups["mt-td3bc"]["chosen"] == {"meta_test.adapt_steps": 5}  # ties: the first grid point
     assert groups["mt-td3bc"]["validation_tasks"] == 2 and len(groups["mt-td3bc"]["validation_task_ids"]) == 2
     assert len(exp["selection"]["trials"]) == 6 + 2
     mt = [t for t in exp["trials"] if t["algo"] == "mt-td3bc"]
-    assert all(t["config"]["pbomac"]["snap_iter_nums"] == 5 for t in mt)
+    assert all(t["config"]["meta_test"]["adapt_steps"] == 5 for t in mt)
     # only one benchmark of a spec: the same trials, the blocks cut to it
     only = ex.only_benchmarks(spec, ["prw"])
     assert [t["id"] for t in ex.expand_selection(only, check_paths=False)] == [

@@ -557,7 +557,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--adapt", choices=("offline", "online"), default=None)
     p.add_argument("--num-evals", type=int, default=None)
     p.add_argument(
-        "--adapt-steps", type=int, default=None, help="meta-test adaptation steps (default: the run's snap_iter_nums)"
+        "--adapt-steps",
+        type=int,
+        default=None,
+        help="meta-test adaptation steps (default: the run's meta_test.adapt_steps)",
     )
     p.add_argument(
         "--data",

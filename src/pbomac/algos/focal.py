@@ -31,15 +31,14 @@ import optax
 
 from pbomac.algos import td3bc
 from pbomac.algos.checks import check_int, check_number, check_widths, is_int
-from pbomac.algos.pbomac import PBOMACConfig
-from pbomac.algos.td3bc import ObsStats, TaskArrays, TD3State
+from pbomac.algos.td3bc import ObsStats, TaskArrays, TD3BCConfig, TD3State
 from pbomac.errors import ConfigError
 from pbomac.nets.gaussian import init_gaussian_mlp, mean_forward
 
 
 @dataclass(frozen=True)
 class FocalConfig:
-    """FOCAL-only hyperparameters; the shared TD3+BC ones come from :class:`PBOMACConfig`."""
+    """FOCAL-only hyperparameters; the shared TD3+BC ones come from :class:`~pbomac.algos.td3bc.TD3BCConfig`."""
 
     latent_dim: int = 20  # dimension of the task latent z
     encoder_hidden: tuple[int, ...] = (200, 200, 200)  # context encoder hidden widths
@@ -149,7 +148,7 @@ def conditioned(batch: TaskArrays, z) -> TaskArrays:
 # state
 
 
-def init_state(key, cfg: FocalConfig, td3: PBOMACConfig, obs_dim: int, act_dim: int) -> FocalState:
+def init_state(key, cfg: FocalConfig, td3: TD3BCConfig, obs_dim: int, act_dim: int) -> FocalState:
     """Networks from PBOMAC's initialisation (``U(+-1/sqrt(fan_in))``), targets equal to them."""
     k_enc, k_actor, k_critic, k_state = jax.random.split(key, 4)
     encoder = init_gaussian_mlp(k_enc, [2 * obs_dim + act_dim + 1, *cfg.encoder_hidden, cfg.latent_dim]).mean
@@ -171,7 +170,7 @@ def init_state(key, cfg: FocalConfig, td3: PBOMACConfig, obs_dim: int, act_dim: 
     )
 
 
-def _encoder_tx(cfg: FocalConfig, td3: PBOMACConfig):
+def _encoder_tx(cfg: FocalConfig, td3: TD3BCConfig):
     """The encoder's Adam: it updates with the critic, so its lr decays every ``decay_step`` steps."""
     return td3bc.adam(cfg.encoder_lr, td3.decay_step)
 
@@ -203,7 +202,7 @@ def encoder_objective(encoder: list, context: TaskArrays, cfg: FocalConfig):
     return loss, q
 
 
-def make_train_fn(cfg: FocalConfig, td3: PBOMACConfig, n: int, max_action: float, steps_per_call: int):
+def make_train_fn(cfg: FocalConfig, td3: TD3BCConfig, n: int, max_action: float, steps_per_call: int):
     """``train(state, data) -> (state, metrics)``: ``steps_per_call`` meta-steps (critic steps) in
     one compiled call. A meta-step updates the encoder on ``L_dml`` of a fresh context and the
     critics given ``z = stop_gradient(mean_c E_phi(x_c))`` of that context; every ``policy_freq``

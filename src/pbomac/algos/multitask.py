@@ -7,7 +7,7 @@ The TD3+BC core (:mod:`pbomac.algos.td3bc`, docs/theory.md §2) as it is: miniba
     actor:   (1/n) sum_i [ -lambda mean Q_1(s, pi(s)) + mean (pi(s) - a)^2 ]   every policy_freq steps
 
 ``mt-td3bc`` meta-tests the trained policy as it is; ``pretrain-finetune`` copies it for each test
-task and takes ``snap_iter_nums`` steps of the same updates on that task's data alone
+task and takes ``adapt_steps`` steps of the same updates on that task's data alone
 (:func:`make_finetune_fn`), the budget PBOMAC's adaptation gets.
 """
 
@@ -17,13 +17,12 @@ import jax
 import jax.numpy as jnp
 
 from pbomac.algos import td3bc
-from pbomac.algos.pbomac import PBOMACConfig
-from pbomac.algos.td3bc import TaskArrays, TD3State
+from pbomac.algos.td3bc import TaskArrays, TD3BCConfig, TD3State
 
 MultitaskState = TD3State  # one actor, twin critics (twin axis first), their targets and optimisers
 
 
-def init_state(key, td3: PBOMACConfig, obs_dim: int, act_dim: int) -> TD3State:
+def init_state(key, td3: TD3BCConfig, obs_dim: int, act_dim: int) -> TD3State:
     k_actor, k_critic, k_state = jax.random.split(key, 3)
     actor, critic = (net.mean for net in td3bc.init_networks(k_actor, k_critic, obs_dim, act_dim, td3.hidden))
     actor_tx, critic_tx = td3bc.optimizers(td3)
@@ -32,7 +31,7 @@ def init_state(key, td3: PBOMACConfig, obs_dim: int, act_dim: int) -> TD3State:
     )
 
 
-def make_cycle(td3: PBOMACConfig, max_action: float):
+def make_cycle(td3: TD3BCConfig, max_action: float):
     """``cycle(state, data) -> (state, metrics)``: one TD3 cycle on the tasks of ``data``."""
     actor_tx, critic_tx = td3bc.optimizers(td3)
 
@@ -50,16 +49,16 @@ def make_cycle(td3: PBOMACConfig, max_action: float):
     return td3bc.make_cycle(critic_update, actor_update, td3)
 
 
-def make_train_fn(td3: PBOMACConfig, max_action: float, steps_per_call: int):
+def make_train_fn(td3: TD3BCConfig, max_action: float, steps_per_call: int):
     """``train(state, data) -> (state, metrics)``: ``steps_per_call`` critic steps in one call."""
     return td3bc.make_train_fn(make_cycle(td3, max_action), td3, steps_per_call)
 
 
-def make_finetune_fn(td3: PBOMACConfig, max_action: float):
+def make_finetune_fn(td3: TD3BCConfig, max_action: float, steps: int):
     """``finetune(state, data, key) -> states``: for each of the ``n`` tasks of ``data`` an
-    independent copy of ``state`` (fresh optimisers) takes ``snap_iter_nums`` critic steps (and the
+    independent copy of ``state`` (fresh optimisers) takes ``steps`` critic steps (and the
     interleaved actor steps) on that task's data alone; leaves get a leading task axis."""
-    cycle = make_cycle(td3, max_action)
+    cycle, cycles = make_cycle(td3, max_action), td3bc.adapt_cycles(steps, td3)
     actor_tx, critic_tx = td3bc.optimizers(td3)
 
     def one(state: TD3State, task_data: TaskArrays, key):
@@ -70,7 +69,7 @@ def make_finetune_fn(td3: PBOMACConfig, max_action: float):
             key=key,
         )
         single = jax.tree.map(lambda x: x[None], task_data)
-        return td3bc.run_cycles(cycle, fresh, single, td3bc.adapt_cycles(td3))[0]
+        return td3bc.run_cycles(cycle, fresh, single, cycles)[0]
 
     def finetune(state: TD3State, data: TaskArrays, key):
         n = data.size.shape[0]

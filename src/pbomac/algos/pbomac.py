@@ -12,7 +12,7 @@ jointly in the posteriors and the prior, for the critic at every step and for th
 (:mod:`~pbomac.algos.td3bc`) with the posteriors and the prior in its actor and critic slots.
 :func:`make_train_fn` compiles many meta-steps into one call with ``lax.scan``; :func:`make_adapt_fn`
 is meta-testing's inner loop (Algorithm 2): posteriors of new tasks start at the prior and take
-``snap_iter_nums`` steps on ``lhat(Q_new) + X*(S) E KL(Q_new||P) / m_new`` with the prior held fixed.
+``adapt_steps`` steps on ``lhat(Q_new) + X*(S) E KL(Q_new||P) / (c m_new)`` with the prior held fixed.
 
 Our choices (the paper leaves them open): posteriors start equal to the prior
 (``posterior_init="prior"``); target networks keep only means and are evaluated as mean networks;
@@ -36,8 +36,8 @@ import jax.numpy as jnp
 import optax
 
 from pbomac.algos import td3bc
-from pbomac.algos.checks import check_int, check_number, check_widths, is_int
-from pbomac.algos.td3bc import TaskArrays, stack_tasks
+from pbomac.algos.checks import check_number, is_int
+from pbomac.algos.td3bc import TaskArrays, TD3BCConfig, stack_tasks
 
 from pbomac.bounds.pac_bayes import expected_kl_posterior_prior, kl_hyper, meta_complexity_coef
 from pbomac.errors import ConfigError
@@ -46,18 +46,15 @@ from pbomac.nets.gaussian import Gaussian, mlp_forward
 
 @dataclass(frozen=True)
 class PBOMACConfig:
-    """PBOMAC hyperparameters; defaults follow the authors' code except where noted."""
+    """The PAC-Bayesian part of PBOMAC: hyper-prior, hyper-posterior and the weights of ``J``
+    (docs/theory.md §1, §5). For ``n`` tasks of ``m`` samples and ``c = lambda_ratio``,
 
-    hidden: tuple[int, ...] = (64, 64)  # CPU default; the paper's size is (300, 300, 300) (preset)
-    batch_size: int = 256  # transitions per task per meta-step
-    lr: float = 3e-4  # Adam learning rate (actor and critic)
-    decay_step: int = 20_000  # lr x0.1 every decay_step meta-steps
-    gamma: float = 0.99  # discount
-    tau: float = 0.005  # soft target update rate
-    policy_noise: float = 0.1  # target policy smoothing std, x max_action
-    noise_clip: float = 0.5  # target noise clip, x max_action
-    policy_freq: int = 2  # actor and target updates every policy_freq critic steps
-    alpha: float = 0.1  # TD3+BC alpha (the authors' 0.1; TD3+BC's paper uses 2.5)
+        J = (1/n) sum_i lhat_i(Q_i) + X*(S) sum_i E_{P~HQ} KL(Q_i||P) / (c n m)
+            + beta_t (X*(S)/(c n m) + X*(D)/n) (KL(HQ||HP) + ln(2/delta)),
+
+    ``HP = N(0, kappa_prior^2 I)``, ``HQ = N(theta_P, kappa_post^2 I)``, ``beta_t`` halving at each
+    step of ``meta_schedule``. The TD3+BC losses ``lhat_i`` are :class:`~pbomac.algos.td3bc.TD3BCConfig`'s."""
+
     kappa_prior: float = 2000.0  # hyper-prior std kappa_p
     kappa_post: float = 1e-3  # hyper-posterior std kappa_q
     delta: float = 0.1  # confidence parameter of the bound
@@ -68,31 +65,10 @@ class PBOMACConfig:
     x_star_s: float = 1.0  # fractional chromatic number of the sample graph X*(S)
     x_star_d: float = 1.0  # fractional chromatic number of the task graph X*(D)
     lambda_ratio: float = 1.0  # c = lambda W / K (1: Theorem 1 as stated; c > 1 divides the task KL weight by c)
-    terminal_at_timeout: bool = True  # authors' loaders mark a trajectory's last row terminal
-    snap_iter_nums: int = 20  # meta-test adaptation steps
-    adapt_objective: str = "td3bc"  # meta-test adaptation: "td3bc" (Algorithm 2) or "bound" (its certificate)
-    snap_init_steps: int = 600  # environment steps of online adaptation data
-    num_evals: int = 10  # evaluation episodes per task
-    loss_bound: float = 1.0  # b of the bounded surrogate loss in [0, b] (certificate)
-    sampler: str = "uniform"  # minibatches: "uniform", or "dgod" (one i.i.d. sub-dataset each)
-    dgod_window: int = -1  # k of the k-dependence window; -1 = whole trajectory (clique)
-    task_complexity: bool = True  # the task-complexity term X*(S) sum_i E KL(Q_i||P)/(n m) (ablations switch it off)
-    meta_complexity: bool = True  # the meta-complexity term beta_t (...)(KL(HQ||HP) + ln 2/delta) (ablations)
+    task_kl_term: bool = True  # J's posterior-to-prior term X*(S) sum_i E KL(Q_i||P)/(c n m) (off: ablation)
+    meta_kl_term: bool = True  # J's hyper-posterior term beta_t (...)(KL(HQ||HP) + ln 2/delta) (off: ablation)
 
     def __post_init__(self):
-        check_widths("hidden", self.hidden)
-        for name, why in (
-            ("batch_size", "transitions per task per meta-step"),
-            ("decay_step", "meta-steps between lr decays"),
-            ("policy_freq", "critic steps per actor step"),
-        ):
-            check_int(name, getattr(self, name), 1, why)
-        check_number("lr", self.lr, 0, why="the Adam step size", low_open=True)
-        check_number("gamma", self.gamma, 0, 1, "the discount; 1 lets the TD target grow without bound", high_open=True)
-        check_number("tau", self.tau, 0, 1, "the soft target update rate; 0 freezes the targets", low_open=True)
-        check_number("policy_noise", self.policy_noise, 0, why="a noise std, a share of max_action")
-        check_number("noise_clip", self.noise_clip, 0, why="a clip on the noise, a share of max_action")
-        check_number("alpha", self.alpha, 0, why="the TD3+BC weight of the Q term")
         check_number("kappa_prior", self.kappa_prior, 0, why="the hyper-prior std", low_open=True)
         check_number("kappa_post", self.kappa_post, 0, why="the hyper-posterior std", low_open=True)
         check_number("delta", self.delta, 0, 1, "the bound's confidence parameter", low_open=True, high_open=True)
@@ -112,20 +88,6 @@ class PBOMACConfig:
         for name in ("x_star_s", "x_star_d"):
             check_number(name, getattr(self, name), 1, why="a fractional chromatic number is at least 1")
         check_number("lambda_ratio", self.lambda_ratio, 0, why="c = lambda W / K", low_open=True)
-        check_int("snap_iter_nums", self.snap_iter_nums, 0, "meta-test adaptation steps")
-        if self.adapt_objective not in ("td3bc", "bound"):
-            raise ConfigError(f"adapt_objective must be 'td3bc' or 'bound', got {self.adapt_objective!r}")
-        check_int("snap_init_steps", self.snap_init_steps, 0, "environment steps of online adaptation data")
-        check_int("num_evals", self.num_evals, 1, "evaluation episodes per task")
-        check_number("loss_bound", self.loss_bound, 0, why="b of the surrogate loss in [0, b]", low_open=True)
-        if self.sampler not in ("uniform", "dgod"):
-            raise ConfigError(f"sampler must be 'uniform' or 'dgod', got {self.sampler!r}")
-        check_int("dgod_window", self.dgod_window, -1, "the window k; -1 = whole trajectories")
-
-
-def dgod_window(cfg: PBOMACConfig) -> int | None:
-    """The window ``k`` of the dependency model (``None``: whole trajectories are cliques)."""
-    return None if cfg.dgod_window < 0 else cfg.dgod_window
 
 
 class AgentState(NamedTuple):
@@ -144,22 +106,22 @@ class AgentState(NamedTuple):
     key: jax.Array
 
 
-def _init_nets(key, cfg: PBOMACConfig, obs_dim: int, act_dim: int):
+def _init_nets(key, td3: TD3BCConfig, cfg: PBOMACConfig, obs_dim: int, act_dim: int):
     lv = (cfg.log_var_init_mean, cfg.log_var_init_std)
-    return td3bc.init_networks(*jax.random.split(key), obs_dim, act_dim, cfg.hidden, lv)
+    return td3bc.init_networks(*jax.random.split(key), obs_dim, act_dim, td3.hidden, lv)
 
 
-def init_state(key, cfg: PBOMACConfig, n_tasks: int, obs_dim: int, act_dim: int) -> AgentState:
+def init_state(key, td3: TD3BCConfig, cfg: PBOMACConfig, n_tasks: int, obs_dim: int, act_dim: int) -> AgentState:
     """Prior from the authors' initialisation; posteriors equal to the prior (or independent draws)."""
     k_prior, k_post, k_state = jax.random.split(key, 3)
-    actor_prior, critic_prior = _init_nets(k_prior, cfg, obs_dim, act_dim)
+    actor_prior, critic_prior = _init_nets(k_prior, td3, cfg, obs_dim, act_dim)
     if cfg.posterior_init == "prior":
         actor_post, critic_post = stack_tasks(actor_prior, n_tasks), stack_tasks(critic_prior, n_tasks)
     else:
-        actor_post, critic_post = jax.vmap(lambda k: _init_nets(k, cfg, obs_dim, act_dim))(
+        actor_post, critic_post = jax.vmap(lambda k: _init_nets(k, td3, cfg, obs_dim, act_dim))(
             jax.random.split(k_post, n_tasks)
         )
-    actor_tx, critic_tx = td3bc.optimizers(cfg)
+    actor_tx, critic_tx = td3bc.optimizers(td3)
     return AgentState(
         actor_prior,
         actor_post,
@@ -212,9 +174,9 @@ def _complexity(post: Gaussian, prior: Gaussian, cfg: PBOMACConfig, coefs: Coefs
     ekl = jax.vmap(expected_kl_posterior_prior, in_axes=(0, 0, None, None, None))(
         post.mean, post.log_var, prior.mean, prior.log_var, cfg.kappa_post
     )
-    task_term = coefs.task * jnp.sum(ekl) if cfg.task_complexity else 0.0
+    task_term = coefs.task * jnp.sum(ekl) if cfg.task_kl_term else 0.0
     kl_hq = kl_hyper(prior.mean, prior.log_var, cfg.kappa_prior, cfg.kappa_post)
-    meta_term = beta * coefs.meta * (kl_hq + coefs.log_term) if learn_prior and cfg.meta_complexity else 0.0
+    meta_term = beta * coefs.meta * (kl_hq + coefs.log_term) if learn_prior and cfg.meta_kl_term else 0.0
     return task_term, meta_term, jnp.sum(ekl), kl_hq
 
 
@@ -226,6 +188,7 @@ def critic_objective(
     batch: TaskArrays,
     key,
     beta,
+    td3: TD3BCConfig,
     cfg: PBOMACConfig,
     coefs: Coefs,
     max_action: float,
@@ -236,12 +199,12 @@ def critic_objective(
 
     def task_loss(post, a_targ, c_targ, obs, action, reward, next_obs, done, k):
         k_noise, k_q = jax.random.split(k)
-        noise = cfg.policy_noise * max_action * jax.random.normal(k_noise, action.shape)
+        noise = td3.policy_noise * max_action * jax.random.normal(k_noise, action.shape)
         next_a = td3bc.target_action(
-            td3bc.actor(a_targ, next_obs, max_action), noise, max_action, cfg.noise_clip * max_action
+            td3bc.actor(a_targ, next_obs, max_action), noise, max_action, td3.noise_clip * max_action
         )
         nq = td3bc.twin_q(c_targ, next_obs, next_a)
-        y = td3bc.td_target(reward, done, nq[0], nq[1], cfg.gamma)
+        y = td3bc.td_target(reward, done, nq[0], nq[1], td3.gamma)
         q = twin_q(post, obs, action, k_q)
         return td3bc.critic_loss(q[0], q[1], y), jnp.mean(q[0])
 
@@ -261,8 +224,8 @@ def critic_objective(
     total = loss + task_term + meta_term
     return total, {
         "critic_loss": loss,
-        "critic_task_complexity": task_term,
-        "critic_meta_complexity": meta_term,
+        "critic_task_kl_term": task_term,
+        "critic_meta_kl_term": meta_term,
         "critic_kl_tasks": ekl,
         "critic_kl_hyper": kl_hq,
         "q_mean": jnp.mean(q_means),
@@ -276,6 +239,7 @@ def actor_objective(
     batch: TaskArrays,
     key,
     beta,
+    td3: TD3BCConfig,
     cfg: PBOMACConfig,
     coefs: Coefs,
     max_action: float,
@@ -287,7 +251,7 @@ def actor_objective(
     def task_loss(post, critic_mean, obs, action, k):
         pi = actor_forward(post, obs, max_action, k)
         q = td3bc.twin_q(critic_mean, obs, pi)[0]
-        return td3bc.actor_loss(pi, action, q, cfg.alpha), jnp.mean(jnp.square(pi - action))
+        return td3bc.actor_loss(pi, action, q, td3.alpha), jnp.mean(jnp.square(pi - action))
 
     losses, bc = jax.vmap(task_loss)(
         actor_post, jax.lax.stop_gradient(critic_post.mean), batch.obs, batch.action, jax.random.split(key, n)
@@ -298,8 +262,8 @@ def actor_objective(
     return total, {
         "actor_loss": loss,
         "bc_mse": jnp.mean(bc),
-        "actor_task_complexity": task_term,
-        "actor_meta_complexity": meta_term,
+        "actor_task_kl_term": task_term,
+        "actor_meta_kl_term": meta_term,
         "actor_kl_tasks": ekl,
         "actor_kl_hyper": kl_hq,
     }
@@ -327,7 +291,7 @@ def _td3_view(state: AgentState, learn_prior: bool) -> td3bc.TD3State:
     )
 
 
-def make_step_fn(cfg: PBOMACConfig, n: int, m: int, max_action: float, learn_prior: bool = True):
+def make_step_fn(td3: TD3BCConfig, cfg: PBOMACConfig, n: int, m: int, max_action: float, learn_prior: bool = True):
     """One TD3 cycle (:func:`td3bc.make_cycle`): ``policy_freq`` critic steps, then one actor step
     and the soft target update of the posterior means, each step a gradient step on ``J``.
 
@@ -335,7 +299,7 @@ def make_step_fn(cfg: PBOMACConfig, n: int, m: int, max_action: float, learn_pri
     states cover the posteriors only.
     """
     coefs = complexity_coefs(cfg, n, m)
-    actor_tx, critic_tx = td3bc.optimizers(cfg)
+    actor_tx, critic_tx = td3bc.optimizers(td3)
 
     def step_fn(state: AgentState, data: TaskArrays):
         beta = meta_factor(state.step, cfg.meta_schedule) if learn_prior else jnp.zeros(())
@@ -344,19 +308,30 @@ def make_step_fn(cfg: PBOMACConfig, n: int, m: int, max_action: float, learn_pri
             """``(posterior, prior)`` from what an optimiser updates."""
             return params if learn_prior else (params, prior)
 
-        def critic_update(td3: td3bc.TD3State, params, opt_state, data: TaskArrays, key):
+        def critic_update(view: td3bc.TD3State, params, opt_state, data: TaskArrays, key):
             k_batch, k_loss = jax.random.split(key)
-            batch = td3bc.sample_batch(data, k_batch, cfg.batch_size)
-            args = (td3.actor_target, td3.critic_target, batch, k_loss, beta, cfg, coefs, max_action, learn_prior)
+            batch = td3bc.sample_batch(data, k_batch, td3.batch_size)
+            args = (
+                view.actor_target,
+                view.critic_target,
+                batch,
+                k_loss,
+                beta,
+                td3,
+                cfg,
+                coefs,
+                max_action,
+                learn_prior,
+            )
             params, opt_state, (_, metrics) = td3bc.gradient_step(
                 critic_tx, lambda p: critic_objective(*split(p, state.critic_prior), *args), params, opt_state
             )
             return params, opt_state, batch, metrics
 
-        def actor_update(td3: td3bc.TD3State, critic, batch: TaskArrays, key):
-            args = (split(critic, state.critic_prior)[0], batch, key, beta, cfg, coefs, max_action, learn_prior)
+        def actor_update(view: td3bc.TD3State, critic, batch: TaskArrays, key):
+            args = (split(critic, state.critic_prior)[0], batch, key, beta, td3, cfg, coefs, max_action, learn_prior)
             params, opt_state, (_, metrics) = td3bc.gradient_step(
-                actor_tx, lambda p: actor_objective(*split(p, state.actor_prior), *args), td3.actor, td3.actor_opt
+                actor_tx, lambda p: actor_objective(*split(p, state.actor_prior), *args), view.actor, view.actor_opt
             )
             return params, opt_state, metrics
 
@@ -365,7 +340,7 @@ def make_step_fn(cfg: PBOMACConfig, n: int, m: int, max_action: float, learn_pri
 
         # PBOMAC's actor step draws its own key, and its critic metrics are the cycle's last step's
         cycle = td3bc.make_cycle(
-            critic_update, actor_update, cfg, posterior_means, actor_key=True, critic_metrics=lambda x: x[-1]
+            critic_update, actor_update, td3, posterior_means, actor_key=True, critic_metrics=lambda x: x[-1]
         )
         new, metrics = cycle(_td3_view(state, learn_prior), data)
         actor_post, actor_prior = split(new.actor, state.actor_prior)
@@ -387,16 +362,16 @@ def make_step_fn(cfg: PBOMACConfig, n: int, m: int, max_action: float, learn_pri
     return step_fn
 
 
-def make_train_fn(cfg: PBOMACConfig, n: int, m: int, max_action: float, steps_per_call: int):
+def make_train_fn(td3: TD3BCConfig, cfg: PBOMACConfig, n: int, m: int, max_action: float, steps_per_call: int):
     """``train(state, data) -> (state, metrics)`` running ``steps_per_call`` meta-steps (critic
     steps) in one compiled call; metrics are means over the call."""
-    return td3bc.make_train_fn(make_step_fn(cfg, n, m, max_action, learn_prior=True), cfg, steps_per_call)
+    return td3bc.make_train_fn(make_step_fn(td3, cfg, n, m, max_action, learn_prior=True), td3, steps_per_call)
 
 
-def init_adapt_state(state: AgentState, cfg: PBOMACConfig, n_new: int, key) -> AgentState:
+def init_adapt_state(state: AgentState, td3: TD3BCConfig, n_new: int, key) -> AgentState:
     """Posteriors of ``n_new`` new tasks equal to the prior, fresh optimisers over the posteriors."""
     actor_post, critic_post = stack_tasks(state.actor_prior, n_new), stack_tasks(state.critic_prior, n_new)
-    actor_tx, critic_tx = td3bc.optimizers(cfg)
+    actor_tx, critic_tx = td3bc.optimizers(td3)
     return AgentState(
         state.actor_prior,
         actor_post,
@@ -411,27 +386,28 @@ def init_adapt_state(state: AgentState, cfg: PBOMACConfig, n_new: int, key) -> A
     )
 
 
-def make_adapt_fn(cfg: PBOMACConfig, n_new: int, m_new: int, max_action: float):
+def make_adapt_fn(td3: TD3BCConfig, cfg: PBOMACConfig, n_new: int, m_new: int, max_action: float, steps: int):
     """``adapt(state, data, key) -> adapted`` (Algorithm 2): posteriors for the ``n_new`` tasks of
-    ``data`` start at ``state``'s prior and take ``snap_iter_nums`` critic steps (and the
-    interleaved actor steps) on ``lhat(Q_new) + X*(S) E KL(Q_new||P) / m_new``."""
-    step_fn = make_step_fn(cfg, n_new, m_new, max_action, learn_prior=False)
+    ``data`` start at ``state``'s prior and take ``steps`` critic steps (and the interleaved actor
+    steps) on ``lhat(Q_new) + X*(S) E KL(Q_new||P) / (c m_new)``."""
+    step_fn = make_step_fn(td3, cfg, n_new, m_new, max_action, learn_prior=False)
+    cycles = td3bc.adapt_cycles(steps, td3)
 
     def adapt(state: AgentState, data: TaskArrays, key):
-        return td3bc.run_cycles(step_fn, init_adapt_state(state, cfg, n_new, key), data, td3bc.adapt_cycles(cfg))[0]
+        return td3bc.run_cycles(step_fn, init_adapt_state(state, td3, n_new, key), data, cycles)[0]
 
     return td3bc.compiled(adapt)
 
 
-def make_bound_adapt_fn(cfg: PBOMACConfig, n_new: int, max_action: float, eps: float, units, consts):
+def make_bound_adapt_fn(td3: TD3BCConfig, n_new: int, max_action: float, steps: int, eps: float, units, consts):
     """``adapt(state, data, key) -> adapted`` with ``adapt_objective = "bound"``: each new task's actor
-    posterior starts at the prior and takes ``snap_iter_nums`` Adam steps on its own per-task
+    posterior starts at the prior and takes ``steps`` Adam steps on its own per-task
     certificate ``kl^-1(e_hat(Q_i), (KL(Q_i||P) + consts[i]) / units[i])`` (:func:`certified.bound_objective`,
     ``e_hat`` on a minibatch of ``batch_size`` rows); the critic posteriors stay at the prior."""
     from pbomac.algos import certified
 
     units, consts = jnp.asarray(units, jnp.float32), jnp.asarray(consts, jnp.float32)
-    tx = td3bc.optimizers(cfg)[0]
+    tx = td3bc.optimizers(td3)[0]
 
     def total(post, prior, batch, key):
         values, _, _ = jax.vmap(certified.bound_objective, in_axes=(0, None, 0, 0, 0, 0, 0, None, None))(
@@ -440,29 +416,27 @@ def make_bound_adapt_fn(cfg: PBOMACConfig, n_new: int, max_action: float, eps: f
         return jnp.sum(values)
 
     def adapt(state: AgentState, data: TaskArrays, key):
-        new = init_adapt_state(state, cfg, n_new, key)
+        new = init_adapt_state(state, td3, n_new, key)
 
         def step(carry, k):
             post, opt = carry
             kb, kl = jax.random.split(k)
-            batch = td3bc.sample_batch(data, kb, cfg.batch_size)
+            batch = td3bc.sample_batch(data, kb, td3.batch_size)
             grads = jax.grad(total)(post, state.actor_prior, batch, kl)
             updates, opt = tx.update(grads, opt, post)
             return (optax.apply_updates(post, updates), opt), None
 
-        (post, opt), _ = jax.lax.scan(
-            step, (new.actor_post, tx.init(new.actor_post)), jax.random.split(key, cfg.snap_iter_nums)
-        )
+        (post, opt), _ = jax.lax.scan(step, (new.actor_post, tx.init(new.actor_post)), jax.random.split(key, steps))
         return new._replace(actor_post=post, actor_target=post.mean, actor_opt=opt)
 
     return td3bc.compiled(adapt)
 
 
-def make_surrogate_fn(cfg: PBOMACConfig, max_action: float, mc_samples: int = 4):
+def make_surrogate_fn(td3: TD3BCConfig, max_action: float, loss_bound: float, mc_samples: int = 4):
     """``surrogate(state, data, key) -> (n,)``: per task, the mean over its transitions of the
     bounded surrogate loss ``min((Q1(s,a) - y)^2, b)`` with ``b = loss_bound``, ``Q1 ~ Q_i`` (local
     reparameterisation, ``mc_samples`` draws) and ``y = r + gamma (1 - done) min_j Q_j,targ(s', pi_targ(s'))``."""
-    b = cfg.loss_bound
+    b = loss_bound
 
     @jax.jit
     def surrogate(state: AgentState, data: TaskArrays, key):
@@ -471,7 +445,7 @@ def make_surrogate_fn(cfg: PBOMACConfig, max_action: float, mc_samples: int = 4)
 
         def task(post, a_targ, c_targ, obs, action, reward, next_obs, done, m, k):
             nq = td3bc.twin_q(c_targ, next_obs, td3bc.actor(a_targ, next_obs, max_action))
-            y = td3bc.td_target(reward, done, nq[0], nq[1], cfg.gamma)
+            y = td3bc.td_target(reward, done, nq[0], nq[1], td3.gamma)
             x = jnp.concatenate([obs, action], axis=-1)
             first = jax.tree.map(lambda leaf: leaf[0], post)
 

@@ -1,8 +1,8 @@
 """The algorithms ``pbomac train --algo ID`` trains, and what each comparison isolates.
 
 Every algorithm reads the same offline data through the same pipeline (per-task observation
-normalisation, the same TD3+BC actor-critic and hyperparameters from the ``pbomac`` config
-section) and is meta-tested the same way (adaptation budget ``snap_iter_nums`` on each test
+normalisation, the same TD3+BC actor-critic and hyperparameters from the ``td3bc`` config
+section) and is meta-tested the same way (adaptation budget ``adapt_steps`` on each test
 task's offline data, ``num_evals`` episodes of the resulting deterministic policy), so a
 difference in return comes from the one thing the algorithm changes.
 """
@@ -41,7 +41,7 @@ ALGORITHMS: dict[str, AlgoSpec] = {
             "PBOMAC without the task-complexity term E KL(Q_i||P)/(n m), in training and adaptation",
             "the posterior-to-prior coupling: without it the prior learns nothing from the tasks, so "
             "meta-test adapts an untrained prior (transfer through the learned prior)",
-            {"task_complexity": False},
+            {"task_kl_term": False},
         ),
         AlgoSpec(
             "pbomac-no-meta-kl",
@@ -49,14 +49,14 @@ ALGORITHMS: dict[str, AlgoSpec] = {
             "PBOMAC without the meta-complexity term beta_t (...)(KL(HQ||HP) + ln 2/delta)",
             "the hyper-prior regularisation of the prior (small gradients at kappa_p = 2000; "
             "the bound still reports the term)",
-            {"meta_complexity": False},
+            {"meta_kl_term": False},
         ),
         AlgoSpec(
             "pbomac-no-bound",
             "pbomac",
             "PBOMAC with both complexity terms off: independent Gaussian TD3+BC per task",
             "the whole PAC-Bayes objective (what remains is per-task Bayesian TD3+BC and an untrained prior)",
-            {"task_complexity": False, "meta_complexity": False},
+            {"task_kl_term": False, "meta_kl_term": False},
         ),
         AlgoSpec(
             "mt-td3bc",
@@ -68,7 +68,7 @@ ALGORITHMS: dict[str, AlgoSpec] = {
         AlgoSpec(
             "pretrain-finetune",
             "multitask",
-            "multi-task TD3+BC pre-trained on all tasks, fine-tuned on each test task's data for snap_iter_nums steps",
+            "multi-task TD3+BC pre-trained on all tasks, fine-tuned on each test task's data for adapt_steps steps",
             "the PAC-Bayes prior against plain pre-training as the starting point of the same adaptation budget",
             finetune=True,
         ),

@@ -15,6 +15,7 @@ prior in the actor and critic slots, FOCAL its encoder next to the critic.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from functools import partial
 from typing import TYPE_CHECKING, Any, Callable, NamedTuple
 
@@ -23,11 +24,56 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from pbomac.dgod import WindowMembers, sample_task_indices, window_graph, window_members
+from pbomac.algos.checks import check_int, check_number, check_widths
+from pbomac.dgod import WindowMembers, sample_task_indices
 from pbomac.nets.gaussian import Gaussian, init_gaussian_mlp, mean_forward
 
 if TYPE_CHECKING:
     from pbomac.data.dataset import MultiTaskDataset
+
+
+@dataclass(frozen=True)
+class TD3BCConfig:
+    """TD3+BC (Fujimoto & Gu, 2021), the actor-critic every algorithm trains (docs/theory.md §2).
+
+    For a minibatch of ``batch_size`` transitions ``(s, a, r, s', d)`` per task:
+
+        critic:  sum_j mean((Q_j(s, a) - y)^2),  y = r + gamma (1 - d) min_j Q_j,targ(s', a'),
+                 a' = clip(pi_targ(s') + clip(eps, -c, c), -a_max, a_max),  eps ~ N(0, (sigma a_max)^2),
+                 c = noise_clip a_max,  sigma = policy_noise
+        actor:   -(alpha / mean|Q_1(s, pi(s))|) mean Q_1(s, pi(s)) + mean (pi(s) - a)^2,
+                 once every ``policy_freq`` critic steps, then
+        targets: theta_targ <- (1 - tau) theta_targ + tau theta.
+
+    Adam at ``lr``, times 0.1 every ``decay_step`` meta-steps; ReLU MLPs of widths ``hidden``.
+    Defaults follow the authors' code except where noted."""
+
+    hidden: tuple[int, ...] = (64, 64)  # CPU default; the paper's size is (300, 300, 300) (preset)
+    batch_size: int = 256  # transitions per task per meta-step
+    lr: float = 3e-4  # Adam learning rate (actor and critic)
+    decay_step: int = 20_000  # lr x0.1 every decay_step meta-steps
+    gamma: float = 0.99  # discount
+    tau: float = 0.005  # soft target update rate
+    policy_noise: float = 0.1  # target policy smoothing std, x max_action
+    noise_clip: float = 0.5  # target noise clip, x max_action
+    policy_freq: int = 2  # actor and target updates every policy_freq critic steps
+    alpha: float = 0.1  # TD3+BC alpha (the authors' 0.1; TD3+BC's paper uses 2.5)
+
+    def __post_init__(self):
+        check_widths("hidden", self.hidden)
+        for name, why in (
+            ("batch_size", "transitions per task per meta-step"),
+            ("decay_step", "meta-steps between lr decays"),
+            ("policy_freq", "critic steps per actor step"),
+        ):
+            check_int(name, getattr(self, name), 1, why)
+        check_number("lr", self.lr, 0, why="the Adam step size", low_open=True)
+        check_number("gamma", self.gamma, 0, 1, "the discount; 1 lets the TD target grow without bound", high_open=True)
+        check_number("tau", self.tau, 0, 1, "the soft target update rate; 0 freezes the targets", low_open=True)
+        check_number("policy_noise", self.policy_noise, 0, why="a noise std, a share of max_action")
+        check_number("noise_clip", self.noise_clip, 0, why="a clip on the noise, a share of max_action")
+        check_number("alpha", self.alpha, 0, why="the TD3+BC weight of the Q term")
+
 
 # --------------------------------------------------------------------------------------------
 # data on device
@@ -60,10 +106,10 @@ def obs_stats(dataset: MultiTaskDataset, tasks, eps: float = 1e-3) -> ObsStats:
 
 
 def task_arrays(
-    dataset: MultiTaskDataset, tasks, stats: ObsStats, terminal_at_timeout: bool, dgod_k: int | None | bool = False
+    dataset: MultiTaskDataset, tasks, stats: ObsStats, terminal_at_timeout: bool, dgod: WindowMembers | None = None
 ) -> TaskArrays:
-    """Stack tasks ``tasks`` (normalised by ``stats``) into padded device arrays; with ``dgod_k``
-    (an int, or ``None`` for whole trajectories) also the DGOD sub-datasets for the sampler."""
+    """Stack tasks ``tasks`` (normalised by ``stats``) into padded device arrays, with ``dgod`` (the
+    DGOD sub-datasets of these tasks, :func:`pbomac.dgod.window_members`) for the sampler."""
     sizes = [len(dataset.tasks[k]) for k in tasks]
     M = max(sizes)
 
@@ -79,11 +125,10 @@ def task_arrays(
         fields["action"].append(pad(t.action))
         fields["reward"].append(pad(t.reward))
         fields["done"].append(pad(t.done(terminal_at_timeout).astype(np.float32)))
-    members = None if dgod_k is False else window_members(window_graph(dataset, dgod_k, tasks))
     return TaskArrays(
         **{k: jnp.asarray(np.stack(v), jnp.float32) for k, v in fields.items()},
         size=jnp.asarray(sizes, jnp.int32),
-        dgod=members,
+        dgod=dgod,
     )
 
 
@@ -188,7 +233,9 @@ def actor_loss(pi, action, q_pi, alpha: float):
     return -lam * jnp.mean(q_pi) + jnp.mean(jnp.square(pi - action))
 
 
-def critic_objective(critic: list, actor_target: list, critic_target: list, batch: TaskArrays, key, cfg, max_action):
+def critic_objective(
+    critic: list, actor_target: list, critic_target: list, batch: TaskArrays, key, cfg: TD3BCConfig, max_action
+):
     """Mean over tasks of ``critic_loss`` for one deterministic actor-critic shared by the tasks of
     ``batch`` (leading axes ``(n, B)``), ``a'`` the smoothed target action; aux: ``mean Q1(s, a)``."""
     noise = cfg.policy_noise * max_action * jax.random.normal(key, batch.action.shape)
@@ -201,7 +248,7 @@ def critic_objective(critic: list, actor_target: list, critic_target: list, batc
     return jnp.mean(jax.vmap(critic_loss)(q[0], q[1], y)), jnp.mean(q[0])
 
 
-def actor_objective(actor_params: list, critic: list, batch: TaskArrays, cfg, max_action):
+def actor_objective(actor_params: list, critic: list, batch: TaskArrays, cfg: TD3BCConfig, max_action):
     """Mean over tasks of ``actor_loss`` with ``Q_1(s, pi(s))``; aux: ``mean (pi(s) - a)^2``."""
     pi = actor(actor_params, batch.obs, max_action)
     q = twin_q(critic, batch.obs, pi)[0]
@@ -218,7 +265,7 @@ def adam(lr: float, decay_step: int):
     return optax.adam(optax.exponential_decay(lr, transition_steps=decay_step, decay_rate=0.1, staircase=True))
 
 
-def optimizers(cfg):
+def optimizers(cfg: TD3BCConfig):
     """``(actor_tx, critic_tx)``: the critic's lr decays every ``decay_step`` critic steps; the actor,
     updated once per ``policy_freq`` critic steps, every ``decay_step // policy_freq`` of its own
     updates, so both decay at the same meta-step."""
@@ -254,7 +301,7 @@ class TD3State(NamedTuple):
     key: jax.Array
 
 
-def critic_step(tx, state: TD3State, critic, opt_state, batch: TaskArrays, key, cfg, max_action):
+def critic_step(tx, state: TD3State, critic, opt_state, batch: TaskArrays, key, cfg: TD3BCConfig, max_action):
     """One step of ``tx`` on :func:`critic_objective` against ``state``'s targets."""
     critic, opt_state, (loss, q_mean) = gradient_step(
         tx, critic_objective, critic, opt_state, state.actor_target, state.critic_target, batch, key, cfg, max_action
@@ -262,7 +309,7 @@ def critic_step(tx, state: TD3State, critic, opt_state, batch: TaskArrays, key, 
     return critic, opt_state, {"critic_loss": loss, "q_mean": q_mean}
 
 
-def actor_step(tx, state: TD3State, critic, batch: TaskArrays, cfg, max_action):
+def actor_step(tx, state: TD3State, critic, batch: TaskArrays, cfg: TD3BCConfig, max_action):
     """One step of ``tx`` on :func:`actor_objective` against the (fixed) ``critic``."""
     actor_params, opt_state, (loss, bc) = gradient_step(
         tx, actor_objective, state.actor, state.actor_opt, jax.lax.stop_gradient(critic), batch, cfg, max_action
@@ -273,7 +320,7 @@ def actor_step(tx, state: TD3State, critic, batch: TaskArrays, cfg, max_action):
 def make_cycle(
     critic_update: Callable,
     actor_update: Callable,
-    cfg,
+    cfg: TD3BCConfig,
     tracked: Callable = lambda actor, critic: (actor, critic),
     actor_key: bool = False,
     critic_metrics: Callable = jnp.mean,
@@ -325,12 +372,12 @@ def run_cycles(cycle: Callable, state, data, cycles: int):
     return jax.lax.scan(lambda s, _: cycle(s, data), state, None, length=cycles)
 
 
-def adapt_cycles(cfg) -> int:
-    """``ceil(snap_iter_nums / policy_freq)``: the cycles of a meta-test adaptation (§6)."""
-    return -(-cfg.snap_iter_nums // cfg.policy_freq)
+def adapt_cycles(steps: int, cfg: TD3BCConfig) -> int:
+    """``ceil(steps / policy_freq)``: the cycles of a meta-test adaptation of ``steps`` critic steps (§6)."""
+    return -(-steps // cfg.policy_freq)
 
 
-def make_train_fn(cycle: Callable, cfg, steps_per_call: int):
+def make_train_fn(cycle: Callable, cfg: TD3BCConfig, steps_per_call: int):
     """``train(state, data) -> (state, metrics)``: ``steps_per_call`` critic steps (``steps_per_call /
     policy_freq`` cycles) in one compiled call; metrics are means over its cycles."""
     if steps_per_call % cfg.policy_freq:

@@ -57,9 +57,10 @@ def checked_window_cover(dataset, tasks, k: int | None):
     return graph, cover
 
 
-def sample_x_star(dataset, tasks, k: int | None) -> dict:
-    """``X*(S)`` of the window graph of ``tasks``' transitions, with its checked optimal cover."""
-    graph, cover = checked_window_cover(dataset, tasks, k)
+def sample_x_star(dataset, tasks, k: int | None, graph_cover=None) -> dict:
+    """``X*(S)`` of the window graph of ``tasks``' transitions, with its checked optimal cover
+    (``graph_cover``: that pair, if already built)."""
+    graph, cover = graph_cover or checked_window_cover(dataset, tasks, k)
     return {
         "x_star": cover.x_star,
         "window": graph.k,
@@ -79,10 +80,10 @@ def task_x_star(tasks) -> dict:
 
 def x_stars(setup, window: int | None | bool = False) -> tuple[dict, dict]:
     """Both graphs of ``setup``'s training tasks (``window`` overrides the config's ``dgod_window``)."""
-    cfg = setup.cfg.pbomac
-    k = pb.dgod_window(cfg) if window is False else window
     tasks = setup.train_tasks
-    return sample_x_star(setup.dataset, tasks, k), task_x_star(tasks)
+    if window is False:
+        return setup.sample_x_star, task_x_star(tasks)
+    return sample_x_star(setup.dataset, tasks, window), task_x_star(tasks)
 
 
 def theorem1_section(
@@ -105,7 +106,8 @@ def theorem1_section(
     n, m = len(tasks), setup.m(tasks)
     graph_s, graph_d = x_stars(setup, window)
     xs, xd = graph_s["x_star"], graph_d["x_star"]
-    surrogate = pb.make_surrogate_fn(cfg, setup.max_action)
+    b = setup.cfg.certificate.loss_bound
+    surrogate = pb.make_surrogate_fn(setup.cfg.td3bc, setup.max_action, b)
     k1, k2 = jax.random.split(key)
     empirical = float(jnp.mean(surrogate(state, train_data, k1)))
     held_out = float(jnp.mean(surrogate(adapted_test, test_data, k2)))
@@ -121,7 +123,6 @@ def theorem1_section(
             )
         )
     )
-    b = cfg.loss_bound
     c = cfg.lambda_ratio
     paper = theorem1(empirical, kl_hq, ekl, n, m, delta, b, xs, xd, c)
     value = paper.pop("value")
@@ -226,7 +227,7 @@ def per_task_constants(setup, tasks, window: int | None | bool = False, delta: f
     cfg = setup.cfg.certificate
     split = delta_split(cfg.cert_delta if delta is None else delta, len(tasks))
     _, cost = choices_cost(setup, tasks)
-    k = pb.dgod_window(setup.cfg.pbomac) if window is False else window
+    k = setup.cfg.dataset.window if window is False else window
     adapt = setup.part(tasks, "adapt")
     rows = [cover_units(adapt, t, k) for t in tasks]
     consts = [cost + r["log_xi"] + math.log(1 / split["per_task_sample_level"]) for r in rows]
@@ -327,18 +328,16 @@ def transfer_section(per_task: list[dict], n_tasks: int, delta_task_level: float
 
 def objective_vs_bound(setup, per_task_tasks: list[dict], window: int | None | bool = False) -> dict:
     """Where the run's objectives and the certified expressions differ, exactly."""
-    algo, c = setup.pbomac, setup.cfg.certificate
-    x_cert = sample_x_star(setup.dataset, setup.train_tasks, pb.dgod_window(algo))["x_star"]
+    algo, c, cfg = setup.pbomac, setup.cfg.certificate, setup.cfg
+    x_cert = setup.sample_x_star["x_star"]
     meta = {
         "certified_expression": "Theorem 1 (section paper) at lambda = lambda_ratio n m / X*(S)",
         "objective_x_star_s": algo.x_star_s,
         "certificate_x_star_s": x_cert,
         "objective_lambda_ratio": algo.lambda_ratio,
-        "sampler": algo.sampler,
+        "sampler": cfg.dataset.sampler,
         "meta_schedule": list(algo.meta_schedule),
-        "same": bool(
-            algo.x_star_s == x_cert and not algo.meta_schedule and algo.task_complexity and algo.meta_complexity
-        ),
+        "same": bool(algo.x_star_s == x_cert and not algo.meta_schedule and algo.task_kl_term and algo.meta_kl_term),
         "differences": [],
     }
     if algo.x_star_s != x_cert:
@@ -355,7 +354,7 @@ def objective_vs_bound(setup, per_task_tasks: list[dict], window: int | None | b
     meta["differences"].append(
         "the objective's loss is the unclipped TD3+BC loss; the paper section certifies the clipped TD error"
     )
-    if algo.adapt_objective == "bound":
+    if cfg.meta_test.adapt_objective == "bound":
         units = [r["m_eff"] for r in per_task_tasks]
         adapt = {
             "objective": "bound",
@@ -363,14 +362,14 @@ def objective_vs_bound(setup, per_task_tasks: list[dict], window: int | None | b
             "expression": "kl^-1(e_hat(Q), (KL(Q||P) + const_i) / m_eff_i), the same m_eff_i, const_i "
             "and epsilon as per_task",
             "differences": [
-                f"the objective estimates e_hat on minibatches of {algo.batch_size} rows of the "
+                f"the objective estimates e_hat on minibatches of {cfg.td3bc.batch_size} rows of the "
                 f"adaptation split with one local-reparameterisation draw per row; the certificate "
                 f"uses every row and {c.cert_samples} weight draws, then adds the Monte-Carlo "
                 f"correction (empirical_upper)"
             ],
             "m_eff": units,
         }
-        trained_window = pb.dgod_window(algo)
+        trained_window = cfg.dataset.window
         if window is not False and window != trained_window:
             adapt["same"] = False
             adapt["differences"].append(
@@ -438,5 +437,5 @@ def certify_run(
             "by": "trajectories, fixed before training",
         },
         "objective_vs_bound": objective_vs_bound(setup, per_task, window),
-        "adapt_objective": setup.pbomac.adapt_objective,
+        "adapt_objective": setup.cfg.meta_test.adapt_objective,
     }

@@ -8,6 +8,7 @@ to rebuild the run.
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import inspect
 import json
@@ -16,10 +17,62 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pbomac.algos.focal import FocalConfig
 from pbomac.algos.checks import check_int, check_number
+from pbomac.algos.focal import FocalConfig
 from pbomac.algos.pbomac import PBOMACConfig
+from pbomac.algos.td3bc import TD3BCConfig
 from pbomac.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    """How the offline data is read and sampled (docs/theory.md §3).
+
+    A trajectory's transitions are dependent; under the ``k``-dependence model (``dgod_window``)
+    transitions ``t, t'`` of one trajectory are adjacent when ``|t - t'| <= k``. The ``"dgod"``
+    sampler draws each task's minibatch from one i.i.d. sub-dataset ``S_j`` of an exact fractional
+    cover, with probability ``w_j |S_j| / K``; ``"uniform"`` draws rows uniformly."""
+
+    terminal_at_timeout: bool = True  # authors' loaders mark a trajectory's last row terminal
+    sampler: str = "uniform"  # minibatches: "uniform", or "dgod" (one i.i.d. sub-dataset each)
+    dgod_window: int = -1  # k of the k-dependence window; -1 = whole trajectory (clique)
+
+    def __post_init__(self):
+        if self.sampler not in ("uniform", "dgod"):
+            raise ConfigError(f"sampler must be 'uniform' or 'dgod', got {self.sampler!r}")
+        check_int("dgod_window", self.dgod_window, -1, "the window k; -1 = whole trajectories")
+
+    @property
+    def window(self) -> int | None:
+        """The window ``k`` of the dependency model (``None``: whole trajectories are cliques)."""
+        return None if self.dgod_window < 0 else self.dgod_window
+
+
+@dataclass(frozen=True)
+class MetaTestConfig:
+    """Meta-testing (Algorithm 2, docs/theory.md §6): each test task's posterior starts at the
+    learned prior and takes ``adapt_steps`` steps on its adaptation data (the task's offline data,
+    or ``ceil(online_steps / horizon)`` episodes of the prior's mean policy), minimising
+    ``lhat(Q) + X*(S) E KL(Q||P) / (c m)`` ("td3bc") or its per-task certificate ("bound"); the
+    adapted mean policy is then scored over ``num_evals`` episodes."""
+
+    adapt_data: str = "offline"  # meta-test adaptation data: "offline" (task data) or "online"
+    adapt_steps: int = 20  # meta-test adaptation steps (critic steps; every learner that adapts gets these)
+    adapt_objective: str = "td3bc"  # meta-test adaptation: "td3bc" (Algorithm 2) or "bound" (its certificate)
+    online_steps: int = 600  # environment steps of online adaptation data (adapt_data "online")
+    num_evals: int = 10  # evaluation episodes per task
+    eval_train_tasks: bool = True  # also meta-test the training tasks (meta-overfitting gap)
+    random_episodes: int = 10  # episodes per task of the uniform random baseline
+
+    def __post_init__(self):
+        if self.adapt_data not in ("offline", "online"):
+            raise ConfigError(f"adapt_data must be 'offline' or 'online', got {self.adapt_data!r}")
+        check_int("adapt_steps", self.adapt_steps, 0, "meta-test adaptation steps")
+        if self.adapt_objective not in ("td3bc", "bound"):
+            raise ConfigError(f"adapt_objective must be 'td3bc' or 'bound', got {self.adapt_objective!r}")
+        check_int("online_steps", self.online_steps, 0, "environment steps of online adaptation data")
+        check_int("num_evals", self.num_evals, 1, "evaluation episodes per task")
+        check_int("random_episodes", self.random_episodes, 1, "the random baseline needs an episode per task")
 
 
 @dataclass(frozen=True)
@@ -32,6 +85,7 @@ class CertificateConfig:
     cert_delta: float = 0.05  # total confidence of certificate.json, split over its statements
     cert_epsilon: float = 0.5  # certified deviation: ||pi(s) - a||_inf >= epsilon * max_action counts as an error
     cert_samples: int = 2000  # posterior weight draws of the Gibbs estimate
+    loss_bound: float = 1.0  # b of the bounded surrogate loss min((Q1 - y)^2, b) in [0, b]
     choices: tuple[dict, ...] = ()  # data-dependent choices {name, candidates, chosen_on[, tasks, env]}: ln(K) each
 
     def __post_init__(self):
@@ -46,6 +100,7 @@ class CertificateConfig:
             "cert_epsilon", self.cert_epsilon, 0, 2, "a share of max_action; actions span 2 max_action", low_open=True
         )
         check_int("cert_samples", self.cert_samples, 1, "posterior draws of the Gibbs estimate")
+        check_number("loss_bound", self.loss_bound, 0, why="b of the surrogate loss in [0, b]", low_open=True)
         for choice in self.choices:
             tasks = choice.get("tasks", []) if isinstance(choice, dict) else None
             if (
@@ -69,7 +124,8 @@ class CertificateConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """One meta-training run."""
+    """One meta-training run: what to train on which tasks, for how long; the sections hold the
+    learner (``td3bc``, ``pbomac``, ``focal``), the data, the meta-test and the certificates."""
 
     algo: str = "pbomac"  # algorithm id (``pbomac algos`` lists them)
     env: str = "point-robot-wind"  # benchmark id (``pbomac envs`` lists them)
@@ -79,15 +135,15 @@ class TrainConfig:
     seed: int = 0  # seed of initialisation, minibatches and evaluation
     steps_per_call: int = 250  # meta-steps compiled into one call (the last call runs the remainder)
     eval_every: int = 1000  # meta-steps between evaluations and checkpoints (at the first call boundary after each)
-    adapt: str = "offline"  # meta-test adaptation data: "offline" (task data) or "online"
-    eval_train_tasks: bool = True  # also meta-test the training tasks (meta-overfitting gap)
-    random_episodes: int = 10  # episodes per task of the uniform random baseline
     train_task_limit: int = 0  # meta-train on the first k training tasks only (0: all)
     validation_tasks: int = 0  # hold the last K training tasks out of meta-training, meta-test on them (to choose)
     test_tasks: str = ""  # meta-test tasks "A-B" or "a,b,c" (default: the family's)
     test_data: str = ""  # dataset holding the meta-test tasks, if not --data (pbomac evaluate --test-tasks)
-    pbomac: PBOMACConfig = field(default_factory=PBOMACConfig)  # PBOMAC, and the TD3+BC settings every algorithm shares
+    td3bc: TD3BCConfig = field(default_factory=TD3BCConfig)  # the TD3+BC actor-critic every algorithm trains
+    pbomac: PBOMACConfig = field(default_factory=PBOMACConfig)  # PBOMAC's prior, posteriors and objective
     focal: FocalConfig = field(default_factory=FocalConfig)  # FOCAL's own settings (--algo focal)
+    dataset: DatasetConfig = field(default_factory=DatasetConfig)  # reading and sampling the data
+    meta_test: MetaTestConfig = field(default_factory=MetaTestConfig)  # adaptation and evaluation
     certificate: CertificateConfig = field(default_factory=CertificateConfig)  # data splits and the certificates
 
     def __post_init__(self):
@@ -95,10 +151,9 @@ class TrainConfig:
         check_int("seed", self.seed, 0, "NumPy and environment seeds are non-negative")
         check_int("steps_per_call", self.steps_per_call, 1, "meta-steps per compiled call")
         check_int("eval_every", self.eval_every, 1, "meta-steps between evaluations")
-        check_int("random_episodes", self.random_episodes, 1, "the random baseline needs an episode per task")
         check_int("train_task_limit", self.train_task_limit, 0, "0: all training tasks")
         check_int("validation_tasks", self.validation_tasks, 0, "0: no validation tasks")
-        pf = self.pbomac.policy_freq
+        pf = self.td3bc.policy_freq
         if self.steps_per_call % pf:
             raise ConfigError(
                 f"steps_per_call={self.steps_per_call} must be a multiple of policy_freq={pf} "
@@ -117,14 +172,92 @@ class TrainConfig:
         from pbomac.algos.registry import get_algo
 
         get_algo(self.algo)  # unknown ids raise ConfigError listing the known ones
-        if self.adapt not in ("offline", "online"):
-            raise ConfigError(f"adapt must be 'offline' or 'online', got {self.adapt!r}")
 
 
 def _nearest_multiples(value: int, k: int) -> str:
     """``"a or b"``: the multiples of ``k`` nearest ``value`` (below and above; only positive ones)."""
     below, above = value - value % k, value - value % k + k
     return " or ".join(str(v) for v in (below, above) if v > 0)
+
+
+# Fields of the earlier layout, where one PBOMACConfig held the TD3+BC, data, meta-test and
+# certificate settings and TrainConfig the meta-test's: old dotted path -> new. Old config files,
+# presets and run directories load through :func:`upgrade`.
+MOVED = {
+    **{
+        f"pbomac.{name}": f"td3bc.{name}"
+        for name in (
+            "hidden",
+            "batch_size",
+            "lr",
+            "decay_step",
+            "gamma",
+            "tau",
+            "policy_noise",
+            "noise_clip",
+            "policy_freq",
+            "alpha",
+        )
+    },
+    **{f"pbomac.{name}": f"dataset.{name}" for name in ("terminal_at_timeout", "sampler", "dgod_window")},
+    "pbomac.loss_bound": "certificate.loss_bound",
+    "pbomac.task_complexity": "pbomac.task_kl_term",  # the objective's terms, not Theorem 1's of that name
+    "pbomac.meta_complexity": "pbomac.meta_kl_term",
+    "pbomac.snap_iter_nums": "meta_test.adapt_steps",
+    "pbomac.adapt_objective": "meta_test.adapt_objective",
+    "pbomac.snap_init_steps": "meta_test.online_steps",
+    "pbomac.num_evals": "meta_test.num_evals",
+    "adapt": "meta_test.adapt_data",
+    "eval_train_tasks": "meta_test.eval_train_tasks",
+    "random_episodes": "meta_test.random_episodes",
+}
+_RENAMED = {old.rpartition(".")[2]: new.rpartition(".")[2] for old, new in MOVED.items()}
+
+
+def moved_key(key: str) -> str:
+    """The current dotted path of config field ``key`` (itself unless it moved, see :data:`MOVED`)."""
+    return MOVED.get(key, key)
+
+
+def upgrade(data: dict) -> dict:
+    """A copy of the (possibly partial) TrainConfig dict ``data`` with the fields of the earlier
+    layout moved to their sections (:data:`MOVED`) and the names in ``certificate.choices``
+    renamed; a field given both ways with different values is a :class:`ConfigError` naming both."""
+    out = copy.deepcopy(data)
+    for old, new in MOVED.items():
+        old_section, _, old_name = old.rpartition(".")
+        source = out.get(old_section) if old_section else out
+        if not isinstance(source, dict) or old_name not in source:
+            continue
+        value = source.pop(old_name)
+        new_section, _, new_name = new.rpartition(".")
+        target = out.setdefault(new_section, {})
+        if not isinstance(target, dict):
+            raise ConfigError(f"config field {new_section}: expected an object, got {target!r}")
+        if new_name in target and target[new_name] != value:
+            raise ConfigError(
+                f"config field {old} is now {new}; both are given, with different values "
+                f"({value!r} and {target[new_name]!r}): keep {new}"
+            )
+        target[new_name] = value
+    certificate = out.get("certificate")
+    if isinstance(certificate, dict) and isinstance(certificate.get("choices"), (list, tuple)):
+        certificate["choices"] = [
+            {**c, "name": _RENAMED.get(c["name"], c["name"])} if isinstance(c, dict) and "name" in c else c
+            for c in certificate["choices"]
+        ]
+    return out
+
+
+def flat_fields(d: dict, prefix: str = "") -> dict:
+    """A nested config dict as ``{dotted path: value}``."""
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(flat_fields(v, f"{prefix}{k}."))
+        else:
+            out[prefix + k] = v
+    return out
 
 
 def to_dict(cfg) -> dict:
@@ -202,10 +335,26 @@ def load_config_file(path: str | Path) -> dict:
 # command-line flags generated from the dataclasses
 
 SECTIONS = {
+    "td3bc": TD3BCConfig,
     "pbomac": PBOMACConfig,
     "focal": FocalConfig,
+    "dataset": DatasetConfig,
+    "meta_test": MetaTestConfig,
     "certificate": CertificateConfig,
 }  # nested sections; each field gets a flag
+_TITLES = {
+    "td3bc": "TD3+BC, the actor-critic every algorithm trains",
+    "pbomac": "PBOMAC's prior, posteriors and objective",
+    "focal": "FOCAL hyperparameters (--algo focal)",
+    "dataset": "reading and sampling the data",
+    "meta_test": "meta-test: adaptation and evaluation",
+    "certificate": "data splits and certificates",
+}
+_FLAG_ALIASES = {  # flags of renamed fields that keep working
+    "meta_test.adapt_data": ("--adapt",),
+    "meta_test.adapt_steps": ("--snap-iter-nums",),
+    "meta_test.online_steps": ("--snap-init-steps",),
+}
 _FLAG_FIELDS = {  # TrainConfig fields that get a flag; every section field gets one too
     "algo",
     "env",
@@ -214,9 +363,6 @@ _FLAG_FIELDS = {  # TrainConfig fields that get a flag; every section field gets
     "seed",
     "steps_per_call",
     "eval_every",
-    "adapt",
-    "eval_train_tasks",
-    "random_episodes",
     "train_task_limit",
     "validation_tasks",
     "test_tasks",
@@ -238,28 +384,23 @@ def field_comments(cls) -> dict[str, str]:
 
 def add_config_flags(parser: argparse.ArgumentParser, skip: set[str] = frozenset()) -> None:
     """Add one flag per config field (defaults ``None``: unset flags do not override)."""
-    titles = {
-        "pbomac": "PBOMAC hyperparameters (TD3+BC ones shared by every algorithm)",
-        "focal": "FOCAL hyperparameters (--algo focal)",
-        "certificate": "data splits and certificates",
-    }
     sections = [(TrainConfig, "", _FLAG_FIELDS)] + [(cls, name + ".", None) for name, cls in SECTIONS.items()]
     for cls, prefix, names in sections:
         hints = typing.get_type_hints(cls)
         comments = field_comments(cls)
-        group = parser.add_argument_group(titles[prefix[:-1]] if prefix else "run")
+        group = parser.add_argument_group(_TITLES[prefix[:-1]] if prefix else "run")
         for f in dataclasses.fields(cls):
             if (names is not None and f.name not in names) or f.name in skip:
                 continue
             tp = hints[f.name]
             if typing.get_origin(tp) is tuple and typing.get_args(tp)[0] is dict:
                 continue  # lists of objects live in config files only
-            flag = "--" + f.name.replace("_", "-")
             dest = prefix + f.name
+            flags = ("--" + f.name.replace("_", "-"), *_FLAG_ALIASES.get(dest, ()))
             default = f.default if f.default is not dataclasses.MISSING else None
             if tp is bool:
                 group.add_argument(
-                    flag,
+                    *flags,
                     dest=dest,
                     action=argparse.BooleanOptionalAction,
                     default=None,
@@ -268,7 +409,7 @@ def add_config_flags(parser: argparse.ArgumentParser, skip: set[str] = frozenset
             else:
                 shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
                 group.add_argument(
-                    flag,
+                    *flags,
                     dest=dest,
                     type=_flag_type(tp),
                     default=None,
@@ -282,9 +423,9 @@ def resolve(args: argparse.Namespace, base: dict | None = None) -> TrainConfig:
     :func:`pbomac.presets.config_path`) and the flags set in ``args``."""
     from pbomac.presets import config_path
 
-    data = dict(base or {})
+    data = upgrade(base or {})
     if getattr(args, "config", None):
-        data = merge(data, load_config_file(config_path(args.config)))
+        data = merge(data, upgrade(load_config_file(config_path(args.config))))
     flags: dict = {}
     for dest, value in vars(args).items():
         section, _, name = dest.partition(".")
@@ -299,4 +440,5 @@ def resolve(args: argparse.Namespace, base: dict | None = None) -> TrainConfig:
 
 
 def config_from_json(data: dict) -> TrainConfig:
-    return from_dict(TrainConfig, data)
+    """TrainConfig from a config file's dict, in this layout or the earlier one (:func:`upgrade`)."""
+    return from_dict(TrainConfig, upgrade(data))

@@ -130,17 +130,18 @@ def _train_fields() -> dict[str, typing.Any]:
 def _config_part(value, where: str, spec: dict) -> dict:
     """A config dict, or the JSON preset it names: a packaged preset's name, or a path relative to
     the working directory or else to the spec file's folder."""
-    if isinstance(value, dict):
-        return dict(value)
-    if isinstance(value, str) and value:
-        from pbomac.presets import config_path
-        from pbomac.running.config import load_config_file
+    from pbomac.running.config import load_config_file, upgrade
 
-        folder = Path(spec["_path"]).parent if spec.get("_path") else None
-        try:
-            return load_config_file(config_path(value, folder).resolve())
-        except ConfigError as exc:
-            _fail(where, str(exc))
+    try:
+        if isinstance(value, dict):
+            return upgrade(value)
+        if isinstance(value, str) and value:
+            from pbomac.presets import config_path
+
+            folder = Path(spec["_path"]).parent if spec.get("_path") else None
+            return upgrade(load_config_file(config_path(value, folder).resolve()))
+    except ConfigError as exc:
+        _fail(where, str(exc))
     _fail(where, f"expected a config object, a preset name or a path to a config file, got {value!r}")
 
 
@@ -166,19 +167,24 @@ def _validate_vary(vary, where: str = "vary") -> dict[str, list]:
         return {}
     if not isinstance(vary, dict):
         _fail(where, f"expected an object {{field: [values]}}, got {vary!r}")
-    fields = _train_fields()
-    from pbomac.algos.pbomac import PBOMACConfig
+    from pbomac.running.config import SECTIONS, moved_key
 
-    algo_fields = {f.name for f in dataclasses.fields(PBOMACConfig)}
+    fields = _train_fields()
     out = {}
-    for key, values in vary.items():
-        w = f"{where}.{key}"
+    for given, values in vary.items():
+        w = f"{where}.{given}"
+        key = moved_key(given)  # a field of the earlier layout varies the field it became
         head, _, tail = key.partition(".")
         if head in FIXED_KEYS:
             _fail(w, f"{head!r} cannot be varied (it comes from the spec's algos/seeds/benchmarks)")
-        if head not in fields or (tail and head != "pbomac") or (head == "pbomac" and tail not in algo_fields):
-            allowed = ", ".join(sorted(set(fields) - set(FIXED_KEYS)))
-            _fail(w, f"not a config field; use a TrainConfig field ({allowed}) or pbomac.<field>")
+        section_fields = {f.name for f in dataclasses.fields(SECTIONS[head])} if head in SECTIONS else set()
+        if head not in fields or bool(tail) != (head in SECTIONS) or (tail and tail not in section_fields):
+            allowed = ", ".join(sorted(set(fields) - set(FIXED_KEYS) - set(SECTIONS)))
+            _fail(
+                w,
+                f"not a config field; use a TrainConfig field ({allowed}) or SECTION.FIELD with SECTION "
+                f"one of {', '.join(SECTIONS)}",
+            )
         if not isinstance(values, list) or not values:
             _fail(w, f"expected a non-empty list of values, got {values!r}")
         labels = [_label_value(v) for v in values]
@@ -444,7 +450,9 @@ def _benchmarks(spec: dict, data_fn, check_paths: bool):
     for i, bench in enumerate(spec["benchmarks"]):
         where = f"benchmarks[{i}]"
         bench_cfg = _config_part(bench["config"], f"{where}.config", spec) if "config" in bench else {}
-        common = merge(merge(merge(base, bench_cfg), spec["overrides"]), bench.get("overrides", {}))
+        overrides = [_config_part(spec["overrides"], "overrides", spec)]
+        overrides.append(_config_part(bench.get("overrides", {}), f"{where}.overrides", spec))
+        common = merge(merge(merge(base, bench_cfg), overrides[0]), overrides[1])
         yield bench, common, _resolve_data(bench, common, where, data_fn, check_paths)
 
 
@@ -716,14 +724,15 @@ def _execute(trial_fn: TrialFn, config: dict, out: str) -> dict:
 
 def _finished_conflict(run: Path, config: dict) -> str | None:
     """Why a finished run directory does not hold this trial's config (``None`` if it does)."""
-    from pbomac.running.config import config_from_json, to_dict
+    from pbomac.running.config import config_from_json, flat_fields, to_dict
 
     try:
         previous = to_dict(config_from_json(json.loads((run / CONFIG_FILE).read_text())))
     except (OSError, ValueError, PbomacError):
         return None  # not a config we can compare: trust summary.json
     if previous != config:
-        diff = sorted(k for k in set(previous) | set(config) if previous.get(k) != config.get(k))
+        a, b = flat_fields(previous), flat_fields(config)
+        diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
         return (
             f"{run} is finished with a different config (fields {', '.join(diff)}); remove it "
             f"or choose another experiment name"

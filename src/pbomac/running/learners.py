@@ -7,7 +7,7 @@ then roll out the adapted policy) and, where the algorithm has them, rolls out i
 policies on the training tasks. A :class:`CertifiedLearner` (PBOMAC: ``certified = True``) also
 computes the certificates of an adaptation (per-task, transfer, and Theorem 1 for comparison).
 Every learner meta-tests on the same data (each test task's adaptation split), with the same
-normalisation and adaptation budget (``snap_iter_nums``), so their returns compare.
+normalisation and adaptation budget (``meta_test.adapt_steps``), so their returns compare.
 
 The caller builds a run's learner once, ``learner = make_learner(setup)``; the
 :class:`~pbomac.running.setup.Setup` it reads is a passive record of the run's data.
@@ -139,7 +139,7 @@ class _Learner:
         (environment seed ``seed_from_key(key) + 1``)."""
         tasks = tuple(tasks)
         adaptation = self.adapt(state, tasks, key, adapt)
-        episodes = num_evals or self.setup.cfg.pbomac.num_evals
+        episodes = num_evals or self.setup.cfg.meta_test.num_evals
         policy = self.policy(state, adaptation)
         rollouts = rollout(self.setup.family, tasks, episodes, policy, seed=seed_from_key(key) + 1)
         return MetaTest(rollouts, *adaptation)
@@ -159,15 +159,19 @@ class PBOMACLearner(_Learner):
 
     def init_state(self, key) -> pb.AgentState:
         s = self.setup
-        return pb.init_state(key, s.cfg.pbomac, len(s.train_tasks), s.obs_dim, s.act_dim)
+        return pb.init_state(key, s.cfg.td3bc, s.cfg.pbomac, len(s.train_tasks), s.obs_dim, s.act_dim)
 
     def make_train_fn(self, steps_per_call: int):
         s = self.setup
-        return pb.make_train_fn(s.pbomac, len(s.train_tasks), s.m(s.train_tasks), s.max_action, steps_per_call)
+        m = s.m(s.train_tasks)
+        return pb.make_train_fn(s.cfg.td3bc, s.pbomac, len(s.train_tasks), m, s.max_action, steps_per_call)
 
     def _adapt_fn(self, n_new: int, m_new: int):
         if (n_new, m_new) not in self._adapt_cache:
-            self._adapt_cache[(n_new, m_new)] = pb.make_adapt_fn(self.setup.pbomac, n_new, m_new, self.setup.max_action)
+            s = self.setup
+            self._adapt_cache[(n_new, m_new)] = pb.make_adapt_fn(
+                s.cfg.td3bc, s.pbomac, n_new, m_new, s.max_action, s.cfg.meta_test.adapt_steps
+            )
         return self._adapt_cache[(n_new, m_new)]
 
     def _bound_adapt_fn(self, tasks):
@@ -178,16 +182,22 @@ class PBOMACLearner(_Learner):
             s = self.setup
             units, consts, _ = per_task_constants(s, tasks)
             self._adapt_cache[("bound", tasks)] = pb.make_bound_adapt_fn(
-                s.pbomac, len(tasks), s.max_action, s.cfg.certificate.cert_epsilon, [u["units"] for u in units], consts
+                s.cfg.td3bc,
+                len(tasks),
+                s.max_action,
+                s.cfg.meta_test.adapt_steps,
+                s.cfg.certificate.cert_epsilon,
+                [u["units"] for u in units],
+                consts,
             )
         return self._adapt_cache[("bound", tasks)]
 
     def adapt(self, state: pb.AgentState, tasks, key, adapt: str | None = None) -> Adaptation:
         """Algorithm 2 on ``tasks``: posteriors start at the prior and adapt on the task's offline
-        data (or on ``snap_init_steps`` online steps of the prior's mean policy, environment seed
+        data (or on ``online_steps`` online steps of the prior's mean policy, environment seed
         ``seed_from_key(key)``)."""
         setup = self.setup
-        adapt = adapt or setup.cfg.adapt
+        adapt = adapt or setup.cfg.meta_test.adapt_data
         tasks = tuple(tasks)
         if adapt == "online":
             prior = setup.prior_stats
@@ -195,13 +205,13 @@ class PBOMACLearner(_Learner):
             prior_policy = td3bc.make_policy(
                 td3bc.stack_tasks(state.actor_prior.mean, len(tasks)), stats, setup.max_action
             )
-            episodes = max(1, math.ceil(setup.cfg.pbomac.snap_init_steps / setup.family.horizon))
+            episodes = max(1, math.ceil(setup.cfg.meta_test.online_steps / setup.family.horizon))
             online = rollout(setup.family, tasks, episodes, prior_policy, seed=seed_from_key(key), record=True).data
             data = setup.arrays(tasks, stats, MultiTaskDataset(setup.family.id, dict(zip(tasks, online))))
             m = min(len(t) for t in online)
         else:
             stats, data, m = offline_adaptation_data(setup, tasks)
-        if adapt == "offline" and setup.pbomac.adapt_objective == "bound":
+        if adapt == "offline" and setup.cfg.meta_test.adapt_objective == "bound":
             adapted = self._bound_adapt_fn(tasks)(state, data, key)
         else:
             adapted = self._adapt_fn(len(tasks), m)(state, data, key)
@@ -233,11 +243,11 @@ class FocalLearner(_Learner):
 
     def init_state(self, key) -> focal.FocalState:
         s = self.setup
-        return focal.init_state(key, s.cfg.focal, s.pbomac, s.obs_dim, s.act_dim)
+        return focal.init_state(key, s.cfg.focal, s.cfg.td3bc, s.obs_dim, s.act_dim)
 
     def make_train_fn(self, steps_per_call: int):
         s = self.setup
-        return focal.make_train_fn(s.cfg.focal, s.pbomac, len(s.train_tasks), s.max_action, steps_per_call)
+        return focal.make_train_fn(s.cfg.focal, s.cfg.td3bc, len(s.train_tasks), s.max_action, steps_per_call)
 
     def adapt(self, state: focal.FocalState, tasks, key, adapt: str | None = None) -> Adaptation:
         """Each task's latent ``z`` inferred from its offline adaptation split."""
@@ -254,14 +264,15 @@ class MultitaskLearner(_Learner):
     def __init__(self, setup: Setup, finetune: bool):
         super().__init__(setup)
         self.finetune = finetune
-        self._finetune = multitask.make_finetune_fn(setup.pbomac, setup.max_action) if finetune else None
+        steps = setup.cfg.meta_test.adapt_steps
+        self._finetune = multitask.make_finetune_fn(setup.cfg.td3bc, setup.max_action, steps) if finetune else None
 
     def init_state(self, key) -> multitask.MultitaskState:
         s = self.setup
-        return multitask.init_state(key, s.pbomac, s.obs_dim, s.act_dim)
+        return multitask.init_state(key, s.cfg.td3bc, s.obs_dim, s.act_dim)
 
     def make_train_fn(self, steps_per_call: int):
-        return multitask.make_train_fn(self.setup.pbomac, self.setup.max_action, steps_per_call)
+        return multitask.make_train_fn(self.setup.cfg.td3bc, self.setup.max_action, steps_per_call)
 
     def adapt(self, state: multitask.MultitaskState, tasks, key, adapt: str | None = None) -> Adaptation:
         """Per-task copies fine-tuned on each task's offline adaptation split (``pretrain-finetune``),
@@ -280,8 +291,10 @@ def make_learner(setup: Setup) -> Learner:
     spec = get_algo(setup.cfg.algo)
     if spec.learner == "pbomac":
         return PBOMACLearner(setup)
-    if setup.cfg.adapt != "offline":
-        raise ConfigError(f"--adapt {setup.cfg.adapt}: only PBOMAC adapts online; {spec.id} adapts offline")
+    if setup.cfg.meta_test.adapt_data != "offline":
+        raise ConfigError(
+            f"--adapt-data {setup.cfg.meta_test.adapt_data}: only PBOMAC adapts online; {spec.id} adapts offline"
+        )
     if spec.learner == "focal":
         return FocalLearner(setup)
     return MultitaskLearner(setup, finetune=spec.finetune)

@@ -21,7 +21,8 @@ from pbomac.data.splits import TaskSplit, split_task
 from pbomac.envs import get_family
 from pbomac.envs.family import TaskFamily
 from pbomac.errors import ConfigError, DatasetError
-from pbomac.running.certificate import sample_x_star
+from pbomac.dgod import WindowCover, WindowGraph, window_graph, window_members
+from pbomac.running.certificate import checked_window_cover, sample_x_star
 from pbomac.running.config import TrainConfig
 
 
@@ -80,20 +81,39 @@ class Setup:
 
     def arrays(self, tasks, stats: td3bc.ObsStats, dataset: MultiTaskDataset | None = None) -> td3bc.TaskArrays:
         """Device arrays of ``tasks`` (of ``dataset``, default the setup's), with the DGOD
-        sub-datasets when the sampler is ``"dgod"``."""
-        cfg = self.cfg.pbomac
-        dgod_k = pb.dgod_window(cfg) if cfg.sampler == "dgod" else False
-        return td3bc.task_arrays(dataset or self.dataset, tasks, stats, cfg.terminal_at_timeout, dgod_k)
+        sub-datasets when the sampler is ``"dgod"`` (of the training tasks: from :attr:`sample_cover`)."""
+        d, dataset = self.cfg.dataset, dataset or self.dataset
+        members = None
+        if d.sampler == "dgod":
+            training = dataset is self.dataset and tuple(tasks) == tuple(self.train_tasks)
+            members = (
+                window_members(*self.sample_cover)
+                if training
+                else window_members(window_graph(dataset, d.window, tasks))
+            )
+        return td3bc.task_arrays(dataset, tasks, stats, d.terminal_at_timeout, members)
+
+    @cached_property
+    def sample_cover(self) -> tuple[WindowGraph, WindowCover]:
+        """The training tasks' dependency graph under ``dataset.dgod_window`` and its checked optimal
+        fractional cover, built once per run: the DGOD sampler's sub-datasets, the objective's
+        ``X*(S)`` and the certificate's read it."""
+        return checked_window_cover(self.dataset, self.train_tasks, self.cfg.dataset.window)
+
+    @cached_property
+    def sample_x_star(self) -> dict:
+        """``X*(S)`` of :attr:`sample_cover`, with the graph's size (certificate.json's ``graphs``)."""
+        return sample_x_star(self.dataset, self.train_tasks, self.cfg.dataset.window, self.sample_cover)
 
     @cached_property
     def pbomac(self) -> pb.PBOMACConfig:
         """``cfg.pbomac`` as trained: the algorithm's switches (``--algo``) applied, and with the
         DGOD sampler ``X*(S)`` of the objective set to the training data's fractional chromatic
-        number under the window model. Every learner reads its TD3+BC settings from it."""
+        number under the window model."""
         cfg = replace(self.cfg.pbomac, **get_algo(self.cfg.algo).pbomac_overrides)
-        if cfg.sampler != "dgod":
+        if self.cfg.dataset.sampler != "dgod":
             return cfg
-        x_star = sample_x_star(self.dataset, self.train_tasks, pb.dgod_window(cfg))["x_star"]
+        x_star = self.sample_x_star["x_star"]
         return replace(cfg, x_star_s=x_star)
 
     def split(self, task: int) -> TaskSplit:

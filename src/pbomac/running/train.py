@@ -33,7 +33,7 @@ from tqdm.auto import tqdm
 from pbomac.checkpoint import load_checkpoint, read_checkpoint_metadata, save_checkpoint
 from pbomac.errors import PbomacError, RunDirError
 from pbomac.io import write_json, write_text
-from pbomac.running.config import TrainConfig, config_from_json, to_dict
+from pbomac.running.config import TrainConfig, config_from_json, flat_fields, to_dict
 from pbomac.running.learners import Learner, is_certified, make_learner, seed_from_key
 from pbomac.running.rollout import random_policy, rollout
 from pbomac.running.setup import Setup
@@ -61,12 +61,12 @@ def evaluate_state(
     line before each part."""
     note = (lambda message: say(log, message)) if log else (lambda message: None)  # noqa: E731
     setup = learner.setup
-    episodes = num_evals or setup.cfg.pbomac.num_evals
-    how = f"adapting ({adapt or setup.cfg.adapt} data), then {episodes} episodes per task"
+    episodes = num_evals or setup.cfg.meta_test.num_evals
+    how = f"adapting ({adapt or setup.cfg.meta_test.adapt_data} data), then {episodes} episodes per task"
     k_test, k_train, k_post = jax.random.split(key, 3)
     note(f"  meta-testing the {len(setup.test_tasks)} test tasks: {how}")
     out = {"meta_test": learner.meta_test(state, setup.test_tasks, k_test, adapt, num_evals)}
-    if setup.cfg.eval_train_tasks:
+    if setup.cfg.meta_test.eval_train_tasks:
         note(f"  meta-testing the {len(setup.train_tasks)} training tasks: {how}")
         out["meta_train"] = learner.meta_test(state, setup.train_tasks, k_train, adapt, num_evals).rollouts
         trained = learner.train_task_rollouts(state, episodes, seed_from_key(k_post))
@@ -127,19 +127,9 @@ def _resolved(cfg: TrainConfig) -> dict:
     return d
 
 
-def _flatten(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flatten(v, f"{prefix}{k}."))
-        else:
-            out[prefix + k] = v
-    return out
-
-
 def config_differences(old: dict, new: dict) -> list[str]:
     """``"field: old -> new"`` for every (dotted) field but ``steps`` that differs."""
-    a, b = _flatten(old), _flatten(new)
+    a, b = flat_fields(old), flat_fields(new)
     missing = object()
     shown = lambda v: "(missing)" if v is missing else json.dumps(v)  # noqa: E731
     return [
@@ -151,7 +141,11 @@ def config_differences(old: dict, new: dict) -> list[str]:
 
 def _check_resumable(out: Path, meta: dict, resolved: dict) -> int:
     """The checkpoint's step, if ``resolved`` may resume the run of checkpoint metadata ``meta``."""
-    diffs = config_differences(meta["config"], resolved)
+    try:
+        previous = to_dict(config_from_json(meta["config"]))  # a run of the earlier layout compares field by field
+    except PbomacError:
+        previous = meta["config"]
+    diffs = config_differences(previous, resolved)
     if diffs:
         listed = "; ".join(diffs[:6]) + (f"; and {len(diffs) - 6} more" if len(diffs) > 6 else "")
         raise RunDirError(f"{out}: holds a run with a different config ({listed}); choose another --out or remove it")
@@ -452,11 +446,12 @@ def summarize(
         ev = evaluation
     test = ev["meta_test"]
     fam = setup.family
-    say(log, f"  random policy: {cfg.random_episodes} episodes on each of the {len(setup.test_tasks)} test tasks")
+    episodes = cfg.meta_test.random_episodes
+    say(log, f"  random policy: {episodes} episodes on each of the {len(setup.test_tasks)} test tasks")
     rand = rollout(
         fam,
         setup.test_tasks,
-        cfg.random_episodes,
+        episodes,
         random_policy(setup.act_dim, cfg.seed, -setup.max_action, setup.max_action),
         seed=stream_seed(cfg.seed, "random_policy"),
     )
@@ -470,8 +465,8 @@ def summarize(
         "protocol": protocol(setup),
         "meta_test": {
             **_block(test.rollouts, setup.test_tasks),
-            "adapt": adapt or cfg.adapt,
-            "adapt_steps": cfg.pbomac.snap_iter_nums,
+            "adapt": adapt or cfg.meta_test.adapt_data,
+            "adapt_steps": cfg.meta_test.adapt_steps,
             "role": "validation" if cfg.validation_tasks else "test",
         },
     }
@@ -498,14 +493,14 @@ def summarize(
         )
         summary["bound"] = learner.certificate(state, test.adaptation, k_bound)
         trained = setup.pbomac
-        summary["objective"] = {  # as trained: X*, lambda, and switches (task_/meta_complexity: the term on or off)
-            "sampler": trained.sampler,
+        summary["objective"] = {  # as trained: X*, lambda, and switches (task_/meta_kl_term: J's term on or off)
+            "sampler": cfg.dataset.sampler,
             "x_star_s": trained.x_star_s,
             "x_star_d": trained.x_star_d,
             "lambda_ratio": trained.lambda_ratio,
-            "task_complexity": trained.task_complexity,
-            "meta_complexity": trained.meta_complexity,
-            "adapt_objective": trained.adapt_objective,
+            "task_kl_term": trained.task_kl_term,
+            "meta_kl_term": trained.meta_kl_term,
+            "adapt_objective": cfg.meta_test.adapt_objective,
             "vs_bound": summary["bound"]["objective_vs_bound"],
         }
     summary["throughput"] = throughput
@@ -565,9 +560,9 @@ def load_run(
     elif data:
         cfg = replace(cfg, data=data)
     if adapt_steps is not None:
-        cfg = replace(cfg, pbomac=replace(cfg.pbomac, snap_iter_nums=adapt_steps))
+        cfg = replace(cfg, meta_test=replace(cfg.meta_test, adapt_steps=adapt_steps))
     if adapt_objective is not None:
-        cfg = replace(cfg, pbomac=replace(cfg.pbomac, adapt_objective=adapt_objective))
+        cfg = replace(cfg, meta_test=replace(cfg.meta_test, adapt_objective=adapt_objective))
     if certificate:  # post-hoc certificate settings: epsilon, posterior draws, choices added after training
         extra = tuple(certificate.get("choices", ()))
         rest = {k: v for k, v in certificate.items() if k != "choices" and v is not None}
@@ -598,7 +593,7 @@ def evaluate_run(
     setup = learner.setup
     trained = config_from_json(read_checkpoint_metadata(run / CHECKPOINT_FILE)["config"])
     other = [f"test-{test_tasks.replace(',', '_')}"] if test_tasks else []
-    if adapt_objective and adapt_objective != trained.pbomac.adapt_objective:
+    if adapt_objective and adapt_objective != trained.meta_test.adapt_objective:
         other.append(f"adapt-{adapt_objective}")
     epsilon = (certificate or {}).get("cert_epsilon")
     if epsilon is not None and epsilon != trained.certificate.cert_epsilon:
