@@ -367,7 +367,21 @@ def test_certify_adapts_without_rollouts(tiny_run, monkeypatch):
     assert {k: cert[k] for k in expected} == json.loads(json.dumps(expected))
 
 
-def test_dgod_sampler_trains_with_graph_x_star(tmp_path, scripted_data_path):
+def test_dgod_sampler_trains_with_graph_x_star(tmp_path, scripted_data_path, monkeypatch):
+    """The DGOD sampler's sub-datasets, the objective's X*(S) and the certificate's come from one
+    dependency graph of the training data, built once per run."""
+    from pbomac.running import certificate as certificate_mod
+    from pbomac.running import setup as setup_mod
+
+    built = []
+    real = certificate_mod.checked_window_cover
+
+    def counted(dataset, tasks, k):
+        built.append(tuple(tasks))
+        return real(dataset, tasks, k)
+
+    monkeypatch.setattr(setup_mod, "checked_window_cover", counted)
+    monkeypatch.setattr(certificate_mod, "checked_window_cover", counted)
     cfg = tiny_config(
         scripted_data_path,
         steps=50,
@@ -386,4 +400,7 @@ def test_dgod_sampler_trains_with_graph_x_star(tmp_path, scripted_data_path):
         "meta_kl_term": True,
         "adapt_objective": "td3bc",
     }
+    train_tasks = tuple(get_family("point-robot-wind").train_tasks)
+    assert built.count(train_tasks) == 1, built  # the per-task certificates' graphs are one test task each
+    assert s["bound"]["paper"]["x_star_s"] == 4.0  # the certificate reads the same graph
     assert np.isfinite(s["meta_test"]["return_mean"])
