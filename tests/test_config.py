@@ -149,7 +149,7 @@ def test_mujoco_paper_presets_have_the_authors_hyperparameters(env, decay, sched
 
 @pytest.mark.parametrize("task", ["reach", "door-close", "drawer-open"])
 def test_metaworld_presets_load(task):
-    """The paper's size (appendix C.4 gives no other values: the authors' defaults, THEORY.md) and a
+    """The paper's size (appendix C.4 gives no other values: the authors' defaults, docs/theory.md) and a
     CPU preset for each MetaWorld benchmark; both meta-test with several episodes."""
     folder = Path(CONFIGS[0]).parent
     paper = config_from_json(load_config_file(folder / f"metaworld-{task}-paper.json"))

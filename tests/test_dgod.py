@@ -1,5 +1,5 @@
 """DGOD: dependency graphs, exact proper fractional covers, X*, decomposition and samplers
-(THEORY.md section 3), checked against the known values and the definitions."""
+(docs/theory.md §3), checked against the known values and the definitions."""
 
 from __future__ import annotations
 

@@ -11,6 +11,9 @@
 - :mod:`~pbomac.algos.certified`: the actor's certified loss and the per-task bound objective;
 - :mod:`~pbomac.algos.checks`: the validators of the algorithms' configs;
 - :mod:`~pbomac.algos.registry`: the algorithm ids ``pbomac train --algo`` accepts;
-- (the SAC experts that collect behaviour data are :mod:`pbomac.data.sac`, beside the collection)
-  (:mod:`pbomac.data.collect`).
+
+Each algorithm takes only its config sections: :class:`~pbomac.algos.td3bc.TD3BCConfig` (the core),
+:class:`~pbomac.algos.pbomac.PBOMACConfig` (the PAC-Bayes objective) and
+:class:`~pbomac.algos.focal.FocalConfig`; meta-test adaptation takes its step budget as an argument.
+The SAC experts that collect behaviour data live beside the collection, in :mod:`pbomac.data.sac`.
 """
