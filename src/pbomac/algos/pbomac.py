@@ -27,6 +27,7 @@ and multiplies the sample level's constant ``(b-a)^2/8`` by ``c`` in the certifi
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -432,6 +433,7 @@ def make_bound_adapt_fn(td3: TD3BCConfig, n_new: int, max_action: float, steps: 
     return td3bc.compiled(adapt)
 
 
+@functools.lru_cache(maxsize=8)
 def make_surrogate_fn(td3: TD3BCConfig, max_action: float, loss_bound: float, mc_samples: int = 4):
     """``surrogate(state, data, key) -> (n,)``: per task, the mean over its transitions of the
     bounded surrogate loss ``min((Q1(s,a) - y)^2, b)`` with ``b = loss_bound``, ``Q1 ~ Q_i`` (local

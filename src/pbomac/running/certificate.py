@@ -111,18 +111,7 @@ def theorem1_section(
     k1, k2 = jax.random.split(key)
     empirical = float(jnp.mean(surrogate(state, train_data, k1)))
     held_out = float(jnp.mean(surrogate(adapted_test, test_data, k2)))
-    kl_hq = float(kl_hyper(state.critic_prior.mean, state.critic_prior.log_var, cfg.kappa_prior, cfg.kappa_post))
-    ekl = float(
-        jnp.sum(
-            jax.vmap(expected_kl_posterior_prior, in_axes=(0, 0, None, None, None))(
-                state.critic_post.mean,
-                state.critic_post.log_var,
-                state.critic_prior.mean,
-                state.critic_prior.log_var,
-                cfg.kappa_post,
-            )
-        )
-    )
+    kl_hq, ekl = (float(x) for x in _critic_kls(state.critic_post, state.critic_prior, cfg.kappa_prior, cfg.kappa_post))
     c = cfg.lambda_ratio
     paper = theorem1(empirical, kl_hq, ekl, n, m, delta, b, xs, xd, c)
     value = paper.pop("value")
@@ -234,17 +223,30 @@ def per_task_constants(setup, tasks, window: int | None | bool = False, delta: f
     return rows, consts, split
 
 
-def _task_slice(tree, i: int):
-    return jax.tree.map(lambda x: x[i], tree)
+@functools.partial(jax.jit, static_argnums=(2, 3))
+def _critic_kls(post, prior, kappa_prior, kappa_post):
+    """``(KL(HQ||HP), sum_i E_{P~HQ} KL(Q_i||P))`` of the critics (Theorem 1's inputs), compiled once."""
+    kl_hq = kl_hyper(prior.mean, prior.log_var, kappa_prior, kappa_post)
+    ekl = jax.vmap(expected_kl_posterior_prior, in_axes=(0, 0, None, None, None))(
+        post.mean, post.log_var, prior.mean, prior.log_var, kappa_post
+    )
+    return kl_hq, jnp.sum(ekl)
+
+
+_task_kls = jax.jit(jax.vmap(certified.kl_gaussian, in_axes=(0, None)))  # KL(Q_i||P) of every task at once
 
 
 @functools.lru_cache(maxsize=16)
 def _gibbs_fn(samples: int, max_action: float, eps: float):
-    return jax.jit(
-        lambda post, obs, action, mask, key: certified.gibbs_losses(
-            post, obs, action, mask, key, samples, max_action, eps
-        )
-    )
+    """``gibbs(posts, data, i, key)``: the Gibbs losses of task ``i``'s posterior on its real rows of
+    ``data`` (one program for every task of a shape: the task is an argument)."""
+
+    def gibbs(posts, data: td3bc.TaskArrays, i, key):
+        mask = (jnp.arange(data.obs.shape[1]) < data.size[i]).astype(jnp.float32)
+        post = jax.tree.map(lambda x: x[i], posts)
+        return jnp.mean(certified.gibbs_losses(post, data.obs[i], data.action[i], mask, key, samples, max_action, eps))
+
+    return jax.jit(gibbs)
 
 
 def per_task_section(
@@ -262,13 +264,13 @@ def per_task_section(
     heldout = setup.arrays(tasks, stats, setup.part(tasks, "heldout")) if cfg.heldout_fraction > 0 else None
     gibbs = _gibbs_fn(cfg.cert_samples, setup.max_action, cfg.cert_epsilon)
     seen = set(setup.train_tasks)
+    kls = np.asarray(_task_kls(adapted.actor_post, state.actor_prior), np.float64)
+    data, heldout = data._replace(dgod=None), heldout._replace(dgod=None) if heldout is not None else None
     rows = []
     for i, (task, u, const) in enumerate(zip(tasks, units, consts)):
-        post = _task_slice(adapted.actor_post, i)
-        kl = float(certified.kl_gaussian(post, state.actor_prior))
+        kl = float(kls[i])
         k_adapt, k_held = jax.random.split(jax.random.fold_in(key, task))
-        mask = (jnp.arange(data.obs.shape[1]) < data.size[i]).astype(jnp.float32)
-        estimate = float(jnp.mean(gibbs(post, data.obs[i], data.action[i], mask, k_adapt)))
+        estimate = float(gibbs(adapted.actor_post, data, i, k_adapt))
         upper = monte_carlo_upper(estimate, cfg.cert_samples, split["per_task_monte_carlo"])
         at_estimate = kl_inverse(estimate, (kl + const) / u["units"])
         value = kl_inverse(upper, (kl + const) / u["units"])
@@ -288,8 +290,7 @@ def per_task_section(
             "valid": task not in seen and setup.split(task).norm is not None,
         }
         if heldout is not None:
-            hmask = (jnp.arange(heldout.obs.shape[1]) < heldout.size[i]).astype(jnp.float32)
-            row["heldout"] = float(jnp.mean(gibbs(post, heldout.obs[i], heldout.action[i], hmask, k_held)))
+            row["heldout"] = float(gibbs(adapted.actor_post, heldout, i, k_held))
             row["heldout_rows"] = int(heldout.size[i])
         if task in seen:
             row["why_not_valid"] = "the prior was meta-trained on this task's data"

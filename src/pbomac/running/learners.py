@@ -148,6 +148,13 @@ class _Learner:
         return None
 
 
+def _jit_init(init_fn, key, *static):
+    """``init_fn(key, *static)`` as one compiled program (``static``: configs and sizes), rather than
+    one small XLA program per eager op of the initialisation (dozens, about 3 s before the first
+    step); the persistent compilation cache keeps it across runs."""
+    return jax.jit(init_fn, static_argnums=tuple(range(1, 1 + len(static))))(key, *static)
+
+
 class PBOMACLearner(_Learner):
     """PBOMAC and its ablations (docs/theory.md §5, §6)."""
 
@@ -159,7 +166,7 @@ class PBOMACLearner(_Learner):
 
     def init_state(self, key) -> pb.AgentState:
         s = self.setup
-        return pb.init_state(key, s.cfg.td3bc, s.cfg.pbomac, len(s.train_tasks), s.obs_dim, s.act_dim)
+        return _jit_init(pb.init_state, key, s.cfg.td3bc, s.cfg.pbomac, len(s.train_tasks), s.obs_dim, s.act_dim)
 
     def make_train_fn(self, steps_per_call: int):
         s = self.setup
@@ -243,7 +250,7 @@ class FocalLearner(_Learner):
 
     def init_state(self, key) -> focal.FocalState:
         s = self.setup
-        return focal.init_state(key, s.cfg.focal, s.cfg.td3bc, s.obs_dim, s.act_dim)
+        return _jit_init(focal.init_state, key, s.cfg.focal, s.cfg.td3bc, s.obs_dim, s.act_dim)
 
     def make_train_fn(self, steps_per_call: int):
         s = self.setup
@@ -269,7 +276,7 @@ class MultitaskLearner(_Learner):
 
     def init_state(self, key) -> multitask.MultitaskState:
         s = self.setup
-        return multitask.init_state(key, s.cfg.td3bc, s.obs_dim, s.act_dim)
+        return _jit_init(multitask.init_state, key, s.cfg.td3bc, s.obs_dim, s.act_dim)
 
     def make_train_fn(self, steps_per_call: int):
         return multitask.make_train_fn(self.setup.cfg.td3bc, self.setup.max_action, steps_per_call)

@@ -301,7 +301,7 @@ def compile_ahead(fn, *args):
 
 
 def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, learner: Learner | None, log) -> dict:
-    started = time.perf_counter()
+    started, started_at = time.perf_counter(), time.time()
     resolved = _resolved(cfg)
     ckpt_path = out / CHECKPOINT_FILE
     start = _check_resumable(out, read_checkpoint_metadata(ckpt_path), resolved) if ckpt_path.exists() else 0
@@ -385,9 +385,10 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, lea
         "timed_steps": timed_steps,
         "compile_s": compile_seconds,
         "first_step_s": first_step_s,
+        "started_at_unix": started_at,
         "device": jax.devices()[0].device_kind,
         "note": "meta-steps per second of every training call (each call length compiled ahead of time, "
-        "compile_s); first_step_s: from the start of train() to the first training call",
+        "compile_s); first_step_s: from the start of train() (at started_at_unix) to the first training call",
     }
     final = last_eval[1] if last_eval and last_eval[0] == step else None
     summary = summarize(learner, state, throughput, log=log, evaluation=final)
