@@ -57,10 +57,13 @@ def checked_window_cover(dataset, tasks, k: int | None):
     return graph, cover
 
 
-def sample_x_star(dataset, tasks, k: int | None, graph_cover=None) -> dict:
-    """``X*(S)`` of the window graph of ``tasks``' transitions, with its checked optimal cover
-    (``graph_cover``: that pair, if already built)."""
-    graph, cover = graph_cover or checked_window_cover(dataset, tasks, k)
+def sample_x_star(dataset, tasks, k: int | None) -> dict:
+    """``X*(S)`` of the window graph of ``tasks``' transitions, with its checked optimal cover."""
+    return x_star_record(*checked_window_cover(dataset, tasks, k))
+
+
+def x_star_record(graph, cover) -> dict:
+    """``X*(S)`` of a window graph and its checked cover, with the graph's size and model."""
     return {
         "x_star": cover.x_star,
         "window": graph.k,

@@ -447,12 +447,12 @@ def _benchmarks(spec: dict, data_fn, check_paths: bool):
     from pbomac.running.config import merge
 
     base = _config_part(spec["base"], "base", spec) if spec["base"] else {}
+    overrides = _config_part(spec["overrides"], "overrides", spec)
     for i, bench in enumerate(spec["benchmarks"]):
         where = f"benchmarks[{i}]"
         bench_cfg = _config_part(bench["config"], f"{where}.config", spec) if "config" in bench else {}
-        overrides = [_config_part(spec["overrides"], "overrides", spec)]
-        overrides.append(_config_part(bench.get("overrides", {}), f"{where}.overrides", spec))
-        common = merge(merge(merge(base, bench_cfg), overrides[0]), overrides[1])
+        bench_overrides = _config_part(bench.get("overrides", {}), f"{where}.overrides", spec)
+        common = merge(merge(merge(base, bench_cfg), overrides), bench_overrides)
         yield bench, common, _resolve_data(bench, common, where, data_fn, check_paths)
 
 

@@ -22,7 +22,7 @@ from pbomac.envs import get_family
 from pbomac.envs.family import TaskFamily
 from pbomac.errors import ConfigError, DatasetError
 from pbomac.dgod import WindowCover, WindowGraph, window_graph, window_members
-from pbomac.running.certificate import checked_window_cover, sample_x_star
+from pbomac.running.certificate import checked_window_cover, x_star_record
 from pbomac.running.config import TrainConfig
 
 
@@ -79,18 +79,17 @@ class Setup:
     def stats(self, tasks) -> td3bc.ObsStats:
         return td3bc.obs_stats(self.dataset, tasks)
 
-    def arrays(self, tasks, stats: td3bc.ObsStats, dataset: MultiTaskDataset | None = None) -> td3bc.TaskArrays:
+    def arrays(
+        self, tasks, stats: td3bc.ObsStats, dataset: MultiTaskDataset | None = None, cover=None
+    ) -> td3bc.TaskArrays:
         """Device arrays of ``tasks`` (of ``dataset``, default the setup's), with the DGOD
-        sub-datasets when the sampler is ``"dgod"`` (of the training tasks: from :attr:`sample_cover`)."""
+        sub-datasets when the sampler is ``"dgod"``: from ``cover`` (a ``(graph, cover)`` pair of
+        these tasks, if already built), else from their window graph."""
         d, dataset = self.cfg.dataset, dataset or self.dataset
         members = None
         if d.sampler == "dgod":
-            training = dataset is self.dataset and tuple(tasks) == tuple(self.train_tasks)
-            members = (
-                window_members(*self.sample_cover)
-                if training
-                else window_members(window_graph(dataset, d.window, tasks))
-            )
+            graph, known = cover or (window_graph(dataset, d.window, tasks), None)
+            members = window_members(graph, known)
         return td3bc.task_arrays(dataset, tasks, stats, d.terminal_at_timeout, members)
 
     @cached_property
@@ -102,8 +101,8 @@ class Setup:
 
     @cached_property
     def sample_x_star(self) -> dict:
-        """``X*(S)`` of :attr:`sample_cover`, with the graph's size (certificate.json's ``graphs``)."""
-        return sample_x_star(self.dataset, self.train_tasks, self.cfg.dataset.window, self.sample_cover)
+        """``X*(S)`` of :attr:`sample_cover`, with the graph's size (the paper section's ``sample_graph``)."""
+        return x_star_record(*self.sample_cover)
 
     @cached_property
     def pbomac(self) -> pb.PBOMACConfig:
@@ -169,10 +168,12 @@ class Setup:
 
     @cached_property
     def training_data(self) -> TrainingData:
-        """The meta-training tasks, their statistics and device arrays (what training calls take)."""
+        """The meta-training tasks, their statistics and device arrays (what training calls take; the
+        DGOD sub-datasets from :attr:`sample_cover`, the run's one graph of these tasks)."""
         tasks = self.train_tasks
         stats = self.stats(tasks)
-        return TrainingData(tasks, stats, self.arrays(tasks, stats))
+        cover = self.sample_cover if self.cfg.dataset.sampler == "dgod" else None
+        return TrainingData(tasks, stats, self.arrays(tasks, stats, cover=cover))
 
     @cached_property
     def prior_stats(self) -> td3bc.ObsStats:
