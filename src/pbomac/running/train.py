@@ -35,6 +35,7 @@ from pbomac.errors import PbomacError, RunDirError
 from pbomac.io import write_json, write_text
 from pbomac.running.config import TrainConfig, config_from_json, flat_fields, to_dict
 from pbomac.running.learners import Learner, is_certified, make_learner, seed_from_key
+from pbomac.running.memory import trim_after_compiles
 from pbomac.running.rollout import random_policy, rollout
 from pbomac.running.setup import Setup
 from pbomac.running.streams import stream_key, stream_seed
@@ -284,6 +285,7 @@ def train(
     ``cfg`` when absent) is the run's data; ``learner`` (of ``setup``, or of ``learner.setup``
     when ``setup`` is absent; built when absent) trains on it: pass one to reuse its compiled
     functions across runs of one config."""
+    trim_after_compiles()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     with run_lock(out):
