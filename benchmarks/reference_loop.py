@@ -137,46 +137,26 @@ class LoopTrainer:
         self.actor_tx, self.critic_tx = td3bc.optimizers(td3)
         inv_n = 1.0 / n
 
-        def critic_grad(post, prior, a_targ, c_targ, batch, raw_key):
-            def f(post, prior):
-                total, aux = pb.critic_objective(
-                    post,
-                    prior,
-                    a_targ,
-                    c_targ,
-                    batch,
-                    passthrough_key(raw_key),
-                    0.0,
-                    td3,
-                    cfg,
-                    task_coefs,
-                    max_action,
-                    learn_prior=False,
-                )
-                return inv_n * total, aux
+        def task_grad(objective):
+            """Gradients (posterior, prior) of task i's share of ``J``: ``objective(post, prior,
+            *inputs, key, beta=0, ...) / n`` for a one-task slice, the key passed through."""
 
-            (_, aux), grads = jax.value_and_grad(f, argnums=(0, 1), has_aux=True)(post, prior)
-            return grads, aux
+            def grad(post, prior, *inputs):
+                *inputs, raw_key = inputs
 
-        def actor_grad(post, prior, critic_post, batch, raw_key):
-            def f(post, prior):
-                total, aux = pb.actor_objective(
-                    post,
-                    prior,
-                    critic_post,
-                    batch,
-                    passthrough_key(raw_key),
-                    0.0,
-                    td3,
-                    cfg,
-                    task_coefs,
-                    max_action,
-                    learn_prior=False,
-                )
-                return inv_n * total, aux
+                def f(post, prior):
+                    total, aux = objective(
+                        post, prior, *inputs, passthrough_key(raw_key), 0.0, td3, cfg, task_coefs, max_action, False
+                    )
+                    return inv_n * total, aux
 
-            (_, aux), grads = jax.value_and_grad(f, argnums=(0, 1), has_aux=True)(post, prior)
-            return grads, aux
+                (_, aux), grads = jax.value_and_grad(f, argnums=(0, 1), has_aux=True)(post, prior)
+                return grads, aux
+
+            return grad
+
+        # critic: (post, prior, actor_target, critic_target, batch, key); actor: (post, prior, critic_post, batch, key)
+        critic_grad, actor_grad = task_grad(pb.critic_objective), task_grad(pb.actor_objective)
 
         def meta_grad(prior, beta):
             return jax.grad(
