@@ -94,9 +94,14 @@ def test_expansion_of_algorithms_and_example_specs(tmp_path):
         "overfitting-cheetah-vel": 27,
         "figure3-cpu": 36,
         "overfitting-cheetah-vel-100": 54,
+        "fwd-back-adaptation": 0,  # every trial waits for the adaptation budget chosen on Half-Cheetah-Vel
     }
     validation = ex.expand_selection(folder / "figure3-cpu.json", data_fn=lambda env: f"/data/{env}", check_paths=False)
     assert len(validation) == 3 + 6 + 2 + 3 and all(t["config"]["validation_tasks"] == 3 for t in validation)
+    fwd_back = ex.expand_selection(folder / "fwd-back-adaptation.json", data_fn=str, check_paths=False)
+    assert {(t["config"]["algo"], t["config"]["meta_test"]["adapt_steps"]) for t in fwd_back} == {
+        (algo, steps) for algo in ("pbomac", "pretrain-finetune") for steps in (2000, 20000)
+    }
     over = ex.expand_spec(folder / "overfitting-point-robot-wind.json", data_fn=str, check_paths=False)
     assert {t["config"]["train_task_limit"] for t in over} == {2, 5, 10}
     assert over[0]["id"] == "pbomac/point-robot-wind/tasks=2/seed0"
