@@ -40,8 +40,8 @@ from pathlib import Path
 import jax
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from throughput import ACT_DIM, BATCH, N_TASKS, OBS_DIM, M_PER_TASK, PAPER_HIDDEN, flop_per_step, matmul_gflops  # noqa: E402
-from reference_loop import synthetic_data  # noqa: E402
+from reference_loop import ACT_DIM, OBS_DIM, synthetic_data  # noqa: E402
+from throughput import BATCH, M_PER_TASK, N_TASKS, PAPER_HIDDEN, flop_per_step, matmul_gflops  # noqa: E402
 
 from pbomac.algos import pbomac as pb  # noqa: E402
 from pbomac.algos.td3bc import TD3BCConfig  # noqa: E402
@@ -95,7 +95,7 @@ def hlo_groups(hlo_text: str) -> dict[str, str]:
         inner = comp_opcodes.get(calls, set()) if calls else set()
         if op in CONTROL:
             groups[name] = "control"
-        elif op == "dot" or "dot" in inner or (op == "custom-call" and "matmul" in name):
+        elif op == "dot" or "dot" in inner:
             groups[name] = "matmul"
         elif any(mark in op_name for mark in NOISE_MARKS):
             groups[name] = "noise"

@@ -63,7 +63,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from reference_loop import ACT_DIM, MAX_ACTION, OBS_DIM, LoopTrainer, block, check_loop_matches_compiled  # noqa: E402
 from reference_loop import synthetic_data  # noqa: E402
 
-M_PER_TASK, N_TASKS, BATCH = 1000, 10, 256  # Point-Robot-Wind's dimensions (reference_loop)
+M_PER_TASK, N_TASKS, BATCH = 1000, 10, 256  # transitions per task, tasks, batch (dimensions: reference_loop)
 PAPER_HIDDEN = (300, 300, 300)
 
 
