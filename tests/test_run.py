@@ -135,6 +135,7 @@ def test_run_directory_contents(tiny_run, scripted_data):
         "task_kl_term": True,
         "meta_kl_term": True,
         "adapt_objective": "td3bc",
+        "adapt_lambda_ratio": 1.0,
     }
     assert not bound["objective_vs_bound"]["meta_training"]["same"]
     assert on_disk["throughput"]["steps_per_s"] > 0
@@ -399,6 +400,7 @@ def test_dgod_sampler_trains_with_graph_x_star(tmp_path, scripted_data_path, mon
         "task_kl_term": True,
         "meta_kl_term": True,
         "adapt_objective": "td3bc",
+        "adapt_lambda_ratio": 1.0,
     }
     train_tasks = tuple(get_family("point-robot-wind").train_tasks)
     assert built.count(train_tasks) == 1, built  # the per-task certificates' graphs are one test task each

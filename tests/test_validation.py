@@ -87,6 +87,37 @@ def test_validation_tasks_are_never_trained_on(scripted_data, scripted_data_path
     assert set(base.train_tasks).isdisjoint(validation)
 
 
+def test_adaptation_lambda_changes_adaptation_alone(scripted_data_path):
+    """``meta_test.adapt_lambda_ratio``: unset (0), adaptation takes training's ``c`` (the paper's
+    Algorithm 2); set, only adaptation's ``c`` changes, and a looser pull lets the new tasks'
+    posteriors move farther from the prior."""
+
+    def setup(c):
+        meta = replace(TINY["meta_test"], adapt_lambda_ratio=c, adapt_steps=40)
+        cfg = TrainConfig(
+            env="point-robot-wind", data=str(scripted_data_path), steps=50, seed=0, **{**TINY, "meta_test": meta}
+        )
+        return Setup.build(replace(cfg, pbomac=replace(cfg.pbomac, lambda_ratio=2.0)))
+
+    paper, loose = setup(0.0), setup(1e6)
+    assert paper.adapt_pbomac == paper.pbomac and paper.adapt_pbomac.lambda_ratio == 2.0
+    assert loose.pbomac == paper.pbomac and loose.adapt_pbomac.lambda_ratio == 1e6
+    learner = make_learner(paper)
+    state, _ = learner.make_train_fn(50)(learner.init_state(jax.random.PRNGKey(0)), paper.training_data.arrays)
+    tasks = paper.test_tasks[:2]
+
+    def distance(s):
+        adapted = make_learner(s).adapt(state, tasks, jax.random.PRNGKey(1)).adapted
+        return sum(
+            float(np.sum((np.asarray(q) - np.asarray(p)[None]) ** 2))
+            for q, p in zip(jax.tree.leaves(adapted.actor_post.mean), jax.tree.leaves(state.actor_prior.mean))
+        )
+
+    assert distance(loose) > 1.5 * distance(paper)
+    with pytest.raises(ConfigError, match="adapt_lambda_ratio"):
+        MetaTestConfig(adapt_lambda_ratio=-1.0)
+
+
 def test_validation_run_reports_its_role(tmp_path, scripted_data_path):
     cfg = TrainConfig(
         env="point-robot-wind",

@@ -381,7 +381,7 @@ def objective_vs_bound(setup, per_task_tasks: list[dict], window: int | None | b
                 f"trajectories), the certificate the window {window}"
             )
     else:
-        kl_weight = algo.x_star_s / algo.lambda_ratio
+        kl_weight = algo.x_star_s / setup.adapt_pbomac.lambda_ratio
         adapt = {
             "objective": "td3bc",
             "same": False,

@@ -115,6 +115,13 @@ class Setup:
         x_star = self.sample_x_star["x_star"]
         return replace(cfg, x_star_s=x_star)
 
+    @property
+    def adapt_pbomac(self) -> pb.PBOMACConfig:
+        """:attr:`pbomac` as adaptation uses it: ``c = meta_test.adapt_lambda_ratio`` where that is set
+        (ours), else the training ``lambda_ratio`` (the paper's Algorithm 2)."""
+        c = self.cfg.meta_test.adapt_lambda_ratio
+        return replace(self.pbomac, lambda_ratio=c) if c else self.pbomac
+
     def split(self, task: int) -> TaskSplit:
         """Task ``task``'s trajectories split into normaliser / adaptation / held-out parts
         (``certificate`` section of the config; fixed by the split seed alone)."""

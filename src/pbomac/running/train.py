@@ -504,6 +504,7 @@ def summarize(
             "task_kl_term": trained.task_kl_term,
             "meta_kl_term": trained.meta_kl_term,
             "adapt_objective": cfg.meta_test.adapt_objective,
+            "adapt_lambda_ratio": setup.adapt_pbomac.lambda_ratio,
             "vs_bound": summary["bound"]["objective_vs_bound"],
         }
     summary["throughput"] = throughput
