@@ -95,6 +95,7 @@ def test_expansion_of_algorithms_and_example_specs(tmp_path):
         "figure3-cpu": 36,
         "overfitting-cheetah-vel-100": 54,
         "fwd-back-adaptation": 0,  # every trial waits for the adaptation budget chosen on Half-Cheetah-Vel
+        "fwd-back-adapt-lambda": 0,  # ... and for the adaptation lambda
     }
     validation = ex.expand_selection(folder / "figure3-cpu.json", data_fn=lambda env: f"/data/{env}", check_paths=False)
     assert len(validation) == 3 + 6 + 2 + 3 and all(t["config"]["validation_tasks"] == 3 for t in validation)
@@ -102,6 +103,9 @@ def test_expansion_of_algorithms_and_example_specs(tmp_path):
     assert {(t["config"]["algo"], t["config"]["meta_test"]["adapt_steps"]) for t in fwd_back} == {
         (algo, steps) for algo in ("pbomac", "pretrain-finetune") for steps in (2000, 20000)
     }
+    lam = ex.expand_selection(folder / "fwd-back-adapt-lambda.json", data_fn=str, check_paths=False)
+    assert [t["config"]["meta_test"]["adapt_lambda_ratio"] for t in lam] == [64, 2048, 65536]
+    assert len({ex._training_key(t["config"]) for t in lam}) == 1  # one meta-training for the three
     over = ex.expand_spec(folder / "overfitting-point-robot-wind.json", data_fn=str, check_paths=False)
     assert {t["config"]["train_task_limit"] for t in over} == {2, 5, 10}
     assert over[0]["id"] == "pbomac/point-robot-wind/tasks=2/seed0"
@@ -438,6 +442,28 @@ def test_tiny_experiment_through_ray(tmp_path, ray_session, scripted_data_path):
     assert [(run / "summary.json").stat().st_mtime_ns for run in runs] == mtimes
     doc = json.loads((exp / "experiment.json").read_text())
     assert [t["status"] for t in doc["trials"]] == ["skipped", "skipped"]
+
+
+def test_a_meta_test_grid_meta_trains_once(tmp_path, scripted_data_path):
+    """Trials differing in ``meta_test`` only share one meta-training: the second meta-tests the
+    first's final state, and ends exactly as the same trial trained from scratch."""
+    s = spec(scripted_data_path, name="grid", seeds=[0], vary={"meta_test.adapt_steps": [4, 12]})
+    records = ex.run_experiment(s, tmp_path, ray_mode=False, progress=False)
+    assert [r["status"] for r in records] == ["done", "done"], [r["error"] for r in records]
+    first, second = (tmp_path / "grid/trials/pbomac/prw" / f"adapt_steps={k}/seed0" for k in (4, 12))
+    assert "training" in (first / ex.LOG_FILE).read_text()
+    assert f"on the meta-training of {first}" in (second / ex.LOG_FILE).read_text()
+    shared = json.loads((second / "summary.json").read_text())
+    assert shared["meta_trained_by"] == str(first) and shared["meta_test"]["adapt_steps"] == 12
+
+    alone = spec(scripted_data_path, name="alone", seeds=[0], overrides={"meta_test": {"adapt_steps": 12}})
+    assert [r["status"] for r in ex.run_experiment(alone, tmp_path, ray_mode=False, progress=False)] == ["done"]
+    scratch = json.loads((tmp_path / "alone/trials/pbomac/prw/seed0/summary.json").read_text())
+    assert shared["meta_test"] == scratch["meta_test"] and shared["random"] == scratch["random"]
+    assert [b["value"] for b in shared["bound"]["per_task"]] == [b["value"] for b in scratch["bound"]["per_task"]]
+    assert shared["meta_test"] != json.loads((first / "summary.json").read_text())["meta_test"]
+    rows = list(csv.DictReader(open(second / "metrics.csv")))
+    assert rows[-1]["meta_test_return"] and not rows[0]["meta_test_return"] and rows[0]["step"] == "0"
 
 
 def test_every_algorithm_runs_through_the_runner(tmp_path, scripted_data_path):

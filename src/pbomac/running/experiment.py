@@ -38,6 +38,10 @@ with it and meta-test once on the meta-test tasks. Each chosen key is recorded i
 tasks, so the certificates do not pay for it). Validation trials live under ``trials/select/``;
 ``experiment.json`` holds them and the choice under ``selection``.
 
+Trials whose configs differ in ``meta_test`` only (a grid over ``meta_test.adapt_steps``, say)
+meta-train once: the first runs in full, the others then meta-test its final state under their
+own ``meta_test`` (:func:`retest_trial`), and their summaries name it under ``meta_trained_by``.
+
 A benchmark without tasks to validate on (Fwd-Back meta-tests on its two training tasks) can take
 the choice of a block with one benchmark: ``"apply_to": ["cheetah-dir"]`` gives the block's
 algorithms there the point chosen on the block's benchmark. The choice then looked at another
@@ -57,7 +61,9 @@ trial, with ``trial.log``), and the aggregates written by :mod:`pbomac.running.a
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import functools
 import itertools
 import json
 import os
@@ -681,12 +687,9 @@ def is_finished(run_dir: str | os.PathLike) -> bool:
     return (Path(run_dir) / SUMMARY_FILE).is_file()
 
 
-def run_trial(config: dict, out: str) -> dict:
-    """The default trial: ``pbomac.running.train.train`` into ``out``, logging to ``out/trial.log``."""
-    from pbomac.running.config import config_from_json
-    from pbomac.running.train import train
-
-    out = Path(out)
+@contextlib.contextmanager
+def _trial_log(out: Path):
+    """``log(message)`` appending time-stamped lines to ``out/trial.log``."""
     out.mkdir(parents=True, exist_ok=True)
     with open(out / LOG_FILE, "a") as fh:
 
@@ -694,10 +697,52 @@ def run_trial(config: dict, out: str) -> dict:
             fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {message}\n")
             fh.flush()
 
+        yield log
+
+
+def run_trial(config: dict, out: str) -> dict:
+    """The default trial: ``pbomac.running.train.train`` into ``out``, logging to ``out/trial.log``."""
+    from pbomac.running.config import config_from_json
+    from pbomac.running.train import train
+
+    with _trial_log(Path(out)) as log:
         log(f"training {out}")
         summary = train(config_from_json(config), out, progress=False, log=log)
         log(f"finished: meta-test return {summary['meta_test']['return_mean']:.3f}")
     return summary
+
+
+def retest_trial(trained: str, config: dict, out: str) -> dict:
+    """A trial whose config differs from finished trial ``trained``'s in ``meta_test`` only:
+    ``pbomac.running.train.retest`` of ``trained``'s final state into ``out``."""
+    from pbomac.running.config import config_from_json
+    from pbomac.running.train import retest
+
+    with _trial_log(Path(out)) as log:
+        log(f"meta-testing {out} on the meta-training of {trained}")
+        summary = retest(config_from_json(config), trained, out, log=log)
+        log(f"finished: meta-test return {summary['meta_test']['return_mean']:.3f}")
+    return summary
+
+
+def _training_key(config: dict) -> str:
+    """What a trial's meta-training depends on: its config but the ``meta_test`` section."""
+    return json.dumps({k: v for k, v in config.items() if k != "meta_test"}, sort_keys=True)
+
+
+def shared_meta_training(records: list[dict]) -> dict[str, dict]:
+    """``{id: record}``: for each pending record whose config equals another record's but in
+    ``meta_test`` (a grid over meta-test settings), the record whose meta-training it reuses: one
+    finished before if there is one, else the group's first pending record."""
+    groups: dict[str, list[dict]] = {}
+    for r in records:
+        if r["status"] in ("pending", "skipped"):
+            groups.setdefault(_training_key(r["config"]), []).append(r)
+    shared = {}
+    for group in groups.values():
+        base = next((r for r in group if r["status"] == "skipped"), group[0])
+        shared.update({r["id"]: base for r in group if r is not base and r["status"] == "pending"})
+    return shared
 
 
 def _execute(trial_fn: TrialFn, config: dict, out: str) -> dict:
@@ -831,23 +876,39 @@ def _run_records(
     for r in records:
         if r["status"] == "failed":
             _say(progress, f"FAILED  {r['id']}: {r['error']}")
+    # a grid over meta-test settings meta-trains once: the default trial retests the others
+    shared = shared_meta_training(records) if trial_fn is run_trial else {}
+    if shared:
+        _say(progress, f"{len(shared)} of them meta-test the meta-training of another (they differ in meta_test only)")
+    waves = [[r for r in todo if r["id"] not in shared], [r for r in todo if r["id"] in shared]]
     try:
-        if todo and run_opts["ray_mode"]:
-            _run_ray(
-                book,
-                todo,
-                exp_dir,
-                trial_fn,
-                run_opts["address"],
-                run_opts["num_cpus"],
-                run_opts["cpus_per_trial"],
-                progress,
-            )
-        else:
-            for k, rec in enumerate(todo, 1):
-                _say(progress, f"[{k}/{len(todo)}] running {rec['id']}")
-                book.finish(rec, _execute(trial_fn, rec["config"], str(exp_dir / rec["dir"])))
-                _report(progress, rec, k, len(todo))
+        for wave in waves:
+            jobs = []
+            for rec in wave:
+                base = shared.get(rec["id"])
+                if base is None:
+                    jobs.append((rec, trial_fn))
+                elif base["status"] in ("done", "skipped"):
+                    jobs.append((rec, functools.partial(retest_trial, str(exp_dir / base["dir"]))))
+                else:
+                    book.finish(
+                        rec, {"ok": False, "seconds": 0.0, "error": f"its meta-training {base['id']} did not finish"}
+                    )
+            if jobs and run_opts["ray_mode"]:
+                _run_ray(
+                    book,
+                    jobs,
+                    exp_dir,
+                    run_opts["address"],
+                    run_opts["num_cpus"],
+                    run_opts["cpus_per_trial"],
+                    progress,
+                )
+            else:
+                for k, (rec, fn) in enumerate(jobs, 1):
+                    _say(progress, f"[{k}/{len(jobs)}] running {rec['id']}")
+                    book.finish(rec, _execute(fn, rec["config"], str(exp_dir / rec["dir"])))
+                    _report(progress, rec, k, len(jobs))
     finally:
         for rec in todo:
             if rec["status"] == "pending":
@@ -935,13 +996,17 @@ def run_experiment(
 
 
 def _run_ray(
-    book: _Book, todo: list[dict], exp_dir: Path, trial_fn: TrialFn, address, num_cpus, cpus_per_trial, progress: bool
+    book: _Book, jobs: list[tuple[dict, TrialFn]], exp_dir: Path, address, num_cpus, cpus_per_trial, progress: bool
 ) -> None:
+    """Run ``(record, trial function)`` jobs as Ray tasks, finishing each record as its task ends."""
     ray, started = _init_ray(address, num_cpus, cpus_per_trial, progress)
+    todo = [rec for rec, _ in jobs]
     try:
         remote = ray.remote(num_cpus=cpus_per_trial, max_retries=0)(_execute)
-        fn_ref = ray.put(trial_fn)
-        pending = {remote.remote(fn_ref, rec["config"], str(exp_dir / rec["dir"])): rec for rec in todo}
+        refs = {}
+        for _, fn in jobs:
+            refs.setdefault(id(fn), ray.put(fn))
+        pending = {remote.remote(refs[id(fn)], rec["config"], str(exp_dir / rec["dir"])): rec for rec, fn in jobs}
         _say(progress, f"submitted {len(pending)} trials")
         k = 0
         try:

@@ -617,3 +617,48 @@ def evaluate_run(
     finish_run(out, summary, metrics)
     summary["out"] = str(out)
     return summary
+
+
+EVAL_COLUMNS = ("meta_test_return", "meta_test_success", "meta_train_return", "train_posterior_return")
+
+
+def retest(cfg: TrainConfig, trained: str | Path, out: str | Path, log=print) -> dict:
+    """Meta-test run ``trained``'s final state under ``cfg`` into run directory ``out``, without
+    meta-training again: ``cfg`` may differ from ``trained``'s config in its ``meta_test`` section
+    only (nothing in meta-training reads it, and evaluations draw their own streams), so ``out``
+    ends as a run of ``cfg`` trained from scratch would (same checkpoint, same final evaluation and
+    summary), except that its curve keeps training's columns and only the final evaluation.
+    ``summary.json``'s ``meta_trained_by`` names ``trained``."""
+    trim_after_compiles()
+    trained, out = Path(trained), Path(out)
+    if not (trained / SUMMARY_FILE).is_file():
+        raise RunDirError(f"{trained}: not a finished run (no {SUMMARY_FILE}); it cannot be retested")
+    meta = read_checkpoint_metadata(trained / CHECKPOINT_FILE)
+    resolved = _resolved(cfg)
+    other = {k: v for k, v in resolved.items() if k != "meta_test"}
+    diffs = config_differences(
+        {k: v for k, v in to_dict(config_from_json(meta["config"])).items() if k != "meta_test"}, other
+    )
+    if diffs or int(meta["step"]) != cfg.steps:
+        why = "; ".join(diffs[:6]) or f"its checkpoint is at step {meta['step']}, not {cfg.steps}"
+        raise RunDirError(f"{trained}: meta-trained with another config than {out}'s beyond meta_test ({why})")
+    out.mkdir(parents=True, exist_ok=True)
+    with run_lock(out):
+        log(f"loading {cfg.env} data {cfg.data or '(default)'}")
+        learner = make_learner(Setup.build(cfg))
+        state, _ = load_checkpoint(trained / CHECKPOINT_FILE, learner.init_state(stream_key(cfg.seed, "init")))
+        rows = MetricsLog.load(trained / METRICS_FILE, cfg.steps).rows
+        metrics = MetricsLog(out / METRICS_FILE, [{k: v for k, v in r.items() if k not in EVAL_COLUMNS} for r in rows])
+        write_json(out / CONFIG_FILE, resolved)
+        save_checkpoint(out / CHECKPOINT_FILE, state, {"step": cfg.steps, "config": resolved})
+        say(log, f"step {cfg.steps}: meta-testing the state meta-trained by {trained}")
+        evaluation = evaluate_state(learner, state, _eval_key(cfg, cfg.steps), log=log)
+        if not metrics.rows or metrics.rows[-1]["step"] != cfg.steps:
+            metrics.append({"step": cfg.steps})
+        metrics.update_last(_eval_values(evaluation))
+        metrics.write()
+        previous = json.loads((trained / SUMMARY_FILE).read_text())
+        summary = summarize(learner, state, previous.get("throughput", {}), log=log, evaluation=evaluation)
+        summary["meta_trained_by"] = str(trained)
+        finish_run(out, summary, metrics)
+    return summary
