@@ -75,6 +75,19 @@ def test_adaptation_starts_at_prior_and_keeps_it_fixed(setup):
     assert not np.array_equal(adapted.actor_post.mean[0]["w"][0], state.actor_prior.mean[0]["w"])
 
 
+def test_adaptation_can_start_at_the_trained_posteriors_variance(setup):
+    tasks, _, data = setup
+    state = pb.init_state(jax.random.PRNGKey(0), TD3, CFG, len(tasks), 2, 2)
+    state, _ = pb.make_train_fn(TD3, CFG, len(tasks), 100, 1.0, 10)(state, data)
+    start = pb.init_adapt_state(state, TD3, 3, jax.random.PRNGKey(1), "trained-variance")
+    assert np.array_equal(start.actor_post.mean[0]["w"][2], state.actor_prior.mean[0]["w"])
+    want = np.asarray(state.critic_post.log_var[1]["w"]).mean(axis=0)
+    np.testing.assert_allclose(np.asarray(start.critic_post.log_var[1]["w"][0]), want, rtol=1e-6)
+    assert not np.allclose(want, np.asarray(state.critic_prior.log_var[1]["w"]))
+    with pytest.raises(ConfigError, match="adaptation init"):
+        pb.make_adapt_fn(TD3, CFG, 3, 100, 1.0, 6, init="posterior")
+
+
 def test_meta_factor_schedule():
     assert float(pb.meta_factor(jnp.array(0), (10, 20))) == 1.0
     assert float(pb.meta_factor(jnp.array(10), (10, 20))) == 0.5

@@ -136,6 +136,7 @@ def test_run_directory_contents(tiny_run, scripted_data):
         "meta_kl_term": True,
         "adapt_objective": "td3bc",
         "adapt_lambda_ratio": 1.0,
+        "adapt_init": "prior",
     }
     assert not bound["objective_vs_bound"]["meta_training"]["same"]
     assert on_disk["throughput"]["steps_per_s"] > 0
@@ -401,6 +402,7 @@ def test_dgod_sampler_trains_with_graph_x_star(tmp_path, scripted_data_path, mon
         "meta_kl_term": True,
         "adapt_objective": "td3bc",
         "adapt_lambda_ratio": 1.0,
+        "adapt_init": "prior",
     }
     train_tasks = tuple(get_family("point-robot-wind").train_tasks)
     assert built.count(train_tasks) == 1, built  # the per-task certificates' graphs are one test task each

@@ -87,10 +87,10 @@ def test_validation_tasks_are_never_trained_on(scripted_data, scripted_data_path
     assert set(base.train_tasks).isdisjoint(validation)
 
 
-def test_adaptation_lambda_changes_adaptation_alone(scripted_data_path):
+def test_adaptation_options_change_adaptation_alone(scripted_data_path):
     """``meta_test.adapt_lambda_ratio``: unset (0), adaptation takes training's ``c`` (the paper's
     Algorithm 2); set, only adaptation's ``c`` changes, and a looser pull lets the new tasks'
-    posteriors move farther from the prior."""
+    posteriors move farther from the prior. ``meta_test.adapt_init`` reaches the adaptation too."""
 
     def setup(c):
         meta = replace(TINY["meta_test"], adapt_lambda_ratio=c, adapt_steps=40)
@@ -114,6 +114,16 @@ def test_adaptation_lambda_changes_adaptation_alone(scripted_data_path):
         )
 
     assert distance(loose) > 1.5 * distance(paper)
+    narrow = Setup(
+        replace(paper.cfg, meta_test=replace(paper.cfg.meta_test, adapt_init="trained-variance")),
+        paper.family,
+        paper.dataset,
+    )
+    started = make_learner(narrow).adapt(state, tasks, jax.random.PRNGKey(1)).adapted
+    as_paper = make_learner(paper).adapt(state, tasks, jax.random.PRNGKey(1)).adapted
+    assert not np.allclose(
+        np.asarray(started.actor_post.log_var[0]["w"]), np.asarray(as_paper.actor_post.log_var[0]["w"])
+    )
     with pytest.raises(ConfigError, match="adapt_lambda_ratio"):
         MetaTestConfig(adapt_lambda_ratio=-1.0)
 

@@ -369,9 +369,23 @@ def make_train_fn(td3: TD3BCConfig, cfg: PBOMACConfig, n: int, m: int, max_actio
     return td3bc.make_train_fn(make_step_fn(td3, cfg, n, m, max_action, learn_prior=True), td3, steps_per_call)
 
 
-def init_adapt_state(state: AgentState, td3: TD3BCConfig, n_new: int, key) -> AgentState:
-    """Posteriors of ``n_new`` new tasks equal to the prior, fresh optimisers over the posteriors."""
-    actor_post, critic_post = stack_tasks(state.actor_prior, n_new), stack_tasks(state.critic_prior, n_new)
+ADAPT_INITS = ("prior", "trained-variance")
+
+
+def adapt_start(prior: Gaussian, trained_post: Gaussian, init: str = "prior") -> Gaussian:
+    """Where a new task's posterior starts: the prior (``"prior"``, Algorithm 2), or the prior's
+    means with the meta-trained posteriors' mean log-variance per weight (``"trained-variance"``,
+    ours: the prior's variance grows where the training tasks disagree, which is cheap room for the
+    KL but weight noise a posterior has to shrink before it fits one task)."""
+    if init == "prior":
+        return prior
+    return Gaussian(prior.mean, jax.tree.map(lambda v: jnp.mean(v, axis=0), trained_post.log_var))
+
+
+def init_adapt_state(state: AgentState, td3: TD3BCConfig, n_new: int, key, init: str = "prior") -> AgentState:
+    """Posteriors of ``n_new`` new tasks at :func:`adapt_start`, fresh optimisers over the posteriors."""
+    actor_post = stack_tasks(adapt_start(state.actor_prior, state.actor_post, init), n_new)
+    critic_post = stack_tasks(adapt_start(state.critic_prior, state.critic_post, init), n_new)
     actor_tx, critic_tx = td3bc.optimizers(td3)
     return AgentState(
         state.actor_prior,
@@ -387,15 +401,19 @@ def init_adapt_state(state: AgentState, td3: TD3BCConfig, n_new: int, key) -> Ag
     )
 
 
-def make_adapt_fn(td3: TD3BCConfig, cfg: PBOMACConfig, n_new: int, m_new: int, max_action: float, steps: int):
+def make_adapt_fn(
+    td3: TD3BCConfig, cfg: PBOMACConfig, n_new: int, m_new: int, max_action: float, steps: int, init: str = "prior"
+):
     """``adapt(state, data, key) -> adapted`` (Algorithm 2): posteriors for the ``n_new`` tasks of
-    ``data`` start at ``state``'s prior and take ``steps`` critic steps (and the interleaved actor
-    steps) on ``lhat(Q_new) + X*(S) E KL(Q_new||P) / (c m_new)``."""
+    ``data`` start at ``state``'s prior (:func:`adapt_start`) and take ``steps`` critic steps (and the
+    interleaved actor steps) on ``lhat(Q_new) + X*(S) E KL(Q_new||P) / (c m_new)``."""
+    if init not in ADAPT_INITS:
+        raise ConfigError(f"adaptation init must be one of {', '.join(ADAPT_INITS)}, got {init!r}")
     step_fn = make_step_fn(td3, cfg, n_new, m_new, max_action, learn_prior=False)
     cycles = td3bc.adapt_cycles(steps, td3)
 
     def adapt(state: AgentState, data: TaskArrays, key):
-        return td3bc.run_cycles(step_fn, init_adapt_state(state, td3, n_new, key), data, cycles)[0]
+        return td3bc.run_cycles(step_fn, init_adapt_state(state, td3, n_new, key, init), data, cycles)[0]
 
     return td3bc.compiled(adapt)
 

@@ -60,6 +60,7 @@ class MetaTestConfig:
     adapt_steps: int = 20  # meta-test adaptation steps (critic steps; every learner that adapts gets these)
     adapt_objective: str = "td3bc"  # meta-test adaptation: "td3bc" (Algorithm 2) or "bound" (its certificate)
     adapt_lambda_ratio: float = 0.0  # c of PBOMAC's "td3bc" adaptation only (ours; 0: pbomac.lambda_ratio, the paper)
+    adapt_init: str = "prior"  # PBOMAC's new posteriors start at: "prior" (the paper) or "trained-variance" (ours)
     online_steps: int = 600  # environment steps of online adaptation data (adapt_data "online")
     num_evals: int = 10  # evaluation episodes per task
     eval_train_tasks: bool = True  # also meta-test the training tasks (meta-overfitting gap)
@@ -72,6 +73,8 @@ class MetaTestConfig:
         if self.adapt_objective not in ("td3bc", "bound"):
             raise ConfigError(f"adapt_objective must be 'td3bc' or 'bound', got {self.adapt_objective!r}")
         check_number("adapt_lambda_ratio", self.adapt_lambda_ratio, 0, why="c of adaptation (0: pbomac.lambda_ratio)")
+        if self.adapt_init not in ("prior", "trained-variance"):
+            raise ConfigError(f"adapt_init must be 'prior' or 'trained-variance', got {self.adapt_init!r}")
         check_int("online_steps", self.online_steps, 0, "environment steps of online adaptation data")
         check_int("num_evals", self.num_evals, 1, "evaluation episodes per task")
         check_int("random_episodes", self.random_episodes, 1, "the random baseline needs an episode per task")

@@ -177,7 +177,13 @@ class PBOMACLearner(_Learner):
         if (n_new, m_new) not in self._adapt_cache:
             s = self.setup
             self._adapt_cache[(n_new, m_new)] = pb.make_adapt_fn(
-                s.cfg.td3bc, s.adapt_pbomac, n_new, m_new, s.max_action, s.cfg.meta_test.adapt_steps
+                s.cfg.td3bc,
+                s.adapt_pbomac,
+                n_new,
+                m_new,
+                s.max_action,
+                s.cfg.meta_test.adapt_steps,
+                s.cfg.meta_test.adapt_init,
             )
         return self._adapt_cache[(n_new, m_new)]
 

@@ -505,6 +505,7 @@ def summarize(
             "meta_kl_term": trained.meta_kl_term,
             "adapt_objective": cfg.meta_test.adapt_objective,
             "adapt_lambda_ratio": setup.adapt_pbomac.lambda_ratio,
+            "adapt_init": cfg.meta_test.adapt_init,
             "vs_bound": summary["bound"]["objective_vs_bound"],
         }
     summary["throughput"] = throughput
