@@ -95,7 +95,7 @@ def test_expansion_of_algorithms_and_example_specs(tmp_path):
         "figure3-cpu": 36,
         "overfitting-cheetah-vel-100": 54,
         "fwd-back-adaptation": 0,  # every trial waits for the adaptation budget chosen on Half-Cheetah-Vel
-        "fwd-back-adapt-lambda": 0,  # ... and for the adaptation lambda
+        "pbomac-adaptation": 0,  # ... and for PBOMAC's adaptation lambda and start
     }
     validation = ex.expand_selection(folder / "figure3-cpu.json", data_fn=lambda env: f"/data/{env}", check_paths=False)
     assert len(validation) == 3 + 6 + 2 + 3 and all(t["config"]["validation_tasks"] == 3 for t in validation)
@@ -103,9 +103,11 @@ def test_expansion_of_algorithms_and_example_specs(tmp_path):
     assert {(t["config"]["algo"], t["config"]["meta_test"]["adapt_steps"]) for t in fwd_back} == {
         (algo, steps) for algo in ("pbomac", "pretrain-finetune") for steps in (2000, 20000)
     }
-    lam = ex.expand_selection(folder / "fwd-back-adapt-lambda.json", data_fn=str, check_paths=False)
-    assert [t["config"]["meta_test"]["adapt_lambda_ratio"] for t in lam] == [64, 2048, 65536]
-    assert len({ex._training_key(t["config"]) for t in lam}) == 1  # one meta-training for the three
+    lam = ex.expand_selection(folder / "pbomac-adaptation.json", data_fn=str, check_paths=False)
+    assert [(t["config"]["meta_test"]["adapt_lambda_ratio"], t["config"]["meta_test"]["adapt_init"]) for t in lam] == [
+        (c, init) for c in (64, 2048, 65536) for init in ("prior", "trained-variance")
+    ]
+    assert len({ex._training_key(t["config"]) for t in lam}) == 1  # one meta-training for the six
     over = ex.expand_spec(folder / "overfitting-point-robot-wind.json", data_fn=str, check_paths=False)
     assert {t["config"]["train_task_limit"] for t in over} == {2, 5, 10}
     assert over[0]["id"] == "pbomac/point-robot-wind/tasks=2/seed0"
