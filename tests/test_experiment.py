@@ -468,6 +468,29 @@ def test_a_meta_test_grid_meta_trains_once(tmp_path, scripted_data_path):
     assert rows[-1]["meta_test_return"] and not rows[0]["meta_test_return"] and rows[0]["step"] == "0"
 
 
+def test_aggregate_only_rebuilds_the_records_from_the_trial_folders(tmp_path, scripted_data_path):
+    """``--aggregate-only`` does not trust experiment.json, which a run of part of the spec may have
+    written last: it finds every finished trial of the spec, and runs none."""
+    from pbomac import cli
+
+    s = spec(scripted_data_path, name="agg", seeds=[0, 1])
+    ex.run_experiment(s, tmp_path, trial_fn=fake_trial, ray_mode=False, progress=False)
+    ex.run_experiment({**s, "seeds": [0]}, tmp_path, trial_fn=fake_trial, ray_mode=False, progress=False)
+    exp = tmp_path / "agg"
+    assert [t["id"] for t in json.loads((exp / "experiment.json").read_text())["trials"]] == ["pbomac/prw/seed0"]
+    (tmp_path / "agg.json").write_text(json.dumps({**s, "seeds": [0, 1, 2]}))
+    assert cli.main(["experiment", str(tmp_path / "agg.json"), "--out", str(tmp_path), "--aggregate-only"]) == 0
+    doc = json.loads((exp / "experiment.json").read_text())
+    assert [(t["id"], t["status"]) for t in doc["trials"]] == [
+        ("pbomac/prw/seed0", "skipped"),
+        ("pbomac/prw/seed1", "skipped"),
+        ("pbomac/prw/seed2", "pending"),
+    ]
+    assert not (exp / "trials/pbomac/prw/seed2").exists()
+    rows = list(csv.DictReader(open(exp / "results.csv")))
+    assert [(r["n_seeds"], r["n_missing"]) for r in rows] == [("2", "1")]
+
+
 def test_every_algorithm_runs_through_the_runner(tmp_path, scripted_data_path):
     """All registered algorithms, one seed each, a tiny budget, in-process: every trial finishes
     with a summary of its own algorithm and the table has one row per algorithm."""

@@ -452,7 +452,8 @@ def cmd_experiment(args) -> int:
         raise PbomacError(
             f"no experiment {args.name!r}: {spec} does not exist (pbomac presets lists the packaged ones)"
         )
-    if args.aggregate_only:
+    if args.aggregate_only:  # the records rebuilt from the spec and the trial folders, then aggregated
+        run_experiment(spec, args.out, run_trials=False, aggregate=False, progress=False)
         result = aggregate_experiment(Path(args.out) / load_spec(spec)["name"])
         print(f"aggregated {result['finished']} finished trials: {', '.join(result['files'])}")
         return 0

@@ -927,6 +927,7 @@ def run_experiment(
     ray_mode: bool = True,
     data_fn: Callable[[str], str] | None = None,
     aggregate: bool = True,
+    run_trials: bool = True,
 ) -> list[dict]:
     """Run every unfinished trial of ``spec`` into ``out_root/NAME/trials/<id>/``; returns the
     trial records (``status``: ``"done"``, ``"skipped"`` (finished before: not submitted) or
@@ -939,6 +940,8 @@ def run_experiment(
     ``trial_fn(config_dict, run_dir) -> summary`` defaults to :func:`run_trial`; it must be
     picklable for Ray. A failed trial does not stop the others; check :func:`failed`.
     Finally the experiment is aggregated (:func:`pbomac.running.aggregate.aggregate_experiment`).
+    ``run_trials=False`` runs nothing: ``experiment.json`` is rebuilt from the spec and the trial
+    folders (finished trials ``skipped``, the others ``pending``), whoever wrote it last.
     """
     raw = load_spec(spec)
     if not cpus_per_trial or cpus_per_trial <= 0:
@@ -953,25 +956,27 @@ def run_experiment(
     if validation:
         book.select_records = _records(validation, exp_dir)
         book.write()
-        _run_records(
-            book,
-            book.select_records,
-            f"experiment {raw['name']}, validation (select)",
-            exp_dir,
-            trial_fn,
-            run_opts,
-            progress,
-        )
+        if run_trials:
+            _run_records(
+                book,
+                book.select_records,
+                f"experiment {raw['name']}, validation (select)",
+                exp_dir,
+                trial_fn,
+                run_opts,
+                progress,
+            )
         book.selection = choose(raw, book.select_records, exp_dir)
         for g in book.selection["groups"]:
             _say(
-                True,
+                run_trials,
                 f"selected for {g['algo']} on {g['benchmark']}: "
                 f"{g['chosen'] if g['chosen'] else 'nothing yet (validation trials unfinished)'}",
             )
     book.records = _records(expand_spec(raw, data_fn=data_fn, selection=book.selection), exp_dir)
     book.write()
-    _run_records(book, book.records, f"experiment {raw['name']}", exp_dir, trial_fn, run_opts, progress)
+    if run_trials:
+        _run_records(book, book.records, f"experiment {raw['name']}", exp_dir, trial_fn, run_opts, progress)
     if aggregate:
         try:
             result = aggregate_experiment(exp_dir)
