@@ -195,6 +195,17 @@ def test_evaluate_reloads_the_checkpoint(tiny_run):
     assert again["bound"]["paper"]["value"] == pytest.approx(summary["bound"]["paper"]["value"], rel=1e-5)
 
 
+def test_evaluate_with_other_adaptation_settings_writes_beside_the_run(tiny_run):
+    run, summary = tiny_run
+    before = (run / "summary.json").read_text()
+    other = evaluate_run(run, meta_test={"adapt_lambda_ratio": 1e6, "adapt_init": "trained-variance"})
+    out = run / "adapt_lambda_ratio-1e+06-adapt_init-trained-variance"
+    assert other["out"] == str(out) and (out / "summary.json").is_file()
+    assert other["objective"]["adapt_lambda_ratio"] == 1e6 and other["objective"]["adapt_init"] == "trained-variance"
+    assert other["meta_test"]["per_task"] != summary["meta_test"]["per_task"]
+    assert (run / "summary.json").read_text() == before
+
+
 def _cli(*args, timeout=600):
     return subprocess.run([sys.executable, "-m", "pbomac.cli", *args], capture_output=True, text=True, timeout=timeout)
 

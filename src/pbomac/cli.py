@@ -268,6 +268,7 @@ def _check_numbers(args) -> None:
         ("grid_size", lambda v: v >= 1, ">= 1"),
         ("num_evals", lambda v: v >= 1, ">= 1"),
         ("adapt_steps", lambda v: v >= 0, ">= 0"),
+        ("adapt_lambda_ratio", lambda v: v >= 0, ">= 0"),
     )
     for name, ok, rule in checks:
         value = getattr(args, name, None)
@@ -289,6 +290,11 @@ def cmd_evaluate(args) -> int:
         test_tasks=args.test_tasks,
         adapt_objective=args.adapt_objective,
         certificate=_certificate_overrides(args),
+        meta_test={
+            k: v
+            for k, v in (("adapt_lambda_ratio", args.adapt_lambda_ratio), ("adapt_init", args.adapt_init))
+            if v is not None
+        },
     )
     print(format_summary(summary))
     print(f"wrote {summary['out']}")
@@ -579,6 +585,18 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("td3bc", "bound"),
         default=None,
         help="adapt this way instead of the run's; writes RUN/adapt-<objective>/",
+    )
+    p.add_argument(
+        "--adapt-lambda-ratio",
+        type=float,
+        default=None,
+        help="PBOMAC's adaptation c instead of the run's (0: its lambda_ratio); writes RUN/adapt_lambda_ratio-<c>/",
+    )
+    p.add_argument(
+        "--adapt-init",
+        choices=("prior", "trained-variance"),
+        default=None,
+        help="where PBOMAC's new posteriors start instead of the run's; writes RUN/adapt_init-<init>/",
     )
     _add_certificate_flags(p)
     p.set_defaults(fn=cmd_evaluate)

@@ -550,11 +550,12 @@ def load_run(
     test_tasks: str | None = None,
     adapt_objective: str | None = None,
     certificate: dict | None = None,
+    meta_test: dict | None = None,
 ) -> tuple[Learner, object, dict]:
     """Rebuild a run's learner (``learner.setup``: its setup), its checkpointed state and the
     checkpoint's metadata from the run directory alone (``data``: the dataset's new path, or with
     ``test_tasks`` the data holding those meta-test tasks; ``adapt_steps``: another meta-test
-    adaptation budget)."""
+    adaptation budget; ``meta_test``: other ``meta_test`` fields)."""
     run = Path(run)
     if not (run / CHECKPOINT_FILE).exists():
         raise RunDirError(f"{run}: not a run directory (no {CHECKPOINT_FILE})")
@@ -568,6 +569,8 @@ def load_run(
         cfg = replace(cfg, meta_test=replace(cfg.meta_test, adapt_steps=adapt_steps))
     if adapt_objective is not None:
         cfg = replace(cfg, meta_test=replace(cfg.meta_test, adapt_objective=adapt_objective))
+    if meta_test:
+        cfg = replace(cfg, meta_test=replace(cfg.meta_test, **meta_test))
     if certificate:  # post-hoc certificate settings: epsilon, posterior draws, choices added after training
         extra = tuple(certificate.get("choices", ()))
         rest = {k: v for k, v in certificate.items() if k != "choices" and v is not None}
@@ -587,19 +590,24 @@ def evaluate_run(
     adapt_objective: str | None = None,
     certificate: dict | None = None,
     log=print,
+    meta_test: dict | None = None,
 ) -> dict:
     """Reload a run's checkpoint, meta-test (and certify) it again and rewrite ``summary.json``;
     with ``test_tasks`` (held in ``data``, or in the run's own data) the meta-test runs on those
     tasks instead, and with an ``adapt_objective`` other than the run's it adapts that way: both
-    write ``RUN/<test-TASKS>[-]<adapt-OBJECTIVE>/summary.json`` and ``certificate.json`` instead.
+    write ``RUN/<test-TASKS>[-]<adapt-OBJECTIVE>/summary.json`` and ``certificate.json`` instead, as
+    do other ``meta_test`` fields (``{"adapt_lambda_ratio": 2048}``: ``RUN/adapt_lambda_ratio-2048/``).
     ``log`` gets a line per phase."""
     run = Path(run)
-    learner, state, _ = load_run(run, data, adapt_steps, test_tasks, adapt_objective, certificate)
+    learner, state, _ = load_run(run, data, adapt_steps, test_tasks, adapt_objective, certificate, meta_test)
     setup = learner.setup
     trained = config_from_json(read_checkpoint_metadata(run / CHECKPOINT_FILE)["config"])
     other = [f"test-{test_tasks.replace(',', '_')}"] if test_tasks else []
     if adapt_objective and adapt_objective != trained.meta_test.adapt_objective:
         other.append(f"adapt-{adapt_objective}")
+    for key, value in (meta_test or {}).items():
+        if value != getattr(trained.meta_test, key):
+            other.append(f"{key}-{value:g}" if isinstance(value, float) else f"{key}-{value}")
     epsilon = (certificate or {}).get("cert_epsilon")
     if epsilon is not None and epsilon != trained.certificate.cert_epsilon:
         other.append(f"eps{epsilon:g}")
