@@ -491,6 +491,16 @@ def test_aggregate_only_rebuilds_the_records_from_the_trial_folders(tmp_path, sc
     assert [(r["n_seeds"], r["n_missing"]) for r in rows] == [("2", "1")]
 
 
+@pytest.mark.slow  # a second Ray run (the fast suite has one); the in-process grid test is fast
+def test_a_meta_test_grid_through_ray(tmp_path, ray_session, scripted_data_path):
+    s = spec(scripted_data_path, name="raygrid", seeds=[0], vary={"meta_test.adapt_steps": [4, 8]})
+    records = ex.run_experiment(s, tmp_path, num_cpus=2, progress=False)
+    assert [r["status"] for r in records] == ["done", "done"], [r["error"] for r in records]
+    trials = tmp_path / "raygrid/trials/pbomac/prw"
+    shared = json.loads((trials / "adapt_steps=8/seed0/summary.json").read_text())
+    assert shared["meta_trained_by"] == str(trials / "adapt_steps=4/seed0")
+
+
 def test_every_algorithm_runs_through_the_runner(tmp_path, scripted_data_path):
     """All registered algorithms, one seed each, a tiny budget, in-process: every trial finishes
     with a summary of its own algorithm and the table has one row per algorithm."""
