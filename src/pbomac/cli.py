@@ -502,6 +502,7 @@ def cmd_demo(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from pbomac.algos.pbomac import ADAPT_INITS
     from pbomac.running.config import add_config_flags
 
     parser = argparse.ArgumentParser(prog="pbomac", description=__doc__)
@@ -594,7 +595,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--adapt-init",
-        choices=("prior", "trained-variance"),
+        choices=ADAPT_INITS,
         default=None,
         help="where PBOMAC's new posteriors start instead of the run's; writes RUN/adapt_init-<init>/",
     )

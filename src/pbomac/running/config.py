@@ -19,7 +19,7 @@ from pathlib import Path
 
 from pbomac.algos.checks import check_int, check_number
 from pbomac.algos.focal import FocalConfig
-from pbomac.algos.pbomac import PBOMACConfig
+from pbomac.algos.pbomac import ADAPT_INITS, PBOMACConfig
 from pbomac.algos.td3bc import TD3BCConfig
 from pbomac.errors import ConfigError
 
@@ -73,8 +73,8 @@ class MetaTestConfig:
         if self.adapt_objective not in ("td3bc", "bound"):
             raise ConfigError(f"adapt_objective must be 'td3bc' or 'bound', got {self.adapt_objective!r}")
         check_number("adapt_lambda_ratio", self.adapt_lambda_ratio, 0, why="c of adaptation (0: pbomac.lambda_ratio)")
-        if self.adapt_init not in ("prior", "trained-variance"):
-            raise ConfigError(f"adapt_init must be 'prior' or 'trained-variance', got {self.adapt_init!r}")
+        if self.adapt_init not in ADAPT_INITS:
+            raise ConfigError(f"adapt_init must be one of {', '.join(ADAPT_INITS)}, got {self.adapt_init!r}")
         check_int("online_steps", self.online_steps, 0, "environment steps of online adaptation data")
         check_int("num_evals", self.num_evals, 1, "evaluation episodes per task")
         check_int("random_episodes", self.random_episodes, 1, "the random baseline needs an episode per task")

@@ -260,6 +260,10 @@ def _mean(x) -> float:
     return float(np.mean(x))
 
 
+# the metrics columns _eval_values writes (retest keeps a trained run's other columns)
+EVAL_COLUMNS = ("meta_test_return", "meta_test_success", "meta_train_return", "train_posterior_return")
+
+
 def _eval_values(ev: dict) -> dict:
     values = {"meta_test_return": _mean(ev["meta_test"].returns)}
     if ev["meta_test"].rollouts.success is not None:
@@ -626,9 +630,6 @@ def evaluate_run(
     finish_run(out, summary, metrics)
     summary["out"] = str(out)
     return summary
-
-
-EVAL_COLUMNS = ("meta_test_return", "meta_test_success", "meta_train_return", "train_posterior_return")
 
 
 def retest(cfg: TrainConfig, trained: str | Path, out: str | Path, log=print) -> dict:
