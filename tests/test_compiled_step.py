@@ -26,6 +26,7 @@ import pytest
 from pbomac.algos import pbomac as pb
 from pbomac.algos import td3bc
 from pbomac.algos.td3bc import TD3BCConfig
+from pbomac.nets.gaussian import standard_normal
 
 OBS, ACT, MAX_A = 2, 2, 1.0
 N, M_PAD, SIZES, B = 3, 40, (40, 31, 25), 8
@@ -70,11 +71,12 @@ def stack(trees):
 
 def sampled_mlp(mean, log_var, x, key, out_act=None):
     """ReLU MLP through the local reparameterisation trick: per layer
-    ``x W + b + eps sqrt(x^2 exp(lW) + exp(lb))``, one key per layer."""
+    ``x W + b + eps sqrt(x^2 exp(lW) + exp(lb))``, one key per layer; ``eps`` from the library's
+    noise draw ``standard_normal`` (two draws per threefry hash; its distribution: ``test_nets.py``)."""
     keys = jax.random.split(key, len(mean))
     for j, (m, lv, k) in enumerate(zip(mean, log_var, keys)):
         mu = x @ m["w"] + m["b"]
-        x = mu + jnp.sqrt((x * x) @ jnp.exp(lv["w"]) + jnp.exp(lv["b"])) * jax.random.normal(k, mu.shape)
+        x = mu + jnp.sqrt((x * x) @ jnp.exp(lv["w"]) + jnp.exp(lv["b"])) * standard_normal(k, mu.shape)
         x = jax.nn.relu(x) if j < len(mean) - 1 else x
     return x if out_act is None else out_act(x)
 

@@ -3,7 +3,47 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from pbomac.nets.gaussian import Gaussian, init_gaussian_mlp, mean_forward, mlp_forward, stochastic_linear
+import jax.extend.random as jxr
+import scipy.stats
+
+from pbomac.nets.gaussian import (
+    Gaussian,
+    init_gaussian_mlp,
+    mean_forward,
+    mlp_forward,
+    standard_normal,
+    stochastic_linear,
+    threefry2x32,
+)
+
+
+def test_the_unrolled_threefry_is_jaxs_hash_bit_for_bit():
+    words = jax.random.bits(jax.random.PRNGKey(7), (2, 1001), jnp.uint32)
+    for seed in (0, 1, 2**31 + 5):
+        key = jax.random.PRNGKey(seed)
+        expected = jxr.threefry_2x32(key, jnp.concatenate([words[0], words[1]]))
+        got = jnp.concatenate(threefry2x32(key[0], key[1], words[0], words[1]))
+        assert bool(jnp.all(got == expected))
+
+
+def test_standard_normal_draws_are_standard_normal_and_independent():
+    """The local reparameterisation's noise (two draws per hash, not ``jax.random.normal``'s stream):
+    N(0, 1) by a KS test, no correlation between the two words of a hash (columns j and j + 151 of an
+    odd-width row) nor between rows, typed and raw keys alike, other keys other draws."""
+    key = jax.random.PRNGKey(11)
+    z = np.asarray(standard_normal(key, (800, 301)))
+    assert z.shape == (800, 301) and z.dtype == np.float32 and np.all(np.isfinite(z))
+    assert scipy.stats.kstest(z.ravel(), "norm").pvalue > 1e-3
+    assert abs(z.mean()) < 4 / np.sqrt(z.size) and abs(z.var() - 1) < 0.01
+    pairs = np.corrcoef(z[:, :150].ravel(), z[:, 151:].ravel())[0, 1]
+    rows = np.corrcoef(z[:-1].ravel(), z[1:].ravel())[0, 1]
+    assert abs(pairs) < 0.01 and abs(rows) < 0.01
+    typed = jax.random.wrap_key_data(key)
+    assert np.array_equal(np.asarray(standard_normal(typed, (800, 301))), z)
+    other = np.asarray(standard_normal(jax.random.PRNGKey(12), (800, 301)))
+    assert abs(np.corrcoef(z.ravel(), other.ravel())[0, 1]) < 0.01
+    batched = jax.vmap(lambda k: standard_normal(k, (3, 5)))(jax.random.split(key, 4))
+    assert batched.shape == (4, 3, 5) and len(np.unique(np.asarray(batched))) == 60
 
 
 def test_local_reparameterisation_matches_weight_sampling():

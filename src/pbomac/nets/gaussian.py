@@ -11,6 +11,8 @@ from typing import NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+from jax import lax
 
 
 class Gaussian(NamedTuple):
@@ -41,12 +43,56 @@ def init_gaussian_mlp(key, sizes: Sequence[int], log_var_mean: float = -10.0, lo
     return Gaussian(mean, log_var)
 
 
+# --------------------------------------------------------------------------------------------
+# the noise of the local reparameterisation
+
+_ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
+_NORMAL_LOW = np.nextafter(np.float32(-1.0), np.float32(0.0))
+
+
+def threefry2x32(k1, k2, x1, x2):
+    """The Threefry-2x32 hash with 20 rounds (Salmon et al., 2011), the hash under JAX's default PRNG:
+    key words ``(k1, k2)``, counter words ``(x1, x2)``, two output words. Unrolled jnp, so XLA:CPU
+    fuses it with its consumers (JAX's own CPU lowering is a rolled loop that writes every round's
+    words to memory). ``tests/test_nets.py`` checks it bit for bit against
+    ``jax.extend.random.threefry_2x32``."""
+    ks = (k1, k2, k1 ^ k2 ^ np.uint32(0x1BD11BDA))
+    x1, x2 = x1 + ks[0], x2 + ks[1]
+    for i in range(5):
+        for r in _ROTATIONS[i % 2]:
+            x1 = x1 + x2
+            x2 = x1 ^ ((x2 << np.uint32(r)) | (x2 >> np.uint32(32 - r)))
+        x1 = x1 + ks[(i + 1) % 3]
+        x2 = x2 + ks[(i + 2) % 3] + np.uint32(i + 1)
+    return x1, x2
+
+
+def standard_normal(key, shape):
+    """``N(0, 1)`` draws of ``shape`` (float32), two per Threefry-2x32 hash.
+
+    ``jax.random.normal`` (partitionable threefry, JAX's default) spends one hash per draw and XORs its
+    two output words. Here both words are used: hash ``i`` of ``ceil(last / 2)`` per row (counter
+    ``(i, 0)``, ``i`` the flat index) gives the row's ``i``-th and ``(ceil(last/2) + i)``-th 32-bit word.
+    Each word becomes a float as JAX's ``uniform`` does it (23 mantissa bits, mapped to ``(-1, 1)``) and
+    ``sqrt(2) erf^-1(u)`` is normal, as in ``jax.random.normal``. Same distribution, another stream;
+    the key's last two data words are the hash key (a threefry key's two words)."""
+    data = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
+    *lead, last = shape
+    half = -(-last // 2)
+    counter = lax.iota(jnp.uint32, int(np.prod(lead, dtype=np.int64)) * half).reshape(*lead, half)
+    words = jnp.concatenate(threefry2x32(data[..., -2], data[..., -1], counter, jnp.zeros_like(counter)), axis=-1)
+    floats = lax.bitcast_convert_type((words[..., :last] >> np.uint32(9)) | np.uint32(0x3F800000), jnp.float32)
+    u = jnp.maximum(_NORMAL_LOW, 2.0 * floats - 3.0)  # [1, 2) -> [-1, 1), clipped to (-1, 1)
+    return np.float32(np.sqrt(2.0)) * lax.erf_inv(u)
+
+
 def stochastic_linear(x, mean: dict, log_var: dict, key):
     """Local reparameterisation: ``x W_mu + b_mu + eps * sqrt(x^2 exp(W_l) + exp(b_l))``, ``eps ~ N(0, 1)``
-    drawn per example and output unit (the exact distribution of the pre-activation)."""
+    drawn per example and output unit (:func:`standard_normal`; the exact distribution of the
+    pre-activation)."""
     mu = x @ mean["w"] + mean["b"]
     var = (x * x) @ jnp.exp(log_var["w"]) + jnp.exp(log_var["b"])
-    return mu + jnp.sqrt(var) * jax.random.normal(key, mu.shape, mu.dtype)
+    return mu + jnp.sqrt(var) * standard_normal(key, mu.shape).astype(mu.dtype)
 
 
 def mlp_forward(params: Gaussian, x, key=None, out_act=None):
