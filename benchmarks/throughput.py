@@ -33,7 +33,8 @@ harness (``../shared/tools/authors-bench``: ``setup.sh`` builds its venv on firs
 ``time_authors.py`` times ``MetaLearner.train`` on their Point-Robot-Wind config with 1 and 2 torch
 threads), and reports ``authors_steps_per_s`` (the faster thread count) and ``vs_authors`` (compiled
 over authors) per size. ``--memory`` runs ``pbomac train`` on Point-Robot-Wind at each size in a child
-process and reports its peak resident memory (``train_peak_rss_mb``, the same measure as the harness's
+process, twice, and reports the second (warm compilation cache) run's peak resident memory
+(``train_peak_rss_mb``; the first run's is ``train_peak_rss_mb_first_run``), the same measure as the harness's
 ``peak_rss_mb``: the whole process, data loading included).
 """
 
@@ -270,15 +271,19 @@ def time_authors(python: str, bench: Path, hidden, iters: int, warmup: int, log)
     }
 
 
-def train_peak_rss_mb(hidden, steps: int, log) -> float:
+def train_peak_rss_mb(hidden, steps: int, log) -> tuple[float, float]:
     """Peak resident memory (MB) of ``pbomac train`` on Point-Robot-Wind at ``hidden`` for ``steps``
-    meta-steps, in a child process under :func:`run_measured`."""
-    with tempfile.TemporaryDirectory() as out:
-        cmd = [sys.executable, "-m", "pbomac.cli", "train", "--env", "point-robot-wind", "--out", out]
-        cmd += ["--hidden", ",".join(map(str, hidden)), "--steps", str(steps), "--eval-every", str(steps)]
-        _, peak = run_measured(cmd + ["--no-progress"])
-    log(f"  pbomac train {tuple(hidden)} {steps} steps: peak RSS {peak:.0f} MB")
-    return peak
+    meta-steps, in a child process under :func:`run_measured`, run twice: ``(first, second)``. The
+    second finds every program in the persistent compilation cache (the first may compile them, e.g.
+    after a code change), so it is the warm peak a user's later runs see."""
+    peaks = []
+    for _ in range(2):
+        with tempfile.TemporaryDirectory() as out:
+            cmd = [sys.executable, "-m", "pbomac.cli", "train", "--env", "point-robot-wind", "--out", out]
+            cmd += ["--hidden", ",".join(map(str, hidden)), "--steps", str(steps), "--eval-every", str(steps)]
+            peaks.append(run_measured(cmd + ["--no-progress"])[1])
+    log(f"  pbomac train {tuple(hidden)} {steps} steps: peak RSS {peaks[0]:.0f} MB, then {peaks[1]:.0f} MB (warm)")
+    return peaks[0], peaks[1]
 
 
 def _cpu_model() -> str:
@@ -367,7 +372,8 @@ def main(argv=None) -> dict:
             )
     if args.memory:
         for size in sizes:
-            size["train_peak_rss_mb"] = train_peak_rss_mb(size["hidden"], 20 if args.quick else 250, log)
+            first, warm = train_peak_rss_mb(size["hidden"], 20 if args.quick else 250, log)
+            size["train_peak_rss_mb"], size["train_peak_rss_mb_first_run"] = warm, first
 
     dev = jax.devices()[0]
     result = {
