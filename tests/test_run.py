@@ -419,3 +419,28 @@ def test_dgod_sampler_trains_with_graph_x_star(tmp_path, scripted_data_path, mon
     assert built.count(train_tasks) == 1, built  # the per-task certificates' graphs are one test task each
     assert s["bound"]["paper"]["x_star_s"] == 4.0  # the certificate reads the same graph
     assert np.isfinite(s["meta_test"]["return_mean"])
+
+
+@pytest.mark.parametrize("train_tasks, test_tasks, adaptations", [((0, 1), (0, 1), 1), ((0, 1), (2, 3), 2)])
+def test_a_run_tested_on_its_training_tasks_adapts_once_per_evaluation(train_tasks, test_tasks, adaptations):
+    """Fwd-Back meta-tests on its training tasks: the meta-test's rollouts serve as the meta-train
+    rollouts instead of a second adaptation of the same tasks (the costly part of an evaluation)."""
+    from types import SimpleNamespace
+
+    from pbomac.running.train import evaluate_state
+
+    calls = []
+
+    class Counting:
+        setup = SimpleNamespace(cfg=tiny_config("unused"), train_tasks=train_tasks, test_tasks=test_tasks)
+
+        def meta_test(self, state, tasks, key, adapt=None, num_evals=None):
+            calls.append(tuple(tasks))
+            return SimpleNamespace(rollouts=SimpleNamespace(returns=np.full(len(tasks), float(len(calls)))))
+
+        def train_task_rollouts(self, state, num_evals, seed):
+            return None
+
+    ev = evaluate_state(Counting(), None, jax.random.key(0))
+    assert calls == [test_tasks, train_tasks][:adaptations]
+    assert (ev["meta_train"] is ev["meta_test"].rollouts) == (adaptations == 1)

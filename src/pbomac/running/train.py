@@ -54,6 +54,11 @@ def say(log, message: str) -> None:
         log(message)
 
 
+def same_tasks(setup) -> bool:
+    """Whether the run meta-tests on exactly its meta-training tasks (Fwd-Back's protocol)."""
+    return list(setup.train_tasks) == list(setup.test_tasks)
+
+
 def evaluate_state(
     learner: Learner, state, key, adapt: str | None = None, num_evals: int | None = None, log=None
 ) -> dict:
@@ -68,8 +73,12 @@ def evaluate_state(
     note(f"  meta-testing the {len(setup.test_tasks)} test tasks: {how}")
     out = {"meta_test": learner.meta_test(state, setup.test_tasks, k_test, adapt, num_evals)}
     if setup.cfg.meta_test.eval_train_tasks:
-        note(f"  meta-testing the {len(setup.train_tasks)} training tasks: {how}")
-        out["meta_train"] = learner.meta_test(state, setup.train_tasks, k_train, adapt, num_evals).rollouts
+        if same_tasks(setup):  # the same adaptation and rollouts again would only redraw them
+            note("  the training tasks are the test tasks: their meta-test serves both")
+            out["meta_train"] = out["meta_test"].rollouts
+        else:
+            note(f"  meta-testing the {len(setup.train_tasks)} training tasks: {how}")
+            out["meta_train"] = learner.meta_test(state, setup.train_tasks, k_train, adapt, num_evals).rollouts
         trained = learner.train_task_rollouts(state, episodes, seed_from_key(k_post))
         if trained is not None:
             out["train_posterior"] = trained
@@ -479,6 +488,8 @@ def summarize(
     }
     if "meta_train" in ev:
         summary["meta_train"] = _block(ev["meta_train"], setup.train_tasks)
+        if same_tasks(setup):
+            summary["meta_train"]["note"] = "the training tasks are the test tasks: the meta-test's rollouts"
         if "train_posterior" in ev:
             summary["meta_train"]["posterior_return_mean"] = _mean(ev["train_posterior"].returns)
         summary["generalisation_gap"] = summary["meta_train"]["return_mean"] - summary["meta_test"]["return_mean"]
