@@ -54,7 +54,7 @@ def policy_losses(actor_weights: list, obs, action, max_action: float, eps: floa
     return ramp_loss(deviation(pi, action, max_action), eps)
 
 
-def gibbs_losses(post: Gaussian, obs, action, mask, key, samples: int, max_action: float, eps: float, chunk: int = 50):
+def gibbs_losses(post: Gaussian, obs, action, mask, key, samples: int, max_action: float, eps: float, chunk: int = 10):
     """``e_hat_S(h_l) = sum_rows mask g(h_l, z) / sum mask`` for ``samples`` draws ``h_l ~ Q``
     (shape ``(samples,)``)."""
     keys = jax.random.split(key, samples)

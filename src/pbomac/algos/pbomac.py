@@ -475,17 +475,22 @@ def make_surrogate_fn(td3: TD3BCConfig, max_action: float, loss_bound: float, mc
             loss = jnp.mean(jax.vmap(one)(jax.random.split(k, mc_samples)), axis=0)
             return jnp.sum(loss * m) / jnp.sum(m)
 
-        return jax.vmap(task)(
-            state.critic_post,
-            state.actor_target,
-            state.critic_target,
-            data.obs,
-            data.action,
-            data.reward,
-            data.next_obs,
-            data.done,
-            mask,
-            jax.random.split(key, n),
+        # one task at a time: vmapped, the (task, sample, row, unit) activations of every task at
+        # once were the run's peak memory at the paper's size (+460 MB on Point-Robot-Wind)
+        return jax.lax.map(
+            lambda args: task(*args),
+            (
+                state.critic_post,
+                state.actor_target,
+                state.critic_target,
+                data.obs,
+                data.action,
+                data.reward,
+                data.next_obs,
+                data.done,
+                mask,
+                jax.random.split(key, n),
+            ),
         )
 
     return surrogate
