@@ -35,7 +35,7 @@ from pbomac.errors import PbomacError, RunDirError
 from pbomac.io import write_json, write_text
 from pbomac.running.config import TrainConfig, config_from_json, flat_fields, to_dict
 from pbomac.running.learners import Learner, is_certified, make_learner, seed_from_key
-from pbomac.running.memory import trim_after_compiles
+from pbomac.running.memory import release_freed_memory, trim_after_compiles
 from pbomac.running.rollout import random_policy, rollout
 from pbomac.running.setup import Setup
 from pbomac.running.streams import stream_key, stream_seed
@@ -406,6 +406,8 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, lea
         "compile_s); first_step_s: from the start of train() (at started_at_unix) to the first training call",
     }
     final = last_eval[1] if last_eval and last_eval[0] == step else None
+    train_fns.clear()  # the training calls' executables are not needed to meta-test and certify
+    release_freed_memory()
     summary = summarize(learner, state, throughput, log=log, evaluation=final)
     finish_run(out, summary, metrics)
     return summary
