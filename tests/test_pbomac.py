@@ -112,3 +112,28 @@ def test_config_validation():
         pb.PBOMACConfig(posterior_init="random")
     with pytest.raises(ConfigError):
         pb.PBOMACConfig(delta=1.5)
+
+
+def test_the_surrogate_is_the_clipped_td_error_of_each_tasks_own_critic(setup):
+    """Theorem 1's surrogate, one task at a time (``lax.map``): with a near-zero posterior variance it
+    is each task's mean over its real rows of ``min((Q1_i(s, a) - y_i)^2, b)``, ``y_i`` from task i's
+    targets; after training the tasks' posteriors differ, so a task mixed up with another would show."""
+    tasks, _, data = setup
+    train = pb.make_train_fn(TD3, CFG, len(tasks), int(data.size.min()), 1.0, steps_per_call=20)
+    state, _ = train(pb.init_state(jax.random.PRNGKey(0), TD3, CFG, len(tasks), 2, 2), data)
+    sharp = state.critic_post._replace(
+        log_var=jax.tree.map(lambda v: jnp.full_like(v, -40.0), state.critic_post.log_var)
+    )
+    state = state._replace(critic_post=sharp)
+    b = 0.5
+    got = np.asarray(pb.make_surrogate_fn(TD3, 1.0, b)(state, data, jax.random.PRNGKey(1)))
+    for i in range(len(tasks)):
+        one = jax.tree.map(lambda x: x[i], (state.critic_post.mean, state.actor_target, state.critic_target))
+        n = int(data.size[i])
+        obs, act, rew, nxt, done = (
+            np.asarray(x[i][:n]) for x in (data.obs, data.action, data.reward, data.next_obs, data.done)
+        )
+        nq = td3bc.twin_q(one[2], nxt, td3bc.actor(one[1], nxt, 1.0))
+        y = td3bc.td_target(rew, done, nq[0], nq[1], TD3.gamma)
+        q1 = td3bc.twin_q(one[0], obs, act)[0]
+        assert got[i] == pytest.approx(float(jnp.mean(jnp.minimum(jnp.square(q1 - y), b))), rel=1e-4, abs=1e-6)
