@@ -338,6 +338,7 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, lea
         log(f"resuming {out} from step {start}")
     write_json(out / CONFIG_FILE, resolved)
     check_finite = finiteness_check(template)
+    del template  # the initial state: freed as soon as the first training call replaces it
     train_fns, saved = {}, start if ckpt_path.exists() else None
     timed_steps, timed_seconds, compile_seconds, first_step_s = 0, 0.0, 0.0, None
     last_eval = None  # (step, evaluate_state's result): the final one is the summary's too
@@ -381,6 +382,9 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, lea
             metrics.write()  # losses visible while training
             bar.update(n)
             if evaluate:
+                if step == cfg.steps:  # no training call is left: free its executables before adapting
+                    train_fns.clear()
+                    release_freed_memory()
                 say(log, f"step {step}: evaluating")
                 last_eval = (step, evaluate_state(learner, state, _eval_key(cfg, step), log=log))
                 evaluated = _eval_values(last_eval[1])
