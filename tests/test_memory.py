@@ -26,3 +26,36 @@ def test_it_can_be_switched_off(monkeypatch):
         assert not memory.trim_after_compiles()
     finally:
         memory.trim_after_compiles.cache_clear()
+
+
+CHILD = """
+import sys
+import numpy as np
+from pbomac.running import memory
+
+def rss_mb():
+    with open("/proc/self/status") as fh:
+        return next(int(line.split()[1]) for line in fh if line.startswith("VmRSS")) / 1024
+
+if sys.argv[1] == "mapped":
+    assert memory.map_large_allocations()
+first = np.ones(5 * 2**20, np.float32)  # 20 MB: freed, it raises glibc's dynamic mmap threshold
+del first
+before = rss_mb()
+block = np.ones(2 * 2**20, np.float32)  # 8 MB, below the raised threshold
+del block
+print(rss_mb() - before)
+"""
+
+
+@pytest.mark.skipif(platform.system() != "Linux", reason="mallopt is glibc's")
+def test_large_arrays_are_mapped_on_their_own_and_given_back():
+    """Without ``map_large_allocations`` a freed 8 MB array stays resident (glibc's threshold rose to
+    20 MB); with it, the array had its own mapping and is given back."""
+    import subprocess
+    import sys
+
+    kept = {
+        how: float(subprocess.check_output([sys.executable, "-c", CHILD, how], text=True)) for how in ("heap", "mapped")
+    }
+    assert kept["heap"] > 6 and kept["mapped"] < 2, kept
