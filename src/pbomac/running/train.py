@@ -382,7 +382,7 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, lea
             metrics.write()  # losses visible while training
             bar.update(n)
             if evaluate:
-                if step == cfg.steps:  # no training call is left: free its executables before adapting
+                if step == cfg.steps:  # the last call (it always evaluates): free the executables before adapting
                     train_fns.clear()
                     release_freed_memory()
                 say(log, f"step {step}: evaluating")
@@ -410,8 +410,6 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, lea
         "compile_s); first_step_s: from the start of train() (at started_at_unix) to the first training call",
     }
     final = last_eval[1] if last_eval and last_eval[0] == step else None
-    train_fns.clear()  # the training calls' executables are not needed to meta-test and certify
-    release_freed_memory()
     summary = summarize(learner, state, throughput, log=log, evaluation=final)
     finish_run(out, summary, metrics)
     return summary
