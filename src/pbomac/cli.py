@@ -727,6 +727,9 @@ def _enable_compile_cache() -> None:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from pbomac.sharding import configure_cpu_devices
+
+    configure_cpu_devices()  # one CPU device per core, the tasks split between them (pbomac.sharding)
     _enable_compile_cache()
     try:
         return args.fn(args)

@@ -5,7 +5,8 @@ trajectories of the stochastic policies.
 (:func:`pbomac.envs.vector.make_vector_env`, ``envs_per_task`` copies per task), acts uniformly
 at random for a warm-up, then alternates vector-env steps (one batched :func:`pbomac.data.sac.act`
 call for all envs) and SAC gradient steps (one :func:`pbomac.data.sac.update` call vmapped over
-tasks, each task sampling its own replay buffer). Afterwards it records ``n_trajectories`` full
+tasks, each task sampling its own replay buffer; the agents split over the devices, one CPU device
+per core under the CLI, see :class:`_Spread`). Afterwards it records ``n_trajectories`` full
 episodes per task with sampled actions, again in one vector env, and writes ``dataset.npz`` and
 ``collect.json``. A checkpoint (``collect_checkpoint.npz``: agents, replay buffers, step counter,
 RNG states) is written every ``checkpoint_every`` of the budget, so a killed collection resumes
@@ -32,6 +33,7 @@ from typing import Callable
 
 import gymnasium as gym
 import jax
+import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
@@ -42,6 +44,7 @@ from pbomac.data.dataset import MultiTaskDataset, TaskData, load_dataset, read_d
 from pbomac.envs.vector import make_vector_env, step_observations
 from pbomac.errors import ConfigError, DatasetError, RunDirError
 from pbomac.io import read_json_object, write_json
+from pbomac.sharding import shard_tasks, task_mesh
 
 REPORT_FILE = "collect.json"
 CHECKPOINT_FILE = "collect_checkpoint.npz"
@@ -123,12 +126,65 @@ class _Replay:
         self.ptr = int((self.ptr + n) % self.capacity)
         self.size = min(self.size + n, self.capacity)
 
-    def sample(self, rng: np.random.Generator, n_steps: int, batch_size: int) -> dict:
-        """Independent uniform batches: each field ``(T, n_steps, batch_size, ...)``."""
+    def sample(self, rng: np.random.Generator, n_steps: int, batch_size: int, n_padded: int | None = None) -> dict:
+        """Independent uniform batches: each field ``(T, n_steps, batch_size, ...)``; with
+        ``n_padded`` > T, ``(n_padded, ...)``, the last task's batch repeated (the draws of the
+        first T do not depend on the padding)."""
         n_tasks = self.data["reward"].shape[0]
         idx = rng.integers(0, self.size, (n_tasks, n_steps, batch_size))
-        rows = np.arange(n_tasks)[:, None, None]
-        return {k: v[rows, idx] for k, v in self.data.items()}
+        rows = np.arange(n_tasks)
+        if n_padded is not None and n_padded > n_tasks:
+            rows = np.minimum(np.arange(n_padded), n_tasks - 1)
+            idx = idx[rows]
+        return {k: v[rows[:, None, None], idx] for k, v in self.data.items()}
+
+
+# --- agents spread over devices ----------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class _Spread:
+    """The agents' task axis padded to a multiple of the device count (copies of the last agent, fed
+    the last task's batches) and split over the devices (:mod:`pbomac.sharding`), so that each
+    core updates its share of the agents. The real agents' numbers do not depend on the padding
+    (per-task keys are :func:`pbomac.data.sac.task_keys`); checkpoints and datasets hold only them."""
+
+    n_tasks: int
+    n_padded: int
+    mesh: object  # jax.sharding.Mesh, or None (one device: nothing to spread)
+
+    @classmethod
+    def over_devices(cls, n_tasks: int) -> "_Spread":
+        devices = len(jax.local_devices())
+        n_padded = -(-n_tasks // devices) * devices if devices > 1 and n_tasks > 1 else n_tasks
+        return cls(n_tasks, n_padded, task_mesh(n_padded))
+
+    @property
+    def devices(self) -> int:
+        return 1 if self.mesh is None else int(self.mesh.devices.size)
+
+    def pad(self, x):
+        """``x`` (leading task axis) with the last task repeated up to ``n_padded``."""
+        extra = self.n_padded - self.n_tasks
+        if not extra:
+            return x
+        xp = np if isinstance(x, np.ndarray) else jnp
+        return xp.concatenate([x, xp.repeat(x[-1:], extra, axis=0)])
+
+    def place(self, state: sac.SACState) -> sac.SACState:
+        return shard_tasks(jax.tree.map(self.pad, state), self.n_padded, self.mesh)
+
+    def real(self, tree):
+        """The real agents' part of a padded tree."""
+        if self.n_padded == self.n_tasks:
+            return tree
+        return jax.tree.map(lambda x: x[: self.n_tasks], tree)
+
+    def gather(self, tree):
+        """The real agents' part of a padded tree, on one device (the policy acts there: one small
+        program per env step is faster on one core than split)."""
+        tree = self.real(tree)
+        return tree if self.mesh is None else jax.device_put(tree, self.mesh.devices.flat[0])
 
 
 # --- envs --------------------------------------------------------------------------------------
@@ -470,6 +526,9 @@ def collect(
         if ckpt_path.exists():
             state, iteration, credit, key, rng, elapsed_before = _load_checkpoint(ckpt_path, fingerprint, state, replay)
             resumed_from = iteration * copies
+        spread = _Spread.over_devices(n_tasks)
+        state = spread.place(state)
+        policy = spread.gather(state.params)
         what = f"{n_tasks} {family.id} tasks x {copies} envs, {n_steps} env steps per task"
         if resumed_from is None:
             log(f"training SAC experts: {what} ({warmup_steps} random warm-up steps)")
@@ -501,7 +560,7 @@ def collect(
             else:
                 key, k_act = jax.random.split(key)
                 actions = np.asarray(
-                    sac.act(state.params, obs.reshape(n_tasks, copies, -1), k_act, deterministic=False)
+                    sac.act(policy, obs.reshape(n_tasks, copies, -1), k_act, deterministic=False)
                 ).reshape(venv.num_envs, -1)
                 first_act, compiled_act = not compiled_act, True
             t1 = time.perf_counter()
@@ -528,9 +587,10 @@ def collect(
                 credit += copies * config.updates_per_step
                 while credit >= config.updates_per_call:
                     t0 = time.perf_counter()
-                    batch = replay.sample(rng, config.updates_per_call, config.batch_size)
+                    batch = replay.sample(rng, config.updates_per_call, config.batch_size, spread.n_padded)
                     key, k_upd = jax.random.split(key)
-                    state, last_metrics = jax.block_until_ready(sac.update(state, batch, k_upd))
+                    state, metrics = jax.block_until_ready(sac.update(state, batch, k_upd))
+                    policy, last_metrics = spread.gather(state.params), spread.real(metrics)
                     credit -= config.updates_per_call
                     if compiled_update:
                         timing["update_s"] += time.perf_counter() - t0
@@ -543,7 +603,7 @@ def collect(
                 _save_checkpoint(
                     ckpt_path,
                     fingerprint,
-                    state,
+                    spread.real(state),
                     replay,
                     iteration,
                     credit,
@@ -563,6 +623,7 @@ def collect(
                 callback(iteration * copies)
         bar.close()
         train_time = time.perf_counter() - train_start
+        state = spread.real(state)
     finally:
         venv.close()
 
@@ -623,6 +684,7 @@ def collect(
         "warmup_steps": warmup_steps,
         "envs_per_task": copies,
         "asynchronous": asynchronous,
+        "devices": spread.devices,  # the agents' updates were split over this many devices
         "gradient_steps_per_task": grad_steps,
         "n_trajectories": n_trajectories,
         "sac_config": dataclasses.asdict(config),

@@ -193,6 +193,13 @@ def _gradient_step(state: SACState, batch: dict, key: jax.Array):
     return new_state, metrics
 
 
+def task_keys(key: jax.Array, n_tasks: int) -> jax.Array:
+    """Task ``i``'s key is ``fold_in(key, i)``: it does not depend on how many tasks there are, so an
+    agent's stream is the same when the task axis is padded (:mod:`pbomac.data.collect` pads it to
+    a multiple of the devices)."""
+    return jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n_tasks))
+
+
 def _task_updates(state, batch, key):
     """``lax.scan`` of gradient steps over the batch's leading (step) axis; metrics averaged."""
     keys = jax.random.split(key, batch["reward"].shape[0])
@@ -207,17 +214,16 @@ def update(state: SACState, batch: dict, key: jax.Array) -> tuple[SACState, dict
     ``batch`` holds ``obs`` and ``next_obs`` ``(T, U, B, obs_dim)``, ``action`` ``(T, U, B, act_dim)``
     in ``[-1, 1]``, ``reward`` and ``done`` (1.0 where terminated) ``(T, U, B)``, for ``T`` tasks,
     ``U`` steps and ``B`` transitions per step. Returns the new state and per-task metrics ``(T,)``
-    averaged over the ``U`` steps.
+    averaged over the ``U`` steps. Task ``i`` draws from :func:`task_keys` ``(key)[i]``.
     """
-    keys = jax.random.split(key, state.step.shape[0])
-    return jax.vmap(_task_updates)(state, batch, keys)
+    return jax.vmap(_task_updates)(state, batch, task_keys(key, state.step.shape[0]))
 
 
 @partial(jax.jit, static_argnames=("deterministic",))
 def act(params: dict, obs: jax.Array, key: jax.Array, deterministic: bool = False) -> jax.Array:
     """Actions in ``[-1, 1]`` for observations ``obs`` of shape ``(T, ..., obs_dim)`` (task axis
     first): ``tanh(μ(s))`` if ``deterministic``, else a sample ``tanh(μ + σ ε)``."""
-    keys = jax.random.split(key, obs.shape[0])
+    keys = task_keys(key, obs.shape[0])
 
     def one_task(actor, o, k):
         if deterministic:

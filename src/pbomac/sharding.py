@@ -1,0 +1,73 @@
+"""Tasks spread over devices: one CPU device per core, the task axis split between them.
+
+XLA runs one small program (a (64, 64) network on a batch of 256) on one core, however many the
+machine has. Both pbomac's hot loops, meta-training and SAC collection, carry every per-task
+array on a leading task axis, so the tasks can be split between devices: :func:`shard_tasks`
+places each such leaf with its task axis split over a 1-D mesh (``"task"``) and every other leaf
+replicated, and ``jax.jit`` then partitions the same program (GSPMD), adding the cross-task sums
+(the prior's gradient, the meta-complexity term) itself. The numbers equal the one-device
+program's up to float reassociation of those sums.
+
+On a CPU the devices have to be asked for before JAX starts its backends:
+:func:`configure_cpu_devices` (called by the CLI first thing) asks for one per core
+(``PBOMAC_CPU_DEVICES`` overrides; ``1`` turns sharding off). On a GPU machine the default
+backend has its own devices and the CPU setting does nothing.
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+ENV_VAR = "PBOMAC_CPU_DEVICES"
+
+
+def configure_cpu_devices(count: int | None = None) -> bool:
+    """Ask JAX for ``count`` CPU devices (default ``$PBOMAC_CPU_DEVICES``, else one per core).
+
+    Returns whether the setting took effect: it cannot once JAX has run any computation in this
+    process (then the devices stay as they are)."""
+    if count is None:
+        env = os.environ.get(ENV_VAR, "").strip()
+        count = int(env) if env.isdigit() and int(env) >= 1 else len(os.sched_getaffinity(0))
+    try:
+        jax.config.update("jax_num_cpu_devices", max(1, int(count)))
+    except RuntimeError:  # the backends already started
+        return False
+    return True
+
+
+def task_mesh(n_tasks: int) -> Mesh | None:
+    """A mesh over the most devices of the default backend that split ``n_tasks`` evenly
+    (the largest divisor of ``n_tasks`` not above the device count); ``None`` when that is one."""
+    devices = jax.local_devices()
+    count = max(d for d in range(1, min(len(devices), n_tasks) + 1) if n_tasks % d == 0)
+    return Mesh(np.array(devices[:count]), ("task",)) if count > 1 else None
+
+
+def shard_tasks(tree, n_tasks: int, mesh: Mesh | None = None):
+    """``tree`` with every array leaf whose leading axis has ``n_tasks`` entries split over
+    ``mesh`` (default :func:`task_mesh`) along it, and the other leaves replicated on the mesh.
+
+    A leaf taken for a task axis by mistake (a prior's weight matrix with ``n_tasks`` rows) only
+    costs communication: the partitioned program computes the same numbers."""
+    mesh = task_mesh(n_tasks) if mesh is None else mesh
+    if mesh is None:
+        return tree
+    split, replicated = NamedSharding(mesh, PartitionSpec("task")), NamedSharding(mesh, PartitionSpec())
+
+    def place(x):
+        if not hasattr(x, "shape"):
+            return x
+        return jax.device_put(x, split if (np.ndim(x) >= 1 and x.shape[0] == n_tasks) else replicated)
+
+    return jax.tree.map(place, tree)
+
+
+def device_count(tree) -> int:
+    """The number of devices the arrays of ``tree`` live on (1 for a tree without arrays)."""
+    leaves = [x for x in jax.tree.leaves(tree) if isinstance(x, jax.Array)]
+    return max((len(x.sharding.device_set) for x in leaves), default=1)
