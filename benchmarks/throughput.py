@@ -8,7 +8,9 @@ prior and the soft target updates run every ``policy_freq`` (= 2) meta-steps, as
 
 1. *compiled*: ``make_train_fn(td3, cfg, n, m, max_action=1.0, steps_per_call=K)``, one jitted
    ``lax.scan`` call running K meta-steps for all tasks at once (posteriors stacked on a task axis,
-   losses vmapped);
+   losses vmapped), with the per-task arrays split over one CPU device per core
+   (:mod:`pbomac.sharding`, as ``pbomac train`` runs it; ``compiled_steps_per_s``) and on one
+   device (``compiled_one_device_steps_per_s``, timed in the same reps; ``split_vs_one_device``);
 2. *loop*: the way the authors' PyTorch code works. Every meta-step runs a Python loop over the
    tasks, each calling a jitted per-task gradient function (``critic_objective`` /
    ``actor_objective`` of :mod:`pbomac.algos.pbomac` on a one-task slice, with the task-complexity
@@ -59,6 +61,7 @@ import jax.numpy as jnp
 from pbomac.algos import pbomac as pb
 from pbomac.algos.td3bc import TD3BCConfig
 from pbomac.io import write_json
+from pbomac.sharding import configure_cpu_devices, device_count, shard_tasks
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from reference_loop import ACT_DIM, MAX_ACTION, OBS_DIM, LoopTrainer, block, check_loop_matches_compiled  # noqa: E402
@@ -159,6 +162,12 @@ def bench_size(name: str, hidden, target_s: float, reps: int, log, loop_threefry
     compile_s = time.perf_counter() - t
     state, _ = train(state, data)
     block(state)
+    # the same program with the tasks split over the devices, as `pbomac train` runs it
+    split_state, split_data = shard_tasks((state, data), n)
+    devices = device_count(split_state)
+    if devices > 1:
+        split_state, _ = train(split_state, split_data)
+        block(split_state)
 
     loop = LoopTrainer(td3, cfg, n, m, MAX_ACTION, threefry_partitionable=loop_threefry)
     t = time.perf_counter()
@@ -170,18 +179,28 @@ def bench_size(name: str, hidden, target_s: float, reps: int, log, loop_threefry
     block(L)
     loop_steps = _even(target_s * td3.policy_freq / (time.perf_counter() - t))
 
-    comp_rates, loop_rates = [], []
+    one_rates, split_rates, loop_rates = [], [], []
     for r in range(reps):
         t = time.perf_counter()
         state, _ = train(state, data)
         block(state)
-        comp_rates.append(K / (time.perf_counter() - t))
+        one_rates.append(K / (time.perf_counter() - t))
+        if devices > 1:
+            t = time.perf_counter()
+            split_state, _ = train(split_state, split_data)
+            block(split_state)
+            split_rates.append(K / (time.perf_counter() - t))
         t = time.perf_counter()
         L = loop.run(L, data, loop_steps)
         block(L)
         loop_rates.append(loop_steps / (time.perf_counter() - t))
-        log(f"  {name} rep {r + 1}/{reps}: compiled {comp_rates[-1]:.2f} steps/s, loop {loop_rates[-1]:.2f} steps/s")
+        split = f", split over {devices} devices {split_rates[-1]:.2f}" if devices > 1 else ""
+        log(
+            f"  {name} rep {r + 1}/{reps}: compiled {one_rates[-1]:.2f} steps/s{split}, "
+            f"loop {loop_rates[-1]:.2f} steps/s"
+        )
 
+    comp_rates = split_rates if devices > 1 else one_rates
     compiled = statistics.median(comp_rates)
     return {
         "name": name,
@@ -191,7 +210,10 @@ def bench_size(name: str, hidden, target_s: float, reps: int, log, loop_threefry
         "m": m,
         "obs_dim": OBS_DIM,
         "act_dim": ACT_DIM,
-        "compiled_steps_per_s": compiled,
+        "compiled_steps_per_s": compiled,  # tasks split over `devices` devices (as `pbomac train` runs)
+        "devices": devices,
+        "compiled_one_device_steps_per_s": statistics.median(one_rates),
+        "split_vs_one_device": statistics.median(a / b for a, b in zip(comp_rates, one_rates)),
         "loop_steps_per_s": statistics.median(loop_rates),
         "ratio": statistics.median(c / loop for c, loop in zip(comp_rates, loop_rates)),
         "gflop_per_step": flops["gflop_per_step"],
@@ -206,6 +228,7 @@ def bench_size(name: str, hidden, target_s: float, reps: int, log, loop_threefry
         "loop_steps_per_rep": loop_steps,
         "reps": reps,
         "compiled_reps_steps_per_s": comp_rates,
+        "compiled_one_device_reps_steps_per_s": one_rates,
         "loop_reps_steps_per_s": loop_rates,
         "compile_and_first_call_s": compile_s,
         "loop_warmup_s": loop_warmup_s,
@@ -328,7 +351,15 @@ def main(argv=None) -> dict:
     p.add_argument(
         "--memory", action="store_true", help="peak resident memory of `pbomac train` at each size (child process)"
     )
+    p.add_argument(
+        "--devices",
+        type=int,
+        default=None,
+        help="CPU devices to split the tasks over (default as the CLI: $PBOMAC_CPU_DEVICES or one per core)",
+    )
     args = p.parse_args(argv)
+    if not configure_cpu_devices(args.devices):
+        raise SystemExit("throughput.py: JAX started before the CPU devices could be set")
     args.no_cache = args.no_cache or bool(os.environ.get("PBOMAC_NO_COMPILE_CACHE"))
     if not args.no_cache:
         jax.config.update("jax_compilation_cache_dir", args.cache_dir)
@@ -412,7 +443,8 @@ def main(argv=None) -> dict:
         f"f32 matmul 1024^3: {result['matmul_gflops']:.1f} GFLOP/s"
     )
     hdr = (
-        f"{'size':<12} {'hidden':<16} {'compiled/s':>10} {'loop/s':>8} {'ratio':>6} {'GFLOP/step':>10} "
+        f"{'size':<12} {'hidden':<16} {'dev':>3} {'compiled/s':>10} {'1 dev/s':>8} {'loop/s':>8} {'ratio':>6} "
+        f"{'GFLOP/step':>10} "
         f"{'GFLOP/s':>8} {'%matmul':>7} {'authors/s':>9} {'vs auth':>7} {'RSS MB':>6} {'auth MB':>7}"
     )
     print(hdr)
@@ -423,7 +455,8 @@ def main(argv=None) -> dict:
 
     for s in sizes:
         print(
-            f"{s['name']:<12} {str(tuple(s['hidden'])):<16} {s['compiled_steps_per_s']:>10.2f} "
+            f"{s['name']:<12} {str(tuple(s['hidden'])):<16} {s['devices']:>3} {s['compiled_steps_per_s']:>10.2f} "
+            f"{s['compiled_one_device_steps_per_s']:>8.2f} "
             f"{s['loop_steps_per_s']:>8.2f} {s['ratio']:>6.2f} {s['gflop_per_step']:>10.2f} "
             f"{s['achieved_gflops']:>8.1f} {100 * s['achieved_gflops'] / result['matmul_gflops']:>6.0f}% "
             f"{cell(s, 'authors_steps_per_s', '.2f'):>9} {cell(s, 'vs_authors', '.1f'):>7} "

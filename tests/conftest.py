@@ -27,6 +27,13 @@ def _enable_compile_cache():
 
 _enable_compile_cache()
 
+# the suite runs as the CLI does on a two-core machine: tasks split over two CPU devices
+# (pbomac.sharding); fixed here, so that no test's order decides it (the CLI's main() asks too)
+from pbomac.sharding import configure_cpu_devices  # noqa: E402
+
+os.environ.setdefault("PBOMAC_CPU_DEVICES", "2")  # for the CLI's child processes too
+assert configure_cpu_devices(int(os.environ["PBOMAC_CPU_DEVICES"])), "JAX started before conftest"
+
 
 def needs_official(path: Path = POINT_ROBOT_DATA):
     return pytest.mark.skipif(not path.is_dir(), reason=f"authors' data not found at {path} (set PBOMAC_OFFICIAL_DATA)")

@@ -71,3 +71,11 @@ def device_count(tree) -> int:
     """The number of devices the arrays of ``tree`` live on (1 for a tree without arrays)."""
     leaves = [x for x in jax.tree.leaves(tree) if isinstance(x, jax.Array)]
     return max((len(x.sharding.device_set) for x in leaves), default=1)
+
+
+def on_one_device(tree):
+    """``tree`` gathered onto one device when its arrays are spread over several (a policy acting
+    at every env step runs faster on one core than split)."""
+    if device_count(tree) <= 1:
+        return tree
+    return jax.device_put(tree, jax.local_devices()[0])

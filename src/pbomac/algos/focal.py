@@ -34,6 +34,7 @@ from pbomac.algos.checks import check_int, check_number, check_widths, is_int
 from pbomac.algos.td3bc import ObsStats, TaskArrays, TD3BCConfig, TD3State
 from pbomac.errors import ConfigError
 from pbomac.nets.gaussian import init_gaussian_mlp, mean_forward
+from pbomac.sharding import on_one_device
 
 
 @dataclass(frozen=True)
@@ -264,9 +265,9 @@ def make_encode_fn(cfg: FocalConfig):
 def make_policy(state: FocalState, z, stats: ObsStats, max_action: float):
     """``policy(obs, index)``: ``pi(s_norm, z[index])`` with ``s_norm = (s - mean[index]) / std[index]``
     for ``E`` envs at once (one jitted call); ``obs`` raw ``(E, obs_dim)``, ``index`` ``(E,)``."""
-    z = jnp.asarray(z, jnp.float32)
+    z, actor = on_one_device((jnp.asarray(z, jnp.float32), state.actor))
     return lambda obs, index: np.asarray(
-        _act(state.actor, z, stats.mean, stats.std, jnp.asarray(obs, jnp.float32), jnp.asarray(index), max_action)
+        _act(actor, z, stats.mean, stats.std, jnp.asarray(obs, jnp.float32), jnp.asarray(index), max_action)
     )
 
 

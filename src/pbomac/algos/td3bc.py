@@ -27,6 +27,7 @@ import optax
 from pbomac.algos.checks import check_int, check_number, check_widths
 from pbomac.dgod import WindowMembers, sample_task_indices
 from pbomac.nets.gaussian import Gaussian, init_gaussian_mlp, mean_forward
+from pbomac.sharding import on_one_device
 
 if TYPE_CHECKING:
     from pbomac.data.dataset import MultiTaskDataset
@@ -200,7 +201,9 @@ def act_per_task(actors: list, mean, std, obs, index, max_action: float):
 
 
 def make_policy(actors: list, stats: ObsStats, max_action: float):
-    """``policy(obs, index)`` of :func:`act_per_task` for these ``actors`` and ``stats`` (NumPy in and out)."""
+    """``policy(obs, index)`` of :func:`act_per_task` for these ``actors`` and ``stats`` (NumPy in and out),
+    on one device."""
+    actors = on_one_device(actors)
     return lambda obs, index: np.asarray(
         act_per_task(actors, stats.mean, stats.std, jnp.asarray(obs, jnp.float32), jnp.asarray(index), max_action)
     )

@@ -28,6 +28,7 @@ from pbomac.algos.registry import get_algo
 from pbomac.data.dataset import MultiTaskDataset
 from pbomac.errors import ConfigError
 from pbomac.running.rollout import Rollouts, rollout
+from pbomac.sharding import shard_tasks
 
 if TYPE_CHECKING:  # annotations only: the learners read a Setup, Setup imports no learner
     from pbomac.running.setup import Setup
@@ -116,8 +117,10 @@ def seed_from_key(key) -> int:
 
 def offline_adaptation_data(setup: Setup, tasks) -> tuple[td3bc.ObsStats, td3bc.TaskArrays, int]:
     """Each task's adaptation split, normalised with its normaliser split, and ``m = min_i m_i``
-    (:meth:`Setup.adaptation_data`); the same for every learner."""
-    return setup.adaptation_data(tasks)
+    (:meth:`Setup.adaptation_data`); the same for every learner. The data are split over the
+    devices by task (:mod:`pbomac.sharding`), and adaptation with them."""
+    stats, data, m = setup.adaptation_data(tasks)
+    return stats, shard_tasks(data, len(tuple(tasks))), m
 
 
 class _Learner:

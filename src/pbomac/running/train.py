@@ -31,6 +31,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from pbomac.checkpoint import load_checkpoint, read_checkpoint_metadata, save_checkpoint
+from pbomac.sharding import device_count, shard_tasks
 from pbomac.errors import PbomacError, RunDirError
 from pbomac.io import write_json, write_text
 from pbomac.running.config import TrainConfig, config_from_json, flat_fields, to_dict
@@ -336,6 +337,8 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, lea
         state, _ = load_checkpoint(ckpt_path, template)
         metrics = MetricsLog.load(out / METRICS_FILE, start)
         log(f"resuming {out} from step {start}")
+    # the per-task arrays split over the devices (one CPU device per core under the CLI)
+    state, train_data = shard_tasks((state, train_data), len(setup.train_tasks))
     write_json(out / CONFIG_FILE, resolved)
     check_finite = finiteness_check(template)
     del template  # the initial state: freed as soon as the first training call replaces it
@@ -406,6 +409,7 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, lea
         "first_step_s": first_step_s,
         "started_at_unix": started_at,
         "device": jax.devices()[0].device_kind,
+        "devices": device_count(state),
         "note": "meta-steps per second of every training call (each call length compiled ahead of time, "
         "compile_s); first_step_s: from the start of train() (at started_at_unix) to the first training call",
     }
