@@ -9,8 +9,10 @@ prior and the soft target updates run every ``policy_freq`` (= 2) meta-steps, as
 1. *compiled*: ``make_train_fn(td3, cfg, n, m, max_action=1.0, steps_per_call=K)``, one jitted
    ``lax.scan`` call running K meta-steps for all tasks at once (posteriors stacked on a task axis,
    losses vmapped), with the per-task arrays split over one CPU device per core
-   (:mod:`pbomac.sharding`, as ``pbomac train`` runs it; ``compiled_steps_per_s``) and on one
-   device (``compiled_one_device_steps_per_s``, timed in the same reps; ``split_vs_one_device``);
+   (:mod:`pbomac.sharding`; ``split_steps_per_s``) and on one device
+   (``compiled_one_device_steps_per_s``), timed in the same reps (``split_vs_one_device``);
+   ``compiled_steps_per_s`` is the one ``pbomac train`` runs at that size (split up to
+   ``SPLIT_MAX_WIDTH`` units, one device above);
 2. *loop*: the way the authors' PyTorch code works. Every meta-step runs a Python loop over the
    tasks, each calling a jitted per-task gradient function (``critic_objective`` /
    ``actor_objective`` of :mod:`pbomac.algos.pbomac` on a one-task slice, with the task-complexity
@@ -61,7 +63,7 @@ import jax.numpy as jnp
 from pbomac.algos import pbomac as pb
 from pbomac.algos.td3bc import TD3BCConfig
 from pbomac.io import write_json
-from pbomac.sharding import configure_cpu_devices, device_count, shard_tasks
+from pbomac.sharding import configure_cpu_devices, device_count, shard_tasks, worth_splitting
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from reference_loop import ACT_DIM, MAX_ACTION, OBS_DIM, LoopTrainer, block, check_loop_matches_compiled  # noqa: E402
@@ -200,7 +202,8 @@ def bench_size(name: str, hidden, target_s: float, reps: int, log, loop_threefry
             f"loop {loop_rates[-1]:.2f} steps/s"
         )
 
-    comp_rates = split_rates if devices > 1 else one_rates
+    split_run = devices > 1 and worth_splitting(td3.hidden)  # what `pbomac train` runs at this size
+    comp_rates = split_rates if split_run else one_rates
     compiled = statistics.median(comp_rates)
     return {
         "name": name,
@@ -210,10 +213,13 @@ def bench_size(name: str, hidden, target_s: float, reps: int, log, loop_threefry
         "m": m,
         "obs_dim": OBS_DIM,
         "act_dim": ACT_DIM,
-        "compiled_steps_per_s": compiled,  # tasks split over `devices` devices (as `pbomac train` runs)
-        "devices": devices,
+        "compiled_steps_per_s": compiled,  # as `pbomac train` runs it: split over `devices` or on one
+        "devices": devices if split_run else 1,
+        "split_steps_per_s": statistics.median(split_rates) if split_rates else None,
         "compiled_one_device_steps_per_s": statistics.median(one_rates),
-        "split_vs_one_device": statistics.median(a / b for a, b in zip(comp_rates, one_rates)),
+        "split_vs_one_device": statistics.median(a / b for a, b in zip(split_rates, one_rates))
+        if split_rates
+        else None,
         "loop_steps_per_s": statistics.median(loop_rates),
         "ratio": statistics.median(c / loop for c, loop in zip(comp_rates, loop_rates)),
         "gflop_per_step": flops["gflop_per_step"],

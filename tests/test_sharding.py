@@ -46,7 +46,8 @@ def test_sac_agents_padded_and_split_over_two_devices_update_as_on_one():
         replay.add(obs=rng.normal(size=(3, 100, 4)), action=rng.uniform(-1, 1, (3, 100, 2)),
                    reward=rng.normal(size=(3, 100)), next_obs=rng.normal(size=(3, 100, 4)),
                    done=np.zeros((3, 100)))
-        spread = _Spread.over_devices(3)
+        spread = _Spread.over_devices(3, cfg.hidden)
+        wide = _Spread.over_devices(3, (256, 256))  # XLA already spreads its GEMMs over the cores
         one, two = np.random.default_rng(1), np.random.default_rng(1)
         single, _ = sac.update(state, replay.sample(one, 10, 32), jax.random.PRNGKey(2))
         placed = spread.place(state)
@@ -54,12 +55,13 @@ def test_sac_agents_padded_and_split_over_two_devices_update_as_on_one():
         split = spread.gather(split)
         diff = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
                    for a, b in zip(jax.tree.leaves(single), jax.tree.leaves(split)))
-        print(json.dumps({"padded": spread.n_padded, "devices": spread.devices,
+        print(json.dumps({"padded": spread.n_padded, "devices": spread.devices, "wide": wide.devices,
                           "placed_on": len(jax.tree.leaves(placed)[0].sharding.device_set),
                           "real_tasks": int(split.step.shape[0]), "max_diff": diff}))
         """
     )
     assert out["padded"] == 4 and out["devices"] == 2 and out["placed_on"] == 2 and out["real_tasks"] == 3
+    assert out["wide"] == 1
     assert out["max_diff"] < 1e-5
 
 

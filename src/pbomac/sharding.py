@@ -24,6 +24,12 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 ENV_VAR = "PBOMAC_CPU_DEVICES"
 
+SPLIT_MAX_WIDTH = 128
+"""Networks up to this width are split over the devices (:func:`worth_splitting`). Measured on 2
+cores (benchmarks/README.md): SAC at (128, 128) 1.6x and (64, 64) 1.4-1.9x, PBOMAC's meta-step at
+(64, 64) 1.3-1.6x; at the paper's (300, 300, 300) 0.92-1.04x, because XLA already spreads each of
+its GEMMs over the cores, so wider networks stay on one device."""
+
 
 def configure_cpu_devices(count: int | None = None) -> bool:
     """Ask JAX for ``count`` CPU devices (default ``$PBOMAC_CPU_DEVICES``, else one per core).
@@ -38,6 +44,12 @@ def configure_cpu_devices(count: int | None = None) -> bool:
     except RuntimeError:  # the backends already started
         return False
     return True
+
+
+def worth_splitting(hidden) -> bool:
+    """Whether networks of these hidden widths run faster split over the devices (at most
+    :data:`SPLIT_MAX_WIDTH` units per layer)."""
+    return max(hidden) <= SPLIT_MAX_WIDTH
 
 
 def task_mesh(n_tasks: int) -> Mesh | None:

@@ -44,7 +44,7 @@ from pbomac.data.dataset import MultiTaskDataset, TaskData, load_dataset, read_d
 from pbomac.envs.vector import make_vector_env, step_observations
 from pbomac.errors import ConfigError, DatasetError, RunDirError
 from pbomac.io import read_json_object, write_json
-from pbomac.sharding import shard_tasks, task_mesh
+from pbomac.sharding import shard_tasks, task_mesh, worth_splitting
 
 REPORT_FILE = "collect.json"
 CHECKPOINT_FILE = "collect_checkpoint.npz"
@@ -154,8 +154,10 @@ class _Spread:
     mesh: object  # jax.sharding.Mesh, or None (one device: nothing to spread)
 
     @classmethod
-    def over_devices(cls, n_tasks: int) -> "_Spread":
-        devices = len(jax.local_devices())
+    def over_devices(cls, n_tasks: int, hidden=()) -> "_Spread":
+        """Over every device, for SAC networks of widths ``hidden`` that gain from it (all but one
+        device idle otherwise: :func:`pbomac.sharding.worth_splitting`)."""
+        devices = len(jax.local_devices()) if worth_splitting(hidden or (0,)) else 1
         n_padded = -(-n_tasks // devices) * devices if devices > 1 and n_tasks > 1 else n_tasks
         return cls(n_tasks, n_padded, task_mesh(n_padded))
 
@@ -526,7 +528,7 @@ def collect(
         if ckpt_path.exists():
             state, iteration, credit, key, rng, elapsed_before = _load_checkpoint(ckpt_path, fingerprint, state, replay)
             resumed_from = iteration * copies
-        spread = _Spread.over_devices(n_tasks)
+        spread = _Spread.over_devices(n_tasks, config.hidden)
         state = spread.place(state)
         policy = spread.gather(state.params)
         what = f"{n_tasks} {family.id} tasks x {copies} envs, {n_steps} env steps per task"

@@ -28,7 +28,7 @@ from pbomac.algos.registry import get_algo
 from pbomac.data.dataset import MultiTaskDataset
 from pbomac.errors import ConfigError
 from pbomac.running.rollout import Rollouts, rollout
-from pbomac.sharding import shard_tasks
+from pbomac.sharding import shard_tasks, worth_splitting
 
 if TYPE_CHECKING:  # annotations only: the learners read a Setup, Setup imports no learner
     from pbomac.running.setup import Setup
@@ -118,9 +118,11 @@ def seed_from_key(key) -> int:
 def offline_adaptation_data(setup: Setup, tasks) -> tuple[td3bc.ObsStats, td3bc.TaskArrays, int]:
     """Each task's adaptation split, normalised with its normaliser split, and ``m = min_i m_i``
     (:meth:`Setup.adaptation_data`); the same for every learner. The data are split over the
-    devices by task (:mod:`pbomac.sharding`), and adaptation with them."""
+    devices by task (:mod:`pbomac.sharding`, for networks where that pays), and adaptation with them."""
     stats, data, m = setup.adaptation_data(tasks)
-    return stats, shard_tasks(data, len(tuple(tasks))), m
+    if worth_splitting(setup.cfg.td3bc.hidden):
+        data = shard_tasks(data, len(tuple(tasks)))
+    return stats, data, m
 
 
 class _Learner:
