@@ -21,13 +21,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import tempfile
 import textwrap
 
 from pbomac.io import write_json
+from pbomac.sharding import usable_cores
 
 CHILD = """
 import json, sys
@@ -73,7 +73,7 @@ def main(argv=None) -> dict:
     p.add_argument("--out", required=True, help="JSON file to write")
     p.add_argument("--quick", action="store_true", help="smoke test: short budgets")
     p.add_argument("--envs", default=",".join(BUDGETS), help="comma-separated benchmarks (default %(default)s)")
-    p.add_argument("--devices", type=int, default=len(os.sched_getaffinity(0)), help="the split run's device count")
+    p.add_argument("--devices", type=int, default=usable_cores(), help="the split run's device count")
     p.add_argument("--trajectories", type=int, default=10, help="recorded episodes per task")
     args = p.parse_args(argv)
     envs = [e for e in args.envs.split(",") if e]

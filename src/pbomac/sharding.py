@@ -31,6 +31,14 @@ cores (benchmarks/README.md): SAC at (128, 128) 1.6x and (64, 64) 1.4-1.9x, PBOM
 its GEMMs over the cores, so wider networks stay on one device."""
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity where the OS reports one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # macOS, Windows
+        return os.cpu_count() or 1
+
+
 def configure_cpu_devices(count: int | None = None) -> bool:
     """Ask JAX for ``count`` CPU devices (default ``$PBOMAC_CPU_DEVICES``, else one per core).
 
@@ -38,7 +46,7 @@ def configure_cpu_devices(count: int | None = None) -> bool:
     process (then the devices stay as they are)."""
     if count is None:
         env = os.environ.get(ENV_VAR, "").strip()
-        count = int(env) if env.isdigit() and int(env) >= 1 else len(os.sched_getaffinity(0))
+        count = int(env) if env.isdigit() and int(env) >= 1 else usable_cores()
     try:
         jax.config.update("jax_num_cpu_devices", max(1, int(count)))
     except RuntimeError:  # the backends already started
