@@ -44,7 +44,7 @@ from pbomac.data.dataset import MultiTaskDataset, TaskData, load_dataset, read_d
 from pbomac.envs.vector import make_vector_env, step_observations
 from pbomac.errors import ConfigError, DatasetError, RunDirError
 from pbomac.io import read_json_object, write_json
-from pbomac.sharding import shard_tasks, task_mesh, worth_splitting
+from pbomac.sharding import on_one_device, shard_tasks, task_mesh, worth_splitting
 
 REPORT_FILE = "collect.json"
 CHECKPOINT_FILE = "collect_checkpoint.npz"
@@ -154,10 +154,10 @@ class _Spread:
     mesh: object  # jax.sharding.Mesh, or None (one device: nothing to spread)
 
     @classmethod
-    def over_devices(cls, n_tasks: int, hidden=()) -> "_Spread":
-        """Over every device, for SAC networks of widths ``hidden`` that gain from it (all but one
-        device idle otherwise: :func:`pbomac.sharding.worth_splitting`)."""
-        devices = len(jax.local_devices()) if worth_splitting(hidden or (0,)) else 1
+    def over_devices(cls, n_tasks: int, hidden) -> "_Spread":
+        """Over every device, for SAC networks of widths ``hidden`` that gain from it
+        (:func:`pbomac.sharding.worth_splitting`); on one device otherwise."""
+        devices = len(jax.local_devices()) if worth_splitting(hidden) else 1
         n_padded = -(-n_tasks // devices) * devices if devices > 1 and n_tasks > 1 else n_tasks
         return cls(n_tasks, n_padded, task_mesh(n_padded))
 
@@ -183,10 +183,8 @@ class _Spread:
         return jax.tree.map(lambda x: x[: self.n_tasks], tree)
 
     def gather(self, tree):
-        """The real agents' part of a padded tree, on one device (the policy acts there: one small
-        program per env step is faster on one core than split)."""
-        tree = self.real(tree)
-        return tree if self.mesh is None else jax.device_put(tree, self.mesh.devices.flat[0])
+        """The real agents' part of a padded tree, on one device (the policy acts there)."""
+        return on_one_device(self.real(tree))
 
 
 # --- envs --------------------------------------------------------------------------------------
