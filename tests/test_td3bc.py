@@ -34,6 +34,21 @@ def test_losses_against_numpy_reference():
     assert float(td3bc.actor_loss(pi, action, q_pi, 0.1)) == pytest.approx(ref, rel=1e-5)
 
 
+def test_q1_is_the_first_twin_and_its_gradients():
+    """The actor's objective reads ``q1`` (the first critic alone); it equals ``twin_q(...)[0]`` and so
+    do its gradients with respect to the action and to the critic's weights."""
+    _, critic = td3bc.init_networks(*jax.random.split(jax.random.PRNGKey(0)), 3, 2, (16, 16))
+    critic = critic.mean
+    obs, action = jax.random.normal(jax.random.PRNGKey(1), (8, 3)), jax.random.normal(jax.random.PRNGKey(2), (8, 2))
+    assert np.asarray(td3bc.q1(critic, obs, action)) == pytest.approx(
+        np.asarray(td3bc.twin_q(critic, obs, action)[0]), abs=1e-6
+    )
+    both = jax.grad(lambda c, a: jnp.sum(td3bc.twin_q(c, obs, a)[0]), argnums=(0, 1))(critic, action)
+    one = jax.grad(lambda c, a: jnp.sum(td3bc.q1(c, obs, a)), argnums=(0, 1))(critic, action)
+    for x, y in zip(jax.tree.leaves(both), jax.tree.leaves(one)):
+        assert np.asarray(y) == pytest.approx(np.asarray(x), abs=1e-6)
+
+
 def test_actor_loss_normaliser_has_no_gradient():
     q = jnp.array([1.0, -3.0, 2.0])
     g = jax.grad(lambda q: td3bc.actor_loss(jnp.zeros((3, 1)), jnp.zeros((3, 1)), q, 0.1))(q)

@@ -251,7 +251,7 @@ def actor_objective(
 
     def task_loss(post, critic_mean, obs, action, k):
         pi = actor_forward(post, obs, max_action, k)
-        q = td3bc.twin_q(critic_mean, obs, pi)[0]
+        q = td3bc.q1(critic_mean, obs, pi)
         return td3bc.actor_loss(pi, action, q, td3.alpha), jnp.mean(jnp.square(pi - action))
 
     losses, bc = jax.vmap(task_loss)(

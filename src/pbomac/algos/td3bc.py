@@ -190,6 +190,12 @@ def twin_q(critic: list, obs, action):
     return jax.vmap(lambda m: mean_forward(m, x)[..., 0])(critic)
 
 
+def q1(critic: list, obs, action):
+    """``Q_1(s, a)`` of the first mean critic alone (the actor's objective): the second twin's
+    matmuls are not computed, where ``twin_q(...)[0]`` would compute both and drop one."""
+    return mean_forward(jax.tree.map(lambda w: w[0], critic), jnp.concatenate([obs, action], axis=-1))[..., 0]
+
+
 @partial(jax.jit, static_argnums=5)
 def act_per_task(actors: list, mean, std, obs, index, max_action: float):
     """Actions of ``E`` envs: env ``e`` acts with task ``index[e]``'s actor (``actors`` stacked over
@@ -254,7 +260,7 @@ def critic_objective(
 def actor_objective(actor_params: list, critic: list, batch: TaskArrays, cfg: TD3BCConfig, max_action):
     """Mean over tasks of ``actor_loss`` with ``Q_1(s, pi(s))``; aux: ``mean (pi(s) - a)^2``."""
     pi = actor(actor_params, batch.obs, max_action)
-    q = twin_q(critic, batch.obs, pi)[0]
+    q = q1(critic, batch.obs, pi)
     losses = jax.vmap(lambda p, a, qq: actor_loss(p, a, qq, cfg.alpha))(pi, batch.action, q)
     return jnp.mean(losses), jnp.mean(jnp.square(pi - batch.action))
 
