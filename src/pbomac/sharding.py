@@ -87,6 +87,12 @@ def shard_tasks(tree, n_tasks: int, mesh: Mesh | None = None):
     return jax.tree.map(place, tree)
 
 
+def split_for_network(tree, n_tasks: int, hidden):
+    """:func:`shard_tasks` for networks of these hidden widths where :func:`worth_splitting`, else
+    ``tree`` unchanged (on one device)."""
+    return shard_tasks(tree, n_tasks) if worth_splitting(hidden) else tree
+
+
 def device_count(tree) -> int:
     """The number of devices the arrays of ``tree`` live on (1 for a tree without arrays)."""
     leaves = [x for x in jax.tree.leaves(tree) if isinstance(x, jax.Array)]

@@ -28,7 +28,7 @@ from pbomac.algos.registry import get_algo
 from pbomac.data.dataset import MultiTaskDataset
 from pbomac.errors import ConfigError
 from pbomac.running.rollout import Rollouts, rollout
-from pbomac.sharding import shard_tasks, worth_splitting
+from pbomac.sharding import split_for_network
 
 if TYPE_CHECKING:  # annotations only: the learners read a Setup, Setup imports no learner
     from pbomac.running.setup import Setup
@@ -120,9 +120,7 @@ def offline_adaptation_data(setup: Setup, tasks) -> tuple[td3bc.ObsStats, td3bc.
     (:meth:`Setup.adaptation_data`); the same for every learner. The data are split over the
     devices by task (:mod:`pbomac.sharding`, for networks where that pays), and adaptation with them."""
     stats, data, m = setup.adaptation_data(tasks)
-    if worth_splitting(setup.cfg.td3bc.hidden):
-        data = shard_tasks(data, len(tuple(tasks)))
-    return stats, data, m
+    return stats, split_for_network(data, len(tuple(tasks)), setup.cfg.td3bc.hidden), m
 
 
 class _Learner:

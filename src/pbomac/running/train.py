@@ -31,7 +31,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from pbomac.checkpoint import load_checkpoint, read_checkpoint_metadata, save_checkpoint
-from pbomac.sharding import device_count, shard_tasks, worth_splitting
+from pbomac.sharding import device_count, split_for_network
 from pbomac.errors import PbomacError, RunDirError
 from pbomac.io import write_json, write_text
 from pbomac.running.config import TrainConfig, config_from_json, flat_fields, to_dict
@@ -337,8 +337,8 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, lea
         state, _ = load_checkpoint(ckpt_path, template)
         metrics = MetricsLog.load(out / METRICS_FILE, start)
         log(f"resuming {out} from step {start}")
-    if worth_splitting(cfg.td3bc.hidden):  # the per-task arrays split over the devices (one CPU device per core)
-        state, train_data = shard_tasks((state, train_data), len(setup.train_tasks))
+    # the per-task arrays split over the devices (one CPU device per core), for networks where that pays
+    state, train_data = split_for_network((state, train_data), len(setup.train_tasks), cfg.td3bc.hidden)
     write_json(out / CONFIG_FILE, resolved)
     check_finite = finiteness_check(template)
     del template  # the initial state: freed as soon as the first training call replaces it
