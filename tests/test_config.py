@@ -144,7 +144,17 @@ def test_mujoco_paper_presets_have_the_authors_hyperparameters(env, decay, sched
     assert p.lambda_ratio == 1.0  # Theorem 1 as the paper states it
     cpu = config_from_json(load_config_file(folder / f"{env}.json"))
     assert cpu.env == env and cpu.td3bc.decay_step == decay and cpu.pbomac.meta_schedule == schedule
-    assert cpu.pbomac.lambda_ratio == {"cheetah-vel": 64.0}.get(env, 1.0)  # results/mujoco/README.md
+    # the CPU presets carry the settings chosen on Half-Cheetah-Vel's validation tasks 7-9, each choice recorded
+    mt = cpu.meta_test
+    assert (cpu.pbomac.lambda_ratio, mt.adapt_steps, mt.adapt_lambda_ratio, mt.adapt_init) == (
+        64.0,
+        20000,
+        2048.0,
+        "trained-variance",
+    )
+    choices = {c["name"]: c for c in cpu.certificate.choices}
+    assert set(choices) == {"lambda_ratio", "adapt_steps", "adapt_lambda_ratio", "adapt_init"}
+    assert all(c["tasks"] == [7, 8, 9] and "validation tasks" in c["chosen_on"] for c in choices.values())
 
 
 @pytest.mark.parametrize("task", ["reach", "door-close", "drawer-open"])
