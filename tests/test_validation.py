@@ -147,8 +147,10 @@ def test_validation_run_reports_its_role(tmp_path, scripted_data_path):
 
 @pytest.mark.parametrize("preset", PRESETS, ids=lambda p: p.stem)
 def test_presets_are_unchanged_by_the_new_options_switched_off(preset):
-    """The new options' defaults (no validation tasks, no task-scoped choices) leave every preset,
-    the paper's included, exactly as it was: same config, same task roles, same choice costs."""
+    """The new options' defaults (no validation tasks) leave every preset, the paper's included, exactly
+    as it was: same config, same task roles. A preset's choice without the tasks it looked at costs
+    its union bound; those it records as made on validation tasks (the MuJoCo CPU presets' choices on
+    Half-Cheetah-Vel's tasks 7-9) are free on its meta-test tasks, which they never saw."""
     data = load_config_file(preset)
     cfg = config_from_json(data)
     off = config_from_json({**data, "validation_tasks": 0})
@@ -161,7 +163,9 @@ def test_presets_are_unchanged_by_the_new_options_switched_off(preset):
         assert test == (family.train_tasks if family.test_on_train else family.test_tasks)
     setup = SimpleNamespace(cfg=cfg, test_tasks=test)
     _, cost = choices_cost(setup)
-    assert cost == pytest.approx(sum(math.log(c["candidates"]) for c in cfg.certificate.choices))
+    scoped = [c for c in cfg.certificate.choices if c.get("tasks")]
+    assert all(c.get("env", cfg.env) != cfg.env or not set(c["tasks"]) & set(test) for c in scoped)
+    assert cost == pytest.approx(sum(math.log(c["candidates"]) for c in cfg.certificate.choices if not c.get("tasks")))
 
 
 def test_a_choice_on_disjoint_tasks_is_free_and_on_the_certified_tasks_paid():
