@@ -59,3 +59,30 @@ def test_large_arrays_are_mapped_on_their_own_and_given_back():
         how: float(subprocess.check_output([sys.executable, "-c", CHILD, how], text=True)) for how in ("heap", "mapped")
     }
     assert kept["heap"] > 6 and kept["mapped"] < 2, kept
+
+
+def test_the_initialisation_program_is_not_kept_after_its_call():
+    """``_jit_init``'s executable goes with its one call (about 45 MB at hidden (64, 64)), where a
+    ``jax.jit`` of the module-level function would stay in JAX's caches for the rest of the run."""
+    import gc
+
+    from jax.extend.backend import get_backend
+
+    from pbomac.running.learners import _jit_init
+
+    def init(key, n):
+        return jax.random.normal(key, (n,)) * 2.0 + 0.25
+
+    key = jax.random.PRNGKey(3)
+    backend = get_backend()
+    gc.collect()
+    before = len(backend.live_executables())
+    out = _jit_init(init, key, 5)
+    assert out.shape == (5,)
+    del out
+    gc.collect()
+    assert len(backend.live_executables()) == before
+    kept = jax.jit(init, static_argnums=1)(key, 5)  # what it replaced: the executable stays
+    del kept
+    gc.collect()
+    assert len(backend.live_executables()) == before + 1

@@ -15,6 +15,8 @@ The caller builds a run's learner once, ``learner = make_learner(setup)``; the
 
 from __future__ import annotations
 
+import functools
+
 import math
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple, Protocol, TypeGuard
@@ -154,8 +156,12 @@ class _Learner:
 def _jit_init(init_fn, key, *static):
     """``init_fn(key, *static)`` as one compiled program (``static``: configs and sizes), rather than
     one small XLA program per eager op of the initialisation (dozens, about 3 s before the first
-    step); the persistent compilation cache keeps it across runs."""
-    return jax.jit(init_fn, static_argnums=tuple(range(1, 1 + len(static))))(key, *static)
+    step); the persistent compilation cache keeps it across runs. JAX's in-memory caches are keyed
+    on the function object, so a fresh ``partial`` lets the executable go with it after its one call
+    instead of staying for the rest of the run (about 45 MB at hidden (64, 64), benchmarks/README.md
+    "Memory")."""
+    once = jax.jit(functools.partial(init_fn), static_argnums=tuple(range(1, 1 + len(static))))
+    return once(key, *static)
 
 
 class PBOMACLearner(_Learner):
