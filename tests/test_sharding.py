@@ -92,3 +92,33 @@ def test_a_collection_split_over_two_devices_gives_the_one_device_dataset(tmp_pa
     one, split = np.load(tmp_path / "d1" / "actions.npy"), np.load(tmp_path / f"d{devices}" / "actions.npy")
     # the recorded experts act alike: the same keys and batches, weights equal to float rounding
     np.testing.assert_allclose(split, one, atol=1e-4)
+
+
+def test_splitting_device_arrays_compiles_no_program():
+    """Arrays on one device go to the mesh through the host (a plain copy); handing them to
+    ``jax.device_put`` as they are compiled a small program per leaf (0.67 s for a (64, 64) state)."""
+    out = _child(
+        """
+        import json, jax, jax.numpy as jnp, numpy as np
+        from pbomac.sharding import shard_tasks
+        tree = {"w": jnp.arange(24.0).reshape(4, 6) * 1.5, "b": jnp.ones(3) - 0.25, "n": 7,
+                "key": jax.random.key(1), "host": np.arange(4.0)}
+        jax.block_until_ready(tree)
+        compiles = []
+        def listener(event, duration, **kw):
+            if event == "/jax/core/compile/backend_compile_duration":
+                compiles.append(event)
+        jax.monitoring.register_event_duration_secs_listener(listener)
+        split = shard_tasks(tree, 4)
+        jax.block_until_ready(split)
+        n_compiles = len(compiles)
+        devices = {k: len(v.sharding.device_set) for k, v in split.items() if hasattr(v, "sharding")}
+        same = all(np.array_equal(np.asarray(split[k]), np.asarray(tree[k])) for k in ("w", "b", "host"))
+        key_same = bool((jax.random.key_data(split["key"]) == jax.random.key_data(tree["key"])).all())
+        print(json.dumps({"compiles": n_compiles, "devices": devices, "same": same, "key_same": key_same,
+                          "n": split["n"]}))
+        """
+    )
+    assert out["compiles"] == 0
+    assert out["devices"] == {"w": 2, "b": 2, "key": 2, "host": 2}
+    assert out["same"] and out["key_same"] and out["n"] == 7
