@@ -16,7 +16,6 @@ The caller builds a run's learner once, ``learner = make_learner(setup)``; the
 from __future__ import annotations
 
 import functools
-
 import math
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple, Protocol, TypeGuard
