@@ -82,15 +82,15 @@ def shard_tasks(tree, n_tasks: int, mesh: Mesh | None = None):
     def place(x):
         if not hasattr(x, "shape"):
             return x
-        if _on_one_device(x):  # through the host: placing a device array compiles a program per leaf
+        if _copied_through_host(x):
             x = np.asarray(x)
         return jax.device_put(x, split if (np.ndim(x) >= 1 and x.shape[0] == n_tasks) else replicated)
 
     return jax.tree.map(place, tree)
 
 
-def _on_one_device(x) -> bool:
-    """A ``jax.Array`` of numbers on one device. :func:`shard_tasks` copies these from the host
+def _copied_through_host(x) -> bool:
+    """Whether :func:`shard_tasks` copies ``x`` from the host: a ``jax.Array`` of numbers on one device
     (``np.asarray`` is a view on the CPU), which is a plain transfer. Handing ``jax.device_put`` the
     device array itself compiles a small XLA program for each leaf instead (about 50 ms each, 0.67 s
     for a (64, 64) PBOMAC state and its data, against 0.03 s). PRNG key arrays stay as they are."""
