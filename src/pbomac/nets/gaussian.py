@@ -75,7 +75,9 @@ def standard_normal(key, shape):
     ``(i, 0)``, ``i`` the flat index) gives the row's ``i``-th and ``(ceil(last/2) + i)``-th 32-bit word.
     Each word becomes a float as JAX's ``uniform`` does it (23 mantissa bits, mapped to ``(-1, 1)``) and
     ``sqrt(2) erf^-1(u)`` is normal, as in ``jax.random.normal``. Same distribution, another stream;
-    the key's last two data words are the hash key (a threefry key's two words)."""
+    the key's last two data words are the hash key (a threefry key's two words). Compiled, XLA:CPU
+    (jaxlib 0.10.2) computes each word in its own fusion with all 20 rounds, so the speed comes from
+    the unrolled hash fusing with the float conversion, not from sharing the hash (benchmarks/README.md)."""
     data = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
     *lead, last = shape
     half = -(-last // 2)
