@@ -40,7 +40,8 @@ def format_summary(summary: dict) -> str:
                 + ("" if bound["transfer"]["valid"] else " (not valid: prior saw these tasks)"),
             )
         )
-        rows.append(("paper's Theorem 1 (comparison)", f"{bound['paper']['value']:.4g}"))
+        if "paper" in bound:
+            rows.append(("paper's Theorem 1 (comparison)", f"{bound['paper']['value']:.4g}"))
     sps = summary.get("throughput", {}).get("steps_per_s")
     if sps:
         rows.append(("meta-steps / s", f"{sps:.1f}"))
@@ -331,11 +332,12 @@ def format_certificate(cert: dict) -> str:
             f"  choice {c['name']}: {c['candidates']} candidates ({c.get('chosen_on', '')}), "
             f"{c['cost_nats']:.3g} nats in every bound"
         )
-    p = cert["paper"]
-    lines.append(
-        f"  paper's Theorem 1 (not valid as stated; comparison): {p['value']:.6g}, tightened "
-        f"{p['tightened']['value']:.6g}, for {p['loss']}"
-    )
+    p = cert.get("paper")
+    if p:
+        lines.append(
+            f"  paper's Theorem 1 (not valid as stated; comparison): {p['value']:.6g}, tightened "
+            f"{p['tightened']['value']:.6g}, for {p['loss']}"
+        )
     return "\n".join(lines)
 
 

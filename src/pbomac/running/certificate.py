@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -252,28 +254,52 @@ def _gibbs_fn(samples: int, max_action: float, eps: float):
     return jax.jit(gibbs)
 
 
+class CertifiedPosterior(NamedTuple):
+    """What a per-task certificate reads from an adaptation: ``KL(Q_i||P)`` of every task
+    (``kls``, shape ``(n,)``), the Gibbs estimate ``gibbs(data, i, key) -> e_hat`` of task ``i``'s
+    posterior on the real rows of ``data`` (``cert_samples`` draws from ``Q_i``), and what ``Q``
+    is a distribution over (``over``, written into the certificate)."""
+
+    kls: np.ndarray
+    gibbs: Callable
+    over: str
+
+
+def weight_posterior(setup, state: pb.AgentState, adaptation) -> CertifiedPosterior:
+    """PBOMAC's: ``Q_i`` and ``P`` are mean-field Gaussians over the actor's weights."""
+    cfg = setup.cfg.certificate
+    posts = adaptation.adapted.actor_post
+    gibbs = _gibbs_fn(cfg.cert_samples, setup.max_action, cfg.cert_epsilon)
+    return CertifiedPosterior(
+        np.asarray(_task_kls(posts, state.actor_prior), np.float64),
+        lambda data, i, key: float(gibbs(posts, data, i, key)),
+        "the actor's weights (mean-field Gaussian)",
+    )
+
+
 def per_task_section(
-    setup, state: pb.AgentState, adaptation, tasks, key, window: int | None | bool = False, delta: float | None = None
+    setup,
+    posterior: CertifiedPosterior,
+    tasks,
+    key,
+    window: int | None | bool = False,
+    delta: float | None = None,
 ) -> dict:
-    """Certificate (A) for each of ``tasks`` (``adaptation``: their
-    :class:`~pbomac.running.learners.Adaptation`, or a ``MetaTest``, which carries the same fields;
-    adapted posteriors ``adaptation.adapted.actor_post``, prior ``state.actor_prior`` frozen), with
-    the held-out loss, and the split of ``delta`` used."""
+    """Certificate (A) for each of ``tasks``, from ``posterior`` (the adapted posteriors' KLs to
+    the frozen prior and their Gibbs estimates, :class:`CertifiedPosterior`), with the held-out
+    loss, and the split of ``delta`` used."""
     cfg = setup.cfg.certificate
     tasks = tuple(tasks)
     units, consts, split = per_task_constants(setup, tasks, window, delta)
-    adapted = adaptation.adapted
     stats, data, _ = setup.adaptation_data(tasks)  # the offline split, also after online adaptation
     heldout = setup.arrays(tasks, stats, setup.part(tasks, "heldout")) if cfg.heldout_fraction > 0 else None
-    gibbs = _gibbs_fn(cfg.cert_samples, setup.max_action, cfg.cert_epsilon)
     seen = set(setup.train_tasks)
-    kls = np.asarray(_task_kls(adapted.actor_post, state.actor_prior), np.float64)
     data, heldout = data._replace(dgod=None), heldout._replace(dgod=None) if heldout is not None else None
     rows = []
     for i, (task, u, const) in enumerate(zip(tasks, units, consts)):
-        kl = float(kls[i])
+        kl = float(posterior.kls[i])
         k_adapt, k_held = jax.random.split(jax.random.fold_in(key, task))
-        estimate = float(gibbs(adapted.actor_post, data, i, k_adapt))
+        estimate = float(posterior.gibbs(data, i, k_adapt))
         upper = monte_carlo_upper(estimate, cfg.cert_samples, split["per_task_monte_carlo"])
         at_estimate = kl_inverse(estimate, (kl + const) / u["units"])
         value = kl_inverse(upper, (kl + const) / u["units"])
@@ -290,17 +316,18 @@ def per_task_section(
             "window": u["window"],
             "log_xi": u["log_xi"],
             "const": const,
+            "cert_samples": cfg.cert_samples,
             "valid": task not in seen and setup.split(task).norm is not None,
         }
         if heldout is not None:
-            row["heldout"] = float(gibbs(adapted.actor_post, heldout, i, k_held))
+            row["heldout"] = float(posterior.gibbs(heldout, i, k_held))
             row["heldout_rows"] = int(heldout.size[i])
         if task in seen:
             row["why_not_valid"] = "the prior was meta-trained on this task's data"
         elif not row["valid"]:
             row["why_not_valid"] = "no normaliser split: the observation normaliser is fit on the certified data"
         rows.append(row)
-    return {"tasks": rows, "delta": split}
+    return {"tasks": rows, "delta": split, "posterior_over": posterior.over}
 
 
 def transfer_section(per_task: list[dict], n_tasks: int, delta_task_level: float, hyper_kl: float) -> dict:
@@ -403,6 +430,7 @@ def certify_run(
     window: int | None | bool = False,
     delta: float | None = None,
     grid_size: int = 32,
+    posterior: CertifiedPosterior | None = None,
 ) -> dict:
     """Every section of ``certificate.json`` for ``adaptation`` (an
     :class:`~pbomac.running.learners.Adaptation` of ``setup.test_tasks``, what ``learner.adapt``
@@ -413,19 +441,25 @@ def certify_run(
     tasks = tuple(setup.test_tasks)
     k_paper, k_task = jax.random.split(key)
     split = delta_split(delta, len(tasks))
-    paper = theorem1_section(
-        setup, state, adaptation.adapted, adaptation.data, k_paper, window, split["paper"], grid_size
-    )
+    if posterior is None:  # PBOMAC's weight posteriors, and Theorem 1 over them
+        posterior = weight_posterior(setup, state, adaptation)
+        paper = theorem1_section(
+            setup, state, adaptation.adapted, adaptation.data, k_paper, window, split["paper"], grid_size
+        )
+    else:
+        paper = None
     choices, cost = choices_cost(setup, tasks)
-    per_task = per_task_section(setup, state, adaptation, tasks, k_task, window, delta)["tasks"]
+    per_task = per_task_section(setup, posterior, tasks, k_task, window, delta)["tasks"]
     transfer = transfer_section(per_task, len(tasks), split["transfer_task_level"], cost)
     held = [r for r in per_task if "heldout" in r]
-    return {
+    out = {
         "loss": (
             f"certified loss of the actor: clip((d - eps/2) / (eps/2), 0, 1), d = ||pi(s) - a||_inf / "
             f"max_action, eps = {cfg.cert_epsilon} (between 1{{d >= eps}} and 1{{d > eps/2}}); Gibbs "
-            f"posterior over the actor's weights"
+            f"posterior over {posterior.over}"
         ),
+        "posterior_over": posterior.over,
+        "cert_samples": cfg.cert_samples,
         "meaning": MEANING,
         "epsilon": cfg.cert_epsilon,
         "per_task": per_task,
@@ -443,3 +477,6 @@ def certify_run(
         "objective_vs_bound": objective_vs_bound(setup, per_task, window),
         "adapt_objective": setup.cfg.meta_test.adapt_objective,
     }
+    if paper is None:
+        del out["paper"]
+    return out

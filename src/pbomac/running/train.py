@@ -476,7 +476,7 @@ def summarize(
         fam,
         setup.test_tasks,
         episodes,
-        random_policy(setup.act_dim, cfg.seed, -setup.max_action, setup.max_action),
+        random_policy(setup.act_dim, stream_seed(cfg.seed, "random_actions"), -setup.max_action, setup.max_action),
         seed=stream_seed(cfg.seed, "random_policy"),
     )
     behaviour = np.array([setup.dataset.tasks[k].trajectory_returns().mean() for k in setup.test_tasks])
