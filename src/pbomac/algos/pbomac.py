@@ -171,7 +171,7 @@ def complexity_coefs(cfg: PBOMACConfig, n: int, m: int) -> Coefs:
     )
 
 
-def _complexity(post: Gaussian, prior: Gaussian, cfg: PBOMACConfig, coefs: Coefs, beta, learn_prior: bool):
+def complexity_terms(post: Gaussian, prior: Gaussian, cfg: PBOMACConfig, coefs: Coefs, beta, learn_prior: bool):
     ekl = jax.vmap(expected_kl_posterior_prior, in_axes=(0, 0, None, None, None))(
         post.mean, post.log_var, prior.mean, prior.log_var, cfg.kappa_post
     )
@@ -220,7 +220,7 @@ def critic_objective(
         batch.done,
         jax.random.split(key, n),
     )
-    task_term, meta_term, ekl, kl_hq = _complexity(critic_post, critic_prior, cfg, coefs, beta, learn_prior)
+    task_term, meta_term, ekl, kl_hq = complexity_terms(critic_post, critic_prior, cfg, coefs, beta, learn_prior)
     loss = jnp.mean(losses)
     total = loss + task_term + meta_term
     return total, {
@@ -257,7 +257,7 @@ def actor_objective(
     losses, bc = jax.vmap(task_loss)(
         actor_post, jax.lax.stop_gradient(critic_post.mean), batch.obs, batch.action, jax.random.split(key, n)
     )
-    task_term, meta_term, ekl, kl_hq = _complexity(actor_post, actor_prior, cfg, coefs, beta, learn_prior)
+    task_term, meta_term, ekl, kl_hq = complexity_terms(actor_post, actor_prior, cfg, coefs, beta, learn_prior)
     loss = jnp.mean(losses)
     total = loss + task_term + meta_term
     return total, {

@@ -19,7 +19,7 @@ class AlgoSpec:
     """An algorithm id, the learner that trains it, and the PBOMAC switches it sets."""
 
     id: str
-    learner: str  # "pbomac", "focal" or "multitask" (see pbomac.running.learners)
+    learner: str  # "pbomac", "latent", "focal" or "multitask" (see pbomac.running.learners)
     summary: str  # one line for ``pbomac algos``
     isolates: str  # what comparing it with PBOMAC shows
     pbomac_overrides: dict = field(default_factory=dict)
@@ -57,6 +57,14 @@ ALGORITHMS: dict[str, AlgoSpec] = {
             "PBOMAC with both complexity terms off: independent Gaussian TD3+BC per task",
             "the whole PAC-Bayes objective (what remains is per-task Bayesian TD3+BC and an untrained prior)",
             {"task_kl_term": False, "meta_kl_term": False},
+        ),
+        AlgoSpec(
+            "pbomac-latent",
+            "latent",
+            "PBOMAC on a task latent: shared TD3+BC networks on [s, z], a meta-learned Gaussian prior P(z) "
+            "and per-task posteriors Q_i(z); meta-test fits Q(z) with the networks frozen",
+            "where the PAC-Bayes posterior lives: a few nats over z (certifiable on MuJoCo) against "
+            "hundreds over every weight",
         ),
         AlgoSpec(
             "mt-td3bc",

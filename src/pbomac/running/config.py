@@ -19,6 +19,7 @@ from pathlib import Path
 
 from pbomac.algos.checks import check_int, check_number
 from pbomac.algos.focal import FocalConfig
+from pbomac.algos.latent import LatentConfig
 from pbomac.algos.pbomac import ADAPT_INITS, PBOMACConfig
 from pbomac.algos.td3bc import TD3BCConfig
 from pbomac.errors import ConfigError
@@ -54,7 +55,9 @@ class MetaTestConfig:
     learned prior and takes ``adapt_steps`` steps on its adaptation data (the task's offline data,
     or ``ceil(online_steps / horizon)`` episodes of the prior's mean policy), minimising
     ``lhat(Q) + X*(S) E KL(Q||P) / (c m)`` ("td3bc") or its per-task certificate ("bound"); the
-    adapted mean policy is then scored over ``num_evals`` episodes."""
+    adapted mean policy is then scored over ``num_evals`` episodes per task at every evaluation of
+    the learning curve, and over ``final_episodes`` in the final evaluation (``summary.json`` and
+    its return certificate, ``docs/certificates.md`` (C))."""
 
     adapt_data: str = "offline"  # meta-test adaptation data: "offline" (task data) or "online"
     adapt_steps: int = 20  # meta-test adaptation steps (critic steps; every learner that adapts gets these)
@@ -62,7 +65,8 @@ class MetaTestConfig:
     adapt_lambda_ratio: float = 0.0  # c of PBOMAC's "td3bc" adaptation only (ours; 0: pbomac.lambda_ratio, the paper)
     adapt_init: str = "prior"  # PBOMAC's new posteriors start at: "prior" (the paper) or "trained-variance" (ours)
     online_steps: int = 600  # environment steps of online adaptation data (adapt_data "online")
-    num_evals: int = 10  # evaluation episodes per task
+    num_evals: int = 10  # evaluation episodes per task (the learning curve's)
+    final_episodes: int = 50  # episodes per test task of the final evaluation (summary, return certificate)
     eval_train_tasks: bool = True  # also meta-test the training tasks (meta-overfitting gap)
     random_episodes: int = 10  # episodes per task of the uniform random baseline
 
@@ -77,6 +81,7 @@ class MetaTestConfig:
             raise ConfigError(f"adapt_init must be one of {', '.join(ADAPT_INITS)}, got {self.adapt_init!r}")
         check_int("online_steps", self.online_steps, 0, "environment steps of online adaptation data")
         check_int("num_evals", self.num_evals, 1, "evaluation episodes per task")
+        check_int("final_episodes", self.final_episodes, 1, "episodes per test task of the final evaluation")
         check_int("random_episodes", self.random_episodes, 1, "the random baseline needs an episode per task")
 
 
@@ -147,6 +152,7 @@ class TrainConfig:
     td3bc: TD3BCConfig = field(default_factory=TD3BCConfig)  # the TD3+BC actor-critic every algorithm trains
     pbomac: PBOMACConfig = field(default_factory=PBOMACConfig)  # PBOMAC's prior, posteriors and objective
     focal: FocalConfig = field(default_factory=FocalConfig)  # FOCAL's own settings (--algo focal)
+    latent: LatentConfig = field(default_factory=LatentConfig)  # the task latent of --algo pbomac-latent
     dataset: DatasetConfig = field(default_factory=DatasetConfig)  # reading and sampling the data
     meta_test: MetaTestConfig = field(default_factory=MetaTestConfig)  # adaptation and evaluation
     certificate: CertificateConfig = field(default_factory=CertificateConfig)  # data splits and the certificates
@@ -343,6 +349,7 @@ SECTIONS = {
     "td3bc": TD3BCConfig,
     "pbomac": PBOMACConfig,
     "focal": FocalConfig,
+    "latent": LatentConfig,
     "dataset": DatasetConfig,
     "meta_test": MetaTestConfig,
     "certificate": CertificateConfig,
@@ -351,6 +358,7 @@ _TITLES = {
     "td3bc": "TD3+BC, the actor-critic every algorithm trains",
     "pbomac": "PBOMAC's prior, posteriors and objective",
     "focal": "FOCAL hyperparameters (--algo focal)",
+    "latent": "the task latent of --algo pbomac-latent",
     "dataset": "reading and sampling the data",
     "meta_test": "meta-test: adaptation and evaluation",
     "certificate": "data splits and certificates",

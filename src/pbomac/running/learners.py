@@ -15,6 +15,7 @@ The caller builds a run's learner once, ``learner = make_learner(setup)``; the
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from collections.abc import Callable
@@ -22,8 +23,10 @@ from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple, Protocol, TypeGuard
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from pbomac.algos import focal, multitask, td3bc
+from pbomac.algos import certified, focal, multitask, td3bc
+from pbomac.algos import latent as lt
 from pbomac.algos import pbomac as pb
 from pbomac.algos.registry import get_algo
 from pbomac.data.dataset import MultiTaskDataset
@@ -96,6 +99,12 @@ class Learner(Protocol):
         """The algorithm's own per-task policies on the training tasks, or ``None`` if it has none."""
         ...
 
+    def gibbs_policy(self, state, adaptation: Adaptation, episodes: int, key) -> Policy | None:
+        """The certified (Gibbs) policy of ``adaptation``'s tasks for a rollout of ``episodes`` episodes
+        per task: env ``e`` acts with its own draw from its task's posterior (one draw per episode);
+        ``None`` for a learner without a posterior."""
+        ...
+
 
 class CertifiedLearner(Learner, Protocol):
     """A learner whose adapted policies have PAC-Bayes certificates (PBOMAC)."""
@@ -149,6 +158,9 @@ class _Learner:
         return MetaTest(rollouts, *adaptation)
 
     def train_task_rollouts(self, state, num_evals: int, seed: int) -> Rollouts | None:
+        return None
+
+    def gibbs_policy(self, state, adaptation: Adaptation, episodes: int, key) -> Policy | None:
         return None
 
 
@@ -242,6 +254,19 @@ class PBOMACLearner(_Learner):
         """The adapted posteriors' mean policies."""
         return td3bc.make_policy(adaptation.adapted.actor_post.mean, adaptation.stats, self.setup.max_action)
 
+    def gibbs_policy(self, state: pb.AgentState, adaptation: Adaptation, episodes: int, key) -> Policy:
+        """Env ``e`` (task ``e // episodes``) acts with its own weights ``h_e ~ Q_task`` (one draw per episode)."""
+        posts = adaptation.adapted.actor_post
+        n = adaptation.data.size.shape[0]
+        index = np.repeat(np.arange(n), episodes)
+        keys = jax.random.split(key, len(index))
+        weights = jax.vmap(lambda i, k: certified.sample_weights(jax.tree.map(lambda x: x[i], posts), k))(
+            jnp.asarray(index), keys
+        )
+        stats = td3bc.ObsStats(adaptation.stats.mean[index], adaptation.stats.std[index])
+        policy = td3bc.make_policy(weights, stats, self.setup.max_action)
+        return lambda obs, _index: policy(obs, np.arange(len(obs)))
+
     def train_task_rollouts(self, state: pb.AgentState, num_evals: int, seed: int) -> Rollouts:
         """The meta-trained posteriors themselves on their training tasks."""
         training = self.setup.training_data
@@ -252,6 +277,92 @@ class PBOMACLearner(_Learner):
         from pbomac.running.certificate import certify_run
 
         return certify_run(self.setup, state, adaptation, key, **options)
+
+
+class LatentLearner(_Learner):
+    """``pbomac-latent``: PAC-Bayes posteriors over a task latent ``z`` of shared networks
+    (:mod:`pbomac.algos.latent`; docs/theory.md §8). Its certificates are over ``z`` alone."""
+
+    certified: ClassVar[bool] = True
+
+    def __init__(self, setup: Setup):
+        super().__init__(setup)
+        self._adapt_cache: dict = {}
+
+    @functools.cached_property
+    def objective_cfg(self) -> pb.PBOMACConfig:
+        """The ``pbomac`` section with ``X*(S)`` of the training data under the certificate's
+        dependency model (``dataset.dgod_window``): ``m / X*(S)`` independent units per task."""
+        return dataclasses.replace(self.setup.pbomac, x_star_s=self.setup.sample_x_star["x_star"])
+
+    def init_state(self, key) -> td3bc.TD3State:
+        s = self.setup
+        return _jit_init(lt.init_state, key, s.cfg.td3bc, s.cfg.latent, len(s.train_tasks), s.obs_dim, s.act_dim)
+
+    def make_train_fn(self, steps_per_call: int):
+        s = self.setup
+        n, m = len(s.train_tasks), s.m(s.train_tasks)
+        return lt.make_train_fn(s.cfg.td3bc, self.objective_cfg, n, m, s.max_action, steps_per_call)
+
+    def _adapt_fn(self, tasks):
+        """The compiled adaptation of ``tasks`` (the objective's constants are per task)."""
+        from pbomac.running.certificate import per_task_constants
+
+        s = self.setup
+        objective = s.cfg.meta_test.adapt_objective
+        if (objective, tasks) not in self._adapt_cache:
+            units, consts, _ = per_task_constants(s, tasks)
+            units = [u["units"] for u in units]
+            steps, lcfg = s.cfg.meta_test.adapt_steps, s.cfg.latent
+            if objective == "bound":
+                fn = lt.make_bound_adapt_fn(
+                    s.cfg.td3bc, lcfg, s.max_action, steps, s.cfg.certificate.cert_epsilon, units, consts
+                )
+            else:
+                c = s.cfg.meta_test.adapt_lambda_ratio or s.cfg.pbomac.lambda_ratio
+                fn = lt.make_adapt_fn(s.cfg.td3bc, lcfg, s.max_action, steps, [1.0 / (c * u) for u in units])
+            self._adapt_cache[(objective, tasks)] = fn
+        return self._adapt_cache[(objective, tasks)]
+
+    def adapt(self, state: td3bc.TD3State, tasks, key, adapt: str | None = None) -> Adaptation:
+        """Each task's latent posteriors fitted on its offline adaptation split, networks frozen."""
+        if (adapt or self.setup.cfg.meta_test.adapt_data) != "offline":
+            raise ConfigError("pbomac-latent adapts on offline data only (meta_test.adapt_data 'offline')")
+        tasks = tuple(tasks)
+        stats, data, _ = offline_adaptation_data(self.setup, tasks)
+        return Adaptation(self._adapt_fn(tasks)(state, data, key), stats, data)
+
+    def policy(self, state: td3bc.TD3State, adaptation: Adaptation) -> Policy:
+        """The posterior-mean latent's policy of each task."""
+        return lt.make_policy(
+            state.actor.net, adaptation.adapted.actor_post.mean, adaptation.stats, self.setup.max_action
+        )
+
+    def gibbs_policy(self, state: td3bc.TD3State, adaptation: Adaptation, episodes: int, key) -> Policy:
+        """Env ``e`` acts with its own ``z_e ~ Q_task`` (one draw per episode)."""
+        z = lt.draw_per_episode(adaptation.adapted.actor_post, episodes, key)
+        return lt.make_policy(state.actor.net, z, adaptation.stats, self.setup.max_action, per_env=True)
+
+    def train_task_rollouts(self, state: td3bc.TD3State, num_evals: int, seed: int) -> Rollouts:
+        """The meta-trained posteriors' mean latents on their training tasks."""
+        training = self.setup.training_data
+        policy = lt.make_policy(state.actor.net, state.actor.post.mean, training.stats, self.setup.max_action)
+        return rollout(self.setup.family, training.tasks, num_evals, policy, seed=seed)
+
+    def certificate(self, state: td3bc.TD3State, adaptation: Adaptation, key, **options) -> dict:
+        from pbomac.running.certificate import CertifiedPosterior, certify_run
+
+        cfg = self.setup.cfg.certificate
+        posts = adaptation.adapted.actor_post
+        gibbs = lt.make_gibbs_fn(cfg.cert_samples, self.setup.max_action, cfg.cert_epsilon)
+        posterior = CertifiedPosterior(
+            np.asarray(lt.kl_tasks(posts, state.actor.prior), np.float64),
+            lambda data, i, k: float(gibbs(state.actor.net, posts, data, i, k)),
+            f"the actor's task latent z (d = {self.setup.cfg.latent.z_dim}; the network fixed, "
+            "learned on the training tasks only)",
+        )
+        options.pop("grid_size", None)
+        return certify_run(self.setup, state, adaptation, key, posterior=posterior, **options)
 
 
 class FocalLearner(_Learner):
@@ -316,6 +427,8 @@ def make_learner(setup: Setup) -> Learner:
         raise ConfigError(
             f"--adapt-data {setup.cfg.meta_test.adapt_data}: only PBOMAC adapts online; {spec.id} adapts offline"
         )
+    if spec.learner == "latent":
+        return LatentLearner(setup)
     if spec.learner == "focal":
         return FocalLearner(setup)
     return MultitaskLearner(setup, finetune=spec.finetune)

@@ -1,0 +1,435 @@
+"""PBOMAC-latent: the PAC-Bayes posterior on a low-dimensional task latent (docs/theory.md §8).
+
+The hypothesis of a task is a latent ``z`` in ``R^d``. One deterministic actor
+``pi_theta(s, z) = a_max tanh(f_theta([s, z]))`` and one pair of deterministic critics
+``Q_phi,j(s, a, z')`` are shared by all tasks; actor and critics read their own latents (``z`` and
+``z'``), each with
+
+- a meta-learned Gaussian prior ``P(z) = N(mu_P, diag(exp(l_P)))``, and
+- per-task Gaussian posteriors ``Q_i(z) = N(mu_i, diag(exp(l_i)))``.
+
+Meta-training takes, for the critic at every step and for the actor every ``policy_freq`` steps
+(the TD3 cycle of :mod:`~pbomac.algos.td3bc`), a gradient step jointly in the shared network, the
+posteriors and the prior on
+
+    J = (1/n) sum_i E_{z~Q_i} lhat_i(theta, z) + X*(S) sum_i E_{P~HQ} KL(Q_i||P) / (c n m)
+        + beta_t (X*(S)/(c n m) + X*(D)/n) (KL(HQ||HP) + ln(2/delta)),
+
+PBOMAC's objective (:mod:`~pbomac.algos.pbomac`) with the weight posteriors replaced by latent
+posteriors: ``lhat_i`` the TD3+BC losses of task ``i`` with ``z`` drawn from ``Q_i`` per row
+(reparameterised), ``X*(S)`` the training data's fractional chromatic number under the
+certificate's dependency model (so ``m / X*(S)`` is its number of independent units), ``HP``,
+``HQ`` the hyper-prior and hyper-posterior over ``(mu_P, l_P)`` (``2d`` numbers). The shared
+network is a point estimate the objective does not pay for (docs/theory.md §8 says where this
+departs from Theorem 1); it is learned on the training tasks only, so for a meta-test task it is
+fixed in advance, like the prior.
+
+Meta-testing fits each new task's ``Q(z)`` on its adaptation split with every network frozen,
+starting at the prior or at the best training posterior on that split (``adapt_init``), by
+
+- ``td3bc``: ``E_{z~Q} lhat(theta, z) + KL(Q||P) / (c' u)`` (actor and critic latents), ``u`` the
+  task's independent units (``m_eff`` of its certificate), ``c' = adapt_lambda_ratio``; or
+- ``bound``: the per-task certificate itself, ``kl^-1(e_hat(Q), (KL(Q||P) + const) / u)``, on the
+  actor's latent.
+
+Targets (TD target, smoothed target action) read the posterior means, without gradient.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from pbomac.algos import certified, td3bc
+from pbomac.algos import pbomac as pb
+from pbomac.algos.checks import check_int, check_number
+from pbomac.algos.td3bc import ObsStats, TaskArrays, TD3BCConfig, TD3State
+from pbomac.errors import ConfigError
+from pbomac.nets.gaussian import Gaussian
+from pbomac.sharding import on_one_device
+
+ADAPT_INITS = ("best-train", "prior")
+
+
+@dataclass(frozen=True)
+class LatentConfig:
+    """The task latent of ``pbomac-latent`` (the PAC-Bayes weights of ``J`` are the ``pbomac``
+    section's: ``kappa_prior``, ``kappa_post``, ``delta``, ``meta_schedule``, ``lambda_ratio``)."""
+
+    z_dim: int = 8  # dimension d of the task latent z (actor and critics each have one)
+    z_prior_log_var: float = 0.0  # the prior P(z) starts at N(0, exp(this) I)
+    z_post_log_var: float = -4.0  # each training posterior Q_i(z) starts with this log-variance ...
+    z_post_mean_std: float = 1.0  # ... and its mean drawn from N(0, this^2 I) (breaks the tasks' symmetry)
+    z_adapt_lr: float = 1e-2  # Adam step size on Q(z) at meta-test (networks frozen)
+    z_adapt_init: str = "best-train"  # Q(z) of a new task starts at: "best-train" posterior on its data, or "prior"
+
+    def __post_init__(self):
+        check_int("z_dim", self.z_dim, 1, "the dimension of z")
+        check_number("z_prior_log_var", self.z_prior_log_var, -20, 20, "a log-variance")
+        check_number("z_post_log_var", self.z_post_log_var, -20, 20, "a log-variance")
+        check_number("z_post_mean_std", self.z_post_mean_std, 0, why="a std")
+        check_number("z_adapt_lr", self.z_adapt_lr, 0, why="the Adam step size of adaptation", low_open=True)
+        if self.z_adapt_init not in ADAPT_INITS:
+            raise ConfigError(f"latent.z_adapt_init must be one of {', '.join(ADAPT_INITS)}, got {self.z_adapt_init!r}")
+
+
+class LatentPart(NamedTuple):
+    """One side (actor or critics) of the latent learner: the shared network, the training tasks'
+    posteriors ``Q_i(z)`` (leaves ``(n, d)``) and the prior ``P(z)`` (leaves ``(d,)``)."""
+
+    net: list
+    post: Gaussian
+    prior: Gaussian
+
+
+class Adapted(NamedTuple):
+    """New tasks' latent posteriors (leaves ``(n_new, d)``): the actor's and the critics'."""
+
+    actor_post: Gaussian
+    critic_post: Gaussian
+
+
+# --------------------------------------------------------------------------------------------
+# state
+
+
+def init_state(key, td3: TD3BCConfig, cfg: LatentConfig, n_tasks: int, obs_dim: int, act_dim: int) -> TD3State:
+    """A :class:`~pbomac.algos.td3bc.TD3State` whose actor and critic slots are :class:`LatentPart`:
+    networks on ``[s, z]`` (PBOMAC's initialisation of the means), ``P = N(0, exp(z_prior_log_var))``,
+    ``Q_i = N(mu_i, exp(z_post_log_var))`` with ``mu_i ~ N(0, z_post_mean_std^2)``."""
+    k_actor, k_critic, k_za, k_zc, k_state = jax.random.split(key, 5)
+    d = cfg.z_dim
+    actor, critic = (net.mean for net in td3bc.init_networks(k_actor, k_critic, obs_dim + d, act_dim, td3.hidden))
+
+    def part(net, k):
+        prior = Gaussian(jnp.zeros(d), jnp.full(d, cfg.z_prior_log_var))
+        post = Gaussian(
+            cfg.z_post_mean_std * jax.random.normal(k, (n_tasks, d)), jnp.full((n_tasks, d), cfg.z_post_log_var)
+        )
+        return LatentPart(net, post, prior)
+
+    actor_part, critic_part = part(actor, k_za), part(critic, k_zc)
+    actor_tx, critic_tx = td3bc.optimizers(td3)
+    return TD3State(
+        actor=actor_part,
+        critic=critic_part,
+        actor_target=actor,
+        critic_target=critic,
+        actor_opt=actor_tx.init(actor_part),
+        critic_opt=critic_tx.init(critic_part),
+        step=jnp.zeros((), jnp.int32),
+        key=k_state,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# pure numerics
+
+
+def with_z(obs, z):
+    """``[s, z]``: ``z`` of shape ``obs.shape[:-1] + (d,)``, or broadcast to it."""
+    return jnp.concatenate([obs, jnp.broadcast_to(z, obs.shape[:-1] + z.shape[-1:])], axis=-1)
+
+
+def sample_z(post: Gaussian, key, rows: int):
+    """``z = mu_i + exp(l_i / 2) eps`` for ``rows`` draws per task: ``(n, rows, d)`` from posteriors ``(n, d)``."""
+    eps = jax.random.normal(key, (post.mean.shape[0], rows, post.mean.shape[-1]))
+    return post.mean[:, None, :] + jnp.exp(0.5 * post.log_var)[:, None, :] * eps
+
+
+def kl_tasks(post: Gaussian, prior: Gaussian):
+    """``KL(Q_i||P)`` of every task (``(n,)``): the closed form of :func:`certified.kl_gaussian` over ``z``."""
+    return jax.vmap(certified.kl_gaussian, in_axes=(0, None))(post, prior)
+
+
+def actor_actions(net: list, obs, z, max_action: float):
+    """``pi_theta(s, z) = a_max tanh(f_theta([s, z]))``."""
+    return td3bc.actor(net, with_z(obs, z), max_action)
+
+
+def critic_losses(
+    critic_net, z_critic, actor_target, critic_target, za_bar, zc_bar, batch: TaskArrays, key, td3, max_action
+):
+    """Per task the TD3+BC critic loss with ``Q_phi(s, a, z')``, ``z'`` given per row ``(n, B, d)``;
+    the target reads the posterior means ``za_bar``, ``zc_bar`` ``(n, 1, d)``. Returns ``(losses (n,), mean Q1)``."""
+    noise = td3.policy_noise * max_action * jax.random.normal(key, batch.action.shape)
+    next_pi = actor_actions(actor_target, batch.next_obs, za_bar, max_action)
+    next_a = td3bc.target_action(next_pi, noise, max_action, td3.noise_clip * max_action)
+    nq = td3bc.twin_q(critic_target, with_z(batch.next_obs, zc_bar), next_a)
+    y = td3bc.td_target(batch.reward, batch.done, nq[0], nq[1], td3.gamma)
+    q = td3bc.twin_q(critic_net, with_z(batch.obs, z_critic), batch.action)
+    return jax.vmap(td3bc.critic_loss)(q[0], q[1], y), jnp.mean(q[0])
+
+
+def actor_losses(actor_net, z_actor, critic_net, zc_bar, batch: TaskArrays, td3, max_action):
+    """Per task the TD3+BC actor loss of ``pi_theta(s, z)``, ``z`` per row, against
+    ``Q_phi,1(s, pi, zc_bar)`` (no gradient into the critic). Returns ``(losses (n,), bc mse)``."""
+    pi = actor_actions(actor_net, batch.obs, z_actor, max_action)
+    q = td3bc.q1(jax.lax.stop_gradient(critic_net), with_z(batch.obs, zc_bar), pi)
+    losses = jax.vmap(lambda p, a, qq: td3bc.actor_loss(p, a, qq, td3.alpha))(pi, batch.action, q)
+    return losses, jnp.mean(jnp.square(pi - batch.action))
+
+
+def _bar(post: Gaussian):
+    """The posterior means as targets read them: ``(n, 1, d)``, no gradient."""
+    return jax.lax.stop_gradient(post.mean)[:, None, :]
+
+
+# --------------------------------------------------------------------------------------------
+# meta-training
+
+
+def make_train_fn(td3: TD3BCConfig, cfg: pb.PBOMACConfig, n: int, m: int, max_action: float, steps_per_call: int):
+    """``train(state, data) -> (state, metrics)``: ``steps_per_call`` meta-steps of ``J`` (module
+    docstring) in one compiled call; ``cfg.x_star_s`` is the training data's ``X*(S)``, ``m`` the
+    transitions per task. Metrics are means over the call."""
+    coefs = pb.complexity_coefs(cfg, n, m)
+    actor_tx, critic_tx = td3bc.optimizers(td3)
+    B = td3.batch_size
+
+    def cycle(state: TD3State, data: TaskArrays):
+        beta = pb.meta_factor(state.step, cfg.meta_schedule)
+
+        def critic_update(view: TD3State, critic: LatentPart, opt, data: TaskArrays, key):
+            k_batch, k_z, k_noise = jax.random.split(key, 3)
+            batch = td3bc.sample_batch(data, k_batch, B)
+
+            def objective(part: LatentPart):
+                z = sample_z(part.post, k_z, B)
+                losses, q_mean = critic_losses(
+                    part.net,
+                    z,
+                    view.actor_target,
+                    view.critic_target,
+                    _bar(view.actor.post),
+                    _bar(part.post),
+                    batch,
+                    k_noise,
+                    td3,
+                    max_action,
+                )
+                task_term, meta_term, ekl, kl_hq = pb.complexity_terms(part.post, part.prior, cfg, coefs, beta, True)
+                loss = jnp.mean(losses)
+                return loss + task_term + meta_term, {
+                    "critic_loss": loss,
+                    "critic_task_kl_term": task_term,
+                    "critic_meta_kl_term": meta_term,
+                    "critic_kl_tasks": ekl,
+                    "critic_kl_hyper": kl_hq,
+                    "q_mean": q_mean,
+                }
+
+            critic, opt, (_, metrics) = td3bc.gradient_step(critic_tx, objective, critic, opt)
+            return critic, opt, batch, metrics
+
+        def actor_update(view: TD3State, critic: LatentPart, batch: TaskArrays, key):
+            def objective(part: LatentPart):
+                z = sample_z(part.post, key, B)
+                losses, bc = actor_losses(part.net, z, critic.net, _bar(critic.post), batch, td3, max_action)
+                task_term, meta_term, ekl, kl_hq = pb.complexity_terms(part.post, part.prior, cfg, coefs, beta, True)
+                loss = jnp.mean(losses)
+                return loss + task_term + meta_term, {
+                    "actor_loss": loss,
+                    "bc_mse": bc,
+                    "actor_task_kl_term": task_term,
+                    "actor_meta_kl_term": meta_term,
+                    "actor_kl_tasks": ekl,
+                    "actor_kl_hyper": kl_hq,
+                    "z_std": jnp.mean(jnp.exp(0.5 * part.post.log_var)),
+                    "z_spread": jnp.mean(jnp.std(part.post.mean, axis=0)),
+                }
+
+            actor, opt, (_, metrics) = td3bc.gradient_step(actor_tx, objective, view.actor, view.actor_opt)
+            return actor, opt, metrics
+
+        run = td3bc.make_cycle(
+            critic_update,
+            actor_update,
+            td3,
+            tracked=lambda actor, critic: (actor.net, critic.net),
+            actor_key=True,
+            critic_metrics=lambda x: x[-1],
+        )
+        new, metrics = run(state, data)
+        return new, {**metrics, "beta": jnp.asarray(beta, jnp.float32)}
+
+    return td3bc.make_train_fn(cycle, td3, steps_per_call)
+
+
+# --------------------------------------------------------------------------------------------
+# meta-testing
+
+
+def _take(post: Gaussian, index):
+    return Gaussian(post.mean[index], post.log_var[index])
+
+
+def best_train_index(state: TD3State, data: TaskArrays, max_action: float):
+    """For each task of ``data``, the training posterior whose mean latent imitates its real rows
+    best: ``argmin_j mean_rows ||pi(s, mu_j) - a||^2`` (``(n_new,)``)."""
+    M = data.obs.shape[1]
+    mus = state.actor.post.mean
+
+    def task(args):
+        obs, action, size = args
+        mask = (jnp.arange(M) < size).astype(jnp.float32)
+
+        def err(mu):
+            pi = actor_actions(state.actor.net, obs, mu, max_action)
+            return jnp.sum(jnp.sum(jnp.square(pi - action), -1) * mask) / jnp.maximum(size, 1)
+
+        return jnp.argmin(jax.lax.map(err, mus))
+
+    return jax.lax.map(task, (data.obs, data.action, data.size))
+
+
+def adapt_start(state: TD3State, data: TaskArrays, max_action: float, init: str) -> Adapted:
+    """Where the new tasks' posteriors start: the priors, or the best training task's posteriors."""
+    n_new = data.size.shape[0]
+    if init == "prior":
+        return Adapted(*(td3bc.stack_tasks(p.prior, n_new) for p in (state.actor, state.critic)))
+    j = best_train_index(state, data, max_action)
+    return Adapted(_take(state.actor.post, j), _take(state.critic.post, j))
+
+
+def make_adapt_fn(td3: TD3BCConfig, cfg: LatentConfig, max_action: float, steps: int, kl_weights):
+    """``adapt(state, data, key) -> Adapted`` with ``adapt_objective = "td3bc"``: every network frozen,
+    each new task's latent posteriors take ``steps`` Adam steps (lr ``z_adapt_lr``) on
+    ``E_{z~Q} lhat(theta, z) + kl_weights[i] KL(Q_i||P)`` for actor and critic latents."""
+    weights = jnp.asarray(kl_weights, jnp.float32)
+    tx = optax.adam(cfg.z_adapt_lr)
+    B = td3.batch_size
+
+    def adapt(state: TD3State, data: TaskArrays, key):
+        start = adapt_start(state, data, max_action, cfg.z_adapt_init)
+
+        def objective(post: Adapted, batch, k):
+            k_zc, k_za, k_noise = jax.random.split(k, 3)
+            c_losses, _ = critic_losses(
+                state.critic.net,
+                sample_z(post.critic_post, k_zc, B),
+                state.actor_target,
+                state.critic_target,
+                _bar(post.actor_post),
+                _bar(post.critic_post),
+                batch,
+                k_noise,
+                td3,
+                max_action,
+            )
+            a_losses, _ = actor_losses(
+                state.actor.net,
+                sample_z(post.actor_post, k_za, B),
+                state.critic.net,
+                _bar(post.critic_post),
+                batch,
+                td3,
+                max_action,
+            )
+            kl = kl_tasks(post.actor_post, state.actor.prior) + kl_tasks(post.critic_post, state.critic.prior)
+            return jnp.sum(c_losses + a_losses + weights * kl)
+
+        def step(carry, k):
+            post, opt = carry
+            kb, kl = jax.random.split(k)
+            grads = jax.grad(objective)(post, td3bc.sample_batch(data, kb, B), kl)
+            updates, opt = tx.update(grads, opt, post)
+            return (optax.apply_updates(post, updates), opt), None
+
+        (post, _), _ = jax.lax.scan(step, (start, tx.init(start)), jax.random.split(key, steps))
+        return post
+
+    return td3bc.compiled(adapt)
+
+
+def make_bound_adapt_fn(td3: TD3BCConfig, cfg: LatentConfig, max_action: float, steps: int, eps: float, units, consts):
+    """``adapt(state, data, key) -> Adapted`` with ``adapt_objective = "bound"``: each new task's actor
+    latent posterior takes ``steps`` Adam steps on its own per-task certificate
+    ``kl^-1(e_hat(Q_i), (KL(Q_i||P) + consts[i]) / units[i])``, ``e_hat`` the certified loss on a
+    minibatch with one ``z ~ Q_i`` per row; the critic latents stay where they start."""
+    units, consts = jnp.asarray(units, jnp.float32), jnp.asarray(consts, jnp.float32)
+    tx = optax.adam(cfg.z_adapt_lr)
+    B = td3.batch_size
+
+    def adapt(state: TD3State, data: TaskArrays, key):
+        start = adapt_start(state, data, max_action, cfg.z_adapt_init)
+
+        def objective(post: Gaussian, batch, k):
+            pi = actor_actions(state.actor.net, batch.obs, sample_z(post, k, B), max_action)
+            e_hat = jnp.mean(certified.ramp_loss(certified.deviation(pi, batch.action, max_action), eps), axis=-1)
+            kl = kl_tasks(post, state.actor.prior)
+            return jnp.sum(jax.vmap(certified.task_bound)(e_hat, kl, units, consts))
+
+        def step(carry, k):
+            post, opt = carry
+            kb, kl = jax.random.split(k)
+            grads = jax.grad(objective)(post, td3bc.sample_batch(data, kb, B), kl)
+            updates, opt = tx.update(grads, opt, post)
+            return (optax.apply_updates(post, updates), opt), None
+
+        (post, _), _ = jax.lax.scan(step, (start.actor_post, tx.init(start.actor_post)), jax.random.split(key, steps))
+        return start._replace(actor_post=post)
+
+    return td3bc.compiled(adapt)
+
+
+@functools.lru_cache(maxsize=16)
+def make_gibbs_fn(samples: int, max_action: float, eps: float, chunk: int = 10):
+    """``gibbs(net, posts, data, i, key) -> e_hat``: the mean over ``samples`` draws ``z_l ~ Q_i`` of
+    the certified loss of ``pi_theta(s, z_l)`` on task ``i``'s real rows of ``data``."""
+
+    def gibbs(net, posts: Gaussian, data: TaskArrays, i, key):
+        mask = (jnp.arange(data.obs.shape[1]) < data.size[i]).astype(jnp.float32)
+        mean, log_var = posts.mean[i], posts.log_var[i]
+        obs, action = data.obs[i], data.action[i]
+
+        def one(k):
+            z = mean + jnp.exp(0.5 * log_var) * jax.random.normal(k, mean.shape)
+            loss = certified.ramp_loss(
+                certified.deviation(actor_actions(net, obs, z, max_action), action, max_action), eps
+            )
+            return jnp.sum(loss * mask) / jnp.sum(mask)
+
+        return jnp.mean(jax.lax.map(one, jax.random.split(key, samples), batch_size=min(chunk, samples)))
+
+    return jax.jit(gibbs)
+
+
+# --------------------------------------------------------------------------------------------
+# policies
+
+
+@functools.partial(jax.jit, static_argnums=5)
+def _act(net, z, mean, std, obs, max_action: float):
+    """Actions of ``E`` envs, env ``e`` with latent ``z[e]`` and normaliser ``(mean[e], std[e])``."""
+    return actor_actions(net, (obs - mean) / std, z, max_action)
+
+
+def make_policy(net: list, z, stats: ObsStats, max_action: float, per_env: bool = False):
+    """``policy(obs, index)``: ``pi_theta(s_norm, z)`` with task ``index[e]``'s normaliser and, per env,
+    ``z[index[e]]`` (``z`` ``(n, d)``: one latent per task) or, with ``per_env``, ``z[e]`` (``(E, d)``:
+    one draw per env, i.e. per episode, the Gibbs policy)."""
+    net, z = on_one_device((net, jnp.asarray(z, jnp.float32)))
+
+    def policy(obs, index):
+        index = np.asarray(index)
+        rows = np.arange(len(index)) if per_env else index
+        return np.asarray(
+            _act(net, z[rows], stats.mean[index], stats.std[index], jnp.asarray(obs, jnp.float32), max_action)
+        )
+
+    return policy
+
+
+def draw_per_episode(post: Gaussian, episodes: int, key):
+    """One ``z ~ Q_i`` per episode, in the rollout's env order (task-major): ``(n * episodes, d)``."""
+    n, d = post.mean.shape
+    index = np.repeat(np.arange(n), episodes)
+    eps = jax.random.normal(key, (len(index), d))
+    return post.mean[index] + jnp.exp(0.5 * post.log_var[index]) * eps

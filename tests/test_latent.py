@@ -1,0 +1,165 @@
+"""pbomac-latent: the task-latent posterior, its certificate recomputed from the definition, and
+its Gibbs policy (one latent draw per episode)."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import brentq
+
+from pbomac.algos import latent as lt
+from pbomac.algos.registry import ALGORITHMS
+from pbomac.algos.td3bc import TD3BCConfig
+from pbomac.bounds.kl import monte_carlo_upper
+from pbomac.errors import ConfigError
+from pbomac.nets.gaussian import Gaussian
+from pbomac.running.config import MetaTestConfig, TrainConfig
+from pbomac.running.learners import LatentLearner
+from pbomac.running.streams import stream_key
+from pbomac.running.train import load_run, train
+
+TINY = dict(
+    algo="pbomac-latent",
+    env="point-robot-wind",
+    steps=100,
+    seed=0,
+    steps_per_call=50,
+    eval_every=50,
+    td3bc=TD3BCConfig(hidden=(16, 16), batch_size=32),
+    meta_test=MetaTestConfig(random_episodes=2, num_evals=2, adapt_steps=10),
+)
+
+
+@pytest.fixture(scope="module")
+def latent_run(tmp_path_factory, scripted_data_path):
+    run = tmp_path_factory.mktemp("runs") / "latent"
+    summary = train(TrainConfig(data=str(scripted_data_path), **TINY), run, progress=False)
+    return run, summary
+
+
+def test_registered_and_validated():
+    assert ALGORITHMS["pbomac-latent"].learner == "latent"
+    with pytest.raises(ConfigError, match="z_dim"):
+        lt.LatentConfig(z_dim=0)
+    with pytest.raises(ConfigError, match="z_adapt_init"):
+        lt.LatentConfig(z_adapt_init="encoder")
+
+
+def test_run_trains_and_certifies_over_z(latent_run):
+    run, summary = latent_run
+    on_disk = json.loads((run / "summary.json").read_text())
+    assert on_disk["algo"] == "pbomac-latent" and on_disk["steps"] == 100
+    bound = on_disk["bound"]
+    assert "paper" not in bound  # Theorem 1 is over weight posteriors; this learner has none
+    assert "task latent z" in bound["posterior_over"] and bound["cert_samples"] == 2000
+    for row in bound["per_task"]:
+        assert 0 <= row["empirical"] <= row["empirical_upper"] <= row["value"] <= 1
+        assert row["kl"] >= 0 and row["valid"]
+    learner, state, _ = load_run(run)
+    assert isinstance(learner, LatentLearner)
+    assert state.actor.post.mean.shape == (10, 8) and state.actor.prior.mean.shape == (8,)
+
+
+def _kl_numpy(mq, lq, mp, lp):
+    return 0.5 * np.sum(lp - lq - 1 + (np.exp(lq) + (mq - mp) ** 2) * np.exp(-lp))
+
+
+def _kl_inverse_numpy(q, c):
+    f = lambda p: (q * np.log(q / p) if q > 0 else 0.0) + (1 - q) * np.log((1 - q) / (1 - p)) - c
+    return 1.0 if f(1 - 1e-12) < 0 else brentq(f, q + 1e-15, 1 - 1e-12, xtol=1e-13)
+
+
+def test_certificate_recomputed_from_definition(latent_run):
+    """Each per-task row: KL(Q||P) over z by NumPy's closed form, e_hat by an independent NumPy
+    Monte-Carlo estimate (its own draws, within sampling error), the chained value by scipy's root
+    of kl(q||p) = (KL + const) / m_eff at the Monte-Carlo upper bound."""
+    run, _ = latent_run
+    learner, state, _ = load_run(run)
+    setup = learner.setup
+    k_adapt, k_cert = jax.random.split(stream_key(0, "certify", int(state.step)))
+    adaptation = learner.adapt(state, setup.test_tasks, k_adapt)
+    cert = learner.certificate(state, adaptation, k_cert)
+    post, prior = adaptation.adapted.actor_post, state.actor.prior
+    net = jax.tree.map(np.asarray, state.actor.net)
+    eps, a_max = setup.cfg.certificate.cert_epsilon, setup.max_action
+    rng = np.random.default_rng(0)
+    for i, row in enumerate(cert["per_task"]):
+        mq, lq = np.asarray(post.mean[i], np.float64), np.asarray(post.log_var[i], np.float64)
+        kl = _kl_numpy(mq, lq, np.asarray(prior.mean, np.float64), np.asarray(prior.log_var, np.float64))
+        assert row["kl"] == pytest.approx(kl, rel=1e-4, abs=1e-6)
+        rows = int(adaptation.data.size[i])
+        obs, act = np.asarray(adaptation.data.obs[i, :rows]), np.asarray(adaptation.data.action[i, :rows])
+        losses = []
+        for _ in range(400):
+            z = mq + np.exp(0.5 * lq) * rng.standard_normal(mq.shape)
+            x = np.concatenate([obs, np.broadcast_to(z, (rows, z.size))], axis=1)
+            for j, layer in enumerate(net):
+                x = x @ layer["w"] + layer["b"]
+                x = np.maximum(x, 0) if j < len(net) - 1 else a_max * np.tanh(x)
+            d = np.max(np.abs(x - act), axis=1) / a_max
+            losses.append(np.mean(np.clip((d - eps / 2) / (eps / 2), 0, 1)))
+        assert row["empirical"] == pytest.approx(np.mean(losses), abs=4 * np.std(losses) / 20 + 1e-3)
+        upper = monte_carlo_upper(row["empirical"], row["cert_samples"], cert["delta"]["per_task_monte_carlo"])
+        expected = _kl_inverse_numpy(upper, (row["kl"] + row["const"]) / row["m_eff"])
+        assert row["value"] == pytest.approx(expected, abs=1e-7)
+
+
+def test_gibbs_policy_draws_a_latent_per_episode(latent_run):
+    run, _ = latent_run
+    learner, state, _ = load_run(run)
+    tasks = learner.setup.test_tasks[:2]
+    adaptation = learner.adapt(state, tasks, jax.random.PRNGKey(0))
+    episodes = 3
+    obs = np.zeros((len(tasks) * episodes, learner.setup.obs_dim), np.float32)
+    index = np.repeat(np.arange(len(tasks)), episodes)
+    gibbs = learner.gibbs_policy(state, adaptation, episodes, jax.random.PRNGKey(1))(obs, index)
+    mean = learner.policy(state, adaptation)(obs, index)
+    # the mean policy acts alike in the episodes of one task; the Gibbs policy draws a z per episode
+    assert np.allclose(mean[0], mean[1]) and np.allclose(mean[3], mean[5])
+    assert not np.allclose(gibbs[0], gibbs[1]) and not np.allclose(gibbs[3], gibbs[4])
+    # its draws follow Q: many episodes' latents have Q's mean and variance
+    z = lt.draw_per_episode(adaptation.adapted.actor_post, 4000, jax.random.PRNGKey(2))
+    post = adaptation.adapted.actor_post
+    first = np.asarray(z[:4000])
+    assert np.allclose(first.mean(0), post.mean[0], atol=4 * np.exp(0.5 * np.max(post.log_var[0])) / np.sqrt(4000))
+    assert np.allclose(np.log(first.var(0)), post.log_var[0], atol=0.15)
+
+
+def test_bound_adaptation_lowers_its_objective(latent_run):
+    """The bound objective's adaptation ends at a lower per-task certificate than where it starts."""
+    from pbomac.running.certificate import per_task_constants
+
+    run, _ = latent_run
+    learner, state, _ = load_run(run, adapt_objective="bound", adapt_steps=200)
+    setup = learner.setup
+    tasks = setup.test_tasks
+    units, consts, _ = per_task_constants(setup, tasks)
+    _, data, _ = setup.adaptation_data(tasks)
+    data = data._replace(dgod=None)
+    start = lt.adapt_start(state, data, setup.max_action, "best-train").actor_post
+    adapted = learner.adapt(state, tasks, jax.random.PRNGKey(3)).adapted.actor_post
+    gibbs = lt.make_gibbs_fn(4000, setup.max_action, setup.cfg.certificate.cert_epsilon)
+
+    def bounds(post):
+        kls = np.asarray(lt.kl_tasks(post, state.actor.prior))
+        out = []
+        for i in range(len(tasks)):
+            e = float(gibbs(state.actor.net, post, data, i, jax.random.PRNGKey(i)))
+            out.append(_kl_inverse_numpy(max(e, 1e-12), (kls[i] + consts[i]) / units[i]["units"]))
+        return np.array(out)
+
+    # the tiny run's 7 adaptation trajectories leave every bound near 1: compare task by task
+    assert np.all(bounds(adapted) < bounds(start))
+
+
+def test_kl_tasks_matches_closed_form():
+    post = Gaussian(jnp.array([[0.5, -1.0], [0.0, 0.0]]), jnp.array([[-2.0, 0.3], [0.0, 0.0]]))
+    prior = Gaussian(jnp.array([0.1, 0.2]), jnp.array([0.5, -0.5]))
+    got = np.asarray(lt.kl_tasks(post, prior))
+    for i in range(2):
+        expected = _kl_numpy(
+            np.asarray(post.mean[i]), np.asarray(post.log_var[i]), np.asarray(prior.mean), np.asarray(prior.log_var)
+        )
+        assert got[i] == pytest.approx(expected, rel=1e-5)
