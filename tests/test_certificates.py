@@ -306,3 +306,93 @@ def test_evaluate_on_test_tasks_held_elsewhere(tiny, tmp_path):
         evaluate_run(setup.run_dir, data=str(other), test_tasks="8-12")
     with pytest.raises(DatasetError, match="meta-test task.* missing"):
         evaluate_run(setup.run_dir, data=str(other), test_tasks="10-11")
+
+
+# --------------------------------------------------------------------------------------------
+# return certificates (test-set bounds) and the transfer bound from held-out losses
+
+
+def test_delta_shares_sum_to_one_and_split_as_documented():
+    from pbomac.running.certificate import DELTA_SHARES, delta_split
+
+    assert sum(DELTA_SHARES.values()) == pytest.approx(1.0, abs=1e-12)
+    d = delta_split(0.05, 5)
+    per_task = ("per_task_sample_level", "per_task_monte_carlo", "return_per_task")
+    assert sum(d[k] * (5 if k in per_task else 1) for k in DELTA_SHARES) == pytest.approx(0.05)
+    assert d["return_per_task"] == pytest.approx(0.05 * DELTA_SHARES["return_per_task"] / 5)
+
+
+def test_return_certificate_against_a_root_finder():
+    """Made-up returns on two tasks: costs by hand, kl^-1 by Brent's method (episodes: ln(1/delta)/N;
+    tasks: (ln K + ln(1/delta))/n)."""
+    from pbomac.bounds.returns import chernoff_kl_upper, episode_costs, return_certificate
+
+    returns = np.array([[-10.0, 0.0, 5.0, 10.0, 12.0, 2.5], [1.0, 1.0, 3.0, -4.0, 2.0, 2.0]])
+    r_random, r_data = [-10.0, -2.0], [10.0, 2.0]
+    # task 10: normalised (R + 10) / 20 = 0, 0.5, 0.75, 1, 1.1 -> 1, 0.625; task 11: (R + 2) / 4
+    costs = [np.array([1.0, 0.5, 0.25, 0.0, 0.0, 0.375]), np.array([0.25, 0.25, 0.0, 1.0, 0.0, 0.0])]
+    for r, lo, hi, want in zip(returns, r_random, r_data, costs):
+        assert episode_costs(r, lo, hi) == pytest.approx(want)
+    delta_task, delta_transfer, log_k = 0.01, 0.02, math.log(3)
+    cert = return_certificate(returns, (10, 11), r_random, r_data, delta_task, delta_transfer, log_k)
+    for row, c in zip(cert["per_task"], costs):
+        upper = reference_kl_inverse(c.mean(), math.log(1 / delta_task) / 6)
+        assert row["lower"] == pytest.approx(1 - upper, abs=1e-9)
+        assert row["mean"] == pytest.approx(1 - c.mean()) and row["episodes"] == 6
+        assert row["lower"] <= row["mean"]
+    assert [row["r_random"] for row in cert["per_task"]] == r_random
+    assert [row["r_data"] for row in cert["per_task"]] == r_data
+    mean_cost = np.mean([c.mean() for c in costs])
+    upper = reference_kl_inverse(mean_cost, (log_k + math.log(1 / delta_transfer)) / 2)
+    t = cert["transfer"]
+    assert t["lower"] == pytest.approx(1 - upper, abs=1e-9) and t["n_tasks"] == 2
+    assert t["mean"] == pytest.approx(1 - mean_cost)
+    assert t["ceiling"] == pytest.approx(math.exp(-(log_k + math.log(1 / delta_transfer)) / 2))
+    # a task whose data are no better than random has no scale: its cost is the step 1{R < max}
+    assert list(episode_costs([0.0, 1.0, 2.0], 1.0, 1.0)) == [1.0, 0.0, 0.0]
+    with pytest.raises(ValueError):
+        chernoff_kl_upper([0.2, 1.5], 0.1)
+    with pytest.raises(ValueError):
+        return_certificate(returns[:1], (10, 11), r_random, r_data, 0.1, 0.1)
+
+
+def test_return_certificate_covers_the_expected_cost():
+    """Over repeats of N i.i.d. episodes, the per-task lower bound lies above the expected
+    normalised return in at most a share delta of them."""
+    from pbomac.bounds.returns import return_certificate
+
+    rng = np.random.default_rng(3)
+    delta, n_eps = 0.1, 40
+    expected = np.mean(np.clip(rng.normal(0.6, 0.3, 2_000_000), 0, 1))  # E clip(R, 0, 1), R ~ N(0.6, 0.3)
+    misses = 0
+    for _ in range(1000):
+        returns = rng.normal(0.6, 0.3, (1, n_eps))
+        row = return_certificate(returns, (0,), [0.0], [1.0], delta, 0.5)["per_task"][0]
+        misses += row["lower"] > expected
+    assert misses / 1000 <= delta
+
+
+def test_transfer_from_heldout_losses_against_a_hand_computed_value():
+    from pbomac.running.certificate import transfer_section
+
+    rows = [
+        {"task": t, "value": v, "empirical": e, "heldout": h, "valid": True}
+        for t, v, e, h in [(10, 0.5, 0.02, 0.03), (11, 0.6, 0.01, 0.05), (12, 0.4, 0.0, 0.01)]
+    ]
+    out = transfer_section(rows, 3, 0.0075, math.log(2), delta_heldout=0.005)
+    h = out["heldout_bound"]
+    c = (math.log(2) + math.log(1 / 0.005)) / 3
+    assert h["value"] == pytest.approx(reference_kl_inverse(0.03, c), abs=1e-9)
+    assert h["heldout_mean"] == pytest.approx(0.03) and h["valid"] and h["delta"] == 0.005
+    assert h["floor"] == pytest.approx(1 - math.exp(-c))
+    assert out["value"] == pytest.approx(reference_kl_inverse(0.5, (math.log(2) + math.log(1 / 0.0075)) / 3))
+    # a window assumption voids the per-task route, not the held-out one; a seen task voids both
+    assumed = [
+        {**r, "valid": False, "assumption": "k", "valid_under_assumption": True, "why_not_valid": "k"} for r in rows
+    ]
+    out = transfer_section(assumed, 3, 0.0075, 0.0, delta_heldout=0.005)
+    assert not out["valid"] and out["why_not_valid"] == "k" and out["heldout_bound"]["valid"]
+    seen = [{**assumed[0], "valid_under_assumption": False, "why_not_valid": "seen; k"}, *assumed[1:]]
+    out = transfer_section(seen, 3, 0.0075, 0.0, delta_heldout=0.005)
+    assert not out["heldout_bound"]["valid"] and out["heldout_bound"]["why_not_valid"] == "seen"
+    assert "heldout_bound" not in transfer_section(rows, 3, 0.0075, 0.0)  # no share given: none

@@ -2,6 +2,7 @@
 
 import csv
 import json
+import math
 import subprocess
 import sys
 
@@ -121,9 +122,10 @@ def test_run_directory_contents(tiny_run, scripted_data):
     assert set(bound["transfer"]) >= {"value", "empirical", "heldout", "n_tasks", "kl"}
     assert bound["transfer"]["n_tasks"] == 5 and bound["transfer"]["value"] >= bound["transfer"]["floor"]
     d = bound["delta"]
-    assert d["paper"] + d["transfer_task_level"] + 5 * (
-        d["per_task_sample_level"] + d["per_task_monte_carlo"]
+    assert d["paper"] + d["transfer_task_level"] + d["transfer_heldout"] + d["return_transfer"] + 5 * (
+        d["per_task_sample_level"] + d["per_task_monte_carlo"] + d["return_per_task"]
     ) == pytest.approx(d["total"])
+    assert bound["transfer"]["heldout_bound"]["delta"] == d["transfer_heldout"]
     assert bound["choices"] == []
     objective = dict(on_disk["objective"])
     assert objective.pop("vs_bound") == bound["objective_vs_bound"]
@@ -144,9 +146,20 @@ def test_run_directory_contents(tiny_run, scripted_data):
     assert [int(float(r["step"])) for r in rows] == [0, 50, 100]
     assert rows[0]["meta_test_return"] != "" and rows[0]["critic_loss"] == ""
     assert all(r[c] != "" for r in rows[1:] for c in TRAIN_COLUMNS)
-    # one final evaluation: the curve's last point is the summary's meta-test
-    assert float(rows[-1]["meta_test_return"]) == pytest.approx(on_disk["meta_test"]["return_mean"], rel=1e-6)
+    # one final adaptation, the curve's last: its meta-train rollouts are the summary's; the test tasks
+    # get meta_test.final_episodes episodes of the same adapted policy (the curve's num_evals differ)
     assert float(rows[-1]["meta_train_return"]) == pytest.approx(on_disk["meta_train"]["return_mean"], rel=1e-6)
+    assert on_disk["meta_train"]["episodes_per_task"] == 2
+    assert on_disk["meta_test"]["episodes_per_task"] == MetaTestConfig().final_episodes == 50
+    ret = bound["return"]
+    assert ret["policies"][0] == "mean_policy" and ret["mean_policy"]["covers"] == on_disk["meta_test"]["policy"]
+    rows_r = ret["mean_policy"]["per_task"]
+    assert [r["task"] for r in rows_r] == list(range(10, 15)) and all(r["episodes"] == 50 for r in rows_r)
+    assert [r["return_mean"] for r in rows_r] == pytest.approx(list(on_disk["meta_test"]["per_task"].values()))
+    assert [r["r_random"] for r in rows_r] == pytest.approx(list(on_disk["random"]["per_task"].values()))
+    assert np.mean([r["r_data"] for r in rows_r]) == pytest.approx(on_disk["behaviour"]["return_mean"])
+    assert all(0 <= r["lower"] <= r["mean"] <= 1 for r in rows_r) and ret["mean_policy"]["transfer"]["valid"]
+    assert "covers" in bound and "Gibbs" in bound["covers"]["per_task"]
     assert on_disk["throughput"]["timed_steps"] == 100 and on_disk["throughput"]["compile_s"] > 0
     config = json.loads((run / "config.json").read_text())
     assert config["td3bc"]["hidden"] == [16, 16] and config["steps"] == 100
@@ -332,9 +345,16 @@ def test_cli_certify(tiny_run):
     cert = json.loads((run / "certificate.json").read_text())
     assert cert["paper"]["x_star_s"] == 5 and cert["paper"]["sample_graph"]["window"] == 4
     assert all(r["x_star"] == 5 and r["window"] == 4 for r in cert["per_task"])
-    assert set(cert) >= {"paper", "per_task", "transfer", "delta", "choices"}
-    for word in ("heldout", "transfer", "Theorem 1", "delta"):
+    assert set(cert) >= {"paper", "per_task", "transfer", "delta", "choices", "return", "covers"}
+    for word in ("heldout", "transfer", "Theorem 1", "delta", "return certificates", "not valid: the window"):
         assert word in proc.stdout
+    # a window of 4 steps in 20-step trajectories is an assumption Markov trajectories break
+    assert all(not r["valid"] and r["valid_under_assumption"] and "k = 4" in r["assumption"] for r in cert["per_task"])
+    assert not cert["transfer"]["valid"] and "k = 4" in cert["transfer"]["why_not_valid"]
+    assert cert["transfer"]["heldout_bound"]["valid"]  # the held-out route reads no dependency model
+    # and a window chosen after training is a choice among 2
+    assert [(c["name"], c["candidates"]) for c in cert["choices"]] == [("dgod_window", 2)]
+    assert cert["choices"][0]["cost_nats"] == pytest.approx(math.log(2))
     for flags, word in (
         (("--delta", "5"), "delta"),
         (("--choice", "eps"), "--choice"),
@@ -357,10 +377,12 @@ def test_cli_certify(tiny_run):
 
 
 def test_certify_adapts_without_rollouts(tiny_run, monkeypatch):
-    """``pbomac certify`` rolls out no episode (it adapts only) and certifies exactly what a
-    meta-test's adaptation with the same key certifies."""
+    """``pbomac certify`` adapts without rolling out an episode and certifies exactly what a
+    meta-test's adaptation with the same key certifies; its only rollouts are those of the return
+    certificate, after the adaptation: the adapted policies' final episodes and the random baseline."""
     from pbomac import cli
     from pbomac.running import learners
+    from pbomac.running import train as train_mod
     from pbomac.running.streams import stream_key
 
     run, _ = tiny_run
@@ -371,13 +393,30 @@ def test_certify_adapts_without_rollouts(tiny_run, monkeypatch):
     expected = learner.certificate(state, test.adaptation, k_cert)
 
     def no_rollout(*args, **kwargs):
-        raise AssertionError("certify rolled out episodes")
+        raise AssertionError("certify's adaptation rolled out episodes")
+
+    real, rolled = train_mod.rollout, []
+
+    def recorded(family, tasks, episodes, policy, seed=0, **kw):
+        out = real(family, tasks, episodes, policy, seed=seed, **kw)
+        rolled.append((tuple(tasks), episodes, out.returns))
+        return out
 
     monkeypatch.setattr(learners, "rollout", no_rollout)
+    monkeypatch.setattr(train_mod, "rollout", recorded)
     args = cli.build_parser().parse_args(["certify", str(run)])
     assert args.fn(args) == 0
     cert = json.loads((run / "certificate.json").read_text())
     assert {k: cert[k] for k in expected} == json.loads(json.dumps(expected))
+    assert set(cert) - set(expected) == {"return", "run", "steps"}
+    # the return certificate reads the rollouts made after adapting: mean policy (and Gibbs), random baseline
+    final, random_episodes = setup.cfg.meta_test.final_episodes, setup.cfg.meta_test.random_episodes
+    ret = cert["return"]
+    assert [e for _, e, _ in rolled] == [final] * len(ret["policies"]) + [random_episodes]
+    assert all(t == tuple(setup.test_tasks) for t, _, _ in rolled)
+    for name, (_, _, returns) in zip(ret["policies"], rolled):
+        assert [r["return_mean"] for r in ret[name]["per_task"]] == pytest.approx(list(returns.mean(axis=1)))
+    assert list(ret["r_random"].values()) == pytest.approx(list(rolled[-1][2].mean(axis=1)))
 
 
 def test_dgod_sampler_trains_with_graph_x_star(tmp_path, scripted_data_path, monkeypatch):
@@ -444,3 +483,102 @@ def test_a_run_tested_on_its_training_tasks_adapts_once_per_evaluation(train_tas
     ev = evaluate_state(Counting(), None, jax.random.key(0))
     assert calls == [test_tasks, train_tasks][:adaptations]
     assert (ev["meta_train"] is ev["meta_test"].rollouts) == (adaptations == 1)
+
+
+def test_settings_changed_after_training_are_charged(tiny_run):
+    """A certificate setting that differs from the run's config.json (window, delta, epsilon,
+    posterior draws, adaptation, final episodes) is a choice among 2, charged without --choice;
+    one the user already names with --choice, or one left as trained, is not charged again."""
+    from pbomac.running.train import post_hoc_choices
+
+    run, _ = tiny_run
+    learner, _, _ = load_run(run, certificate={"cert_epsilon": 0.25, "cert_delta": 0.1}, window=4, episodes=7)
+    auto = learner.setup.cfg.certificate.choices
+    assert [(c["name"], c["candidates"]) for c in auto] == [
+        ("final_episodes", 2),
+        ("cert_delta", 2),
+        ("cert_epsilon", 2),
+        ("dgod_window", 2),
+    ]
+    assert "0.5 in the run's config.json, 0.25 here" in auto[2]["chosen_on"]
+    named = {"name": "eps", "candidates": 3, "chosen_on": "tried 0.25, 0.5, 1"}
+    learner, _, _ = load_run(run, certificate={"cert_epsilon": 0.25, "choices": [named]}, window=None)
+    assert learner.setup.cfg.certificate.choices == (named,)  # --window -1 is the trained model
+    cfg = learner.setup.cfg
+    assert post_hoc_choices(cfg, cfg) == ()
+    from dataclasses import replace
+
+    other = replace(cfg, meta_test=replace(cfg.meta_test, adapt_objective="bound", adapt_steps=9))
+    assert [c["name"] for c in post_hoc_choices(cfg, other)] == ["adapt_objective", "adapt_steps"]
+
+
+def test_final_evaluation_reuses_the_adaptation_and_rolls_out_both_policies(tiny_run, monkeypatch):
+    """``summarize`` reuses training's last evaluation where its episode count is the final one,
+    else rolls the same adapted mean policy out again for ``final_episodes``; a learner with a
+    Gibbs policy has it rolled out as many episodes (its draws from the evaluation stream) and both
+    certified, each at half the return shares of delta."""
+    from pbomac.bounds.returns import episode_costs
+    from pbomac.running import train as train_mod
+    from pbomac.running.streams import stream_key
+    from pbomac.running.train import evaluate_state, summarize
+
+    run, _ = tiny_run
+    learner, state, _ = load_run(run)
+    setup = learner.setup
+    step = int(state.step)
+    key = stream_key(setup.cfg.seed, "evaluation", step)
+    ev = evaluate_state(learner, state, key, num_evals=3)
+    real, rolled = train_mod.rollout, []
+
+    def recorded(family, tasks, episodes, policy, seed=0, **kw):
+        out = real(family, tasks, episodes, policy, seed=seed, **kw)
+        rolled.append((episodes, seed, out.returns))
+        return out
+
+    monkeypatch.setattr(train_mod, "rollout", recorded)
+    monkeypatch.setattr(learner, "gibbs_policy", lambda *a: None, raising=False)
+    quiet = lambda message: None  # noqa: E731
+    same = summarize(learner, state, {}, num_evals=3, log=quiet, evaluation=ev)
+    assert same["meta_test"]["return_mean"] == pytest.approx(float(ev["meta_test"].returns.mean()))
+    assert [e for e, _, _ in rolled] == [setup.cfg.meta_test.random_episodes]  # the random baseline only
+    assert "gibbs" not in same["meta_test"] and same["bound"]["return"]["policies"] == ["mean_policy"]
+    split = same["bound"]["delta"]
+    assert same["bound"]["return"]["delta"]["per_task"] == pytest.approx(split["return_per_task"])
+
+    drawn = []
+
+    def gibbs_policy(state_, adaptation, episodes, k):
+        drawn.append(episodes)
+        return learner.policy(state_, adaptation)  # a stand-in: any policy of the right shape
+
+    monkeypatch.setattr(learner, "gibbs_policy", gibbs_policy, raising=False)
+    rolled.clear()
+    both = summarize(learner, state, {}, num_evals=4, log=quiet, evaluation=ev)
+    assert [e for e, _, _ in rolled] == [4, 4, setup.cfg.meta_test.random_episodes] and drawn == [4]
+    (_, _, mean), (_, _, gibbs), (_, _, rand) = rolled
+    assert both["meta_test"]["episodes_per_task"] == 4 and both["meta_test"]["gibbs"]["episodes_per_task"] == 4
+    assert both["meta_test"]["gibbs"]["return_mean"] == pytest.approx(float(gibbs.mean()))
+    assert rolled[0][1] != rolled[1][1]  # the Gibbs episodes have environment seeds of their own
+    ret = both["bound"]["return"]
+    assert ret["policies"] == ["mean_policy", "gibbs_policy"] and "draw" in ret["gibbs_policy"]["covers"]
+    assert ret["delta"]["per_task"] == pytest.approx(split["return_per_task"] / 2)
+    r_data = [setup.dataset.tasks[t].trajectory_returns().mean() for t in setup.test_tasks]
+    for name, returns in (("mean_policy", mean), ("gibbs_policy", gibbs)):
+        for row, r, lo, hi in zip(ret[name]["per_task"], returns, rand.mean(axis=1), r_data):
+            c = episode_costs(r, lo, hi)
+            want = 1 - _reference_kl_inverse(c.mean(), math.log(1 / ret["delta"]["per_task"]) / 4)
+            assert row["lower"] == pytest.approx(want, abs=1e-9) and row["episodes"] == 4
+    from pbomac.cli import format_summary
+
+    table = format_summary(both)
+    assert "Gibbs policy" in table and "lower bound (gibbs policy)" in table and "held-out losses" in table
+
+
+def _reference_kl_inverse(q, c):
+    from scipy.optimize import brentq
+
+    from pbomac.bounds.kl import kl_bernoulli
+
+    if kl_bernoulli(q, 1 - 1e-15) <= c:
+        return 1.0
+    return brentq(lambda p: kl_bernoulli(q, p) - c, q, 1 - 1e-15, xtol=1e-15)

@@ -16,6 +16,8 @@ DEMO_STEPS = 4000
 def format_summary(summary: dict) -> str:
     """The short results table printed after training or evaluation."""
     rows = [("meta-test return (tasks " + _span(summary["meta_test"]["tasks"]) + ")", _pm(summary["meta_test"]))]
+    if "gibbs" in summary["meta_test"]:
+        rows.append(("meta-test return, Gibbs policy", _pm(summary["meta_test"]["gibbs"])))
     if "meta_train" in summary:
         rows.append(
             ("meta-train return (tasks " + _span(summary["meta_train"]["tasks"]) + ")", _pm(summary["meta_train"]))
@@ -33,15 +35,28 @@ def format_summary(summary: dict) -> str:
         rows.append(("per-task certificates (max, test tasks)", f"{max(r['value'] for r in per_task):.4f}"))
         if all("heldout" in r for r in per_task):
             rows.append(("held-out certified loss (max)", f"{max(r['heldout'] for r in per_task):.4f}"))
-        rows.append(
-            (
-                "transfer certificate",
-                f"{bound['transfer']['value']:.4f}"
-                + ("" if bound["transfer"]["valid"] else " (not valid: prior saw these tasks)"),
+        t = bound["transfer"]
+        rows.append(("transfer certificate", f"{t['value']:.4f}" + _not_valid(t)))
+        if "heldout_bound" in t:
+            rows.append(
+                (
+                    "transfer certificate from held-out losses",
+                    f"{t['heldout_bound']['value']:.4f}" + _not_valid(t["heldout_bound"]),
+                )
             )
-        )
         if "paper" in bound:
             rows.append(("paper's Theorem 1 (comparison)", f"{bound['paper']['value']:.4g}"))
+    returns = (bound or {}).get("return") or summary.get("return_certificate")
+    for name in (returns or {}).get("policies", ()):
+        r = returns[name]
+        lowest = min(row["lower"] for row in r["per_task"])
+        rows.append(
+            (
+                f"normalised return, lower bound ({name.replace('_', ' ')})",
+                f"transfer {r['transfer']['lower']:.3f}{_not_valid(r['transfer'], short=True)}, per task min "
+                f"{lowest:.3f} ({r['per_task'][0]['episodes']} episodes; empirical {r['transfer']['mean']:.3f})",
+            )
+        )
     sps = summary.get("throughput", {}).get("steps_per_s")
     if sps:
         rows.append(("meta-steps / s", f"{sps:.1f}"))
@@ -54,7 +69,16 @@ def format_summary(summary: dict) -> str:
     lines += [f"  {name:<{width}}  {value}" for name, value in rows]
     if bound:
         lines.append(f"  certified loss: {bound['loss']}; {bound['meaning']} (delta = {bound['delta']['total']:g})")
+    if returns:
+        lines.append(f"  normalised return: {returns['meaning']}")
     return "\n".join(lines)
+
+
+def _not_valid(section: dict, short: bool = False) -> str:
+    """`` (not valid: WHY)`` for a section or row marked ``valid: false`` (``short``: no reason)."""
+    if section.get("valid", True):
+        return ""
+    return " (not valid)" if short else f" (not valid: {section.get('why_not_valid', 'see certificate.json')})"
 
 
 def _pm(block: dict) -> str:
@@ -310,7 +334,9 @@ def format_certificate(cert: dict) -> str:
         f"  {cert['meaning']}",
         f"  delta = {d['total']:g} in all: per task {d['per_task_sample_level']:.3g} (sample level) + "
         f"{d['per_task_monte_carlo']:.3g} (Monte Carlo), transfer {d['transfer_task_level']:.3g}, "
-        f"paper {d['paper']:.3g}; adaptation objective: {cert['adapt_objective']}",
+        f"transfer from held-out losses {d['transfer_heldout']:.3g}, returns {d['return_per_task']:.3g} per task "
+        f"+ {d['return_transfer']:.3g} transfer, paper {d['paper']:.3g}; adaptation objective: "
+        f"{cert['adapt_objective']}",
         f"  {'task':>6} {'bound':>8} {'heldout':>8} {'empirical':>10} {'KL(Q||P)':>10} {'m_eff':>8}",
     ]
     for r in cert["per_task"]:
@@ -324,9 +350,33 @@ def format_certificate(cert: dict) -> str:
     held = f", held-out {t['heldout']:.4f}" if "heldout" in t else ""
     lines.append(
         f"  transfer (new task from the task distribution, n = {t['n_tasks']}): {t['value']:.4f} "
-        f"(floor {t['floor']:.4f}, mean per-task bound {t['per_task_mean']:.4f}{held})"
-        + ("" if t["valid"] else "  (not valid: the prior saw these tasks)")
+        f"(floor {t['floor']:.4f}, mean per-task bound {t['per_task_mean']:.4f}{held})" + _not_valid(t)
     )
+    if "heldout_bound" in t:
+        h = t["heldout_bound"]
+        lines.append(
+            f"  transfer from the held-out losses: {h['value']:.4f} (floor {h['floor']:.4f}, delta "
+            f"{h['delta']:.3g})" + _not_valid(h)
+        )
+    covers = cert.get("covers", {})
+    if covers:
+        lines.append(f"  per-task and transfer bounds cover {covers['per_task']}")
+    returns = cert.get("return")
+    if returns:
+        d = returns["delta"]
+        lines.append(
+            f"  return certificates (delta {d['per_task']:.3g} per task, {d['transfer']:.3g} transfer, per policy): "
+            + returns["meaning"]
+        )
+        for name in returns["policies"]:
+            r = returns[name]
+            tr = r["transfer"]
+            per_task = ", ".join(f"{row['task']}: {row['lower']:.3f} ({row['mean']:.3f})" for row in r["per_task"])
+            lines.append(
+                f"    {name.replace('_', ' ')} ({r['covers']}): transfer {tr['lower']:.3f} (empirical "
+                f"{tr['mean']:.3f}, at most {tr['ceiling']:.3f} with n = {tr['n_tasks']}){_not_valid(tr)}; "
+                f"per task lower (empirical), {r['per_task'][0]['episodes']} episodes: {per_task}"
+            )
     for c in cert["choices"]:
         lines.append(
             f"  choice {c['name']}: {c['candidates']} candidates ({c.get('chosen_on', '')}), "
@@ -380,23 +430,28 @@ def cmd_certify(args) -> int:
     from pbomac.io import write_json
     from pbomac.running.learners import is_certified
     from pbomac.running.streams import stream_key
-    from pbomac.running.train import load_run
+    from pbomac.running.train import certify_returns, load_run
 
     _check_numbers(args)
+    # --window absent: the run's dgod_window; negative: whole trajectories (None); else k
+    window = False if args.window is None else (None if args.window < 0 else args.window)
     learner, state, _ = load_run(
         args.run,
         args.data,
         adapt_objective=args.adapt_objective,
         certificate={**_certificate_overrides(args), "cert_delta": args.delta},
+        window=window,
+        how="after training (pbomac certify)",
     )
     setup = learner.setup
     if not is_certified(learner):
         raise PbomacError(f"{args.run}: a {setup.cfg.algo} run has no PAC-Bayes posterior to certify")
-    k_adapt, k_cert = jax.random.split(stream_key(setup.cfg.seed, "certify", int(state.step)))
+    key = stream_key(setup.cfg.seed, "certify", int(state.step))
+    k_adapt, k_cert = jax.random.split(key)
     adaptation = learner.adapt(state, setup.test_tasks, k_adapt)  # the adaptation only: no rollouts
-    # --window absent: the run's dgod_window; negative: whole trajectories (None); else k
-    window = False if args.window is None else (None if args.window < 0 else args.window)
     cert = learner.certificate(state, adaptation, k_cert, window=window, grid_size=args.grid_size)
+    # the return certificates roll the adapted policies out, from the certify key folded with their constants
+    cert["return"] = certify_returns(learner, state, adaptation, key, log=print)
     cert["run"] = str(args.run)
     cert["steps"] = int(state.step)
     write_json(Path(args.run) / "certificate.json", cert)

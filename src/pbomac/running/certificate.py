@@ -9,7 +9,11 @@
   measured on the held-out trajectories beside it;
 - ``transfer``: the bound on the expected certified loss of a new task drawn from the task
   distribution, the task level in kl form over the meta-test tasks (the hyper-posterior is the
-  point mass on the learned prior, chosen without these tasks: ``KL = 0`` plus the choices' cost);
+  point mass on the learned prior, chosen without these tasks: ``KL = 0`` plus the choices' cost),
+  from the per-task bounds (``value``) and, beside it, from the held-out losses (``heldout_bound``);
+- ``return`` (written by the caller, which rolls the policies out: :func:`return_section`): test-set
+  bounds on the normalised return of the policies rolled out, per task and for a new task;
+- ``covers``: which policy each statement is about;
 - ``paper``: Theorem 1 exactly as the seed states it (the critic's clipped TD error; kept for
   comparison, not valid as stated: its targets and normaliser come from the certified data);
 - ``delta``: how the confidence is split; ``choices``: every data-dependent choice and its cost;
@@ -35,12 +39,21 @@ from pbomac.algos import pbomac as pb
 from pbomac.algos import td3bc
 from pbomac.bounds.kl import cover_log_xi, kl_inverse, monte_carlo_upper
 from pbomac.bounds.pac_bayes import expected_kl_posterior_prior, kl_hyper, theorem1, tightened_theorem1
+from pbomac.bounds.returns import chernoff_kl_upper, return_certificate
 from pbomac.data.dataset import MultiTaskDataset
 from pbomac.dgod import check_cover, check_window_cover, fractional_cover, task_graph, window_cover, window_graph
 from pbomac.errors import PbomacError
 
 # shares of the certificate's total delta (``certificate.cert_delta``)
-DELTA_SHARES = {"paper": 0.1, "transfer_task_level": 0.3, "per_task_sample_level": 0.5, "per_task_monte_carlo": 0.1}
+DELTA_SHARES = {
+    "paper": 0.05,
+    "transfer_task_level": 0.15,
+    "transfer_heldout": 0.1,
+    "per_task_sample_level": 0.5,
+    "per_task_monte_carlo": 0.1,
+    "return_per_task": 0.05,
+    "return_transfer": 0.05,
+}
 MEANING = (
     "a value v means: with probability at least 1 - delta over the data, on at most a share v of "
     "the expert's states of a task (in expectation over the posterior's weights) does the adapted "
@@ -88,7 +101,7 @@ def x_stars(setup, window: int | None | bool = False) -> tuple[dict, dict]:
     tasks = setup.train_tasks
     if window is False:
         return setup.sample_x_star, task_x_star(tasks)
-    return sample_x_star(setup.dataset, tasks, window), task_x_star(tasks)
+    return sample_x_star(setup.training_dataset, tasks, window), task_x_star(tasks)
 
 
 def theorem1_section(
@@ -154,9 +167,10 @@ def theorem1_section(
 
 
 def delta_split(delta: float, n_tasks: int) -> dict:
-    """How the total ``delta`` is shared (:data:`DELTA_SHARES`): every statement of the
-    certificate holds at once with probability ``>= 1 - delta`` (union bound); the per-task
-    shares are divided equally over the ``n_tasks`` meta-test tasks."""
+    """How the total ``delta`` is shared (:data:`DELTA_SHARES`, summing to 1): every statement of
+    the certificate holds at once with probability ``>= 1 - delta`` (union bound); the per-task
+    shares are divided equally over the ``n_tasks`` meta-test tasks (``return_per_task`` and
+    ``return_transfer`` are further divided by :func:`return_section` over the policies it covers)."""
     if not 0 < delta < 1:
         raise PbomacError(f"delta must be in (0, 1), got {delta}")
     n = max(1, n_tasks)
@@ -166,8 +180,11 @@ def delta_split(delta: float, n_tasks: int) -> dict:
         "n_tasks": n_tasks,
         "paper": DELTA_SHARES["paper"] * delta,
         "transfer_task_level": DELTA_SHARES["transfer_task_level"] * delta,
+        "transfer_heldout": DELTA_SHARES["transfer_heldout"] * delta,
         "per_task_sample_level": DELTA_SHARES["per_task_sample_level"] * delta / n,
         "per_task_monte_carlo": DELTA_SHARES["per_task_monte_carlo"] * delta / n,
+        "return_per_task": DELTA_SHARES["return_per_task"] * delta / n,
+        "return_transfer": DELTA_SHARES["return_transfer"] * delta,
     }
 
 
@@ -212,7 +229,35 @@ def cover_units(part: MultiTaskDataset, task: int, k: int | None) -> dict:
         "window": graph.k,
         "units": graph.n_vertices / cover.x_star,
         "log_xi": cover_log_xi(sizes, cover.weights),
+        "trajectory_span": trajectory_span(graph),
     }
+
+
+def trajectory_span(graph) -> int:
+    """The largest step span ``max t - min t`` within one trajectory of window graph ``graph``: a
+    window ``k`` below it treats transitions of one trajectory more than ``k`` steps apart as
+    independent."""
+    if not len(graph.step):
+        return 0
+    _, which = np.unique(np.stack([graph.task.astype(np.int64), graph.traj]), axis=1, return_inverse=True)
+    which = np.ravel(which)
+    hi = np.full(which.max() + 1, np.iinfo(np.int64).min)
+    lo = np.full(which.max() + 1, np.iinfo(np.int64).max)
+    np.maximum.at(hi, which, graph.step)
+    np.minimum.at(lo, which, graph.step)
+    return int(np.max(hi - lo))
+
+
+def window_assumption(window: int, span: int) -> str | None:
+    """Why a per-task bound at dependency window ``window`` holds only under an assumption (``None``
+    when the window covers whole trajectories, ``window >= span``)."""
+    if window >= span:
+        return None
+    return (
+        f"the window k = {window} is below the trajectories' step span {span}: the bound treats "
+        f"transitions more than {window} steps apart as independent, which Markov trajectories break "
+        f"(each state depends on every earlier one); it holds only under that assumption"
+    )
 
 
 def per_task_constants(setup, tasks, window: int | None | bool = False, delta: float | None = None):
@@ -293,7 +338,7 @@ def per_task_section(
     units, consts, split = per_task_constants(setup, tasks, window, delta)
     stats, data, _ = setup.adaptation_data(tasks)  # the offline split, also after online adaptation
     heldout = setup.arrays(tasks, stats, setup.part(tasks, "heldout")) if cfg.heldout_fraction > 0 else None
-    seen = set(setup.train_tasks)
+    seen = setup.meta_trained_on_certified
     data, heldout = data._replace(dgod=None), heldout._replace(dgod=None) if heldout is not None else None
     rows = []
     for i, (task, u, const) in enumerate(zip(tasks, units, consts)):
@@ -317,28 +362,42 @@ def per_task_section(
             "log_xi": u["log_xi"],
             "const": const,
             "cert_samples": cfg.cert_samples,
-            "valid": task not in seen and setup.split(task).norm is not None,
         }
         if heldout is not None:
             row["heldout"] = float(posterior.gibbs(heldout, i, k_held))
             row["heldout_rows"] = int(heldout.size[i])
+        reasons = []
         if task in seen:
-            row["why_not_valid"] = "the prior was meta-trained on this task's data"
-        elif not row["valid"]:
-            row["why_not_valid"] = "no normaliser split: the observation normaliser is fit on the certified data"
+            reasons.append("the prior was meta-trained on this task's data")
+        elif setup.split(task).norm is None:
+            reasons.append("no normaliser split: the observation normaliser is fit on the certified data")
+        assumption = window_assumption(u["window"], u["trajectory_span"])
+        row["valid"] = not reasons and assumption is None
+        if assumption is not None:
+            row["assumption"] = assumption
+            row["valid_under_assumption"] = not reasons
+            reasons.append(assumption)
+        if reasons:
+            row["why_not_valid"] = "; ".join(reasons)
         rows.append(row)
     return {"tasks": rows, "delta": split, "posterior_over": posterior.over}
 
 
-def transfer_section(per_task: list[dict], n_tasks: int, delta_task_level: float, hyper_kl: float) -> dict:
+def transfer_section(
+    per_task: list[dict], n_tasks: int, delta_task_level: float, hyper_kl: float, delta_heldout: float | None = None
+) -> dict:
     """Certificate (B): ``er <= kl^-1(mean_i u_i, (ln K + ln(1/delta_t)) / n)`` over ``n`` tasks the
     prior never saw, ``u_i`` their per-task certificates (all holding at once) and ``ln K =
     hyper_kl`` the cost of choosing the prior among ``K`` candidates: the hyper-posterior is the
     point mass on the prior, so the task level is the one-sided Chernoff bound in kl form for ``n``
-    i.i.d. losses in [0, 1] (Hoeffding 1963), with a union bound over the candidates."""
+    i.i.d. losses in [0, 1] (Hoeffding 1963), with a union bound over the candidates.
+
+    With ``delta_heldout`` and every row's held-out loss, also ``heldout_bound``: ``er <=
+    kl^-1(mean_i heldout_i, (ln K + ln(1/delta_h)) / n)`` (:func:`heldout_transfer`)."""
     n = n_tasks
     mean_u = float(np.mean([r["value"] for r in per_task]))
     c = (hyper_kl + math.log(1 / delta_task_level)) / n
+    reasons = list(dict.fromkeys(r["why_not_valid"] for r in per_task if not r["valid"]))
     out = {
         "value": kl_inverse(mean_u, c),
         "per_task_mean": mean_u,
@@ -352,8 +411,86 @@ def transfer_section(per_task: list[dict], n_tasks: int, delta_task_level: float
         "(KL = the choices' ln(candidates) only)",
         "form": "kl^-1(mean per-task bound, (ln K + ln(1/delta)) / n_tasks): Chernoff in kl form over the tasks",
     }
+    if reasons:
+        out["why_not_valid"] = "; ".join(reasons)
     if all("heldout" in r for r in per_task):
         out["heldout"] = float(np.mean([r["heldout"] for r in per_task]))
+        if delta_heldout is not None:
+            out["heldout_bound"] = heldout_transfer(per_task, n, delta_heldout, hyper_kl)
+    return out
+
+
+def heldout_transfer(per_task: list[dict], n_tasks: int, delta: float, hyper_kl: float) -> dict:
+    """The transfer risk bounded from the held-out losses directly: each row's ``heldout`` (the
+    Gibbs loss of ``Q_i`` on trajectories of task ``i`` that neither the prior nor ``Q_i`` saw) is,
+    given ``Q_i``, an unbiased estimate of ``e_i(Q_i)`` in [0, 1], and the tasks are i.i.d., so the
+    ``heldout_i`` are i.i.d. with mean ``er``: ``er <= kl^-1(mean_i heldout_i, (ln K + ln(1/delta))
+    / n)`` (Chernoff in kl form). It reads no dependency model within trajectories (an expectation
+    needs none), so a window assumption leaves it valid."""
+    values = [r["heldout"] for r in per_task]
+    c = (hyper_kl + math.log(1 / delta)) / n_tasks
+    # valid unless a row fails for a reason other than the window assumption
+    reasons = list(
+        dict.fromkeys(
+            r["why_not_valid"].removesuffix("; " + r.get("assumption", ""))
+            for r in per_task
+            if not (r["valid"] or r.get("valid_under_assumption"))
+        )
+    )
+    out = {
+        "value": chernoff_kl_upper(values, delta, hyper_kl),
+        "heldout_mean": float(np.mean(values)),
+        "n_tasks": n_tasks,
+        "kl": hyper_kl,
+        "floor": kl_inverse(0.0, c),
+        "delta": delta,
+        "valid": not reasons,
+        "form": "kl^-1(mean held-out Gibbs loss, (ln K + ln(1/delta)) / n_tasks): Chernoff in kl form over the tasks",
+    }
+    if reasons:
+        out["why_not_valid"] = "; ".join(reasons)
+    return out
+
+
+RETURN_MEANING = (
+    "lower: with probability at least 1 - delta, the policy's expected normalised return "
+    "clip((R - R_random) / (R_data - R_random), 0, 1) on the task (transfer: on a new task of the "
+    "distribution, after adaptation) is at least lower; so is the probability that an episode's "
+    "return exceeds R_random"
+)
+
+
+def return_section(setup, policies: dict, r_random, r_data, delta: float | None = None) -> dict:
+    """Certificate (C), the return certificates of the policies rolled out on ``setup.test_tasks``:
+    ``policies`` maps a name (``"mean_policy"``, ``"gibbs_policy"``) to ``(returns, covers)``, the
+    returns of shape ``(n_tasks, N)`` and what the policy is; ``r_random`` / ``r_data`` are the
+    random policy's and the behaviour data's mean return of each task, fixed before the episodes
+    (:func:`pbomac.bounds.returns.return_certificate`). The ``return_per_task`` and
+    ``return_transfer`` shares of ``delta`` are divided equally over the policies; the transfer
+    statement pays the choices' ``ln K`` and holds only for tasks the prior never saw."""
+    cfg = setup.cfg.certificate
+    tasks = tuple(setup.test_tasks)
+    split = delta_split(cfg.cert_delta if delta is None else delta, len(tasks))
+    _, cost = choices_cost(setup, tasks)
+    k = len(policies)
+    d_task, d_transfer = split["return_per_task"] / k, split["return_transfer"] / k
+    seen = sorted(set(tasks) & set(setup.train_tasks))
+    out = {
+        "meaning": RETURN_MEANING,
+        "policies": list(policies),
+        "r_random": {str(t): float(r) for t, r in zip(tasks, r_random)},
+        "r_data": {str(t): float(r) for t, r in zip(tasks, r_data)},
+        "baselines": "R_random: the uniform random policy's mean return over its own episodes (random_episodes); "
+        "R_data: the behaviour data's mean trajectory return; neither reads the evaluation episodes",
+        "delta": {"per_task": d_task, "transfer": d_transfer, "policies": k},
+    }
+    for name, (returns, covers) in policies.items():
+        section = return_certificate(returns, tasks, r_random, r_data, d_task, d_transfer, cost)
+        section["covers"] = covers
+        section["transfer"]["valid"] = not seen
+        if seen:
+            section["transfer"]["why_not_valid"] = f"the prior was meta-trained on the test tasks {seen}"
+        out[name] = section
     return out
 
 
@@ -450,7 +587,7 @@ def certify_run(
         paper = None
     choices, cost = choices_cost(setup, tasks)
     per_task = per_task_section(setup, posterior, tasks, k_task, window, delta)["tasks"]
-    transfer = transfer_section(per_task, len(tasks), split["transfer_task_level"], cost)
+    transfer = transfer_section(per_task, len(tasks), split["transfer_task_level"], cost, split["transfer_heldout"])
     held = [r for r in per_task if "heldout" in r]
     out = {
         "loss": (
@@ -466,6 +603,12 @@ def certify_run(
         "transfer": transfer,
         "heldout_below_bound": all(r["heldout"] <= r["value"] for r in held) if held else None,
         "paper": paper,
+        "covers": {
+            "per_task": f"the Gibbs policy of each adapted posterior Q_i: weights over {posterior.over} "
+            "drawn from Q_i (the certified loss is the expectation over the draw at every state)",
+            "transfer": "the same Gibbs policies, adapted from the prior on a new task of the distribution",
+            **({"paper": "the critic posteriors (Theorem 1's loss), not a policy"} if paper is not None else {}),
+        },
         "delta": split,
         "choices": choices,
         "splits": {

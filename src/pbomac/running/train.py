@@ -34,6 +34,7 @@ from pbomac.checkpoint import load_checkpoint, read_checkpoint_metadata, save_ch
 from pbomac.sharding import device_count, split_for_network
 from pbomac.errors import PbomacError, RunDirError
 from pbomac.io import write_json, write_text
+from pbomac.running.certificate import return_section
 from pbomac.running.config import TrainConfig, config_from_json, flat_fields, to_dict
 from pbomac.running.learners import Learner, is_certified, make_learner, seed_from_key
 from pbomac.running.memory import release_freed_memory, trim_after_compiles
@@ -446,6 +447,76 @@ def _block(rollouts, tasks) -> dict:
     return block
 
 
+# constants folded into an evaluation (or certify) key: the final episodes of the mean policy, the
+# Gibbs policy's weight draws and its episodes, each a stream of its own
+FINAL_EPISODES_FOLD, GIBBS_FOLD = 0x66696E, 0x676962
+MEAN_POLICY = "the mean policy of each adapted posterior (deterministic; the one meta_test reports)"
+GIBBS_POLICY = "the Gibbs policy: each episode acts with its own draw from the task's adapted posterior"
+
+
+def random_baseline(setup, tasks=None):
+    """The uniform random policy's :class:`~pbomac.running.rollout.Rollouts` on ``tasks`` (default
+    the test tasks): ``meta_test.random_episodes`` episodes each, from its own streams (the same
+    episodes in ``summarize`` and ``pbomac certify``)."""
+    cfg = setup.cfg
+    return rollout(
+        setup.family,
+        setup.test_tasks if tasks is None else tasks,
+        cfg.meta_test.random_episodes,
+        random_policy(setup.act_dim, stream_seed(cfg.seed, "random_actions"), -setup.max_action, setup.max_action),
+        seed=stream_seed(cfg.seed, "random_policy"),
+    )
+
+
+def behaviour_returns(setup, tasks=None) -> np.ndarray:
+    """The behaviour data's mean trajectory return of each of ``tasks`` (default the test tasks)."""
+    return np.array([setup.dataset.tasks[k].trajectory_returns().mean() for k in tasks or setup.test_tasks])
+
+
+def mean_policy_rollouts(learner: Learner, state, adaptation, tasks, episodes: int, key):
+    """``episodes`` episodes per task of ``adaptation``'s mean policy (``learner.policy``), env seed
+    from ``key`` folded with :data:`FINAL_EPISODES_FOLD`."""
+    seed = seed_from_key(jax.random.fold_in(key, FINAL_EPISODES_FOLD))
+    return rollout(learner.setup.family, tasks, episodes, learner.policy(state, adaptation), seed=seed)
+
+
+def gibbs_rollouts(learner: Learner, state, adaptation, tasks, episodes: int, key):
+    """``episodes`` episodes per task of ``adaptation``'s Gibbs policy (``learner.gibbs_policy``: each
+    episode acts with its own posterior draw), weights and env seed from ``key`` folded with
+    :data:`GIBBS_FOLD`; ``None`` for a learner without a posterior."""
+    gibbs_policy = getattr(learner, "gibbs_policy", None)
+    if gibbs_policy is None:
+        return None
+    k_draw, k_env = jax.random.split(jax.random.fold_in(key, GIBBS_FOLD))
+    policy = gibbs_policy(state, adaptation, episodes, k_draw)
+    if policy is None:
+        return None
+    return rollout(learner.setup.family, tasks, episodes, policy, seed=seed_from_key(k_env))
+
+
+def policy_returns(mean, gibbs) -> dict:
+    """``{name: (returns, what the policy is)}`` of the policies rolled out, for :func:`return_section`."""
+    out = {"mean_policy": (mean.returns, MEAN_POLICY)}
+    if gibbs is not None:
+        out["gibbs_policy"] = (gibbs.returns, GIBBS_POLICY)
+    return out
+
+
+def certify_returns(learner: Learner, state, adaptation, key, log=None) -> dict:
+    """The return certificates of ``adaptation`` (of the test tasks) for ``pbomac certify``: the
+    mean policy's and (where the learner has one) the Gibbs policy's ``meta_test.final_episodes``
+    episodes per task, from ``key`` (:func:`mean_policy_rollouts`, :func:`gibbs_rollouts`), against
+    the random baseline of :func:`random_baseline` and the behaviour data's returns."""
+    setup = learner.setup
+    tasks, episodes = tuple(setup.test_tasks), setup.cfg.meta_test.final_episodes
+    if log:
+        say(log, f"return certificates: {episodes} episodes of the adapted policies on each of the {len(tasks)} tasks")
+    mean = mean_policy_rollouts(learner, state, adaptation, tasks, episodes, key)
+    gibbs = gibbs_rollouts(learner, state, adaptation, tasks, episodes, key)
+    rand = random_baseline(setup)
+    return return_section(setup, policy_returns(mean, gibbs), rand.returns.mean(axis=1), behaviour_returns(setup))
+
+
 def summarize(
     learner: Learner,
     state,
@@ -455,31 +526,36 @@ def summarize(
     log=print,
     evaluation: dict | None = None,
 ) -> dict:
-    """Final meta-test of ``state`` with every baseline and, for PBOMAC, the bound (``log`` gets a
-    line per phase); a NaN or an infinity in it raises :class:`NonFiniteError`. ``evaluation`` is
-    training's last :func:`evaluate_state` of this very state (the curve's last point), reused so
-    that the run is evaluated once at its end; without it the state is evaluated here."""
+    """Final meta-test of ``state`` with every baseline, the return certificates and, for a
+    certified learner, the PAC-Bayes bounds (``log`` gets a line per phase); a NaN or an infinity in
+    it raises :class:`NonFiniteError`. ``evaluation`` is training's last :func:`evaluate_state` of
+    this very state (the curve's last point), reused so that the run is adapted once at its end;
+    without it the state is evaluated here. The test tasks' final episodes (``num_evals``, default
+    ``meta_test.final_episodes``) are the evaluation's own where its episode count agrees, else
+    rolled out again from the same adaptation; a learner with a Gibbs policy rolls that out too."""
     setup = learner.setup
     cfg = setup.cfg
-    _, k_bound = jax.random.split(stream_key(cfg.seed, "certificate", int(state.step)))
-    if evaluation is None:  # the key of training's evaluation at this step: the same rollouts
-        say(log, f"final evaluation at step {int(state.step)}")
-        ev = evaluate_state(learner, state, _eval_key(cfg, int(state.step)), adapt, num_evals, log=log)
+    step = int(state.step)
+    _, k_bound = jax.random.split(stream_key(cfg.seed, "certificate", step))
+    key = _eval_key(cfg, step)  # the key of training's evaluation at this step: the same adaptation
+    if evaluation is None:
+        say(log, f"final evaluation at step {step}")
+        ev = evaluate_state(learner, state, key, adapt, num_evals, log=log)
     else:
-        say(log, f"final evaluation at step {int(state.step)}: the last training evaluation")
+        say(log, f"final evaluation at step {step}: the last training evaluation's adaptation")
         ev = evaluation
     test = ev["meta_test"]
-    fam = setup.family
-    episodes = cfg.meta_test.random_episodes
-    say(log, f"  random policy: {episodes} episodes on each of the {len(setup.test_tasks)} test tasks")
-    rand = rollout(
-        fam,
-        setup.test_tasks,
-        episodes,
-        random_policy(setup.act_dim, stream_seed(cfg.seed, "random_actions"), -setup.max_action, setup.max_action),
-        seed=stream_seed(cfg.seed, "random_policy"),
-    )
-    behaviour = np.array([setup.dataset.tasks[k].trajectory_returns().mean() for k in setup.test_tasks])
+    tasks = tuple(setup.test_tasks)
+    final = num_evals or cfg.meta_test.final_episodes
+    if test.returns.shape[1] != final:
+        say(log, f"  the adapted mean policy: {final} final episodes on each of the {len(tasks)} test tasks")
+        test = test._replace(rollouts=mean_policy_rollouts(learner, state, test.adaptation, tasks, final, key))
+    gibbs = gibbs_rollouts(learner, state, test.adaptation, tasks, final, key)
+    if gibbs is not None:
+        say(log, f"  the Gibbs policy (a posterior draw per episode): {final} episodes on each test task")
+    say(log, f"  random policy: {cfg.meta_test.random_episodes} episodes on each of the {len(tasks)} test tasks")
+    rand = random_baseline(setup)
+    behaviour = behaviour_returns(setup)
     summary = {
         "env": cfg.env,
         "seed": cfg.seed,
@@ -492,10 +568,14 @@ def summarize(
             "adapt": adapt or cfg.meta_test.adapt_data,
             "adapt_steps": cfg.meta_test.adapt_steps,
             "role": "validation" if cfg.validation_tasks else "test",
+            "policy": MEAN_POLICY,
         },
     }
+    if gibbs is not None:
+        summary["meta_test"]["gibbs"] = {**_block(gibbs, setup.test_tasks), "policy": GIBBS_POLICY}
     if "meta_train" in ev:
-        summary["meta_train"] = _block(ev["meta_train"], setup.train_tasks)
+        # the training tasks' rollouts are the evaluation's (its num_evals episodes), unless they are the test tasks
+        summary["meta_train"] = _block(test.rollouts if same_tasks(setup) else ev["meta_train"], setup.train_tasks)
         if same_tasks(setup):
             summary["meta_train"]["note"] = "the training tasks are the test tasks: the meta-test's rollouts"
         if "train_posterior" in ev:
@@ -511,13 +591,15 @@ def summarize(
     if isinstance(rates, dict) and all(str(k) in rates for k in setup.test_tasks):  # the test tasks' data
         summary["behaviour"]["success_rate"] = _mean([rates[str(k)] for k in setup.test_tasks])
     summary["random"] = _block(rand, setup.test_tasks)
+    returns = return_section(setup, policy_returns(test.rollouts, gibbs), rand.returns.mean(axis=1), behaviour)
     if is_certified(learner):
         say(
             log,
             f"  certificates: {len(setup.test_tasks)} per-task bounds and the transfer bound "
-            f"({cfg.certificate.cert_samples} posterior draws)",
+            f"({cfg.certificate.cert_samples} posterior draws), and the return certificates",
         )
         summary["bound"] = learner.certificate(state, test.adaptation, k_bound)
+        summary["bound"]["return"] = returns
         trained = setup.pbomac
         summary["objective"] = {  # as trained: X*, lambda, and switches (task_/meta_kl_term: J's term on or off)
             "sampler": cfg.dataset.sampler,
@@ -531,6 +613,8 @@ def summarize(
             "adapt_init": cfg.meta_test.adapt_init,
             "vs_bound": summary["bound"]["objective_vs_bound"],
         }
+    else:
+        summary["return_certificate"] = returns  # no PAC-Bayes bound: the return certificates alone
     summary["throughput"] = throughput
     check_summary(summary)
     return summary
@@ -566,6 +650,45 @@ def finish_run(out: Path, summary: dict, metrics: MetricsLog) -> None:
     plot_curve(metrics.rows, summary, out / CURVE_FILE)
 
 
+# settings that change a certificate when changed after training (pbomac certify / evaluate), each
+# charged as a choice among 2 (the run's value and the new one): (section, field, other names a
+# --choice may give it)
+POST_HOC_SETTINGS = (
+    ("meta_test", "adapt_objective", ()),
+    ("meta_test", "adapt_steps", ()),
+    ("meta_test", "adapt_lambda_ratio", ()),
+    ("meta_test", "adapt_init", ()),
+    ("meta_test", "adapt_data", ("adapt",)),
+    ("meta_test", "final_episodes", ("num_evals", "episodes")),
+    ("certificate", "cert_delta", ("delta",)),
+    ("certificate", "cert_epsilon", ("epsilon", "eps")),
+    ("certificate", "cert_samples", ()),
+    ("dataset", "dgod_window", ("window",)),
+)
+
+
+def post_hoc_choices(trained: TrainConfig, cfg: TrainConfig, given=(), how: str = "after training") -> tuple[dict, ...]:
+    """A choice among 2 candidates (``ln 2`` in every bound) for each of :data:`POST_HOC_SETTINGS`
+    whose value in ``cfg`` differs from the run's config ``trained``, unless a choice of ``given``
+    (names) already names it: a setting changed after the certified data were seen could be the
+    better of the two, so both are paid for (a union bound)."""
+    given = set(given)
+    out = []
+    for section, name, aliases in POST_HOC_SETTINGS:
+        old, new = getattr(getattr(trained, section), name), getattr(getattr(cfg, section), name)
+        if old == new or given & {name, *aliases}:
+            continue
+        out.append(
+            {
+                "name": name,
+                "candidates": 2,
+                "chosen_on": f"changed {how}: {json.dumps(old)} in the run's config.json, {json.dumps(new)} "
+                f"here; charged automatically (the better of the two could be the one reported)",
+            }
+        )
+    return tuple(out)
+
+
 def load_run(
     run: str | Path,
     data: str | None = None,
@@ -574,16 +697,24 @@ def load_run(
     adapt_objective: str | None = None,
     certificate: dict | None = None,
     meta_test: dict | None = None,
+    window: int | None | bool = False,
+    adapt: str | None = None,
+    episodes: int | None = None,
+    how: str = "after training",
 ) -> tuple[Learner, object, dict]:
     """Rebuild a run's learner (``learner.setup``: its setup), its checkpointed state and the
     checkpoint's metadata from the run directory alone (``data``: the dataset's new path, or with
     ``test_tasks`` the data holding those meta-test tasks; ``adapt_steps``: another meta-test
-    adaptation budget; ``meta_test``: other ``meta_test`` fields)."""
+    adaptation budget; ``meta_test``: other ``meta_test`` fields). Every setting of
+    :data:`POST_HOC_SETTINGS` that differs from the run's is charged as a choice among 2
+    (:func:`post_hoc_choices`; ``how`` says where it changed), with those the caller passes on
+    itself: the certificate's dependency ``window`` (``False``: the run's), the adaptation data
+    ``adapt`` and the final ``episodes`` per task (``None``: the run's)."""
     run = Path(run)
     if not (run / CHECKPOINT_FILE).exists():
         raise RunDirError(f"{run}: not a run directory (no {CHECKPOINT_FILE})")
     meta = read_checkpoint_metadata(run / CHECKPOINT_FILE)
-    cfg = config_from_json(meta["config"])
+    trained = cfg = config_from_json(meta["config"])
     if test_tasks:
         cfg = replace(cfg, test_tasks=test_tasks, test_data=data or "")
     elif data:
@@ -598,6 +729,22 @@ def load_run(
         extra = tuple(certificate.get("choices", ()))
         rest = {k: v for k, v in certificate.items() if k != "choices" and v is not None}
         cfg = replace(cfg, certificate=replace(cfg.certificate, **rest, choices=cfg.certificate.choices + extra))
+    given = [c["name"] for c in (certificate or {}).get("choices", ())]
+    compared = cfg
+    if window is not False:
+        compared = replace(compared, dataset=replace(cfg.dataset, dgod_window=-1 if window is None else window))
+    if adapt or episodes:
+        compared = replace(
+            compared,
+            meta_test=replace(
+                cfg.meta_test,
+                adapt_data=adapt or cfg.meta_test.adapt_data,
+                final_episodes=episodes or cfg.meta_test.final_episodes,
+            ),
+        )
+    auto = post_hoc_choices(trained, compared, given, how)
+    if auto:
+        cfg = replace(cfg, certificate=replace(cfg.certificate, choices=cfg.certificate.choices + auto))
     learner = make_learner(Setup.build(cfg))
     state, meta = load_checkpoint(run / CHECKPOINT_FILE, learner.init_state(stream_key(cfg.seed, "init")))
     return learner, state, meta
@@ -622,7 +769,18 @@ def evaluate_run(
     do other ``meta_test`` fields (``{"adapt_lambda_ratio": 2048}``: ``RUN/adapt_lambda_ratio-2048/``).
     ``log`` gets a line per phase."""
     run = Path(run)
-    learner, state, _ = load_run(run, data, adapt_steps, test_tasks, adapt_objective, certificate, meta_test)
+    learner, state, _ = load_run(
+        run,
+        data,
+        adapt_steps,
+        test_tasks,
+        adapt_objective,
+        certificate,
+        meta_test,
+        adapt=adapt,
+        episodes=num_evals,
+        how="after training (pbomac evaluate)",
+    )
     setup = learner.setup
     trained = config_from_json(read_checkpoint_metadata(run / CHECKPOINT_FILE)["config"])
     other = [f"test-{test_tasks.replace(',', '_')}"] if test_tasks else []
