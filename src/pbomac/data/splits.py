@@ -7,6 +7,11 @@ split seed, the task id and the number of trajectories (never on the data's cont
   ``(h, z)`` on the other two parts;
 - ``adapt``: the data the posterior adapts on and the per-task certificate is computed on;
 - ``heldout``: seen by neither; the loss measured on it is checked against the certificate.
+
+With ``prior_fraction > 0`` (benchmarks meta-tested on their training tasks) a fourth part comes
+first, ``prior``: the only trajectories of the task that meta-training reads, so the prior is
+independent of the three certified parts, cut from the rest (a data-dependent prior,
+Perez-Ortiz et al. 2021).
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ class TaskSplit(NamedTuple):
     norm: TaskData | None  # None: no normaliser split (the normaliser comes from ``adapt``)
     adapt: TaskData
     heldout: TaskData | None  # None: nothing held out
+    prior: TaskData | None = None  # what meta-training reads of the task (``prior_fraction > 0``)
 
 
 def split_counts(n_trajectories: int, norm_fraction: float, heldout_fraction: float) -> tuple[int, int, int]:
@@ -54,11 +60,30 @@ def check_fractions(norm_fraction: float, heldout_fraction: float) -> None:
         )
 
 
-def split_task(task: TaskData, task_id: int, norm_fraction: float, heldout_fraction: float, seed: int = 0) -> TaskSplit:
-    """Split ``task``'s trajectories into norm / adapt / held-out parts (see the module docstring)."""
+def split_task(
+    task: TaskData,
+    task_id: int,
+    norm_fraction: float,
+    heldout_fraction: float,
+    seed: int = 0,
+    prior_fraction: float = 0.0,
+) -> TaskSplit:
+    """Split ``task``'s trajectories into norm / adapt / held-out parts (see the module docstring),
+    after a ``prior`` part of ``round(prior_fraction n)`` trajectories (at least one) when
+    ``prior_fraction > 0``. The permutation is the same with or without it."""
     ids = np.unique(task.traj_id)
-    n_norm, n_adapt, _ = split_counts(len(ids), norm_fraction, heldout_fraction)
     order = ids[np.random.default_rng([int(seed), int(task_id), len(ids)]).permutation(len(ids))]
+    prior = None
+    if prior_fraction > 0:
+        if not 0 < prior_fraction < 1:
+            raise ConfigError(f"prior_fraction must be in [0, 1), got {prior_fraction}")
+        n_prior = max(1, round(prior_fraction * len(ids)))
+        if n_prior >= len(ids):
+            raise ConfigError(
+                f"a task with {len(ids)} trajectories leaves none to certify after prior_fraction={prior_fraction}"
+            )
+        prior, order = task.select_trajectories(order[:n_prior]), order[n_prior:]
+    n_norm, n_adapt, _ = split_counts(len(order), norm_fraction, heldout_fraction)
     parts = np.split(order, [n_norm, n_norm + n_adapt])
     norm, adapt, held = (task.select_trajectories(p) if len(p) else None for p in parts)
-    return TaskSplit(norm, adapt, held)
+    return TaskSplit(norm, adapt, held, prior)

@@ -37,11 +37,15 @@ class DatasetConfig:
     terminal_at_timeout: bool = True  # authors' loaders mark a trajectory's last row terminal
     sampler: str = "uniform"  # minibatches: "uniform", or "dgod" (one i.i.d. sub-dataset each)
     dgod_window: int = -1  # k of the k-dependence window; -1 = whole trajectory (clique)
+    prior_fraction: float = 0.0  # tasks both trained and tested on: share of trajectories meta-training reads (0: all)
 
     def __post_init__(self):
         if self.sampler not in ("uniform", "dgod"):
             raise ConfigError(f"sampler must be 'uniform' or 'dgod', got {self.sampler!r}")
         check_int("dgod_window", self.dgod_window, -1, "the window k; -1 = whole trajectories")
+        check_number(
+            "prior_fraction", self.prior_fraction, 0, 1, "a share of a task's trajectories (0: all)", high_open=True
+        )
 
     @property
     def window(self) -> int | None:

@@ -362,7 +362,58 @@ class LatentLearner(_Learner):
             "learned on the training tasks only)",
         )
         options.pop("grid_size", None)
-        return certify_run(self.setup, state, adaptation, key, posterior=posterior, **options)
+        cert = certify_run(self.setup, state, adaptation, key, posterior=posterior, **options)
+        cert["objective_vs_bound"] = self.objective_vs_bound(cert["per_task"])
+        return cert
+
+    def objective_vs_bound(self, per_task: list[dict]) -> dict:
+        """Where meta-training's ``J`` and the adaptation objective differ from the certified
+        expressions, exactly (docs/theory.md §9)."""
+        s, obj = self.setup, self.objective_cfg
+        meta = {
+            "certified_expression": "none for meta-training: the certificates are per meta-test task, over z, "
+            "with the networks and P fixed (docs/theory.md §9)",
+            "objective": "Theorem 1's right-hand side (less (b-a)^2/4) with hypotheses z ~ Q_i, D = 2 z_dim",
+            "objective_x_star_s": obj.x_star_s,
+            "objective_lambda_ratio": obj.lambda_ratio,
+            "meta_schedule": list(obj.meta_schedule),
+            "same": False,
+            "differences": [
+                "the shared networks theta, phi are point estimates that J does not pay for (Theorem 1 would "
+                "charge their weights in KL(HQ||HP)): J bounds nothing about transfer; the transfer "
+                "certificate is computed on meta-test tasks",
+                "the losses are the unclipped TD3+BC losses, not a bounded g(h, z)",
+            ]
+            + (
+                [f"J multiplies the meta complexity by beta_t, halved at steps {list(obj.meta_schedule)}"]
+                if obj.meta_schedule
+                else []
+            ),
+        }
+        if s.cfg.meta_test.adapt_objective == "bound":
+            adapt = {
+                "objective": "bound",
+                "same": True,
+                "expression": "kl^-1(e_hat(Q), (KL(Q||P) + const_i) / m_eff_i) over the actor's latent, the same "
+                "m_eff_i, const_i and epsilon as per_task",
+                "differences": [
+                    f"the objective estimates e_hat on minibatches of {s.cfg.td3bc.batch_size} rows with one "
+                    f"z ~ Q per row; the certificate uses every row and {s.cfg.certificate.cert_samples} draws, "
+                    f"then adds the Monte-Carlo correction"
+                ],
+            }
+        else:
+            c = s.cfg.meta_test.adapt_lambda_ratio or s.cfg.pbomac.lambda_ratio
+            adapt = {
+                "objective": "td3bc",
+                "same": False,
+                "differences": [
+                    f"adaptation minimises the TD3+BC losses over z ~ Q, z' ~ Q' + (KL(Q||P) + KL(Q'||P')) / "
+                    f"({c:g} m_eff); the certificate is kl^-1(e_hat, (KL + const) / m_eff) for the actor's "
+                    f"certified loss (adapt_objective 'bound' makes them the same)"
+                ],
+            }
+        return {"meta_training": meta, "adaptation": adapt}
 
 
 class FocalLearner(_Learner):

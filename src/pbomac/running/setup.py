@@ -77,7 +77,29 @@ class Setup:
         return self.spaces[2]
 
     def stats(self, tasks) -> td3bc.ObsStats:
-        return td3bc.obs_stats(self.dataset, tasks)
+        return td3bc.obs_stats(self.training_dataset, tasks)
+
+    @cached_property
+    def training_dataset(self) -> MultiTaskDataset:
+        """What meta-training reads: the dataset, with each task that is also a meta-test task cut to
+        its ``prior`` split when ``dataset.prior_fraction > 0`` (the certified splits unseen)."""
+        shared = self.prior_split_tasks
+        if not shared:
+            return self.dataset
+        parts = {k: (self.split(k).prior if k in shared else t) for k, t in self.dataset.tasks.items()}
+        return replace(self.dataset, tasks=parts)
+
+    @property
+    def prior_split_tasks(self) -> frozenset[int]:
+        """The tasks meta-training reads only through their ``prior`` split."""
+        if self.cfg.dataset.prior_fraction <= 0:
+            return frozenset()
+        return frozenset(self.train_tasks) & frozenset(self.test_tasks)
+
+    @property
+    def meta_trained_on_certified(self) -> frozenset[int]:
+        """The training tasks whose certified splits meta-training read (their certificates are not valid)."""
+        return frozenset(self.train_tasks) - self.prior_split_tasks
 
     def arrays(
         self, tasks, stats: td3bc.ObsStats, dataset: MultiTaskDataset | None = None, cover=None
@@ -97,7 +119,7 @@ class Setup:
         """The training tasks' dependency graph under ``dataset.dgod_window`` and its checked optimal
         fractional cover, built once per run: the DGOD sampler's sub-datasets, the objective's
         ``X*(S)`` and the certificate's read it."""
-        return checked_window_cover(self.dataset, self.train_tasks, self.cfg.dataset.window)
+        return checked_window_cover(self.training_dataset, self.train_tasks, self.cfg.dataset.window)
 
     @cached_property
     def sample_x_star(self) -> dict:
@@ -128,7 +150,10 @@ class Setup:
         cache = self.__dict__.setdefault("_splits", {})
         if task not in cache:
             c = self.cfg.certificate
-            cache[task] = split_task(self.dataset.tasks[task], task, c.norm_fraction, c.heldout_fraction, c.split_seed)
+            prior = self.cfg.dataset.prior_fraction if task in self.prior_split_tasks else 0.0
+            cache[task] = split_task(
+                self.dataset.tasks[task], task, c.norm_fraction, c.heldout_fraction, c.split_seed, prior
+            )
         return cache[task]
 
     def part(self, tasks, name: str) -> MultiTaskDataset:
@@ -159,8 +184,8 @@ class Setup:
         return stats, self.arrays(tasks, stats, adapt), min(len(adapt.tasks[k]) for k in tasks)
 
     def m(self, tasks) -> int:
-        """Samples per task in the bound: ``m = min_i m_i``."""
-        return min(len(self.dataset.tasks[k]) for k in tasks)
+        """Samples per task in the bound: ``m = min_i m_i`` (of what meta-training reads)."""
+        return min(len(self.training_dataset.tasks[k]) for k in tasks)
 
     @property
     def train_tasks(self) -> tuple[int, ...]:
@@ -180,7 +205,7 @@ class Setup:
         tasks = self.train_tasks
         stats = self.stats(tasks)
         cover = self.sample_cover if self.cfg.dataset.sampler == "dgod" else None
-        return TrainingData(tasks, stats, self.arrays(tasks, stats, cover=cover))
+        return TrainingData(tasks, stats, self.arrays(tasks, stats, self.training_dataset, cover=cover))
 
     @cached_property
     def prior_stats(self) -> td3bc.ObsStats:
