@@ -132,3 +132,69 @@ def test_presets_command_lists_both_kinds(capsys):
     assert cli.main(["presets"]) == 0
     out = capsys.readouterr().out
     assert all(name in out for name in train_presets() + experiment_specs())
+
+
+FIRST_PICK = {"lambda_ratio (first pick)": 4, "adapt_steps (first pick)": 2}  # on cheetah-vel tasks 10-14
+
+
+def _fake_selection(spec: dict) -> dict:
+    """A selection of every select block of ``spec``: the first grid point, chosen on tasks 7-9."""
+    groups = []
+    for block in spec["select"]:
+        for algo in block["algos"]:
+            for bench in block["benchmarks"]:
+                env = next(b for b in spec["benchmarks"] if b["id"] == bench).get("config")
+                group = {
+                    "algo": algo,
+                    "benchmark": bench,
+                    "env": "cheetah-vel" if env == "cheetah-vel" else env,
+                    "grid": block["vary"],
+                    "metric": block["metric"],
+                    "chosen": {k: v[0] for k, v in block["vary"].items()},
+                    "validation_task_ids": [7, 8, 9],
+                }
+                groups.append(group)
+                groups += [{**group, "benchmark": t, "applied_from": bench} for t in block["apply_to"]]
+    return {"groups": groups}
+
+
+def test_settings_first_picked_on_cheetah_vel_meta_test_tasks_keep_paying():
+    """Half-Cheetah-Vel's lambda_ratio and adaptation budget were first picked on its meta-test
+    tasks 10-14 among {1, 8, 64, 512} x {200, 2000}, before the validation grids existed: every
+    preset and packaged trial certified on those tasks pays ln 4 + ln 2 for them, selected trials
+    included (a selection on validation tasks replaces a recorded validation choice, not that one);
+    on Fwd-Back the record is free (another benchmark's tasks)."""
+    import math
+    from types import SimpleNamespace
+
+    from pbomac.running.certificate import choices_cost
+    from pbomac.running.config import config_from_json, load_config_file
+
+    tasks = (10, 11, 12, 13, 14)
+    cfg = config_from_json(load_config_file(config_path("cheetah-vel")))
+    rows, cost = choices_cost(SimpleNamespace(cfg=cfg, test_tasks=tasks))
+    assert {r["name"]: r["candidates"] for r in rows if r["cost_nats"] > 0} == FIRST_PICK
+    assert cost == pytest.approx(math.log(8))
+    for name in ("cheetah-dir", "ant-dir"):
+        cfg = config_from_json(load_config_file(config_path(name)))
+        assert FIRST_PICK.keys() <= {c["name"] for c in cfg.certificate.choices}
+        assert choices_cost(SimpleNamespace(cfg=cfg, test_tasks=(0, 1)))[1] == 0.0
+    checked = set()
+    for name in experiment_specs():
+        spec = ex.validate_spec(ex.load_spec(name))
+        trials = ex.expand_spec(spec, data_fn=fake_data, check_paths=False, selection=_fake_selection(spec))
+        for t in trials:
+            c = t["config"]
+            if c["env"] != "cheetah-vel" or c["env_options"] or c["test_tasks"] or c["validation_tasks"]:
+                continue
+            _, cost = choices_cost(SimpleNamespace(cfg=config_from_json(c), test_tasks=tasks))
+            assert cost >= math.log(8) - 1e-12, (name, t["id"], c["certificate"]["choices"])
+            checked.add(name)
+    assert checked == {
+        "figure3-cpu",
+        "figure3-mujoco",
+        "fwd-back-adaptation",
+        "fwd-back-capacity",
+        "overfitting-cheetah-vel",
+        "pbomac-adaptation",
+    }

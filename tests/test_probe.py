@@ -112,7 +112,9 @@ def probe_config(data, algo: str = "pbomac") -> TrainConfig:
         eval_every=STEPS,
         td3bc=TD3BCConfig(hidden=(32, 32), batch_size=64, lr=1e-3),
         pbomac=pb.PBOMACConfig(log_var_init_mean=-6.0),
-        meta_test=MetaTestConfig(eval_train_tasks=False, random_episodes=20, num_evals=20, adapt_steps=300),
+        meta_test=MetaTestConfig(
+            eval_train_tasks=False, random_episodes=20, num_evals=20, final_episodes=20, adapt_steps=300
+        ),
         certificate=CertificateConfig(cert_samples=200),
     )
 

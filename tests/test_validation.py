@@ -150,7 +150,8 @@ def test_presets_are_unchanged_by_the_new_options_switched_off(preset):
     """The new options' defaults (no validation tasks) leave every preset, the paper's included, exactly
     as it was: same config, same task roles. A preset's choice without the tasks it looked at costs
     its union bound; those it records as made on validation tasks (the MuJoCo CPU presets' choices on
-    Half-Cheetah-Vel's tasks 7-9) are free on its meta-test tasks, which they never saw."""
+    Half-Cheetah-Vel's tasks 7-9) are free on its meta-test tasks, which they never saw; those it
+    records as made on its meta-test tasks (Half-Cheetah-Vel's first picks on tasks 10-14) are paid."""
     data = load_config_file(preset)
     cfg = config_from_json(data)
     off = config_from_json({**data, "validation_tasks": 0})
@@ -163,9 +164,11 @@ def test_presets_are_unchanged_by_the_new_options_switched_off(preset):
         assert test == (family.train_tasks if family.test_on_train else family.test_tasks)
     setup = SimpleNamespace(cfg=cfg, test_tasks=test)
     _, cost = choices_cost(setup)
-    scoped = [c for c in cfg.certificate.choices if c.get("tasks")]
-    assert all(c.get("env", cfg.env) != cfg.env or not set(c["tasks"]) & set(test) for c in scoped)
-    assert cost == pytest.approx(sum(math.log(c["candidates"]) for c in cfg.certificate.choices if not c.get("tasks")))
+    seen = [
+        c for c in cfg.certificate.choices if c.get("env", cfg.env) == cfg.env and set(c.get("tasks", test)) & set(test)
+    ]
+    assert all("first pick" in c["name"] for c in seen if c.get("tasks"))
+    assert cost == pytest.approx(sum(math.log(c["candidates"]) for c in seen))
 
 
 def test_a_choice_on_disjoint_tasks_is_free_and_on_the_certified_tasks_paid():

@@ -618,12 +618,15 @@ def _summary(run: Path) -> dict | None:
 
 
 def _with_choice(cfg: dict, group: dict, metric: str) -> dict:
-    """``cfg`` with the chosen point, and each chosen key in ``certificate.choices`` (replacing a
-    preset's entry of the same name) with the validation tasks it was chosen on."""
+    """``cfg`` with the chosen point, and each chosen key in ``certificate.choices`` with the
+    validation tasks it was chosen on, replacing a preset's entry of the same name that records the
+    tasks it was made on (an earlier selection, superseded); an entry of that name without
+    ``tasks`` (made on unrecorded data: possibly the certified tasks, as the Half-Cheetah-Vel
+    settings first picked on its meta-test tasks) stays, and keeps paying its ``ln(candidates)``."""
     from pbomac.running.config import merge
 
     names = {k.split(".")[-1] for k in group["chosen"]}
-    old = [c for c in cfg.get("certificate", {}).get("choices", []) if c.get("name") not in names]
+    old = [c for c in cfg.get("certificate", {}).get("choices", []) if c.get("name") not in names or not c.get("tasks")]
     ids = group["validation_task_ids"]
     source = group.get("applied_from")
     where = f"validation tasks {ids} of {source}" if source else f"validation tasks {ids}"
