@@ -396,3 +396,47 @@ def test_transfer_from_heldout_losses_against_a_hand_computed_value():
     out = transfer_section(seen, 3, 0.0075, 0.0, delta_heldout=0.005)
     assert not out["heldout_bound"]["valid"] and out["heldout_bound"]["why_not_valid"] == "seen"
     assert "heldout_bound" not in transfer_section(rows, 3, 0.0075, 0.0)  # no share given: none
+
+
+def _poisson_binomial(p) -> np.ndarray:
+    """The exact distribution of a sum of independent Bernoulli(p_i) variables."""
+    pmf = np.array([1.0])
+    for pi in p:
+        pmf = np.convolve(pmf, [1 - pi, pi])
+    return pmf
+
+
+def _maurer_moment(pmf: np.ndarray, mean: float) -> float:
+    """``E exp(m kl(S / m || mean))`` for ``S`` with distribution ``pmf`` on ``0..m``."""
+    m = len(pmf) - 1
+    return float(np.sum(pmf * np.exp(m * kl_bernoulli(np.arange(m + 1) / m, mean))))
+
+
+def test_maurer_lemma_per_sub_dataset_needs_its_own_mean():
+    """docs/certificates.md (A) step 4: ``E exp(|C_j| kl(e_hat_j || e_j)) <= xi(|C_j|)`` holds for
+    independent losses of different means at their average ``e_j`` (Hoeffding 1956), exactly; at a
+    mean other than the sub-dataset's own (the pooled ``e`` of every step) it does not, so steps 1-2
+    must compare each ``e_hat_j`` with ``e_j``, not with ``e``."""
+    m = 25
+    p = np.linspace(0.02, 0.7, m)  # independent, not identically distributed
+    assert _maurer_moment(_poisson_binomial(p), p.mean()) <= math.exp(log_xi(m)) * (1 + 1e-12)
+    # two sub-datasets (steps) of i.i.d. losses with means 0.1 and 0.4; the pooled mean is 0.25
+    at_own = _maurer_moment(_poisson_binomial([0.1] * m), 0.1)
+    at_pooled = _maurer_moment(_poisson_binomial([0.1] * m), 0.25)
+    assert at_own == pytest.approx(math.exp(log_xi(m)), rel=1e-9) and at_pooled > 10 * math.exp(log_xi(m))
+
+
+def test_per_task_bound_covers_trajectories_whose_steps_differ():
+    """The chromatic bound at a fixed hypothesis (KL = 0) over dependent trajectories whose steps
+    have different loss rates (cliques: one sub-dataset per step, m_eff = trajectories) lies above
+    the expected loss averaged over the steps in at least 1 - delta of repeats."""
+    rng = np.random.default_rng(5)
+    steps, n_traj, delta = 4, 30, 0.1
+    rates = np.array([0.05, 0.15, 0.3, 0.5])
+    misses = 0
+    for _ in range(2000):
+        u = rng.uniform(size=(n_traj, 1))  # one draw per trajectory: its steps' losses are dependent
+        losses = (u < rates).astype(float)
+        bound = pac_bayes_kl(losses.mean(), 0.0, n_traj, cover_log_xi([n_traj] * steps, np.ones(steps)), delta)
+        misses += bound < rates.mean()
+    assert misses / 2000 <= delta
