@@ -163,3 +163,28 @@ def test_kl_tasks_matches_closed_form():
             np.asarray(post.mean[i]), np.asarray(post.log_var[i]), np.asarray(prior.mean), np.asarray(prior.log_var)
         )
         assert got[i] == pytest.approx(expected, rel=1e-5)
+
+
+def test_pbomac_gibbs_policy_draws_weights_per_episode(tmp_path, scripted_data_path):
+    """PBOMAC's certified policy: every episode acts with its own weight draw from Q."""
+    cfg = TrainConfig(data=str(scripted_data_path), **{**TINY, "algo": "pbomac", "steps": 50})
+    train(cfg, tmp_path / "pbomac", progress=False)
+    learner, state, _ = load_run(tmp_path / "pbomac")
+    tasks = learner.setup.test_tasks[:2]
+    adaptation = learner.adapt(state, tasks, jax.random.PRNGKey(0))
+    # widen the posteriors so that one draw's actions differ visibly from another's
+    posts = adaptation.adapted.actor_post
+    wide = adaptation._replace(
+        adapted=adaptation.adapted._replace(
+            actor_post=posts._replace(log_var=jax.tree.map(jnp.zeros_like, posts.log_var))
+        )
+    )
+    episodes = 3
+    obs = np.zeros((len(tasks) * episodes, learner.setup.obs_dim), np.float32)
+    index = np.repeat(np.arange(len(tasks)), episodes)
+    gibbs = learner.gibbs_policy(state, wide, episodes, jax.random.PRNGKey(1))(obs, index)
+    again = learner.gibbs_policy(state, wide, episodes, jax.random.PRNGKey(1))(obs, index)
+    assert np.array_equal(gibbs, again)  # the draws are fixed for an episode: one per env, by the key
+    assert not np.allclose(gibbs[0], gibbs[1]) and not np.allclose(gibbs[3], gibbs[4])
+    mean = learner.policy(state, adaptation)(obs, index)
+    assert np.allclose(mean[0], mean[1])
