@@ -274,13 +274,13 @@ def test_splits_are_disjoint_and_fixed_by_the_seed(scripted_data):
     from pbomac.data.splits import split_task
 
     task = scripted_data.tasks[10]
-    a = split_task(task, 10, 0.1, 0.2, seed=0)
-    b = split_task(task, 10, 0.1, 0.2, seed=0)
+    a = split_task(task, 10, 0.1, 0.2, seed=0)[:3]  # norm, adapt, heldout (no prior part at prior_fraction 0)
+    b = split_task(task, 10, 0.1, 0.2, seed=0)[:3]
     ids = [set(np.unique(p.traj_id)) for p in a]
     assert [len(s) for s in ids] == [1, 7, 2]
     assert not (ids[0] & ids[1]) and not (ids[1] & ids[2]) and not (ids[0] & ids[2])
     assert all(np.array_equal(x.obs, y.obs) for x, y in zip(a, b))
-    c = split_task(task, 10, 0.1, 0.2, seed=1)
+    c = split_task(task, 10, 0.1, 0.2, seed=1)[:3]
     assert any(set(np.unique(x.traj_id)) != set(np.unique(y.traj_id)) for x, y in zip(a, c))
 
 
