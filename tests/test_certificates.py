@@ -396,6 +396,9 @@ def test_transfer_from_heldout_losses_against_a_hand_computed_value():
     out = transfer_section(seen, 3, 0.0075, 0.0, delta_heldout=0.005)
     assert not out["heldout_bound"]["valid"] and out["heldout_bound"]["why_not_valid"] == "seen"
     assert "heldout_bound" not in transfer_section(rows, 3, 0.0075, 0.0)  # no share given: none
+    # valid per-task rows (a prior split of these tasks: a data-dependent prior) still void the task level
+    out = transfer_section(rows, 3, 0.0075, 0.0, delta_heldout=0.005, prior_saw=[10, 11, 12])
+    assert not out["valid"] and not out["heldout_bound"]["valid"] and "not independent" in out["why_not_valid"]
 
 
 def _poisson_binomial(p) -> np.ndarray:

@@ -67,4 +67,7 @@ def test_certificate_valid_only_with_a_prior_split(tmp_path, scripted_data_path,
     assert all(r["valid"] is valid for r in rows)
     if not valid:
         assert all("meta-trained on this task" in r["why_not_valid"] for r in rows)
-    assert summary["bound"]["transfer"]["valid"] is valid
+    # the transfer statements need tasks independent of the prior: a prior split of them is enough to void them
+    transfer = summary["bound"]["transfer"]
+    assert transfer["valid"] is False and "not independent of it" in transfer["why_not_valid"]
+    assert transfer["heldout_bound"]["valid"] is False

@@ -384,7 +384,12 @@ def per_task_section(
 
 
 def transfer_section(
-    per_task: list[dict], n_tasks: int, delta_task_level: float, hyper_kl: float, delta_heldout: float | None = None
+    per_task: list[dict],
+    n_tasks: int,
+    delta_task_level: float,
+    hyper_kl: float,
+    delta_heldout: float | None = None,
+    prior_saw=(),
 ) -> dict:
     """Certificate (B): ``er <= kl^-1(mean_i u_i, (ln K + ln(1/delta_t)) / n)`` over ``n`` tasks the
     prior never saw, ``u_i`` their per-task certificates (all holding at once) and ``ln K =
@@ -393,11 +398,14 @@ def transfer_section(
     i.i.d. losses in [0, 1] (Hoeffding 1963), with a union bound over the candidates.
 
     With ``delta_heldout`` and every row's held-out loss, also ``heldout_bound``: ``er <=
-    kl^-1(mean_i heldout_i, (ln K + ln(1/delta_h)) / n)`` (:func:`heldout_transfer`)."""
+    kl^-1(mean_i heldout_i, (ln K + ln(1/delta_h)) / n)`` (:func:`heldout_transfer`). Both are
+    ``valid: false`` when meta-training read any data of the tasks (``prior_saw``, even a prior
+    split only: the per-task bounds may then hold, but the tasks are not independent of the prior)."""
     n = n_tasks
     mean_u = float(np.mean([r["value"] for r in per_task]))
     c = (hyper_kl + math.log(1 / delta_task_level)) / n
-    reasons = list(dict.fromkeys(r["why_not_valid"] for r in per_task if not r["valid"]))
+    saw = prior_saw_reason(prior_saw)
+    reasons = list(dict.fromkeys([*([saw] if saw else []), *(r["why_not_valid"] for r in per_task if not r["valid"])]))
     out = {
         "value": kl_inverse(mean_u, c),
         "per_task_mean": mean_u,
@@ -406,7 +414,7 @@ def transfer_section(
         "kl": hyper_kl,
         "floor": kl_inverse(0.0, c),
         "delta": delta_task_level,
-        "valid": all(r["valid"] for r in per_task),
+        "valid": not reasons,
         "hyper_prior": "point mass on the meta-learned prior, fixed before these tasks were seen "
         "(KL = the choices' ln(candidates) only)",
         "form": "kl^-1(mean per-task bound, (ln K + ln(1/delta)) / n_tasks): Chernoff in kl form over the tasks",
@@ -416,11 +424,22 @@ def transfer_section(
     if all("heldout" in r for r in per_task):
         out["heldout"] = float(np.mean([r["heldout"] for r in per_task]))
         if delta_heldout is not None:
-            out["heldout_bound"] = heldout_transfer(per_task, n, delta_heldout, hyper_kl)
+            out["heldout_bound"] = heldout_transfer(per_task, n, delta_heldout, hyper_kl, prior_saw)
     return out
 
 
-def heldout_transfer(per_task: list[dict], n_tasks: int, delta: float, hyper_kl: float) -> dict:
+def prior_saw_reason(prior_saw) -> str | None:
+    """Why a task-level (transfer) statement over tasks ``prior_saw`` (those of the certified tasks
+    meta-training read, any split) is not valid, or ``None``."""
+    if not len(prior_saw):
+        return None
+    return (
+        f"the prior was meta-trained on data of the test tasks {sorted(int(t) for t in prior_saw)}: "
+        "they are not independent of it, as a transfer bound needs"
+    )
+
+
+def heldout_transfer(per_task: list[dict], n_tasks: int, delta: float, hyper_kl: float, prior_saw=()) -> dict:
     """The transfer risk bounded from the held-out losses directly: each row's ``heldout`` (the
     Gibbs loss of ``Q_i`` on trajectories of task ``i`` that neither the prior nor ``Q_i`` saw) is,
     given ``Q_i``, an unbiased estimate of ``e_i(Q_i)`` in [0, 1], and the tasks are i.i.d., so the
@@ -430,11 +449,17 @@ def heldout_transfer(per_task: list[dict], n_tasks: int, delta: float, hyper_kl:
     values = [r["heldout"] for r in per_task]
     c = (hyper_kl + math.log(1 / delta)) / n_tasks
     # valid unless a row fails for a reason other than the window assumption
+    saw = prior_saw_reason(prior_saw)
     reasons = list(
         dict.fromkeys(
-            r["why_not_valid"].removesuffix("; " + r.get("assumption", ""))
-            for r in per_task
-            if not (r["valid"] or r.get("valid_under_assumption"))
+            [
+                *([saw] if saw else []),
+                *(
+                    r["why_not_valid"].removesuffix("; " + r.get("assumption", ""))
+                    for r in per_task
+                    if not (r["valid"] or r.get("valid_under_assumption"))
+                ),
+            ]
         )
     )
     out = {
@@ -489,7 +514,7 @@ def return_section(setup, policies: dict, r_random, r_data, delta: float | None 
         section["covers"] = covers
         section["transfer"]["valid"] = not seen
         if seen:
-            section["transfer"]["why_not_valid"] = f"the prior was meta-trained on the test tasks {seen}"
+            section["transfer"]["why_not_valid"] = prior_saw_reason(seen)
         out[name] = section
     return out
 
@@ -587,7 +612,10 @@ def certify_run(
         paper = None
     choices, cost = choices_cost(setup, tasks)
     per_task = per_task_section(setup, posterior, tasks, k_task, window, delta)["tasks"]
-    transfer = transfer_section(per_task, len(tasks), split["transfer_task_level"], cost, split["transfer_heldout"])
+    saw = sorted(set(tasks) & set(setup.train_tasks))  # a prior split read is enough to void the task level
+    transfer = transfer_section(
+        per_task, len(tasks), split["transfer_task_level"], cost, split["transfer_heldout"], prior_saw=saw
+    )
     held = [r for r in per_task if "heldout" in r]
     out = {
         "loss": (
