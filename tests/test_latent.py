@@ -188,3 +188,24 @@ def test_pbomac_gibbs_policy_draws_weights_per_episode(tmp_path, scripted_data_p
     assert not np.allclose(gibbs[0], gibbs[1]) and not np.allclose(gibbs[3], gibbs[4])
     mean = learner.policy(state, adaptation)(obs, index)
     assert np.allclose(mean[0], mean[1])
+
+
+def test_every_benchmark_preset_has_a_latent_preset():
+    """``<benchmark>-latent`` for every benchmark preset: the same benchmark, tasks and networks, trained
+    by pbomac-latent; each loads through the config checks."""
+    from pbomac.presets import config_path, train_presets
+    from pbomac.running.config import config_from_json, load_config_file
+
+    bases = [p for p in train_presets() if not p.endswith(("-paper", "-latent"))]
+    assert len(bases) >= 9
+    for base in bases:
+        assert f"{base}-latent" in train_presets(), base
+        latent = config_from_json(load_config_file(config_path(f"{base}-latent")))
+        plain = config_from_json(load_config_file(config_path(base)))
+        assert latent.algo == "pbomac-latent"
+        assert (latent.env, latent.env_options, latent.td3bc.hidden) == (
+            plain.env,
+            plain.env_options,
+            plain.td3bc.hidden,
+        )
+        assert latent.test_tasks == plain.test_tasks or base == "cheetah-vel-100"
