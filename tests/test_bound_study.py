@@ -35,7 +35,8 @@ def _check(out: Path, factors) -> dict:
             p, t = a["per_task"], a["transfer"]
             assert all(_in_unit(p[k]) for k in ("mean", "max", "heldout_mean", "heldout_max")), (obj, p)
             assert p["mean"] <= p["max"] and p["kl_mean"] >= 0 and p["m_eff_mean"] > 0
-            assert p["valid"] and p["heldout_below_bound"] is True
+            # a window below the 20-step trajectories' span is an assumption Markov trajectories break
+            assert p["valid"] is (r["k"] >= 19) and p["heldout_below_bound"] is True
             assert _in_unit(t["value"]) and _in_unit(t["floor"]) and t["floor"] <= t["value"]
             assert t["per_task_mean"] <= t["value"] + 1e-12 and t["valid"]
             assert len(a["tasks"]) == len(r["meta_test_tasks"])
