@@ -38,7 +38,7 @@ def _check(out: Path, factors) -> dict:
             # a window below the 20-step trajectories' span is an assumption Markov trajectories break
             assert p["valid"] is (r["k"] >= 19) and p["heldout_below_bound"] is True
             assert _in_unit(t["value"]) and _in_unit(t["floor"]) and t["floor"] <= t["value"]
-            assert t["per_task_mean"] <= t["value"] + 1e-12 and t["valid"]
+            assert t["per_task_mean"] <= t["value"] + 1e-12 and t["valid"] is (r["k"] >= 19)
             assert len(a["tasks"]) == len(r["meta_test_tasks"])
             for task in a["tasks"]:  # the held-out loss lies below every task's bound
                 assert _in_unit(task["value"]) and _in_unit(task["heldout"]), task
