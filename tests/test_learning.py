@@ -27,6 +27,28 @@ def test_short_run_beats_random_by_a_wide_margin(tmp_path, scripted_data_path):
     assert test > -4.0, test  # the scripted noisy expert itself scores about -7.3
 
 
+def test_latent_short_run_beats_random_and_the_data(tmp_path, scripted_data_path):
+    """pbomac-latent (networks frozen at meta-test, only Q(z) fitted) on the same budget: far above the
+    random policy, above the noisy scripted expert, and its Gibbs policy too."""
+    cfg = TrainConfig(
+        algo="pbomac-latent",
+        env="point-robot-wind",
+        data=str(scripted_data_path),
+        steps=1000,
+        steps_per_call=250,
+        eval_every=1000,
+        td3bc=TD3BCConfig(hidden=(64, 64)),
+        meta_test=MetaTestConfig(
+            eval_train_tasks=False, random_episodes=5, num_evals=2, final_episodes=5, adapt_steps=200
+        ),
+    )
+    s = train(cfg, tmp_path / "run", progress=False)
+    random, test = s["random"]["return_mean"], s["meta_test"]["return_mean"]
+    assert test > random + 10, (test, random)
+    assert test > s["behaviour"]["return_mean"], (test, s["behaviour"]["return_mean"])
+    assert s["meta_test"]["gibbs"]["return_mean"] > random + 10
+
+
 @pytest.mark.slow
 @needs_official()
 def test_default_budget_reaches_the_authors_data_return(tmp_path):
