@@ -329,14 +329,21 @@ def per_task_section(
     key,
     window: int | None | bool = False,
     delta: float | None = None,
+    stats: td3bc.ObsStats | None = None,
 ) -> dict:
     """Certificate (A) for each of ``tasks``, from ``posterior`` (the adapted posteriors' KLs to
     the frozen prior and their Gibbs estimates, :class:`CertifiedPosterior`), with the held-out
-    loss, and the split of ``delta`` used."""
+    loss, and the split of ``delta`` used. The certified data (each task's offline ``adapt`` split,
+    also after online adaptation) is normalised with ``stats``, the normaliser the deployed policy
+    uses (its adaptation's; default the ``norm`` split's): any normaliser fixed without the
+    certified splits keeps the loss a fixed function ``g(h, z)``."""
     cfg = setup.cfg.certificate
     tasks = tuple(tasks)
     units, consts, split = per_task_constants(setup, tasks, window, delta)
-    stats, data, _ = setup.adaptation_data(tasks)  # the offline split, also after online adaptation
+    norm_stats, data, _ = setup.adaptation_data(tasks)
+    if stats is not None:
+        data = setup.arrays(tasks, stats, setup.part(tasks, "adapt"))
+    stats = norm_stats if stats is None else stats
     heldout = setup.arrays(tasks, stats, setup.part(tasks, "heldout")) if cfg.heldout_fraction > 0 else None
     seen = setup.meta_trained_on_certified
     data, heldout = data._replace(dgod=None), heldout._replace(dgod=None) if heldout is not None else None
@@ -611,7 +618,7 @@ def certify_run(
     else:
         paper = None
     choices, cost = choices_cost(setup, tasks)
-    per_task = per_task_section(setup, posterior, tasks, k_task, window, delta)["tasks"]
+    per_task = per_task_section(setup, posterior, tasks, k_task, window, delta, adaptation.stats)["tasks"]
     saw = sorted(set(tasks) & set(setup.train_tasks))  # a prior split read is enough to void the task level
     transfer = transfer_section(
         per_task, len(tasks), split["transfer_task_level"], cost, split["transfer_heldout"], prior_saw=saw
