@@ -32,7 +32,7 @@ from pbomac.algos.registry import get_algo
 from pbomac.data.dataset import MultiTaskDataset
 from pbomac.errors import ConfigError
 from pbomac.running.rollout import Rollouts, rollout
-from pbomac.sharding import split_for_network
+from pbomac.sharding import on_one_device, split_for_network
 
 if TYPE_CHECKING:  # annotations only: the learners read a Setup, Setup imports no learner
     from pbomac.running.setup import Setup
@@ -353,11 +353,12 @@ class LatentLearner(_Learner):
         from pbomac.running.certificate import CertifiedPosterior, certify_run
 
         cfg = self.setup.cfg.certificate
-        posts = adaptation.adapted.actor_post
+        # the Gibbs estimates index one task at a time: on one device, not split over the task axis
+        posts, net = on_one_device((adaptation.adapted.actor_post, state.actor.net))
         gibbs = lt.make_gibbs_fn(cfg.cert_samples, self.setup.max_action, cfg.cert_epsilon)
         posterior = CertifiedPosterior(
-            np.asarray(lt.kl_tasks(posts, state.actor.prior), np.float64),
-            lambda data, i, k: float(gibbs(state.actor.net, posts, data, i, k)),
+            np.asarray(lt.kl_tasks(posts, on_one_device(state.actor.prior)), np.float64),
+            lambda data, i, k: float(gibbs(net, posts, on_one_device(data), i, k)),
             f"the actor's task latent z (d = {self.setup.cfg.latent.z_dim}; the network fixed, "
             "learned on the training tasks only)",
         )
