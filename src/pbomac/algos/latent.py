@@ -380,11 +380,15 @@ def make_bound_adapt_fn(td3: TD3BCConfig, cfg: LatentConfig, max_action: float, 
 
 
 @functools.lru_cache(maxsize=16)
-def make_gibbs_fn(samples: int, max_action: float, eps: float, chunk: int = 10):
+def make_gibbs_fn(samples: int, max_action: float, eps: float, activations: int = 2**24):
     """``gibbs(net, posts, data, i, key) -> e_hat``: the mean over ``samples`` draws ``z_l ~ Q_i`` of
-    the certified loss of ``pi_theta(s, z_l)`` on task ``i``'s real rows of ``data``."""
+    the certified loss of ``pi_theta(s, z_l)`` on task ``i``'s real rows of ``data``. Draws are
+    evaluated in chunks of about ``activations`` hidden units over all rows at once (the values do
+    not depend on the chunk)."""
 
     def gibbs(net, posts: Gaussian, data: TaskArrays, i, key):
+        width = max(layer["b"].shape[-1] for layer in net)
+        chunk = int(min(samples, max(10, activations // (data.obs.shape[1] * width))))
         mask = (jnp.arange(data.obs.shape[1]) < data.size[i]).astype(jnp.float32)
         mean, log_var = posts.mean[i], posts.log_var[i]
         obs, action = data.obs[i], data.action[i]
