@@ -298,6 +298,21 @@ def adapt_start(state: TD3State, data: TaskArrays, max_action: float, init: str)
     return Adapted(_take(state.actor.post, j), _take(state.critic.post, j))
 
 
+def _adam_steps(tx, objective, start, data: TaskArrays, key, steps: int, batch_size: int):
+    """``steps`` steps of ``tx`` on ``objective(params, batch, key)`` from ``start``, each on a fresh
+    minibatch of ``batch_size`` rows per task of ``data``; returns the parameters."""
+
+    def step(carry, k):
+        params, opt = carry
+        kb, kl = jax.random.split(k)
+        grads = jax.grad(objective)(params, td3bc.sample_batch(data, kb, batch_size), kl)
+        updates, opt = tx.update(grads, opt, params)
+        return (optax.apply_updates(params, updates), opt), None
+
+    (params, _), _ = jax.lax.scan(step, (start, tx.init(start)), jax.random.split(key, steps))
+    return params
+
+
 def make_adapt_fn(td3: TD3BCConfig, cfg: LatentConfig, max_action: float, steps: int, kl_weights):
     """``adapt(state, data, key) -> Adapted`` with ``adapt_objective = "td3bc"``: every network frozen,
     each new task's latent posteriors take ``steps`` Adam steps (lr ``z_adapt_lr``) on
@@ -335,15 +350,7 @@ def make_adapt_fn(td3: TD3BCConfig, cfg: LatentConfig, max_action: float, steps:
             kl = kl_tasks(post.actor_post, state.actor.prior) + kl_tasks(post.critic_post, state.critic.prior)
             return jnp.sum(c_losses + a_losses + weights * kl)
 
-        def step(carry, k):
-            post, opt = carry
-            kb, kl = jax.random.split(k)
-            grads = jax.grad(objective)(post, td3bc.sample_batch(data, kb, B), kl)
-            updates, opt = tx.update(grads, opt, post)
-            return (optax.apply_updates(post, updates), opt), None
-
-        (post, _), _ = jax.lax.scan(step, (start, tx.init(start)), jax.random.split(key, steps))
-        return post
+        return _adam_steps(tx, objective, start, data, key, steps, B)
 
     return td3bc.compiled(adapt)
 
@@ -366,15 +373,7 @@ def make_bound_adapt_fn(td3: TD3BCConfig, cfg: LatentConfig, max_action: float, 
             kl = kl_tasks(post, state.actor.prior)
             return jnp.sum(jax.vmap(certified.task_bound)(e_hat, kl, units, consts))
 
-        def step(carry, k):
-            post, opt = carry
-            kb, kl = jax.random.split(k)
-            grads = jax.grad(objective)(post, td3bc.sample_batch(data, kb, B), kl)
-            updates, opt = tx.update(grads, opt, post)
-            return (optax.apply_updates(post, updates), opt), None
-
-        (post, _), _ = jax.lax.scan(step, (start.actor_post, tx.init(start.actor_post)), jax.random.split(key, steps))
-        return start._replace(actor_post=post)
+        return start._replace(actor_post=_adam_steps(tx, objective, start.actor_post, data, key, steps, B))
 
     return td3bc.compiled(adapt)
 
