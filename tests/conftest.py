@@ -46,7 +46,13 @@ TINY_TRIAL = {
     "steps_per_call": 50,
     "eval_every": 50,
     "td3bc": {"hidden": [16, 16], "batch_size": 32},
-    "meta_test": {"random_episodes": 1, "eval_train_tasks": False, "num_evals": 1, "adapt_steps": 4},
+    "meta_test": {
+        "random_episodes": 1,
+        "eval_train_tasks": False,
+        "num_evals": 1,
+        "final_episodes": 1,
+        "adapt_steps": 4,
+    },
 }
 
 

@@ -393,6 +393,10 @@ def ray_session():
     ray.shutdown()
 
 
+RAY = pytest.mark.xdist_group("ray")  # one Ray at a time on the machine: every Ray test on one pytest-xdist worker
+
+
+@RAY
 def test_failing_trial_is_recorded_and_others_finish(tmp_path):
     """run_experiment starts its own local Ray here (and shuts it down)."""
     import ray
@@ -418,6 +422,7 @@ def test_failing_trial_is_recorded_and_others_finish(tmp_path):
     assert float(rows[0]["meta_test_mean"]) == pytest.approx(1.0)  # seeds 0 and 2
 
 
+@RAY
 def test_tiny_experiment_through_ray(tmp_path, ray_session, scripted_data_path):
     s = spec(scripted_data_path, name="tiny")
     records = ex.run_experiment(s, tmp_path, num_cpus=2, progress=False)
@@ -492,6 +497,7 @@ def test_aggregate_only_rebuilds_the_records_from_the_trial_folders(tmp_path, sc
     assert [(r["n_seeds"], r["n_missing"]) for r in rows] == [("2", "1")]
 
 
+@RAY
 @pytest.mark.slow  # a second Ray run (the fast suite has one); the in-process grid test is fast
 def test_a_meta_test_grid_through_ray(tmp_path, ray_session, scripted_data_path):
     s = spec(scripted_data_path, name="raygrid", seeds=[0], vary={"meta_test.adapt_steps": [4, 8]})

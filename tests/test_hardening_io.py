@@ -46,6 +46,8 @@ TINY_FLAGS = (
     "32",
     "--num-evals",
     "1",
+    "--final-episodes",
+    "1",
     "--snap-iter-nums",
     "2",
     "--random-episodes",
@@ -125,7 +127,7 @@ def run_template(tmp_path_factory, data_dir):
         steps_per_call=50,
         eval_every=50,
         td3bc=TD3BCConfig(hidden=(16, 16), batch_size=32),
-        meta_test=MetaTestConfig(random_episodes=1, num_evals=1, adapt_steps=2),
+        meta_test=MetaTestConfig(random_episodes=1, num_evals=1, final_episodes=1, adapt_steps=2),
     )
     setup = Setup.build(cfg)
     run = tmp_path_factory.mktemp("runs") / "run"

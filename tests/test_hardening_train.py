@@ -41,7 +41,9 @@ def small_config(data, steps=100, **kw):
         steps_per_call=50,
         eval_every=50,
         td3bc=SMALL,
-        meta_test=MetaTestConfig(random_episodes=1, eval_train_tasks=False, num_evals=1, adapt_steps=2),
+        meta_test=MetaTestConfig(
+            random_episodes=1, eval_train_tasks=False, num_evals=1, final_episodes=1, adapt_steps=2
+        ),
         certificate=CertificateConfig(cert_samples=20),
     )
     return TrainConfig(**{**base, **kw})
@@ -358,6 +360,8 @@ def test_cli_divergence_is_one_line(tmp_path, scripted_data_path):
             "--batch-size",
             "16",
             "--num-evals",
+            "1",
+            "--final-episodes",
             "1",
             "--snap-iter-nums",
             "2",

@@ -28,7 +28,7 @@ TINY = dict(
     steps_per_call=50,
     eval_every=50,
     td3bc=TD3BCConfig(hidden=(16, 16), batch_size=32),
-    meta_test=MetaTestConfig(random_episodes=2, num_evals=2, adapt_steps=10),
+    meta_test=MetaTestConfig(random_episodes=2, num_evals=2, final_episodes=2, adapt_steps=10),
 )
 
 

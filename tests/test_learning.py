@@ -18,7 +18,7 @@ def test_short_run_beats_random_by_a_wide_margin(tmp_path, scripted_data_path):
         steps_per_call=250,
         eval_every=500,
         td3bc=TD3BCConfig(hidden=(64, 64)),
-        meta_test=MetaTestConfig(eval_train_tasks=False, random_episodes=5, num_evals=2),
+        meta_test=MetaTestConfig(eval_train_tasks=False, random_episodes=5, num_evals=2, final_episodes=2),
     )
     s = train(cfg, tmp_path / "run", progress=False)
     random, test = s["random"]["return_mean"], s["meta_test"]["return_mean"]
@@ -87,7 +87,9 @@ def test_cheetah_dir_learns_from_the_authors_data(tmp_path):
         eval_every=4000,
         td3bc=TD3BCConfig(hidden=(64, 64), decay_step=50000),
         pbomac=pb.PBOMACConfig(log_var_init_mean=-6.0),
-        meta_test=MetaTestConfig(eval_train_tasks=False, random_episodes=4, num_evals=3, adapt_steps=200),
+        meta_test=MetaTestConfig(
+            eval_train_tasks=False, random_episodes=4, num_evals=3, final_episodes=3, adapt_steps=200
+        ),
     )
     s = train(cfg, tmp_path / "run", progress=False)
     test, random = s["meta_test"]["return_mean"], s["random"]["return_mean"]
@@ -115,7 +117,9 @@ def test_reach_success_rate_far_above_random(tmp_path):
             steps_per_call=500,
             eval_every=5000,
             td3bc=TD3BCConfig(hidden=(64, 64)),
-            meta_test=MetaTestConfig(eval_train_tasks=False, random_episodes=4, num_evals=4, adapt_steps=100),
+            meta_test=MetaTestConfig(
+                eval_train_tasks=False, random_episodes=4, num_evals=4, final_episodes=4, adapt_steps=100
+            ),
         )
         s = train(cfg, tmp_path / "run", progress=False)
     test, random = s["meta_test"], s["random"]

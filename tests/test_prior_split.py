@@ -43,7 +43,9 @@ def _config(data, prior_fraction):
         eval_every=50,
         td3bc=TD3BCConfig(hidden=(16, 16), batch_size=32),
         dataset=DatasetConfig(prior_fraction=prior_fraction),
-        meta_test=MetaTestConfig(random_episodes=1, num_evals=1, adapt_steps=4, eval_train_tasks=False),
+        meta_test=MetaTestConfig(
+            random_episodes=1, num_evals=1, final_episodes=1, adapt_steps=4, eval_train_tasks=False
+        ),
     )
 
 

@@ -17,6 +17,8 @@ import pytest
 from pbomac.running import experiment as ex
 from tests.conftest import TINY_TRIAL as TINY
 
+pytestmark = pytest.mark.xdist_group("ray")  # with the Ray tests of test_experiment.py, on one worker
+
 SECONDS_PER_TRIAL = 2.0
 
 

@@ -22,7 +22,7 @@ TINY = dict(
     steps_per_call=50,
     eval_every=50,
     td3bc=TD3BCConfig(hidden=(16, 16), batch_size=32),
-    meta_test=MetaTestConfig(random_episodes=2, num_evals=2, adapt_steps=4),
+    meta_test=MetaTestConfig(random_episodes=2, num_evals=2, final_episodes=3, adapt_steps=4),
 )
 TRAIN_COLUMNS = (
     "critic_loss",
@@ -150,11 +150,12 @@ def test_run_directory_contents(tiny_run, scripted_data):
     # get meta_test.final_episodes episodes of the same adapted policy (the curve's num_evals differ)
     assert float(rows[-1]["meta_train_return"]) == pytest.approx(on_disk["meta_train"]["return_mean"], rel=1e-6)
     assert on_disk["meta_train"]["episodes_per_task"] == 2
-    assert on_disk["meta_test"]["episodes_per_task"] == MetaTestConfig().final_episodes == 50
+    assert on_disk["meta_test"]["episodes_per_task"] == TINY["meta_test"].final_episodes == 3
+    assert MetaTestConfig().final_episodes == 50  # the default: enough episodes for a per-task return bound
     ret = bound["return"]
     assert ret["policies"][0] == "mean_policy" and ret["mean_policy"]["covers"] == on_disk["meta_test"]["policy"]
     rows_r = ret["mean_policy"]["per_task"]
-    assert [r["task"] for r in rows_r] == list(range(10, 15)) and all(r["episodes"] == 50 for r in rows_r)
+    assert [r["task"] for r in rows_r] == list(range(10, 15)) and all(r["episodes"] == 3 for r in rows_r)
     assert [r["return_mean"] for r in rows_r] == pytest.approx(list(on_disk["meta_test"]["per_task"].values()))
     assert [r["r_random"] for r in rows_r] == pytest.approx(list(on_disk["random"]["per_task"].values()))
     assert np.mean([r["r_data"] for r in rows_r]) == pytest.approx(on_disk["behaviour"]["return_mean"])
@@ -244,6 +245,8 @@ def test_cli_train_and_evaluate(tmp_path, scripted_data_path):
         "--batch-size",
         "32",
         "--num-evals",
+        "2",
+        "--final-episodes",
         "2",
         "--snap-iter-nums",
         "4",
@@ -439,7 +442,7 @@ def test_dgod_sampler_trains_with_graph_x_star(tmp_path, scripted_data_path, mon
         steps=50,
         td3bc=TD3BCConfig(hidden=(16, 16), batch_size=32),
         dataset=DatasetConfig(sampler="dgod", dgod_window=3),
-        meta_test=MetaTestConfig(eval_train_tasks=False, num_evals=2, adapt_steps=4),
+        meta_test=MetaTestConfig(eval_train_tasks=False, num_evals=2, final_episodes=2, adapt_steps=4),
     )
     s = train(cfg, tmp_path / "dgod", progress=False)
     objective = {k: v for k, v in s["objective"].items() if k != "vs_bound"}

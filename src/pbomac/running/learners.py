@@ -175,6 +175,14 @@ def _jit_init(init_fn, key, *static):
     return once(key, *static)
 
 
+@jax.jit
+def _draw_weights_per_episode(posts, index, key):
+    """Weights ``h_e ~ Q_{index[e]}`` for every episode ``e``, one compiled program (eagerly, the
+    vmap of the draw is traced anew at each call: seconds per evaluation)."""
+    keys = jax.random.split(key, index.shape[0])
+    return jax.vmap(lambda i, k: certified.sample_weights(jax.tree.map(lambda x: x[i], posts), k))(index, keys)
+
+
 class PBOMACLearner(_Learner):
     """PBOMAC and its ablations (docs/theory.md §5, §6)."""
 
@@ -259,10 +267,7 @@ class PBOMACLearner(_Learner):
         posts = adaptation.adapted.actor_post
         n = adaptation.data.size.shape[0]
         index = np.repeat(np.arange(n), episodes)
-        keys = jax.random.split(key, len(index))
-        weights = jax.vmap(lambda i, k: certified.sample_weights(jax.tree.map(lambda x: x[i], posts), k))(
-            jnp.asarray(index), keys
-        )
+        weights = _draw_weights_per_episode(posts, jnp.asarray(index), key)
         stats = td3bc.ObsStats(adaptation.stats.mean[index], adaptation.stats.std[index])
         policy = td3bc.make_policy(weights, stats, self.setup.max_action)
         return lambda obs, _index: policy(obs, np.arange(len(obs)))
