@@ -153,7 +153,9 @@ BAD_SPECS = [
 ]
 
 
-@pytest.mark.parametrize("path,value,message", BAD_SPECS, ids=[f"{p}={v!r}" for p, v, _ in BAD_SPECS])
+@pytest.mark.parametrize(
+    "path,value,message", BAD_SPECS, ids=[f"{p}={'<deleted>' if v is _DELETE else repr(v)}" for p, v, _ in BAD_SPECS]
+)
 def test_bad_specs_name_the_field(path, value, message):
     good = spec(PRESET)
     ex.expand_spec(good)  # the unedited spec is valid
