@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import fcntl
 import os
 from pathlib import Path
 
@@ -100,3 +101,18 @@ def scripted_data_path(tmp_path_factory, scripted_data):
     path = tmp_path_factory.mktemp("data") / "dataset.npz"
     save_dataset(scripted_data, path)
     return path
+
+
+@pytest.fixture
+def one_ray_at_a_time(tmp_path_factory):
+    """Held for a test that starts Ray: an exclusive lock on a file that every pytest-xdist worker
+    of this session shares (their base temp folders' parent), so that two Ray clusters never start
+    side by side on this machine (a second head node waits on the first one's ports forever)."""
+    root = tmp_path_factory.getbasetemp()
+    shared = root.parent if root.name.startswith("popen-gw") else root
+    with open(shared / "ray.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)

@@ -378,8 +378,8 @@ def test_in_process_run_skips_finished_and_checks_configs(tmp_path):
     assert [t["status"] for t in doc["trials"]] == ["failed"] * 3
 
 
-@pytest.fixture(scope="module")
-def ray_session():
+@pytest.fixture
+def ray_session(one_ray_at_a_time):
     """A local Ray (2 CPUs) whose workers share the tests' JAX compilation cache."""
     import jax
 
@@ -395,11 +395,7 @@ def ray_session():
     ray.shutdown()
 
 
-RAY = pytest.mark.xdist_group("ray")  # one Ray at a time on the machine: every Ray test on one pytest-xdist worker
-
-
-@RAY
-def test_failing_trial_is_recorded_and_others_finish(tmp_path):
+def test_failing_trial_is_recorded_and_others_finish(tmp_path, one_ray_at_a_time):
     """run_experiment starts its own local Ray here (and shuts it down)."""
     import ray
 
@@ -424,7 +420,6 @@ def test_failing_trial_is_recorded_and_others_finish(tmp_path):
     assert float(rows[0]["meta_test_mean"]) == pytest.approx(1.0)  # seeds 0 and 2
 
 
-@RAY
 def test_tiny_experiment_through_ray(tmp_path, ray_session, scripted_data_path):
     s = spec(scripted_data_path, name="tiny")
     records = ex.run_experiment(s, tmp_path, num_cpus=2, progress=False)
@@ -499,7 +494,6 @@ def test_aggregate_only_rebuilds_the_records_from_the_trial_folders(tmp_path, sc
     assert [(r["n_seeds"], r["n_missing"]) for r in rows] == [("2", "1")]
 
 
-@RAY
 @pytest.mark.slow  # a second Ray run (the fast suite has one); the in-process grid test is fast
 def test_a_meta_test_grid_through_ray(tmp_path, ray_session, scripted_data_path):
     s = spec(scripted_data_path, name="raygrid", seeds=[0], vary={"meta_test.adapt_steps": [4, 8]})

@@ -17,8 +17,6 @@ import pytest
 from pbomac.running import experiment as ex
 from tests.conftest import TINY_TRIAL as TINY
 
-pytestmark = pytest.mark.xdist_group("ray")  # with the Ray tests of test_experiment.py, on one worker
-
 SECONDS_PER_TRIAL = 2.0
 
 
@@ -47,7 +45,7 @@ def node_trial(config: dict, out: str) -> dict:
 
 
 @pytest.fixture
-def cluster(monkeypatch):
+def cluster(monkeypatch, one_ray_at_a_time):
     ray = pytest.importorskip("ray")
     from ray.cluster_utils import Cluster
 
