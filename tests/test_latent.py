@@ -57,6 +57,9 @@ def test_run_trains_and_certifies_over_z(latent_run):
     for row in bound["per_task"]:
         assert 0 <= row["empirical"] <= row["empirical_upper"] <= row["value"] <= 1
         assert row["kl"] >= 0 and row["valid"]
+    objective = on_disk["objective"]  # the latent learner's own objective, not PBOMAC's block
+    assert objective["learner"] == "pbomac-latent" and objective["z_dim"] == 8 and "x_star_d" not in objective
+    assert objective["vs_bound"] == bound["objective_vs_bound"]
     learner, state, _ = load_run(run)
     assert isinstance(learner, LatentLearner)
     assert state.actor.post.mean.shape == (10, 8) and state.actor.prior.mean.shape == (8,)

@@ -130,6 +130,7 @@ def test_run_directory_contents(tiny_run, scripted_data):
     objective = dict(on_disk["objective"])
     assert objective.pop("vs_bound") == bound["objective_vs_bound"]
     assert objective == {
+        "learner": "pbomac",
         "sampler": "uniform",
         "x_star_s": 1.0,
         "x_star_d": 1.0,
@@ -447,6 +448,7 @@ def test_dgod_sampler_trains_with_graph_x_star(tmp_path, scripted_data_path, mon
     s = train(cfg, tmp_path / "dgod", progress=False)
     objective = {k: v for k, v in s["objective"].items() if k != "vs_bound"}
     assert objective == {
+        "learner": "pbomac",
         "sampler": "dgod",
         "x_star_s": 4.0,
         "x_star_d": 1.0,

@@ -114,6 +114,11 @@ class CertifiedLearner(Learner, Protocol):
         (:func:`pbomac.running.certificate.certify_run`)."""
         ...
 
+    def objective_summary(self) -> dict:
+        """The learner's own objective as trained and adapted (``summary.json``'s ``objective``,
+        beside the certificate's ``objective_vs_bound``)."""
+        ...
+
 
 def is_certified(learner: Learner) -> TypeGuard[CertifiedLearner]:
     """Whether ``learner`` computes certificates (its class says so: ``certified = True``)."""
@@ -283,6 +288,23 @@ class PBOMACLearner(_Learner):
 
         return certify_run(self.setup, state, adaptation, key, **options)
 
+    def objective_summary(self) -> dict:
+        """The objective as trained and adapted, for ``summary.json``'s ``objective``: X*, lambda and
+        the switches (``task_/meta_kl_term``: J's term on or off)."""
+        s, trained = self.setup, self.setup.pbomac
+        return {
+            "learner": "pbomac",
+            "sampler": s.cfg.dataset.sampler,
+            "x_star_s": trained.x_star_s,
+            "x_star_d": trained.x_star_d,
+            "lambda_ratio": trained.lambda_ratio,
+            "task_kl_term": trained.task_kl_term,
+            "meta_kl_term": trained.meta_kl_term,
+            "adapt_objective": s.cfg.meta_test.adapt_objective,
+            "adapt_lambda_ratio": s.adapt_pbomac.lambda_ratio,
+            "adapt_init": s.cfg.meta_test.adapt_init,
+        }
+
 
 class LatentLearner(_Learner):
     """``pbomac-latent``: PAC-Bayes posteriors over a task latent ``z`` of shared networks
@@ -371,6 +393,24 @@ class LatentLearner(_Learner):
         cert = certify_run(self.setup, state, adaptation, key, posterior=posterior, **options)
         cert["objective_vs_bound"] = self.objective_vs_bound(cert["per_task"])
         return cert
+
+    def objective_summary(self) -> dict:
+        """The objective as trained and adapted, for ``summary.json``'s ``objective``: J over the
+        latents (``X*(S)`` of the data's graph, lambda, the switches) and the latent's adaptation."""
+        s, obj, latent = self.setup, self.objective_cfg, self.setup.cfg.latent
+        return {
+            "learner": "pbomac-latent",
+            "sampler": s.cfg.dataset.sampler,
+            "x_star_s": obj.x_star_s,
+            "lambda_ratio": obj.lambda_ratio,
+            "task_kl_term": obj.task_kl_term,
+            "meta_kl_term": obj.meta_kl_term,
+            "z_dim": latent.z_dim,
+            "adapt_objective": s.cfg.meta_test.adapt_objective,
+            "adapt_steps": s.cfg.meta_test.adapt_steps,
+            "z_adapt_lr": latent.z_adapt_lr,
+            "z_adapt_init": latent.z_adapt_init,
+        }
 
     def objective_vs_bound(self, per_task: list[dict]) -> dict:
         """Where meta-training's ``J`` and the adaptation objective differ from the certified

@@ -600,19 +600,7 @@ def summarize(
         )
         summary["bound"] = learner.certificate(state, test.adaptation, k_bound)
         summary["bound"]["return"] = returns
-        trained = setup.pbomac
-        summary["objective"] = {  # as trained: X*, lambda, and switches (task_/meta_kl_term: J's term on or off)
-            "sampler": cfg.dataset.sampler,
-            "x_star_s": trained.x_star_s,
-            "x_star_d": trained.x_star_d,
-            "lambda_ratio": trained.lambda_ratio,
-            "task_kl_term": trained.task_kl_term,
-            "meta_kl_term": trained.meta_kl_term,
-            "adapt_objective": cfg.meta_test.adapt_objective,
-            "adapt_lambda_ratio": setup.adapt_pbomac.lambda_ratio,
-            "adapt_init": cfg.meta_test.adapt_init,
-            "vs_bound": summary["bound"]["objective_vs_bound"],
-        }
+        summary["objective"] = {**learner.objective_summary(), "vs_bound": summary["bound"]["objective_vs_bound"]}
     else:
         summary["return_certificate"] = returns  # no PAC-Bayes bound: the return certificates alone
     summary["throughput"] = throughput
