@@ -40,23 +40,22 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import os
-import platform
 import resource
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
 from dataclasses import replace
 
 import jax
-import jax.numpy as jnp
 
 from pbomac.algos import latent as lt
 from pbomac.algos import pbomac as pb
-from pbomac.algos.td3bc import TaskArrays, TD3BCConfig
+from pbomac.algos.td3bc import TD3BCConfig
 from pbomac.io import write_json
 from pbomac.sharding import configure_cpu_devices, device_count, shard_tasks, worth_splitting
+
+from measure import block, cpu_model, random_tasks, run_measured  # noqa: E402  (this folder is on sys.path)
 
 HIDDEN, BATCH, MAX_ACTION = (64, 64), 256, 1.0
 STEPS_PER_CALL = 20  # the same in --quick: its programs are then in the compilation cache for a full run
@@ -70,24 +69,6 @@ SHAPES = (
 
 def log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
-
-
-def block(tree) -> None:
-    jax.block_until_ready(jax.tree.leaves(tree))
-
-
-def random_tasks(key, n: int, m: int, obs_dim: int, act_dim: int) -> TaskArrays:
-    """``n`` tasks of ``m`` random transitions: normal observations and rewards, actions clipped
-    to the action box, 1% terminal."""
-    k_obs, k_act, k_rew, k_next, k_done = jax.random.split(key, 5)
-    return TaskArrays(
-        obs=jax.random.normal(k_obs, (n, m, obs_dim)),
-        action=jnp.clip(jax.random.normal(k_act, (n, m, act_dim)), -MAX_ACTION, MAX_ACTION),
-        reward=jax.random.normal(k_rew, (n, m)),
-        next_obs=jax.random.normal(k_next, (n, m, obs_dim)),
-        done=(jax.random.uniform(k_done, (n, m)) < 0.01).astype(jnp.float32),
-        size=jnp.full((n,), m, jnp.int32),
-    )
 
 
 def build(algo: str, td3: TD3BCConfig, n: int, m: int, obs_dim: int, act_dim: int, horizon: int, steps: int):
@@ -130,7 +111,7 @@ class Program:
 def bench_shape(shape, steps: int, reps: int, rep_seconds: float) -> dict:
     name, obs_dim, act_dim, n, m, horizon = shape
     td3 = TD3BCConfig(hidden=HIDDEN, batch_size=BATCH)
-    data = random_tasks(jax.random.PRNGKey(1), n, m, obs_dim, act_dim)
+    data = random_tasks(jax.random.PRNGKey(1), n, m, obs_dim, act_dim, MAX_ACTION)
     split = jax.device_count() > 1 and worth_splitting(HIDDEN)
     placements = ("one device", "split") if split else ("one device",)
     programs = []
@@ -184,25 +165,6 @@ def bench_shape(shape, steps: int, reps: int, rep_seconds: float) -> dict:
     return result
 
 
-# A child forked from this (large) process would report this process's peak as its own
-# (``ru_maxrss`` survives fork and exec on Linux): each child runs under a fresh small interpreter
-# that prints its own child's peak (KiB) on its last stderr line.
-_WRAPPER = (
-    "import resource, subprocess, sys; r = subprocess.run(sys.argv[1:]); "
-    "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, file=sys.stderr); sys.exit(r.returncode)"
-)
-
-
-def peak_rss_mb(cmd: list[str]) -> tuple[float, float]:
-    """``(peak resident memory in MB, wall seconds)`` of ``cmd`` run under the wrapper."""
-    t = time.perf_counter()
-    out = subprocess.run([sys.executable, "-c", _WRAPPER, *cmd], capture_output=True, text=True)
-    wall = time.perf_counter() - t
-    if out.returncode != 0:
-        raise SystemExit(f"{' '.join(cmd)} failed:\n{out.stderr[-2000:]}")
-    return int(out.stderr.strip().splitlines()[-1]) / 1024, wall
-
-
 def train_memory(data: str, steps: int, steps_per_call: int) -> dict:
     """Each algorithm's ``pbomac train`` on Point-Robot-Wind twice, interleaved; per algorithm the
     second run's peak (``peak_rss_mb``) and both runs' peaks and wall times."""
@@ -214,7 +176,7 @@ def train_memory(data: str, steps: int, steps_per_call: int) -> dict:
                 cmd += ["--steps", str(steps), "--steps-per-call", str(steps_per_call), "--eval-every", str(steps)]
                 cmd += ["--num-evals", "1", "--random-episodes", "1", "--no-progress", "--out", tmp]
                 cmd += ["--data", data] if data else []
-                peak, wall = peak_rss_mb(cmd)
+                _, peak, wall = run_measured(cmd)
             runs[algo].append({"peak_rss_mb": peak, "wall_s": wall})
             log(f"  pbomac train --algo {algo}, run {i + 1}/2: peak RSS {peak:.0f} MB ({wall:.0f} s)")
     return {
@@ -228,17 +190,6 @@ def train_memory(data: str, steps: int, steps_per_call: int) -> dict:
         },
         "latent_vs_pbomac": runs["pbomac-latent"][1]["peak_rss_mb"] / runs["pbomac"][1]["peak_rss_mb"],
     }
-
-
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
 
 
 def main(argv=None) -> dict:
@@ -276,7 +227,7 @@ def main(argv=None) -> dict:
         "backend": jax.default_backend(),
         "device_kind": dev.device_kind,
         "devices": jax.device_count(),
-        "cpu_model": _cpu_model(),
+        "cpu_model": cpu_model(),
         "cpu_count": os.cpu_count(),
         "load_average_at_end": os.getloadavg(),
         "latent_config": vars(lt.LatentConfig()),

@@ -18,6 +18,8 @@ underneath) makes the one-task ``critic_objective`` draw the very noise of the v
 from __future__ import annotations
 
 import contextlib
+import sys
+from pathlib import Path
 
 import jax
 import jax.extend.random as jxr
@@ -28,6 +30,9 @@ from pbomac.algos import pbomac as pb
 from pbomac.algos import td3bc
 from pbomac.algos.td3bc import TD3BCConfig
 from pbomac.bounds.pac_bayes import kl_hyper
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # measure.py, also when imported from tests/
+from measure import random_tasks  # noqa: E402
 
 OBS_DIM, ACT_DIM = 2, 2
 MAX_ACTION = 1.0
@@ -291,19 +296,8 @@ class LoopTrainer:
 
 
 def synthetic_data(key, n: int, m: int) -> td3bc.TaskArrays:
-    ko, ka, kr, kn, kd = jax.random.split(key, 5)
-    return td3bc.TaskArrays(
-        obs=jax.random.normal(ko, (n, m, OBS_DIM)),
-        action=jnp.clip(jax.random.normal(ka, (n, m, ACT_DIM)), -MAX_ACTION, MAX_ACTION),
-        reward=jax.random.normal(kr, (n, m)),
-        next_obs=jax.random.normal(kn, (n, m, OBS_DIM)),
-        done=(jax.random.uniform(kd, (n, m)) < 0.01).astype(jnp.float32),
-        size=jnp.full((n,), m, jnp.int32),
-    )
-
-
-def block(tree):
-    jax.block_until_ready(jax.tree.leaves(tree))
+    """``n`` random tasks of ``m`` transitions at this file's dimensions (:func:`measure.random_tasks`)."""
+    return random_tasks(key, n, m, OBS_DIM, ACT_DIM, MAX_ACTION)
 
 
 def _max_diff(a, b) -> tuple[float, float]:

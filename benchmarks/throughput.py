@@ -48,7 +48,6 @@ import argparse
 import json
 import datetime as _dt
 import os
-import platform
 import resource
 import statistics
 import subprocess
@@ -66,7 +65,8 @@ from pbomac.io import write_json
 from pbomac.sharding import configure_cpu_devices, device_count, shard_tasks, worth_splitting
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from reference_loop import ACT_DIM, MAX_ACTION, OBS_DIM, LoopTrainer, block, check_loop_matches_compiled  # noqa: E402
+from measure import block, cpu_model, run_measured  # noqa: E402
+from reference_loop import ACT_DIM, MAX_ACTION, OBS_DIM, LoopTrainer, check_loop_matches_compiled  # noqa: E402
 from reference_loop import synthetic_data  # noqa: E402
 
 M_PER_TASK, N_TASKS, BATCH = 1000, 10, 256  # transitions per task, tasks, batch (dimensions: reference_loop)
@@ -255,20 +255,6 @@ def default_authors_bench() -> Path:
 # A child forked from this (large) process would report this process's peak as its own
 # (``ru_maxrss`` survives fork and exec on Linux), so children run under a small wrapper process
 # that reports its own child's peak: a fresh interpreter's few MB, not ours.
-_MEASURED = (
-    "import resource, subprocess, sys; r = subprocess.run(sys.argv[1:]); "
-    "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, file=sys.stderr); sys.exit(r.returncode)"
-)
-
-
-def run_measured(cmd: list[str]) -> tuple[str, float]:
-    """Run ``cmd`` under the wrapper: ``(its stdout, its peak resident memory in MB)``."""
-    out = subprocess.run([sys.executable, "-c", _MEASURED, *cmd], capture_output=True, text=True)
-    if out.returncode != 0:
-        raise SystemExit(f"{' '.join(cmd)} failed:\n{out.stderr[-2000:]}")
-    return out.stdout, int(out.stderr.strip().splitlines()[-1]) / 1024  # KiB on Linux
-
-
 def authors_python(bench: Path, log) -> str:
     """The harness venv's python, built by its ``setup.sh`` when missing (CPU torch from the registry)."""
     venv = Path(os.environ.get("AUTHORS_BENCH_VENV", Path.home() / ".cache" / "authors-bench-venv"))
@@ -285,7 +271,7 @@ def time_authors(python: str, bench: Path, hidden, iters: int, warmup: int, log)
     10 tasks, batch 256); ``steps_per_s`` is the faster."""
     runs = {}
     for threads in (1, 2):
-        stdout, peak = run_measured(
+        stdout, peak, _ = run_measured(
             [python, str(bench / "time_authors.py"), "--hidden", ",".join(map(str, hidden))]
             + ["--threads", str(threads), "--iters", str(iters), "--warmup", str(warmup)]
         )
@@ -313,17 +299,6 @@ def train_peak_rss_mb(hidden, steps: int, log) -> tuple[float, float]:
             peaks.append(run_measured(cmd + ["--no-progress"])[1])
     log(f"  pbomac train {tuple(hidden)} {steps} steps: peak RSS {peaks[0]:.0f} MB, then {peaks[1]:.0f} MB (warm)")
     return peaks[0], peaks[1]
-
-
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
 
 
 def _default_cache_dir() -> str:
@@ -420,7 +395,7 @@ def main(argv=None) -> dict:
         "jax_version": jax.__version__,
         "backend": jax.default_backend(),
         "device_kind": dev.device_kind,
-        "cpu_model": _cpu_model(),
+        "cpu_model": cpu_model(),
         "cpu_count": os.cpu_count(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "prng_impl": str(jax.config.jax_default_prng_impl),
