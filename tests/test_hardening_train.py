@@ -233,12 +233,15 @@ def test_random_episodes_0_is_caught_before_training(scripted_data_path):
 
 
 def test_call_plan():
-    assert call_plan(0, 100, 50, 50) == [(50, True), (100, True)]
-    assert call_plan(0, 130, 50, 100) == [(50, False), (100, True), (130, True)]
-    assert call_plan(0, 100, 50, 30) == [(50, True), (100, True)]  # first boundary at or after 30, 60 and 90
-    assert call_plan(40, 100, 50, 50) == [(50, True), (100, True)]  # a resumed run retraces the calls
-    assert call_plan(0, 40, 50, 50) == [(40, True)]
-    assert call_plan(100, 100, 50, 50) == []
+    plan = lambda *args: list(call_plan(*args))  # noqa: E731
+    assert plan(0, 100, 50, 50) == [(50, True), (100, True)]
+    assert plan(0, 130, 50, 100) == [(50, False), (100, True), (130, True)]
+    assert plan(0, 100, 50, 30) == [(50, True), (100, True)]  # first boundary at or after 30, 60 and 90
+    assert plan(40, 100, 50, 50) == [(50, True), (100, True)]  # a resumed run retraces the calls
+    assert plan(0, 40, 50, 50) == [(40, True)]
+    assert plan(100, 100, 50, 50) == []
+    # lazily planned: the first call of the largest allowed run comes at once, no list of 10^7 calls
+    assert next(call_plan(0, 10**9, 100, 1000)) == (100, False)
 
 
 @pytest.fixture(scope="module")

@@ -223,6 +223,10 @@ def cmd_collect(args) -> int:
     ):
         if value is not None and value < 1:
             raise PbomacError(f"{flag} must be >= 1, got {value}")
+    from pbomac.algos.checks import MAX_SEED
+
+    if not 0 <= args.seed <= MAX_SEED:
+        raise PbomacError(f"--seed must be in [0, {MAX_SEED}] (31-bit seeds), got {args.seed}")
     if not args.action_noise >= 0 or args.action_noise == float("inf"):
         raise PbomacError(f"--action-noise must be a finite number >= 0, got {args.action_noise}")
     _collect(
@@ -286,6 +290,8 @@ def _check_run_files(run: Path) -> None:
 
 def _check_numbers(args) -> None:
     """The numeric flags of ``evaluate`` and ``certify``, checked before the run is loaded."""
+    from pbomac.algos.checks import MAX_SEED
+
     checks = (
         ("delta", lambda v: 0 < v < 1, "in (0, 1)"),
         ("cert_epsilon", lambda v: 0 < v <= 2, "in (0, 2]"),
@@ -294,6 +300,8 @@ def _check_numbers(args) -> None:
         ("num_evals", lambda v: v >= 1, ">= 1"),
         ("adapt_steps", lambda v: v >= 0, ">= 0"),
         ("adapt_lambda_ratio", lambda v: v >= 0, ">= 0"),
+        ("window", lambda v: v >= -1, ">= -1 (-1: whole trajectories), as train's --dgod-window"),
+        ("seed", lambda v: 0 <= v <= MAX_SEED, f"in [0, {MAX_SEED}] (31-bit seeds)"),
     )
     for name, ok, rule in checks:
         value = getattr(args, name, None)
@@ -786,9 +794,9 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     from pbomac.sharding import configure_cpu_devices
 
-    configure_cpu_devices()  # one CPU device per core, the tasks split between them (pbomac.sharding)
-    _enable_compile_cache()
     try:
+        configure_cpu_devices()  # one CPU device per core, the tasks split between them (pbomac.sharding)
+        _enable_compile_cache()
         return args.fn(args)
     except PbomacError as exc:
         print(f"pbomac: error: {exc}", file=sys.stderr)

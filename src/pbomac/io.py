@@ -69,12 +69,32 @@ def output_dir(path: str | os.PathLike, flag: str = "--out") -> Path:
     return path
 
 
+class _DuplicateKey(ValueError):
+    pass
+
+
+def _no_duplicate_keys(pairs: list) -> dict:
+    """``object_pairs_hook``: a JSON object, refusing a key that stands twice in it (``json`` would
+    keep the last silently)."""
+    seen: dict = {}
+    for key, value in pairs:
+        if key in seen:
+            raise _DuplicateKey(key)
+        seen[key] = value
+    return seen
+
+
 def read_json_object(path: str | os.PathLike, what: str, error: type[Exception]) -> dict:
-    """The JSON object in ``path``; a missing or unreadable file, invalid JSON or a non-object
-    raises ``error`` with a one-line message naming ``what`` the file should be."""
+    """The JSON object in ``path``; a missing or unreadable file, invalid JSON, a key given twice in
+    one object, nesting too deep to read or a non-object raises ``error`` with a one-line message
+    naming ``what`` the file should be."""
     path = Path(path)
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(path.read_text(), object_pairs_hook=_no_duplicate_keys)
+    except _DuplicateKey as exc:
+        raise error(f"{path}: the key {exc.args[0]!r} is given twice in one object of the {what}") from None
+    except RecursionError:
+        raise error(f"{path}: nested too deeply to be a {what}") from None
     except FileNotFoundError:
         raise error(f"{path}: no such {what}") from None
     except UnicodeDecodeError:

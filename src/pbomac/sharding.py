@@ -22,6 +22,8 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from pbomac.errors import ConfigError
+
 ENV_VAR = "PBOMAC_CPU_DEVICES"
 
 SPLIT_MAX_WIDTH = 128
@@ -39,14 +41,24 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
+def requested_cpu_devices() -> int:
+    """``$PBOMAC_CPU_DEVICES`` (a whole number from 1 to 4096), else one device per core; any other
+    value raises :class:`ConfigError` (it is not silently replaced by the core count)."""
+    env = os.environ.get(ENV_VAR, "").strip()
+    if not env:
+        return usable_cores()
+    if not env.isdigit() or not 1 <= int(env) <= 4096:
+        raise ConfigError(f"{ENV_VAR} must be a whole number of CPU devices from 1 to 4096, got {env!r}")
+    return int(env)
+
+
 def configure_cpu_devices(count: int | None = None) -> bool:
     """Ask JAX for ``count`` CPU devices (default ``$PBOMAC_CPU_DEVICES``, else one per core).
 
     Returns whether the setting took effect: it cannot once JAX has run any computation in this
     process (then the devices stay as they are)."""
     if count is None:
-        env = os.environ.get(ENV_VAR, "").strip()
-        count = int(env) if env.isdigit() and int(env) >= 1 else usable_cores()
+        count = requested_cpu_devices()
     try:
         jax.config.update("jax_num_cpu_devices", max(1, int(count)))
     except RuntimeError:  # the backends already started

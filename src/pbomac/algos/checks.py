@@ -7,18 +7,23 @@ import numbers
 
 from pbomac.errors import ConfigError
 
+MAX_SEED = 2**31 - 1  # seeds are 31-bit: every stream's key and NumPy generator takes one
+
 
 def is_int(value) -> bool:
     """Whether ``value`` is an integer (not a bool)."""
     return isinstance(value, numbers.Integral) and not isinstance(value, bool)
 
 
-def check_int(name: str, value, low: int, why: str) -> None:
-    """Raise :class:`ConfigError` unless ``value`` is an int ``>= low`` (``why``: what it is)."""
+def check_int(name: str, value, low: int, why: str, high: int | None = None) -> None:
+    """Raise :class:`ConfigError` unless ``value`` is an int ``>= low`` (and ``<= high`` if given;
+    ``why``: what it is)."""
     if not is_int(value):
         raise ConfigError(f"{name} must be an integer ({why}), got {value!r}")
     if value < low:
         raise ConfigError(f"{name} must be >= {low} ({why}), got {value!r}")
+    if high is not None and value > high:
+        raise ConfigError(f"{name} must be <= {high} ({why}), got {value!r}")
 
 
 def check_number(

@@ -19,7 +19,12 @@ def is_minari_ref(path) -> bool:
 
 def resolve_data_ref(path) -> str:
     """``path`` made absolute for a config or an experiment spec; ``minari:NAME`` as it is."""
-    return path if is_minari_ref(path) else str(Path(path).resolve())
+    if is_minari_ref(path):
+        return path
+    try:
+        return str(Path(path).resolve())
+    except (RuntimeError, OSError) as exc:  # a symlink loop (RuntimeError before Python 3.13)
+        raise DatasetError(f"{path}: cannot resolve the data path ({exc})") from None
 
 
 def load_any(path, family, obs_dim=None, act_dim=None, partial: bool = False) -> MultiTaskDataset:

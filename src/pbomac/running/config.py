@@ -17,12 +17,15 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pbomac.algos.checks import check_int, check_number
+from pbomac.algos.checks import MAX_SEED, check_int, check_number
 from pbomac.algos.focal import FocalConfig
 from pbomac.algos.latent import LatentConfig
 from pbomac.algos.pbomac import ADAPT_INITS, PBOMACConfig
 from pbomac.algos.td3bc import TD3BCConfig
 from pbomac.errors import ConfigError
+
+
+MAX_STEPS = 10**9  # meta-steps of one run (a larger count is a typo, not a plan)
 
 
 @dataclass(frozen=True)
@@ -162,8 +165,8 @@ class TrainConfig:
     certificate: CertificateConfig = field(default_factory=CertificateConfig)  # data splits and the certificates
 
     def __post_init__(self):
-        check_int("steps", self.steps, 0, "meta-steps")
-        check_int("seed", self.seed, 0, "NumPy and environment seeds are non-negative")
+        check_int("steps", self.steps, 0, "meta-steps; 10^9 take weeks at any throughput measured here", MAX_STEPS)
+        check_int("seed", self.seed, 0, "a non-negative 31-bit integer, as JAX keys and NumPy seeds take", MAX_SEED)
         check_int("steps_per_call", self.steps_per_call, 1, "meta-steps per compiled call")
         check_int("eval_every", self.eval_every, 1, "meta-steps between evaluations")
         check_int("train_task_limit", self.train_task_limit, 0, "0: all training tasks")

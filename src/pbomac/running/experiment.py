@@ -74,6 +74,7 @@ import typing
 from pathlib import Path
 from typing import Callable
 
+from pbomac.algos.checks import MAX_SEED
 from pbomac.algos.registry import ALGORITHMS
 from pbomac.running.aggregate import EXPERIMENT_FILE, aggregate_experiment
 from pbomac.errors import ConfigError, PbomacError
@@ -293,9 +294,9 @@ def validate_spec(spec: dict) -> dict:
     if (
         not isinstance(seeds, list)
         or not seeds
-        or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds)
+        or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s <= MAX_SEED for s in seeds)
     ):
-        _fail("seeds", f"expected a non-empty list of integers >= 0, got {seeds!r}")
+        _fail("seeds", f"expected a non-empty list of integers in [0, {MAX_SEED}], got {seeds!r}")
     if len(set(seeds)) != len(seeds):
         _fail("seeds", f"duplicate seeds in {seeds!r}")
 
@@ -426,7 +427,10 @@ def _resolve_data(bench: dict, cfg: dict, where: str, data_fn, check_paths: bool
 
     if is_minari_ref(data):  # a local Minari dataset: resolved on each worker (MINARI_DATASETS_PATH)
         return data
-    path = Path(data).resolve()
+    try:
+        path = Path(data).resolve()
+    except (RuntimeError, OSError) as exc:  # a symlink loop (RuntimeError before Python 3.13)
+        _fail(f"{where}.data", f"cannot resolve {data!r} ({exc})")
     if check_paths and not path.exists():
         _fail(f"{where}.data", f"dataset {data!r} does not exist ({path})")
     return str(path)

@@ -21,6 +21,7 @@ import math
 import os
 import socket
 import time
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
@@ -251,16 +252,16 @@ def finiteness_check(template):
     return check
 
 
-def call_plan(start: int, steps: int, steps_per_call: int, eval_every: int) -> list[tuple[int, bool]]:
-    """``(end step, evaluate after it)`` of each training call from ``start`` to ``steps``: calls
-    end at the multiples of ``steps_per_call`` and at ``steps``; the first call ending at or after
-    a multiple of ``eval_every``, and the last call, evaluate (and checkpoint)."""
-    plan, step = [], start
+def call_plan(start: int, steps: int, steps_per_call: int, eval_every: int) -> Iterator[tuple[int, bool]]:
+    """``(end step, evaluate after it)`` of each training call from ``start`` to ``steps``, one at a
+    time (a long run is never planned in memory): calls end at the multiples of ``steps_per_call``
+    and at ``steps``; the first call ending at or after a multiple of ``eval_every``, and the last
+    call, evaluate (and checkpoint)."""
+    step = start
     while step < steps:
         end = min(step - step % steps_per_call + steps_per_call, steps)
-        plan.append((end, end // eval_every > step // eval_every or end == steps))
+        yield end, end // eval_every > step // eval_every or end == steps
         step = end
-    return plan
 
 
 def _eval_key(cfg: TrainConfig, step: int):
