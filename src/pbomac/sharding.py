@@ -113,6 +113,25 @@ def _copied_through_host(x) -> bool:
     )
 
 
+def on_devices_of(tree, like, n_tasks: int):
+    """``tree`` placed as :func:`shard_tasks` places it over the mesh that ``like``'s arrays are
+    split over, when its arrays live on other devices; else unchanged. A state trained on the
+    mesh of its ``n`` training tasks and adaptation data split over the (other) mesh of the test
+    tasks cannot enter one program (``incompatible devices``, e.g. 10 and 5 tasks on 16 cores)."""
+    named = [
+        x.sharding
+        for x in jax.tree.leaves(like)
+        if isinstance(x, jax.Array) and isinstance(x.sharding, NamedSharding) and len(x.sharding.device_set) > 1
+    ]
+    if not named:
+        return tree
+    target = named[0].device_set
+    arrays = [x for x in jax.tree.leaves(tree) if isinstance(x, jax.Array)]
+    if all(x.sharding.device_set == target for x in arrays):
+        return tree
+    return shard_tasks(tree, n_tasks, named[0].mesh)
+
+
 def split_for_network(tree, n_tasks: int, hidden):
     """:func:`shard_tasks` for networks of these hidden widths where :func:`worth_splitting`, else
     ``tree`` unchanged (on one device)."""

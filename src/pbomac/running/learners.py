@@ -32,7 +32,7 @@ from pbomac.algos.registry import get_algo
 from pbomac.data.dataset import MultiTaskDataset
 from pbomac.errors import ConfigError
 from pbomac.running.rollout import Rollouts, rollout
-from pbomac.sharding import on_one_device, split_for_network
+from pbomac.sharding import on_devices_of, on_one_device, split_for_network
 
 if TYPE_CHECKING:  # annotations only: the learners read a Setup, Setup imports no learner
     from pbomac.running.setup import Setup
@@ -257,6 +257,7 @@ class PBOMACLearner(_Learner):
             m = min(len(t) for t in online)
         else:
             stats, data, m = offline_adaptation_data(setup, tasks)
+        state = on_devices_of(state, data, len(tasks))
         if adapt == "offline" and setup.cfg.meta_test.adapt_objective == "bound":
             adapted = self._bound_adapt_fn(tasks)(state, data, key)
         else:
@@ -286,6 +287,7 @@ class PBOMACLearner(_Learner):
     def certificate(self, state: pb.AgentState, adaptation: Adaptation, key, **options) -> dict:
         from pbomac.running.certificate import certify_run
 
+        state = on_devices_of(state, adaptation.data, adaptation.data.size.shape[0])  # the adaptation's devices
         return certify_run(self.setup, state, adaptation, key, **options)
 
     def objective_summary(self) -> dict:
@@ -357,6 +359,7 @@ class LatentLearner(_Learner):
             raise ConfigError("pbomac-latent adapts on offline data only (meta_test.adapt_data 'offline')")
         tasks = tuple(tasks)
         stats, data, _ = offline_adaptation_data(self.setup, tasks)
+        state = on_devices_of(state, data, len(tasks))
         return Adaptation(self._adapt_fn(tasks)(state, data, key), stats, data)
 
     def policy(self, state: td3bc.TD3State, adaptation: Adaptation) -> Policy:
@@ -380,6 +383,7 @@ class LatentLearner(_Learner):
         from pbomac.running.certificate import CertifiedPosterior, certify_run
 
         cfg = self.setup.cfg.certificate
+        state = on_devices_of(state, adaptation.data, adaptation.data.size.shape[0])  # the adaptation's devices
         # the Gibbs estimates index one task at a time: on one device, not split over the task axis
         posts, net = on_one_device((adaptation.adapted.actor_post, state.actor.net))
         gibbs = lt.make_gibbs_fn(cfg.cert_samples, self.setup.max_action, cfg.cert_epsilon)
@@ -481,6 +485,7 @@ class FocalLearner(_Learner):
     def adapt(self, state: focal.FocalState, tasks, key, adapt: str | None = None) -> Adaptation:
         """Each task's latent ``z`` inferred from its offline adaptation split."""
         stats, data, _ = offline_adaptation_data(self.setup, tuple(tasks))
+        state = on_devices_of(state, data, len(tuple(tasks)))
         return Adaptation(self._encode(state, data, key), stats, data)
 
     def policy(self, state: focal.FocalState, adaptation: Adaptation) -> Policy:
@@ -507,6 +512,7 @@ class MultitaskLearner(_Learner):
         """Per-task copies fine-tuned on each task's offline adaptation split (``pretrain-finetune``),
         or no adaptation (``None``, ``mt-td3bc``)."""
         stats, data, _ = offline_adaptation_data(self.setup, tuple(tasks))
+        state = on_devices_of(state, data, len(tuple(tasks)))
         return Adaptation(self._finetune(state, data, key) if self.finetune else None, stats, data)
 
     def policy(self, state: multitask.MultitaskState, adaptation: Adaptation) -> Policy:
