@@ -32,7 +32,7 @@ from pbomac.algos.registry import get_algo
 from pbomac.data.dataset import MultiTaskDataset
 from pbomac.errors import ConfigError
 from pbomac.running.rollout import Rollouts, rollout
-from pbomac.sharding import on_one_device, split_for_network
+from pbomac.sharding import on_devices_of, on_one_device, split_for_network
 
 if TYPE_CHECKING:  # annotations only: the learners read a Setup, Setup imports no learner
     from pbomac.running.setup import Setup
@@ -112,6 +112,11 @@ class CertifiedLearner(Learner, Protocol):
     def certificate(self, state, adaptation: Adaptation, key, **options) -> dict:
         """Every certificate of ``adaptation`` (of the setup's test tasks) of ``state``
         (:func:`pbomac.running.certificate.certify_run`)."""
+        ...
+
+    def objective_summary(self) -> dict:
+        """The learner's own objective as trained and adapted (``summary.json``'s ``objective``,
+        beside the certificate's ``objective_vs_bound``)."""
         ...
 
 
@@ -252,6 +257,7 @@ class PBOMACLearner(_Learner):
             m = min(len(t) for t in online)
         else:
             stats, data, m = offline_adaptation_data(setup, tasks)
+        state = on_devices_of(state, data, len(tasks))
         if adapt == "offline" and setup.cfg.meta_test.adapt_objective == "bound":
             adapted = self._bound_adapt_fn(tasks)(state, data, key)
         else:
@@ -281,7 +287,25 @@ class PBOMACLearner(_Learner):
     def certificate(self, state: pb.AgentState, adaptation: Adaptation, key, **options) -> dict:
         from pbomac.running.certificate import certify_run
 
+        state = on_devices_of(state, adaptation.data, adaptation.data.size.shape[0])  # the adaptation's devices
         return certify_run(self.setup, state, adaptation, key, **options)
+
+    def objective_summary(self) -> dict:
+        """The objective as trained and adapted, for ``summary.json``'s ``objective``: X*, lambda and
+        the switches (``task_/meta_kl_term``: J's term on or off)."""
+        s, trained = self.setup, self.setup.pbomac
+        return {
+            "learner": "pbomac",
+            "sampler": s.cfg.dataset.sampler,
+            "x_star_s": trained.x_star_s,
+            "x_star_d": trained.x_star_d,
+            "lambda_ratio": trained.lambda_ratio,
+            "task_kl_term": trained.task_kl_term,
+            "meta_kl_term": trained.meta_kl_term,
+            "adapt_objective": s.cfg.meta_test.adapt_objective,
+            "adapt_lambda_ratio": s.adapt_pbomac.lambda_ratio,
+            "adapt_init": s.cfg.meta_test.adapt_init,
+        }
 
 
 class LatentLearner(_Learner):
@@ -335,6 +359,7 @@ class LatentLearner(_Learner):
             raise ConfigError("pbomac-latent adapts on offline data only (meta_test.adapt_data 'offline')")
         tasks = tuple(tasks)
         stats, data, _ = offline_adaptation_data(self.setup, tasks)
+        state = on_devices_of(state, data, len(tasks))
         return Adaptation(self._adapt_fn(tasks)(state, data, key), stats, data)
 
     def policy(self, state: td3bc.TD3State, adaptation: Adaptation) -> Policy:
@@ -358,6 +383,7 @@ class LatentLearner(_Learner):
         from pbomac.running.certificate import CertifiedPosterior, certify_run
 
         cfg = self.setup.cfg.certificate
+        state = on_devices_of(state, adaptation.data, adaptation.data.size.shape[0])  # the adaptation's devices
         # the Gibbs estimates index one task at a time: on one device, not split over the task axis
         posts, net = on_one_device((adaptation.adapted.actor_post, state.actor.net))
         gibbs = lt.make_gibbs_fn(cfg.cert_samples, self.setup.max_action, cfg.cert_epsilon)
@@ -371,6 +397,24 @@ class LatentLearner(_Learner):
         cert = certify_run(self.setup, state, adaptation, key, posterior=posterior, **options)
         cert["objective_vs_bound"] = self.objective_vs_bound(cert["per_task"])
         return cert
+
+    def objective_summary(self) -> dict:
+        """The objective as trained and adapted, for ``summary.json``'s ``objective``: J over the
+        latents (``X*(S)`` of the data's graph, lambda, the switches) and the latent's adaptation."""
+        s, obj, latent = self.setup, self.objective_cfg, self.setup.cfg.latent
+        return {
+            "learner": "pbomac-latent",
+            "sampler": s.cfg.dataset.sampler,
+            "x_star_s": obj.x_star_s,
+            "lambda_ratio": obj.lambda_ratio,
+            "task_kl_term": obj.task_kl_term,
+            "meta_kl_term": obj.meta_kl_term,
+            "z_dim": latent.z_dim,
+            "adapt_objective": s.cfg.meta_test.adapt_objective,
+            "adapt_steps": s.cfg.meta_test.adapt_steps,
+            "z_adapt_lr": latent.z_adapt_lr,
+            "z_adapt_init": latent.z_adapt_init,
+        }
 
     def objective_vs_bound(self, per_task: list[dict]) -> dict:
         """Where meta-training's ``J`` and the adaptation objective differ from the certified
@@ -441,6 +485,7 @@ class FocalLearner(_Learner):
     def adapt(self, state: focal.FocalState, tasks, key, adapt: str | None = None) -> Adaptation:
         """Each task's latent ``z`` inferred from its offline adaptation split."""
         stats, data, _ = offline_adaptation_data(self.setup, tuple(tasks))
+        state = on_devices_of(state, data, len(tuple(tasks)))
         return Adaptation(self._encode(state, data, key), stats, data)
 
     def policy(self, state: focal.FocalState, adaptation: Adaptation) -> Policy:
@@ -467,6 +512,7 @@ class MultitaskLearner(_Learner):
         """Per-task copies fine-tuned on each task's offline adaptation split (``pretrain-finetune``),
         or no adaptation (``None``, ``mt-td3bc``)."""
         stats, data, _ = offline_adaptation_data(self.setup, tuple(tasks))
+        state = on_devices_of(state, data, len(tuple(tasks)))
         return Adaptation(self._finetune(state, data, key) if self.finetune else None, stats, data)
 
     def policy(self, state: multitask.MultitaskState, adaptation: Adaptation) -> Policy:

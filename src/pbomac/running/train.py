@@ -21,6 +21,7 @@ import math
 import os
 import socket
 import time
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
@@ -251,16 +252,16 @@ def finiteness_check(template):
     return check
 
 
-def call_plan(start: int, steps: int, steps_per_call: int, eval_every: int) -> list[tuple[int, bool]]:
-    """``(end step, evaluate after it)`` of each training call from ``start`` to ``steps``: calls
-    end at the multiples of ``steps_per_call`` and at ``steps``; the first call ending at or after
-    a multiple of ``eval_every``, and the last call, evaluate (and checkpoint)."""
-    plan, step = [], start
+def call_plan(start: int, steps: int, steps_per_call: int, eval_every: int) -> Iterator[tuple[int, bool]]:
+    """``(end step, evaluate after it)`` of each training call from ``start`` to ``steps``, one at a
+    time (a long run is never planned in memory): calls end at the multiples of ``steps_per_call``
+    and at ``steps``; the first call ending at or after a multiple of ``eval_every``, and the last
+    call, evaluate (and checkpoint)."""
+    step = start
     while step < steps:
         end = min(step - step % steps_per_call + steps_per_call, steps)
-        plan.append((end, end // eval_every > step // eval_every or end == steps))
+        yield end, end // eval_every > step // eval_every or end == steps
         step = end
-    return plan
 
 
 def _eval_key(cfg: TrainConfig, step: int):
@@ -600,19 +601,7 @@ def summarize(
         )
         summary["bound"] = learner.certificate(state, test.adaptation, k_bound)
         summary["bound"]["return"] = returns
-        trained = setup.pbomac
-        summary["objective"] = {  # as trained: X*, lambda, and switches (task_/meta_kl_term: J's term on or off)
-            "sampler": cfg.dataset.sampler,
-            "x_star_s": trained.x_star_s,
-            "x_star_d": trained.x_star_d,
-            "lambda_ratio": trained.lambda_ratio,
-            "task_kl_term": trained.task_kl_term,
-            "meta_kl_term": trained.meta_kl_term,
-            "adapt_objective": cfg.meta_test.adapt_objective,
-            "adapt_lambda_ratio": setup.adapt_pbomac.lambda_ratio,
-            "adapt_init": cfg.meta_test.adapt_init,
-            "vs_bound": summary["bound"]["objective_vs_bound"],
-        }
+        summary["objective"] = {**learner.objective_summary(), "vs_bound": summary["bound"]["objective_vs_bound"]}
     else:
         summary["return_certificate"] = returns  # no PAC-Bayes bound: the return certificates alone
     summary["throughput"] = throughput
