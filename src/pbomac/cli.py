@@ -290,8 +290,6 @@ def _check_run_files(run: Path) -> None:
 
 def _check_numbers(args) -> None:
     """The numeric flags of ``evaluate`` and ``certify``, checked before the run is loaded."""
-    from pbomac.algos.checks import MAX_SEED
-
     checks = (
         ("delta", lambda v: 0 < v < 1, "in (0, 1)"),
         ("cert_epsilon", lambda v: 0 < v <= 2, "in (0, 2]"),
@@ -301,7 +299,6 @@ def _check_numbers(args) -> None:
         ("adapt_steps", lambda v: v >= 0, ">= 0"),
         ("adapt_lambda_ratio", lambda v: v >= 0, ">= 0"),
         ("window", lambda v: v >= -1, ">= -1 (-1: whole trajectories), as train's --dgod-window"),
-        ("seed", lambda v: 0 <= v <= MAX_SEED, f"in [0, {MAX_SEED}] (31-bit seeds)"),
     )
     for name, ok, rule in checks:
         value = getattr(args, name, None)
