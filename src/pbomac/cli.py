@@ -298,6 +298,7 @@ def _check_numbers(args) -> None:
         ("num_evals", lambda v: v >= 1, ">= 1"),
         ("adapt_steps", lambda v: v >= 0, ">= 0"),
         ("adapt_lambda_ratio", lambda v: v >= 0, ">= 0"),
+        ("adapt_trajectories", lambda v: v >= 0, ">= 0 (0: the whole adaptation split)"),
         ("window", lambda v: v >= -1, ">= -1 (-1: whole trajectories), as train's --dgod-window"),
     )
     for name, ok, rule in checks:
@@ -322,7 +323,11 @@ def cmd_evaluate(args) -> int:
         certificate=_certificate_overrides(args),
         meta_test={
             k: v
-            for k, v in (("adapt_lambda_ratio", args.adapt_lambda_ratio), ("adapt_init", args.adapt_init))
+            for k, v in (
+                ("adapt_lambda_ratio", args.adapt_lambda_ratio),
+                ("adapt_init", args.adapt_init),
+                ("adapt_trajectories", args.adapt_trajectories),
+            )
             if v is not None
         },
     )
@@ -565,7 +570,7 @@ def cmd_demo(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from pbomac.algos.pbomac import ADAPT_INITS
-    from pbomac.running.config import add_config_flags
+    from pbomac.running.config import ADAPT_DATA, add_config_flags
 
     parser = argparse.ArgumentParser(prog="pbomac", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -624,7 +629,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("evaluate", help="reload a run's checkpoint and meta-test it again")
     p.add_argument("run")
-    p.add_argument("--adapt", choices=("offline", "online"), default=None)
+    p.add_argument(
+        "--adapt",
+        choices=ADAPT_DATA,
+        default=None,
+        help="the test tasks' context: their offline data, or episodes of the prior's policy or of uniform "
+        "random actions",
+    )
     p.add_argument("--num-evals", type=int, default=None)
     p.add_argument(
         "--adapt-steps",
@@ -660,6 +671,13 @@ def build_parser() -> argparse.ArgumentParser:
         choices=ADAPT_INITS,
         default=None,
         help="where PBOMAC's new posteriors start instead of the run's; writes RUN/adapt_init-<init>/",
+    )
+    p.add_argument(
+        "--adapt-trajectories",
+        type=int,
+        default=None,
+        help="adapt (and certify) on the first K trajectories of each test task's adaptation split, or "
+        "K online episodes, instead of the run's (0: the whole split); writes RUN/adapt_trajectories-<K>/",
     )
     _add_certificate_flags(p)
     p.set_defaults(fn=cmd_evaluate)

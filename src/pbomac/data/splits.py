@@ -67,10 +67,14 @@ def split_task(
     heldout_fraction: float,
     seed: int = 0,
     prior_fraction: float = 0.0,
+    adapt_trajectories: int = 0,
 ) -> TaskSplit:
     """Split ``task``'s trajectories into norm / adapt / held-out parts (see the module docstring),
     after a ``prior`` part of ``round(prior_fraction n)`` trajectories (at least one) when
-    ``prior_fraction > 0``. The permutation is the same with or without it."""
+    ``prior_fraction > 0``. The permutation is the same with or without it. With
+    ``adapt_trajectories = K > 0`` the adapt part is its first ``K`` trajectories in the
+    permutation's order (a few-shot context: ``K = 1`` lies inside ``K = 5``; the rest of the part
+    goes unused, the other parts are unchanged)."""
     ids = np.unique(task.traj_id)
     order = ids[np.random.default_rng([int(seed), int(task_id), len(ids)]).permutation(len(ids))]
     prior = None
@@ -85,5 +89,12 @@ def split_task(
         prior, order = task.select_trajectories(order[:n_prior]), order[n_prior:]
     n_norm, n_adapt, _ = split_counts(len(order), norm_fraction, heldout_fraction)
     parts = np.split(order, [n_norm, n_norm + n_adapt])
+    if adapt_trajectories > 0:
+        if adapt_trajectories > n_adapt:
+            raise ConfigError(
+                f"task {task_id}: adapt_trajectories={adapt_trajectories}, but its adaptation split has "
+                f"{n_adapt} trajectories (of {len(ids)})"
+            )
+        parts[1] = parts[1][:adapt_trajectories]
     norm, adapt, held = (task.select_trajectories(p) if len(p) else None for p in parts)
     return TaskSplit(norm, adapt, held, prior)

@@ -260,14 +260,15 @@ def window_assumption(window: int, span: int) -> str | None:
     )
 
 
-def per_task_constants(setup, tasks, window: int | None | bool = False, delta: float | None = None):
-    """For each task: its cover of the adaptation split (:func:`cover_units`) and the constant
+def per_task_constants(setup, tasks, window: int | None | bool = False, delta: float | None = None, part=None):
+    """For each task: its cover of the adaptation split (or of ``part``, a dataset holding the
+    tasks: a collected context) (:func:`cover_units`) and the constant
     ``const = ln(candidates) + ln xi + ln(1/delta_i)`` of ``kl^-1(e_hat, (KL + const) / units)``."""
     cfg = setup.cfg.certificate
     split = delta_split(cfg.cert_delta if delta is None else delta, len(tasks))
     _, cost = choices_cost(setup, tasks)
     k = setup.cfg.dataset.window if window is False else window
-    adapt = setup.part(tasks, "adapt")
+    adapt = setup.part(tasks, "adapt") if part is None else part
     rows = [cover_units(adapt, t, k) for t in tasks]
     consts = [cost + r["log_xi"] + math.log(1 / split["per_task_sample_level"]) for r in rows]
     return rows, consts, split

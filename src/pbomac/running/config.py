@@ -56,30 +56,36 @@ class DatasetConfig:
         return None if self.dgod_window < 0 else self.dgod_window
 
 
+ADAPT_DATA = ("offline", "online", "random")  # meta-test contexts: the task's data, the prior's policy, uniform actions
+
+
 @dataclass(frozen=True)
 class MetaTestConfig:
     """Meta-testing (Algorithm 2, docs/theory.md §6): each test task's posterior starts at the
-    learned prior and takes ``adapt_steps`` steps on its adaptation data (the task's offline data,
-    or ``ceil(online_steps / horizon)`` episodes of the prior's mean policy), minimising
+    learned prior and takes ``adapt_steps`` steps on its adaptation data (the task's offline
+    adaptation split, or ``ceil(online_steps / horizon)`` episodes of the prior's mean policy; with
+    ``adapt_trajectories = K > 0`` the split's first ``K`` trajectories, or ``K`` episodes, and
+    the per-task certificates are computed on those ``K`` offline trajectories), minimising
     ``lhat(Q) + X*(S) E KL(Q||P) / (c m)`` ("td3bc") or its per-task certificate ("bound"); the
     adapted mean policy is then scored over ``num_evals`` episodes per task at every evaluation of
     the learning curve, and over ``final_episodes`` in the final evaluation (``summary.json`` and
     its return certificate, ``docs/certificates.md`` (C))."""
 
-    adapt_data: str = "offline"  # meta-test adaptation data: "offline" (task data) or "online"
+    adapt_data: str = "offline"  # meta-test context: "offline" (task data), "online" (the prior's policy) or "random"
     adapt_steps: int = 20  # meta-test adaptation steps (critic steps; every learner that adapts gets these)
     adapt_objective: str = "td3bc"  # meta-test adaptation: "td3bc" (Algorithm 2) or "bound" (its certificate)
     adapt_lambda_ratio: float = 0.0  # c of PBOMAC's "td3bc" adaptation only (ours; 0: pbomac.lambda_ratio, the paper)
     adapt_init: str = "prior"  # PBOMAC's new posteriors start at: "prior" (the paper) or "trained-variance" (ours)
     online_steps: int = 600  # environment steps of online adaptation data (adapt_data "online")
+    adapt_trajectories: int = 0  # context size K: the adaptation split's first K trajectories, or K episodes (0: all)
     num_evals: int = 10  # evaluation episodes per task (the learning curve's)
     final_episodes: int = 50  # episodes per test task of the final evaluation (summary, return certificate)
     eval_train_tasks: bool = True  # also meta-test the training tasks (meta-overfitting gap)
     random_episodes: int = 10  # episodes per task of the uniform random baseline
 
     def __post_init__(self):
-        if self.adapt_data not in ("offline", "online"):
-            raise ConfigError(f"adapt_data must be 'offline' or 'online', got {self.adapt_data!r}")
+        if self.adapt_data not in ADAPT_DATA:
+            raise ConfigError(f"adapt_data must be one of {', '.join(ADAPT_DATA)}, got {self.adapt_data!r}")
         check_int("adapt_steps", self.adapt_steps, 0, "meta-test adaptation steps")
         if self.adapt_objective not in ("td3bc", "bound"):
             raise ConfigError(f"adapt_objective must be 'td3bc' or 'bound', got {self.adapt_objective!r}")
@@ -87,6 +93,7 @@ class MetaTestConfig:
         if self.adapt_init not in ADAPT_INITS:
             raise ConfigError(f"adapt_init must be one of {', '.join(ADAPT_INITS)}, got {self.adapt_init!r}")
         check_int("online_steps", self.online_steps, 0, "environment steps of online adaptation data")
+        check_int("adapt_trajectories", self.adapt_trajectories, 0, "trajectories of the adaptation context (0: all)")
         check_int("num_evals", self.num_evals, 1, "evaluation episodes per task")
         check_int("final_episodes", self.final_episodes, 1, "episodes per test task of the final evaluation")
         check_int("random_episodes", self.random_episodes, 1, "the random baseline needs an episode per task")

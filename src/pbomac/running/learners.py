@@ -31,7 +31,8 @@ from pbomac.algos import pbomac as pb
 from pbomac.algos.registry import get_algo
 from pbomac.data.dataset import MultiTaskDataset
 from pbomac.errors import ConfigError
-from pbomac.running.rollout import Rollouts, rollout
+from pbomac.running.config import ADAPT_DATA
+from pbomac.running.rollout import Rollouts, random_policy, rollout
 from pbomac.sharding import on_devices_of, on_one_device, split_for_network
 
 if TYPE_CHECKING:  # annotations only: the learners read a Setup, Setup imports no learner
@@ -83,8 +84,8 @@ class Learner(Protocol):
         ...
 
     def adapt(self, state, tasks, key, adapt: str | None = None) -> Adaptation:
-        """``state`` adapted to ``tasks`` (``adapt``: ``"offline"`` or ``"online"`` data, default the
-        run's); no rollouts of the adapted policy."""
+        """``state`` adapted to ``tasks`` (``adapt``: ``"offline"``, ``"online"`` or ``"random"``
+        context, default the run's ``meta_test.adapt_data``); no rollouts of the adapted policy."""
         ...
 
     def policy(self, state, adaptation: Adaptation) -> Policy:
@@ -130,6 +131,17 @@ def seed_from_key(key) -> int:
     return int(jax.random.randint(key, (), 0, 2**31 - 1))
 
 
+class Context(NamedTuple):
+    """What test tasks adapt on: the normaliser, the device arrays, ``m`` (rows of the smallest
+    task) and, for a context collected in the environment, its dataset (``None``: each task's
+    offline adaptation split, whose constants the setup holds)."""
+
+    stats: td3bc.ObsStats
+    data: td3bc.TaskArrays
+    m: int
+    collected: MultiTaskDataset | None
+
+
 def offline_adaptation_data(setup: Setup, tasks) -> tuple[td3bc.ObsStats, td3bc.TaskArrays, int]:
     """Each task's adaptation split, normalised with its normaliser split, and ``m = min_i m_i``
     (:meth:`Setup.adaptation_data`); the same for every learner. The data are split over the
@@ -151,6 +163,37 @@ class _Learner:
 
     def policy(self, state, adaptation: Adaptation) -> Policy:
         raise NotImplementedError
+
+    def context_policy(self, state, n_tasks: int, stats: td3bc.ObsStats) -> Policy:
+        """The learner's policy before any adaptation (what collects an ``"online"`` context)."""
+        raise NotImplementedError
+
+    def context(self, state, tasks, key, adapt: str | None = None) -> Context:
+        """The adaptation data of ``tasks`` (``adapt``, default ``meta_test.adapt_data``):
+        ``"offline"``, each task's adaptation split (:func:`offline_adaptation_data`); ``"online"``,
+        episodes of :meth:`context_policy`; ``"random"``, episodes of the uniform random policy (no
+        knowledge of the task). A collected context has ``meta_test.adapt_trajectories`` episodes
+        per task (0: ``ceil(online_steps / horizon)``), environment seed ``seed_from_key(key)``, and
+        is normalised with the training tasks' average (:attr:`Setup.prior_stats`: the deployed
+        policy sees no offline data of the task)."""
+        setup, mt = self.setup, self.setup.cfg.meta_test
+        source, tasks = adapt or mt.adapt_data, tuple(tasks)
+        if source not in ADAPT_DATA:
+            raise ConfigError(f"adapt_data must be one of {', '.join(ADAPT_DATA)}, got {source!r}")
+        if source == "offline":
+            return Context(*offline_adaptation_data(setup, tasks), None)
+        prior = setup.prior_stats
+        stats = td3bc.ObsStats(jnp.repeat(prior.mean, len(tasks), 0), jnp.repeat(prior.std, len(tasks), 0))
+        episodes = mt.adapt_trajectories or max(1, math.ceil(mt.online_steps / setup.family.horizon))
+        seed = seed_from_key(key)
+        if source == "online":
+            policy = self.context_policy(state, len(tasks), stats)
+        else:
+            policy = random_policy(setup.act_dim, seed, -setup.max_action, setup.max_action)
+        recorded = rollout(setup.family, tasks, episodes, policy, seed=seed, record=True).data
+        collected = MultiTaskDataset(setup.family.id, dict(zip(tasks, recorded, strict=True)))
+        data = setup.arrays(tasks, stats, collected)
+        return Context(stats, data, min(len(t) for t in recorded), collected)
 
     def meta_test(self, state, tasks, key, adapt: str | None = None, num_evals: int | None = None) -> MetaTest:
         """:meth:`adapt` with ``key``, then ``num_evals`` episodes per task of the adapted policy
@@ -220,14 +263,16 @@ class PBOMACLearner(_Learner):
             )
         return self._adapt_cache[(n_new, m_new)]
 
-    def _bound_adapt_fn(self, tasks):
-        """Adaptation on each task's own per-task certificate (``adapt_objective = "bound"``)."""
+    def _bound_adapt_fn(self, tasks, collected: MultiTaskDataset | None = None):
+        """Adaptation on each task's own per-task certificate (``adapt_objective = "bound"``), with
+        the constants of the data it adapts on (a collected context's own; those compile anew)."""
         from pbomac.running.certificate import per_task_constants
 
-        if ("bound", tasks) not in self._adapt_cache:
+        key = ("bound", tasks)
+        if collected is not None or key not in self._adapt_cache:
             s = self.setup
-            units, consts, _ = per_task_constants(s, tasks)
-            self._adapt_cache[("bound", tasks)] = pb.make_bound_adapt_fn(
+            units, consts, _ = per_task_constants(s, tasks, part=collected)
+            fn = pb.make_bound_adapt_fn(
                 s.cfg.td3bc,
                 len(tasks),
                 s.max_action,
@@ -236,33 +281,26 @@ class PBOMACLearner(_Learner):
                 [u["units"] for u in units],
                 consts,
             )
-        return self._adapt_cache[("bound", tasks)]
+            if collected is not None:
+                return fn
+            self._adapt_cache[key] = fn
+        return self._adapt_cache[key]
 
     def adapt(self, state: pb.AgentState, tasks, key, adapt: str | None = None) -> Adaptation:
-        """Algorithm 2 on ``tasks``: posteriors start at the prior and adapt on the task's offline
-        data (or on ``online_steps`` online steps of the prior's mean policy, environment seed
-        ``seed_from_key(key)``)."""
-        setup = self.setup
-        adapt = adapt or setup.cfg.meta_test.adapt_data
+        """Algorithm 2 on ``tasks``: posteriors start at the prior and adapt on the task's context
+        (:meth:`context`: its offline adaptation split, or episodes collected online)."""
         tasks = tuple(tasks)
-        if adapt == "online":
-            prior = setup.prior_stats
-            stats = td3bc.ObsStats(jnp.repeat(prior.mean, len(tasks), 0), jnp.repeat(prior.std, len(tasks), 0))
-            prior_policy = td3bc.make_policy(
-                td3bc.stack_tasks(state.actor_prior.mean, len(tasks)), stats, setup.max_action
-            )
-            episodes = max(1, math.ceil(setup.cfg.meta_test.online_steps / setup.family.horizon))
-            online = rollout(setup.family, tasks, episodes, prior_policy, seed=seed_from_key(key), record=True).data
-            data = setup.arrays(tasks, stats, MultiTaskDataset(setup.family.id, dict(zip(tasks, online))))
-            m = min(len(t) for t in online)
+        context = self.context(state, tasks, key, adapt)
+        state = on_devices_of(state, context.data, len(tasks))
+        if self.setup.cfg.meta_test.adapt_objective == "bound":
+            adapted = self._bound_adapt_fn(tasks, context.collected)(state, context.data, key)
         else:
-            stats, data, m = offline_adaptation_data(setup, tasks)
-        state = on_devices_of(state, data, len(tasks))
-        if adapt == "offline" and setup.cfg.meta_test.adapt_objective == "bound":
-            adapted = self._bound_adapt_fn(tasks)(state, data, key)
-        else:
-            adapted = self._adapt_fn(len(tasks), m)(state, data, key)
-        return Adaptation(adapted, stats, data)
+            adapted = self._adapt_fn(len(tasks), context.m)(state, context.data, key)
+        return Adaptation(adapted, context.stats, context.data)
+
+    def context_policy(self, state: pb.AgentState, n_tasks: int, stats: td3bc.ObsStats) -> Policy:
+        """The prior's mean policy."""
+        return td3bc.make_policy(td3bc.stack_tasks(state.actor_prior.mean, n_tasks), stats, self.setup.max_action)
 
     def policy(self, state: pb.AgentState, adaptation: Adaptation) -> Policy:
         """The adapted posteriors' mean policies."""
@@ -333,14 +371,15 @@ class LatentLearner(_Learner):
         n, m = len(s.train_tasks), s.m(s.train_tasks)
         return lt.make_train_fn(s.cfg.td3bc, self.objective_cfg, n, m, s.max_action, steps_per_call)
 
-    def _adapt_fn(self, tasks):
-        """The compiled adaptation of ``tasks`` (the objective's constants are per task)."""
+    def _adapt_fn(self, tasks, collected: MultiTaskDataset | None = None):
+        """The compiled adaptation of ``tasks`` (the objective's constants are per task: those of the
+        data it adapts on, a collected context's own, which compile anew)."""
         from pbomac.running.certificate import per_task_constants
 
         s = self.setup
         objective = s.cfg.meta_test.adapt_objective
-        if (objective, tasks) not in self._adapt_cache:
-            units, consts, _ = per_task_constants(s, tasks)
+        if collected is not None or (objective, tasks) not in self._adapt_cache:
+            units, consts, _ = per_task_constants(s, tasks, part=collected)
             units = [u["units"] for u in units]
             steps, lcfg = s.cfg.meta_test.adapt_steps, s.cfg.latent
             if objective == "bound":
@@ -350,17 +389,23 @@ class LatentLearner(_Learner):
             else:
                 c = s.cfg.meta_test.adapt_lambda_ratio or s.cfg.pbomac.lambda_ratio
                 fn = lt.make_adapt_fn(s.cfg.td3bc, lcfg, s.max_action, steps, [1.0 / (c * u) for u in units])
+            if collected is not None:
+                return fn
             self._adapt_cache[(objective, tasks)] = fn
         return self._adapt_cache[(objective, tasks)]
 
     def adapt(self, state: td3bc.TD3State, tasks, key, adapt: str | None = None) -> Adaptation:
-        """Each task's latent posteriors fitted on its offline adaptation split, networks frozen."""
-        if (adapt or self.setup.cfg.meta_test.adapt_data) != "offline":
-            raise ConfigError("pbomac-latent adapts on offline data only (meta_test.adapt_data 'offline')")
+        """Each task's latent posteriors fitted on its context (:meth:`context`), networks frozen."""
         tasks = tuple(tasks)
-        stats, data, _ = offline_adaptation_data(self.setup, tasks)
-        state = on_devices_of(state, data, len(tasks))
-        return Adaptation(self._adapt_fn(tasks)(state, data, key), stats, data)
+        context = self.context(state, tasks, key, adapt)
+        state = on_devices_of(state, context.data, len(tasks))
+        adapted = self._adapt_fn(tasks, context.collected)(state, context.data, key)
+        return Adaptation(adapted, context.stats, context.data)
+
+    def context_policy(self, state: td3bc.TD3State, n_tasks: int, stats: td3bc.ObsStats) -> Policy:
+        """The policy of the prior's mean latent."""
+        z = jnp.repeat(state.actor.prior.mean[None], n_tasks, 0)
+        return lt.make_policy(state.actor.net, z, stats, self.setup.max_action)
 
     def policy(self, state: td3bc.TD3State, adaptation: Adaptation) -> Policy:
         """The posterior-mean latent's policy of each task."""
@@ -483,10 +528,16 @@ class FocalLearner(_Learner):
         return focal.make_train_fn(s.cfg.focal, s.cfg.td3bc, len(s.train_tasks), s.max_action, steps_per_call)
 
     def adapt(self, state: focal.FocalState, tasks, key, adapt: str | None = None) -> Adaptation:
-        """Each task's latent ``z`` inferred from its offline adaptation split."""
-        stats, data, _ = offline_adaptation_data(self.setup, tuple(tasks))
-        state = on_devices_of(state, data, len(tuple(tasks)))
-        return Adaptation(self._encode(state, data, key), stats, data)
+        """Each task's latent ``z`` inferred from its context (:meth:`context`)."""
+        tasks = tuple(tasks)
+        context = self.context(state, tasks, key, adapt)
+        state = on_devices_of(state, context.data, len(tasks))
+        return Adaptation(self._encode(state, context.data, key), context.stats, context.data)
+
+    def context_policy(self, state: focal.FocalState, n_tasks: int, stats: td3bc.ObsStats) -> Policy:
+        """The policy at the latent space's origin ``z = 0`` (FOCAL has no prior over ``z``)."""
+        z = np.zeros((n_tasks, self.setup.cfg.focal.latent_dim), np.float32)
+        return focal.make_policy(state, z, stats, self.setup.max_action)
 
     def policy(self, state: focal.FocalState, adaptation: Adaptation) -> Policy:
         return focal.make_policy(state, adaptation.adapted, adaptation.stats, self.setup.max_action)
@@ -509,11 +560,17 @@ class MultitaskLearner(_Learner):
         return multitask.make_train_fn(self.setup.cfg.td3bc, self.setup.max_action, steps_per_call)
 
     def adapt(self, state: multitask.MultitaskState, tasks, key, adapt: str | None = None) -> Adaptation:
-        """Per-task copies fine-tuned on each task's offline adaptation split (``pretrain-finetune``),
-        or no adaptation (``None``, ``mt-td3bc``)."""
-        stats, data, _ = offline_adaptation_data(self.setup, tuple(tasks))
-        state = on_devices_of(state, data, len(tuple(tasks)))
-        return Adaptation(self._finetune(state, data, key) if self.finetune else None, stats, data)
+        """Per-task copies fine-tuned on each task's context (``pretrain-finetune``, :meth:`context`),
+        or no adaptation (``None``, ``mt-td3bc``: the context only sets the normaliser)."""
+        tasks = tuple(tasks)
+        context = self.context(state, tasks, key, adapt)
+        state = on_devices_of(state, context.data, len(tasks))
+        adapted = self._finetune(state, context.data, key) if self.finetune else None
+        return Adaptation(adapted, context.stats, context.data)
+
+    def context_policy(self, state: multitask.MultitaskState, n_tasks: int, stats: td3bc.ObsStats) -> Policy:
+        """The multi-task actor."""
+        return td3bc.make_policy(td3bc.stack_tasks(state.actor, n_tasks), stats, self.setup.max_action)
 
     def policy(self, state: multitask.MultitaskState, adaptation: Adaptation) -> Policy:
         n_tasks = adaptation.data.size.shape[0]
@@ -526,10 +583,6 @@ def make_learner(setup: Setup) -> Learner:
     spec = get_algo(setup.cfg.algo)
     if spec.learner == "pbomac":
         return PBOMACLearner(setup)
-    if setup.cfg.meta_test.adapt_data != "offline":
-        raise ConfigError(
-            f"--adapt-data {setup.cfg.meta_test.adapt_data}: only PBOMAC adapts online; {spec.id} adapts offline"
-        )
     if spec.learner == "latent":
         return LatentLearner(setup)
     if spec.learner == "focal":

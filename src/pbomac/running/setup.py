@@ -58,7 +58,11 @@ class Setup:
             _present(dataset, needed[0], path, "meta-training")
             _present(dataset, needed[1], path, "meta-test")
             dataset = dataset.subset(sorted(set(needed[0]) | set(needed[1])))
-        return cls(cfg, family, dataset)
+        setup = cls(cfg, family, dataset)
+        if cfg.meta_test.adapt_trajectories:  # refused before training, not at the first evaluation
+            for task in setup.test_tasks:
+                setup.split(task)
+        return setup
 
     @cached_property
     def spaces(self) -> tuple[int, int, float]:
@@ -146,13 +150,20 @@ class Setup:
 
     def split(self, task: int) -> TaskSplit:
         """Task ``task``'s trajectories split into normaliser / adaptation / held-out parts
-        (``certificate`` section of the config; fixed by the split seed alone)."""
+        (``certificate`` section of the config; fixed by the split seed alone), the adaptation part
+        cut to its first ``meta_test.adapt_trajectories`` trajectories where that is set."""
         cache = self.__dict__.setdefault("_splits", {})
         if task not in cache:
             c = self.cfg.certificate
             prior = self.cfg.dataset.prior_fraction if task in self.prior_split_tasks else 0.0
             cache[task] = split_task(
-                self.dataset.tasks[task], task, c.norm_fraction, c.heldout_fraction, c.split_seed, prior
+                self.dataset.tasks[task],
+                task,
+                c.norm_fraction,
+                c.heldout_fraction,
+                c.split_seed,
+                prior,
+                self.cfg.meta_test.adapt_trajectories,
             )
         return cache[task]
 
