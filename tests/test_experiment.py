@@ -97,6 +97,7 @@ def test_expansion_of_algorithms_and_example_specs(tmp_path):
         "fwd-back-adaptation": 0,  # every trial waits for the adaptation budget chosen on Half-Cheetah-Vel
         "pbomac-adaptation": 0,  # ... and for PBOMAC's adaptation lambda and start
         "fwd-back-capacity": 0,  # ... and for the network size chosen on Half-Cheetah-Vel
+        "few-shot": 300,  # focal and mt-td3bc: 5 benchmarks x 10 contexts x 3 seeds; the others wait for K = 1's choice
     }
     validation = ex.expand_selection(folder / "figure3-cpu.json", data_fn=lambda env: f"/data/{env}", check_paths=False)
     assert len(validation) == 3 + 6 + 2 + 3 and all(t["config"]["validation_tasks"] == 3 for t in validation)

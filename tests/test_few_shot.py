@@ -112,3 +112,93 @@ def test_a_collected_context_comes_from_the_stated_policy(scripted_data, algo):
             assert np.all(np.abs(t.action) <= setup.max_action)
             assert np.allclose(own, t.action, atol=1e-5) is (source == "online")
         assert context.m == 2 * setup.family.horizon
+
+
+def _fake_data(env):
+    return f"/data/{env}"
+
+
+def test_the_few_shot_spec_expands_to_the_stated_grid():
+    from pbomac.running import experiment as ex
+
+    spec = "configs/experiments/few-shot.json"
+    selection = ex.expand_selection(spec, data_fn=_fake_data, check_paths=False)
+    assert selection and all(t["config"]["meta_test"]["adapt_trajectories"] == 1 for t in selection)
+    assert all(
+        t["config"]["meta_test"]["adapt_data"] == "offline" and t["config"]["validation_tasks"] == 3 for t in selection
+    )
+    # every selected pair: a choice of adapt_steps, then the whole grid with it
+    groups = []
+    for algo, bench in {(t["algo"], t["benchmark"]) for t in selection}:
+        grid = sorted(
+            {t["vary"]["meta_test.adapt_steps"] for t in selection if (t["algo"], t["benchmark"]) == (algo, bench)}
+        )
+        group = {
+            "algo": algo,
+            "benchmark": bench,
+            "env": bench,
+            "grid": {"meta_test.adapt_steps": grid},
+            "at": {"meta_test.adapt_trajectories": 1},
+        }
+        groups.append(
+            {
+                **group,
+                "metric": "meta_test_return",
+                "chosen": {"meta_test.adapt_steps": grid[0]},
+                "validation_task_ids": [7, 8, 9],
+            }
+        )
+        if bench == "cheetah-vel":
+            groups += [{**groups[-1], "benchmark": b, "applied_from": bench} for b in ("cheetah-dir", "ant-dir")]
+    trials = ex.expand_spec(spec, data_fn=_fake_data, check_paths=False, selection={"groups": groups})
+    algos = ("pbomac", "pbomac-latent", "pretrain-finetune", "focal", "mt-td3bc")
+    benches = ("point-robot-wind", "cheetah-vel", "cheetah-dir", "ant-dir", "metaworld-reach")
+    points = {(k, c) for k in (1, 2, 5, 10, 0) for c in ("offline", "online")}
+    assert len(trials) == len(algos) * len(benches) * len(points) * 3
+    for algo in algos:
+        for bench in benches:
+            mine = [t for t in trials if (t["algo"], t["benchmark"]) == (algo, bench)]
+            got = {
+                (t["config"]["meta_test"]["adapt_trajectories"], t["config"]["meta_test"]["adapt_data"]) for t in mine
+            }
+            assert got == points and {t["seed"] for t in mine} == {0, 1, 2}
+            if algo == "pbomac-latent":  # its own preset on every benchmark
+                assert all(
+                    t["config"]["latent"] and t["config"]["meta_test"]["adapt_objective"] == "bound" for t in mine
+                )
+            if algo in ("pbomac", "pretrain-finetune", "pbomac-latent"):
+                choice = [c for c in mine[0]["config"]["certificate"]["choices"] if c["name"] == "adapt_steps"][-1]
+                assert "at meta_test.adapt_trajectories = 1" in choice["chosen_on"]
+
+
+def test_spec_fields_for_few_shot_refuse_bad_input(tmp_path):
+    from pbomac.running import experiment as ex
+
+    base = {"name": "x", "benchmarks": [{"id": "p", "config": "point-robot-wind"}], "algos": ["pbomac"], "seeds": [0]}
+    cases = [
+        (
+            {"benchmarks": [{"id": "p", "config": "point-robot-wind", "algo_configs": {"focal": {}}}]},
+            "not in the spec's algos",
+        ),
+        (
+            {"benchmarks": [{"id": "p", "config": "point-robot-wind", "algo_configs": {"pbomac": "cheetah-vel"}}]},
+            "is not the benchmark's",
+        ),
+        (
+            {
+                "select": {
+                    "vary": {"meta_test.adapt_steps": [1, 2]},
+                    "validation_tasks": 3,
+                    "at": {"meta_test.adapt_steps": 1},
+                }
+            },
+            "both fixed and selected",
+        ),
+        (
+            {"select": {"vary": {"meta_test.adapt_steps": [1, 2]}, "validation_tasks": 3, "at": {"nope": 1}}},
+            "not a config field",
+        ),
+    ]
+    for change, message in cases:
+        with pytest.raises(ConfigError, match=message):
+            ex.expand_spec({**base, **change}, data_fn=_fake_data, check_paths=False)

@@ -10,7 +10,9 @@ Spec format (``src/pbomac/presets/experiments/*.json``, linked as ``configs/expe
       "benchmarks": [{"id": "point-robot-wind",        # label in trial ids, tables and figures
                       "config": "point-robot-wind",  # preset name, path or config dict
                       "data": "",                      # dataset path; "" = default_data(env)
-                      "overrides": {"steps": 20000}}], # optional: this benchmark's own overrides
+                      "overrides": {"steps": 20000},   # optional: this benchmark's own overrides
+                      "algo_configs": {"pbomac-latent": "point-robot-wind-latent"}}],
+                                                       # optional: an algorithm's own config here
       "algos": ["pbomac", "mt-td3bc"],                 # algorithm ids (pbomac.algos.registry)
       "seeds": [0, 1, 2],
       "vary": {"train_task_limit": [2, 5, 10]},        # optional: grid over extra config fields
@@ -19,7 +21,8 @@ Spec format (``src/pbomac/presets/experiments/*.json``, linked as ``configs/expe
                  "validation_tasks": 3,                # validation tasks (the last K training tasks),
                  "metric": "meta_test_return",         # never on the meta-test tasks
                  "seeds": [0], "algos": ["pbomac"],    # (default: the spec's first seed, every algo
-                 "benchmarks": ["point-robot-wind"]}   #  and benchmark); or a list of such blocks
+                 "benchmarks": ["point-robot-wind"],   #  and benchmark); or a list of such blocks
+                 "at": {"meta_test.adapt_trajectories": 1}}  # optional: the validation trials' fixed settings
     }
 
 A trial's config is ``base < benchmark config < overrides < benchmark overrides < one vary
@@ -83,11 +86,15 @@ from pbomac.io import read_json_object, write_json
 TRIALS_DIR, LOG_FILE = "trials", "trial.log"
 SUMMARY_FILE, CONFIG_FILE = "summary.json", "config.json"
 SPEC_KEYS = ("name", "description", "base", "benchmarks", "algos", "seeds", "vary", "overrides", "select")
-SELECT_KEYS = ("vary", "validation_tasks", "metric", "seeds", "algos", "benchmarks", "apply_to")
+SELECT_KEYS = ("vary", "validation_tasks", "metric", "seeds", "algos", "benchmarks", "apply_to", "at")
 SELECT_DIR = "select"  # validation trials: trials/select/<algo>/<benchmark>/...
-BENCHMARK_KEYS = ("id", "config", "data", "overrides")
+BENCHMARK_KEYS = ("id", "config", "data", "overrides", "algo_configs")
 FIXED_KEYS = ("algo", "seed", "env", "data")  # set by their own spec entries, never varied
-VARY_LABELS = {"train_task_limit": "tasks"}  # short names of vary keys in trial ids
+VARY_LABELS = {  # short names of vary keys in trial ids
+    "train_task_limit": "tasks",
+    "meta_test.adapt_trajectories": "K",
+    "meta_test.adapt_data": "context",
+}
 STATUSES = ("pending", "done", "skipped", "failed", "interrupted")
 _SAFE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+-]*$")
 
@@ -277,6 +284,12 @@ def validate_spec(spec: dict) -> dict:
             _fail(f"{w}.data", f'expected a dataset path or "", got {b["data"]!r}')
         if not isinstance(b.get("overrides", {}), dict) or {"algo", "seed"} & set(b.get("overrides", {})):
             _fail(f"{w}.overrides", f"expected a config object without algo or seed, got {b['overrides']!r}")
+        per_algo = b.get("algo_configs", {})
+        if not isinstance(per_algo, dict) or not all(isinstance(c, (dict, str)) for c in per_algo.values()):
+            _fail(f"{w}.algo_configs", f"expected {{algorithm id: config object or path}}, got {per_algo!r}")
+        stray = sorted(set(per_algo) - set(spec.get("algos") or ()))
+        if stray:
+            _fail(f"{w}.algo_configs", f"algorithm(s) {', '.join(stray)} not in the spec's algos")
 
     algos = spec.get("algos")
     if not isinstance(algos, list) or not algos or not all(isinstance(a, str) and a for a in algos):
@@ -401,7 +414,14 @@ def _validate_block(block, w: str, vary: dict, algos: list, seeds: list, benchma
         )
     if apply_to and len(sel_benchmarks) != 1:
         _fail(f"{w}.apply_to", f"a choice applied to other benchmarks is made on one benchmark, not {sel_benchmarks}")
+    at = block.get("at", {})
+    if not isinstance(at, dict):
+        _fail(f"{w}.at", f"expected an object {{field: value}} (the validation trials' fixed settings), got {at!r}")
+    at = {k: v[0] for k, v in _validate_vary({k: [v] for k, v in at.items()}, f"{w}.at").items()}
+    if set(at) & set(grid):
+        _fail(f"{w}.at", f"{', '.join(sorted(set(at) & set(grid)))} cannot be both fixed and selected")
     return {
+        "at": at,
         "vary": grid,
         "validation_tasks": k,
         "metric": metric,
@@ -453,17 +473,30 @@ def _check_trial(tid: str, cfg: dict) -> dict:
 
 
 def _benchmarks(spec: dict, data_fn, check_paths: bool):
-    """``(benchmark entry, its config without trial keys, its dataset path)`` for each benchmark."""
+    """``(benchmark entry, {algorithm or None: its config without trial keys}, its dataset path)``
+    for each benchmark: ``None`` maps to the benchmark's ``config``, an algorithm of
+    ``algo_configs`` to its own config there (same env, same data; ``overrides`` apply to both)."""
     from pbomac.running.config import merge
 
     base = _config_part(spec["base"], "base", spec) if spec["base"] else {}
     overrides = _config_part(spec["overrides"], "overrides", spec)
     for i, bench in enumerate(spec["benchmarks"]):
         where = f"benchmarks[{i}]"
-        bench_cfg = _config_part(bench["config"], f"{where}.config", spec) if "config" in bench else {}
         bench_overrides = _config_part(bench.get("overrides", {}), f"{where}.overrides", spec)
-        common = merge(merge(merge(base, bench_cfg), overrides), bench_overrides)
-        yield bench, common, _resolve_data(bench, common, where, data_fn, check_paths)
+        sources = {None: (bench.get("config"), f"{where}.config")}
+        sources.update({a: (c, f"{where}.algo_configs.{a}") for a, c in bench.get("algo_configs", {}).items()})
+        configs = {}
+        for algo, (source, at) in sources.items():
+            bench_cfg = _config_part(source, at, spec) if source is not None else {}
+            configs[algo] = merge(merge(merge(base, bench_cfg), overrides), bench_overrides)
+        common = configs[None]
+        for algo, cfg in configs.items():
+            if cfg.get("env", "point-robot-wind") != common.get("env", "point-robot-wind"):
+                _fail(
+                    f"{where}.algo_configs.{algo}",
+                    f"env {cfg.get('env')!r} is not the benchmark's {common.get('env')!r}",
+                )
+        yield bench, configs, _resolve_data(bench, common, where, data_fn, check_paths)
 
 
 def _grid(vary: dict) -> list[dict]:
@@ -499,8 +532,8 @@ def _trials(
     trials, ids = [], set()
     benches = list(_benchmarks(spec, data_fn, check_paths))
     for algo in algos:
-        for bench, common, data in benches:
-            start = extra(algo, bench["id"], common)
+        for bench, configs, data in benches:
+            start = extra(algo, bench["id"], configs.get(algo, configs[None]))
             if start is None:
                 continue
             for point in grid:
@@ -538,6 +571,7 @@ def expand_selection(
 
             if bench not in block["benchmarks"]:
                 return None
+            cfg = _apply(cfg, block["at"])
             return merge(cfg, {"validation_tasks": block["validation_tasks"], "test_tasks": "", "test_data": ""})
 
         trials += _trials(
@@ -594,6 +628,7 @@ def choose(spec: dict, records: list[dict], exp_dir: str | os.PathLike) -> dict 
                     "benchmark": bench,
                     "env": env,
                     "grid": block["vary"],
+                    "at": block["at"],
                     "metric": block["metric"],
                     "sense": sense,
                     "validation_tasks": block["validation_tasks"],
@@ -634,13 +669,14 @@ def _with_choice(cfg: dict, group: dict, metric: str) -> dict:
     ids = group["validation_task_ids"]
     source = group.get("applied_from")
     where = f"validation tasks {ids} of {source}" if source else f"validation tasks {ids}"
+    at = "".join(f", at {k} = {json.dumps(v)}" for k, v in group.get("at", {}).items())
     new = [
         {
             "name": k.split(".")[-1],
             "candidates": len(values),
             "tasks": list(ids),
             **({"env": group["env"]} if source and group.get("env") else {}),
-            "chosen_on": f"{where} by {metric} (experiment select)",
+            "chosen_on": f"{where} by {metric}{at} (experiment select)",
         }
         for k, values in group["grid"].items()
     ]
