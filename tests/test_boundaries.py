@@ -95,3 +95,52 @@ def test_json_reader_still_reads_plain_objects(tmp_path):
     ok = tmp_path / "ok.json"
     ok.write_text(json.dumps({"a": {"b": [1, {"c": 2}]}, "d": 3}))
     assert load_config_file(ok) == {"a": {"b": [1, {"c": 2}]}, "d": 3}
+
+
+def test_a_refused_run_leaves_no_empty_out_folder(capsys, tmp_path):
+    out = tmp_path / "new" / "run"
+    missing = str(tmp_path / "no-such-data.npz")
+    _one_line_error(capsys, ["train", "--data", missing, "--out", str(out), "--steps", "10"], "no-such-data")
+    assert not out.exists() and not out.parent.exists()  # the folders it made, taken back
+    kept = tmp_path / "kept"
+    (kept / "run").mkdir(parents=True)
+    _one_line_error(capsys, ["train", "--data", missing, "--out", str(kept / "run"), "--steps", "10"], "no-such-data")
+    assert (kept / "run").is_dir()  # a folder the user made stays
+
+
+def test_a_failed_write_names_its_file_and_the_lock_does_not_hide_it(tmp_path, monkeypatch):
+    import errno
+    import os
+
+    from pbomac.io import write_json
+    from pbomac.running.train import LOCK_FILE, run_lock
+
+    def too_large(*args, **kwargs):
+        raise OSError(errno.EFBIG, os.strerror(errno.EFBIG))
+
+    target = tmp_path / "summary.json"
+    monkeypatch.setattr(type(target), "write_text", too_large)
+    with pytest.raises(OSError, match=r"File too large \(writing .*summary\.json\)"):
+        write_json(target, {"a": 1})
+    monkeypatch.undo()
+    # the run's folder turns read-only mid-run: the error is the write's, not the lock's
+    run = tmp_path / "run"
+    run.mkdir()
+    monkeypatch.setattr(type(run), "unlink", lambda *a, **k: (_ for _ in ()).throw(PermissionError(13, "denied")))
+    with pytest.raises(OSError, match="checkpoint"):
+        with run_lock(run):
+            raise OSError(errno.EROFS, "Read-only file system (writing checkpoint.npz)")
+    monkeypatch.undo()
+    assert (run / LOCK_FILE).exists()  # left behind, naming a dead process: the next run takes it over
+
+
+def test_a_bare_benchmark_id_naming_another_benchmark_is_refused():
+    spec = {"name": "x", "algos": ["pbomac"], "seeds": [0]}
+    for typo, meant in (
+        ("cheetah-vell", "cheetah-vel"),
+        ("metaworld-reach", "metaworld-reach"),
+        ("ant-dir-latnt", "ant-dir-latent"),
+    ):
+        with pytest.raises(ConfigError, match=f'give "config": "{meant}"'):
+            ex.validate_spec({**spec, "benchmarks": [{"id": typo}]})
+    ex.validate_spec({**spec, "benchmarks": [{"id": "prw"}, {"id": "point-robot-wnd"}]})  # the default, by any label

@@ -813,10 +813,10 @@ def main(argv=None) -> int:
         configure_cpu_devices()  # one CPU device per core, the tasks split between them (pbomac.sharding)
         _enable_compile_cache()
         return args.fn(args)
-    except PbomacError as exc:
-        print(f"pbomac: error: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:  # a file system refusal no check caught: still one line, never a traceback
+    except (PbomacError, OSError) as exc:  # OSError: a file system refusal no check caught, still one line
+        from pbomac.io import remove_empty_output_dirs
+
+        remove_empty_output_dirs()  # a refused command leaves no empty --out behind
         print(f"pbomac: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

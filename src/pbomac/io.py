@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 import os
 import secrets
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -31,13 +31,22 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     written there gets the user's umask (mode ``0o666 & ~umask``)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp_path = _new_temp_file(path)
+    try:
+        tmp_path = _new_temp_file(path)
+    except OSError as exc:  # a read-only or full folder: name the file that could not be written
+        raise OSError(exc.errno, f"{exc.strerror or exc} (writing {path})") from exc
     try:
         yield tmp_path
         os.replace(tmp_path, path)
+    except OSError as exc:
+        if exc.errno is None or exc.filename not in (None, str(tmp_path), tmp_path):
+            raise
+        # a write that failed (disk full, file too large, read-only) names the file it was for
+        raise OSError(exc.errno, f"{exc.strerror or exc} (writing {path})") from exc
     finally:
-        if tmp_path.exists():
-            tmp_path.unlink()
+        with suppress(OSError):
+            if tmp_path.exists():
+                tmp_path.unlink()
 
 
 def write_json(path: str | os.PathLike, obj: Any) -> None:
@@ -52,21 +61,42 @@ def write_text(path: str | os.PathLike, text: str) -> None:
         tmp.write_text(text)
 
 
+_CREATED: list[Path] = []  # folders output_dir created in this process, deepest last
+
+
 def output_dir(path: str | os.PathLike, flag: str = "--out") -> Path:
     """Create the output folder ``path`` (and its parents) before any work starts; a file in the
-    way or a folder that cannot be created raises a one-line :class:`RunDirError` naming ``flag``."""
+    way or a folder that cannot be created raises a one-line :class:`RunDirError` naming ``flag``.
+    The folders it creates are remembered: :func:`remove_empty_output_dirs` takes back those a
+    refused command left empty."""
     path = Path(path)
     in_the_way = next((p for p in (path, *path.parents) if p.exists() and not p.is_dir()), None)
     if in_the_way is not None:
         what = "is a file" if in_the_way == path else f"{in_the_way} is a file"
         raise RunDirError(f"{flag} {path}: {what}, not a folder; choose another {flag}")
+    new = [p for p in reversed((path, *path.parents)) if not p.exists()]
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise RunDirError(f"{flag} {path}: cannot create the folder ({exc.strerror or exc})") from None
+    _CREATED.extend(new)
     if not os.access(path, os.W_OK | os.X_OK):
         raise RunDirError(f"{flag} {path}: the folder is not writable")
     return path
+
+
+def remove_empty_output_dirs() -> list[Path]:
+    """Remove the folders :func:`output_dir` created in this process that are still empty, deepest
+    first (a refused command leaves no empty ``--out`` behind); returns those removed."""
+    removed = []
+    while _CREATED:
+        folder = _CREATED.pop()
+        try:
+            folder.rmdir()  # only an empty folder
+            removed.append(folder)
+        except OSError:
+            pass
+    return removed
 
 
 class _DuplicateKey(ValueError):

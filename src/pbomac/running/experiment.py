@@ -248,6 +248,24 @@ def only_benchmarks(spec: dict, ids: list[str]) -> dict:
     return out
 
 
+def _check_bare_label(bid: str, where: str) -> None:
+    """A benchmark without ``config`` runs the default config (point-robot-wind); an id that names
+    another benchmark or preset, or nearly does (a typo), would then run the wrong one silently."""
+    import difflib
+
+    from pbomac.envs import DESCRIPTIONS
+    from pbomac.presets import train_presets
+
+    names = sorted(set(DESCRIPTIONS) | set(train_presets()))
+    close = difflib.get_close_matches(bid, names, n=1, cutoff=0.8)
+    if close and close[0] != "point-robot-wind":
+        _fail(
+            f"{where}",
+            f"id {bid!r} has no config, so it would run the default point-robot-wind config, not "
+            f"{close[0]!r}; give \"config\": {json.dumps(close[0])} (pbomac presets lists the presets)",
+        )
+
+
 def validate_spec(spec: dict) -> dict:
     """Check the spec's shape (not yet the trial configs); returns it with defaults filled in."""
     if not isinstance(spec, dict):
@@ -280,6 +298,8 @@ def validate_spec(spec: dict) -> dict:
         seen.add(bid)
         if "config" in b and not isinstance(b["config"], (dict, str)):
             _fail(f"{w}.config", f"expected a config object or a path, got {b['config']!r}")
+        if "config" not in b:
+            _check_bare_label(bid, w)
         if not isinstance(b.get("data", ""), str):
             _fail(f"{w}.data", f'expected a dataset path or "", got {b["data"]!r}')
         if not isinstance(b.get("overrides", {}), dict) or {"algo", "seed"} & set(b.get("overrides", {})):

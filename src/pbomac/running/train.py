@@ -223,8 +223,8 @@ def run_lock(out: Path):
         try:
             if path.read_text().strip() == me:
                 path.unlink()
-        except FileNotFoundError:
-            pass
+        except OSError:  # gone, or a folder made read-only: the error that ended the run is the one to show
+            pass  # a lock left behind names this (then dead) process, and the next run takes it over
 
 
 def remove_stale_temp_files(out: Path) -> list[str]:
