@@ -249,3 +249,34 @@ def test_200_task_preset():
     assert len(fam.train_tasks) == 160 and len(fam.test_tasks) == 40
     assert point_robot_cache_name(fam) == "point-robot-wind-200"
     assert json.loads(PRESET.read_text())["env_options"]["n_wind_draws"] == 200
+
+
+def test_concurrent_runs_collect_the_default_data_once(cache, monkeypatch):
+    """Two runs needing the same uncached data at once (threads here, processes alike: a file lock):
+    one collects, the other waits and reads it."""
+    import threading
+    import time
+    from concurrent.futures import ThreadPoolExecutor
+
+    calls, original = [], scripted_point.collect_scripted_point
+    started = threading.Event()
+
+    def slow(*args, **kwargs):
+        calls.append(1)
+        started.set()
+        time.sleep(1.0)  # the other run arrives while this one collects
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(scripted_point, "collect_scripted_point", slow)
+    logs = []
+
+    def run(delay):
+        if delay:
+            started.wait(30)
+        return default_dataset_for("point-robot-wind", SMALL, progress=False, log=logs.append)
+
+    with ThreadPoolExecutor(2) as pool:
+        paths = list(pool.map(run, [0, 1]))
+    assert paths[0] == paths[1] and len(calls) == 1
+    assert any("waiting for another collection" in line for line in logs)
+    assert len(load_dataset(Path(paths[0]) / "dataset.npz").tasks) == 30

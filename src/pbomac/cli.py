@@ -229,19 +229,23 @@ def cmd_collect(args) -> int:
         raise PbomacError(f"--seed must be in [0, {MAX_SEED}] (31-bit seeds), got {args.seed}")
     if not args.action_noise >= 0 or args.action_noise == float("inf"):
         raise PbomacError(f"--action-noise must be a finite number >= 0, got {args.action_noise}")
-    _collect(
-        args.env,
-        output_dir(args.out),
-        args.seed,
-        args.budget,
-        args.trajectories,
-        progress=not args.no_progress,
-        envs_per_task=args.envs_per_task,
-        asynchronous=args.async_envs,
-        expert=args.expert or ("scripted" if args.env.startswith("metaworld-") else "sac"),
-        action_noise=args.action_noise,
-        force=args.force,
-    )
+    from pbomac.io import collection_lock
+
+    out = output_dir(args.out)
+    with collection_lock(out):  # a concurrent collect into the same folder waits, then finds this one's data
+        _collect(
+            args.env,
+            out,
+            args.seed,
+            args.budget,
+            args.trajectories,
+            progress=not args.no_progress,
+            envs_per_task=args.envs_per_task,
+            asynchronous=args.async_envs,
+            expert=args.expert or ("scripted" if args.env.startswith("metaworld-") else "sac"),
+            action_noise=args.action_noise,
+            force=args.force,
+        )
     return 0
 
 

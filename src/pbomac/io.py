@@ -49,6 +49,28 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
                 tmp_path.unlink()
 
 
+@contextmanager
+def collection_lock(folder: str | os.PathLike, log=print) -> Iterator[None]:
+    """Hold an exclusive lock on ``folder/.collect.lock`` while a dataset is collected into (or
+    checked in) ``folder``: a second collection into the same folder, in this or another process,
+    waits for the first (``log`` says so) and then finds its dataset, so two never write one folder
+    at once. The operating system releases the lock of a process that dies (``flock``)."""
+    import fcntl
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / COLLECT_LOCK, "a") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            log(f"waiting for another collection into {folder} to finish")
+            fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
 def write_json(path: str | os.PathLike, obj: Any) -> None:
     """Write ``obj`` as indented JSON, atomically."""
     with atomic_path(path) as tmp:
@@ -62,6 +84,7 @@ def write_text(path: str | os.PathLike, text: str) -> None:
 
 
 _CREATED: list[Path] = []  # folders output_dir created in this process, deepest last
+COLLECT_LOCK = ".collect.lock"  # collection_lock's file in a dataset folder
 
 
 def output_dir(path: str | os.PathLike, flag: str = "--out") -> Path:
@@ -91,6 +114,9 @@ def remove_empty_output_dirs() -> list[Path]:
     removed = []
     while _CREATED:
         folder = _CREATED.pop()
+        with suppress(OSError):
+            if [p.name for p in folder.iterdir()] == [COLLECT_LOCK]:  # all a refused collect left
+                (folder / COLLECT_LOCK).unlink()
         try:
             folder.rmdir()  # only an empty folder
             removed.append(folder)

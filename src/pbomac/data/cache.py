@@ -19,6 +19,7 @@ import zipfile
 from pathlib import Path
 
 from pbomac.errors import ConfigError, DatasetError
+from pbomac.io import collection_lock
 
 OFFICIAL_FOLDERS = {
     "point-robot-wind": "point_robot_wind_norm",
@@ -57,9 +58,11 @@ def default_dataset(env: str, progress: bool = True, log=print) -> str:
     from pbomac.data.collect import collect
     from pbomac.envs import get_family
 
-    log(f"collecting the default {env} expert data (per-task SAC) into {cached}")
-    family = get_family(env)
-    collect(family, cached, seed=0, env_steps=None, n_trajectories=50, progress=progress, tasks=family.all_tasks)
+    with collection_lock(cached, log):  # runs sharing the cache collect it once: the others wait, then read it
+        if not (cached / "dataset.npz").exists():
+            log(f"collecting the default {env} expert data (per-task SAC) into {cached}")
+            family = get_family(env)
+            collect(family, cached, seed=0, n_trajectories=50, progress=progress, tasks=family.all_tasks)
     return str(cached)
 
 
@@ -156,6 +159,15 @@ def default_dataset_for(env: str, env_options: dict, progress: bool = True, log=
     if name is None:
         return default_dataset(env, progress=progress, log=log)
     folder = cache_dir() / "data" / name
+    if (folder / "dataset.npz").exists() and _mismatch(_cached_metadata(folder / "dataset.npz"), family) is None:
+        return str(folder)  # collected and this family's: nothing to wait for (a read-only cache works)
+    with collection_lock(folder, log):  # runs sharing the cache collect it once: the others wait, then read it
+        return _scripted_point_data(env, family, folder, progress, log)
+
+
+def _scripted_point_data(env: str, family, folder: Path, progress: bool, log) -> str:
+    """:func:`default_dataset_for`'s Point-Robot-Wind data in ``folder``, checked, collected or
+    re-collected (under the caller's :func:`~pbomac.io.collection_lock`)."""
     path = folder / "dataset.npz"
     if path.exists():
         meta = _cached_metadata(path)

@@ -262,7 +262,7 @@ def _check_bare_label(bid: str, where: str) -> None:
         _fail(
             f"{where}",
             f"id {bid!r} has no config, so it would run the default point-robot-wind config, not "
-            f"{close[0]!r}; give \"config\": {json.dumps(close[0])} (pbomac presets lists the presets)",
+            f'{close[0]!r}; give "config": {json.dumps(close[0])} (pbomac presets lists the presets)',
         )
 
 
