@@ -469,3 +469,24 @@ def test_stale_temp_files_are_removed(tmp_path, scripted_data_path):
         train(small_config(scripted_data_path, steps=50), run, progress=False, log=messages.append)
     assert sorted(p.name for p in run.iterdir()) == ["checkpoint.npz", "notes.txt"]
     assert any("stale temporary files" in m for m in messages)
+
+
+def test_a_hand_edited_config_json_is_refused_by_evaluate_and_certify(tmp_path, scripted_data_path, capsys):
+    from pbomac import cli
+
+    run = tmp_path / "r"
+    run.mkdir()
+    cfg = small_config(scripted_data_path, steps=50)
+    _fake_checkpoint(run, cfg, 50)
+    resolved = train_mod._resolved(cfg)
+    edited = json.loads(json.dumps(resolved))
+    edited["env"], edited["meta_test"]["adapt_steps"] = "cheetah-vel", 7
+    (run / "config.json").write_text(json.dumps(edited))
+    with pytest.raises(RunDirError, match=r"config\.json differs from .* in env, meta_test\.adapt_steps"):
+        load_run(run)
+    for command in (["evaluate", str(run)], ["certify", str(run)]):
+        assert cli.main(command) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.count("\n") == 0 and "differs from the config the checkpoint was trained with" in err
+    (run / "config.json").write_text(json.dumps({k: v for k, v in resolved.items() if k != "latent"}))
+    train_mod._check_config_file(run, train_mod.config_from_json(resolved))  # a default left out is no edit

@@ -33,8 +33,8 @@ from tqdm.auto import tqdm
 
 from pbomac.checkpoint import load_checkpoint, read_checkpoint_metadata, save_checkpoint
 from pbomac.sharding import device_count, split_for_network
-from pbomac.errors import PbomacError, RunDirError
-from pbomac.io import write_json, write_text
+from pbomac.errors import ConfigError, PbomacError, RunDirError
+from pbomac.io import read_json_object, write_json, write_text
 from pbomac.running.certificate import return_section
 from pbomac.running.config import TrainConfig, config_from_json, flat_fields, to_dict
 from pbomac.running.learners import Learner, is_certified, make_learner, seed_from_key
@@ -680,6 +680,26 @@ def post_hoc_choices(trained: TrainConfig, cfg: TrainConfig, given=(), how: str 
     return tuple(out)
 
 
+def _check_config_file(run: Path, trained: TrainConfig) -> None:
+    """Refuse a run whose ``config.json`` no longer says what its checkpoint was trained with (a
+    hand edit would otherwise be ignored silently: evaluate and certify read the checkpoint's)."""
+    path = run / CONFIG_FILE
+    if not path.exists():
+        return
+    try:
+        edited = config_from_json(read_json_object(path, "run file", RunDirError))
+    except ConfigError as exc:
+        raise RunDirError(f"{path}: {exc} (the checkpoint holds the run's config; restore the file)") from None
+    a, b = flat_fields(to_dict(trained)), flat_fields(to_dict(edited))
+    differ = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+    if differ:
+        raise RunDirError(
+            f"{path} differs from the config the checkpoint was trained with in {', '.join(differ)}; "
+            f"evaluate and certify use the checkpoint's: restore the file, or pass the change as a flag "
+            f"(e.g. --test-tasks, --adapt-steps, --cert-epsilon) where there is one"
+        )
+
+
 def load_run(
     run: str | Path,
     data: str | None = None,
@@ -706,6 +726,7 @@ def load_run(
         raise RunDirError(f"{run}: not a run directory (no {CHECKPOINT_FILE})")
     meta = read_checkpoint_metadata(run / CHECKPOINT_FILE)
     trained = cfg = config_from_json(meta["config"])
+    _check_config_file(run, trained)
     if test_tasks:
         cfg = replace(cfg, test_tasks=test_tasks, test_data=data or "")
     elif data:
