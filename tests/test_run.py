@@ -80,8 +80,44 @@ def tightened_from_definition(p: dict, grid_size: int) -> float:
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory, scripted_data_path):
     run = tmp_path_factory.mktemp("runs") / "tiny"
-    summary = train(tiny_config(scripted_data_path), run, progress=False)
+    summary = train(tiny_config(scripted_data_path), run, progress=False, tensorboard=True)
     return run, summary
+
+
+def read_scalars(folder) -> dict[str, dict[int, float]]:
+    """Every scalar of the TensorBoard event files in ``folder``: ``{tag: {step: value}}`` (the
+    TFRecord framing read by hand: length, its CRC, the Event proto, its CRC)."""
+    import struct
+
+    from tensorboardX.proto.event_pb2 import Event
+
+    out: dict[str, dict[int, float]] = {}
+    for path in sorted(folder.glob("events.out.tfevents.*")):
+        data = path.read_bytes()
+        i = 0
+        while i < len(data):
+            (length,) = struct.unpack("<Q", data[i : i + 8])
+            event = Event.FromString(data[i + 12 : i + 12 + length])
+            i += 12 + length + 4
+            for value in event.summary.value:
+                out.setdefault(value.tag, {})[event.step] = value.simple_value
+    return out
+
+
+def test_tensorboard_holds_every_metrics_value(tiny_run):
+    run, summary = tiny_run
+    scalars = read_scalars(run / "tensorboard")
+    rows = read_metrics(run)
+    assert rows
+    for row in rows:
+        step = int(row["step"])
+        for column, value in row.items():
+            if column != "step" and value not in ("", None):
+                assert scalars[column][step] == pytest.approx(float(value), rel=1e-6), (column, step)
+    assert scalars["final/meta_test_return"][summary["steps"]] == pytest.approx(summary["meta_test"]["return_mean"])
+    assert "meta_test_return" in scalars and len(scalars["meta_test_return"]) == sum(
+        bool(r["meta_test_return"]) for r in rows
+    )
 
 
 def test_run_directory_contents(tiny_run, scripted_data):
@@ -587,3 +623,28 @@ def _reference_kl_inverse(q, c):
     if kl_bernoulli(q, 1 - 1e-15) <= c:
         return 1.0
     return brentq(lambda p: kl_bernoulli(q, p) - c, q, 1 - 1e-15, xtol=1e-15)
+
+
+def test_metrics_values_reach_the_sink_once_also_across_a_resume(tmp_path):
+    from pbomac.running.train import MetricsLog
+
+    class Sink:
+        def __init__(self):
+            self.sent = []
+
+        def emit(self, step, values):
+            self.sent += [(step, k, v) for k, v in values.items()]
+
+    log, sink = MetricsLog(tmp_path / "metrics.csv"), Sink()
+    log.sink = sink
+    log.append({"step": 50, "critic_loss": 1.5})
+    log.write()
+    log.update_last({"meta_test_return": -3.0})
+    log.write()
+    log.write()
+    assert sink.sent == [(50, "critic_loss", 1.5), (50, "meta_test_return", -3.0)]
+    resumed, later = MetricsLog.load(tmp_path / "metrics.csv", 50), Sink()
+    resumed.sink = later
+    resumed.append({"step": 100, "critic_loss": 1.0})
+    resumed.write()
+    assert later.sent == [(100, "critic_loss", 1.0)]  # the rows read back were sent by the first run

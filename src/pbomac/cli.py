@@ -258,7 +258,7 @@ def cmd_train(args) -> int:
     out = output_dir(args.out)
     if (out / "checkpoint.npz").exists():
         _check_run_files(out)
-    summary = train(cfg, out, progress=not args.no_progress)
+    summary = train(cfg, out, progress=not args.no_progress, tensorboard=args.log == "tensorboard")
     print(format_summary(summary))
     print(f"run directory: {args.out}")
     return 0
@@ -628,6 +628,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--config", help="a packaged preset's name (pbomac presets lists them) or a JSON config file; flags override it"
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar; still a line per phase")
+    p.add_argument(
+        "--log",
+        choices=("csv", "tensorboard"),
+        default="csv",
+        help="tensorboard: also every metrics.csv value and the final numbers as TensorBoard scalars in "
+        "RUN/tensorboard/ (tensorboard --logdir RUN; needs the tensorboard extra)",
+    )
     add_config_flags(p)
     p.set_defaults(fn=cmd_train)
 

@@ -92,12 +92,40 @@ def evaluate_state(
 # metrics log
 
 
+TENSORBOARD_DIR = "tensorboard"  # the run directory's TensorBoard event files (--log tensorboard)
+
+
+class TensorBoardSink:
+    """Every value :class:`MetricsLog` writes, also as a TensorBoard scalar (tag = its
+    ``metrics.csv`` column, step = the row's meta-step) in ``RUN/tensorboard/`` (tensorboardX, the
+    ``tensorboard`` extra); each value once, also across a resume."""
+
+    def __init__(self, folder: Path):
+        try:
+            from tensorboardX import SummaryWriter
+        except ImportError:
+            raise PbomacError("--log tensorboard needs tensorboardX: pip install 'pbomac[tensorboard]'") from None
+        self.writer = SummaryWriter(logdir=str(folder), flush_secs=10)
+
+    def emit(self, step: int, values: dict) -> None:
+        for tag, value in values.items():
+            if value is not None and math.isfinite(float(value)):
+                self.writer.add_scalar(tag, float(value), global_step=int(step))
+        self.writer.flush()
+
+    def close(self) -> None:
+        self.writer.close()
+
+
 class MetricsLog:
-    """Rows of metrics kept in memory and rewritten atomically to ``metrics.csv``."""
+    """Rows of metrics kept in memory and rewritten atomically to ``metrics.csv`` (and, with a
+    ``sink``, each new value also sent there: :class:`TensorBoardSink`)."""
 
     def __init__(self, path: Path, rows: list[dict] | None = None):
         self.path = path
         self.rows = rows or []
+        self.sink: TensorBoardSink | None = None
+        self._sent = [set(r) for r in self.rows]  # the values of rows read back were sent before
 
     @classmethod
     def load(cls, path: Path, max_step: int) -> "MetricsLog":
@@ -117,6 +145,13 @@ class MetricsLog:
         self.rows[-1].update(values)
 
     def write(self) -> None:
+        if self.sink is not None:
+            self._sent += [set() for _ in range(len(self.rows) - len(self._sent))]
+            for row, sent in zip(self.rows, self._sent, strict=True):
+                new = {k: v for k, v in row.items() if k != "step" and k not in sent}
+                if new:
+                    self.sink.emit(row["step"], new)
+                    sent.update(new)
         columns = ["step"]
         for row in self.rows:
             columns += [k for k in row if k not in columns]
@@ -294,21 +329,28 @@ def train(
     setup: Setup | None = None,
     log=print,
     learner: Learner | None = None,
+    tensorboard: bool = False,
 ) -> dict:
     """Meta-train into run directory ``out`` (resuming from its checkpoint), meta-test, and
     write ``summary.json``; returns the summary. ``log`` gets a line per phase (evaluations,
     compilation, the certificate), with or without the progress bar. ``setup`` (built from
     ``cfg`` when absent) is the run's data; ``learner`` (of ``setup``, or of ``learner.setup``
     when ``setup`` is absent; built when absent) trains on it: pass one to reuse its compiled
-    functions across runs of one config."""
+    functions across runs of one config. ``tensorboard``: also every metrics value as a
+    TensorBoard scalar in ``out/tensorboard/`` (:class:`TensorBoardSink`)."""
     trim_after_compiles()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    with run_lock(out):
-        removed = remove_stale_temp_files(out)
-        if removed:
-            log(f"removed stale temporary files from {out}: {', '.join(removed)}")
-        return _train(cfg, out, progress, setup, learner, log)
+    sink = TensorBoardSink(out / TENSORBOARD_DIR) if tensorboard else None
+    try:
+        with run_lock(out):
+            removed = remove_stale_temp_files(out)
+            if removed:
+                log(f"removed stale temporary files from {out}: {', '.join(removed)}")
+            return _train(cfg, out, progress, setup, learner, log, sink)
+    finally:
+        if sink is not None:
+            sink.close()
 
 
 def compile_ahead(fn, *args):
@@ -318,7 +360,15 @@ def compile_ahead(fn, *args):
     return lower(*args).compile() if lower is not None else fn
 
 
-def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, learner: Learner | None, log) -> dict:
+def _train(
+    cfg: TrainConfig,
+    out: Path,
+    progress: bool,
+    setup: Setup | None,
+    learner: Learner | None,
+    log,
+    sink: TensorBoardSink | None = None,
+) -> dict:
     started, started_at = time.perf_counter(), time.time()
     resolved = _resolved(cfg)
     ckpt_path = out / CHECKPOINT_FILE
@@ -339,6 +389,7 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, lea
         state, _ = load_checkpoint(ckpt_path, template)
         metrics = MetricsLog.load(out / METRICS_FILE, start)
         log(f"resuming {out} from step {start}")
+    metrics.sink = sink
     # the per-task arrays split over the devices (one CPU device per core), for networks where that pays
     state, train_data = split_for_network((state, train_data), len(setup.train_tasks), cfg.td3bc.hidden)
     write_json(out / CONFIG_FILE, resolved)
@@ -417,6 +468,8 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, setup: Setup | None, lea
     }
     final = last_eval[1] if last_eval and last_eval[0] == step else None
     summary = summarize(learner, state, throughput, log=log, evaluation=final)
+    if sink is not None:
+        sink.emit(step, final_scalars(summary))
     finish_run(out, summary, metrics)
     return summary
 
@@ -631,6 +684,19 @@ def first_non_finite(tree, path: str = "") -> tuple[str, float] | None:
         elif isinstance(v, (float, np.floating)) and not math.isfinite(v):
             return where, float(v)
     return None
+
+
+def final_scalars(summary: dict) -> dict:
+    """The final evaluation's headline numbers (TensorBoard tags ``final/...``)."""
+    test, bound = summary["meta_test"], summary.get("bound") or {}
+    per_task = [r["value"] for r in bound.get("per_task", []) if "value" in r]
+    values = {
+        "final/meta_test_return": test.get("return_mean"),
+        "final/meta_test_return_gibbs": test.get("gibbs", {}).get("return_mean"),
+        "final/per_task_certificate_max": max(per_task) if per_task else None,
+        "final/transfer_certificate": bound.get("transfer", {}).get("value"),
+    }
+    return {k: v for k, v in values.items() if v is not None}
 
 
 def finish_run(out: Path, summary: dict, metrics: MetricsLog) -> None:
