@@ -168,6 +168,12 @@ class _Learner:
         """The learner's policy before any adaptation (what collects an ``"online"`` context)."""
         raise NotImplementedError
 
+    def placed_context(self, state, tasks, key, adapt: str | None = None) -> tuple[Any, Context]:
+        """:meth:`context`, and ``state`` on its data's devices (what every adaptation starts from:
+        the test tasks may be split over other devices than the training tasks)."""
+        context = self.context(state, tasks, key, adapt)
+        return on_devices_of(state, context.data, len(tuple(tasks))), context
+
     def context(self, state, tasks, key, adapt: str | None = None) -> Context:
         """The adaptation data of ``tasks`` (``adapt``, default ``meta_test.adapt_data``):
         ``"offline"``, each task's adaptation split (:func:`offline_adaptation_data`); ``"online"``,
@@ -290,8 +296,7 @@ class PBOMACLearner(_Learner):
         """Algorithm 2 on ``tasks``: posteriors start at the prior and adapt on the task's context
         (:meth:`context`: its offline adaptation split, or episodes collected online)."""
         tasks = tuple(tasks)
-        context = self.context(state, tasks, key, adapt)
-        state = on_devices_of(state, context.data, len(tasks))
+        state, context = self.placed_context(state, tasks, key, adapt)
         if self.setup.cfg.meta_test.adapt_objective == "bound":
             adapted = self._bound_adapt_fn(tasks, context.collected)(state, context.data, key)
         else:
@@ -397,8 +402,7 @@ class LatentLearner(_Learner):
     def adapt(self, state: td3bc.TD3State, tasks, key, adapt: str | None = None) -> Adaptation:
         """Each task's latent posteriors fitted on its context (:meth:`context`), networks frozen."""
         tasks = tuple(tasks)
-        context = self.context(state, tasks, key, adapt)
-        state = on_devices_of(state, context.data, len(tasks))
+        state, context = self.placed_context(state, tasks, key, adapt)
         adapted = self._adapt_fn(tasks, context.collected)(state, context.data, key)
         return Adaptation(adapted, context.stats, context.data)
 
@@ -530,8 +534,7 @@ class FocalLearner(_Learner):
     def adapt(self, state: focal.FocalState, tasks, key, adapt: str | None = None) -> Adaptation:
         """Each task's latent ``z`` inferred from its context (:meth:`context`)."""
         tasks = tuple(tasks)
-        context = self.context(state, tasks, key, adapt)
-        state = on_devices_of(state, context.data, len(tasks))
+        state, context = self.placed_context(state, tasks, key, adapt)
         return Adaptation(self._encode(state, context.data, key), context.stats, context.data)
 
     def context_policy(self, state: focal.FocalState, n_tasks: int, stats: td3bc.ObsStats) -> Policy:
@@ -563,8 +566,7 @@ class MultitaskLearner(_Learner):
         """Per-task copies fine-tuned on each task's context (``pretrain-finetune``, :meth:`context`),
         or no adaptation (``None``, ``mt-td3bc``: the context only sets the normaliser)."""
         tasks = tuple(tasks)
-        context = self.context(state, tasks, key, adapt)
-        state = on_devices_of(state, context.data, len(tasks))
+        state, context = self.placed_context(state, tasks, key, adapt)
         adapted = self._finetune(state, context.data, key) if self.finetune else None
         return Adaptation(adapted, context.stats, context.data)
 
