@@ -542,6 +542,7 @@ def cmd_experiment(args) -> int:
         address=args.address,
         num_cpus=args.num_cpus,
         cpus_per_trial=args.cpus_per_trial,
+        trial_retries=args.trial_retries,
         ray_mode=not args.local,
         progress=not args.no_progress,
     )
@@ -778,6 +779,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--address", default=None, help="address of an existing Ray cluster (default: local Ray)")
     p.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray instance (default: all)")
     p.add_argument("--cpus-per-trial", type=float, default=1, help="CPUs Ray reserves per trial")
+    p.add_argument(
+        "--trial-retries",
+        type=int,
+        default=2,
+        help="times a trial whose Ray worker or node died runs again, from its checkpoint (default 2)",
+    )
     p.add_argument("--local", action="store_true", help="run trials one by one in this process, without Ray")
     p.add_argument("--aggregate-only", action="store_true", help="only aggregate the finished trials")
     p.add_argument(

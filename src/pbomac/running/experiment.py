@@ -118,6 +118,13 @@ def default_data(env: str) -> str:
 # spec loading and validation
 
 
+def _keys(keys) -> str:
+    """The keys of a spec object as a message shows them (one line, whatever they hold)."""
+    from pbomac.running.config import shown_key
+
+    return ", ".join(shown_key(k) for k in keys)
+
+
 def _fail(where: str, message: str):
     raise ConfigError(f"experiment spec field {where}: {message}")
 
@@ -186,7 +193,7 @@ def _validate_vary(vary, where: str = "vary") -> dict[str, list]:
     fields = _train_fields()
     out = {}
     for given, values in vary.items():
-        w = f"{where}.{given}"
+        w = f"{where}.{_keys([given])}"
         key = moved_key(given)  # a field of the earlier layout varies the field it became
         head, _, tail = key.partition(".")
         if head in FIXED_KEYS:
@@ -272,12 +279,24 @@ def validate_spec(spec: dict) -> dict:
         raise ConfigError(f"an experiment spec is a JSON object, got {type(spec).__name__}")
     unknown = sorted(k for k in spec if k not in SPEC_KEYS and not k.startswith("_"))
     if unknown:
-        raise ConfigError(f"experiment spec: unknown field(s) {', '.join(unknown)}; known: {', '.join(SPEC_KEYS)}")
+        raise ConfigError(f"experiment spec: unknown field(s) {_keys(unknown)}; known: {', '.join(SPEC_KEYS)}")
     name = spec.get("name")
     if not isinstance(name, str) or not _SAFE.match(name):
         _fail("name", f"expected a folder-safe name (letters, digits, . _ + -), got {name!r}")
     if not isinstance(spec.get("description", ""), str):
         _fail("description", "expected a string")
+
+    algos = spec.get("algos")
+    if not isinstance(algos, list) or not algos or not all(isinstance(a, str) and a for a in algos):
+        _fail("algos", f"expected a non-empty list of algorithm ids, got {algos!r}")
+    if len(set(algos)) != len(algos):
+        _fail("algos", f"duplicate algorithm ids in {algos!r}")
+    bad = [a for a in algos if a not in ALGORITHMS]
+    if bad:
+        _fail("algos", f"unknown algorithm id(s) {', '.join(map(repr, bad))}; known: {', '.join(ALGORITHMS)}")
+    for a in algos:
+        if not _SAFE.match(a):
+            _fail("algos", f"algorithm id {a!r} is not folder-safe")
 
     benchmarks = spec.get("benchmarks")
     if not isinstance(benchmarks, list) or not benchmarks:
@@ -289,7 +308,7 @@ def validate_spec(spec: dict) -> dict:
             _fail(w, f"expected an object with id, config and data, got {b!r}")
         extra = sorted(set(b) - set(BENCHMARK_KEYS))
         if extra:
-            _fail(w, f"unknown key(s) {', '.join(extra)}; known: {', '.join(BENCHMARK_KEYS)}")
+            _fail(w, f"unknown key(s) {_keys(extra)}; known: {', '.join(BENCHMARK_KEYS)}")
         bid = b.get("id")
         if not isinstance(bid, str) or not _SAFE.match(bid):
             _fail(f"{w}.id", f"expected a folder-safe label (letters, digits, . _ + -), got {bid!r}")
@@ -307,21 +326,9 @@ def validate_spec(spec: dict) -> dict:
         per_algo = b.get("algo_configs", {})
         if not isinstance(per_algo, dict) or not all(isinstance(c, (dict, str)) for c in per_algo.values()):
             _fail(f"{w}.algo_configs", f"expected {{algorithm id: config object or path}}, got {per_algo!r}")
-        stray = sorted(set(per_algo) - set(spec.get("algos") or ()))
+        stray = sorted(set(per_algo) - set(algos))
         if stray:
-            _fail(f"{w}.algo_configs", f"algorithm(s) {', '.join(stray)} not in the spec's algos")
-
-    algos = spec.get("algos")
-    if not isinstance(algos, list) or not algos or not all(isinstance(a, str) and a for a in algos):
-        _fail("algos", f"expected a non-empty list of algorithm ids, got {algos!r}")
-    if len(set(algos)) != len(algos):
-        _fail("algos", f"duplicate algorithm ids in {algos!r}")
-    bad = [a for a in algos if a not in ALGORITHMS]
-    if bad:
-        _fail("algos", f"unknown algorithm id(s) {', '.join(map(repr, bad))}; known: {', '.join(ALGORITHMS)}")
-    for a in algos:
-        if not _SAFE.match(a):
-            _fail("algos", f"algorithm id {a!r} is not folder-safe")
+            _fail(f"{w}.algo_configs", f"algorithm(s) {_keys(stray)} not in the spec's algos")
 
     seeds = spec.get("seeds")
     if (
@@ -396,7 +403,7 @@ def _validate_block(block, w: str, vary: dict, algos: list, seeds: list, benchma
         _fail(w, f"expected an object with {', '.join(SELECT_KEYS)}, got {block!r}")
     unknown = sorted(set(block) - set(SELECT_KEYS))
     if unknown:
-        _fail(w, f"unknown key(s) {', '.join(unknown)}; known: {', '.join(SELECT_KEYS)}")
+        _fail(w, f"unknown key(s) {_keys(unknown)}; known: {', '.join(SELECT_KEYS)}")
     grid = _validate_vary(block.get("vary"), f"{w}.vary")
     if not grid:
         _fail(f"{w}.vary", "expected a non-empty grid {field: [values]} to choose from")
@@ -808,9 +815,32 @@ def shared_meta_training(records: list[dict]) -> dict[str, dict]:
     return shared
 
 
+def _release_lock_of_a_lost_node(run: Path) -> None:
+    """On a Ray worker: remove the run's ``.lock`` when the host it names is no longer a live node
+    of the cluster (this trial is Ray's retry after that node was lost; a lock of another host
+    cannot be checked otherwise). A lock of this host is checked by its PID, as always."""
+    import socket
+
+    try:
+        import ray
+    except ImportError:
+        return
+    lock = run / ".lock"  # pbomac.running.train.LOCK_FILE (train imports JAX; this runs first)
+    try:
+        words = lock.read_text().split()
+    except OSError:
+        return
+    if not ray.is_initialized() or len(words) < 2 or words[1] == socket.gethostname():
+        return
+    alive = {n.get("NodeManagerHostname") for n in ray.nodes() if n.get("Alive")}
+    if words[1] not in alive:
+        lock.unlink(missing_ok=True)
+
+
 def _execute(trial_fn: TrialFn, config: dict, out: str) -> dict:
     """Run one trial, never raising: ``{"ok", "seconds", "meta_test_return", "error"}``."""
     t0 = time.time()
+    _release_lock_of_a_lost_node(Path(out))
     try:
         summary = trial_fn(config, out)
     except BaseException as exc:  # noqa: BLE001  (a trial's failure is data, the others go on)
@@ -958,15 +988,7 @@ def _run_records(
                         rec, {"ok": False, "seconds": 0.0, "error": f"its meta-training {base['id']} did not finish"}
                     )
             if jobs and run_opts["ray_mode"]:
-                _run_ray(
-                    book,
-                    jobs,
-                    exp_dir,
-                    run_opts["address"],
-                    run_opts["num_cpus"],
-                    run_opts["cpus_per_trial"],
-                    progress,
-                )
+                _run_ray(book, jobs, exp_dir, run_opts, progress)
             else:
                 for k, (rec, fn) in enumerate(jobs, 1):
                     _say(progress, f"[{k}/{len(jobs)}] running {rec['id']}")
@@ -991,6 +1013,7 @@ def run_experiment(
     data_fn: Callable[[str], str] | None = None,
     aggregate: bool = True,
     run_trials: bool = True,
+    trial_retries: int = 2,
 ) -> list[dict]:
     """Run every unfinished trial of ``spec`` into ``out_root/NAME/trials/<id>/``; returns the
     trial records (``status``: ``"done"``, ``"skipped"`` (finished before: not submitted) or
@@ -1005,12 +1028,23 @@ def run_experiment(
     Finally the experiment is aggregated (:func:`pbomac.running.aggregate.aggregate_experiment`).
     ``run_trials=False`` runs nothing: ``experiment.json`` is rebuilt from the spec and the trial
     folders (finished trials ``skipped``, the others ``pending``), whoever wrote it last.
+    A trial whose Ray worker or node dies (killed, out of memory, a node lost) runs again, up to
+    ``trial_retries`` times, on any node, from its run directory's checkpoint (a trial that raises
+    is recorded as failed, not retried).
     """
     raw = load_spec(spec)
     if not cpus_per_trial or cpus_per_trial <= 0:
         raise ConfigError(f"cpus_per_trial must be > 0, got {cpus_per_trial}")
     trial_fn = trial_fn or run_trial
-    run_opts = {"ray_mode": ray_mode, "address": address, "num_cpus": num_cpus, "cpus_per_trial": cpus_per_trial}
+    if isinstance(trial_retries, bool) or not isinstance(trial_retries, int) or trial_retries < 0:
+        raise ConfigError(f"trial_retries must be an integer >= 0, got {trial_retries!r}")
+    run_opts = {
+        "ray_mode": ray_mode,
+        "address": address,
+        "num_cpus": num_cpus,
+        "cpus_per_trial": cpus_per_trial,
+        "trial_retries": trial_retries,
+    }
     exp_dir = Path(out_root).resolve() / raw["name"]
     validation = expand_selection(raw, data_fn=data_fn)
     expand_spec(raw, data_fn=data_fn)  # every unselected trial's config is checked before anything runs
@@ -1063,14 +1097,15 @@ def run_experiment(
     )
 
 
-def _run_ray(
-    book: _Book, jobs: list[tuple[dict, TrialFn]], exp_dir: Path, address, num_cpus, cpus_per_trial, progress: bool
-) -> None:
-    """Run ``(record, trial function)`` jobs as Ray tasks, finishing each record as its task ends."""
-    ray, started = _init_ray(address, num_cpus, cpus_per_trial, progress)
+def _run_ray(book: _Book, jobs: list[tuple[dict, TrialFn]], exp_dir: Path, run_opts: dict, progress: bool) -> None:
+    """Run ``(record, trial function)`` jobs as Ray tasks, finishing each record as its task ends;
+    a task whose worker or node died is retried by Ray (``max_retries``: system failures only,
+    :func:`_execute` returns a trial's own exceptions as a result)."""
+    cpus_per_trial = run_opts["cpus_per_trial"]
+    ray, started = _init_ray(run_opts["address"], run_opts["num_cpus"], cpus_per_trial, progress)
     todo = [rec for rec, _ in jobs]
     try:
-        remote = ray.remote(num_cpus=cpus_per_trial, max_retries=0)(_execute)
+        remote = ray.remote(num_cpus=cpus_per_trial, max_retries=run_opts["trial_retries"])(_execute)
         refs = {}
         for _, fn in jobs:
             refs.setdefault(id(fn), ray.put(fn))
