@@ -144,3 +144,17 @@ def test_a_bare_benchmark_id_naming_another_benchmark_is_refused():
         with pytest.raises(ConfigError, match=f'give "config": "{meant}"'):
             ex.validate_spec({**spec, "benchmarks": [{"id": typo}]})
     ex.validate_spec({**spec, "benchmarks": [{"id": "prw"}, {"id": "point-robot-wnd"}]})  # the default, by any label
+
+
+def test_env_options_of_the_wrong_type_are_refused():
+    from pbomac.envs import get_family
+
+    for options, message in (
+        ({"n_tasks": "abc"}, "n_tasks must be an integer"),
+        ({"n_tasks": None}, "n_tasks must be an integer"),
+        ({"n_tasks": 12.5}, "n_tasks must be an integer"),
+        ({"test_on_train": "yes"}, "test_on_train must be true or false"),
+    ):
+        with pytest.raises(ConfigError, match=message):
+            get_family("point-robot-wind", **options)
+    assert get_family("point-robot-wind", n_tasks=20, n_train=16, action_scale=1).n_tasks == 20

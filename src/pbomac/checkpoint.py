@@ -16,11 +16,16 @@ import jax
 import numpy as np
 
 from pbomac.errors import RunDirError
-from pbomac.io import atomic_path
+from pbomac.io import atomic_path, one_line
 
 CHECKPOINT_VERSION = 1
 _ZIP_MAGIC = b"PK\x03\x04"
-_UNREADABLE = (zipfile.BadZipFile, zlib.error, OSError, ValueError, KeyError, EOFError)
+# zipfile raises NotImplementedError for an unknown compression method or flag, RuntimeError for a
+# member marked encrypted; json RecursionError for metadata nested too deeply
+_UNREADABLE = (
+    *(zipfile.BadZipFile, zlib.error, OSError, ValueError, KeyError, EOFError),
+    *(NotImplementedError, RuntimeError, RecursionError),
+)
 _REMEDY = "delete it and run the training (or collection) that wrote it again, or restore it from a copy"
 
 
@@ -49,7 +54,7 @@ def _read(path: Path, leaves: bool) -> tuple[dict, list[np.ndarray]]:
                 raise ValueError("metadata is not a checkpoint's")
             arrays = [npz[f"leaf{i:05d}"] for i in range(meta["n_leaves"])] if leaves else []
     except _UNREADABLE as exc:
-        raise RunDirError(f"{path}: corrupt or truncated checkpoint ({exc}); {_REMEDY}") from None
+        raise RunDirError(f"{path}: corrupt or truncated checkpoint ({one_line(exc)}); {_REMEDY}") from None
     if meta.get("checkpoint_version") != CHECKPOINT_VERSION:
         raise RunDirError(f"{path}: checkpoint version {meta.get('checkpoint_version')} is not {CHECKPOINT_VERSION}")
     return meta, arrays
@@ -73,5 +78,7 @@ def load_checkpoint(path: str | Path, template):
     try:
         restored = [jax.numpy.asarray(a, dtype=np.asarray(b).dtype) for a, b in zip(saved, leaves)]
     except (TypeError, ValueError) as exc:
-        raise RunDirError(f"{path}: an array of the checkpoint has the wrong type ({exc}); {_REMEDY}") from None
+        raise RunDirError(
+            f"{path}: an array of the checkpoint has the wrong type ({one_line(exc)}); {_REMEDY}"
+        ) from None
     return jax.tree.unflatten(treedef, restored), meta

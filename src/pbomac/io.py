@@ -125,6 +125,11 @@ def remove_empty_output_dirs() -> list[Path]:
     return removed
 
 
+def one_line(exc: BaseException) -> str:
+    """``str(exc)`` on one line (a library's message may span several), for a one-line error."""
+    return " ".join(str(exc).split())
+
+
 class _DuplicateKey(ValueError):
     pass
 
@@ -155,7 +160,7 @@ def read_json_object(path: str | os.PathLike, what: str, error: type[Exception])
         raise error(f"{path}: no such {what}") from None
     except UnicodeDecodeError:
         raise error(f"{path}: not a text file (a {what} is JSON)") from None
-    except json.JSONDecodeError as exc:
+    except ValueError as exc:  # invalid JSON, or an integer too long to convert (over 4300 digits)
         raise error(f"{path}: invalid JSON ({exc})") from None
     except OSError as exc:
         raise error(f"{path}: cannot read the {what} ({exc.strerror or exc})") from None

@@ -16,11 +16,13 @@ from pathlib import Path
 import numpy as np
 
 from pbomac.errors import DatasetError
-from pbomac.io import atomic_path
+from pbomac.io import atomic_path, one_line
 
 FORMAT_VERSION = 1
 FIELDS = ("obs", "action", "reward", "next_obs", "terminal", "timeout", "traj_id", "step")
-_UNREADABLE = (zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError)
+# zipfile raises NotImplementedError for an unknown compression method or flag, RuntimeError for a
+# member marked encrypted
+_UNREADABLE = (zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError, NotImplementedError, RuntimeError)
 _DTYPES = {
     "obs": np.float32,
     "action": np.float32,
@@ -31,6 +33,7 @@ _DTYPES = {
     "traj_id": np.int32,
     "step": np.int32,
 }
+_KINDS = {np.float32: "biuf", np.int32: "biu", np.bool_: "biu"}  # dtype kinds a field is read from
 
 
 @dataclass(frozen=True)
@@ -185,7 +188,9 @@ def _parse_metadata(path: Path, raw) -> dict:
     """The ``metadata`` entry as a dict with an env id and integer task ids, or a :class:`DatasetError`."""
     try:
         meta = json.loads(str(raw))
-    except json.JSONDecodeError as exc:
+    except RecursionError:
+        raise DatasetError(f"{path}: invalid metadata (JSON nested too deeply)") from None
+    except ValueError as exc:  # not JSON, or an integer of more than 4300 digits
         raise DatasetError(f"{path}: invalid metadata (not JSON: {exc})") from None
     if not isinstance(meta, dict):
         raise DatasetError(f"{path}: invalid metadata (not a JSON object)")
@@ -220,10 +225,22 @@ def _read_entries(path: Path, metadata_only: bool = False) -> dict:
             keys = [k for k in npz.files if k == "metadata" or not metadata_only]
             contents = {key: npz[key] for key in keys}
     except _UNREADABLE as exc:
-        raise DatasetError(f"{path}: unreadable or truncated dataset ({exc})") from None
+        raise DatasetError(f"{path}: unreadable or truncated dataset ({one_line(exc)})") from None
     if "metadata" not in contents:
         raise DatasetError(f"{path}: not a pbomac dataset (no metadata)")
     return contents
+
+
+def _check_dtype(where: str, name: str, arr: np.ndarray) -> None:
+    """Refuse a field stored as a type it cannot be read from without losing values: complex,
+    dates or text for numbers, fractions for integers and flags, integers beyond int32."""
+    want = _DTYPES[name]
+    if arr.dtype.kind not in _KINDS[want]:
+        raise DatasetError(f"{where}: field {name!r} has the wrong type ({arr.dtype}, expected {np.dtype(want)})")
+    if want is np.int32 and arr.size and arr.dtype.kind != "b":
+        info = np.iinfo(np.int32)
+        if arr.min() < info.min or arr.max() > info.max:
+            raise DatasetError(f"{where}: field {name!r} holds values outside int32 ({arr.min()} to {arr.max()})")
 
 
 def read_dataset_metadata(path: str | Path) -> dict:
@@ -248,10 +265,12 @@ def load_dataset(
         missing = [name for name in FIELDS if f"task{k}/{name}" not in contents]
         if missing:
             raise DatasetError(f"{path}: task {k} lacks field(s) {missing}")
+        for name in FIELDS:
+            _check_dtype(f"{path} (task {k})", name, contents[f"task{k}/{name}"])
         try:
             task = TaskData(**{name: contents[f"task{k}/{name}"] for name in FIELDS})
         except (TypeError, ValueError) as exc:
-            raise DatasetError(f"{path} (task {k}): a field has the wrong type ({exc})") from None
+            raise DatasetError(f"{path} (task {k}): a field has the wrong type ({one_line(exc)})") from None
         validate_task(task, f"{path} (task {k})", obs_dim, act_dim)
         tasks[int(k)] = task
     if not tasks:

@@ -55,11 +55,15 @@ import numpy as np
 
 from pbomac.data.dataset import FIELDS, MultiTaskDataset, TaskData, validate_task
 from pbomac.errors import DatasetError
+from pbomac.io import one_line
 
 PREFIX = "minari:"
 KIND = "pbomac offline meta-RL dataset"
 FORMAT_VERSION = 1
 INSTALL_HINT = 'pip install "pbomac[minari]"'
+# without them Minari would rebuild the spaces from an env made out of the file's env_spec
+_SPACES = ("observation_space", "action_space")
+_INT32 = np.iinfo(np.int32)  # TaskData's traj_id and step
 _NAME_RE = re.compile(r"[-_\w][-_\w/]*[-_\w]+")  # Minari's namespace syntax
 
 
@@ -204,7 +208,7 @@ def export_minari(
         for folder in created:  # deepest first: the export, then the parent namespaces it created
             shutil.rmtree(folder, ignore_errors=True)
         if isinstance(exc, (ValueError, OSError)):
-            raise DatasetError(f"minari:{name}: export failed ({exc})") from None
+            raise DatasetError(f"minari:{name}: export failed ({one_line(exc)})") from None
         raise
     return ids
 
@@ -240,8 +244,10 @@ def load_minari(
     for dataset_id in ids:
         try:
             meta = MinariStorage.read_raw_metadata(root / dataset_id / "data")
-        except (ValueError, OSError) as exc:
-            raise DatasetError(f"{where}: unreadable Minari dataset {dataset_id} ({exc})") from None
+        except (ValueError, OSError, RecursionError) as exc:
+            raise DatasetError(f"{where}: unreadable Minari dataset {dataset_id} ({one_line(exc)})") from None
+        if not isinstance(meta, dict):
+            raise DatasetError(f"{where}: {dataset_id} has invalid Minari metadata (not a JSON object)")
         block = meta.get("pbomac")
         if not isinstance(block, dict) or block.get("kind") != KIND:
             raise DatasetError(
@@ -257,6 +263,8 @@ def load_minari(
                 f"{where}: {dataset_id} has invalid pbomac metadata (needs name, env, task, tasks, "
                 f"task_params and extra)"
             )
+        if not all(isinstance(meta.get(k), str) for k in _SPACES):
+            raise DatasetError(f"{where}: {dataset_id} has invalid Minari metadata (needs {' and '.join(_SPACES)})")
         blocks[dataset_id] = block
     first = next(iter(blocks.values()))
     for dataset_id, block in blocks.items():
@@ -280,9 +288,11 @@ def load_minari(
         dataset_id = by_task[k]
         try:
             task = _read_task(minari.load_dataset(dataset_id), f"{where} ({dataset_id})")
-        except (ValueError, KeyError, OSError, TypeError) as exc:
+        except DatasetError:
+            raise
+        except Exception as exc:  # noqa: BLE001  (Minari and h5py on a damaged file raise almost any error)
             raise DatasetError(
-                f"{where}: unreadable Minari dataset {dataset_id} ({type(exc).__name__}: {exc})"
+                f"{where}: unreadable Minari dataset {dataset_id} ({type(exc).__name__}: {one_line(exc)})"
             ) from None
         validate_task(task, f"{where} (task {k})", obs_dim, act_dim)
         tasks[int(k)] = task
@@ -329,8 +339,13 @@ def _read_task(data, where: str) -> TaskData:
         cols["reward"].append(np.asarray(ep["rewards"]))
         cols["terminal"].append(np.asarray(ep["terminations"]))
         cols["timeout"].append(np.asarray(ep["truncations"]))
-        cols["traj_id"].append(np.full(n, int(meta["pbomac_traj_id"])))
-        cols["step"].append(int(meta["pbomac_step0"]) + np.arange(n))
+        traj, step0 = int(meta["pbomac_traj_id"]), int(meta["pbomac_step0"])
+        if not (_INT32.min <= traj <= _INT32.max and _INT32.min <= step0 <= _INT32.max - n):
+            raise DatasetError(
+                f"{where}: episode {ep['id']} has a trajectory id or step outside int32 ({traj}, {step0})"
+            )
+        cols["traj_id"].append(np.full(n, traj))
+        cols["step"].append(step0 + np.arange(n))
     if not cols["reward"]:
         raise DatasetError(f"{where}: no episodes")
     return TaskData(**{name: np.concatenate(v) for name, v in cols.items()})

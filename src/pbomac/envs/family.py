@@ -82,6 +82,8 @@ class TaskFamily:
         unknown = set(options) - names
         if unknown:
             raise ConfigError(f"{self.id}: unknown env option(s) {sorted(unknown)}; known: {sorted(names)}")
+        for name, value in options.items():
+            _check_option_type(self.id, name, getattr(self, name), value)
         return replace(self, **options)
 
     def with_n_tasks(self, n_tasks: int | None) -> "TaskFamily":
@@ -95,3 +97,22 @@ class TaskFamily:
         if self.n_train >= n_tasks:
             options.update(n_train=n_tasks, test_on_train=True)
         return self.with_options(**options)
+
+
+def _check_option_type(family: str, name: str, default, value) -> None:
+    """An env option has its default's type (an integer where the default is one, a number for a
+    float, a flag for a bool, a string for a string), or a one-line :class:`ConfigError`."""
+    import numbers
+
+    if isinstance(default, bool):
+        ok, what = isinstance(value, bool), "true or false"
+    elif isinstance(default, numbers.Integral):
+        ok, what = isinstance(value, numbers.Integral) and not isinstance(value, bool), "an integer"
+    elif isinstance(default, numbers.Real):
+        ok, what = isinstance(value, numbers.Real) and not isinstance(value, bool), "a number"
+    elif isinstance(default, str):
+        ok, what = isinstance(value, str), "a string"
+    else:
+        return
+    if not ok:
+        raise ConfigError(f"{family}: env option {name} must be {what}, got {value!r}")

@@ -268,7 +268,9 @@ def upgrade(data: dict) -> dict:
     certificate = out.get("certificate")
     if isinstance(certificate, dict) and isinstance(certificate.get("choices"), (list, tuple)):
         certificate["choices"] = [
-            {**c, "name": _RENAMED.get(c["name"], c["name"])} if isinstance(c, dict) and "name" in c else c
+            {**c, "name": _RENAMED.get(c["name"], c["name"])}
+            if isinstance(c, dict) and isinstance(c.get("name"), str)
+            else c
             for c in certificate["choices"]
         ]
     return out
@@ -329,15 +331,20 @@ def _coerce(cls, name: str, tp, value, where: str):
     raise ConfigError(f"config field {where}{name}: unsupported type {tp}")
 
 
+def shown_key(key: str) -> str:
+    """``key`` as an error message shows it: as it is if it looks like a field name, else quoted
+    (a key with a line break or other odd characters keeps the message on one line)."""
+    return key if re.fullmatch(r"[\w.+-]+", key) else repr(key)
+
+
 def from_dict(cls, data: dict, where: str = ""):
     """Build dataclass ``cls`` from ``data``, rejecting unknown keys and wrong types."""
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)
     if unknown:
-        raise ConfigError(
-            f"unknown config field(s) {', '.join(where + u for u in unknown)}; known: {', '.join(sorted(names))}"
-        )
+        shown = ", ".join(shown_key(where + u) for u in unknown)
+        raise ConfigError(f"unknown config field(s) {shown}; known: {', '.join(sorted(names))}")
     kwargs = {k: _coerce(cls, k, hints[k], v, where) for k, v in data.items()}
     return cls(**kwargs)
 

@@ -398,6 +398,11 @@ def _validate_select(select, vary: dict, algos: list, seeds: list, benchmarks: l
     return out
 
 
+def _names(value) -> bool:
+    """Whether ``value`` is a list of strings (ids; a list inside one cannot be compared as a set)."""
+    return isinstance(value, list) and all(isinstance(v, str) for v in value)
+
+
 def _validate_block(block, w: str, vary: dict, algos: list, seeds: list, benchmarks: list) -> dict:
     if not isinstance(block, dict):
         _fail(w, f"expected an object with {', '.join(SELECT_KEYS)}, got {block!r}")
@@ -414,27 +419,27 @@ def _validate_block(block, w: str, vary: dict, algos: list, seeds: list, benchma
     if isinstance(k, bool) or not isinstance(k, int) or k < 1:
         _fail(f"{w}.validation_tasks", f"expected an integer >= 1 (the last K training tasks), got {k!r}")
     metric = block.get("metric", "meta_test_return")
-    if metric not in METRICS:
+    if not isinstance(metric, str) or metric not in METRICS:
         _fail(f"{w}.metric", f"unknown metric {metric!r}; known: {', '.join(METRICS)}")
     sel_seeds = block.get("seeds", seeds[:1])
     if (
         not isinstance(sel_seeds, list)
         or not sel_seeds
-        or len(set(sel_seeds)) != len(sel_seeds)
         or not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in sel_seeds)
+        or len(set(sel_seeds)) != len(sel_seeds)
     ):
         _fail(f"{w}.seeds", f"expected a non-empty list of distinct integers >= 0, got {sel_seeds!r}")
     sel_algos = block.get("algos", list(algos))
-    if not isinstance(sel_algos, list) or not sel_algos or not set(sel_algos) <= set(algos):
+    if not _names(sel_algos) or not sel_algos or not set(sel_algos) <= set(algos):
         _fail(f"{w}.algos", f"expected a non-empty list of the spec's algos {algos}, got {sel_algos!r}")
     apply_to = block.get("apply_to", [])
     sel_benchmarks = _block_benchmarks(block, benchmarks)
-    if not isinstance(sel_benchmarks, list) or not sel_benchmarks or not set(sel_benchmarks) <= set(benchmarks):
+    if not _names(sel_benchmarks) or not sel_benchmarks or not set(sel_benchmarks) <= set(benchmarks):
         _fail(
             f"{w}.benchmarks",
             f"expected a non-empty list of the spec's benchmark ids {benchmarks}, got {sel_benchmarks!r}",
         )
-    if not isinstance(apply_to, list) or not set(apply_to) <= set(benchmarks) or set(apply_to) & set(sel_benchmarks):
+    if not _names(apply_to) or not set(apply_to) <= set(benchmarks) or set(apply_to) & set(sel_benchmarks):
         _fail(
             f"{w}.apply_to",
             f"expected a list of the spec's other benchmark ids (not in {w}.benchmarks), got {apply_to!r}",
