@@ -191,6 +191,7 @@ def test_settings_first_picked_on_cheetah_vel_meta_test_tasks_keep_paying():
             assert cost >= math.log(8) - 1e-12, (name, t["id"], c["certificate"]["choices"])
             checked.add(name)
     assert checked == {
+        "few-shot",
         "figure3-cpu",
         "figure3-mujoco",
         "fwd-back-adaptation",

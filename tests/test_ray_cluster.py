@@ -183,7 +183,7 @@ def test_a_lost_node_s_trials_run_elsewhere(cluster, scripted_data_path, tmp_pat
     ray.cloudpickle.register_pickle_by_value(__import__(resumable_trial.__module__))
     spec = _fault_spec("lost", [0, 1])
     spec["benchmarks"][0]["data"] = str(scripted_data_path)
-    worker = cluster.worker_nodes[0]
+    worker = next(iter(cluster.worker_nodes))
     exp = tmp_path / "lost" / "trials" / "pbomac" / "prw"
 
     def remove_the_worker_node():
