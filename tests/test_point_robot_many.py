@@ -280,3 +280,31 @@ def test_concurrent_runs_collect_the_default_data_once(cache, monkeypatch):
     assert paths[0] == paths[1] and len(calls) == 1
     assert any("waiting for another collection" in line for line in logs)
     assert len(load_dataset(Path(paths[0]) / "dataset.npz").tasks) == 30
+
+
+def test_four_processes_share_one_cache(cache):
+    """Four processes that need the same uncached data at once (as four `pbomac experiment` runs
+    sharing one PBOMAC_CACHE do): one collects, the others wait on the lock; every one reads the
+    same file, equal to a collection made alone."""
+    import hashlib
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "from pbomac.data.cache import default_dataset_for as d; "
+        f"print(d('point-robot-wind', {SMALL!r}, progress=False, log=lambda m: print('LOG', m)))"
+    )
+    env = {**os.environ, "PBOMAC_CACHE": str(cache)}
+    procs = [
+        subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, env=env) for _ in range(4)
+    ]
+    outs = [p.communicate(timeout=600)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0, 0, 0]
+    paths = {o.strip().splitlines()[-1] for o in outs}
+    assert len(paths) == 1
+    assert sum("LOG collecting" in o for o in outs) == 1  # one collection; the others waited or found it
+    shared = hashlib.sha256((Path(paths.pop()) / "dataset.npz").read_bytes()).hexdigest()
+    alone = cache.parent / "alone"
+    collect_scripted_point(get_family("point-robot-wind", **SMALL), alone, progress=False, **SCRIPTED_POINT_SETTINGS)
+    assert hashlib.sha256((alone / "dataset.npz").read_bytes()).hexdigest() == shared
