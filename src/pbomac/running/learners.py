@@ -229,6 +229,16 @@ def _jit_init(init_fn, key, *static):
     return once(key, *static)
 
 
+def _compiled_adaptation(cache: dict, key, collected: MultiTaskDataset | None, build: Callable[[], Any]):
+    """``build()``'s adaptation program, kept in ``cache`` under ``key`` for the offline split; a
+    collected context's constants (its cover) are its own, so its program is built anew."""
+    if collected is not None:
+        return build()
+    if key not in cache:
+        cache[key] = build()
+    return cache[key]
+
+
 @jax.jit
 def _draw_weights_per_episode(posts, index, key):
     """Weights ``h_e ~ Q_{index[e]}`` for every episode ``e``, one compiled program (eagerly, the
@@ -274,11 +284,10 @@ class PBOMACLearner(_Learner):
         the constants of the data it adapts on (a collected context's own; those compile anew)."""
         from pbomac.running.certificate import per_task_constants
 
-        key = ("bound", tasks)
-        if collected is not None or key not in self._adapt_cache:
+        def build():
             s = self.setup
             units, consts, _ = per_task_constants(s, tasks, part=collected)
-            fn = pb.make_bound_adapt_fn(
+            return pb.make_bound_adapt_fn(
                 s.cfg.td3bc,
                 len(tasks),
                 s.max_action,
@@ -287,10 +296,8 @@ class PBOMACLearner(_Learner):
                 [u["units"] for u in units],
                 consts,
             )
-            if collected is not None:
-                return fn
-            self._adapt_cache[key] = fn
-        return self._adapt_cache[key]
+
+        return _compiled_adaptation(self._adapt_cache, ("bound", tasks), collected, build)
 
     def adapt(self, state: pb.AgentState, tasks, key, adapt: str | None = None) -> Adaptation:
         """Algorithm 2 on ``tasks``: posteriors start at the prior and adapt on the task's context
@@ -383,21 +390,19 @@ class LatentLearner(_Learner):
 
         s = self.setup
         objective = s.cfg.meta_test.adapt_objective
-        if collected is not None or (objective, tasks) not in self._adapt_cache:
+
+        def build():
             units, consts, _ = per_task_constants(s, tasks, part=collected)
             units = [u["units"] for u in units]
             steps, lcfg = s.cfg.meta_test.adapt_steps, s.cfg.latent
             if objective == "bound":
-                fn = lt.make_bound_adapt_fn(
+                return lt.make_bound_adapt_fn(
                     s.cfg.td3bc, lcfg, s.max_action, steps, s.cfg.certificate.cert_epsilon, units, consts
                 )
-            else:
-                c = s.cfg.meta_test.adapt_lambda_ratio or s.cfg.pbomac.lambda_ratio
-                fn = lt.make_adapt_fn(s.cfg.td3bc, lcfg, s.max_action, steps, [1.0 / (c * u) for u in units])
-            if collected is not None:
-                return fn
-            self._adapt_cache[(objective, tasks)] = fn
-        return self._adapt_cache[(objective, tasks)]
+            c = s.cfg.meta_test.adapt_lambda_ratio or s.cfg.pbomac.lambda_ratio
+            return lt.make_adapt_fn(s.cfg.td3bc, lcfg, s.max_action, steps, [1.0 / (c * u) for u in units])
+
+        return _compiled_adaptation(self._adapt_cache, (objective, tasks), collected, build)
 
     def adapt(self, state: td3bc.TD3State, tasks, key, adapt: str | None = None) -> Adaptation:
         """Each task's latent posteriors fitted on its context (:meth:`context`), networks frozen."""
