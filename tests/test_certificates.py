@@ -4,6 +4,7 @@ per-task and transfer certificates of a trained run, their validity checks."""
 import json
 import math
 from dataclasses import replace
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -101,6 +102,53 @@ def test_monte_carlo_correction_covers_the_gibbs_risk():
         assert rate <= delta
     assert monte_carlo_upper(0.0, 10_000, 0.001) == pytest.approx(1 - math.exp(-math.log(1000) / 10_000))
     assert monte_carlo_upper(0.1, 100, 0.05) > 0.1
+
+
+def test_monte_carlo_correction_covers_independent_terms_that_differ():
+    """The per-row estimate's terms are independent but not identically distributed (each row has
+    its own loss distribution): the kl form still covers the mean of their means (Hoeffding 1963)."""
+    rng = np.random.default_rng(2)
+    delta = 0.1
+    means = np.concatenate([np.full(150, 0.01), np.full(50, 0.6)])  # mean of means 0.1575
+    rate = _violation_rate(
+        lambda r: monte_carlo_upper(float(np.mean(r.random(means.size) < means)), means.size, delta),
+        float(means.mean()),
+        2000,
+        rng,
+    )
+    assert rate <= delta
+
+
+class _Rows(NamedTuple):
+    obs: jax.Array
+    action: jax.Array
+    size: jax.Array
+
+
+def _one_pass_spread(gibbs_pass):
+    """The spread over keys of one pass's estimate on 2,000 identical rows."""
+    return float(np.std([float(gibbs_pass(jax.random.PRNGKey(s))) for s in range(12)]))
+
+
+def test_gibbs_estimates_draw_independently_for_every_row():
+    """One pass of the Gibbs estimate on identical rows averages over as many draws as rows (an
+    independent draw per row, so ``cert_samples * rows`` terms count in the correction): its spread
+    over keys is near zero, where one draw shared by the rows would give a loss of 0 or 1."""
+    from pbomac.algos import latent as lt
+
+    rows = 2000
+    obs, action = jnp.zeros((1, rows, 1)), jnp.zeros((1, rows, 1))
+    data = _Rows(obs, action, jnp.array([rows]))
+    net = [{"w": jnp.array([[0.0], [10.0]]), "b": jnp.zeros(1)}]  # pi(s, z) = tanh(10 z)
+    posts = certified.Gaussian(jnp.zeros((1, 1)), jnp.zeros((1, 1)))  # z ~ N(0, 1)
+    gibbs = lt.make_gibbs_fn(1, 1.0, 1.0)
+    assert _one_pass_spread(lambda k: gibbs(net, posts, data, 0, k)) < 0.02
+    weights = certified.Gaussian(
+        [{"w": jnp.zeros((1, 1)), "b": jnp.zeros(1)}], [{"w": jnp.zeros((1, 1)), "b": jnp.zeros(1)}]
+    )
+    mask = jnp.ones(rows)
+    one = lambda k: certified.gibbs_losses(weights, obs[0], action[0], mask, k, 1, 1.0, 1.0)[0]  # noqa: E731
+    assert 0.2 < float(one(jax.random.PRNGKey(0))) < 0.8 and _one_pass_spread(one) < 0.02
 
 
 def test_pac_bayes_kl_covers_a_fixed_hypothesis():

@@ -104,7 +104,7 @@ def test_certificate_recomputed_from_definition(latent_run):
             d = np.max(np.abs(x - act), axis=1) / a_max
             losses.append(np.mean(np.clip((d - eps / 2) / (eps / 2), 0, 1)))
         assert row["empirical"] == pytest.approx(np.mean(losses), abs=4 * np.std(losses) / 20 + 1e-3)
-        upper = monte_carlo_upper(row["empirical"], row["cert_samples"], cert["delta"]["per_task_monte_carlo"])
+        upper = monte_carlo_upper(row["empirical"], row["mc_terms"], cert["delta"]["per_task_monte_carlo"])
         expected = _kl_inverse_numpy(upper, (row["kl"] + row["const"]) / row["m_eff"])
         assert row["value"] == pytest.approx(expected, abs=1e-7)
 
@@ -212,3 +212,28 @@ def test_every_benchmark_preset_has_a_latent_preset():
             plain.td3bc.hidden,
         )
         assert latent.test_tasks == plain.test_tasks or base == "cheetah-vel-100"
+
+
+def test_certify_on_adapt_and_heldout_counts_both_splits(latent_run):
+    """``certify_on = "adapt+heldout"`` (set after training here, so charged ln 2): each task's
+    certificate covers its adaptation and held-out trajectories, with the Monte-Carlo correction
+    over one draw per row and pass of both, and the held-out loss still reported beside it."""
+    run, _ = latent_run
+    learner, state, _ = load_run(
+        run, adapt_objective="bound", certificate={"certify_on": "adapt+heldout"}, how="in a test"
+    )
+    setup = learner.setup
+    k_adapt, k_cert = jax.random.split(stream_key(0, "certify", int(state.step)))
+    adaptation = learner.adapt(state, setup.test_tasks, k_adapt)
+    cert = learner.certificate(state, adaptation, k_cert)
+    assert {"certify_on", "adapt_objective"} <= {c["name"] for c in cert["choices"]}
+    assert cert["splits"]["certified_on"] == "adapt+heldout"
+    for task, row in zip(setup.test_tasks, cert["per_task"], strict=True):
+        split = setup.split(task)
+        n_traj = len(np.unique(split.adapt.traj_id)) + len(np.unique(split.heldout.traj_id))
+        assert row["m_eff"] == pytest.approx(n_traj)
+        assert row["mc_terms"] == row["cert_samples"] * (len(split.adapt.obs) + len(split.heldout.obs))
+        assert "heldout" in row and row["valid"]
+        expected = _kl_inverse_numpy(row["empirical_upper"], (row["kl"] + row["const"]) / row["m_eff"])
+        assert row["value"] == pytest.approx(expected, abs=1e-7)
+    assert "held-out trajectories" in " ".join(cert["objective_vs_bound"]["adaptation"]["differences"])

@@ -418,17 +418,30 @@ def _certificate_overrides(args) -> dict:
         if not name or k < 1:
             raise PbomacError(f"--choice must look like NAME=K or NAME=K:WHY with K >= 1, got {text!r}")
         choices.append({"name": name, "candidates": k, "chosen_on": why or "after training"})
-    return {"cert_epsilon": args.cert_epsilon, "cert_samples": args.cert_samples, "choices": choices}
+    return {
+        "cert_epsilon": args.cert_epsilon,
+        "cert_samples": args.cert_samples,
+        "certify_on": args.certify_on,
+        "choices": choices,
+    }
 
 
 def _add_certificate_flags(p) -> None:
+    from pbomac.running.config import CERTIFY_ON
+
     p.add_argument(
         "--cert-epsilon",
         type=float,
         default=None,
         help="certified deviation, a share of max_action (default: the run's)",
     )
-    p.add_argument("--cert-samples", type=int, default=None, help="posterior draws of the Gibbs estimate")
+    p.add_argument("--cert-samples", type=int, default=None, help="posterior draws per row of the Gibbs estimate")
+    p.add_argument(
+        "--certify-on",
+        choices=CERTIFY_ON,
+        default=None,
+        help="the trajectories each per-task certificate counts (default: the run's certificate.certify_on)",
+    )
     p.add_argument(
         "--choice",
         action="append",

@@ -54,14 +54,24 @@ def policy_losses(actor_weights: list, obs, action, max_action: float, eps: floa
     return ramp_loss(deviation(pi, action, max_action), eps)
 
 
+def sampled_actions(post: Gaussian, obs, key, max_action: float):
+    """``a_max tanh(f_{h_r}(s_r))`` with an independent ``h_r ~ Q`` for every row (local reparameterisation)."""
+    return max_action * mlp_forward(post, obs, key, out_act=jnp.tanh)
+
+
 def gibbs_losses(post: Gaussian, obs, action, mask, key, samples: int, max_action: float, eps: float, chunk: int = 10):
-    """``e_hat_S(h_l) = sum_rows mask g(h_l, z) / sum mask`` for ``samples`` draws ``h_l ~ Q``
-    (shape ``(samples,)``)."""
+    """``(1/n) sum_rows mask g(h_{l,r}, z_r)`` for ``samples`` passes ``l`` (shape ``(samples,)``),
+    with an independent draw ``h_{l,r} ~ Q`` for every row ``r`` of every pass: the local
+    reparameterisation (:func:`pbomac.nets.gaussian.mlp_forward`) is exact for weights drawn
+    independently per row, since each layer's pre-activation given its input is then Gaussian with
+    the sampled mean and variance. The ``samples * n`` terms are independent, in [0, 1], and their
+    means average to ``e_hat_S(Q)``."""
     keys = jax.random.split(key, samples)
     n = mask.sum()
 
     def one(k):
-        return jnp.sum(policy_losses(sample_weights(post, k), obs, action, max_action, eps) * mask) / n
+        pi = sampled_actions(post, obs, k, max_action)
+        return jnp.sum(ramp_loss(deviation(pi, action, max_action), eps) * mask) / n
 
     return jax.lax.map(one, keys, batch_size=min(chunk, samples))
 
@@ -70,7 +80,7 @@ def bound_objective(post: Gaussian, prior: Gaussian, obs, action, key, units, co
     """One task's per-task certificate as a function of ``Q``:
     ``kl^-1(e_hat(Q), (KL(Q||P) + const) / units)``, ``e_hat`` estimated on ``(obs, action)`` with one
     local-reparameterisation draw per row. Returns ``(value, e_hat, KL)``."""
-    pi = max_action * mlp_forward(post, obs, key, out_act=jnp.tanh)
+    pi = sampled_actions(post, obs, key, max_action)
     e_hat = jnp.mean(ramp_loss(deviation(pi, action, max_action), eps))
     kl = kl_gaussian(post, prior)
     return task_bound(e_hat, kl, units, const), e_hat, kl

@@ -380,10 +380,11 @@ def make_bound_adapt_fn(td3: TD3BCConfig, cfg: LatentConfig, max_action: float, 
 
 @functools.lru_cache(maxsize=16)
 def make_gibbs_fn(samples: int, max_action: float, eps: float, activations: int = 2**24):
-    """``gibbs(net, posts, data, i, key) -> e_hat``: the mean over ``samples`` draws ``z_l ~ Q_i`` of
-    the certified loss of ``pi_theta(s, z_l)`` on task ``i``'s real rows of ``data``. Draws are
-    evaluated in chunks of about ``activations`` hidden units over all rows at once (the values do
-    not depend on the chunk)."""
+    """``gibbs(net, posts, data, i, key) -> e_hat``: the mean over ``samples`` passes of the certified
+    loss of ``pi_theta(s_r, z_{l,r})`` on task ``i``'s real rows ``r`` of ``data``, with an
+    independent ``z_{l,r} ~ Q_i`` for every row of every pass (so the ``samples * rows`` terms are
+    independent, and the Monte-Carlo correction counts them all). Passes are evaluated in chunks of
+    about ``activations`` hidden units over all rows at once (the values do not depend on the chunk)."""
 
     def gibbs(net, posts: Gaussian, data: TaskArrays, i, key):
         width = max(layer["b"].shape[-1] for layer in net)
@@ -393,7 +394,7 @@ def make_gibbs_fn(samples: int, max_action: float, eps: float, activations: int 
         obs, action = data.obs[i], data.action[i]
 
         def one(k):
-            z = mean + jnp.exp(0.5 * log_var) * jax.random.normal(k, mean.shape)
+            z = mean + jnp.exp(0.5 * log_var) * jax.random.normal(k, obs.shape[:1] + mean.shape)
             loss = certified.ramp_loss(
                 certified.deviation(actor_actions(net, obs, z, max_action), action, max_action), eps
             )

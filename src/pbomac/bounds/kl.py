@@ -130,9 +130,11 @@ def cover_log_xi(set_sizes, weights) -> float:
 
 def monte_carlo_upper(estimate: float, samples: int, delta: float) -> float:
     """Upper bound on a Gibbs risk ``e_hat(Q) = E_{h~Q} e_hat(h)`` from the mean ``estimate`` of
-    ``samples`` i.i.d. draws ``e_hat(h_l)`` in [0, 1]: with probability ``>= 1 - delta`` over the
-    draws, ``e_hat(Q) <= kl^-1(estimate, ln(1/delta) / samples)`` (the one-sided Chernoff bound in
-    kl form; Langford & Caruana 2002)."""
+    ``samples`` independent terms in [0, 1] whose means average to ``e_hat(Q)`` (i.i.d. draws
+    ``e_hat(h_l)``, or the per-row terms ``g(h_{l,r}, z_r)`` of independent per-row draws): with
+    probability ``>= 1 - delta`` over the draws, ``e_hat(Q) <= kl^-1(estimate, ln(1/delta) / samples)``
+    (the one-sided Chernoff bound in kl form, which holds for independent terms that are not
+    identically distributed: Hoeffding 1963, Theorem 1; Langford & Caruana 2002)."""
     if samples < 1:
         raise ValueError(f"monte_carlo_upper: samples must be >= 1, got {samples}")
     _check_delta(delta)

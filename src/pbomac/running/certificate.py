@@ -261,14 +261,14 @@ def window_assumption(window: int, span: int) -> str | None:
 
 
 def per_task_constants(setup, tasks, window: int | None | bool = False, delta: float | None = None, part=None):
-    """For each task: its cover of the adaptation split (or of ``part``, a dataset holding the
-    tasks: a collected context) (:func:`cover_units`) and the constant
+    """For each task: its cover of the certified split (``Setup.part(tasks, "certified")``, or
+    ``part``, a dataset holding the tasks: a collected context) (:func:`cover_units`) and the constant
     ``const = ln(candidates) + ln xi + ln(1/delta_i)`` of ``kl^-1(e_hat, (KL + const) / units)``."""
     cfg = setup.cfg.certificate
     split = delta_split(cfg.cert_delta if delta is None else delta, len(tasks))
     _, cost = choices_cost(setup, tasks)
     k = setup.cfg.dataset.window if window is False else window
-    adapt = setup.part(tasks, "adapt") if part is None else part
+    adapt = setup.part(tasks, "certified") if part is None else part
     rows = [cover_units(adapt, t, k) for t in tasks]
     consts = [cost + r["log_xi"] + math.log(1 / split["per_task_sample_level"]) for r in rows]
     return rows, consts, split
@@ -335,16 +335,16 @@ def per_task_section(
     """Certificate (A) for each of ``tasks``, from ``posterior`` (the adapted posteriors' KLs to
     the frozen prior and their Gibbs estimates, :class:`CertifiedPosterior`), with the held-out
     loss, and the split of ``delta`` used. The certified data (each task's offline ``adapt`` split,
-    also after online adaptation) is normalised with ``stats``, the normaliser the deployed policy
-    uses (its adaptation's; default the ``norm`` split's): any normaliser fixed without the
-    certified splits keeps the loss a fixed function ``g(h, z)``."""
+    with its ``heldout`` split where ``certify_on`` says so, also after online adaptation) is
+    normalised with ``stats``, the normaliser the deployed policy uses (its adaptation's; default
+    the ``norm`` split's): any normaliser fixed without the certified splits keeps the loss a fixed
+    function ``g(h, z)``."""
     cfg = setup.cfg.certificate
     tasks = tuple(tasks)
     units, consts, split = per_task_constants(setup, tasks, window, delta)
-    norm_stats, data, _ = setup.adaptation_data(tasks)
-    if stats is not None:
-        data = setup.arrays(tasks, stats, setup.part(tasks, "adapt"))
+    norm_stats, _, _ = setup.adaptation_data(tasks)
     stats = norm_stats if stats is None else stats
+    data = setup.arrays(tasks, stats, setup.part(tasks, "certified"))
     heldout = setup.arrays(tasks, stats, setup.part(tasks, "heldout")) if cfg.heldout_fraction > 0 else None
     seen = setup.meta_trained_on_certified
     data, heldout = data._replace(dgod=None), heldout._replace(dgod=None) if heldout is not None else None
@@ -353,7 +353,8 @@ def per_task_section(
         kl = float(posterior.kls[i])
         k_adapt, k_held = jax.random.split(jax.random.fold_in(key, task))
         estimate = float(posterior.gibbs(data, i, k_adapt))
-        upper = monte_carlo_upper(estimate, cfg.cert_samples, split["per_task_monte_carlo"])
+        terms = cfg.cert_samples * int(data.size[i])  # an independent draw per row and pass
+        upper = monte_carlo_upper(estimate, terms, split["per_task_monte_carlo"])
         at_estimate = kl_inverse(estimate, (kl + const) / u["units"])
         value = kl_inverse(upper, (kl + const) / u["units"])
         row = {
@@ -370,6 +371,7 @@ def per_task_section(
             "log_xi": u["log_xi"],
             "const": const,
             "cert_samples": cfg.cert_samples,
+            "mc_terms": terms,
         }
         if heldout is not None:
             row["heldout"] = float(posterior.gibbs(heldout, i, k_held))
@@ -565,9 +567,10 @@ def objective_vs_bound(setup, per_task_tasks: list[dict], window: int | None | b
             "differences": [
                 f"the objective estimates e_hat on minibatches of {cfg.td3bc.batch_size} rows of the "
                 f"adaptation split with one local-reparameterisation draw per row; the certificate "
-                f"uses every row and {c.cert_samples} weight draws, then adds the Monte-Carlo "
-                f"correction (empirical_upper)"
-            ],
+                f"uses every row with {c.cert_samples} independent weight draws per row, then adds the "
+                f"Monte-Carlo correction over their cert_samples * rows terms (empirical_upper)"
+            ]
+            + heldout_difference(cfg),
             "m_eff": units,
         }
         trained_window = cfg.dataset.window
@@ -590,6 +593,16 @@ def objective_vs_bound(setup, per_task_tasks: list[dict], window: int | None | b
             ],
         }
     return {"meta_training": meta, "adaptation": adapt}
+
+
+def heldout_difference(cfg) -> list[str]:
+    """What the bound adaptation does not see of ``certify_on = "adapt+heldout"``."""
+    if cfg.certificate.certify_on != "adapt+heldout":
+        return []
+    return [
+        "the certificate also counts the held-out trajectories (certify_on adapt+heldout), which the "
+        "adaptation does not read; the objective uses their m_eff_i and const_i"
+    ]
 
 
 def certify_run(
@@ -651,6 +664,7 @@ def certify_run(
             "norm_fraction": cfg.norm_fraction,
             "heldout_fraction": cfg.heldout_fraction,
             "split_seed": cfg.split_seed,
+            "certified_on": cfg.certify_on,
             "by": "trajectories, fixed before training",
         },
         "objective_vs_bound": objective_vs_bound(setup, per_task, window),

@@ -56,6 +56,7 @@ class DatasetConfig:
         return None if self.dgod_window < 0 else self.dgod_window
 
 
+CERTIFY_ON = ("adapt", "adapt+heldout")  # the trajectories a per-task certificate is computed on
 ADAPT_DATA = ("offline", "online", "random")  # meta-test contexts: the task's data, the prior's policy, uniform actions
 
 
@@ -104,11 +105,12 @@ class CertificateConfig:
     """The per-task and transfer certificates (``docs/certificates.md``), fixed before training."""
 
     norm_fraction: float = 0.1  # share of each task's trajectories that only fits its observation normaliser
-    heldout_fraction: float = 0.2  # share held out from adaptation and certificate (the measured loss)
+    heldout_fraction: float = 0.2  # share held out from adaptation (the measured loss; certified with certify_on)
+    certify_on: str = "adapt"  # "adapt+heldout": the per-task certificates also count the held-out trajectories
     split_seed: int = 0  # seed of the trajectory splits (independent of the data's content)
     cert_delta: float = 0.05  # total confidence of certificate.json, split over its statements
     cert_epsilon: float = 0.5  # certified deviation: ||pi(s) - a||_inf >= epsilon * max_action counts as an error
-    cert_samples: int = 2000  # posterior weight draws of the Gibbs estimate
+    cert_samples: int = 2000  # posterior draws per row of the Gibbs estimate (independent across rows)
     loss_bound: float = 1.0  # b of the bounded surrogate loss min((Q1 - y)^2, b) in [0, b]
     choices: tuple[dict, ...] = ()  # data-dependent choices {name, candidates, chosen_on[, tasks, env]}: ln(K) each
 
@@ -118,6 +120,10 @@ class CertificateConfig:
         for name in ("norm_fraction", "heldout_fraction"):
             check_number(name, getattr(self, name), 0, 1, "a share of each task's trajectories", high_open=True)
         check_fractions(self.norm_fraction, self.heldout_fraction)
+        if self.certify_on not in CERTIFY_ON:
+            raise ConfigError(f"certify_on must be one of {', '.join(CERTIFY_ON)}, got {self.certify_on!r}")
+        if self.certify_on == "adapt+heldout" and self.heldout_fraction == 0:
+            raise ConfigError("certify_on 'adapt+heldout' needs a held-out split: set heldout_fraction > 0")
         check_int("split_seed", self.split_seed, 0, "a NumPy seed")
         check_number("cert_delta", self.cert_delta, 0, 1, "a confidence", low_open=True, high_open=True)
         check_number(

@@ -473,6 +473,8 @@ class LatentLearner(_Learner):
     def objective_vs_bound(self, per_task: list[dict]) -> dict:
         """Where meta-training's ``J`` and the adaptation objective differ from the certified
         expressions, exactly (docs/theory.md §9)."""
+        from pbomac.running.certificate import heldout_difference
+
         s, obj = self.setup, self.objective_cfg
         meta = {
             "certified_expression": "none for meta-training: the certificates are per meta-test task, over z, "
@@ -502,9 +504,10 @@ class LatentLearner(_Learner):
                 "m_eff_i, const_i and epsilon as per_task",
                 "differences": [
                     f"the objective estimates e_hat on minibatches of {s.cfg.td3bc.batch_size} rows with one "
-                    f"z ~ Q per row; the certificate uses every row and {s.cfg.certificate.cert_samples} draws, "
-                    f"then adds the Monte-Carlo correction"
-                ],
+                    f"z ~ Q per row; the certificate uses every row with {s.cfg.certificate.cert_samples} independent "
+                    f"draws per row, then adds the Monte-Carlo correction over those terms"
+                ]
+                + heldout_difference(s.cfg),
             }
         else:
             c = s.cfg.meta_test.adapt_lambda_ratio or s.cfg.pbomac.lambda_ratio

@@ -7,6 +7,8 @@ no learner; the caller does, once per run (:func:`pbomac.running.learners.make_l
 
 from __future__ import annotations
 
+import numpy as np
+
 from dataclasses import dataclass, replace
 from functools import cached_property
 from typing import NamedTuple
@@ -169,13 +171,28 @@ class Setup:
 
     def part(self, tasks, name: str) -> MultiTaskDataset:
         """The ``name`` part (``"norm"``, ``"adapt"``, ``"heldout"``) of ``tasks``' splits as a dataset;
-        ``"norm"`` falls back to ``"adapt"`` where the normaliser split is empty."""
+        ``"norm"`` falls back to ``"adapt"`` where the normaliser split is empty. ``"certified"``: what
+        the per-task certificates are computed on, the ``adapt`` part, with the ``heldout`` part where
+        ``certificate.certify_on`` is ``"adapt+heldout"`` (valid: a PAC-Bayes bound holds for every
+        ``Q``, also one fitted on a subset of its data)."""
+        if name == "certified":
+            if self.cfg.certificate.certify_on == "adapt":
+                return self.part(tasks, "adapt")
+            adapt, held = self.part(tasks, "adapt"), self.part(tasks, "heldout")
+            ids = {
+                k: np.concatenate([np.unique(adapt.tasks[k].traj_id), np.unique(held.tasks[k].traj_id)]) for k in tasks
+            }
+            return self._dataset_of(tasks, {k: self.dataset.tasks[k].select_trajectories(ids[k]) for k in tasks})
         parts = {}
         for k in tasks:
             split = self.split(k)
             parts[k] = getattr(split, name) if getattr(split, name) is not None or name != "norm" else split.adapt
         if any(v is None for v in parts.values()):
             raise ConfigError(f"no {name} split: set certificate.heldout_fraction > 0")
+        return self._dataset_of(tasks, parts)
+
+    def _dataset_of(self, tasks, parts: dict) -> MultiTaskDataset:
+        """``parts`` (task -> :class:`TaskData`) as a dataset with the setup's metadata."""
         return MultiTaskDataset(
             self.dataset.env,
             parts,

@@ -651,7 +651,7 @@ def summarize(
         say(
             log,
             f"  certificates: {len(setup.test_tasks)} per-task bounds and the transfer bound "
-            f"({cfg.certificate.cert_samples} posterior draws), and the return certificates",
+            f"({cfg.certificate.cert_samples} posterior draws per row), and the return certificates",
         )
         summary["bound"] = learner.certificate(state, test.adaptation, k_bound)
         summary["bound"]["return"] = returns
@@ -720,6 +720,7 @@ POST_HOC_SETTINGS = (
     ("certificate", "cert_delta", ("delta",)),
     ("certificate", "cert_epsilon", ("epsilon", "eps")),
     ("certificate", "cert_samples", ()),
+    ("certificate", "certify_on", ()),
     ("dataset", "dgod_window", ("window",)),
 )
 
