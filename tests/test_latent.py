@@ -157,6 +157,44 @@ def test_bound_adaptation_lowers_its_objective(latent_run):
     assert np.all(bounds(adapted) < bounds(start))
 
 
+def test_fit_steps_and_cloning_weight_move_the_latent_towards_the_data(latent_run):
+    """``z_fit_steps`` (the means fitted on the cloning error before the bound steps) and
+    ``z_adapt_bc`` (the cloning error inside the bound objective) each end with posterior means that
+    imitate the adaptation data better than the bound adaptation alone; without them the adaptation
+    is the one of before (same key, same result)."""
+    from dataclasses import replace
+
+    from pbomac.running.certificate import per_task_constants
+
+    run, _ = latent_run
+    learner, state, _ = load_run(run)
+    setup = learner.setup
+    tasks = setup.test_tasks
+    units, consts, _ = per_task_constants(setup, tasks)
+    units = [u["units"] for u in units]
+    _, data, _ = setup.adaptation_data(tasks)
+    data = data._replace(dgod=None)
+    a_max, eps, td3 = setup.max_action, setup.cfg.certificate.cert_epsilon, setup.cfg.td3bc
+
+    def error(cfg):
+        adapt = lt.make_bound_adapt_fn(td3, cfg, a_max, 100, eps, units, consts)
+        post = adapt(state, data, jax.random.PRNGKey(5)).actor_post
+        pi = lt.actor_actions(state.actor.net, data.obs, post.mean[:, None, :], a_max)
+        mask = (jnp.arange(data.obs.shape[1]) < data.size[:, None]).astype(jnp.float32)
+        per_row = jnp.sum(jnp.square((pi - data.action) / a_max), axis=-1)
+        return np.asarray(jnp.sum(per_row * mask, axis=1) / jnp.sum(mask, axis=1)), post
+
+    base = setup.cfg.latent
+    plain, post_plain = error(base)
+    again, post_again = error(replace(base, z_fit_steps=0, z_adapt_bc=0.0))
+    np.testing.assert_array_equal(np.asarray(post_plain.mean), np.asarray(post_again.mean))
+    fitted, _ = error(replace(base, z_fit_steps=300))
+    weighted, _ = error(replace(base, z_adapt_bc=10.0))
+    assert np.mean(fitted) < np.mean(plain) and np.mean(weighted) < np.mean(plain)
+    with pytest.raises(ConfigError, match="z_fit_steps"):
+        lt.LatentConfig(z_fit_steps=-1)
+
+
 def test_kl_tasks_matches_closed_form():
     post = Gaussian(jnp.array([[0.5, -1.0], [0.0, 0.0]]), jnp.array([[-2.0, 0.3], [0.0, 0.0]]))
     prior = Gaussian(jnp.array([0.1, 0.2]), jnp.array([0.5, -0.5]))

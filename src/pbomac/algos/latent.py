@@ -68,6 +68,8 @@ class LatentConfig:
     z_post_mean_std: float = 1.0  # ... and its mean drawn from N(0, this^2 I) (breaks the tasks' symmetry)
     z_adapt_lr: float = 1e-2  # Adam step size on Q(z) at meta-test (networks frozen)
     z_adapt_init: str = "best-train"  # Q(z) of a new task starts at: "best-train" posterior on its data, or "prior"
+    z_fit_steps: int = 0  # then Adam steps of its mean on the behaviour-cloning error, before the bound adaptation
+    z_adapt_bc: float = 0.0  # weight of the behaviour-cloning error added to the bound adaptation's objective
 
     def __post_init__(self):
         check_int("z_dim", self.z_dim, 1, "the dimension of z")
@@ -75,6 +77,8 @@ class LatentConfig:
         check_number("z_post_log_var", self.z_post_log_var, -20, 20, "a log-variance")
         check_number("z_post_mean_std", self.z_post_mean_std, 0, why="a std")
         check_number("z_adapt_lr", self.z_adapt_lr, 0, why="the Adam step size of adaptation", low_open=True)
+        check_int("z_fit_steps", self.z_fit_steps, 0, "Adam steps of the latent mean on the cloning error")
+        check_number("z_adapt_bc", self.z_adapt_bc, 0, why="the weight of the cloning error in the bound adaptation")
         if self.z_adapt_init not in ADAPT_INITS:
             raise ConfigError(f"latent.z_adapt_init must be one of {', '.join(ADAPT_INITS)}, got {self.z_adapt_init!r}")
 
@@ -355,23 +359,47 @@ def make_adapt_fn(td3: TD3BCConfig, cfg: LatentConfig, max_action: float, steps:
     return td3bc.compiled(adapt)
 
 
+def cloning_error(pi, action, max_action: float):
+    """``mean_rows ||(pi(s, z) - a) / a_max||^2`` per task (the last axis is the action's)."""
+    return jnp.mean(jnp.sum(jnp.square((pi - action) / max_action), axis=-1), axis=-1)
+
+
+def fit_means(tx, state: TD3State, post: Gaussian, data: TaskArrays, key, steps: int, B: int, max_action: float):
+    """``post`` with each task's mean latent moved by ``steps`` Adam steps on the cloning error of
+    ``pi(s, mu_i)`` (the variances unchanged): a start for the bound adaptation that the certified
+    ramp loss cannot find alone, since it is flat wherever ``d < eps / 2``."""
+
+    def objective(mean, batch, _):
+        pi = actor_actions(state.actor.net, batch.obs, mean[:, None, :], max_action)
+        return jnp.sum(cloning_error(pi, batch.action, max_action))
+
+    return post._replace(mean=_adam_steps(tx, objective, post.mean, data, key, steps, B))
+
+
 def make_bound_adapt_fn(td3: TD3BCConfig, cfg: LatentConfig, max_action: float, steps: int, eps: float, units, consts):
     """``adapt(state, data, key) -> Adapted`` with ``adapt_objective = "bound"``: each new task's actor
     latent posterior takes ``steps`` Adam steps on its own per-task certificate
-    ``kl^-1(e_hat(Q_i), (KL(Q_i||P) + consts[i]) / units[i])``, ``e_hat`` the certified loss on a
-    minibatch with one ``z ~ Q_i`` per row; the critic latents stay where they start."""
+    ``kl^-1(e_hat(Q_i), (KL(Q_i||P) + consts[i]) / units[i]) + z_adapt_bc * E_{z~Q_i} cloning error``,
+    ``e_hat`` the certified loss on a minibatch with one ``z ~ Q_i`` per row, after ``z_fit_steps``
+    steps of the means on the cloning error alone (:func:`fit_means`); the critic latents stay where
+    they start. Any ``Q_i`` is certified the same way: the cloning terms only choose which."""
     units, consts = jnp.asarray(units, jnp.float32), jnp.asarray(consts, jnp.float32)
     tx = optax.adam(cfg.z_adapt_lr)
     B = td3.batch_size
 
     def adapt(state: TD3State, data: TaskArrays, key):
         start = adapt_start(state, data, max_action, cfg.z_adapt_init)
+        if cfg.z_fit_steps:  # its own key: the bound steps draw from ``key`` as without the fit
+            k_fit = jax.random.fold_in(key, 1)
+            fitted = fit_means(tx, state, start.actor_post, data, k_fit, cfg.z_fit_steps, B, max_action)
+            start = start._replace(actor_post=fitted)
 
         def objective(post: Gaussian, batch, k):
             pi = actor_actions(state.actor.net, batch.obs, sample_z(post, k, B), max_action)
             e_hat = jnp.mean(certified.ramp_loss(certified.deviation(pi, batch.action, max_action), eps), axis=-1)
             kl = kl_tasks(post, state.actor.prior)
-            return jnp.sum(jax.vmap(certified.task_bound)(e_hat, kl, units, consts))
+            bound = jnp.sum(jax.vmap(certified.task_bound)(e_hat, kl, units, consts))
+            return bound + cfg.z_adapt_bc * jnp.sum(cloning_error(pi, batch.action, max_action))
 
         return start._replace(actor_post=_adam_steps(tx, objective, start.actor_post, data, key, steps, B))
 

@@ -468,6 +468,8 @@ class LatentLearner(_Learner):
             "adapt_steps": s.cfg.meta_test.adapt_steps,
             "z_adapt_lr": latent.z_adapt_lr,
             "z_adapt_init": latent.z_adapt_init,
+            "z_fit_steps": latent.z_fit_steps,
+            "z_adapt_bc": latent.z_adapt_bc,
         }
 
     def objective_vs_bound(self, per_task: list[dict]) -> dict:
