@@ -275,3 +275,19 @@ def test_certify_on_adapt_and_heldout_counts_both_splits(latent_run):
         expected = _kl_inverse_numpy(row["empirical_upper"], (row["kl"] + row["const"]) / row["m_eff"])
         assert row["value"] == pytest.approx(expected, abs=1e-7)
     assert "held-out trajectories" in " ".join(cert["objective_vs_bound"]["adaptation"]["differences"])
+
+
+def test_evaluate_changes_a_latent_adaptation_field_and_pays_for_it(latent_run, capsys):
+    """``pbomac evaluate RUN --latent z_fit_steps=20`` retests into ``RUN/z_fit_steps-20/`` with the
+    change charged ln 2; fields that meta-training read, and malformed values, get one line."""
+    from pbomac import cli
+
+    run, _ = latent_run
+    assert cli.main(["evaluate", str(run), "--latent", "z_fit_steps=20", "--num-evals", "2"]) == 0
+    cert = json.loads((run / "z_fit_steps-20" / "certificate.json").read_text())
+    assert "z_fit_steps" in {c["name"] for c in cert["choices"]}
+    for bad in ("z_dim=4", "z_fit_steps=abc", "z_fit_steps=-3", "z_fit_steps"):
+        capsys.readouterr()
+        assert cli.main(["evaluate", str(run), "--latent", bad]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "Traceback" not in err

@@ -334,10 +334,31 @@ def cmd_evaluate(args) -> int:
             )
             if v is not None
         },
+        latent=_latent_overrides(args.latent),
     )
     print(format_summary(summary))
     print(f"wrote {summary['out']}")
     return 0
+
+
+def _latent_overrides(texts) -> dict:
+    """``--latent FIELD=VALUE`` (repeatable): values typed as the field's default."""
+    from dataclasses import fields
+
+    from pbomac.algos.latent import LatentConfig
+    from pbomac.running.train import LATENT_ADAPTATION
+
+    types = {f.name: type(f.default) for f in fields(LatentConfig) if f.name in LATENT_ADAPTATION}
+    out = {}
+    for text in texts or ():
+        name, _, value = text.partition("=")
+        if name not in types or not value:
+            raise PbomacError(f"--latent must look like FIELD=VALUE with FIELD one of {', '.join(types)}, got {text!r}")
+        try:
+            out[name] = types[name](value)
+        except ValueError:
+            raise PbomacError(f"--latent {name}: expected a {types[name].__name__}, got {value!r}") from None
+    return out
 
 
 def format_certificate(cert: dict) -> str:
@@ -703,6 +724,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="adapt (and certify) on the first K trajectories of each test task's adaptation split, or "
         "K online episodes, instead of the run's (0: the whole split); writes RUN/adapt_trajectories-<K>/",
+    )
+    p.add_argument(
+        "--latent",
+        action="append",
+        metavar="FIELD=VALUE",
+        help="a pbomac-latent adaptation field instead of the run's (z_adapt_lr, z_adapt_init, z_fit_steps, "
+        "z_adapt_bc; repeatable; charged ln 2 each); writes RUN/<field>-<value>/",
     )
     _add_certificate_flags(p)
     p.set_defaults(fn=cmd_evaluate)

@@ -722,7 +722,12 @@ POST_HOC_SETTINGS = (
     ("certificate", "cert_samples", ()),
     ("certificate", "certify_on", ()),
     ("dataset", "dgod_window", ("window",)),
+    ("latent", "z_adapt_lr", ()),
+    ("latent", "z_adapt_init", ()),
+    ("latent", "z_fit_steps", ()),
+    ("latent", "z_adapt_bc", ()),
 )
+LATENT_ADAPTATION = ("z_adapt_lr", "z_adapt_init", "z_fit_steps", "z_adapt_bc")  # what meta-training never reads
 
 
 def post_hoc_choices(trained: TrainConfig, cfg: TrainConfig, given=(), how: str = "after training") -> tuple[dict, ...]:
@@ -779,11 +784,13 @@ def load_run(
     adapt: str | None = None,
     episodes: int | None = None,
     how: str = "after training",
+    latent: dict | None = None,
 ) -> tuple[Learner, object, dict]:
     """Rebuild a run's learner (``learner.setup``: its setup), its checkpointed state and the
     checkpoint's metadata from the run directory alone (``data``: the dataset's new path, or with
     ``test_tasks`` the data holding those meta-test tasks; ``adapt_steps``: another meta-test
-    adaptation budget; ``meta_test``: other ``meta_test`` fields). Every setting of
+    adaptation budget; ``meta_test``: other ``meta_test`` fields; ``latent``: other fields of the
+    latent's adaptation, :data:`LATENT_ADAPTATION`). Every setting of
     :data:`POST_HOC_SETTINGS` that differs from the run's is charged as a choice among 2
     (:func:`post_hoc_choices`; ``how`` says where it changed), with those the caller passes on
     itself: the certificate's dependency ``window`` (``False``: the run's), the adaptation data
@@ -804,6 +811,13 @@ def load_run(
         cfg = replace(cfg, meta_test=replace(cfg.meta_test, adapt_objective=adapt_objective))
     if meta_test:
         cfg = replace(cfg, meta_test=replace(cfg.meta_test, **meta_test))
+    if latent:
+        if set(latent) - set(LATENT_ADAPTATION):
+            raise ConfigError(
+                f"latent fields {sorted(set(latent) - set(LATENT_ADAPTATION))} are read by meta-training; "
+                f"after training only {', '.join(LATENT_ADAPTATION)} can change"
+            )
+        cfg = replace(cfg, latent=replace(cfg.latent, **latent))
     if certificate:  # post-hoc certificate settings: epsilon, posterior draws, choices added after training
         extra = tuple(certificate.get("choices", ()))
         rest = {k: v for k, v in certificate.items() if k != "choices" and v is not None}
@@ -840,6 +854,7 @@ def evaluate_run(
     certificate: dict | None = None,
     log=print,
     meta_test: dict | None = None,
+    latent: dict | None = None,
 ) -> dict:
     """Reload a run's checkpoint, meta-test (and certify) it again and rewrite ``summary.json``;
     with ``test_tasks`` (held in ``data``, or in the run's own data) the meta-test runs on those
@@ -859,15 +874,17 @@ def evaluate_run(
         adapt=adapt,
         episodes=num_evals,
         how="after training (pbomac evaluate)",
+        latent=latent,
     )
     setup = learner.setup
     trained = config_from_json(read_checkpoint_metadata(run / CHECKPOINT_FILE)["config"])
     other = [f"test-{test_tasks.replace(',', '_')}"] if test_tasks else []
     if adapt_objective and adapt_objective != trained.meta_test.adapt_objective:
         other.append(f"adapt-{adapt_objective}")
-    for key, value in (meta_test or {}).items():
-        if value != getattr(trained.meta_test, key):
-            other.append(f"{key}-{value:g}" if isinstance(value, float) else f"{key}-{value}")
+    for section, changed in (("meta_test", meta_test), ("latent", latent)):
+        for key, value in (changed or {}).items():
+            if value != getattr(getattr(trained, section), key):
+                other.append(f"{key}-{value:g}" if isinstance(value, float) else f"{key}-{value}")
     epsilon = (certificate or {}).get("cert_epsilon")
     if epsilon is not None and epsilon != trained.certificate.cert_epsilon:
         other.append(f"eps{epsilon:g}")
