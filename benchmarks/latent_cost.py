@@ -48,14 +48,13 @@ import time
 from dataclasses import replace
 
 import jax
+from measure import block, cpu_model, random_tasks, run_measured  # noqa: E402  (this folder is on sys.path)
 
 from pbomac.algos import latent as lt
 from pbomac.algos import pbomac as pb
 from pbomac.algos.td3bc import TD3BCConfig
 from pbomac.io import write_json
 from pbomac.sharding import configure_cpu_devices, device_count, shard_tasks, worth_splitting
-
-from measure import block, cpu_model, random_tasks, run_measured  # noqa: E402  (this folder is on sys.path)
 
 HIDDEN, BATCH, MAX_ACTION = (64, 64), 256, 1.0
 STEPS_PER_CALL = 20  # the same in --quick: its programs are then in the compilation cache for a full run
@@ -148,7 +147,7 @@ def bench_shape(shape, steps: int, reps: int, rep_seconds: float) -> dict:
         pbo, lat = (next(p for p in programs if (p.algo, p.placement) == (a, placement)) for a in ALGOS)
         result["placements"][placement] = {
             "devices": pbo.devices,
-            "latent_vs_pbomac": statistics.median(b / a for a, b in zip(pbo.rates, lat.rates)),
+            "latent_vs_pbomac": statistics.median(b / a for a, b in zip(pbo.rates, lat.rates, strict=True)),
             "latent_vs_pbomac_best": max(lat.rates) / max(pbo.rates),
             **{
                 p.algo: {

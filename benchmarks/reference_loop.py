@@ -303,8 +303,10 @@ def synthetic_data(key, n: int, m: int) -> td3bc.TaskArrays:
 def _max_diff(a, b) -> tuple[float, float]:
     """Max absolute difference and max |b| over the leaves of two pytrees."""
     la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
-    assert len(la) == len(lb) and all(x.shape == y.shape for x, y in zip(la, lb))
-    diff = max(float(jnp.max(jnp.abs(x.astype(jnp.float32) - y.astype(jnp.float32)))) for x, y in zip(la, lb))
+    assert len(la) == len(lb) and all(x.shape == y.shape for x, y in zip(la, lb, strict=True))
+    diff = max(
+        float(jnp.max(jnp.abs(x.astype(jnp.float32) - y.astype(jnp.float32)))) for x, y in zip(la, lb, strict=True)
+    )
     return diff, max(float(jnp.max(jnp.abs(y.astype(jnp.float32)))) for y in lb)
 
 

@@ -45,8 +45,8 @@ process, twice, and reports the second (warm compilation cache) run's peak resid
 from __future__ import annotations
 
 import argparse
-import json
 import datetime as _dt
+import json
 import os
 import resource
 import statistics
@@ -66,8 +66,14 @@ from pbomac.sharding import configure_cpu_devices, device_count, shard_tasks, wo
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from measure import block, cpu_model, run_measured  # noqa: E402
-from reference_loop import ACT_DIM, MAX_ACTION, OBS_DIM, LoopTrainer, check_loop_matches_compiled  # noqa: E402
-from reference_loop import synthetic_data  # noqa: E402
+from reference_loop import (  # noqa: E402
+    ACT_DIM,
+    MAX_ACTION,
+    OBS_DIM,
+    LoopTrainer,
+    check_loop_matches_compiled,
+    synthetic_data,  # noqa: E402
+)
 
 M_PER_TASK, N_TASKS, BATCH = 1000, 10, 256  # transitions per task, tasks, batch (dimensions: reference_loop)
 PAPER_HIDDEN = (300, 300, 300)
@@ -79,7 +85,7 @@ PAPER_HIDDEN = (300, 300, 300)
 
 def _mlp_flop(sizes) -> int:
     """Matmul FLOPs of one forward pass of a mean (deterministic) MLP, per example."""
-    return sum(2 * a * b for a, b in zip(sizes[:-1], sizes[1:]))
+    return sum(2 * a * b for a, b in zip(sizes[:-1], sizes[1:], strict=True))
 
 
 def flop_per_step(
@@ -217,11 +223,11 @@ def bench_size(name: str, hidden, target_s: float, reps: int, log, loop_threefry
         "devices": devices if split_run else 1,
         "split_steps_per_s": statistics.median(split_rates) if split_rates else None,
         "compiled_one_device_steps_per_s": statistics.median(one_rates),
-        "split_vs_one_device": statistics.median(a / b for a, b in zip(split_rates, one_rates))
+        "split_vs_one_device": statistics.median(a / b for a, b in zip(split_rates, one_rates, strict=True))
         if split_rates
         else None,
         "loop_steps_per_s": statistics.median(loop_rates),
-        "ratio": statistics.median(c / loop for c, loop in zip(comp_rates, loop_rates)),
+        "ratio": statistics.median(c / loop for c, loop in zip(comp_rates, loop_rates, strict=True)),
         "gflop_per_step": flops["gflop_per_step"],
         "achieved_gflops": flops["gflop_per_step"] * compiled,
         # best rep of each (least disturbed by other jobs on a shared machine)

@@ -273,7 +273,7 @@ def non_finite_tasks(test, tasks) -> list[int]:
     bad = np.zeros(len(tasks), bool)
     for leaf in jax.tree.leaves(test.adapted.actor_post):
         bad |= ~np.isfinite(np.asarray(leaf)).reshape(len(tasks), -1).all(axis=1)
-    return [int(t) for t, b in zip(tasks, bad) if b]
+    return [int(t) for t, b in zip(tasks, bad, strict=False) if b]
 
 
 def certify(setup: Setup, state, test, key, k: int, args) -> dict | str:
@@ -554,7 +554,7 @@ def plot(records: list[dict], path: Path, title: str) -> None:
     fig, axes = plt.subplots(2, 2, figsize=(13, 9.5), sharey=True)
     axes = axes.ravel()
     handles = None
-    for ax, factor in zip(axes, FACTORS):
+    for ax, factor in zip(axes, FACTORS, strict=False):
         rows = [r for r in records if r["factor"] == factor]
         if not rows:
             ax.set_visible(False)

@@ -73,7 +73,7 @@ def scripted_dataset(n_trajectories: int = 10, noise: float = 0.3, seed: int = 0
                 nxt, r, term, trunc, _ = env.step(a.astype(np.float32))
                 rows.append((obs, a, r, nxt, term, trunc and not term, traj, t))
                 obs = nxt
-        cols = list(zip(*rows))
+        cols = list(zip(*rows, strict=True))
         out[k] = TaskData(
             np.stack(cols[0]),
             np.stack(cols[1]),

@@ -1,19 +1,18 @@
 """The algorithm registry, PBOMAC's ablation switches and the multi-task baselines."""
 
 import subprocess
-from dataclasses import replace
 import sys
+from dataclasses import replace
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from pbomac.algos import multitask
+from pbomac.algos import multitask, td3bc
 from pbomac.algos import pbomac as pb
-from pbomac.algos import td3bc
-from pbomac.algos.td3bc import TD3BCConfig
 from pbomac.algos.registry import ALGORITHMS, get_algo
+from pbomac.algos.td3bc import TD3BCConfig
 from pbomac.errors import ConfigError
 from pbomac.running.config import TrainConfig
 

@@ -89,7 +89,7 @@ def test_quick_study_every_factor_and_reuse(tmp_path, scripted_data, capsys):
     assert study.main(argv, dataset=scripted_data) == 0
     again = _check(out, ["n", "m", "k", "hidden"])
     assert all(r["reused"] for r in again["settings"])
-    for a, b in zip(first["settings"], again["settings"]):
+    for a, b in zip(first["settings"], again["settings"], strict=True):
         for obj in ("td3bc", "bound"):
             assert a["adapt"][obj]["per_task"]["mean"] == pytest.approx(b["adapt"][obj]["per_task"]["mean"])
             assert a["adapt"][obj]["meta_test_return"] == pytest.approx(b["adapt"][obj]["meta_test_return"])

@@ -12,10 +12,9 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from pbomac.algos.td3bc import TD3BCConfig
-from pbomac.running.config import MetaTestConfig
 from pbomac.algos import certified
 from pbomac.algos import pbomac as pb
+from pbomac.algos.td3bc import TD3BCConfig
 from pbomac.bounds.kl import (
     cover_log_xi,
     kl_bernoulli,
@@ -25,7 +24,7 @@ from pbomac.bounds.kl import (
     monte_carlo_upper,
     pac_bayes_kl,
 )
-from pbomac.running.config import CertificateConfig, TrainConfig
+from pbomac.running.config import CertificateConfig, MetaTestConfig, TrainConfig
 
 TINY = dict(
     steps_per_call=50,
@@ -274,7 +273,7 @@ def test_candidates_raise_the_bound_by_their_ln_k_share(tiny):
         state,
     )
     assert chosen["choices"][0]["cost_nats"] == pytest.approx(math.log(4))
-    for r0, r1 in zip(base["per_task"], chosen["per_task"]):
+    for r0, r1 in zip(base["per_task"], chosen["per_task"], strict=True):
         assert r1["const"] == pytest.approx(r0["const"] + math.log(4))
         assert r1["value"] == pytest.approx(
             kl_inverse(r0["empirical_upper"], (r0["kl"] + r0["const"] + math.log(4)) / r0["m_eff"]), abs=1e-12
@@ -327,9 +326,9 @@ def test_splits_are_disjoint_and_fixed_by_the_seed(scripted_data):
     ids = [set(np.unique(p.traj_id)) for p in a]
     assert [len(s) for s in ids] == [1, 7, 2]
     assert not (ids[0] & ids[1]) and not (ids[1] & ids[2]) and not (ids[0] & ids[2])
-    assert all(np.array_equal(x.obs, y.obs) for x, y in zip(a, b))
+    assert all(np.array_equal(x.obs, y.obs) for x, y in zip(a, b, strict=True))
     c = split_task(task, 10, 0.1, 0.2, seed=1)[:3]
-    assert any(set(np.unique(x.traj_id)) != set(np.unique(y.traj_id)) for x, y in zip(a, c))
+    assert any(set(np.unique(x.traj_id)) != set(np.unique(y.traj_id)) for x, y in zip(a, c, strict=True))
 
 
 def test_evaluate_on_test_tasks_held_elsewhere(tiny, tmp_path):
@@ -379,11 +378,11 @@ def test_return_certificate_against_a_root_finder():
     r_random, r_data = [-10.0, -2.0], [10.0, 2.0]
     # task 10: normalised (R + 10) / 20 = 0, 0.5, 0.75, 1, 1.1 -> 1, 0.625; task 11: (R + 2) / 4
     costs = [np.array([1.0, 0.5, 0.25, 0.0, 0.0, 0.375]), np.array([0.25, 0.25, 0.0, 1.0, 0.0, 0.0])]
-    for r, lo, hi, want in zip(returns, r_random, r_data, costs):
+    for r, lo, hi, want in zip(returns, r_random, r_data, costs, strict=True):
         assert episode_costs(r, lo, hi) == pytest.approx(want)
     delta_task, delta_transfer, log_k = 0.01, 0.02, math.log(3)
     cert = return_certificate(returns, (10, 11), r_random, r_data, delta_task, delta_transfer, log_k)
-    for row, c in zip(cert["per_task"], costs):
+    for row, c in zip(cert["per_task"], costs, strict=True):
         upper = reference_kl_inverse(c.mean(), math.log(1 / delta_task) / 6)
         assert row["lower"] == pytest.approx(1 - upper, abs=1e-9)
         assert row["mean"] == pytest.approx(1 - c.mean()) and row["episodes"] == 6

@@ -6,8 +6,8 @@ import sys
 
 import numpy as np
 import pytest
-
 from conftest import OFFICIAL, needs_official
+
 from pbomac.cli import main
 from pbomac.data import MultiTaskDataset, TaskData, load_official, save_dataset
 from pbomac.data.check import (

@@ -7,8 +7,7 @@ import jax
 import numpy as np
 import pytest
 
-from pbomac.data import sac
-from pbomac.data import load_dataset
+from pbomac.data import load_dataset, sac
 from pbomac.data.collect import CHECKPOINT_FILE, DEFAULT_BUDGETS, REPORT_FILE, collect, episode_quotas
 from pbomac.envs import get_family
 from pbomac.envs.family import TaskFamily
@@ -39,7 +38,9 @@ def test_vmapped_update_changes_every_task_and_metrics_are_finite():
     new, metrics = sac.update(state, batch, jax.random.PRNGKey(1))
     np.testing.assert_array_equal(new.step, [5, 5, 5])
     for name in ("actor", "critic", "log_alpha"):
-        for old_leaf, new_leaf in zip(jax.tree.leaves(state.params[name]), jax.tree.leaves(new.params[name])):
+        for old_leaf, new_leaf in zip(
+            jax.tree.leaves(state.params[name]), jax.tree.leaves(new.params[name]), strict=True
+        ):
             for t in range(3):
                 assert not np.allclose(old_leaf[t], new_leaf[t]), name
     # targets move slowly towards the critics: θ̄ = (1-τ) θ̄ + τ θ
@@ -243,7 +244,7 @@ def test_rollout_runs_exactly_one_episode_per_env_with_early_termination():
     returns, _, data = rollout(family, [0, 1], 4, policy, seed=0, record=True)
     assert returns.shape == (2, 4)
     # task 0 moves by +1 per step and terminates within 2 steps; task 1 moves by 0.05 and times out
-    for task, r in zip(data, returns):
+    for task, r in zip(data, returns, strict=True):
         last = np.r_[task.traj_id[1:] != task.traj_id[:-1], True]
         assert task.n_trajectories == 4
         np.testing.assert_array_equal(task.terminal | task.timeout, last)

@@ -74,7 +74,7 @@ def sampled_mlp(mean, log_var, x, key, out_act=None):
     ``x W + b + eps sqrt(x^2 exp(lW) + exp(lb))``, one key per layer; ``eps`` from the library's
     noise draw ``standard_normal`` (two draws per threefry hash; its distribution: ``test_nets.py``)."""
     keys = jax.random.split(key, len(mean))
-    for j, (m, lv, k) in enumerate(zip(mean, log_var, keys)):
+    for j, (m, lv, k) in enumerate(zip(mean, log_var, keys, strict=True)):
         mu = x @ m["w"] + m["b"]
         x = mu + jnp.sqrt((x * x) @ jnp.exp(lv["w"]) + jnp.exp(lv["b"])) * standard_normal(k, mu.shape)
         x = jax.nn.relu(x) if j < len(mean) - 1 else x
@@ -91,7 +91,9 @@ def mean_mlp(mean, x, out_act=None):
 def expected_kl(post, prior, kq):
     """``E_{P~HQ} KL(Q||P)``: ``1/2 sum [lP - lQ - 1 + (e^lQ + (muQ - muP)^2 + kq^2) e^(-lP + kq^2/2)]``."""
     total = 0.0
-    for mq, lq, mp, lp in zip(leaves(post.mean), leaves(post.log_var), leaves(prior.mean), leaves(prior.log_var)):
+    for mq, lq, mp, lp in zip(
+        leaves(post.mean), leaves(post.log_var), leaves(prior.mean), leaves(prior.log_var), strict=True
+    ):
         total += 0.5 * jnp.sum(lp - lq - 1 + (jnp.exp(lq) + (mq - mp) ** 2 + kq**2) * jnp.exp(-lp + kq**2 / 2))
     return total
 
@@ -263,7 +265,7 @@ class ReferenceLoop:
 def assert_close(name, got, want, tol=1e-5):
     got, want = leaves(got), leaves(want)
     assert len(got) == len(want), name
-    for a, b in zip(got, want):
+    for a, b in zip(got, want, strict=True):
         a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
         assert a.shape == b.shape, name
         scale = max(1.0, float(np.max(np.abs(b))))

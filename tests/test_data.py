@@ -4,8 +4,8 @@ import sys
 
 import numpy as np
 import pytest
-
 from conftest import POINT_ROBOT_DATA, needs_official
+
 from pbomac.data import load_any, load_dataset, load_official, save_dataset
 from pbomac.envs import get_family
 from pbomac.errors import DatasetError

@@ -271,7 +271,7 @@ def test_window_graph_matches_definition_and_x_star(k):
     assert np.array_equal(wc.labels, wg.step % (k_eff + 1))  # the residue classes of the step
     # vertex ids <-> (task, row)
     tid, row = wg.rows(np.arange(30))
-    assert all(wg.vertex(int(t), int(r)) == v for v, (t, r) in enumerate(zip(tid, row)))
+    assert all(wg.vertex(int(t), int(r)) == v for v, (t, r) in enumerate(zip(tid, row, strict=True)))
 
 
 @FAST
@@ -282,7 +282,7 @@ def test_window_graph_matches_definition_and_x_star(k):
 def test_window_cover_is_optimal_with_gaps_and_offsets(vertices, k):
     """Arbitrary (even repeated) steps: the rank-based cover stays proper, exact and optimal."""
     vertices = sorted(vertices)
-    task, traj, step = map(np.array, zip(*vertices))
+    task, traj, step = map(np.array, zip(*vertices, strict=True))
     wg = WindowGraph.from_arrays(traj, step, k, task=task)
     g = wg.to_networkx()
     wc = window_cover(wg)
@@ -409,7 +409,7 @@ def test_jax_sampler_batches_are_independent_and_frequencies_match(window_case):
     n_tasks, J, width = wm.members.shape
     assert (n_tasks, J) == (3, 3) and width == int(wm.sizes.max())
     sizes = np.asarray(wm.sizes)
-    for i, task in enumerate(wg.task_ids):  # members[i, j] = the task's rows with step mod 3 = j
+    for i, _task in enumerate(wg.task_ids):  # members[i, j] = the task's rows with step mod 3 = j
         steps = wg.step[wg.offsets[i] : wg.offsets[i + 1]]
         for j in range(J):
             assert np.array_equal(np.asarray(wm.members[i, j, : sizes[i, j]]), np.flatnonzero(steps % 3 == j))

@@ -1,9 +1,9 @@
 import gymnasium as gym
 import numpy as np
 import pytest
+from conftest import POINT_ROBOT_DATA, needs_official
 from gymnasium.utils.env_checker import check_env
 
-from conftest import POINT_ROBOT_DATA, needs_official
 from pbomac.envs import FAMILIES, get_family
 from pbomac.envs.point_robot_wind import wind_list
 from pbomac.errors import ConfigError
@@ -32,7 +32,7 @@ def test_dynamics_reward_and_horizon():
     obs, r, term, trunc, _ = env.step(np.array([0.5, -0.25], np.float32))
     assert obs == pytest.approx([0.5 + w[0], -0.25 + w[1]], abs=1e-7)
     assert r == pytest.approx(-np.linalg.norm(obs - [1.0, 0.0]))
-    for t in range(19):
+    for _t in range(19):
         assert not (term or trunc)
         obs, r, term, trunc, _ = env.step(np.zeros(2, np.float32))
     assert trunc and not term
@@ -82,7 +82,7 @@ def test_recorded_rollouts_are_contiguous_trajectories():
     returns, success, data = rollout(fam, [10, 11], 3, random_policy(2, seed=0), seed=0, record=True)
     assert success is None  # Point-Robot-Wind has no success flag
     assert returns.shape == (2, 3)
-    for t, r in zip(data, returns):
+    for t, r in zip(data, returns, strict=True):
         assert len(t) == 60 and list(t.step[:20]) == list(range(20)) and t.n_trajectories == 3
         same = t.traj_id[1:] == t.traj_id[:-1]
         assert np.array_equal(t.obs[1:][same], t.next_obs[:-1][same])  # s_{t+1} of one row is s of the next

@@ -5,9 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from pbomac.algos import focal
+from pbomac.algos import focal, td3bc
 from pbomac.algos.td3bc import TD3BCConfig
-from pbomac.algos import td3bc
 from pbomac.errors import ConfigError
 
 CFG = focal.FocalConfig(latent_dim=4, encoder_hidden=(16, 16), context_size=16, encoder_lr=3e-3, adapt_context=-1)
@@ -107,7 +106,7 @@ def test_train_fn_metrics_steps_and_critic_learning(trained):
     assert float(m2["z_inter"]) > float(m2["z_intra"])
     for name in ("encoder", "actor", "critic", "actor_target", "critic_target"):
         a, b = jax.tree.leaves(getattr(state0, name)), jax.tree.leaves(getattr(state, name))
-        assert not all(np.array_equal(x, y) for x, y in zip(a, b)), name
+        assert not all(np.array_equal(x, y) for x, y in zip(a, b, strict=True)), name
     with pytest.raises(ValueError, match="multiple of policy_freq"):
         focal.make_train_fn(CFG, TD3, 3, 1.0, 3)
 
@@ -118,7 +117,7 @@ def test_encoder_is_trained_by_the_metric_loss_only(trained):
     other = TD3BCConfig(hidden=(16, 16), batch_size=16, lr=1e-2, gamma=0.9, alpha=5.0)
     s_a, _ = focal.make_train_fn(CFG, TD3, 3, 1.0, 20)(state0, data)
     s_b, _ = focal.make_train_fn(CFG, other, 3, 1.0, 20)(state0, data)
-    for x, y in zip(jax.tree.leaves(s_a.encoder), jax.tree.leaves(s_b.encoder)):
+    for x, y in zip(jax.tree.leaves(s_a.encoder), jax.tree.leaves(s_b.encoder), strict=True):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
     assert not np.allclose(np.asarray(s_a.actor[0]["w"]), np.asarray(s_b.actor[0]["w"]))
 

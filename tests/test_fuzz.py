@@ -34,12 +34,12 @@ from unittest import mock
 
 import numpy as np
 import pytest
+from conftest import scripted_dataset
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 import pbomac.presets
-from conftest import scripted_dataset
 from pbomac.checkpoint import load_checkpoint, read_checkpoint_metadata, save_checkpoint
 from pbomac.data import load_any, load_every_task
 from pbomac.data.dataset import load_dataset, read_dataset_metadata, save_dataset

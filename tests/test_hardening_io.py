@@ -19,17 +19,16 @@ import zipfile
 import jax
 import numpy as np
 import pytest
-
 from conftest import scripted_dataset
+
 from pbomac.algos.td3bc import TD3BCConfig
-from pbomac.running.config import MetaTestConfig
 from pbomac.checkpoint import save_checkpoint
 from pbomac.cli import main
 from pbomac.data import FIELDS, save_dataset
 from pbomac.data.collect import finished_collection, record_arguments
 from pbomac.errors import RunDirError
 from pbomac.io import write_json, write_text
-from pbomac.running.config import TrainConfig, to_dict
+from pbomac.running.config import MetaTestConfig, TrainConfig, to_dict
 from pbomac.running.learners import make_learner
 from pbomac.running.setup import Setup
 

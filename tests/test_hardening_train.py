@@ -16,14 +16,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from pbomac.running.config import MetaTestConfig
 from pbomac.algos import pbomac as pb
 from pbomac.algos.focal import FocalConfig
 from pbomac.algos.td3bc import TD3BCConfig
 from pbomac.checkpoint import load_checkpoint, read_checkpoint_metadata, save_checkpoint
 from pbomac.errors import ConfigError, RunDirError
 from pbomac.running import train as train_mod
-from pbomac.running.config import CertificateConfig, TrainConfig, add_config_flags, resolve
+from pbomac.running.config import CertificateConfig, MetaTestConfig, TrainConfig, add_config_flags, resolve
 from pbomac.running.learners import make_learner
 from pbomac.running.setup import Setup
 from pbomac.running.train import NonFiniteError, call_plan, load_run, train
@@ -262,7 +261,7 @@ def test_any_steps_resumed_equals_uninterrupted(resumed_runs):
     _, s_full, _ = load_run(full)
     _, s_res, _ = load_run(resumed)
     assert int(s_full.step) == int(s_res.step) == 100
-    for a, b in zip(jax.tree.leaves(s_full), jax.tree.leaves(s_res)):
+    for a, b in zip(jax.tree.leaves(s_full), jax.tree.leaves(s_res), strict=True):
         assert np.array_equal(np.asarray(a), np.asarray(b))
     rows_full = {r["step"]: r for r in read_metrics(full)}
     rows_res = {r["step"]: r for r in read_metrics(resumed)}

@@ -73,7 +73,10 @@ def test_no_import_cycle_between_subpackages():
             packages.add_edge(subpackage(a), subpackage(b), via=f"{a} -> {b}")
     cycles = list(nx.simple_cycles(packages))
     detail = [
-        " -> ".join(c + c[:1]) + " (" + ", ".join(packages.edges[u, v]["via"] for u, v in zip(c, c[1:] + c[:1])) + ")"
+        " -> ".join(c + c[:1])
+        + " ("
+        + ", ".join(packages.edges[u, v]["via"] for u, v in zip(c, c[1:] + c[:1], strict=True))
+        + ")"
         for c in cycles[:3]
     ]
     assert not cycles, "subpackage cycles: " + "; ".join(detail)

@@ -1,12 +1,11 @@
 """Learning checks: PBOMAC must beat the random policy by a wide margin, and (slow) match the data."""
 
 import pytest
-
 from conftest import OFFICIAL, POINT_ROBOT_DATA, needs_official
-from pbomac.algos.td3bc import TD3BCConfig
-from pbomac.running.config import MetaTestConfig
+
 from pbomac.algos import pbomac as pb
-from pbomac.running.config import TrainConfig
+from pbomac.algos.td3bc import TD3BCConfig
+from pbomac.running.config import MetaTestConfig, TrainConfig
 from pbomac.running.train import train
 
 

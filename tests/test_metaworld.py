@@ -10,12 +10,12 @@ import pytest
 pytest.importorskip("metaworld")
 
 from pbomac.algos.td3bc import TD3BCConfig
-from pbomac.running.config import MetaTestConfig
 from pbomac.data import load_dataset  # noqa: E402
 from pbomac.data.scripted import collect_scripted, scripted_policy  # noqa: E402
 from pbomac.envs import get_family  # noqa: E402
 from pbomac.envs.metaworld_tasks import _SPECS, MAX_PATH_LENGTH  # noqa: E402
 from pbomac.errors import ConfigError  # noqa: E402
+from pbomac.running.config import MetaTestConfig
 
 IDS = ["metaworld-reach", "metaworld-door-close", "metaworld-drawer-open"]
 

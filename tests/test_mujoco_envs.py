@@ -4,9 +4,9 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 import pytest
+from conftest import OFFICIAL, needs_official
 from gymnasium.utils.env_checker import check_env
 
-from conftest import OFFICIAL, needs_official
 from pbomac.data import load_any
 from pbomac.envs import get_family
 from pbomac.envs.half_cheetah import velocity_list
@@ -165,7 +165,7 @@ def test_authors_data_loads_for_every_benchmark(env_id):
     fam = get_family(env_id)
     ds = load_any(OFFICIAL / folder, fam, obs_dim, act_dim)
     assert sorted(ds.tasks) == list(fam.all_tasks)
-    for k, t in ds.tasks.items():
+    for t in ds.tasks.values():
         assert t.n_trajectories == 50 and t.step.max() == 199
         # the last row of every trajectory is a time-out (200 steps) or a termination (ant only)
         ends = t.terminal | t.timeout

@@ -1,9 +1,8 @@
 import jax
+import jax.extend.random as jxr
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
-import jax.extend.random as jxr
 import scipy.stats
 
 from pbomac.nets.gaussian import (

@@ -22,13 +22,13 @@ def setup(scripted_data):
 
 
 def _leaves_equal(a, b):
-    return all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+    return all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
 
 
 def test_posteriors_start_at_the_prior_with_task_axis():
     state = pb.init_state(jax.random.PRNGKey(0), TD3, CFG, 4, 2, 2)
     for prior, post in ((state.actor_prior, state.actor_post), (state.critic_prior, state.critic_post)):
-        for p, q in zip(jax.tree.leaves(prior), jax.tree.leaves(post)):
+        for p, q in zip(jax.tree.leaves(prior), jax.tree.leaves(post), strict=True):
             assert q.shape == (4,) + p.shape
             assert np.array_equal(np.asarray(q[2]), np.asarray(p))
     assert state.critic_prior.mean[0]["w"].shape == (2, 4, 16)  # twin axis, (obs + act) inputs

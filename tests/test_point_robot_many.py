@@ -7,10 +7,9 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
-
 from conftest import scripted_dataset
-from pbomac.data import load_any, load_dataset, save_dataset
-from pbomac.data import scripted_point
+
+from pbomac.data import load_any, load_dataset, save_dataset, scripted_point
 from pbomac.data.cache import SCRIPTED_POINT_SETTINGS, cache_dir, default_dataset_for, point_robot_cache_name
 from pbomac.data.scripted_point import collect_scripted_point, expert_action
 from pbomac.envs import get_family

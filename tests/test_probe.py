@@ -18,14 +18,13 @@ import json
 import numpy as np
 import pytest
 
-from pbomac.algos.td3bc import TD3BCConfig
-from pbomac.running.config import MetaTestConfig
 from pbomac.algos import pbomac as pb
 from pbomac.algos import td3bc
+from pbomac.algos.td3bc import TD3BCConfig
 from pbomac.data import save_dataset
 from pbomac.data.dataset import MultiTaskDataset, TaskData
 from pbomac.envs import get_family
-from pbomac.running.config import CertificateConfig, TrainConfig
+from pbomac.running.config import CertificateConfig, MetaTestConfig, TrainConfig
 from pbomac.running.streams import stream_key
 from pbomac.running.train import load_run, train
 

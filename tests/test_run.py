@@ -10,12 +10,11 @@ import jax
 import numpy as np
 import pytest
 
-from pbomac.algos.td3bc import TD3BCConfig
-from pbomac.running.config import DatasetConfig, MetaTestConfig
 from pbomac.algos import pbomac as pb
+from pbomac.algos.td3bc import TD3BCConfig
 from pbomac.checkpoint import load_checkpoint, save_checkpoint
 from pbomac.envs import get_family
-from pbomac.running.config import TrainConfig
+from pbomac.running.config import DatasetConfig, MetaTestConfig, TrainConfig
 from pbomac.running.train import evaluate_run, load_run, train
 
 TINY = dict(
@@ -210,7 +209,7 @@ def test_checkpoint_round_trip(tmp_path):
     back, meta = load_checkpoint(tmp_path / "c.npz", template)
     assert meta["step"] == 7
     assert jax.tree.structure(back) == jax.tree.structure(state)
-    for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(state)):
+    for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(state), strict=True):
         assert a.dtype == b.dtype and np.array_equal(a, b)
 
 
@@ -221,12 +220,12 @@ def test_resume_matches_uninterrupted_run(tmp_path, tiny_run, scripted_data_path
     train(tiny_config(scripted_data_path, steps=100), run, progress=False)  # resumes
     full, resumed = read_metrics(run_full), read_metrics(run)
     assert len(full) == len(resumed) == 3
-    for a, b in zip(full[1:], resumed[1:]):
+    for a, b in zip(full[1:], resumed[1:], strict=True):
         for c in TRAIN_COLUMNS:
             assert float(a[c]) == pytest.approx(float(b[c]), rel=1e-6), c
     _, s_full, _ = load_run(run_full)
     _, s_res, _ = load_run(run)
-    for a, b in zip(jax.tree.leaves(s_full), jax.tree.leaves(s_res)):
+    for a, b in zip(jax.tree.leaves(s_full), jax.tree.leaves(s_res), strict=True):
         assert np.allclose(a, b, rtol=1e-6, atol=1e-7)
 
 
@@ -454,7 +453,7 @@ def test_certify_adapts_without_rollouts(tiny_run, monkeypatch):
     ret = cert["return"]
     assert [e for _, e, _ in rolled] == [final] * len(ret["policies"]) + [random_episodes]
     assert all(t == tuple(setup.test_tasks) for t, _, _ in rolled)
-    for name, (_, _, returns) in zip(ret["policies"], rolled):
+    for name, (_, _, returns) in zip(ret["policies"], rolled, strict=True):
         assert [r["return_mean"] for r in ret[name]["per_task"]] == pytest.approx(list(returns.mean(axis=1)))
     assert list(ret["r_random"].values()) == pytest.approx(list(rolled[-1][2].mean(axis=1)))
 
@@ -605,7 +604,7 @@ def test_final_evaluation_reuses_the_adaptation_and_rolls_out_both_policies(tiny
     assert ret["delta"]["per_task"] == pytest.approx(split["return_per_task"] / 2)
     r_data = [setup.dataset.tasks[t].trajectory_returns().mean() for t in setup.test_tasks]
     for name, returns in (("mean_policy", mean), ("gibbs_policy", gibbs)):
-        for row, r, lo, hi in zip(ret[name]["per_task"], returns, rand.mean(axis=1), r_data):
+        for row, r, lo, hi in zip(ret[name]["per_task"], returns, rand.mean(axis=1), r_data, strict=True):
             c = episode_costs(r, lo, hi)
             want = 1 - _reference_kl_inverse(c.mean(), math.log(1 / ret["delta"]["per_task"]) / 4)
             assert row["lower"] == pytest.approx(want, abs=1e-9) and row["episodes"] == 4

@@ -45,7 +45,7 @@ def test_q1_is_the_first_twin_and_its_gradients():
     )
     both = jax.grad(lambda c, a: jnp.sum(td3bc.twin_q(c, obs, a)[0]), argnums=(0, 1))(critic, action)
     one = jax.grad(lambda c, a: jnp.sum(td3bc.q1(c, obs, a)), argnums=(0, 1))(critic, action)
-    for x, y in zip(jax.tree.leaves(both), jax.tree.leaves(one)):
+    for x, y in zip(jax.tree.leaves(both), jax.tree.leaves(one), strict=True):
         assert np.asarray(y) == pytest.approx(np.asarray(x), abs=1e-6)
 
 

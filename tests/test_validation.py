@@ -1,9 +1,9 @@
 """The validation protocol: ``validation_tasks``, the experiment ``select`` block, and choices made
 on validation tasks, which the meta-test certificates do not pay for."""
 
-from dataclasses import replace
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -12,12 +12,18 @@ import numpy as np
 import pytest
 
 from pbomac.algos.td3bc import TD3BCConfig
-from pbomac.running.config import MetaTestConfig
 from pbomac.envs import get_family
 from pbomac.errors import ConfigError
 from pbomac.running import experiment as ex
 from pbomac.running.certificate import choices_cost
-from pbomac.running.config import CertificateConfig, TrainConfig, config_from_json, load_config_file, to_dict
+from pbomac.running.config import (
+    CertificateConfig,
+    MetaTestConfig,
+    TrainConfig,
+    config_from_json,
+    load_config_file,
+    to_dict,
+)
 from pbomac.running.learners import make_learner
 from pbomac.running.setup import Setup, merge_datasets, run_tasks
 from pbomac.running.train import train
@@ -82,7 +88,7 @@ def test_validation_tasks_are_never_trained_on(scripted_data, scripted_data_path
             state, _ = fn(state, setup.training_data.arrays)
         return jax.tree_util.tree_leaves(state)
 
-    for a, b in zip(trained(base), trained(swapped)):
+    for a, b in zip(trained(base), trained(swapped), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert set(base.train_tasks).isdisjoint(validation)
 
@@ -110,7 +116,9 @@ def test_adaptation_options_change_adaptation_alone(scripted_data_path):
         adapted = make_learner(s).adapt(state, tasks, jax.random.PRNGKey(1)).adapted
         return sum(
             float(np.sum((np.asarray(q) - np.asarray(p)[None]) ** 2))
-            for q, p in zip(jax.tree.leaves(adapted.actor_post.mean), jax.tree.leaves(state.actor_prior.mean))
+            for q, p in zip(
+                jax.tree.leaves(adapted.actor_post.mean), jax.tree.leaves(state.actor_prior.mean), strict=True
+            )
         )
 
     assert distance(loose) > 1.5 * distance(paper)

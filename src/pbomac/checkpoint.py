@@ -72,11 +72,11 @@ def load_checkpoint(path: str | Path, template):
     leaves, treedef = jax.tree.flatten(template)
     if meta["n_leaves"] != len(leaves):
         raise RunDirError(f"{path}: checkpoint has {meta['n_leaves']} arrays, the config needs {len(leaves)}")
-    for i, (a, b) in enumerate(zip(saved, leaves)):
+    for i, (a, b) in enumerate(zip(saved, leaves, strict=True)):
         if a.shape != np.shape(b):
             raise RunDirError(f"{path}: array {i} has shape {a.shape}, the config needs {np.shape(b)}")
     try:
-        restored = [jax.numpy.asarray(a, dtype=np.asarray(b).dtype) for a, b in zip(saved, leaves)]
+        restored = [jax.numpy.asarray(a, dtype=np.asarray(b).dtype) for a, b in zip(saved, leaves, strict=True)]
     except (TypeError, ValueError) as exc:
         raise RunDirError(
             f"{path}: an array of the checkpoint has the wrong type ({one_line(exc)}); {_REMEDY}"

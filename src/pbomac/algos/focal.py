@@ -20,8 +20,8 @@ from ``adapt_context`` of its offline transitions; no network is fine-tuned.
 
 from __future__ import annotations
 
-from functools import partial
 from dataclasses import dataclass
+from functools import partial
 from typing import NamedTuple
 
 import jax

@@ -39,7 +39,6 @@ import optax
 from pbomac.algos import td3bc
 from pbomac.algos.checks import check_number, is_int
 from pbomac.algos.td3bc import TaskArrays, TD3BCConfig, stack_tasks
-
 from pbomac.bounds.pac_bayes import expected_kl_posterior_prior, kl_hyper, meta_complexity_coef
 from pbomac.errors import ConfigError
 from pbomac.nets.gaussian import Gaussian, mlp_forward
@@ -79,7 +78,7 @@ class PBOMACConfig:
         if (
             not isinstance(schedule, (tuple, list))
             or not all(is_int(s) and s >= 0 for s in schedule)
-            or any(a >= b for a, b in zip(schedule, schedule[1:]))
+            or any(a >= b for a, b in zip(schedule, schedule[1:], strict=True))
         ):
             raise ConfigError(
                 f"meta_schedule must be increasing meta-steps >= 0 (beta_t halves at each), got {self.meta_schedule}"

@@ -79,7 +79,7 @@ def return_certificate(
     if returns.ndim != 2 or returns.shape[0] != len(tasks):
         raise ValueError(f"returns must have shape (n_tasks, episodes) = ({len(tasks)}, N), got {returns.shape}")
     rows, means = [], []
-    for task, r, lo, hi in zip(tasks, returns, r_random, r_data):
+    for task, r, lo, hi in zip(tasks, returns, r_random, r_data, strict=True):
         costs = episode_costs(r, lo, hi)
         upper = chernoff_kl_upper(costs, delta_task)
         means.append(float(costs.mean()))

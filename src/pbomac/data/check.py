@@ -33,8 +33,8 @@ from pbomac.data.dataset import MultiTaskDataset, TaskData
 from pbomac.envs import get_family
 from pbomac.envs.ant_dir import CTRL_COST_WEIGHT as ANT_CTRL
 from pbomac.envs.ant_dir import SURVIVE_REWARD as ANT_SURVIVE
-from pbomac.envs.half_cheetah import CTRL_COST_WEIGHT as CHEETAH_CTRL
 from pbomac.envs.family import TaskFamily
+from pbomac.envs.half_cheetah import CTRL_COST_WEIGHT as CHEETAH_CTRL
 from pbomac.errors import ConfigError
 
 SUPPORTED = ("point-robot-wind", "cheetah-vel", "cheetah-dir", "ant-dir")

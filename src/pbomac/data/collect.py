@@ -37,9 +37,8 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from pbomac.data import sac
 from pbomac.checkpoint import load_checkpoint, read_checkpoint_metadata, save_checkpoint
-from pbomac.data import DATASET_FILE
+from pbomac.data import DATASET_FILE, sac
 from pbomac.data.dataset import MultiTaskDataset, TaskData, load_dataset, read_dataset_metadata, save_dataset
 from pbomac.envs.vector import make_vector_env, step_observations
 from pbomac.errors import ConfigError, DatasetError, RunDirError
@@ -656,7 +655,7 @@ def collect(
     }
     dataset = MultiTaskDataset(
         env=family.id,
-        tasks=dict(zip(tasks, records)),
+        tasks=dict(zip(tasks, records, strict=True)),
         task_params={k: family.task_params(k) for k in tasks},
         behaviour=behaviour,
         seed=seed,

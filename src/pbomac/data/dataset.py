@@ -65,7 +65,7 @@ class TaskData:
     def from_episodes(cls, episodes) -> "TaskData":
         """Build from episodes, each a list of ``(obs, action, reward, next_obs, terminal, timeout)``
         rows; ``traj_id`` is the episode's index and ``step`` the row's position in it."""
-        cols = list(zip(*[row for ep in episodes for row in ep]))
+        cols = list(zip(*[row for ep in episodes for row in ep], strict=True))
         return cls(
             obs=np.stack(cols[0]),
             action=np.stack(cols[1]),

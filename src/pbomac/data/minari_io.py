@@ -108,7 +108,7 @@ def _segments(task: TaskData) -> list[tuple[int, int]]:
         | np.any(obs_bits[1:] != next_bits[:-1], axis=1)
     )
     starts = np.flatnonzero(cut)
-    return list(zip(starts.tolist(), np.append(starts[1:], n).tolist()))
+    return list(zip(starts.tolist(), np.append(starts[1:], n).tolist(), strict=True))
 
 
 def _block(dataset: MultiTaskDataset, name: str) -> dict:
@@ -326,7 +326,7 @@ def _read_task(data, where: str) -> TaskData:
     storage = data.storage
     indices = range(storage.total_episodes)
     cols = {name: [] for name in FIELDS}
-    for ep, meta in zip(storage.get_episodes(indices), storage.get_episode_metadata(indices)):
+    for ep, meta in zip(storage.get_episodes(indices), storage.get_episode_metadata(indices), strict=True):
         obs = np.asarray(ep["observations"])
         n = len(ep["rewards"])
         if obs.ndim != 2 or len(obs) != n + 1 or "pbomac_traj_id" not in meta:

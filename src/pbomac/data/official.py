@@ -214,7 +214,7 @@ def load_official(
         if not files:
             raise DatasetError(f"{task_dir}: no trj_evalsample<n>_step<S>.npy files")
         parts = {name: [] for name in ("obs", "action", "reward", "next_obs", "terminal", "timeout", "traj_id", "step")}
-        for traj, (n, file) in enumerate(sorted(files)):
+        for n, file in sorted(files):
             obs, act, rew, nxt = _load_trajectory(file, obs_dim, act_dim)
             T = len(rew)
             if T > horizon:

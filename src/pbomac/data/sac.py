@@ -82,7 +82,7 @@ def _mlp_init(key, sizes):
     """Dense layers with PyTorch's default init: ``W, b ~ U(±1/sqrt(fan_in))``.
 
     All weights come from one uniform draw (one RNG call compiles much faster than one per layer)."""
-    dims = list(zip(sizes[:-1], sizes[1:]))
+    dims = list(zip(sizes[:-1], sizes[1:], strict=True))
     u = jax.random.uniform(key, (sum((n_in + 1) * n_out for n_in, n_out in dims),), minval=-1.0, maxval=1.0)
     layers, start = [], 0
     for n_in, n_out in dims:

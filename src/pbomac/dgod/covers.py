@@ -157,10 +157,10 @@ def union_cover(parts: Iterable[tuple[float, Cover]]) -> tuple[float, Cover]:
     cuts = cuts[np.concatenate([[True], np.diff(cuts) > _EPS])]
     cuts[-1] = max(cuts[-1], total)
     out = defaultdict(float)
-    for a, b in zip(cuts[:-1], cuts[1:]):
+    for a, b in zip(cuts[:-1], cuts[1:], strict=True):
         mid = 0.5 * (a + b)
         members = set()
-        for p, e in zip(parts, ends):
+        for p, e in zip(parts, ends, strict=True):
             j = bisect.bisect_right(e, mid) - 1
             if j < len(p):
                 members |= p[j][0]
@@ -294,7 +294,7 @@ def lp_cover(
             columns.append(col)
 
     lower = 0.0
-    for rounds in range(max_rounds + 1):
+    for rounds in range(max_rounds + 1):  # noqa: B007 (read after the loop)
         res = _solve_master(columns, n)
         if enumerated:
             lower = res.fun
@@ -386,7 +386,7 @@ def _make_exact(nodes: Iterable, sets: Sequence, weights: Sequence[float]) -> Co
                     member[u].append(len(sets) - 1)
                 excess = 0.0
     merged = defaultdict(float)
-    for s, w in zip(sets, weights):
+    for s, w in zip(sets, weights, strict=True):
         if s and w > _EPS:
             merged[frozenset(s)] += w
     return list(merged.items())
@@ -414,7 +414,7 @@ class WindowCover:
 
     def as_cover(self) -> Cover:
         """The generic form, a list of ``(frozenset_of_vertex_ids, weight)``."""
-        return [(frozenset(s.tolist()), float(w)) for s, w in zip(self.sets, self.weights)]
+        return [(frozenset(s.tolist()), float(w)) for s, w in zip(self.sets, self.weights, strict=True)]
 
 
 def window_cover(wg: WindowGraph) -> WindowCover:

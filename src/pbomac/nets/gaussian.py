@@ -25,7 +25,7 @@ class Gaussian(NamedTuple):
 def init_gaussian_mlp(key, sizes: Sequence[int], log_var_mean: float = -10.0, log_var_std: float = 0.1) -> Gaussian:
     """Means ``U(-1/sqrt(fan_in), 1/sqrt(fan_in))``, log-variances ``N(log_var_mean, log_var_std^2)``."""
     mean, log_var = [], []
-    for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+    for fan_in, fan_out in zip(sizes[:-1], sizes[1:], strict=True):
         key, kw, kb, klw, klb = jax.random.split(key, 5)
         bound = 1.0 / jnp.sqrt(fan_in)
         mean.append(
@@ -102,7 +102,7 @@ def mlp_forward(params: Gaussian, x, key=None, out_act=None):
     ``key=None`` it is the mean network."""
     n = len(params.mean)
     keys = [None] * n if key is None else list(jax.random.split(key, n))
-    for i, (m, lv, k) in enumerate(zip(params.mean, params.log_var, keys)):
+    for i, (m, lv, k) in enumerate(zip(params.mean, params.log_var, keys, strict=True)):
         x = x @ m["w"] + m["b"] if k is None else stochastic_linear(x, m, lv, k)
         if i < n - 1:
             x = jax.nn.relu(x)

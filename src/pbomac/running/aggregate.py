@@ -471,7 +471,7 @@ def plot_curves(groups: list[dict], path: str | Path, title: str = "") -> bool:
     ncols = min(3, len(benches))
     nrows = math.ceil(len(benches) / ncols)
     fig, axes = plt.subplots(nrows, ncols, figsize=(5.0 * ncols, 3.8 * nrows), dpi=110, squeeze=False)
-    for ax, bench in zip(axes.flat, benches):
+    for ax, bench in zip(axes.flat, benches, strict=True):
         baselines, trained = {}, []
         for g in (g for g in groups if g["benchmark"] == bench):
             c, lab = g["stats"]["curve"], _label(g)
@@ -519,7 +519,7 @@ def plot_overfitting(groups: list[dict], path: str | Path, title: str = "") -> b
     fig, axes = plt.subplots(len(benches), 3, figsize=(14, 3.6 * len(benches)), dpi=110, squeeze=False)
     labels = list(dict.fromkeys(_label(g, skip=(TASKS_KEY,)) for g in groups))
     colors = {lab: plt.get_cmap("tab10")(i % 10) for i, lab in enumerate(labels)}
-    for row, bench in zip(axes, benches):
+    for row, bench in zip(axes, benches, strict=True):
         for lab in labels:
             members = sorted(
                 (g for g in groups if g["benchmark"] == bench and _label(g, skip=(TASKS_KEY,)) == lab), key=_train_tasks
@@ -527,8 +527,12 @@ def plot_overfitting(groups: list[dict], path: str | Path, title: str = "") -> b
             if not members:
                 continue
             x = [_train_tasks(g) for g in members]
-            for ax, key in zip(row, ("meta_train", "meta_test", "gap")):
-                pts = [(xi, g["stats"][key]) for xi, g in zip(x, members) if g["stats"][key]["mean"] is not None]
+            for ax, key in zip(row, ("meta_train", "meta_test", "gap"), strict=True):
+                pts = [
+                    (xi, g["stats"][key])
+                    for xi, g in zip(x, members, strict=True)
+                    if g["stats"][key]["mean"] is not None
+                ]
                 if pts:
                     ax.errorbar(
                         [p[0] for p in pts],
@@ -541,7 +545,9 @@ def plot_overfitting(groups: list[dict], path: str | Path, title: str = "") -> b
                         label=lab,
                     )
         ticks = sorted({_train_tasks(g) for g in groups if g["benchmark"] == bench})
-        for ax, name in zip(row, ("meta-train return", "meta-test return", "gap (meta-train - meta-test)")):
+        for ax, name in zip(
+            row, ("meta-train return", "meta-test return", "gap (meta-train - meta-test)"), strict=True
+        ):
             ax.set_xticks(ticks)
             ax.set_title(f"{bench}: {name}", fontsize=9)
             ax.set_xlabel("meta-training tasks")

@@ -34,9 +34,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pbomac.algos import certified
+from pbomac.algos import certified, td3bc
 from pbomac.algos import pbomac as pb
-from pbomac.algos import td3bc
 from pbomac.bounds.kl import cover_log_xi, kl_inverse, monte_carlo_upper
 from pbomac.bounds.pac_bayes import expected_kl_posterior_prior, kl_hyper, theorem1, tightened_theorem1
 from pbomac.bounds.returns import chernoff_kl_upper, return_certificate
@@ -349,7 +348,7 @@ def per_task_section(
     seen = setup.meta_trained_on_certified
     data, heldout = data._replace(dgod=None), heldout._replace(dgod=None) if heldout is not None else None
     rows = []
-    for i, (task, u, const) in enumerate(zip(tasks, units, consts)):
+    for i, (task, u, const) in enumerate(zip(tasks, units, consts, strict=True)):
         kl = float(posterior.kls[i])
         k_adapt, k_held = jax.random.split(jax.random.fold_in(key, task))
         estimate = float(posterior.gibbs(data, i, k_adapt))
@@ -513,8 +512,8 @@ def return_section(setup, policies: dict, r_random, r_data, delta: float | None 
     out = {
         "meaning": RETURN_MEANING,
         "policies": list(policies),
-        "r_random": {str(t): float(r) for t, r in zip(tasks, r_random)},
-        "r_data": {str(t): float(r) for t, r in zip(tasks, r_data)},
+        "r_random": {str(t): float(r) for t, r in zip(tasks, r_random, strict=True)},
+        "r_data": {str(t): float(r) for t, r in zip(tasks, r_data, strict=True)},
         "baselines": "R_random: the uniform random policy's mean return over its own episodes (random_episodes); "
         "R_data: the behaviour data's mean trajectory return; neither reads the evaluation episodes",
         "delta": {"per_task": d_task, "transfer": d_transfer, "policies": k},

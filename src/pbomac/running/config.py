@@ -24,7 +24,6 @@ from pbomac.algos.pbomac import ADAPT_INITS, PBOMACConfig
 from pbomac.algos.td3bc import TD3BCConfig
 from pbomac.errors import ConfigError
 
-
 MAX_STEPS = 10**9  # meta-steps of one run (a larger count is a typo, not a plan)
 
 

@@ -79,9 +79,9 @@ from typing import Callable
 
 from pbomac.algos.checks import MAX_SEED
 from pbomac.algos.registry import ALGORITHMS
-from pbomac.running.aggregate import EXPERIMENT_FILE, aggregate_experiment
 from pbomac.errors import ConfigError, PbomacError
 from pbomac.io import read_json_object, write_json
+from pbomac.running.aggregate import EXPERIMENT_FILE, aggregate_experiment
 
 TRIALS_DIR, LOG_FILE = "trials", "trial.log"
 SUMMARY_FILE, CONFIG_FILE = "summary.json", "config.json"
@@ -532,7 +532,7 @@ def _benchmarks(spec: dict, data_fn, check_paths: bool):
 
 
 def _grid(vary: dict) -> list[dict]:
-    return [dict(zip(vary, point)) for point in itertools.product(*vary.values())]
+    return [dict(zip(vary, point, strict=True)) for point in itertools.product(*vary.values())]
 
 
 def _apply(cfg: dict, point: dict) -> dict:

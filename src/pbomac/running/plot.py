@@ -22,7 +22,7 @@ def plot_curve(rows: list[dict], summary: dict, path: str | Path) -> None:
     ):
         pts = [(r["step"], r[column]) for r in rows if r.get(column) is not None]
         if pts:
-            ax.plot(*zip(*pts), style, label=label, markersize=3)
+            ax.plot(*zip(*pts, strict=True), style, label=label, markersize=3)
     for key, label, color in (
         ("behaviour", "behaviour data (test tasks)", "tab:green"),
         ("random", "random policy", "tab:red"),

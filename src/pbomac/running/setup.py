@@ -7,11 +7,11 @@ no learner; the caller does, once per run (:func:`pbomac.running.learners.make_l
 
 from __future__ import annotations
 
-import numpy as np
-
 from dataclasses import dataclass, replace
 from functools import cached_property
 from typing import NamedTuple
+
+import numpy as np
 
 from pbomac.algos import pbomac as pb
 from pbomac.algos import td3bc
@@ -20,10 +20,10 @@ from pbomac.data import load_any
 from pbomac.data.cache import default_dataset_for
 from pbomac.data.dataset import MultiTaskDataset
 from pbomac.data.splits import TaskSplit, split_task
+from pbomac.dgod import WindowCover, WindowGraph, window_graph, window_members
 from pbomac.envs import get_family
 from pbomac.envs.family import TaskFamily
 from pbomac.errors import ConfigError, DatasetError
-from pbomac.dgod import WindowCover, WindowGraph, window_graph, window_members
 from pbomac.running.certificate import checked_window_cover, x_star_record
 from pbomac.running.config import TrainConfig
 

@@ -32,7 +32,6 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from pbomac.checkpoint import load_checkpoint, read_checkpoint_metadata, save_checkpoint
-from pbomac.sharding import device_count, split_for_network
 from pbomac.errors import ConfigError, PbomacError, RunDirError
 from pbomac.io import read_json_object, write_json, write_text
 from pbomac.running.certificate import return_section
@@ -42,6 +41,7 @@ from pbomac.running.memory import release_freed_memory, trim_after_compiles
 from pbomac.running.rollout import random_policy, rollout
 from pbomac.running.setup import Setup
 from pbomac.running.streams import stream_key, stream_seed
+from pbomac.sharding import device_count, split_for_network
 
 CONFIG_FILE, METRICS_FILE, CHECKPOINT_FILE = "config.json", "metrics.csv", "checkpoint.npz"
 SUMMARY_FILE, CURVE_FILE, LOCK_FILE = "summary.json", "curve.png", ".lock"
@@ -491,13 +491,15 @@ def _block(rollouts, tasks) -> dict:
     block = {
         "return_mean": _mean(returns),
         "return_std": float(np.std(returns)),
-        "per_task": {str(k): float(r) for k, r in zip(tasks, returns.mean(axis=1))},
+        "per_task": {str(k): float(r) for k, r in zip(tasks, returns.mean(axis=1), strict=True)},
         "tasks": list(tasks),
         "episodes_per_task": int(returns.shape[1]),
     }
     if rollouts.success is not None:
         block["success_rate"] = _mean(rollouts.success)
-        block["per_task_success"] = {str(k): float(r) for k, r in zip(tasks, rollouts.success.mean(axis=1))}
+        block["per_task_success"] = {
+            str(k): float(r) for k, r in zip(tasks, rollouts.success.mean(axis=1), strict=True)
+        }
     return block
 
 
