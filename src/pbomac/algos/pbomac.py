@@ -28,9 +28,10 @@ and multiplies the sample level's constant ``(b-a)^2/8`` by ``c`` in the certifi
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -78,7 +79,7 @@ class PBOMACConfig:
         if (
             not isinstance(schedule, (tuple, list))
             or not all(is_int(s) and s >= 0 for s in schedule)
-            or any(a >= b for a, b in zip(schedule, schedule[1:], strict=True))
+            or any(a >= b for a, b in itertools.pairwise(schedule))
         ):
             raise ConfigError(
                 f"meta_schedule must be increasing meta-steps >= 0 (beta_t halves at each), got {self.meta_schedule}"
@@ -108,7 +109,8 @@ class AgentState(NamedTuple):
 
 def _init_nets(key, td3: TD3BCConfig, cfg: PBOMACConfig, obs_dim: int, act_dim: int):
     lv = (cfg.log_var_init_mean, cfg.log_var_init_std)
-    return td3bc.init_networks(*jax.random.split(key), obs_dim, act_dim, td3.hidden, lv)
+    key_actor, key_critic = jax.random.split(key)
+    return td3bc.init_networks(key_actor, key_critic, obs_dim, act_dim, td3.hidden, lv)
 
 
 def init_state(key, td3: TD3BCConfig, cfg: PBOMACConfig, n_tasks: int, obs_dim: int, act_dim: int) -> AgentState:
@@ -283,7 +285,8 @@ def meta_factor(step, schedule: tuple[int, ...]):
 def _td3_view(state: AgentState, learn_prior: bool) -> td3bc.TD3State:
     """The TD3 cycle's view of ``state``: the optimisers update the posteriors, and the prior with
     them unless it is held fixed (``learn_prior=False``)."""
-    actor, critic = state.actor_post, state.critic_post
+    actor: Gaussian | tuple[Gaussian, Gaussian] = state.actor_post
+    critic: Gaussian | tuple[Gaussian, Gaussian] = state.critic_post
     if learn_prior:
         actor, critic = (state.actor_post, state.actor_prior), (state.critic_post, state.critic_prior)
     return td3bc.TD3State(
@@ -304,14 +307,14 @@ def make_step_fn(td3: TD3BCConfig, cfg: PBOMACConfig, n: int, m: int, max_action
     def step_fn(state: AgentState, data: TaskArrays):
         beta = meta_factor(state.step, cfg.meta_schedule) if learn_prior else jnp.zeros(())
 
-        def split(params, prior):
+        def split(params, prior) -> tuple[Any, Any]:
             """``(posterior, prior)`` from what an optimiser updates."""
             return params if learn_prior else (params, prior)
 
         def critic_update(view: td3bc.TD3State, params, opt_state, data: TaskArrays, key):
             k_batch, k_loss = jax.random.split(key)
             batch = td3bc.sample_batch(data, k_batch, td3.batch_size)
-            args = (
+            args: tuple[Any, ...] = (
                 view.actor_target,
                 view.critic_target,
                 batch,
@@ -329,7 +332,9 @@ def make_step_fn(td3: TD3BCConfig, cfg: PBOMACConfig, n: int, m: int, max_action
             return params, opt_state, batch, metrics
 
         def actor_update(view: td3bc.TD3State, critic, batch: TaskArrays, key):
-            args = (split(critic, state.critic_prior)[0], batch, key, beta, td3, cfg, coefs, max_action, learn_prior)
+            args: tuple[Any, ...] = (
+                split(critic, state.critic_prior)[0], batch, key, beta, td3, cfg, coefs, max_action, learn_prior
+            )
             params, opt_state, (_, metrics) = td3bc.gradient_step(
                 actor_tx, lambda p: actor_objective(*split(p, state.actor_prior), *args), view.actor, view.actor_opt
             )
