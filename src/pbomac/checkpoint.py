@@ -37,7 +37,7 @@ def save_checkpoint(path: str | Path, state, metadata: dict) -> None:
     arrays["metadata"] = np.array(json.dumps(meta))
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
-            np.savez(fh, **arrays)
+            np.savez(fh, **arrays)  # type: ignore[arg-type]  # numpy's stub types **kwds with allow_pickle: bool
 
 
 def _read(path: Path, leaves: bool) -> tuple[dict, list[np.ndarray]]:

@@ -48,6 +48,7 @@ def format_summary(summary: dict) -> str:
             rows.append(("paper's Theorem 1 (comparison)", f"{bound['paper']['value']:.4g}"))
     returns = (bound or {}).get("return") or summary.get("return_certificate")
     for name in (returns or {}).get("policies", ()):
+        assert returns is not None  # the loop only runs over a returns section's policies
         r = returns[name]
         lowest = min(row["lower"] for row in r["per_task"])
         rows.append(
@@ -191,12 +192,14 @@ def _collect(
             log=print,
         )
         already = report.get("already_collected", False)
+    assert dataset is not None  # found already collected, or just collected
     print(
         f"{'kept' if already else 'wrote'} {out / 'dataset.npz'}: {len(dataset.tasks)} tasks x "
         f"{n_trajectories} trajectories ({dataset.behaviour})"
     )
     rates = (report or {}).get("throughput") or {"env_steps_per_s": None}
     if rates["env_steps_per_s"]:
+        assert report is not None  # the rates come from the report
         print(
             f"SAC: {report['env_steps_per_task']} env steps and {report['gradient_steps_per_task']} "
             f"gradient steps per task; {rates['env_steps_per_s']:.0f} env steps/s, "
@@ -348,7 +351,7 @@ def _latent_overrides(texts) -> dict:
     from pbomac.algos.latent import LatentConfig
     from pbomac.running.train import LATENT_ADAPTATION
 
-    types = {f.name: type(f.default) for f in fields(LatentConfig) if f.name in LATENT_ADAPTATION}
+    types: dict[str, type] = {f.name: type(f.default) for f in fields(LatentConfig) if f.name in LATENT_ADAPTATION}
     out = {}
     for text in texts or ():
         name, _, value = text.partition("=")
@@ -558,6 +561,7 @@ def cmd_experiment(args) -> int:
     from pbomac.running.aggregate import aggregate_experiment
     from pbomac.running.experiment import failed, load_spec, only_benchmarks, run_experiment
 
+    spec: Path | dict  # the spec file, then with --benchmarks the spec itself
     spec = spec_path(args.name)
     if not spec.is_file():
         raise PbomacError(

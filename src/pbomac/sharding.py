@@ -17,6 +17,7 @@ backend has its own devices and the CPU setting does nothing.
 from __future__ import annotations
 
 import os
+from typing import cast
 
 import jax
 import numpy as np
@@ -129,7 +130,7 @@ def on_devices_of(tree, like, n_tasks: int):
     arrays = [x for x in jax.tree.leaves(tree) if isinstance(x, jax.Array)]
     if all(x.sharding.device_set == target for x in arrays):
         return tree
-    return shard_tasks(tree, n_tasks, named[0].mesh)
+    return shard_tasks(tree, n_tasks, cast(Mesh, named[0].mesh))  # a sharding over devices: a concrete Mesh
 
 
 def split_for_network(tree, n_tasks: int, hidden):

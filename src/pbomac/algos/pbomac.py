@@ -333,7 +333,15 @@ def make_step_fn(td3: TD3BCConfig, cfg: PBOMACConfig, n: int, m: int, max_action
 
         def actor_update(view: td3bc.TD3State, critic, batch: TaskArrays, key):
             args: tuple[Any, ...] = (
-                split(critic, state.critic_prior)[0], batch, key, beta, td3, cfg, coefs, max_action, learn_prior
+                split(critic, state.critic_prior)[0],
+                batch,
+                key,
+                beta,
+                td3,
+                cfg,
+                coefs,
+                max_action,
+                learn_prior,
             )
             params, opt_state, (_, metrics) = td3bc.gradient_step(
                 actor_tx, lambda p: actor_objective(*split(p, state.actor_prior), *args), view.actor, view.actor_opt

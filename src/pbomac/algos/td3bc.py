@@ -117,7 +117,7 @@ def task_arrays(
     def pad(x):
         return np.concatenate([x, np.zeros((M - len(x),) + x.shape[1:], x.dtype)])
 
-    fields = {"obs": [], "action": [], "reward": [], "next_obs": [], "done": []}
+    fields: dict[str, list[Any]] = {"obs": [], "action": [], "reward": [], "next_obs": [], "done": []}
     for i, k in enumerate(tasks):
         t = dataset.tasks[k]
         mean, std = np.asarray(stats.mean[i]), np.asarray(stats.std[i])

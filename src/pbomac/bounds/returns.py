@@ -30,6 +30,7 @@ return is also a lower bound on the probability that an episode beats the random
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -83,7 +84,7 @@ def return_certificate(
         costs = episode_costs(r, lo, hi)
         upper = chernoff_kl_upper(costs, delta_task)
         means.append(float(costs.mean()))
-        row = {
+        row: dict[str, Any] = {
             "task": int(task),
             "lower": 1.0 - upper,
             "mean": 1.0 - means[-1],

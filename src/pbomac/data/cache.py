@@ -17,6 +17,7 @@ import json
 import os
 import zipfile
 from pathlib import Path
+from typing import Any
 
 from pbomac.errors import ConfigError, DatasetError
 from pbomac.io import collection_lock
@@ -70,7 +71,7 @@ def default_dataset(env: str, progress: bool = True, log=print) -> str:
 # 200 trajectories per task, so that a meta-test task's adaptation split (70 %) holds 140
 # independent units under the whole-trajectory dependency model (a per-task certificate's
 # complexity term shrinks like 1 / units; docs/certificates.md)
-SCRIPTED_POINT_SETTINGS = {"n_trajectories": 200, "action_noise": 0.1, "seed": 0}
+SCRIPTED_POINT_SETTINGS: dict[str, Any] = {"n_trajectories": 200, "action_noise": 0.1, "seed": 0}
 
 
 def point_robot_cache_name(family) -> str | None:

@@ -26,6 +26,7 @@ trajectories are checked from their first step so that this chain is right.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 
@@ -140,13 +141,14 @@ def resimulate(family: TaskFamily, task: int, data: TaskData, rows: np.ndarray) 
     Returns ``reward`` (n,), ``next_obs`` (n, obs_dim) and, for the MuJoCo envs, ``velocity``:
     the re-simulated forward velocity ``(n,)`` (cheetah) or torso xy velocity ``(n, 2)`` (ant).
     """
-    env = family.make(task).unwrapped
+    env: Any = family.make(task).unwrapped  # the family's own env class: set_state, set_state_from_observation
     env.reset(seed=0)
     n = len(rows)
     reward = np.empty(n)
     next_obs = np.empty((n, data.obs.shape[1]))
     velocity = np.empty((n, 2)) if family.id == "ant-dir" else np.empty(n)
-    prev_row, prev_lag = None, None
+    prev_row: int | None = None
+    prev_lag: np.ndarray | None = None
     try:
         for j, i in enumerate(rows):
             obs, action = data.obs[i].astype(np.float64), data.action[i].astype(np.float64)
@@ -157,6 +159,7 @@ def resimulate(family: TaskFamily, task: int, data: TaskData, rows: np.ndarray) 
                 env.set_state_from_observation(obs)
                 follows = prev_row is not None and i == prev_row + 1 and data.step[i] == data.step[prev_row] + 1
                 if data.step[i] > 0 and follows:
+                    assert prev_lag is not None  # set with prev_row on every ant-dir step
                     # logged 'before' = previous step's lagged xpos = its end state - last sub-step move
                     env.data.xpos[env._torso, :2] = -prev_lag
                 o, r, _, _, info = env.step(action)

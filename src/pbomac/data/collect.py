@@ -29,12 +29,13 @@ import math
 import time
 from collections import deque
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable, cast
 
 import gymnasium as gym
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh
 from tqdm.auto import tqdm
 
 from pbomac.checkpoint import load_checkpoint, read_checkpoint_metadata, save_checkpoint
@@ -150,7 +151,7 @@ class _Spread:
 
     n_tasks: int
     n_padded: int
-    mesh: object  # jax.sharding.Mesh, or None (one device: nothing to spread)
+    mesh: Mesh | None  # None: one device, nothing to spread
 
     @classmethod
     def over_devices(cls, n_tasks: int, hidden) -> "_Spread":
@@ -212,7 +213,7 @@ class _Box:
         high = np.asarray(space.high, np.float64).reshape(-1)
         if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
             raise ConfigError(f"{family_id}: SAC needs a bounded action box")
-        obs_dim = int(np.prod(venv.single_observation_space.shape))
+        obs_dim = int(np.prod(cast(tuple[int, ...], venv.single_observation_space.shape)))
         return cls(low, high, tuple(space.shape), space.dtype, obs_dim)
 
 
@@ -317,8 +318,8 @@ def _record(
     try:
         box = _Box.of(venv, family.id)
         n = venv.num_envs
-        episodes = [[] for _ in range(n)]
-        current = [[] for _ in range(n)]
+        episodes: list[list[Any]] = [[] for _ in range(n)]
+        current: list[list[Any]] = [[] for _ in range(n)]
         obs = _reset(venv, box, seeds)
         while True:
             active = np.flatnonzero([len(episodes[i]) < quota[i] for i in range(n)])
@@ -538,7 +539,7 @@ def collect(
         # --- training: alternate vector-env steps and SAC updates ---
         obs = _reset(venv, box, _reset_seeds(seed, 0, iteration, (n_tasks, copies)))
         ep_return = np.zeros(venv.num_envs)
-        recent = [deque(maxlen=10) for _ in range(n_tasks)]
+        recent: list[deque[float]] = [deque(maxlen=10) for _ in range(n_tasks)]
         last_metrics = None
         timing = {"env_s": 0.0, "update_s": 0.0, "compile_s": 0.0}
         timed_updates = 0  # gradient steps per task inside timing["update_s"]

@@ -50,6 +50,7 @@ import re
 import shutil
 import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -275,7 +276,7 @@ def load_minari(
             )
     if env is not None and first["env"] != env:
         raise DatasetError(f"{where}: dataset is for env {first['env']!r}, not {env!r}")
-    by_task = {}
+    by_task: dict[Any, str] = {}
     for dataset_id, block in blocks.items():
         if block["task"] in by_task:
             raise DatasetError(f"{where}: task {block['task']} is in both {by_task[block['task']]} and {dataset_id}")
@@ -325,7 +326,7 @@ def _valid_block(block: dict) -> bool:
 def _read_task(data, where: str) -> TaskData:
     storage = data.storage
     indices = range(storage.total_episodes)
-    cols = {name: [] for name in FIELDS}
+    cols: dict[str, list[np.ndarray]] = {name: [] for name in FIELDS}
     for ep, meta in zip(storage.get_episodes(indices), storage.get_episode_metadata(indices), strict=True):
         obs = np.asarray(ep["observations"])
         n = len(ep["rewards"])

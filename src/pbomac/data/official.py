@@ -213,7 +213,9 @@ def load_official(
                 files.append((int(m.group(1)), p))
         if not files:
             raise DatasetError(f"{task_dir}: no trj_evalsample<n>_step<S>.npy files")
-        parts = {name: [] for name in ("obs", "action", "reward", "next_obs", "terminal", "timeout", "traj_id", "step")}
+        parts: dict[str, list[np.ndarray]] = {
+            name: [] for name in ("obs", "action", "reward", "next_obs", "terminal", "timeout", "traj_id", "step")
+        }
         for n, file in sorted(files):
             obs, act, rew, nxt = _load_trajectory(file, obs_dim, act_dim)
             T = len(rew)

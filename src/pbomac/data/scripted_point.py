@@ -17,6 +17,7 @@ collected. 200 tasks x 50 trajectories x 20 steps take a few seconds on 2 cores.
 from __future__ import annotations
 
 import numbers
+from typing import cast
 
 import numpy as np
 
@@ -62,7 +63,9 @@ def _check_args(family, n_trajectories, action_noise, seed, tasks) -> tuple[floa
         raise ConfigError(f"seed must be an integer >= 0, got {seed!r}")
     tasks = list(family.all_tasks if tasks is None else tasks)
     bad = [
-        k for k in tasks if isinstance(k, bool) or not isinstance(k, numbers.Integral) or not 0 <= k < family.n_tasks
+        k
+        for k in tasks
+        if isinstance(k, bool) or not isinstance(k, numbers.Integral) or not 0 <= cast(int, k) < family.n_tasks
     ]
     if bad or not tasks or len(set(tasks)) != len(tasks):
         raise ConfigError(f"{family.id}: tasks must be distinct indices in [0, {family.n_tasks}), got {tasks}")

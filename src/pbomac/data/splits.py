@@ -16,7 +16,7 @@ Perez-Ortiz et al. 2021).
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import numpy as np
 
@@ -97,4 +97,4 @@ def split_task(
             )
         parts[1] = parts[1][:adapt_trajectories]
     norm, adapt, held = (task.select_trajectories(p) if len(p) else None for p in parts)
-    return TaskSplit(norm, adapt, held, prior)
+    return TaskSplit(norm, cast(TaskData, adapt), held, prior)  # split_counts keeps at least one to adapt on

@@ -145,22 +145,22 @@ def union_cover(parts: Iterable[tuple[float, Cover]]) -> tuple[float, Cover]:
     ``w_j``; cutting ``[0, max W_c)`` at every end point, each piece ``[a, b)`` gives the union of
     the sets over it (independent: no edges between components) with weight ``b - a``. Every
     vertex keeps its total weight."""
-    parts = [[(frozenset(s), float(w)) for s, w in cover] for _, cover in parts]
-    parts = [p for p in parts if p]
-    if not parts:
+    covers = [[(frozenset(s), float(w)) for s, w in cover] for _, cover in parts]
+    covers = [p for p in covers if p]
+    if not covers:
         return 0.0, []
-    if len(parts) == 1:
-        return sum(w for _, w in parts[0]), parts[0]
-    ends = [np.concatenate([[0.0], np.cumsum([w for _, w in p])]) for p in parts]
+    if len(covers) == 1:
+        return sum(w for _, w in covers[0]), covers[0]
+    ends = [np.concatenate([[0.0], np.cumsum([w for _, w in p])]) for p in covers]
     total = max(float(e[-1]) for e in ends)
     cuts = np.unique(np.concatenate(ends))
     cuts = cuts[np.concatenate([[True], np.diff(cuts) > _EPS])]
     cuts[-1] = max(cuts[-1], total)
-    out = defaultdict(float)
+    out: defaultdict[frozenset, float] = defaultdict(float)
     for a, b in zip(cuts[:-1], cuts[1:], strict=True):
         mid = 0.5 * (a + b)
-        members = set()
-        for p, e in zip(parts, ends, strict=True):
+        members: set = set()
+        for p, e in zip(covers, ends, strict=True):
             j = bisect.bisect_right(e, mid) - 1
             if j < len(p):
                 members |= p[j][0]
@@ -182,7 +182,7 @@ def path_power_order(graph: nx.Graph) -> tuple[list, int] | None:
     if not (1 <= k <= n - 2) or k * n - k * (k + 1) // 2 != m:
         return None
     deg = dict(graph.degree)
-    start = min(deg, key=deg.get)
+    start = min(deg, key=deg.__getitem__)
     if deg[start] != k:
         return None
     order, placed = [start], {start}
@@ -190,7 +190,7 @@ def path_power_order(graph: nx.Graph) -> tuple[list, int] | None:
         cands = [v for v in graph.adj[order[max(0, p - k)]] if v not in placed]
         if not cands:
             return None
-        nxt = min(cands, key=deg.get)  # ties only among universal vertices, which are interchangeable
+        nxt = min(cands, key=deg.__getitem__)  # ties only among universal vertices, which are interchangeable
         order.append(nxt)
         placed.add(nxt)
     pos = {v: i for i, v in enumerate(order)}
@@ -276,7 +276,7 @@ def lp_cover(
             f"for window-model dependency graphs"
         )
     index = {v: i for i, v in enumerate(nodes)}
-    adj = [set() for _ in range(n)]
+    adj: list[set[int]] = [set() for _ in range(n)]
     for u, v in graph.edges:
         adj[index[u]].add(index[v])
         adj[index[v]].add(index[u])
@@ -385,7 +385,7 @@ def _make_exact(nodes: Iterable, sets: Sequence, weights: Sequence[float]) -> Co
                 for u in sets[-1]:
                     member[u].append(len(sets) - 1)
                 excess = 0.0
-    merged = defaultdict(float)
+    merged: defaultdict[frozenset, float] = defaultdict(float)
     for s, w in zip(sets, weights, strict=True):
         if s and w > _EPS:
             merged[frozenset(s)] += w
@@ -451,6 +451,7 @@ def check_window_cover(wg: WindowGraph, cover, weights=None, tol: float = 1e-9) 
     """The weight ``W`` of a cover of ``wg`` given as index arrays (a :class:`WindowCover`, or
     ``sets`` with ``weights``), after checking that it is proper and exact; vectorised, about
     ``O(K log K)``. Raises :class:`CoverError` naming the first violation."""
+    sets: Sequence[np.ndarray]
     if isinstance(cover, WindowCover):
         sets, weights = cover.sets, cover.weights
     else:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
-from typing import ClassVar
+from typing import ClassVar, cast
 
 import gymnasium as gym
 
@@ -68,7 +68,9 @@ class TaskFamily:
         """Observation dim, action dim and the action bound of the family's environments."""
         env = self.make(self.all_tasks[0])
         try:
-            return env.observation_space.shape[0], env.action_space.shape[0], float(env.action_space.high[0])
+            obs_shape = cast(tuple[int, ...], env.observation_space.shape)
+            box = cast(gym.spaces.Box, env.action_space)
+            return obs_shape[0], box.shape[0], float(box.high[0])
         finally:
             env.close()
 

@@ -37,7 +37,7 @@ from __future__ import annotations
 import pickle
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -52,7 +52,7 @@ ACT_DIM = 4
 
 # Per benchmark: MetaWorld env name, reset-space bounds (the class's _random_reset_space), and how
 # the object and goal positions follow from a drawn vector.
-_SPECS = {
+_SPECS: dict[str, dict[str, Any]] = {
     "reach-v3": {
         "low": (-0.1, 0.6, 0.02, -0.1, 0.8, 0.05),
         "high": (0.1, 0.7, 0.02, 0.1, 0.9, 0.3),
@@ -82,14 +82,14 @@ def _rand_vecs(env_name: str, n_tasks: int, seed: int) -> np.ndarray:
     spec = _SPECS[env_name]
     rng = np.random.RandomState(seed)
     low, high = np.array(spec["low"]), np.array(spec["high"])
-    vecs = []
+    vecs: list[np.ndarray] = []
     while len(vecs) < n_tasks:
         v = rng.uniform(low, high, size=low.size)
         if spec["accept"](v):
             vecs.append(v)
-    vecs = np.array(vecs)
-    vecs.setflags(write=False)
-    return vecs
+    table = np.array(vecs)
+    table.setflags(write=False)
+    return table
 
 
 def task_vectors(env_name: str, n_tasks: int, seed: int = TASK_SEED) -> np.ndarray:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from functools import partial
+from typing import cast
 
 import gymnasium as gym
 import numpy as np
@@ -73,7 +74,7 @@ def make_vector_env(
     copies: int = 1,
     *,
     asynchronous: bool = False,
-    max_episodes: int | Sequence[int] | None = None,
+    max_episodes: int | Sequence[int] | np.ndarray | None = None,
     autoreset_mode: AutoresetMode = AutoresetMode.SAME_STEP,
     context: str | None = "spawn",
 ) -> VectorEnv:
@@ -91,10 +92,11 @@ def make_vector_env(
             f"vector env: needs at least one task and copies >= 1, got {len(tasks)} tasks, copies={copies}"
         )
     n = len(tasks) * copies
+    limits: list[int | None]
     if max_episodes is None or np.ndim(max_episodes) == 0:
-        limits = [max_episodes] * n
+        limits = [cast("int | None", max_episodes)] * n
     else:
-        limits = [int(m) for m in max_episodes]
+        limits = [int(m) for m in cast("Sequence[int] | np.ndarray", max_episodes)]
         if len(limits) != n:
             raise ConfigError(f"vector env: max_episodes needs one entry per sub-env ({n}), got {len(limits)}")
     fns = [partial(_make_one, family, tasks[i // copies], limits[i]) for i in range(n)]

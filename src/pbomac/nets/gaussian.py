@@ -7,7 +7,7 @@ Extra leading axes (a task axis, the twin-critic axis) are handled with ``jax.vm
 
 from __future__ import annotations
 
-from typing import NamedTuple, Sequence
+from typing import Any, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -18,8 +18,8 @@ from jax import lax
 class Gaussian(NamedTuple):
     """``N(mean, diag(exp(log_var)))`` over a pytree of weights."""
 
-    mean: list
-    log_var: list
+    mean: Any  # a pytree: a list of layers, or one array (algos.latent's Gaussians over z)
+    log_var: Any
 
 
 def init_gaussian_mlp(key, sizes: Sequence[int], log_var_mean: float = -10.0, log_var_std: float = 0.1) -> Gaussian:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 from importlib import resources
 from pathlib import Path
+from typing import cast
 
 from pbomac.errors import ConfigError
 
@@ -19,7 +20,7 @@ EXPERIMENTS = "experiments"
 
 def _folder(sub: str = "") -> Path:
     # setuptools installs the package as plain files, so the resource root is a file system path
-    root = Path(resources.files(__name__))
+    root = Path(cast(Path, resources.files(__name__)))
     return root / sub if sub else root
 
 

@@ -28,6 +28,7 @@ import io
 import json
 import math
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 
@@ -79,13 +80,13 @@ def read_curve(run_dir: str | Path, column: str = "meta_test_return") -> list[tu
 def curve_stats(curves: list[list[tuple[int, float]]]) -> dict:
     """Mean and 95% interval across ``curves`` at the steps all non-empty curves share:
     ``{"step", "mean", "ci95", "lo", "hi", "n"}`` (lists, one entry per step)."""
-    curves = [dict(c) for c in curves if c]
-    out = {"step": [], "mean": [], "ci95": [], "lo": [], "hi": [], "n": len(curves)}
-    if not curves:
+    tables = [dict(c) for c in curves if c]
+    out: dict[str, Any] = {"step": [], "mean": [], "ci95": [], "lo": [], "hi": [], "n": len(tables)}
+    if not tables:
         return out
-    common = sorted(set.intersection(*(set(c) for c in curves)))
+    common = sorted(set.intersection(*(set(c) for c in tables)))
     for step in common:
-        s = mean_ci([c[step] for c in curves])
+        s = mean_ci([c[step] for c in tables])
         out["step"].append(step)
         for key in ("mean", "ci95", "lo", "hi"):
             out[key].append(s[key])
@@ -127,7 +128,7 @@ def group_stats(run_dirs: list[str | Path]) -> dict:
     """Everything aggregated over one group's finished run directories."""
     summaries = [json.loads((Path(d) / SUMMARY_FILE).read_text()) for d in run_dirs]
     finals = [_final(s) for s in summaries]
-    out = {
+    out: dict[str, Any] = {
         "seeds": [s.get("seed") for s in summaries],
         "curve": curve_stats([read_curve(d) for d in run_dirs]),
         "train_curve": curve_stats([read_curve(d, "meta_train_return") for d in run_dirs]),
@@ -472,7 +473,8 @@ def plot_curves(groups: list[dict], path: str | Path, title: str = "") -> bool:
     nrows = math.ceil(len(benches) / ncols)
     fig, axes = plt.subplots(nrows, ncols, figsize=(5.0 * ncols, 3.8 * nrows), dpi=110, squeeze=False)
     for ax, bench in zip(axes.flat, benches, strict=True):
-        baselines, trained = {}, []
+        baselines: dict[str, float] = {}
+        trained: list[float] = []
         for g in (g for g in groups if g["benchmark"] == bench):
             c, lab = g["stats"]["curve"], _label(g)
             ax.plot(c["step"], c["mean"], "-o", markersize=3, color=colors[lab], label=f"{lab} (n={c['n']})")
@@ -522,7 +524,8 @@ def plot_overfitting(groups: list[dict], path: str | Path, title: str = "") -> b
     for row, bench in zip(axes, benches, strict=True):
         for lab in labels:
             members = sorted(
-                (g for g in groups if g["benchmark"] == bench and _label(g, skip=(TASKS_KEY,)) == lab), key=_train_tasks
+                (g for g in groups if g["benchmark"] == bench and _label(g, skip=(TASKS_KEY,)) == lab),
+                key=lambda g: cast(int, _train_tasks(g)),  # not None: the groups were filtered on it
             )
             if not members:
                 continue
@@ -544,7 +547,7 @@ def plot_overfitting(groups: list[dict], path: str | Path, title: str = "") -> b
                         color=colors[lab],
                         label=lab,
                     )
-        ticks = sorted({_train_tasks(g) for g in groups if g["benchmark"] == bench})
+        ticks = sorted({cast(int, _train_tasks(g)) for g in groups if g["benchmark"] == bench})
         for ax, name in zip(
             row, ("meta-train return", "meta-test return", "gap (meta-train - meta-test)"), strict=True
         ):

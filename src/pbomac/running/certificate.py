@@ -28,7 +28,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple, cast
 
 import jax
 import jax.numpy as jnp
@@ -558,7 +558,7 @@ def objective_vs_bound(setup, per_task_tasks: list[dict], window: int | None | b
     )
     if cfg.meta_test.adapt_objective == "bound":
         units = [r["m_eff"] for r in per_task_tasks]
-        adapt = {
+        adapt: dict[str, Any] = {
             "objective": "bound",
             "same": True,
             "expression": "kl^-1(e_hat(Q), (KL(Q||P) + const_i) / m_eff_i), the same m_eff_i, const_i "
@@ -606,7 +606,7 @@ def heldout_difference(cfg) -> list[str]:
 
 def certify_run(
     setup,
-    state: pb.AgentState,
+    state: pb.AgentState | td3bc.TD3State,
     adaptation,
     key,
     window: int | None | bool = False,
@@ -624,6 +624,7 @@ def certify_run(
     k_paper, k_task = jax.random.split(key)
     split = delta_split(delta, len(tasks))
     if posterior is None:  # PBOMAC's weight posteriors, and Theorem 1 over them
+        state = cast(pb.AgentState, state)  # a learner without a posterior of its own is PBOMAC
         posterior = weight_posterior(setup, state, adaptation)
         paper = theorem1_section(
             setup, state, adaptation.adapted, adaptation.data, k_paper, window, split["paper"], grid_size

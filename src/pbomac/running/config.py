@@ -421,7 +421,7 @@ def field_comments(cls) -> dict[str, str]:
     return {m.group(1): m.group(2) for line in inspect.getsource(cls).splitlines() if (m := pattern.match(line))}
 
 
-def add_config_flags(parser: argparse.ArgumentParser, skip: set[str] = frozenset()) -> None:
+def add_config_flags(parser: argparse.ArgumentParser, skip: typing.AbstractSet[str] = frozenset()) -> None:
     """Add one flag per config field (defaults ``None``: unset flags do not override)."""
     sections = [(TrainConfig, "", _FLAG_FIELDS)] + [(cls, name + ".", None) for name, cls in SECTIONS.items()]
     for cls, prefix, names in sections:

@@ -125,7 +125,7 @@ def _keys(keys) -> str:
     return ", ".join(shown_key(k) for k in keys)
 
 
-def _fail(where: str, message: str):
+def _fail(where: str, message: str) -> typing.NoReturn:
     raise ConfigError(f"experiment spec field {where}: {message}")
 
 
@@ -387,7 +387,8 @@ def _validate_select(select, vary: dict, algos: list, seeds: list, benchmarks: l
     if select is None:
         return []
     blocks = select if isinstance(select, list) else [select]
-    out, owner = [], {}
+    out: list[dict] = []
+    owner: dict[tuple, str] = {}
     for i, block in enumerate(blocks):
         w = f"select[{i}]" if isinstance(select, list) else "select"
         out.append(_validate_block(block, w, vary, algos, seeds, benchmarks))
@@ -517,7 +518,7 @@ def _benchmarks(spec: dict, data_fn, check_paths: bool):
         bench_overrides = _config_part(bench.get("overrides", {}), f"{where}.overrides", spec)
         sources = {None: (bench.get("config"), f"{where}.config")}
         sources.update({a: (c, f"{where}.algo_configs.{a}") for a, c in bench.get("algo_configs", {}).items()})
-        configs = {}
+        configs: dict[str | None, dict] = {}
         for algo, (source, at) in sources.items():
             bench_cfg = _config_part(source, at, spec) if source is not None else {}
             configs[algo] = merge(merge(merge(base, bench_cfg), overrides), bench_overrides)
@@ -631,6 +632,7 @@ def choose(spec: dict, records: list[dict], exp_dir: str | os.PathLike) -> dict 
         sense, value_of = METRICS[block["metric"]]
         for algo in block["algos"]:
             for bench in (b["id"] for b in spec["benchmarks"] if b["id"] in block["benchmarks"]):
+                scores: list[dict[str, typing.Any]]
                 scores, tasks, env = [], None, None
                 for point in _grid(block["vary"]):
                     recs = [r for r in records if r["algo"] == algo and r["benchmark"] == bench and r["vary"] == point]
@@ -641,6 +643,7 @@ def choose(spec: dict, records: list[dict], exp_dir: str | os.PathLike) -> dict 
                         if value is None:
                             missing.append(r["id"])
                         else:
+                            assert summary is not None  # the value came from it
                             values.append(float(value))
                             tasks = summary.get("meta_test", {}).get("tasks", tasks)
                             env = summary.get("env", env)
@@ -939,7 +942,9 @@ def _init_ray(address: str | None, num_cpus: int | None, cpus_per_trial: float, 
         ) from None
     if ray.is_initialized():
         return ray, False
-    kwargs = dict(include_dashboard=False, log_to_driver=False, configure_logging=True, logging_level="WARNING")
+    kwargs: dict[str, typing.Any] = dict(
+        include_dashboard=False, log_to_driver=False, configure_logging=True, logging_level="WARNING"
+    )
     if address is None:
         num_cpus = int(num_cpus or os.cpu_count() or 1)
         if cpus_per_trial > num_cpus:
@@ -1069,6 +1074,7 @@ def run_experiment(
                 progress,
             )
         book.selection = choose(raw, book.select_records, exp_dir)
+        assert book.selection is not None  # there are validation trials: the spec selects
         for g in book.selection["groups"]:
             _say(
                 run_trials,
@@ -1111,7 +1117,7 @@ def _run_ray(book: _Book, jobs: list[tuple[dict, TrialFn]], exp_dir: Path, run_o
     todo = [rec for rec, _ in jobs]
     try:
         remote = ray.remote(num_cpus=cpus_per_trial, max_retries=run_opts["trial_retries"])(_execute)
-        refs = {}
+        refs: dict[int, typing.Any] = {}
         for _, fn in jobs:
             refs.setdefault(id(fn), ray.put(fn))
         pending = {remote.remote(refs[id(fn)], rec["config"], str(exp_dir / rec["dir"])): rec for rec, fn in jobs}

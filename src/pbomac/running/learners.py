@@ -577,7 +577,10 @@ class MultitaskLearner(_Learner):
         or no adaptation (``None``, ``mt-td3bc``: the context only sets the normaliser)."""
         tasks = tuple(tasks)
         state, context = self.placed_context(state, tasks, key, adapt)
-        adapted = self._finetune(state, context.data, key) if self.finetune else None
+        adapted = None
+        if self.finetune:
+            assert self._finetune is not None  # built in __init__ whenever finetune is set
+            adapted = self._finetune(state, context.data, key)
         return Adaptation(adapted, context.stats, context.data)
 
     def context_policy(self, state: multitask.MultitaskState, n_tasks: int, stats: td3bc.ObsStats) -> Policy:

@@ -65,7 +65,7 @@ def trim_after_compiles() -> bool:
     map_large_allocations()
     import jax.monitoring
 
-    def listener(event: str, duration: float, **kwargs) -> None:
+    def listener(event: str, duration_secs: float, **kwargs) -> None:
         if event in _COMPILE_EVENTS:
             release_freed_memory()
 

@@ -8,7 +8,7 @@ online adaptation data.
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
@@ -48,9 +48,9 @@ def rollout(
     active = np.ones(n, dtype=bool)
     returns = np.zeros(n)
     success = np.zeros(n)
-    logs = [[] for _ in range(n)] if record else None
+    logs: list[list[Any]] | None = [[] for _ in range(n)] if record else None
     try:
-        obs, _ = venv.reset(seed=[seed + i for i in range(n)])
+        obs, _ = venv.reset(seed=[seed + i for i in range(n)])  # type: ignore[arg-type]  # one seed per sub-env
         while active.any():
             actions = np.asarray(policy(obs, index))
             step_obs, reward, terminated, truncated, info = venv.step(actions)
@@ -60,6 +60,7 @@ def rollout(
             if family.HAS_SUCCESS:
                 success[active] = np.maximum(success[active], step_info(info, "success", done)[active])
             if record:
+                assert logs is not None
                 for i in np.flatnonzero(active):
                     logs[i].append(
                         (
@@ -78,6 +79,7 @@ def rollout(
     shape = (len(tasks), episodes)
     data = None
     if record:
+        assert logs is not None
         data = [TaskData.from_episodes(logs[j * episodes : (j + 1) * episodes]) for j in range(len(tasks))]
     return Rollouts(returns.reshape(shape), success.reshape(shape) if family.HAS_SUCCESS else None, data)
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from functools import cached_property
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import numpy as np
 
@@ -18,7 +18,7 @@ from pbomac.algos import td3bc
 from pbomac.algos.registry import get_algo
 from pbomac.data import load_any
 from pbomac.data.cache import default_dataset_for
-from pbomac.data.dataset import MultiTaskDataset
+from pbomac.data.dataset import MultiTaskDataset, TaskData
 from pbomac.data.splits import TaskSplit, split_task
 from pbomac.dgod import WindowCover, WindowGraph, window_graph, window_members
 from pbomac.envs import get_family
@@ -92,7 +92,8 @@ class Setup:
         shared = self.prior_split_tasks
         if not shared:
             return self.dataset
-        parts = {k: (self.split(k).prior if k in shared else t) for k, t in self.dataset.tasks.items()}
+        # prior_fraction > 0 here, so every shared task's split has a prior part
+        parts = {k: (cast(TaskData, self.split(k).prior) if k in shared else t) for k, t in self.dataset.tasks.items()}
         return replace(self.dataset, tasks=parts)
 
     @property

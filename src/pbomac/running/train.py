@@ -25,6 +25,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -74,7 +75,7 @@ def evaluate_state(
     how = f"adapting ({adapt or setup.cfg.meta_test.adapt_data} data), then {episodes} episodes per task"
     k_test, k_train, k_post = jax.random.split(key, 3)
     note(f"  meta-testing the {len(setup.test_tasks)} test tasks: {how}")
-    out = {"meta_test": learner.meta_test(state, setup.test_tasks, k_test, adapt, num_evals)}
+    out: dict[str, Any] = {"meta_test": learner.meta_test(state, setup.test_tasks, k_test, adapt, num_evals)}
     if setup.cfg.meta_test.eval_train_tasks:
         if same_tasks(setup):  # the same adaptation and rollouts again would only redraw them
             note("  the training tasks are the test tasks: their meta-test serves both")
@@ -132,7 +133,7 @@ class MetricsLog:
         if not path.exists():
             return cls(path)
         with open(path, newline="") as fh:
-            rows = [
+            rows: list[dict[str, Any]] = [
                 {k: (float(v) if v not in ("", None) else None) for k, v in row.items()} for row in csv.DictReader(fh)
             ]
         rows = [{**r, "step": int(r["step"])} for r in rows if r.get("step") is not None]
@@ -612,7 +613,7 @@ def summarize(
     say(log, f"  random policy: {cfg.meta_test.random_episodes} episodes on each of the {len(tasks)} test tasks")
     rand = random_baseline(setup)
     behaviour = behaviour_returns(setup)
-    summary = {
+    summary: dict[str, Any] = {
         "env": cfg.env,
         "seed": cfg.seed,
         "steps": int(state.step),
@@ -787,7 +788,7 @@ def load_run(
     episodes: int | None = None,
     how: str = "after training",
     latent: dict | None = None,
-) -> tuple[Learner, object, dict]:
+) -> tuple[Learner, Any, dict]:
     """Rebuild a run's learner (``learner.setup``: its setup), its checkpointed state and the
     checkpoint's metadata from the run directory alone (``data``: the dataset's new path, or with
     ``test_tasks`` the data holding those meta-test tasks; ``adapt_steps``: another meta-test
