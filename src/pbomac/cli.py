@@ -15,6 +15,8 @@ DEMO_STEPS = 4000
 
 def format_summary(summary: dict) -> str:
     """The short results table printed after training or evaluation."""
+    from pbomac.running.setup import task_span as _span
+
     rows = [("meta-test return (tasks " + _span(summary["meta_test"]["tasks"]) + ")", _pm(summary["meta_test"]))]
     if "gibbs" in summary["meta_test"]:
         rows.append(("meta-test return, Gibbs policy", _pm(summary["meta_test"]["gibbs"])))
@@ -84,13 +86,6 @@ def _not_valid(section: dict, short: bool = False) -> str:
 
 def _pm(block: dict) -> str:
     return f"{block['return_mean']:8.3f} ± {block['return_std']:.3f}"
-
-
-def _span(tasks) -> str:
-    tasks = list(tasks)
-    if tasks == list(range(tasks[0], tasks[-1] + 1)) and len(tasks) > 2:
-        return f"{tasks[0]}-{tasks[-1]}"
-    return ",".join(map(str, tasks))
 
 
 # --------------------------------------------------------------------------------------------

@@ -305,12 +305,15 @@ def _present(dataset: MultiTaskDataset, tasks, path, role: str) -> tuple[int, ..
     missing = [k for k in tasks if k not in dataset.tasks]
     if missing:
         raise DatasetError(
-            f"{path}: the {role} task(s) {_span(missing)} are missing; name data that hold them "
+            f"{path}: the {role} task(s) {task_span(missing)} are missing; name data that hold them "
             f"(for meta-test tasks kept elsewhere: pbomac evaluate RUN --data DIR --test-tasks A-B)"
         )
     return tuple(tasks)
 
 
-def _span(tasks) -> str:
+def task_span(tasks) -> str:
+    """``"10-14"`` for three or more consecutive task ids, else ``"3,7"`` (sorted)."""
     tasks = sorted(tasks)
-    return f"{tasks[0]}-{tasks[-1]}" if tasks == list(range(tasks[0], tasks[-1] + 1)) else ",".join(map(str, tasks))
+    if len(tasks) > 2 and tasks == list(range(tasks[0], tasks[-1] + 1)):
+        return f"{tasks[0]}-{tasks[-1]}"
+    return ",".join(map(str, tasks))
