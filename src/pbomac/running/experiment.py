@@ -29,7 +29,8 @@ A trial's config is ``base < benchmark config < overrides < benchmark overrides 
 point < {algo, seed, data}`` (deep merges, later wins). A vary key is a TrainConfig field or a dotted
 ``SECTION.FIELD`` (``meta_test.adapt_trajectories``, ``pbomac.lambda_ratio``, ...); ``algo``, ``seed``,
 ``env`` and ``data`` come from their own spec entries and cannot be varied. Trial ids read
-``<algo>/<benchmark>/<key>=<value>/.../seed<S>`` (the key of ``train_task_limit`` is written ``tasks``), e.g. ``pbomac/point-robot-wind/tasks=5/seed0``.
+``<algo>/<benchmark>/<key>=<value>/.../seed<S>`` (the key of ``train_task_limit`` is written ``tasks``),
+e.g. ``pbomac/point-robot-wind/tasks=5/seed0``.
 
 With ``select``, each (algorithm in ``select.algos``, benchmark in ``select.benchmarks``; each pair
 in one block at most) first runs one validation trial
