@@ -345,7 +345,7 @@ def test_checkpoint_without_metadata_or_of_another_version(run, main_fails):
     main_fails("certify", run, expect="corrupt or truncated checkpoint")
     with open(ckpt, "wb") as fh:
         np.savez(fh, metadata=np.array(json.dumps({"checkpoint_version": 9, "n_leaves": 0})))
-    main_fails("evaluate", run, expect="checkpoint version 9 is not 1")
+    main_fails("evaluate", run, expect="checkpoint version 9 is not one of (1, 2)")
 
 
 # --------------------------------------------------------------------------------------------
@@ -596,3 +596,38 @@ def test_written_files_follow_the_umask(tmp_path, umask):
     for name in ("a.json", "b.txt", "d.npz", "c.npz"):
         assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o666 & ~umask, name
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json", "b.txt", "c.npz", "d.npz"]
+
+
+def test_checkpoint_leaves_load_by_name(tmp_path):
+    """Version-2 checkpoints name every leaf by its path in the state: two same-shaped fields that
+    swap places in the code still load into the right ones, a renamed field is refused by name,
+    and a version-1 checkpoint (leaves by position) still loads."""
+    from typing import NamedTuple
+
+    from pbomac.checkpoint import load_checkpoint, save_checkpoint
+
+    class Before(NamedTuple):
+        actor: np.ndarray
+        critic: np.ndarray
+
+    class After(NamedTuple):  # the same fields, swapped
+        critic: np.ndarray
+        actor: np.ndarray
+
+    class Renamed(NamedTuple):
+        actor: np.ndarray
+        critics: np.ndarray
+
+    path = tmp_path / "checkpoint.npz"
+    save_checkpoint(path, Before(np.full(3, 1.0), np.full(3, 2.0)), {"step": 1})
+    state, meta = load_checkpoint(path, After(np.zeros(3), np.zeros(3)))
+    assert meta["checkpoint_version"] == 2 and meta["leaf_paths"] == [".actor", ".critic"]
+    assert float(state.actor[0]) == 1.0 and float(state.critic[0]) == 2.0
+    with pytest.raises(RunDirError, match=r"missing \.critics; not in the config \.critic"):
+        load_checkpoint(path, Renamed(np.zeros(3), np.zeros(3)))
+    legacy = tmp_path / "legacy.npz"
+    meta1 = {"checkpoint_version": 1, "n_leaves": 2, "step": 1}
+    with open(legacy, "wb") as fh:
+        np.savez(fh, leaf00000=np.full(3, 1.0), leaf00001=np.full(3, 2.0), metadata=np.array(json.dumps(meta1)))
+    state, _ = load_checkpoint(legacy, Before(np.zeros(3), np.zeros(3)))
+    assert float(state.critic[0]) == 2.0

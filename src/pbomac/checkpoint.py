@@ -1,7 +1,11 @@
 """Checkpoints: the leaves of a state pytree + JSON metadata in one ``.npz``, written atomically.
 
 Loading rebuilds the pytree on a template of the same structure (made from the saved config),
-so a checkpoint is weights + config + format version and nothing else. A missing, truncated or
+so a checkpoint is weights + config + format version and nothing else. Since version 2 every leaf
+is stored with its path in the state (``.actor.post.mean``, ``.critic_opt[0].mu[1]['w']``, ...) and
+loaded by that name: a field renamed, added or moved is named in the error, and two fields of one
+shape that swap places in the code still load into the right ones. Version-1 checkpoints (leaves
+by position only) still load by position. A missing, truncated or
 corrupt checkpoint raises a one-line :class:`~pbomac.errors.RunDirError` naming the file.
 """
 
@@ -18,7 +22,8 @@ import numpy as np
 from pbomac.errors import RunDirError
 from pbomac.io import atomic_path, one_line
 
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
+READABLE_VERSIONS = (1, 2)  # 1: leaves by position only
 _ZIP_MAGIC = b"PK\x03\x04"
 # zipfile raises NotImplementedError for an unknown compression method or flag, RuntimeError for a
 # member marked encrypted; json RecursionError for metadata nested too deeply
@@ -31,9 +36,10 @@ _REMEDY = "delete it and run the training (or collection) that wrote it again, o
 
 def save_checkpoint(path: str | Path, state, metadata: dict) -> None:
     """Write ``state`` (any pytree of arrays) and ``metadata`` (JSON-ready) to ``path``."""
-    leaves = jax.tree.leaves(state)
-    arrays = {f"leaf{i:05d}": np.asarray(leaf) for i, leaf in enumerate(leaves)}
-    meta = {"checkpoint_version": CHECKPOINT_VERSION, "n_leaves": len(leaves), **metadata}
+    named, _ = jax.tree_util.tree_flatten_with_path(state)
+    arrays = {f"leaf{i:05d}": np.asarray(leaf) for i, (_, leaf) in enumerate(named)}
+    paths = [jax.tree_util.keystr(p) for p, _ in named]
+    meta = {"checkpoint_version": CHECKPOINT_VERSION, "n_leaves": len(named), "leaf_paths": paths, **metadata}
     arrays["metadata"] = np.array(json.dumps(meta))
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
@@ -52,11 +58,21 @@ def _read(path: Path, leaves: bool) -> tuple[dict, list[np.ndarray]]:
             meta = json.loads(str(npz["metadata"]))
             if not isinstance(meta, dict) or not isinstance(meta.get("n_leaves"), int):
                 raise ValueError("metadata is not a checkpoint's")
+            paths = meta.get("leaf_paths")
+            if paths is not None and (
+                not isinstance(paths, list)
+                or len(paths) != meta["n_leaves"]
+                or not all(isinstance(p, str) for p in paths)
+                or len(set(paths)) != len(paths)
+            ):
+                raise ValueError("its leaf paths are not one distinct name per array")
             arrays = [npz[f"leaf{i:05d}"] for i in range(meta["n_leaves"])] if leaves else []
     except _UNREADABLE as exc:
         raise RunDirError(f"{path}: corrupt or truncated checkpoint ({one_line(exc)}); {_REMEDY}") from None
-    if meta.get("checkpoint_version") != CHECKPOINT_VERSION:
-        raise RunDirError(f"{path}: checkpoint version {meta.get('checkpoint_version')} is not {CHECKPOINT_VERSION}")
+    if meta.get("checkpoint_version") not in READABLE_VERSIONS:
+        raise RunDirError(
+            f"{path}: checkpoint version {meta.get('checkpoint_version')} is not one of {READABLE_VERSIONS}"
+        )
     return meta, arrays
 
 
@@ -65,16 +81,40 @@ def read_checkpoint_metadata(path: str | Path) -> dict:
     return _read(Path(path), leaves=False)[0]
 
 
+def _by_name(path: Path, saved: dict, named: list) -> list:
+    """``saved`` (path -> array) in the order of ``named`` (the template's ``(path, leaf)``),
+    refusing names that one side has and the other lacks."""
+    wanted = [jax.tree_util.keystr(p) for p, _ in named]
+    missing, extra = [w for w in wanted if w not in saved], sorted(set(saved) - set(wanted))
+    if missing or extra:
+        raise RunDirError(
+            f"{path}: the checkpoint's state does not match the config's: "
+            + "; ".join(
+                part
+                for part in (
+                    f"missing {', '.join(missing[:4])}{' ...' if len(missing) > 4 else ''}" if missing else "",
+                    f"not in the config {', '.join(extra[:4])}{' ...' if len(extra) > 4 else ''}" if extra else "",
+                )
+                if part
+            )
+        )
+    return [saved[w] for w in wanted]
+
+
 def load_checkpoint(path: str | Path, template):
     """The saved state, rebuilt on ``template``'s structure, and its metadata."""
     path = Path(path)
     meta, saved = _read(path, leaves=True)
-    leaves, treedef = jax.tree.flatten(template)
+    named, treedef = jax.tree_util.tree_flatten_with_path(template)
+    leaves = [leaf for _, leaf in named]
+    if "leaf_paths" in meta:
+        saved = _by_name(path, dict(zip(meta["leaf_paths"], saved, strict=True)), named)
     if meta["n_leaves"] != len(leaves):
         raise RunDirError(f"{path}: checkpoint has {meta['n_leaves']} arrays, the config needs {len(leaves)}")
-    for i, (a, b) in enumerate(zip(saved, leaves, strict=True)):
+    for (key, _), a, b in zip(named, saved, leaves, strict=True):
         if a.shape != np.shape(b):
-            raise RunDirError(f"{path}: array {i} has shape {a.shape}, the config needs {np.shape(b)}")
+            name = jax.tree_util.keystr(key)
+            raise RunDirError(f"{path}: array {name} has shape {a.shape}, the config needs {np.shape(b)}")
     try:
         restored = [jax.numpy.asarray(a, dtype=np.asarray(b).dtype) for a, b in zip(saved, leaves, strict=True)]
     except (TypeError, ValueError) as exc:
