@@ -453,7 +453,7 @@ def test_certify_adapts_without_rollouts(tiny_run, monkeypatch):
     ret = cert["return"]
     assert [e for _, e, _ in rolled] == [final] * len(ret["policies"]) + [random_episodes]
     assert all(t == tuple(setup.test_tasks) for t, _, _ in rolled)
-    for name, (_, _, returns) in zip(ret["policies"], rolled, strict=True):
+    for name, (_, _, returns) in zip(ret["policies"], rolled[:-1], strict=True):
         assert [r["return_mean"] for r in ret[name]["per_task"]] == pytest.approx(list(returns.mean(axis=1)))
     assert list(ret["r_random"].values()) == pytest.approx(list(rolled[-1][2].mean(axis=1)))
 

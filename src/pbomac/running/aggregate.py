@@ -472,7 +472,7 @@ def plot_curves(groups: list[dict], path: str | Path, title: str = "") -> bool:
     ncols = min(3, len(benches))
     nrows = math.ceil(len(benches) / ncols)
     fig, axes = plt.subplots(nrows, ncols, figsize=(5.0 * ncols, 3.8 * nrows), dpi=110, squeeze=False)
-    for ax, bench in zip(axes.flat, benches, strict=True):
+    for ax, bench in zip(axes.flat, benches, strict=False):  # the grid may have spare cells
         baselines: dict[str, float] = {}
         trained: list[float] = []
         for g in (g for g in groups if g["benchmark"] == bench):
