@@ -106,13 +106,14 @@ TrialFn = Callable[[dict, str], "dict | None"]
 # data hook
 
 
-def default_data(env: str) -> str:
-    """The dataset a benchmark with ``"data": ""`` trains on: :func:`pbomac.data.cache.default_dataset`
-    (our cached expert data, the authors' under ``PBOMAC_OFFICIAL_DATA``, or Point-Robot-Wind's
-    collected on first use)."""
-    from pbomac.data.cache import default_dataset
+def default_data(env: str, env_options: dict | None = None) -> str:
+    """The dataset a benchmark with ``"data": ""`` trains on: :func:`pbomac.data.cache.default_dataset_for`
+    its env and ``env_options`` (our cached expert data, the authors' under ``PBOMAC_OFFICIAL_DATA``,
+    Point-Robot-Wind's collected on first use, a non-default Point-Robot-Wind family's own scripted
+    data), as ``pbomac train`` without ``--data`` would; collections log a line, without a progress bar."""
+    from pbomac.data.cache import default_dataset_for
 
-    return default_dataset(env)
+    return default_dataset_for(env, env_options or {}, progress=False)
 
 
 # --------------------------------------------------------------------------------------------
@@ -473,8 +474,9 @@ def _validate_block(block, w: str, vary: dict, algos: list, seeds: list, benchma
 def _resolve_data(bench: dict, cfg: dict, where: str, data_fn, check_paths: bool) -> str:
     data = bench.get("data", "") or cfg.get("data", "")
     if not data:
-        try:
-            data = data_fn(cfg.get("env", "point-robot-wind"))
+        env, options = cfg.get("env", "point-robot-wind"), cfg.get("env_options") or {}
+        try:  # a data_fn of one argument serves specs without env_options
+            data = data_fn(env, options) if options else data_fn(env)
         except ConfigError as exc:
             _fail(f"{where}.data", str(exc))
     from pbomac.data import is_minari_ref
@@ -592,7 +594,7 @@ def _trials(
 
 
 def expand_selection(
-    spec: str | os.PathLike | dict, data_fn: Callable[[str], str] | None = None, check_paths: bool = True
+    spec: str | os.PathLike | dict, data_fn: Callable[..., str] | None = None, check_paths: bool = True
 ) -> list[dict]:
     """The validation trials of the spec's ``select`` blocks (none without one): every grid point
     and select seed of each selected (algorithm, benchmark), with ``validation_tasks = K``."""
@@ -721,7 +723,7 @@ def _with_choice(cfg: dict, group: dict, metric: str) -> dict:
 
 def expand_spec(
     spec: str | os.PathLike | dict,
-    data_fn: Callable[[str], str] | None = None,
+    data_fn: Callable[..., str] | None = None,
     check_paths: bool = True,
     selection: dict | None = None,
 ) -> list[dict]:
@@ -1021,7 +1023,7 @@ def run_experiment(
     trial_fn: TrialFn | None = None,
     progress: bool = True,
     ray_mode: bool = True,
-    data_fn: Callable[[str], str] | None = None,
+    data_fn: Callable[..., str] | None = None,
     aggregate: bool = True,
     run_trials: bool = True,
     trial_retries: int = 2,
