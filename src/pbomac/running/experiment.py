@@ -475,8 +475,8 @@ def _resolve_data(bench: dict, cfg: dict, where: str, data_fn, check_paths: bool
     data = bench.get("data", "") or cfg.get("data", "")
     if not data:
         env, options = cfg.get("env", "point-robot-wind"), cfg.get("env_options") or {}
-        try:  # a data_fn of one argument serves specs without env_options
-            data = data_fn(env, options) if options else data_fn(env)
+        try:  # the default hook reads the family's options; a caller's data_fn(env) replaces it whole
+            data = default_data(env, options) if data_fn is default_data else data_fn(env)
         except ConfigError as exc:
             _fail(f"{where}.data", str(exc))
     from pbomac.data import is_minari_ref
