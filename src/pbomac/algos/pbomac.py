@@ -306,6 +306,7 @@ def make_step_fn(td3: TD3BCConfig, cfg: PBOMACConfig, n: int, m: int, max_action
 
     def step_fn(state: AgentState, data: TaskArrays):
         beta = meta_factor(state.step, cfg.meta_schedule) if learn_prior else jnp.zeros(())
+        settings = (beta, td3, cfg, coefs, max_action, learn_prior)  # both objectives' trailing arguments
 
         def split(params, prior) -> tuple[Any, Any]:
             """``(posterior, prior)`` from what an optimiser updates."""
@@ -314,35 +315,14 @@ def make_step_fn(td3: TD3BCConfig, cfg: PBOMACConfig, n: int, m: int, max_action
         def critic_update(view: td3bc.TD3State, params, opt_state, data: TaskArrays, key):
             k_batch, k_loss = jax.random.split(key)
             batch = td3bc.sample_batch(data, k_batch, td3.batch_size)
-            args: tuple[Any, ...] = (
-                view.actor_target,
-                view.critic_target,
-                batch,
-                k_loss,
-                beta,
-                td3,
-                cfg,
-                coefs,
-                max_action,
-                learn_prior,
-            )
+            args: tuple[Any, ...] = (view.actor_target, view.critic_target, batch, k_loss, *settings)
             params, opt_state, (_, metrics) = td3bc.gradient_step(
                 critic_tx, lambda p: critic_objective(*split(p, state.critic_prior), *args), params, opt_state
             )
             return params, opt_state, batch, metrics
 
         def actor_update(view: td3bc.TD3State, critic, batch: TaskArrays, key):
-            args: tuple[Any, ...] = (
-                split(critic, state.critic_prior)[0],
-                batch,
-                key,
-                beta,
-                td3,
-                cfg,
-                coefs,
-                max_action,
-                learn_prior,
-            )
+            args: tuple[Any, ...] = (split(critic, state.critic_prior)[0], batch, key, *settings)
             params, opt_state, (_, metrics) = td3bc.gradient_step(
                 actor_tx, lambda p: actor_objective(*split(p, state.actor_prior), *args), view.actor, view.actor_opt
             )
