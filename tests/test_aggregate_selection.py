@@ -9,6 +9,7 @@ import math
 import pytest
 
 from pbomac.running import aggregate as agg
+from pbomac.running.scores import METRICS, normalised_score
 
 T975_1 = 12.706204736174707  # scipy.stats.t.ppf(0.975, 1)
 NORMALISED_HEAD = "normalised (random 0, data 1)"
@@ -99,6 +100,26 @@ def test_normalised_score_is_none_without_a_spread():
     )
     assert agg._final({"meta_test": {"return_mean": 1.0}})["normalised"] is None
     assert agg.normalised_score(5.0, 10.0, 0.0) == pytest.approx(0.5)
+
+
+def test_the_normalised_return_metric_is_the_same_score_with_the_same_guard():
+    """A select block's ``normalised_return`` is :func:`scores.normalised_score` of the summary: no
+    value (the validation trial counts as missing) without a finite non-zero data-random gap."""
+    value_of = METRICS["normalised_return"][1]
+
+    def summary(test, behaviour, random):
+        return {
+            "meta_test": {"return_mean": test},
+            "behaviour": {"return_mean": behaviour},
+            "random": {"return_mean": random},
+        }
+
+    assert agg.normalised_score is normalised_score
+    assert value_of(summary(-4.0, -2.0, -10.0)) == pytest.approx(0.75)
+    assert value_of(summary(1.0, 3.0, 3.0)) is None  # a zero gap: no division by it
+    assert value_of(summary(1.0, math.inf, 0.0)) is None
+    assert value_of(summary(math.nan, 1.0, 0.0)) is None
+    assert value_of({"meta_test": {"return_mean": 1.0}}) is None
 
 
 def test_results_markdown_and_csv_have_the_normalised_score(tmp_path):

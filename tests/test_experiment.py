@@ -14,6 +14,7 @@ import pytest
 
 from pbomac.errors import ConfigError
 from pbomac.running import aggregate as agg
+from pbomac.running import execution
 from pbomac.running import experiment as ex
 from tests.conftest import TINY_TRIAL as TINY
 
@@ -109,7 +110,7 @@ def test_expansion_of_algorithms_and_example_specs(tmp_path):
     assert [(t["config"]["meta_test"]["adapt_lambda_ratio"], t["config"]["meta_test"]["adapt_init"]) for t in lam] == [
         (c, init) for c in (64, 2048, 65536) for init in ("prior", "trained-variance")
     ]
-    assert len({ex._training_key(t["config"]) for t in lam}) == 1  # one meta-training for the six
+    assert len({execution._training_key(t["config"]) for t in lam}) == 1  # one meta-training for the six
     over = ex.expand_spec(folder / "overfitting-point-robot-wind.json", data_fn=str, check_paths=False)
     assert {t["config"]["train_task_limit"] for t in over} == {2, 5, 10}
     assert over[0]["id"] == "pbomac/point-robot-wind/tasks=2/seed0"

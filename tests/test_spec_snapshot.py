@@ -1,7 +1,7 @@
 """Every packaged experiment's trial configs against a committed snapshot.
 
 `pbomac experiment` resumes a run by skipping finished trials, and refuses a finished trial whose
-config differs from the spec's (``experiment._finished_conflict``). A change to a preset or to a
+config differs from the spec's (``execution._finished_conflict``). A change to a preset or to a
 config default therefore changes the trials of every packaged spec that reads it, and their
 finished runs (results/ and users' run folders) no longer resume. This test names those trials. If
 the change is meant, pin the old values in the specs that must stay resumable, or regenerate the

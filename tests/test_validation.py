@@ -14,6 +14,7 @@ import pytest
 from pbomac.algos.td3bc import TD3BCConfig
 from pbomac.envs import get_family
 from pbomac.errors import ConfigError
+from pbomac.running import expansion
 from pbomac.running import experiment as ex
 from pbomac.running.certificate import choices_cost
 from pbomac.running.config import (
@@ -242,7 +243,7 @@ def run_select(tmp_path, spec):
 
 
 def test_select_picks_the_best_validation_setting(tmp_path, monkeypatch):
-    monkeypatch.setattr(ex, "_resolve_data", lambda bench, cfg, where, data_fn, check: "/d")
+    monkeypatch.setattr(expansion, "_resolve_data", lambda bench, cfg, where, data_fn, check: "/d")
     records = run_select(tmp_path, select_spec())
     exp = json.loads((tmp_path / "sel" / "experiment.json").read_text())
     validation_tasks = list(get_family("point-robot-wind").train_tasks[-3:])
@@ -274,7 +275,7 @@ def test_select_picks_the_best_validation_setting(tmp_path, monkeypatch):
 
 
 def test_select_by_the_certificate_minimises_it(tmp_path, monkeypatch):
-    monkeypatch.setattr(ex, "_resolve_data", lambda bench, cfg, where, data_fn, check: "/d")
+    monkeypatch.setattr(expansion, "_resolve_data", lambda bench, cfg, where, data_fn, check: "/d")
     run_select(tmp_path, select_spec(metric="per_task_bound"))
     exp = json.loads((tmp_path / "sel" / "experiment.json").read_text())
     assert exp["selection"]["groups"][0]["chosen"] == {"pbomac.lambda_ratio": 64}
@@ -283,7 +284,7 @@ def test_select_by_the_certificate_minimises_it(tmp_path, monkeypatch):
 def test_select_blocks_choose_per_benchmark_and_algorithm(tmp_path, monkeypatch):
     """Two blocks: lambda_ratio for pbomac, the adaptation steps for mt-td3bc, each on its own grid
     (given by the earlier layout's name, pbomac.snap_iter_nums: it varies meta_test.adapt_steps)."""
-    monkeypatch.setattr(ex, "_resolve_data", lambda bench, cfg, where, data_fn, check: "/d")
+    monkeypatch.setattr(expansion, "_resolve_data", lambda bench, cfg, where, data_fn, check: "/d")
     spec = select_spec()
     spec["select"] = [
         spec["select"],
@@ -311,7 +312,7 @@ def test_select_blocks_choose_per_benchmark_and_algorithm(tmp_path, monkeypatch)
 
 
 def test_select_resumes_and_waits_for_unfinished_validation(tmp_path, monkeypatch):
-    monkeypatch.setattr(ex, "_resolve_data", lambda bench, cfg, where, data_fn, check: "/d")
+    monkeypatch.setattr(expansion, "_resolve_data", lambda bench, cfg, where, data_fn, check: "/d")
     calls = []
 
     def flaky(config, out):
@@ -369,7 +370,7 @@ def test_bad_select_blocks_are_one_line_errors(select, match):
 def test_a_choice_applied_to_a_benchmark_without_validation_tasks(tmp_path, monkeypatch):
     """``apply_to``: Fwd-Back has no held-out task, so it takes the point chosen on another
     benchmark's validation tasks; its certificates do not pay for a choice on another family."""
-    monkeypatch.setattr(ex, "_resolve_data", lambda bench, cfg, where, data_fn, check: "/d")
+    monkeypatch.setattr(expansion, "_resolve_data", lambda bench, cfg, where, data_fn, check: "/d")
     spec = select_spec(apply_to=["cd"])
     spec["benchmarks"].append({"id": "cd", "config": "configs/cheetah-dir.json", "data": "/d"})
     run_select(tmp_path, spec)

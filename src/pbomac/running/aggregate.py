@@ -7,7 +7,8 @@ Only finished trials (``summary.json`` present) count; nothing is rerun. A group
   ``meta_train_return``), mean and 95% interval at every step all its seeds evaluated;
 * final numbers from each ``summary.json``: meta-test and meta-train return, their gap
   (meta-train - meta-test), the behaviour data's and the random policy's returns, and the
-  normalised score ``(meta-test - random) / (behaviour - random)`` of each seed (random 0, data 1).
+  normalised score ``(meta-test - random) / (behaviour - random)`` of each seed (random 0, data 1;
+  :func:`pbomac.running.scores.normalised_score`, ``None`` without a finite non-zero spread).
 
 Intervals are Student-t 95% intervals of the mean across seeds,
 ``t.ppf(0.975, k - 1) * std(ddof=1) / sqrt(k)`` for k seeds; with one seed there is no
@@ -34,6 +35,7 @@ import numpy as np
 
 from pbomac.errors import RunDirError
 from pbomac.io import atomic_path, read_json_object, write_text
+from pbomac.running.scores import normalised_score
 
 EXPERIMENT_FILE, METRICS_FILE, SUMMARY_FILE = "experiment.json", "metrics.csv", "summary.json"
 RESULTS_MD, RESULTS_CSV, CURVES_PNG, OVERFITTING_PNG = "results.md", "results.csv", "curves.png", "overfitting.png"
@@ -91,17 +93,6 @@ def curve_stats(curves: list[list[tuple[int, float]]]) -> dict:
         for key in ("mean", "ci95", "lo", "hi"):
             out[key].append(s[key])
     return out
-
-
-def normalised_score(test, behaviour, random) -> float | None:
-    """``(test - random) / (behaviour - random)``: 0 is the random policy, 1 the behaviour data;
-    ``None`` when a value is missing or ``behaviour - random`` is 0 or not finite."""
-    if test is None or behaviour is None or random is None:
-        return None
-    span = behaviour - random
-    if span == 0 or not math.isfinite(span) or not math.isfinite(test - random):
-        return None
-    return (test - random) / span
 
 
 def _final(summary: dict) -> dict:
