@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from pbomac.data import load_dataset, sac
-from pbomac.data.collect import CHECKPOINT_FILE, DEFAULT_BUDGETS, REPORT_FILE, collect, episode_quotas
+from pbomac.data.collect import CHECKPOINT_FILE, DEFAULT_BUDGETS, REPORT_FILE, collect
+from pbomac.data.sac_experts import episode_quotas
 from pbomac.envs import get_family
 from pbomac.envs.family import TaskFamily
 from pbomac.envs.vector import make_vector_env

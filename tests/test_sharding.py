@@ -38,7 +38,7 @@ def test_sac_agents_padded_and_split_over_two_devices_update_as_on_one():
         """
         import json, jax, numpy as np
         from pbomac.data import sac
-        from pbomac.data.collect import _Replay, _Spread
+        from pbomac.data.sac_experts import _Replay, _Spread
         cfg = sac.SACConfig(hidden=(32, 32), batch_size=32, updates_per_call=10)
         state = sac.init(jax.random.PRNGKey(0), 3, 4, 2, cfg)
         replay = _Replay(3, 100, 4, 2)
