@@ -1,5 +1,5 @@
 """Tables of pbomac-latent certificates from ``certificate.json`` (what ``pbomac certify`` and
-``pbomac evaluate`` write), one markdown row per run, then the mean over the runs:
+``pbomac evaluate`` write) or a training run's ``summary.json``, one markdown row per run, then the mean over the runs:
 
     python results/latent/tabulate_certs.py RUN [RUN ...]              # a row per run
     python results/latent/tabulate_certs.py --per-task RUN             # a row per task
@@ -27,8 +27,16 @@ def _policy(cert: dict, name: str) -> dict:
     }
 
 
+def load(path: Path) -> dict:
+    """A certificate: ``certificate.json`` (``pbomac certify``/``evaluate``), or a training run's
+    ``summary.json``, whose ``bound`` section is the same record."""
+    if path.name == "summary.json":
+        return json.loads(path.read_text())["bound"]
+    return json.loads(path.read_text())
+
+
 def row(path: Path) -> dict:
-    cert = json.loads(path.read_text())
+    cert = load(path)
     per_task = cert["per_task"]
     return {
         "run": path.parent.name,
@@ -64,7 +72,7 @@ def runs_table(paths: list[Path]) -> str:
 
 
 def per_task_table(path: Path) -> str:
-    cert = json.loads(path.read_text())
+    cert = load(path)
     mean = {r["task"]: r for r in cert["return"]["mean_policy"]["per_task"]}
     gibbs = {r["task"]: r for r in cert["return"]["gibbs_policy"]["per_task"]}
     lines = [
@@ -82,7 +90,9 @@ def per_task_table(path: Path) -> str:
 
 def _cert_path(arg: str) -> Path:
     p = Path(arg)
-    return p if p.name == "certificate.json" else p / "certificate.json"
+    if p.name in ("certificate.json", "summary.json"):
+        return p
+    return p / "certificate.json" if (p / "certificate.json").exists() else p / "summary.json"
 
 
 if __name__ == "__main__":
