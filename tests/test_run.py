@@ -608,7 +608,7 @@ def test_final_evaluation_reuses_the_adaptation_and_rolls_out_both_policies(tiny
             c = episode_costs(r, lo, hi)
             want = 1 - _reference_kl_inverse(c.mean(), math.log(1 / ret["delta"]["per_task"]) / 4)
             assert row["lower"] == pytest.approx(want, abs=1e-9) and row["episodes"] == 4
-    from pbomac.cli import format_summary
+    from pbomac.running.report import format_summary
 
     table = format_summary(both)
     assert "Gibbs policy" in table and "lower bound (gibbs policy)" in table and "held-out losses" in table

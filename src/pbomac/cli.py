@@ -13,81 +13,6 @@ from pbomac.errors import PbomacError
 DEMO_STEPS = 4000
 
 
-def format_summary(summary: dict) -> str:
-    """The short results table printed after training or evaluation."""
-    from pbomac.running.setup import task_span as _span
-
-    rows = [("meta-test return (tasks " + _span(summary["meta_test"]["tasks"]) + ")", _pm(summary["meta_test"]))]
-    if "gibbs" in summary["meta_test"]:
-        rows.append(("meta-test return, Gibbs policy", _pm(summary["meta_test"]["gibbs"])))
-    if "meta_train" in summary:
-        rows.append(
-            ("meta-train return (tasks " + _span(summary["meta_train"]["tasks"]) + ")", _pm(summary["meta_train"]))
-        )
-    rows += [
-        ("behaviour data return (test tasks)", _pm(summary["behaviour"])),
-        ("random policy return (test tasks)", _pm(summary["random"])),
-    ]
-    for key, name in (("meta_test", "meta-test"), ("behaviour", "behaviour data"), ("random", "random policy")):
-        if "success_rate" in summary.get(key, {}):
-            rows.append((f"{name} success rate", f"{summary[key]['success_rate']:8.3f}"))
-    bound = summary.get("bound")
-    if bound:
-        per_task = bound["per_task"]
-        rows.append(("per-task certificates (max, test tasks)", f"{max(r['value'] for r in per_task):.4f}"))
-        if all("heldout" in r for r in per_task):
-            rows.append(("held-out certified loss (max)", f"{max(r['heldout'] for r in per_task):.4f}"))
-        t = bound["transfer"]
-        rows.append(("transfer certificate", f"{t['value']:.4f}" + _not_valid(t)))
-        if "heldout_bound" in t:
-            rows.append(
-                (
-                    "transfer certificate from held-out losses",
-                    f"{t['heldout_bound']['value']:.4f}" + _not_valid(t["heldout_bound"]),
-                )
-            )
-        if "paper" in bound:
-            rows.append(("paper's Theorem 1 (comparison)", f"{bound['paper']['value']:.4g}"))
-    returns = (bound or {}).get("return") or summary.get("return_certificate")
-    for name in (returns or {}).get("policies", ()):
-        assert returns is not None  # the loop only runs over a returns section's policies
-        r = returns[name]
-        lowest = min(row["lower"] for row in r["per_task"])
-        rows.append(
-            (
-                f"normalised return, lower bound ({name.replace('_', ' ')})",
-                f"transfer {r['transfer']['lower']:.3f}{_not_valid(r['transfer'], short=True)}, per task min "
-                f"{lowest:.3f} ({r['per_task'][0]['episodes']} episodes; empirical {r['transfer']['mean']:.3f})",
-            )
-        )
-    sps = summary.get("throughput", {}).get("steps_per_s")
-    if sps:
-        rows.append(("meta-steps / s", f"{sps:.1f}"))
-    width = max(len(r[0]) for r in rows)
-    lines = [
-        f"{summary.get('algo', 'pbomac')} on {summary['env']}, seed {summary['seed']}, {summary['steps']} meta-steps"
-    ]
-    if summary.get("protocol", "").startswith("meta-test tasks = meta-train tasks"):
-        lines.append(f"  note: {summary['protocol']}")
-    lines += [f"  {name:<{width}}  {value}" for name, value in rows]
-    if bound:
-        lines.append(f"  certified loss: {bound['loss']}; {bound['meaning']} (delta = {bound['delta']['total']:g})")
-    if returns:
-        lines.append(f"  normalised return: {returns['meaning']}")
-    return "\n".join(lines)
-
-
-def _not_valid(section: dict, short: bool = False) -> str:
-    """`` (not valid: WHY)`` for a section or row marked ``valid: false`` (``short``: no reason)."""
-    if section.get("valid", True):
-        return ""
-    return " (not valid)" if short else f" (not valid: {section.get('why_not_valid', 'see certificate.json')})"
-
-
-def _pm(block: dict) -> str:
-    return f"{block['return_mean']:8.3f} ± {block['return_std']:.3f}"
-
-
 # --------------------------------------------------------------------------------------------
 # commands
 
@@ -129,90 +54,9 @@ def cmd_algos(args) -> int:
     return 0
 
 
-def _collect(
-    env: str,
-    out: Path,
-    seed: int,
-    env_steps: int | None,
-    n_trajectories: int,
-    env_options: dict | None = None,
-    progress: bool = True,
-    envs_per_task: int = 1,
-    asynchronous: bool = False,
-    expert: str = "sac",
-    action_noise: float = 0.1,
-    force: bool = False,
-):
-    from pbomac.data.collect import collect, family_fields, finished_collection, record_arguments
-    from pbomac.envs import get_family
-
-    family = get_family(env, **(env_options or {}))
-    if expert == "scripted":
-        from pbomac.data.scripted import collect_scripted
-
-        arguments = {
-            "expert": "scripted",
-            "env": family.id,
-            "family": family_fields(family),
-            "tasks": list(family.all_tasks),
-            "seed": seed,
-            "trajectories": n_trajectories,
-            "action_noise": action_noise,
-        }
-        dataset, report = finished_collection(out, arguments, force), None
-        already = dataset is not None
-        if already:
-            print(f"{out / 'dataset.npz'} is already collected with these arguments (pass --force to collect again)")
-        else:
-            print(
-                f"rolling out the scripted expert: {len(family.all_tasks)} {family.id} tasks x "
-                f"{n_trajectories} trajectories, action noise {action_noise}"
-            )
-            dataset = record_arguments(
-                collect_scripted(family, out, n_trajectories=n_trajectories, action_noise=action_noise, seed=seed),
-                arguments,
-            )
-    else:
-        dataset, report = collect(
-            family,
-            out,
-            seed=seed,
-            env_steps=env_steps,
-            n_trajectories=n_trajectories,
-            progress=progress,
-            tasks=family.all_tasks,
-            envs_per_task=envs_per_task,
-            asynchronous=asynchronous,
-            force=force,
-            log=print,
-        )
-        already = report.get("already_collected", False)
-    assert dataset is not None  # found already collected, or just collected
-    print(
-        f"{'kept' if already else 'wrote'} {out / 'dataset.npz'}: {len(dataset.tasks)} tasks x "
-        f"{n_trajectories} trajectories ({dataset.behaviour})"
-    )
-    rates = (report or {}).get("throughput") or {"env_steps_per_s": None}
-    if rates["env_steps_per_s"]:
-        assert report is not None  # the rates come from the report
-        print(
-            f"SAC: {report['env_steps_per_task']} env steps and {report['gradient_steps_per_task']} "
-            f"gradient steps per task; {rates['env_steps_per_s']:.0f} env steps/s, "
-            f"{rates['gradient_steps_per_s_per_task']:.1f} gradient steps/s per task "
-            f"({len(dataset.tasks)} tasks in parallel), {report['train_time_s']:.0f} s training"
-        )
-    print("behaviour return per task (mean ± std over trajectories):")
-    for k, t in dataset.tasks.items():
-        r = t.trajectory_returns()
-        print(f"  task {k:3d}: {r.mean():9.3f} ± {r.std():.3f}")
-    print(f"  all tasks: {dataset.mean_return():9.3f}")
-    if "mean_success_rate" in dataset.extra:
-        print(f"  success rate (MetaWorld's flag, any step), all tasks: {dataset.extra['mean_success_rate']:.3f}")
-    return dataset
-
-
 def cmd_collect(args) -> int:
     from pbomac.io import output_dir
+    from pbomac.running.collection import collect_expert_data
 
     for flag, value in (
         ("--budget", args.budget),
@@ -231,7 +75,7 @@ def cmd_collect(args) -> int:
 
     out = output_dir(args.out)
     with collection_lock(out):  # a concurrent collect into the same folder waits, then finds this one's data
-        _collect(
+        collect_expert_data(
             args.env,
             out,
             args.seed,
@@ -243,6 +87,7 @@ def cmd_collect(args) -> int:
             expert=args.expert or ("scripted" if args.env.startswith("metaworld-") else "sac"),
             action_noise=args.action_noise,
             force=args.force,
+            log=print,
         )
     return 0
 
@@ -250,44 +95,17 @@ def cmd_collect(args) -> int:
 def cmd_train(args) -> int:
     from pbomac.io import output_dir
     from pbomac.running.config import resolve
-    from pbomac.running.train import train
+    from pbomac.running.report import format_summary
+    from pbomac.running.train import check_run_files, train
 
     cfg = resolve(args)
     out = output_dir(args.out)
     if (out / "checkpoint.npz").exists():
-        _check_run_files(out)
+        check_run_files(out)
     summary = train(cfg, out, progress=not args.no_progress, tensorboard=args.log == "tensorboard")
     print(format_summary(summary))
     print(f"run directory: {args.out}")
     return 0
-
-
-def _check_run_files(run: Path) -> None:
-    """One-line errors for a run directory's ``config.json``, ``summary.json`` and ``metrics.csv``
-    when present but unreadable (training reads them on resume, evaluation reads the last two)."""
-    import csv
-
-    from pbomac.errors import RunDirError
-    from pbomac.io import read_json_object
-
-    for name in ("config.json", "summary.json"):
-        if (run / name).exists():
-            read_json_object(run / name, "run file", RunDirError)
-    metrics = run / "metrics.csv"
-    if metrics.exists():
-        try:
-            with open(metrics, newline="") as fh:
-                for row in csv.DictReader(fh):
-                    for value in row.values():
-                        if value not in ("", None):
-                            float(value)
-                    if row.get("step") not in ("", None):
-                        int(float(row["step"]))
-        except (ValueError, TypeError, OverflowError, csv.Error, UnicodeDecodeError) as exc:
-            raise RunDirError(
-                f"{metrics}: unreadable metrics ({type(exc).__name__}: {exc}); delete or "
-                f"repair it (it only holds the training curve)"
-            ) from None
 
 
 def _check_numbers(args) -> None:
@@ -310,10 +128,11 @@ def _check_numbers(args) -> None:
 
 
 def cmd_evaluate(args) -> int:
-    from pbomac.running.train import evaluate_run
+    from pbomac.running.report import format_summary
+    from pbomac.running.train import check_run_files, evaluate_run
 
     _check_numbers(args)
-    _check_run_files(Path(args.run))
+    check_run_files(Path(args.run))
     summary = evaluate_run(
         args.run,
         adapt=args.adapt,
@@ -359,71 +178,6 @@ def _latent_overrides(texts) -> dict:
     return out
 
 
-def format_certificate(cert: dict) -> str:
-    """The per-task and transfer certificates, the held-out loss beside each, and the paper's form."""
-    d = cert["delta"]
-    lines = [
-        f"Certificates ({cert['loss']})",
-        f"  {cert['meaning']}",
-        f"  delta = {d['total']:g} in all: per task {d['per_task_sample_level']:.3g} (sample level) + "
-        f"{d['per_task_monte_carlo']:.3g} (Monte Carlo), transfer {d['transfer_task_level']:.3g}, "
-        f"transfer from held-out losses {d['transfer_heldout']:.3g}, returns {d['return_per_task']:.3g} per task "
-        f"+ {d['return_transfer']:.3g} transfer, paper {d['paper']:.3g}; adaptation objective: "
-        f"{cert['adapt_objective']}",
-        f"  {'task':>6} {'bound':>8} {'heldout':>8} {'empirical':>10} {'KL(Q||P)':>10} {'m_eff':>8}",
-    ]
-    for r in cert["per_task"]:
-        held = f"{r['heldout']:.4f}" if "heldout" in r else "-"
-        flag = "" if r["valid"] else "  (not valid: " + r["why_not_valid"] + ")"
-        lines.append(
-            f"  {r['task']:>6} {r['value']:>8.4f} {held:>8} {r['empirical']:>10.4f} {r['kl']:>10.4g} "
-            f"{r['m_eff']:>8.4g}{flag}"
-        )
-    t = cert["transfer"]
-    held = f", held-out {t['heldout']:.4f}" if "heldout" in t else ""
-    lines.append(
-        f"  transfer (new task from the task distribution, n = {t['n_tasks']}): {t['value']:.4f} "
-        f"(floor {t['floor']:.4f}, mean per-task bound {t['per_task_mean']:.4f}{held})" + _not_valid(t)
-    )
-    if "heldout_bound" in t:
-        h = t["heldout_bound"]
-        lines.append(
-            f"  transfer from the held-out losses: {h['value']:.4f} (floor {h['floor']:.4f}, delta "
-            f"{h['delta']:.3g})" + _not_valid(h)
-        )
-    covers = cert.get("covers", {})
-    if covers:
-        lines.append(f"  per-task and transfer bounds cover {covers['per_task']}")
-    returns = cert.get("return")
-    if returns:
-        d = returns["delta"]
-        lines.append(
-            f"  return certificates (delta {d['per_task']:.3g} per task, {d['transfer']:.3g} transfer, per policy): "
-            + returns["meaning"]
-        )
-        for name in returns["policies"]:
-            r = returns[name]
-            tr = r["transfer"]
-            per_task = ", ".join(f"{row['task']}: {row['lower']:.3f} ({row['mean']:.3f})" for row in r["per_task"])
-            lines.append(
-                f"    {name.replace('_', ' ')} ({r['covers']}): transfer {tr['lower']:.3f} (empirical "
-                f"{tr['mean']:.3f}, at most {tr['ceiling']:.3f} with n = {tr['n_tasks']}){_not_valid(tr)}; "
-                f"per task lower (empirical), {r['per_task'][0]['episodes']} episodes: {per_task}"
-            )
-    for c in cert["choices"]:
-        lines.append(
-            f"  choice {c['name']}: {c['candidates']} candidates ({c.get('chosen_on', '')}), "
-            f"{c['cost_nats']:.3g} nats in every bound"
-        )
-    p = cert.get("paper")
-    if p:
-        lines.append(
-            f"  paper's Theorem 1 (not valid as stated; comparison): {p['value']:.6g}, tightened "
-            f"{p['tightened']['value']:.6g}, for {p['loss']}"
-        )
-    return "\n".join(lines)
-
-
 def _certificate_overrides(args) -> dict:
     """``--cert-epsilon``, ``--cert-samples`` and ``--choice NAME=K[:WHY]`` (repeatable) of certify / evaluate."""
     choices = []
@@ -445,64 +199,22 @@ def _certificate_overrides(args) -> dict:
     }
 
 
-def _add_certificate_flags(p) -> None:
-    from pbomac.running.config import CERTIFY_ON
-
-    p.add_argument(
-        "--cert-epsilon",
-        type=float,
-        default=None,
-        help="certified deviation, a share of max_action (default: the run's)",
-    )
-    p.add_argument("--cert-samples", type=int, default=None, help="posterior draws per row of the Gibbs estimate")
-    p.add_argument(
-        "--certify-on",
-        choices=CERTIFY_ON,
-        default=None,
-        help="the trajectories each per-task certificate counts (default: the run's certificate.certify_on)",
-    )
-    p.add_argument(
-        "--choice",
-        action="append",
-        metavar="NAME=K[:WHY]",
-        help="a setting chosen among K candidates after seeing these tasks (e.g. this --cert-epsilon): "
-        "costs ln K in every bound; repeatable",
-    )
-
-
 def cmd_certify(args) -> int:
-    import jax
-
-    from pbomac.io import write_json
-    from pbomac.running.learners import is_certified
-    from pbomac.running.streams import stream_key
-    from pbomac.running.train import certify_returns, load_run
+    from pbomac.running.certify import CERTIFICATE_FILE, certify_trained_run, window_option
+    from pbomac.running.report import format_certificate
 
     _check_numbers(args)
-    # --window absent: the run's dgod_window; negative: whole trajectories (None); else k
-    window = False if args.window is None else (None if args.window < 0 else args.window)
-    learner, state, _ = load_run(
+    cert = certify_trained_run(
         args.run,
         args.data,
         adapt_objective=args.adapt_objective,
         certificate={**_certificate_overrides(args), "cert_delta": args.delta},
-        window=window,
-        how="after training (pbomac certify)",
+        window=window_option(args.window),
+        grid_size=args.grid_size,
+        log=print,
     )
-    setup = learner.setup
-    if not is_certified(learner):
-        raise PbomacError(f"{args.run}: a {setup.cfg.algo} run has no PAC-Bayes posterior to certify")
-    key = stream_key(setup.cfg.seed, "certify", int(state.step))
-    k_adapt, k_cert = jax.random.split(key)
-    adaptation = learner.adapt(state, setup.test_tasks, k_adapt)  # the adaptation only: no rollouts
-    cert = learner.certificate(state, adaptation, k_cert, window=window, grid_size=args.grid_size)
-    # the return certificates roll the adapted policies out, from the certify key folded with their constants
-    cert["return"] = certify_returns(learner, state, adaptation, key, log=print)
-    cert["run"] = str(args.run)
-    cert["steps"] = int(state.step)
-    write_json(Path(args.run) / "certificate.json", cert)
     print(format_certificate(cert))
-    print(f"wrote {Path(args.run) / 'certificate.json'}")
+    print(f"wrote {Path(args.run) / CERTIFICATE_FILE}")
     return 0
 
 
@@ -588,7 +300,9 @@ def cmd_experiment(args) -> int:
 def cmd_demo(args) -> int:
     from pbomac.data.cache import cached_data_dir
     from pbomac.io import output_dir
+    from pbomac.running.collection import collect_expert_data
     from pbomac.running.config import TrainConfig
+    from pbomac.running.report import format_summary
     from pbomac.running.train import train
 
     output_dir(args.out)
@@ -597,7 +311,15 @@ def cmd_demo(args) -> int:
         print(f"using cached expert data {data_dir / 'dataset.npz'}")
     else:
         print(f"step 1/2: collecting expert data with per-task SAC into {data_dir}")
-        _collect("point-robot-wind", data_dir, seed=0, env_steps=None, n_trajectories=50, progress=not args.no_progress)
+        collect_expert_data(
+            "point-robot-wind",
+            data_dir,
+            seed=0,
+            env_steps=None,
+            n_trajectories=50,
+            progress=not args.no_progress,
+            log=print,
+        )
     print(f"step 2/2: meta-training PBOMAC for {args.steps} meta-steps into {args.out}")
     cfg = TrainConfig(env="point-robot-wind", data=str(data_dir), steps=args.steps, seed=args.seed)
     summary = train(cfg, args.out, progress=not args.no_progress)
@@ -606,13 +328,29 @@ def cmd_demo(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from pbomac.algos.pbomac import ADAPT_INITS
-    from pbomac.running.config import ADAPT_DATA, add_config_flags
+# --------------------------------------------------------------------------------------------
+# the parser: one function per subcommand, in the order ``pbomac --help`` lists them
 
+
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pbomac", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
+    for add in (
+        _add_listings,
+        _add_collect,
+        _add_train,
+        _add_evaluate,
+        _add_certify,
+        _add_check_data,
+        _add_data,
+        _add_experiment,
+        _add_demo,
+    ):
+        add(sub)
+    return parser
 
+
+def _add_listings(sub) -> None:
     p = sub.add_parser("envs", help="list the registered benchmarks")
     p.set_defaults(fn=cmd_envs)
 
@@ -623,6 +361,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-v", "--verbose", action="store_true", help="also say what each comparison isolates")
     p.set_defaults(fn=cmd_algos)
 
+
+def _add_collect(sub) -> None:
     p = sub.add_parser("collect", help="train per-task SAC experts and record offline data")
     p.add_argument("--env", required=True)
     p.add_argument("--out", required=True, help="output folder (dataset.npz, collect.json)")
@@ -656,6 +396,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bars; still a line per phase")
     p.set_defaults(fn=cmd_collect)
 
+
+def _add_train(sub) -> None:
+    from pbomac.running.config import add_config_flags
+
     p = sub.add_parser("train", help="meta-train an algorithm (default PBOMAC), meta-test it, write a run directory")
     p.add_argument("--out", required=True, help="run directory (resumed if it holds a checkpoint)")
     p.add_argument(
@@ -671,6 +415,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_config_flags(p)
     p.set_defaults(fn=cmd_train)
+
+
+def _add_evaluate(sub) -> None:
+    from pbomac.running.config import ADAPT_DATA
 
     p = sub.add_parser("evaluate", help="reload a run's checkpoint and meta-test it again")
     p.add_argument("run")
@@ -699,6 +447,15 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="meta-test (and certify) on these tasks instead, e.g. 80-99; writes RUN/test-<tasks>/",
     )
+    _add_adaptation_flags(p)
+    _add_certificate_flags(p)
+    p.set_defaults(fn=cmd_evaluate)
+
+
+def _add_adaptation_flags(p) -> None:
+    """``evaluate``'s adaptation settings that replace the run's, each written to a folder of its own."""
+    from pbomac.algos.pbomac import ADAPT_INITS
+
     p.add_argument(
         "--adapt-objective",
         choices=("td3bc", "bound"),
@@ -731,9 +488,34 @@ def build_parser() -> argparse.ArgumentParser:
         help="a pbomac-latent adaptation field instead of the run's (z_adapt_lr, z_adapt_init, z_fit_steps, "
         "z_adapt_bc; repeatable; charged ln 2 each); writes RUN/<field>-<value>/",
     )
-    _add_certificate_flags(p)
-    p.set_defaults(fn=cmd_evaluate)
 
+
+def _add_certificate_flags(p) -> None:
+    from pbomac.running.config import CERTIFY_ON
+
+    p.add_argument(
+        "--cert-epsilon",
+        type=float,
+        default=None,
+        help="certified deviation, a share of max_action (default: the run's)",
+    )
+    p.add_argument("--cert-samples", type=int, default=None, help="posterior draws per row of the Gibbs estimate")
+    p.add_argument(
+        "--certify-on",
+        choices=CERTIFY_ON,
+        default=None,
+        help="the trajectories each per-task certificate counts (default: the run's certificate.certify_on)",
+    )
+    p.add_argument(
+        "--choice",
+        action="append",
+        metavar="NAME=K[:WHY]",
+        help="a setting chosen among K candidates after seeing these tasks (e.g. this --cert-epsilon): "
+        "costs ln K in every bound; repeatable",
+    )
+
+
+def _add_certify(sub) -> None:
     p = sub.add_parser(
         "certify",
         help="the certificates of a trained run (per-task, transfer, Theorem 1 for comparison) into certificate.json",
@@ -762,6 +544,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", default=None, help="dataset path, if it moved since training")
     p.set_defaults(fn=cmd_certify)
 
+
+def _add_check_data(sub) -> None:
     p = sub.add_parser(
         "check-data", help="re-simulate a dataset's transitions in our envs and check rewards and task parameters"
     )
@@ -796,6 +580,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="folder to write check.json into")
     p.set_defaults(fn=cmd_check_data)
 
+
+def _add_data(sub) -> None:
     p = sub.add_parser("data", help="convert datasets: 'data export DIR --minari NAME'")
     data_sub = p.add_subparsers(dest="data_command", required=True)
     q = data_sub.add_parser(
@@ -809,6 +595,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--n-tasks", type=int, default=None, help="the family's task count for the authors' layout")
     q.set_defaults(fn=cmd_data_export)
 
+
+def _add_experiment(sub) -> None:
     p = sub.add_parser(
         "experiment", help="run a grid of algorithms x benchmarks x seeds on Ray, then aggregate curves and tables"
     )
@@ -840,6 +628,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(fn=cmd_experiment)
 
+
+def _add_demo(sub) -> None:
     p = sub.add_parser("demo", help="collect expert data (cached), meta-train, meta-test, print a table")
     p.add_argument("--out", default="runs/demo")
     p.add_argument("--steps", type=int, default=DEMO_STEPS)
@@ -847,7 +637,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data-cache", default=None, help="where the expert data is cached")
     p.add_argument("--no-progress", action="store_true", help="no progress bars; still a line per phase")
     p.set_defaults(fn=cmd_demo)
-    return parser
 
 
 def _enable_compile_cache() -> None:

@@ -164,6 +164,29 @@ class MetricsLog:
         write_text(self.path, buf.getvalue())
 
 
+def check_run_files(run: Path) -> None:
+    """One-line errors for a run directory's ``config.json``, ``summary.json`` and ``metrics.csv``
+    when present but unreadable (training reads them on resume, evaluation reads the last two)."""
+    for name in (CONFIG_FILE, SUMMARY_FILE):
+        if (run / name).exists():
+            read_json_object(run / name, "run file", RunDirError)
+    metrics = run / METRICS_FILE
+    if metrics.exists():
+        try:
+            with open(metrics, newline="") as fh:
+                for row in csv.DictReader(fh):
+                    for value in row.values():
+                        if value not in ("", None):
+                            float(value)
+                    if row.get("step") not in ("", None):
+                        int(float(row["step"]))
+        except (ValueError, TypeError, OverflowError, csv.Error, UnicodeDecodeError) as exc:
+            raise RunDirError(
+                f"{metrics}: unreadable metrics ({type(exc).__name__}: {exc}); delete or "
+                f"repair it (it only holds the training curve)"
+            ) from None
+
+
 # --------------------------------------------------------------------------------------------
 # training
 
