@@ -420,8 +420,7 @@ def test_certify_adapts_without_rollouts(tiny_run, monkeypatch):
     meta-test's adaptation with the same key certifies; its only rollouts are those of the return
     certificate, after the adaptation: the adapted policies' final episodes and the random baseline."""
     from pbomac import cli
-    from pbomac.running import learners
-    from pbomac.running import train as train_mod
+    from pbomac.running import evaluation, learners
     from pbomac.running.streams import stream_key
 
     run, _ = tiny_run
@@ -434,7 +433,7 @@ def test_certify_adapts_without_rollouts(tiny_run, monkeypatch):
     def no_rollout(*args, **kwargs):
         raise AssertionError("certify's adaptation rolled out episodes")
 
-    real, rolled = train_mod.rollout, []
+    real, rolled = evaluation.rollout, []
 
     def recorded(family, tasks, episodes, policy, seed=0, **kw):
         out = real(family, tasks, episodes, policy, seed=seed, **kw)
@@ -442,7 +441,7 @@ def test_certify_adapts_without_rollouts(tiny_run, monkeypatch):
         return out
 
     monkeypatch.setattr(learners, "rollout", no_rollout)
-    monkeypatch.setattr(train_mod, "rollout", recorded)
+    monkeypatch.setattr(evaluation, "rollout", recorded)
     args = cli.build_parser().parse_args(["certify", str(run)])
     assert args.fn(args) == 0
     cert = json.loads((run / "certificate.json").read_text())
@@ -558,7 +557,7 @@ def test_final_evaluation_reuses_the_adaptation_and_rolls_out_both_policies(tiny
     Gibbs policy has it rolled out as many episodes (its draws from the evaluation stream) and both
     certified, each at half the return shares of delta."""
     from pbomac.bounds.returns import episode_costs
-    from pbomac.running import train as train_mod
+    from pbomac.running import evaluation
     from pbomac.running.streams import stream_key
     from pbomac.running.train import evaluate_state, summarize
 
@@ -568,14 +567,14 @@ def test_final_evaluation_reuses_the_adaptation_and_rolls_out_both_policies(tiny
     step = int(state.step)
     key = stream_key(setup.cfg.seed, "evaluation", step)
     ev = evaluate_state(learner, state, key, num_evals=3)
-    real, rolled = train_mod.rollout, []
+    real, rolled = evaluation.rollout, []
 
     def recorded(family, tasks, episodes, policy, seed=0, **kw):
         out = real(family, tasks, episodes, policy, seed=seed, **kw)
         rolled.append((episodes, seed, out.returns))
         return out
 
-    monkeypatch.setattr(train_mod, "rollout", recorded)
+    monkeypatch.setattr(evaluation, "rollout", recorded)
     monkeypatch.setattr(learner, "gibbs_policy", lambda *a: None, raising=False)
     quiet = lambda message: None  # noqa: E731
     same = summarize(learner, state, {}, num_evals=3, log=quiet, evaluation=ev)

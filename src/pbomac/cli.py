@@ -96,7 +96,8 @@ def cmd_train(args) -> int:
     from pbomac.io import output_dir
     from pbomac.running.config import resolve
     from pbomac.running.report import format_summary
-    from pbomac.running.train import check_run_files, train
+    from pbomac.running.rundir import check_run_files
+    from pbomac.running.train import train
 
     cfg = resolve(args)
     out = output_dir(args.out)
@@ -128,8 +129,9 @@ def _check_numbers(args) -> None:
 
 
 def cmd_evaluate(args) -> int:
+    from pbomac.running.reload import evaluate_run
     from pbomac.running.report import format_summary
-    from pbomac.running.train import check_run_files, evaluate_run
+    from pbomac.running.rundir import check_run_files
 
     _check_numbers(args)
     check_run_files(Path(args.run))
@@ -163,7 +165,7 @@ def _latent_overrides(texts) -> dict:
     from dataclasses import fields
 
     from pbomac.algos.latent import LatentConfig
-    from pbomac.running.train import LATENT_ADAPTATION
+    from pbomac.running.reload import LATENT_ADAPTATION
 
     types: dict[str, type] = {f.name: type(f.default) for f in fields(LatentConfig) if f.name in LATENT_ADAPTATION}
     out = {}

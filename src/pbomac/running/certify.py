@@ -3,7 +3,7 @@ comparison) computed after training and written to ``RUN/certificate.json``.
 
 The keys come from one stream, ``stream_key(seed, "certify", step)``: split into the adaptation's
 and the certificate's, and the return certificates' rollouts fold the whole key with their own
-constants (:func:`pbomac.running.train.certify_returns`). The adaptation reads the test tasks'
+constants (:func:`pbomac.running.evaluation.certify_returns`). The adaptation reads the test tasks'
 data only and rolls out no episode."""
 
 from __future__ import annotations
@@ -14,9 +14,10 @@ import jax
 
 from pbomac.errors import PbomacError
 from pbomac.io import write_json
+from pbomac.running.evaluation import certify_returns
 from pbomac.running.learners import is_certified
+from pbomac.running.reload import load_run
 from pbomac.running.streams import stream_key
-from pbomac.running.train import certify_returns, load_run
 
 CERTIFICATE_FILE = "certificate.json"
 
@@ -40,7 +41,7 @@ def certify_trained_run(
     :func:`window_option` gives it, ``grid_size`` the lambda grid of the tightened bound) and the
     adapted policies' returns (``log`` their rollouts), and write ``RUN/certificate.json``.
     ``data``, ``adapt_objective`` and ``certificate`` (the certificate section's overrides) change
-    the run's settings as :func:`pbomac.running.train.load_run` charges them. Returns the
+    the run's settings as :func:`pbomac.running.reload.load_run` charges them. Returns the
     certificate; a run without a PAC-Bayes posterior is refused."""
     learner, state, _ = load_run(
         run,

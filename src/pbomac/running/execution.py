@@ -73,9 +73,9 @@ def run_trial(config: dict, out: str) -> dict:
 
 def retest_trial(trained: str, config: dict, out: str) -> dict:
     """A trial whose config differs from finished trial ``trained``'s in ``meta_test`` only:
-    ``pbomac.running.train.retest`` of ``trained``'s final state into ``out``."""
+    ``pbomac.running.reload.retest`` of ``trained``'s final state into ``out``."""
     from pbomac.running.config import config_from_json
-    from pbomac.running.train import retest
+    from pbomac.running.reload import retest
 
     with _trial_log(Path(out)) as log:
         log(f"meta-testing {out} on the meta-training of {trained}")
@@ -114,7 +114,7 @@ def _release_lock_of_a_lost_node(run: Path) -> None:
         import ray
     except ImportError:
         return
-    lock = run / ".lock"  # pbomac.running.train.LOCK_FILE (train imports JAX; this runs first)
+    lock = run / ".lock"  # pbomac.running.rundir.LOCK_FILE (rundir imports JAX; this runs first)
     try:
         words = lock.read_text().split()
     except OSError:

@@ -6,6 +6,7 @@ checkpoint is loaded onto) and the compiled training call, adapts a state to a l
 then roll out the adapted policy) and, where the algorithm has them, rolls out its per-task
 policies on the training tasks. A :class:`CertifiedLearner` (PBOMAC: ``certified = True``) also
 computes the certificates of an adaptation (per-task, transfer, and Theorem 1 for comparison).
+Each learner reports its own blocks of ``summary.json`` (:meth:`Learner.summary_blocks`).
 Every learner meta-tests on the same data (each test task's adaptation split), with the same
 normalisation and adaptation budget (``meta_test.adapt_steps``), so their returns compare.
 
@@ -104,6 +105,13 @@ class Learner(Protocol):
         """The certified (Gibbs) policy of ``adaptation``'s tasks for a rollout of ``episodes`` episodes
         per task: env ``e`` acts with its own draw from its task's posterior (one draw per episode);
         ``None`` for a learner without a posterior."""
+        ...
+
+    def summary_blocks(self, state, adaptation: Adaptation, key, returns: dict, note: Callable[[str], None]) -> dict:
+        """The learner's own blocks of ``summary.json``, after the shared ones, for ``adaptation`` (of
+        the test tasks; ``returns``: its return certificates, ``note`` gets a line per phase): without
+        a PAC-Bayes posterior ``return_certificate`` alone, a certified learner's ``bound`` and
+        ``objective``."""
         ...
 
 
@@ -217,6 +225,9 @@ class _Learner:
     def gibbs_policy(self, state, adaptation: Adaptation, episodes: int, key) -> Policy | None:
         return None
 
+    def summary_blocks(self, state, adaptation: Adaptation, key, returns: dict, note: Callable[[str], None]) -> dict:
+        return {"return_certificate": returns}  # no PAC-Bayes bound: the return certificates alone
+
 
 def _jit_init(init_fn, key, *static):
     """``init_fn(key, *static)`` as one compiled program (``static``: configs and sizes), rather than
@@ -247,10 +258,32 @@ def _draw_weights_per_episode(posts, index, key):
     return jax.vmap(lambda i, k: certified.sample_weights(jax.tree.map(lambda x: x[i], posts), k))(index, keys)
 
 
-class PBOMACLearner(_Learner):
-    """PBOMAC and its ablations (docs/theory.md §5, §6)."""
+class _CertifiedLearner(_Learner):
+    """What the certified learners share: their summary blocks, from each one's own ``certificate``
+    and ``objective_summary``."""
 
     certified: ClassVar[bool] = True
+
+    def certificate(self, state, adaptation: Adaptation, key, **options) -> dict:
+        raise NotImplementedError
+
+    def objective_summary(self) -> dict:
+        raise NotImplementedError
+
+    def summary_blocks(self, state, adaptation: Adaptation, key, returns: dict, note: Callable[[str], None]) -> dict:
+        """``bound``: the certificates of ``adaptation`` with key ``key`` and the return certificates;
+        ``objective``: :meth:`objective_summary` beside the certificate's ``objective_vs_bound``."""
+        note(
+            f"  certificates: {len(self.setup.test_tasks)} per-task bounds and the transfer bound "
+            f"({self.setup.cfg.certificate.cert_samples} posterior draws per row), and the return certificates"
+        )
+        bound = self.certificate(state, adaptation, key)
+        bound["return"] = returns
+        return {"bound": bound, "objective": {**self.objective_summary(), "vs_bound": bound["objective_vs_bound"]}}
+
+
+class PBOMACLearner(_CertifiedLearner):
+    """PBOMAC and its ablations (docs/theory.md §5, §6)."""
 
     def __init__(self, setup: Setup):
         super().__init__(setup)
@@ -358,11 +391,9 @@ class PBOMACLearner(_Learner):
         }
 
 
-class LatentLearner(_Learner):
+class LatentLearner(_CertifiedLearner):
     """``pbomac-latent``: PAC-Bayes posteriors over a task latent ``z`` of shared networks
     (:mod:`pbomac.algos.latent`; docs/theory.md §8). Its certificates are over ``z`` alone."""
-
-    certified: ClassVar[bool] = True
 
     def __init__(self, setup: Setup):
         super().__init__(setup)
