@@ -291,3 +291,110 @@ def test_evaluate_changes_a_latent_adaptation_field_and_pays_for_it(latent_run, 
         assert cli.main(["evaluate", str(run), "--latent", bad]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "Traceback" not in err
+
+
+def _actions_numpy(net, obs, z, a_max):
+    x = np.concatenate([obs, np.broadcast_to(z, (obs.shape[0], z.size))], axis=1)
+    for j, layer in enumerate(net):
+        x = x @ np.asarray(layer["w"], np.float64) + np.asarray(layer["b"], np.float64)
+        x = np.maximum(x, 0) if j < len(net) - 1 else a_max * np.tanh(x)
+    return x
+
+
+def test_task_prior_is_fitted_on_the_normaliser_split_and_certified_against(latent_run):
+    """``meta_test.task_prior = "norm"`` (set after training here, so charged): each test task's own
+    network and prior ``P_i(z)`` come from its normaliser split alone, whose trajectories no
+    certificate counts; the certificate's KL is to ``P_i``, its Gibbs loss and the deployed policy
+    use the task's own network."""
+    run, _ = latent_run
+    learner, state, _ = load_run(
+        run, adapt_objective="bound", meta_test={"task_prior": "norm"}, latent={"prior_fit_steps": 30}, how="in a test"
+    )
+    setup = learner.setup
+    tasks = setup.test_tasks
+    k_adapt, k_cert = jax.random.split(stream_key(0, "certify", int(state.step)))
+    adaptation = learner.adapt(state, tasks, k_adapt)
+    adapted = adaptation.adapted
+    assert adapted.actor_net is not None and adapted.actor_prior.mean.shape == (len(tasks), 8)
+    # the prior is a function of the normaliser split (and the trained state) alone
+    norm = setup.arrays(tasks, adaptation.stats, setup.part(tasks, "norm"))
+    again = lt.fit_task_priors(
+        state, norm, jax.random.fold_in(k_adapt, 2), setup.cfg.latent, setup.cfg.td3bc.batch_size, setup.max_action
+    )
+    assert np.allclose(again.actor_prior.mean, adapted.actor_prior.mean, atol=1e-5)
+    moved = jax.tree.map(
+        lambda a, b: float(np.max(np.abs(np.asarray(a[0]) - np.asarray(b)))), adapted.actor_net, state.actor.net
+    )
+    assert max(jax.tree.leaves(moved)) > 0  # the task's network left the shared one
+    for task in tasks:
+        split = setup.split(task)
+        certified = set(np.unique(split.adapt.traj_id)) | set(np.unique(split.heldout.traj_id))
+        assert not certified & set(np.unique(split.norm.traj_id))
+    cert = learner.certificate(state, adaptation, k_cert)
+    assert "normaliser split" in cert["posterior_over"]
+    assert {"task_prior", "prior_fit_steps", "adapt_objective"} <= {c["name"] for c in cert["choices"]}
+    eps, a_max = setup.cfg.certificate.cert_epsilon, setup.max_action
+    rng = np.random.default_rng(0)
+    post, prior = adapted.actor_post, adapted.actor_prior
+    for i, row in enumerate(cert["per_task"]):
+        mq, lq = np.asarray(post.mean[i], np.float64), np.asarray(post.log_var[i], np.float64)
+        kl = _kl_numpy(mq, lq, np.asarray(prior.mean[i], np.float64), np.asarray(prior.log_var[i], np.float64))
+        assert row["kl"] == pytest.approx(kl, rel=1e-4, abs=1e-6)
+        own = [jax.tree.map(lambda w: np.asarray(w[i]), layer) for layer in adapted.actor_net]
+        rows = int(adaptation.data.size[i])
+        obs, act = np.asarray(adaptation.data.obs[i, :rows]), np.asarray(adaptation.data.action[i, :rows])
+        losses = []
+        for _ in range(200):
+            z = mq + np.exp(0.5 * lq) * rng.standard_normal(mq.shape)
+            d = np.max(np.abs(_actions_numpy(own, obs, z, a_max) - act), axis=1) / a_max
+            losses.append(np.mean(np.clip((d - eps / 2) / (eps / 2), 0, 1)))
+        assert row["empirical"] == pytest.approx(np.mean(losses), abs=4 * np.std(losses) / np.sqrt(200) + 1e-3)
+        # the deployed mean policy is the task's own network at the posterior mean
+        raw = np.asarray(adaptation.data.obs[i, :3]) * np.asarray(adaptation.stats.std[i]) + np.asarray(
+            adaptation.stats.mean[i]
+        )
+        acted = learner.policy(state, adaptation)(raw, np.full(3, i))
+        assert np.allclose(acted, _actions_numpy(own, np.asarray(adaptation.data.obs[i, :3]), mq, a_max), atol=1e-4)
+
+
+def test_task_prior_refuses_what_it_cannot_certify(tmp_path, scripted_data_path):
+    from pbomac.running.setup import Setup
+
+    with pytest.raises(ConfigError, match="task_prior"):
+        MetaTestConfig(task_prior="context")
+    base = dict(TINY, data=str(scripted_data_path))
+    for change, match in (
+        (dict(algo="pbomac"), "pbomac-latent's"),
+        (dict(meta_test=MetaTestConfig(task_prior="norm")), "adapt_objective 'bound'"),
+        (dict(meta_test=MetaTestConfig(task_prior="norm", adapt_objective="bound", adapt_data="online")), "offline"),
+    ):
+        cfg = TrainConfig(**{**base, "meta_test": MetaTestConfig(task_prior="norm", adapt_objective="bound"), **change})
+        with pytest.raises(ConfigError, match=match):
+            Setup.build(cfg)
+
+
+def test_evaluate_with_a_task_prior_from_the_command_line(latent_run):
+    from pbomac import cli
+
+    run, _ = latent_run
+    argv = ["evaluate", str(run), "--task-prior", "norm", "--adapt-objective", "bound", "--num-evals", "2"]
+    assert cli.main([*argv, "--latent", "prior_fit_steps=20"]) == 0
+    (found,) = [p for p in run.glob("*/certificate.json") if "task_prior-norm" in p.parent.name]
+    cert = json.loads(found.read_text())
+    assert "normaliser split" in cert["posterior_over"]
+    assert {"task_prior", "prior_fit_steps", "adapt_objective"} <= {c["name"] for c in cert["choices"]}
+    summary = json.loads((found.parent / "summary.json").read_text())
+    assert summary["objective"]["task_prior"] == "norm" and summary["objective"]["prior_fit_steps"] == 20
+
+
+def test_a_choice_named_again_replaces_the_runs_only_if_it_pays_no_less():
+    from pbomac.running.reload import renewed_choices
+
+    run = ({"name": "looks", "candidates": 3, "chosen_on": "x"}, {"name": "shape", "candidates": 4, "tasks": [7]})
+    looks4 = {"name": "looks", "candidates": 4, "chosen_on": "y"}
+    assert renewed_choices(run, (looks4,)) == run[1:]
+    assert renewed_choices(run, ({"name": "other", "candidates": 2},)) == run
+    for cheaper in ({"name": "looks", "candidates": 2}, {"name": "looks", "candidates": 9, "tasks": [7, 8]}):
+        with pytest.raises(ConfigError, match="pay no less"):
+            renewed_choices(run, (cheaper,))
+    assert renewed_choices(run, ({"name": "shape", "candidates": 4, "tasks": [8]},)) == run[:1]

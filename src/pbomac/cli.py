@@ -150,6 +150,7 @@ def cmd_evaluate(args) -> int:
                 ("adapt_lambda_ratio", args.adapt_lambda_ratio),
                 ("adapt_init", args.adapt_init),
                 ("adapt_trajectories", args.adapt_trajectories),
+                ("task_prior", args.task_prior),
             )
             if v is not None
         },
@@ -457,6 +458,7 @@ def _add_evaluate(sub) -> None:
 def _add_adaptation_flags(p) -> None:
     """``evaluate``'s adaptation settings that replace the run's, each written to a folder of its own."""
     from pbomac.algos.pbomac import ADAPT_INITS
+    from pbomac.running.config import TASK_PRIORS
 
     p.add_argument(
         "--adapt-objective",
@@ -484,11 +486,18 @@ def _add_adaptation_flags(p) -> None:
         "K online episodes, instead of the run's (0: the whole split); writes RUN/adapt_trajectories-<K>/",
     )
     p.add_argument(
+        "--task-prior",
+        choices=TASK_PRIORS,
+        default=None,
+        help="pbomac-latent: 'norm' fits each test task's own prior on its normaliser split (no certificate "
+        "counts it), 'none' keeps the meta-learned one, instead of the run's; writes RUN/task_prior-<value>/",
+    )
+    p.add_argument(
         "--latent",
         action="append",
         metavar="FIELD=VALUE",
         help="a pbomac-latent adaptation field instead of the run's (z_adapt_lr, z_adapt_init, z_fit_steps, "
-        "z_adapt_bc; repeatable; charged ln 2 each); writes RUN/<field>-<value>/",
+        "z_adapt_bc, prior_fit_steps, prior_fit_lr; repeatable; charged ln 2 each); writes RUN/<field>-<value>/",
     )
 
 

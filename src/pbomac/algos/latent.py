@@ -32,6 +32,13 @@ starting at the prior or at the best training posterior on that split (``adapt_i
 - ``bound``: the per-task certificate itself, ``kl^-1(e_hat(Q), (KL(Q||P) + const) / u)``, on the
   actor's latent.
 
+With ``meta_test.task_prior = "norm"`` each new task first gets a prior of its own, fitted on its
+normaliser split, which adaptation and certificate never count (a data-dependent prior, Perez-Ortiz
+et al. 2021): the actor network ``theta_i`` and a latent ``z_i``,
+from ``theta`` and the best training posterior's mean, take ``prior_fit_steps`` Adam steps on the
+cloning error of ``pi_theta_i(s, z_i)`` there, and ``P_i = N(z_i, diag(exp(z_post_log_var)))``; the
+bound adaptation then fits ``Q_i(z)`` on the rest with ``KL(Q_i||P_i)`` and ``theta_i`` frozen.
+
 Targets (TD target, smoothed target action) read the posterior means, without gradient.
 """
 
@@ -70,6 +77,8 @@ class LatentConfig:
     z_adapt_init: str = "best-train"  # Q(z) of a new task starts at: "best-train" posterior on its data, or "prior"
     z_fit_steps: int = 0  # then Adam steps of its mean on the behaviour-cloning error, before the bound adaptation
     z_adapt_bc: float = 0.0  # weight of the behaviour-cloning error added to the bound adaptation's objective
+    prior_fit_steps: int = 5000  # Adam steps of a test task's own prior (meta_test.task_prior "norm")
+    prior_fit_lr: float = 3e-5  # their step size, on the actor network and the latent
 
     def __post_init__(self):
         check_int("z_dim", self.z_dim, 1, "the dimension of z")
@@ -79,6 +88,8 @@ class LatentConfig:
         check_number("z_adapt_lr", self.z_adapt_lr, 0, why="the Adam step size of adaptation", low_open=True)
         check_int("z_fit_steps", self.z_fit_steps, 0, "Adam steps of the latent mean on the cloning error")
         check_number("z_adapt_bc", self.z_adapt_bc, 0, why="the weight of the cloning error in the bound adaptation")
+        check_int("prior_fit_steps", self.prior_fit_steps, 0, "Adam steps of a test task's own prior")
+        check_number("prior_fit_lr", self.prior_fit_lr, 0, why="the Adam step size of a task's prior", low_open=True)
         if self.z_adapt_init not in ADAPT_INITS:
             raise ConfigError(f"latent.z_adapt_init must be one of {', '.join(ADAPT_INITS)}, got {self.z_adapt_init!r}")
 
@@ -93,10 +104,14 @@ class LatentPart(NamedTuple):
 
 
 class Adapted(NamedTuple):
-    """New tasks' latent posteriors (leaves ``(n_new, d)``): the actor's and the critics'."""
+    """New tasks' latent posteriors (leaves ``(n_new, d)``): the actor's and the critics'; with
+    per-task priors (``task_prior = "norm"``) also each task's actor network (leaves with a leading
+    ``n_new`` axis) and prior ``P_i(z)`` (``(n_new, d)``), else ``None`` (the shared ones)."""
 
     actor_post: Gaussian
     critic_post: Gaussian
+    actor_net: list | None = None
+    actor_prior: Gaussian | None = None
 
 
 # --------------------------------------------------------------------------------------------
@@ -148,13 +163,22 @@ def sample_z(post: Gaussian, key, rows: int):
 
 
 def kl_tasks(post: Gaussian, prior: Gaussian):
-    """``KL(Q_i||P)`` of every task (``(n,)``): the closed form of :func:`certified.kl_gaussian` over ``z``."""
-    return jax.vmap(certified.kl_gaussian, in_axes=(0, None))(post, prior)
+    """``KL(Q_i||P)`` of every task (``(n,)``): the closed form of :func:`certified.kl_gaussian` over
+    ``z``; ``prior`` one for all (leaves ``(d,)``) or one per task (``(n, d)``)."""
+    return jax.vmap(certified.kl_gaussian, in_axes=(0, 0 if prior.mean.ndim == 2 else None))(post, prior)
 
 
 def actor_actions(net: list, obs, z, max_action: float):
     """``pi_theta(s, z) = a_max tanh(f_theta([s, z]))``."""
     return td3bc.actor(net, with_z(obs, z), max_action)
+
+
+def task_actions(net: list, nets: list | None, obs, z, max_action: float):
+    """:func:`actor_actions` of every task (leading axis of ``obs`` and ``z``): the shared ``net``,
+    or task ``i``'s own ``nets[i]`` where ``nets`` (per-task priors) is given."""
+    if nets is None:
+        return actor_actions(net, obs, z, max_action)
+    return jax.vmap(lambda p, o, zz: actor_actions(p, o, zz, max_action))(nets, obs, z)
 
 
 def critic_losses(
@@ -364,16 +388,40 @@ def cloning_error(pi, action, max_action: float):
     return jnp.mean(jnp.sum(jnp.square((pi - action) / max_action), axis=-1), axis=-1)
 
 
-def fit_means(tx, state: TD3State, post: Gaussian, data: TaskArrays, key, steps: int, B: int, max_action: float):
+def fit_means(
+    tx, state: TD3State, post: Gaussian, data: TaskArrays, key, steps: int, B: int, max_action: float, nets=None
+):
     """``post`` with each task's mean latent moved by ``steps`` Adam steps on the cloning error of
-    ``pi(s, mu_i)`` (the variances unchanged): a start for the bound adaptation that the certified
-    ramp loss cannot find alone, since it is flat wherever ``d < eps / 2``."""
+    ``pi(s, mu_i)`` (the variances unchanged; ``nets``: per-task actors, :func:`task_actions`): a
+    start for the bound adaptation that the certified ramp loss cannot find alone, since it is flat
+    wherever ``d < eps / 2``."""
 
     def objective(mean, batch, _):
-        pi = actor_actions(state.actor.net, batch.obs, mean[:, None, :], max_action)
+        pi = task_actions(state.actor.net, nets, batch.obs, mean[:, None, :], max_action)
         return jnp.sum(cloning_error(pi, batch.action, max_action))
 
     return post._replace(mean=_adam_steps(tx, objective, post.mean, data, key, steps, B))
+
+
+def fit_task_priors(state: TD3State, fit: TaskArrays, key, cfg: LatentConfig, B: int, max_action: float) -> Adapted:
+    """Each new task's own prior from the trajectories ``fit`` (its normaliser split; module
+    docstring): ``(theta_i, z_i)`` from ``(theta, mu_j)``, ``j`` the best training posterior there,
+    after ``prior_fit_steps`` Adam steps (lr ``prior_fit_lr``) of ``sum_i`` cloning error of
+    ``pi_theta_i(s, z_i)`` on minibatches of ``fit``; ``P_i = N(z_i, exp(z_post_log_var) I)``. The
+    posteriors start at the priors; the critic latents at the best training posteriors (the bound
+    adaptation does not move them)."""
+    start = adapt_start(state, fit, max_action, "best-train")
+    n = fit.size.shape[0]
+    params = (td3bc.stack_tasks(state.actor.net, n), start.actor_post.mean)
+
+    def objective(p, batch, _):
+        nets, z = p
+        pi = task_actions(state.actor.net, nets, batch.obs, z[:, None, :], max_action)
+        return jnp.sum(cloning_error(pi, batch.action, max_action))
+
+    nets, z = _adam_steps(optax.adam(cfg.prior_fit_lr), objective, params, fit, key, cfg.prior_fit_steps, B)
+    prior = Gaussian(z, jnp.full_like(z, cfg.z_post_log_var))
+    return Adapted(prior, start.critic_post, nets, prior)
 
 
 def make_bound_adapt_fn(td3: TD3BCConfig, cfg: LatentConfig, max_action: float, steps: int, eps: float, units, consts):
@@ -387,17 +435,21 @@ def make_bound_adapt_fn(td3: TD3BCConfig, cfg: LatentConfig, max_action: float, 
     tx = optax.adam(cfg.z_adapt_lr)
     B = td3.batch_size
 
-    def adapt(state: TD3State, data: TaskArrays, key):
-        start = adapt_start(state, data, max_action, cfg.z_adapt_init)
+    def adapt(state: TD3State, data: TaskArrays, key, fit: TaskArrays | None = None):
+        if fit is not None:  # each task's own prior, from trajectories no certificate counts
+            start = fit_task_priors(state, fit, jax.random.fold_in(key, 2), cfg, B, max_action)
+        else:
+            start = adapt_start(state, data, max_action, cfg.z_adapt_init)
+        nets, prior = start.actor_net, state.actor.prior if start.actor_prior is None else start.actor_prior
         if cfg.z_fit_steps:  # its own key: the bound steps draw from ``key`` as without the fit
             k_fit = jax.random.fold_in(key, 1)
-            fitted = fit_means(tx, state, start.actor_post, data, k_fit, cfg.z_fit_steps, B, max_action)
+            fitted = fit_means(tx, state, start.actor_post, data, k_fit, cfg.z_fit_steps, B, max_action, nets)
             start = start._replace(actor_post=fitted)
 
         def objective(post: Gaussian, batch, k):
-            pi = actor_actions(state.actor.net, batch.obs, sample_z(post, k, B), max_action)
+            pi = task_actions(state.actor.net, nets, batch.obs, sample_z(post, k, B), max_action)
             e_hat = jnp.mean(certified.ramp_loss(certified.deviation(pi, batch.action, max_action), eps), axis=-1)
-            kl = kl_tasks(post, state.actor.prior)
+            kl = kl_tasks(post, prior)
             bound = jnp.sum(jax.vmap(certified.task_bound)(e_hat, kl, units, consts))
             return bound + cfg.z_adapt_bc * jnp.sum(cloning_error(pi, batch.action, max_action))
 
@@ -443,18 +495,27 @@ def _act(net, z, mean, std, obs, max_action: float):
     return actor_actions(net, (obs - mean) / std, z, max_action)
 
 
-def make_policy(net: list, z, stats: ObsStats, max_action: float, per_env: bool = False):
+@functools.partial(jax.jit, static_argnums=5)
+def _act_own(nets, z, mean, std, obs, max_action: float):
+    """:func:`_act` with env ``e``'s own actor ``nets[e]`` (leaves with a leading ``E`` axis)."""
+    return jax.vmap(lambda p, zz, o: actor_actions(p, o, zz, max_action))(nets, z, (obs - mean) / std)
+
+
+def make_policy(net: list, z, stats: ObsStats, max_action: float, per_env: bool = False, nets: list | None = None):
     """``policy(obs, index)``: ``pi_theta(s_norm, z)`` with task ``index[e]``'s normaliser and, per env,
     ``z[index[e]]`` (``z`` ``(n, d)``: one latent per task) or, with ``per_env``, ``z[e]`` (``(E, d)``:
-    one draw per env, i.e. per episode, the Gibbs policy)."""
-    net, z = on_one_device((net, jnp.asarray(z, jnp.float32)))
+    one draw per env, i.e. per episode, the Gibbs policy); with ``nets`` (per-task actors, leading
+    axis ``n``) task ``index[e]``'s own actor instead of the shared ``net``."""
+    net, z, nets = on_one_device((net, jnp.asarray(z, jnp.float32), nets))
 
     def policy(obs, index):
         index = np.asarray(index)
         rows = np.arange(len(index)) if per_env else index
-        return np.asarray(
-            _act(net, z[rows], stats.mean[index], stats.std[index], jnp.asarray(obs, jnp.float32), max_action)
-        )
+        obs, mean, std = jnp.asarray(obs, jnp.float32), stats.mean[index], stats.std[index]
+        if nets is None:
+            return np.asarray(_act(net, z[rows], mean, std, obs, max_action))
+        own = jax.tree.map(lambda w: w[index], nets)
+        return np.asarray(_act_own(own, z[rows], mean, std, obs, max_action))
 
     return policy
 

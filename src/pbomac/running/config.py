@@ -57,6 +57,7 @@ class DatasetConfig:
 
 CERTIFY_ON = ("adapt", "adapt+heldout")  # the trajectories a per-task certificate is computed on
 ADAPT_DATA = ("offline", "online", "random")  # meta-test contexts: the task's data, the prior's policy, uniform actions
+TASK_PRIORS = ("none", "norm")  # pbomac-latent's prior of a test task: the meta-learned P, or its own (norm split)
 
 
 @dataclass(frozen=True)
@@ -78,6 +79,7 @@ class MetaTestConfig:
     adapt_init: str = "prior"  # PBOMAC's new posteriors start at: "prior" (the paper) or "trained-variance" (ours)
     online_steps: int = 600  # environment steps of online adaptation data (adapt_data "online")
     adapt_trajectories: int = 0  # context size K: the adaptation split's first K trajectories, or K episodes (0: all)
+    task_prior: str = "none"  # pbomac-latent: "norm" fits each test task's own prior on its normaliser split
     num_evals: int = 10  # evaluation episodes per task (the learning curve's)
     final_episodes: int = 50  # episodes per test task of the final evaluation (summary, return certificate)
     eval_train_tasks: bool = True  # also meta-test the training tasks (meta-overfitting gap)
@@ -94,6 +96,8 @@ class MetaTestConfig:
             raise ConfigError(f"adapt_init must be one of {', '.join(ADAPT_INITS)}, got {self.adapt_init!r}")
         check_int("online_steps", self.online_steps, 0, "environment steps of online adaptation data")
         check_int("adapt_trajectories", self.adapt_trajectories, 0, "trajectories of the adaptation context (0: all)")
+        if self.task_prior not in TASK_PRIORS:
+            raise ConfigError(f"task_prior must be one of {', '.join(TASK_PRIORS)}, got {self.task_prior!r}")
         check_int("num_evals", self.num_evals, 1, "evaluation episodes per task")
         check_int("final_episodes", self.final_episodes, 1, "episodes per test task of the final evaluation")
         check_int("random_episodes", self.random_episodes, 1, "the random baseline needs an episode per task")

@@ -436,11 +436,17 @@ class LatentLearner(_CertifiedLearner):
         return _compiled_adaptation(self._adapt_cache, (objective, tasks), collected, build)
 
     def adapt(self, state: td3bc.TD3State, tasks, key, adapt: str | None = None) -> Adaptation:
-        """Each task's latent posteriors fitted on its context (:meth:`context`), networks frozen."""
+        """Each task's latent posteriors fitted on its context (:meth:`context`), networks frozen;
+        with ``meta_test.task_prior = "norm"`` after each task's own prior is fitted on its normaliser
+        split (:func:`~pbomac.algos.latent.fit_task_priors`), which no certificate counts."""
         tasks = tuple(tasks)
         state, context = self.placed_context(state, tasks, key, adapt)
-        adapted = self._adapt_fn(tasks, context.collected)(state, context.data, key)
-        return Adaptation(adapted, context.stats, context.data)
+        fn = self._adapt_fn(tasks, context.collected)
+        if self.setup.cfg.meta_test.task_prior == "none":
+            return Adaptation(fn(state, context.data, key), context.stats, context.data)
+        s = self.setup
+        fit = split_for_network(s.arrays(tasks, context.stats, s.part(tasks, "norm")), len(tasks), s.cfg.td3bc.hidden)
+        return Adaptation(fn(state, context.data, key, fit), context.stats, context.data)
 
     def context_policy(self, state: td3bc.TD3State, n_tasks: int, stats: td3bc.ObsStats) -> Policy:
         """The policy of the prior's mean latent."""
@@ -449,14 +455,18 @@ class LatentLearner(_CertifiedLearner):
 
     def policy(self, state: td3bc.TD3State, adaptation: Adaptation) -> Policy:
         """The posterior-mean latent's policy of each task."""
+        adapted = adaptation.adapted
         return lt.make_policy(
-            state.actor.net, adaptation.adapted.actor_post.mean, adaptation.stats, self.setup.max_action
+            state.actor.net, adapted.actor_post.mean, adaptation.stats, self.setup.max_action, nets=adapted.actor_net
         )
 
     def gibbs_policy(self, state: td3bc.TD3State, adaptation: Adaptation, episodes: int, key) -> Policy:
         """Env ``e`` acts with its own ``z_e ~ Q_task`` (one draw per episode)."""
-        z = lt.draw_per_episode(adaptation.adapted.actor_post, episodes, key)
-        return lt.make_policy(state.actor.net, z, adaptation.stats, self.setup.max_action, per_env=True)
+        adapted = adaptation.adapted
+        z = lt.draw_per_episode(adapted.actor_post, episodes, key)
+        return lt.make_policy(
+            state.actor.net, z, adaptation.stats, self.setup.max_action, per_env=True, nets=adapted.actor_net
+        )
 
     def train_task_rollouts(self, state: td3bc.TD3State, num_evals: int, seed: int) -> Rollouts:
         """The meta-trained posteriors' mean latents on their training tasks."""
@@ -470,13 +480,24 @@ class LatentLearner(_CertifiedLearner):
         cfg = self.setup.cfg.certificate
         state = on_devices_of(state, adaptation.data, adaptation.data.size.shape[0])  # the adaptation's devices
         # the Gibbs estimates index one task at a time: on one device, not split over the task axis
-        posts, net = on_one_device((adaptation.adapted.actor_post, state.actor.net))
+        adapted = adaptation.adapted
+        posts, net, nets = on_one_device((adapted.actor_post, state.actor.net, adapted.actor_net))
+        prior = on_one_device(state.actor.prior if adapted.actor_prior is None else adapted.actor_prior)
         gibbs = lt.make_gibbs_fn(cfg.cert_samples, self.setup.max_action, cfg.cert_epsilon)
+
+        def net_of(i):
+            return net if nets is None else jax.tree.map(lambda w: w[i], nets)
+
+        what = (
+            "the network fixed, learned on the training tasks only"
+            if nets is None
+            else "the network and the prior P_i(z) of each task fitted on its normaliser split, which no "
+            "certificate counts, from the network learned on the training tasks"
+        )
         posterior = CertifiedPosterior(
-            np.asarray(lt.kl_tasks(posts, on_one_device(state.actor.prior)), np.float64),
-            lambda data, i, k: float(gibbs(net, posts, on_one_device(data), i, k)),
-            f"the actor's task latent z (d = {self.setup.cfg.latent.z_dim}; the network fixed, "
-            "learned on the training tasks only)",
+            np.asarray(lt.kl_tasks(posts, prior), np.float64),
+            lambda data, i, k: float(gibbs(net_of(i), posts, on_one_device(data), i, k)),
+            f"the actor's task latent z (d = {self.setup.cfg.latent.z_dim}; {what})",
         )
         options.pop("grid_size", None)
         cert = certify_run(self.setup, state, adaptation, key, posterior=posterior, **options)
@@ -501,6 +522,12 @@ class LatentLearner(_CertifiedLearner):
             "z_adapt_init": latent.z_adapt_init,
             "z_fit_steps": latent.z_fit_steps,
             "z_adapt_bc": latent.z_adapt_bc,
+            "task_prior": s.cfg.meta_test.task_prior,
+            **(
+                {"prior_fit_steps": latent.prior_fit_steps, "prior_fit_lr": latent.prior_fit_lr}
+                if s.cfg.meta_test.task_prior != "none"
+                else {}
+            ),
         }
 
     def objective_vs_bound(self, per_task: list[dict]) -> dict:

@@ -40,6 +40,7 @@ POST_HOC_SETTINGS = (
     ("meta_test", "adapt_init", ()),
     ("meta_test", "adapt_data", ("adapt",)),
     ("meta_test", "adapt_trajectories", ()),
+    ("meta_test", "task_prior", ()),
     ("meta_test", "final_episodes", ("num_evals", "episodes")),
     ("certificate", "cert_delta", ("delta",)),
     ("certificate", "cert_epsilon", ("epsilon", "eps")),
@@ -50,8 +51,11 @@ POST_HOC_SETTINGS = (
     ("latent", "z_adapt_init", ()),
     ("latent", "z_fit_steps", ()),
     ("latent", "z_adapt_bc", ()),
+    ("latent", "prior_fit_steps", ()),
+    ("latent", "prior_fit_lr", ()),
 )
-LATENT_ADAPTATION = ("z_adapt_lr", "z_adapt_init", "z_fit_steps", "z_adapt_bc")  # what meta-training never reads
+# what meta-training never reads
+LATENT_ADAPTATION = ("z_adapt_lr", "z_adapt_init", "z_fit_steps", "z_adapt_bc", "prior_fit_steps", "prior_fit_lr")
 
 
 def post_hoc_choices(trained: TrainConfig, cfg: TrainConfig, given=(), how: str = "after training") -> tuple[dict, ...]:
@@ -74,6 +78,23 @@ def post_hoc_choices(trained: TrainConfig, cfg: TrainConfig, given=(), how: str 
             }
         )
     return tuple(out)
+
+
+def renewed_choices(choices: tuple[dict, ...], extra: tuple[dict, ...]) -> tuple[dict, ...]:
+    """``choices`` less those that a choice of ``extra`` names again: a new account of the same choice
+    (e.g. ``looks``, 3 statements on these tasks before, 4 now) replaces the run's, if it pays no less:
+    at least as many candidates, and paid wherever the run's was (no ``tasks`` where it had none)."""
+    renewed = {c["name"]: c for c in extra}
+    for old in choices:
+        new = renewed.get(old["name"])
+        if new is None:
+            continue
+        if int(new["candidates"]) < int(old["candidates"]) or (not old.get("tasks") and new.get("tasks")):
+            raise ConfigError(
+                f"choice {old['name']!r} is in the run's config with {old['candidates']} candidates"
+                f"{'' if old.get('tasks') else ', paid'}: a new account of it must pay no less"
+            )
+    return tuple(c for c in choices if c["name"] not in renewed)
 
 
 def _check_config_file(run: Path, trained: TrainConfig) -> None:
@@ -145,7 +166,8 @@ def load_run(
     if certificate:  # post-hoc certificate settings: epsilon, posterior draws, choices added after training
         extra = tuple(certificate.get("choices", ()))
         rest = {k: v for k, v in certificate.items() if k != "choices" and v is not None}
-        cfg = replace(cfg, certificate=replace(cfg.certificate, **rest, choices=cfg.certificate.choices + extra))
+        kept = renewed_choices(cfg.certificate.choices, extra)
+        cfg = replace(cfg, certificate=replace(cfg.certificate, **rest, choices=kept + extra))
     given = [c["name"] for c in (certificate or {}).get("choices", ())]
     compared = cfg
     if window is not False:

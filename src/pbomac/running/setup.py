@@ -61,6 +61,8 @@ class Setup:
             _present(dataset, needed[1], path, "meta-test")
             dataset = dataset.subset(sorted(set(needed[0]) | set(needed[1])))
         setup = cls(cfg, family, dataset)
+        if cfg.meta_test.task_prior != "none":
+            check_task_priors(setup)
         if cfg.meta_test.adapt_trajectories:  # refused before training, not at the first evaluation
             for task in setup.test_tasks:
                 setup.split(task)
@@ -317,3 +319,23 @@ def task_span(tasks) -> str:
     if len(tasks) > 2 and tasks == list(range(tasks[0], tasks[-1] + 1)):
         return f"{tasks[0]}-{tasks[-1]}"
     return ",".join(map(str, tasks))
+
+
+def check_task_priors(setup: Setup) -> None:
+    """``meta_test.task_prior = "norm"`` is pbomac-latent's, with the bound adaptation, and needs a
+    normaliser split on every test task (the prior's data: no certificate counts it)."""
+    cfg = setup.cfg
+    if cfg.algo != "pbomac-latent":
+        raise ConfigError(f"meta_test.task_prior is pbomac-latent's (per-task priors over z), not {cfg.algo}'s")
+    if cfg.meta_test.adapt_objective != "bound":
+        raise ConfigError("meta_test.task_prior 'norm' needs meta_test.adapt_objective 'bound'")
+    if cfg.meta_test.adapt_data != "offline":
+        raise ConfigError(
+            f"meta_test.task_prior 'norm' reads the task's offline data; a {cfg.meta_test.adapt_data} context has none"
+        )
+    missing = [k for k in setup.test_tasks if setup.split(k).norm is None]
+    if missing:
+        raise ConfigError(
+            f"meta_test.task_prior 'norm' fits each test task's prior on its normaliser split, and tasks {missing} "
+            f"have none (certificate.norm_fraction {cfg.certificate.norm_fraction}, or too few trajectories)"
+        )
