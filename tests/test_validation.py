@@ -60,6 +60,21 @@ def test_bad_validation_settings_are_config_errors(kw, match):
         TrainConfig(**kw)
 
 
+def test_train_tasks_pick_among_the_training_tasks_and_leave_a_carve_out_to_test_on():
+    family = get_family("cheetah-vel", n_tasks=100, n_train=80)
+    cfg = TrainConfig(env="cheetah-vel", env_options={"n_tasks": 100, "n_train": 80}, train_tasks="0-29,50-79")
+    train, _ = run_tasks(replace(cfg, test_tasks="30-49"), family)
+    assert train == tuple(range(30)) + tuple(range(50, 80))
+    with pytest.raises(ConfigError, match="overlap the meta-training"):
+        run_tasks(replace(cfg, test_tasks="25-34"), family)
+    with pytest.raises(ConfigError, match=r"tasks \[80, 81\] are not training tasks"):
+        run_tasks(replace(cfg, train_tasks="0-10,80-81"), family)
+    with pytest.raises(ConfigError, match="train_tasks must look like"):
+        run_tasks(replace(cfg, train_tasks="a-b"), family)
+    limited, _ = run_tasks(replace(cfg, train_task_limit=35, test_tasks="30-49"), family)
+    assert limited == tuple(range(30)) + tuple(range(50, 55))
+
+
 def test_validation_leaving_no_training_task_is_a_config_error():
     family = get_family("point-robot-wind")
     with pytest.raises(ConfigError, match="leaves none"):

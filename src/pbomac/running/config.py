@@ -169,6 +169,7 @@ class TrainConfig:
     steps_per_call: int = 250  # meta-steps compiled into one call (the last call runs the remainder)
     eval_every: int = 1000  # meta-steps between evaluations and checkpoints (at the first call boundary after each)
     train_task_limit: int = 0  # meta-train on the first k training tasks only (0: all)
+    train_tasks: str = ""  # meta-train on these of the family's training tasks, "A-B,C-D" (default: all of them)
     validation_tasks: int = 0  # hold the last K training tasks out of meta-training, meta-test on them (to choose)
     test_tasks: str = ""  # meta-test tasks "A-B" or "a,b,c" (default: the family's)
     test_data: str = ""  # dataset holding the meta-test tasks, if not --data (pbomac evaluate --test-tasks)
@@ -407,6 +408,7 @@ _FLAG_FIELDS = {  # TrainConfig fields that get a flag; every section field gets
     "steps_per_call",
     "eval_every",
     "train_task_limit",
+    "train_tasks",
     "validation_tasks",
     "test_tasks",
 }

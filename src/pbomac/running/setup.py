@@ -245,26 +245,34 @@ class Setup:
         return td3bc.ObsStats(stats.mean.mean(0, keepdims=True), stats.std.mean(0, keepdims=True))
 
 
-def parse_tasks(spec: str, n_tasks: int) -> tuple[int, ...]:
-    """``"A-B"`` (inclusive) or ``"a,b,c"`` as task indices of a family of ``n_tasks`` tasks."""
+def parse_tasks(spec: str, n_tasks: int, name: str = "test_tasks") -> tuple[int, ...]:
+    """``"A-B"`` (inclusive), ``"a,b,c"`` or both (``"0-29,50-79"``) as task indices of a family of
+    ``n_tasks`` tasks (``name``: the field, for the error)."""
     try:
         tasks = []
         for part in spec.split(","):
             a, _, b = part.strip().partition("-")
             tasks += list(range(int(a), int(b) + 1)) if b else [int(a)]
     except ValueError:
-        raise ConfigError(f"test_tasks must look like 'A-B' or 'a,b,c', got {spec!r}") from None
+        raise ConfigError(f"{name} must look like 'A-B' or 'a,b,c', got {spec!r}") from None
     bad = [k for k in tasks if not 0 <= k < n_tasks]
     if bad or not tasks or len(set(tasks)) != len(tasks):
-        raise ConfigError(f"test_tasks {spec!r}: need distinct tasks in [0, {n_tasks}), got {tasks}")
+        raise ConfigError(f"{name} {spec!r}: need distinct tasks in [0, {n_tasks}), got {tasks}")
     return tuple(tasks)
 
 
 def run_tasks(cfg: TrainConfig, family: TaskFamily) -> tuple[tuple[int, ...], tuple[int, ...]]:
     """``(meta-training tasks, meta-test tasks)`` of a run. With ``validation_tasks = K`` the last
     ``K`` of the family's training tasks are the meta-test tasks and are never meta-trained on;
-    ``train_task_limit`` then counts among the remaining ones."""
+    ``train_task_limit`` then counts among the remaining ones. ``train_tasks`` picks the training
+    tasks among the family's (never its meta-test tasks)."""
     train = family.train_tasks
+    if cfg.train_tasks:
+        picked = parse_tasks(cfg.train_tasks, family.n_tasks, "train_tasks")
+        outside = sorted(set(picked) - set(train))
+        if outside:
+            raise ConfigError(f"train_tasks {cfg.train_tasks!r}: tasks {outside} are not training tasks of {cfg.env}")
+        train = picked
     held = cfg.validation_tasks
     if held:
         if held >= len(train):
