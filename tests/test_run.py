@@ -420,7 +420,7 @@ def test_certify_adapts_without_rollouts(tiny_run, monkeypatch):
     meta-test's adaptation with the same key certifies; its only rollouts are those of the return
     certificate, after the adaptation: the adapted policies' final episodes and the random baseline."""
     from pbomac import cli
-    from pbomac.running import evaluation, learners
+    from pbomac.running import certified_learners, evaluation, learner_base
     from pbomac.running.streams import stream_key
 
     run, _ = tiny_run
@@ -440,7 +440,8 @@ def test_certify_adapts_without_rollouts(tiny_run, monkeypatch):
         rolled.append((tuple(tasks), episodes, out.returns))
         return out
 
-    monkeypatch.setattr(learners, "rollout", no_rollout)
+    for module in (learner_base, certified_learners):  # every learner module that rolls out
+        monkeypatch.setattr(module, "rollout", no_rollout)
     monkeypatch.setattr(evaluation, "rollout", recorded)
     args = cli.build_parser().parse_args(["certify", str(run)])
     assert args.fn(args) == 0
