@@ -64,7 +64,17 @@ def write_experiment(exp, with_selection):
     for (algo, seed), (test, behaviour, random) in finals.items():
         tid = f"{algo}/prw/seed{seed}"
         write_summary(exp / "trials" / tid, seed, test, behaviour, random)
-        trials.append({"id": tid, "algo": algo, "benchmark": "prw", "seed": seed, "vary": {}, "dir": f"trials/{tid}"})
+        trials.append(
+            {
+                "id": tid,
+                "algo": algo,
+                "benchmark": "prw",
+                "seed": seed,
+                "vary": {},
+                "config": {},
+                "dir": f"trials/{tid}",
+            }
+        )
     spec = {"name": "exp", "benchmarks": [{"id": "prw"}], "algos": ["pbomac", "mt-td3bc"], "seeds": [0, 1]}
     doc = {"name": "exp", "spec": spec, "trials": trials}
     if with_selection:

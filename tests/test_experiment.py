@@ -237,6 +237,7 @@ def synthetic_experiment(tmp_path):
                         "benchmark": "prw",
                         "seed": seed,
                         "vary": {"train_task_limit": tasks},
+                        "config": {},
                         "dir": f"trials/{tid}",
                         "status": "done" if finished else "failed",
                     }

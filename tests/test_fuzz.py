@@ -251,7 +251,7 @@ def _expand(path: Path):
     data_fn = lambda env: f"/data/{env}"
     trials = ex.expand_spec(str(path), data_fn=data_fn, check_paths=False)
     trials += ex.expand_selection(str(path), data_fn=data_fn, check_paths=False)
-    json.dumps(trials)  # experiment.json holds them
+    json.dumps([t.to_json() for t in trials])  # experiment.json holds them
     return trials
 
 

@@ -29,12 +29,13 @@ import io
 import json
 import math
 from pathlib import Path
-from typing import Any, cast
+from typing import Any, Sequence, cast
 
 import numpy as np
 
 from pbomac.errors import RunDirError
 from pbomac.io import atomic_path, read_json_object, write_text
+from pbomac.running.records import TrialRecord
 from pbomac.running.scores import normalised_score
 
 EXPERIMENT_FILE, METRICS_FILE, SUMMARY_FILE = "experiment.json", "metrics.csv", "summary.json"
@@ -141,34 +142,35 @@ def _vary_key(vary: dict, keys: list[str]) -> tuple:
     return tuple(json.dumps(vary.get(k), sort_keys=True) for k in keys)
 
 
-def aggregate_trials(trials: list[dict], exp_dir: str | Path, spec: dict | None = None) -> dict:
-    """Group ``trials`` (records of ``experiment.json``) and aggregate their finished runs.
+def aggregate_trials(trials: Sequence[TrialRecord], exp_dir: str | Path, spec: dict | None = None) -> dict:
+    """Group ``trials`` (the records of ``experiment.json``) and aggregate their finished runs;
+    ``spec`` is ``experiment.json``'s echo of the spec as given.
 
     Returns ``{"groups": [...], "rows": [...], "vary_keys": [...], "finished": n, "unfinished": [ids]}``;
     the groups keep the spec's benchmark, algorithm and vary order."""
     exp_dir = Path(exp_dir)
     spec = spec or {}
-    vary_keys = list((spec.get("vary") or {}).keys()) or sorted({k for t in trials for k in t.get("vary", {})})
+    vary_keys = list((spec.get("vary") or {}).keys()) or sorted({k for t in trials for k in t.vary})
     groups: dict[tuple, dict] = {}
     unfinished = []
     for t in trials:
-        key = (t["benchmark"], t["algo"], _vary_key(t.get("vary", {}), vary_keys))
+        key = (t.benchmark, t.algo, _vary_key(t.vary, vary_keys))
         g = groups.setdefault(
             key,
             {
-                "benchmark": t["benchmark"],
-                "algo": t["algo"],
-                "vary": {k: t.get("vary", {}).get(k) for k in vary_keys},
+                "benchmark": t.benchmark,
+                "algo": t.algo,
+                "vary": {k: t.vary.get(k) for k in vary_keys},
                 "dirs": [],
                 "missing": [],
             },
         )
-        run = exp_dir / t["dir"]
+        run = exp_dir / t.dir
         if (run / SUMMARY_FILE).is_file():
             g["dirs"].append(run)
         else:
-            g["missing"].append(t["id"])
-            unfinished.append(t["id"])
+            g["missing"].append(t.id)
+            unfinished.append(t.id)
     out_groups = []
     for g in groups.values():
         stats = group_stats(g["dirs"]) if g["dirs"] else None
@@ -565,6 +567,15 @@ def load_experiment(exp_dir: str | Path) -> dict:
     )
 
 
+def experiment_trials(exp: dict) -> list[TrialRecord]:
+    """The trial records of ``experiment.json``'s dict ``exp``, read strictly (a damaged record is a
+    one-line :class:`~pbomac.errors.RunDirError` naming it)."""
+    trials = exp.get("trials", [])
+    if not isinstance(trials, list):
+        raise RunDirError(f"experiment record trials: expected a list, got {type(trials).__name__}")
+    return [TrialRecord.from_json(t, f"trials[{i}]", RunDirError) for i, t in enumerate(trials)]
+
+
 def aggregate_experiment(exp_dir: str | Path) -> dict:
     """Aggregate the experiment folder ``exp_dir`` (``OUT_ROOT/NAME``) from its files alone:
     writes results.md, results.csv, curves.png, (with a ``train_task_limit`` vary) overfitting.png and
@@ -575,7 +586,7 @@ def aggregate_experiment(exp_dir: str | Path) -> dict:
     exp = load_experiment(exp_dir)
     spec = exp.get("spec", {})
     name = exp.get("name", exp_dir.name)
-    result = aggregate_trials(exp.get("trials", []), exp_dir, spec)
+    result = aggregate_trials(experiment_trials(exp), exp_dir, spec)
     selection = exp.get("selection")
     md = results_markdown(result["rows"], result["vary_keys"], f"Experiment {name}")
     section = selection_markdown(selection, result["groups"])

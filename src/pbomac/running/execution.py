@@ -15,6 +15,7 @@ trial, with ``trial.log``), and the aggregates written by :mod:`pbomac.running.a
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import json
 import os
@@ -28,11 +29,12 @@ from pbomac.errors import ConfigError, PbomacError
 from pbomac.io import write_json
 from pbomac.running.aggregate import EXPERIMENT_FILE, SUMMARY_FILE, aggregate_experiment
 from pbomac.running.expansion import expand_selection, expand_spec, trial_dir
+from pbomac.running.records import STATUSES, Record, Trial, TrialRecord, TrialStatus, UnchosenPair
 from pbomac.running.selection import choose
-from pbomac.running.spec import load_spec
+from pbomac.running.spec import ExperimentSpec, load_spec, validate_spec
 
 LOG_FILE, CONFIG_FILE = "trial.log", "config.json"
-STATUSES = ("pending", "done", "skipped", "failed", "interrupted")
+PENDING, DONE, SKIPPED, FAILED = TrialStatus.PENDING, TrialStatus.DONE, TrialStatus.SKIPPED, TrialStatus.FAILED
 
 TrialFn = Callable[[dict, str], "dict | None"]
 
@@ -89,18 +91,18 @@ def _training_key(config: dict) -> str:
     return json.dumps({k: v for k, v in config.items() if k != "meta_test"}, sort_keys=True)
 
 
-def shared_meta_training(records: list[dict]) -> dict[str, dict]:
+def shared_meta_training(records: typing.Sequence[TrialRecord]) -> dict[str, TrialRecord]:
     """``{id: record}``: for each pending record whose config equals another record's but in
     ``meta_test`` (a grid over meta-test settings), the record whose meta-training it reuses: one
     finished before if there is one, else the group's first pending record."""
-    groups: dict[str, list[dict]] = {}
+    groups: dict[str, list[TrialRecord]] = {}
     for r in records:
-        if r["status"] in ("pending", "skipped"):
-            groups.setdefault(_training_key(r["config"]), []).append(r)
+        if r.status in (PENDING, SKIPPED):
+            groups.setdefault(_training_key(r.config), []).append(r)
     shared = {}
     for group in groups.values():
-        base = next((r for r in group if r["status"] == "skipped"), group[0])
-        shared.update({r["id"]: base for r in group if r is not base and r["status"] == "pending"})
+        base = next((r for r in group if r.status is SKIPPED), group[0])
+        shared.update({r.id: base for r in group if r is not base and r.status is PENDING})
     return shared
 
 
@@ -173,33 +175,46 @@ def _finished_conflict(run: Path, config: dict) -> str | None:
 
 class _Book:
     """The trial records and ``experiment.json``, rewritten atomically after every change: the
-    experiment's trials, and under ``selection`` the validation trials and the choice."""
+    experiment's trials, and under ``selection`` the validation trials and the choice. Records are
+    frozen: a change replaces a record (by id) in its list; :meth:`current` reads it back."""
 
-    def __init__(self, exp_dir: Path, spec: dict, records: list[dict]):
-        self.exp_dir, self.spec, self.records = exp_dir, spec, records
-        self.select_records: list[dict] = []
+    def __init__(self, exp_dir: Path, spec: dict):
+        self.exp_dir, self.spec = exp_dir, spec  # spec: as given (its echo in experiment.json)
+        self.records: list[TrialRecord] = []
+        self.select_records: list[TrialRecord] = []
         self.selection: dict | None = None
 
     def write(self) -> None:
-        counts = {s: sum(r["status"] == s for r in self.records) for s in STATUSES}
+        counts = {s: sum(r.status == s for r in self.records) for s in STATUSES}
         record = {
             "name": self.spec["name"],
             "spec": self.spec,
             "updated": time.strftime("%Y-%m-%dT%H:%M:%S"),
             "counts": {k: v for k, v in counts.items() if v},
-            "trials": self.records,
+            "trials": [r.to_json() for r in self.records],
         }
         if self.select_records:
-            record["selection"] = {**(self.selection or {}), "trials": self.select_records}
+            record["selection"] = {**(self.selection or {}), "trials": [r.to_json() for r in self.select_records]}
         write_json(self.exp_dir / EXPERIMENT_FILE, record)
 
-    def finish(self, record: dict, result: dict) -> None:
-        record["seconds"] = result.get("seconds")
+    def current(self, trial_id: str) -> TrialRecord:
+        return next(r for r in self.records + self.select_records if r.id == trial_id)
+
+    def replace(self, new: TrialRecord) -> TrialRecord:
+        for records in (self.records, self.select_records):
+            for i, r in enumerate(records):
+                if r.id == new.id:
+                    records[i] = new
+        return new
+
+    def finish(self, record: TrialRecord, result: dict) -> TrialRecord:
+        """``record`` finished with :func:`_execute`'s ``result``: the new record, written."""
+        new = dataclasses.replace(record, seconds=result.get("seconds"), status=FAILED, error=result.get("error"))
         if result["ok"]:
-            record.update(status="done", error=None, meta_test_return=result.get("meta_test_return"))
-        else:
-            record.update(status="failed", error=result["error"])
+            new = dataclasses.replace(new, status=DONE, error=None, meta_test_return=result.get("meta_test_return"))
+        self.replace(new)
         self.write()
+        return new
 
 
 def _say(progress: bool, message: str) -> None:
@@ -207,24 +222,24 @@ def _say(progress: bool, message: str) -> None:
         print(message, flush=True)
 
 
-def _report(progress: bool, record: dict, k: int, total: int) -> None:
-    if record["status"] == "done":
-        value = record.get("meta_test_return")
+def _report(progress: bool, record: TrialRecord, k: int, total: int) -> None:
+    if record.status is DONE:
+        value = record.meta_test_return
         extra = f"meta-test {value:.2f}, " if isinstance(value, (int, float)) else ""
-        _say(progress, f"[{k}/{total}] done    {record['id']} ({extra}{record['seconds']:.0f} s)")
+        _say(progress, f"[{k}/{total}] done    {record.id} ({extra}{record.seconds or 0:.0f} s)")
     else:
-        _say(progress, f"[{k}/{total}] FAILED  {record['id']}: {record['error']} (log: {record['dir']}/{LOG_FILE})")
+        _say(progress, f"[{k}/{total}] FAILED  {record.id}: {record.error} (log: {record.dir}/{LOG_FILE})")
 
 
-def _records(trials: list[dict], exp_dir: Path) -> list[dict]:
+def _records(trials: list[Trial], exp_dir: Path) -> list[TrialRecord]:
     """Records of ``trials``: ``pending``, or ``skipped`` (finished before with the same config)."""
     records = []
     for t in trials:
-        run = trial_dir(exp_dir, t["id"])
-        rec = {**t, "dir": str(run.relative_to(exp_dir)), "status": "pending", "error": None, "seconds": None}
+        run = trial_dir(exp_dir, t.id)
+        rec = TrialRecord.of(t, str(run.relative_to(exp_dir)))
         if is_finished(run):
-            conflict = _finished_conflict(run, t["config"])
-            rec.update(status="failed" if conflict else "skipped", error=conflict)
+            conflict = _finished_conflict(run, t.config)
+            rec = dataclasses.replace(rec, status=FAILED if conflict else SKIPPED, error=conflict)
         records.append(rec)
     return records
 
@@ -259,44 +274,45 @@ def _init_ray(address: str | None, num_cpus: int | None, cpus_per_trial: float, 
 
 
 def _run_records(
-    book: _Book, records: list[dict], what: str, exp_dir: Path, trial_fn: TrialFn, run_opts: dict, progress: bool
+    book: _Book, records: list[TrialRecord], what: str, exp_dir: Path, trial_fn: TrialFn, run_opts: dict, progress: bool
 ) -> None:
-    """Run the pending ``records`` (Ray or in-process), rewriting ``experiment.json`` as they end."""
-    todo = [r for r in records if r["status"] == "pending"]
-    skipped = sum(r["status"] == "skipped" for r in records)
+    """Run the pending ``records`` (one of ``book``'s lists; Ray or in-process), rewriting
+    ``experiment.json`` as they end."""
+    todo = [r for r in records if r.status is PENDING]
+    skipped = sum(r.status is SKIPPED for r in records)
     _say(True, f"{what}: {len(records)} trials, {skipped} finished before, {len(todo)} to run -> {exp_dir}")
     for r in records:
-        if r["status"] == "failed":
-            _say(progress, f"FAILED  {r['id']}: {r['error']}")
+        if r.status is FAILED:
+            _say(progress, f"FAILED  {r.id}: {r.error}")
     # a grid over meta-test settings meta-trains once: the default trial retests the others
     shared = shared_meta_training(records) if trial_fn is run_trial else {}
     if shared:
         _say(progress, f"{len(shared)} of them meta-test the meta-training of another (they differ in meta_test only)")
-    waves = [[r for r in todo if r["id"] not in shared], [r for r in todo if r["id"] in shared]]
+    waves = [[r for r in todo if r.id not in shared], [r for r in todo if r.id in shared]]
     try:
         for wave in waves:
-            jobs = []
+            jobs: list[tuple[TrialRecord, TrialFn]] = []
             for rec in wave:
-                base = shared.get(rec["id"])
+                base = shared.get(rec.id)
                 if base is None:
                     jobs.append((rec, trial_fn))
-                elif base["status"] in ("done", "skipped"):
-                    jobs.append((rec, functools.partial(retest_trial, str(exp_dir / base["dir"]))))
+                elif book.current(base.id).status in (DONE, SKIPPED):
+                    jobs.append((rec, functools.partial(retest_trial, str(exp_dir / base.dir))))
                 else:
                     book.finish(
-                        rec, {"ok": False, "seconds": 0.0, "error": f"its meta-training {base['id']} did not finish"}
+                        rec, {"ok": False, "seconds": 0.0, "error": f"its meta-training {base.id} did not finish"}
                     )
             if jobs and run_opts["ray_mode"]:
                 _run_ray(book, jobs, exp_dir, run_opts, progress)
             else:
                 for k, (rec, fn) in enumerate(jobs, 1):
-                    _say(progress, f"[{k}/{len(jobs)}] running {rec['id']}")
-                    book.finish(rec, _execute(fn, rec["config"], str(exp_dir / rec["dir"])))
-                    _report(progress, rec, k, len(jobs))
+                    _say(progress, f"[{k}/{len(jobs)}] running {rec.id}")
+                    done = book.finish(rec, _execute(fn, rec.config, str(exp_dir / rec.dir)))
+                    _report(progress, done, k, len(jobs))
     finally:
         for rec in todo:
-            if rec["status"] == "pending":
-                rec["status"] = "interrupted"
+            if book.current(rec.id).status is PENDING:
+                book.replace(dataclasses.replace(book.current(rec.id), status=TrialStatus.INTERRUPTED))
         book.write()
 
 
@@ -313,7 +329,7 @@ def run_experiment(
     aggregate: bool = True,
     run_trials: bool = True,
     trial_retries: int = 2,
-) -> list[dict]:
+) -> list[Record]:
     """Run every unfinished trial of ``spec`` into ``out_root/NAME/trials/<id>/``; returns the
     trial records (``status``: ``"done"``, ``"skipped"`` (finished before: not submitted) or
     ``"failed"`` (with ``error``)); with a ``select`` block the validation trials come first
@@ -334,17 +350,18 @@ def run_experiment(
     raw = load_spec(spec)
     run_opts = _run_options(ray_mode, address, num_cpus, cpus_per_trial, trial_retries)
     trial_fn = trial_fn or run_trial
-    exp_dir = Path(out_root).resolve() / raw["name"]
-    validation = expand_selection(raw, data_fn=data_fn)
-    expand_spec(raw, data_fn=data_fn)  # every unselected trial's config is checked before anything runs
+    typed = validate_spec(raw)
+    exp_dir = Path(out_root).resolve() / typed.name
+    validation = expand_selection(typed, data_fn=data_fn)
+    expand_spec(typed, data_fn=data_fn)  # every unselected trial's config is checked before anything runs
     exp_dir.mkdir(parents=True, exist_ok=True)
-    book = _Book(exp_dir, dict(raw), [])
+    book = _Book(exp_dir, dict(raw))
     if validation:
-        _select(book, raw, validation, trial_fn, run_opts, progress, run_trials)
-    book.records = _records(expand_spec(raw, data_fn=data_fn, selection=book.selection), exp_dir)
+        _select(book, typed, validation, trial_fn, run_opts, progress, run_trials)
+    book.records = _records(expand_spec(typed, data_fn=data_fn, selection=book.selection), exp_dir)
     book.write()
     if run_trials:
-        _run_records(book, book.records, f"experiment {raw['name']}", exp_dir, trial_fn, run_opts, progress)
+        _run_records(book, book.records, f"experiment {typed.name}", exp_dir, trial_fn, run_opts, progress)
     if aggregate:
         _aggregate(exp_dir)
     return book.select_records + book.records + _unchosen(book.selection)
@@ -369,8 +386,8 @@ def _run_options(
 
 def _select(
     book: _Book,
-    raw: dict,
-    validation: list[dict],
+    spec: ExperimentSpec,
+    validation: list[Trial],
     trial_fn: TrialFn,
     run_opts: dict,
     progress: bool,
@@ -385,13 +402,13 @@ def _select(
         _run_records(
             book,
             book.select_records,
-            f"experiment {raw['name']}, validation (select)",
+            f"experiment {spec.name}, validation (select)",
             exp_dir,
             trial_fn,
             run_opts,
             progress,
         )
-    book.selection = choose(raw, book.select_records, exp_dir)
+    book.selection = choose(spec, book.select_records, exp_dir)
     assert book.selection is not None  # there are validation trials: the spec selects
     for g in book.selection["groups"]:
         _say(
@@ -410,22 +427,14 @@ def _aggregate(exp_dir: Path) -> None:
         _say(True, f"aggregation skipped: {exc}")
 
 
-def _unchosen(selection: dict | None) -> list[dict]:
+def _unchosen(selection: dict | None) -> list[UnchosenPair]:
     """A failed record for each selected (algorithm, benchmark) that has no setting chosen yet."""
-    return [
-        {
-            "id": f"{g['algo']}/{g['benchmark']}",
-            "status": "failed",
-            "algo": g["algo"],
-            "benchmark": g["benchmark"],
-            "error": "no setting chosen: its validation trials did not all finish",
-        }
-        for g in (selection or {}).get("groups", [])
-        if not g["chosen"]
-    ]
+    return [UnchosenPair(g["algo"], g["benchmark"]) for g in (selection or {}).get("groups", []) if not g["chosen"]]
 
 
-def _run_ray(book: _Book, jobs: list[tuple[dict, TrialFn]], exp_dir: Path, run_opts: dict, progress: bool) -> None:
+def _run_ray(
+    book: _Book, jobs: list[tuple[TrialRecord, TrialFn]], exp_dir: Path, run_opts: dict, progress: bool
+) -> None:
     """Run ``(record, trial function)`` jobs as Ray tasks, finishing each record as its task ends;
     a task whose worker or node died is retried by Ray (``max_retries``: system failures only,
     :func:`_execute` returns a trial's own exceptions as a result)."""
@@ -437,7 +446,7 @@ def _run_ray(book: _Book, jobs: list[tuple[dict, TrialFn]], exp_dir: Path, run_o
         refs: dict[int, typing.Any] = {}
         for _, fn in jobs:
             refs.setdefault(id(fn), ray.put(fn))
-        pending = {remote.remote(refs[id(fn)], rec["config"], str(exp_dir / rec["dir"])): rec for rec, fn in jobs}
+        pending = {remote.remote(refs[id(fn)], rec.config, str(exp_dir / rec.dir)): rec for rec, fn in jobs}
         _say(progress, f"submitted {len(pending)} trials")
         k = 0
         try:
@@ -449,8 +458,7 @@ def _run_ray(book: _Book, jobs: list[tuple[dict, TrialFn]], exp_dir: Path, run_o
                 except ray.exceptions.RayError as exc:  # the worker died (out of memory, killed, ...)
                     result = {"ok": False, "seconds": None, "error": f"{type(exc).__name__}: {exc}".strip()[:2000]}
                 k += 1
-                book.finish(rec, result)
-                _report(progress, rec, k, len(todo))
+                _report(progress, book.finish(rec, result), k, len(todo))
         finally:
             for ref in pending:
                 ray.cancel(ref, force=True)
@@ -459,6 +467,6 @@ def _run_ray(book: _Book, jobs: list[tuple[dict, TrialFn]], exp_dir: Path, run_o
             ray.shutdown()
 
 
-def failed(records: list[dict]) -> list[dict]:
+def failed(records: typing.Sequence[Record]) -> list[Record]:
     """The failed trials (a command running an experiment exits non-zero when there are any)."""
-    return [r for r in records if r["status"] != "done" and r["status"] != "skipped"]
+    return [r for r in records if r.status not in (DONE, SKIPPED)]

@@ -11,14 +11,26 @@ with ``select/``. A trial of a selected (algorithm, benchmark) takes the point c
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import os
+import typing
 from pathlib import Path
 from typing import Callable
 
 from pbomac.errors import ConfigError
-from pbomac.running.spec import _config_part, _fail, _label_value, default_data, load_spec, validate_spec
+from pbomac.running.records import Trial
+from pbomac.running.spec import (
+    Benchmark,
+    ExperimentSpec,
+    SelectBlock,
+    _config_part,
+    _fail,
+    _label_value,
+    default_data,
+    experiment_spec,
+)
 
 TRIALS_DIR = "trials"
 SELECT_DIR = "select"  # validation trials: trials/select/<algo>/<benchmark>/...
@@ -29,8 +41,8 @@ VARY_LABELS = {  # short names of vary keys in trial ids
 }
 
 
-def _resolve_data(bench: dict, cfg: dict, where: str, data_fn, check_paths: bool) -> str:
-    data = bench.get("data", "") or cfg.get("data", "")
+def _resolve_data(bench: Benchmark, cfg: dict, where: str, data_fn, check_paths: bool) -> str:
+    data = bench.data or cfg.get("data", "")
     if not data:
         env, options = cfg.get("env", "point-robot-wind"), cfg.get("env_options") or {}
         try:  # the default hook reads the family's options; a caller's data_fn(env) replaces it whole
@@ -66,19 +78,19 @@ def _check_trial(tid: str, cfg: dict) -> dict:
     return to_dict(tc)
 
 
-def _benchmarks(spec: dict, data_fn, check_paths: bool):
+def _benchmarks(spec: ExperimentSpec, data_fn, check_paths: bool):
     """``(benchmark entry, {algorithm or None: its config without trial keys}, its dataset path)``
     for each benchmark: ``None`` maps to the benchmark's ``config``, an algorithm of
     ``algo_configs`` to its own config there (same env, same data; ``overrides`` apply to both)."""
     from pbomac.running.config import merge
 
-    base = _config_part(spec["base"], "base", spec) if spec["base"] else {}
-    overrides = _config_part(spec["overrides"], "overrides", spec)
-    for i, bench in enumerate(spec["benchmarks"]):
+    base = _config_part(spec.base, "base", spec) if spec.base else {}
+    overrides = _config_part(spec.overrides, "overrides", spec)
+    for i, bench in enumerate(spec.benchmarks):
         where = f"benchmarks[{i}]"
-        bench_overrides = _config_part(bench.get("overrides", {}), f"{where}.overrides", spec)
-        sources = {None: (bench.get("config"), f"{where}.config")}
-        sources.update({a: (c, f"{where}.algo_configs.{a}") for a, c in bench.get("algo_configs", {}).items()})
+        bench_overrides = _config_part(bench.overrides, f"{where}.overrides", spec)
+        sources = {None: (bench.config, f"{where}.config")}
+        sources.update({a: (c, f"{where}.algo_configs.{a}") for a, c in bench.algo_configs.items()})
         configs: dict[str | None, dict] = {}
         for algo, (source, at) in sources.items():
             bench_cfg = _config_part(source, at, spec) if source is not None else {}
@@ -117,72 +129,66 @@ def _labels(point: dict) -> list[str]:
 
 
 def _trials(
-    spec: dict,
+    spec: ExperimentSpec,
     data_fn,
     check_paths: bool,
     prefix: tuple,
     grid: list[dict],
-    seeds: list,
-    algos: list,
+    seeds: typing.Sequence[int],
+    algos: typing.Sequence[str],
     extra: Callable[[str, str, dict], "dict | None"],
-) -> list[dict]:
+) -> list[Trial]:
     """Trials ``prefix/<algo>/<benchmark>/<point>/seed<S>``; ``extra(algo, benchmark, cfg)`` gives the
     config a trial starts from (``None``: the pair has no trials yet)."""
     from pbomac.running.config import merge
 
-    trials, ids = [], set()
+    trials: list[Trial] = []
+    ids = set()
     benches = list(_benchmarks(spec, data_fn, check_paths))
     for algo in algos:
         for bench, configs, data in benches:
-            start = extra(algo, bench["id"], configs.get(algo, configs[None]))
+            start = extra(algo, bench.id, configs.get(algo, configs[None]))
             if start is None:
                 continue
             for point in grid:
                 cfg = _apply(start, point)
                 for seed in seeds:
-                    tid = "/".join([*prefix, algo, bench["id"], *_labels(point), f"seed{seed}"])
+                    tid = "/".join([*prefix, algo, bench.id, *_labels(point), f"seed{seed}"])
                     trial_cfg = merge(cfg, {"seed": seed, "data": data, "algo": algo})
                     if tid in ids:
                         raise ConfigError(f"experiment spec: two trials share the id {tid!r}")
                     ids.add(tid)
-                    trials.append(
-                        {
-                            "id": tid,
-                            "algo": algo,
-                            "benchmark": bench["id"],
-                            "seed": seed,
-                            "vary": dict(point),
-                            "config": _check_trial(tid, trial_cfg),
-                        }
-                    )
+                    trials.append(Trial(tid, algo, bench.id, seed, dict(point), _check_trial(tid, trial_cfg)))
     return trials
 
 
 def expand_selection(
-    spec: str | os.PathLike | dict, data_fn: Callable[..., str] | None = None, check_paths: bool = True
-) -> list[dict]:
+    spec: str | os.PathLike | dict | ExperimentSpec,
+    data_fn: Callable[..., str] | None = None,
+    check_paths: bool = True,
+) -> list[Trial]:
     """The validation trials of the spec's ``select`` blocks (none without one): every grid point
     and select seed of each selected (algorithm, benchmark), with ``validation_tasks = K``."""
-    spec = validate_spec(load_spec(spec))
+    spec = experiment_spec(spec)
     trials = []
-    for block in spec["select"]:
+    for block in spec.select:
 
-        def start(algo, bench, cfg, block=block):
+        def start(algo, bench, cfg, block: SelectBlock = block):
             from pbomac.running.config import merge
 
-            if bench not in block["benchmarks"]:
+            if bench not in block.benchmarks:
                 return None
-            cfg = _apply(cfg, block["at"])
-            return merge(cfg, {"validation_tasks": block["validation_tasks"], "test_tasks": "", "test_data": ""})
+            cfg = _apply(cfg, block.at)
+            return merge(cfg, {"validation_tasks": block.validation_tasks, "test_tasks": "", "test_data": ""})
 
         trials += _trials(
             spec,
             data_fn or default_data,
             check_paths,
             (SELECT_DIR,),
-            _grid(block["vary"]),
-            block["seeds"],
-            block["algos"],
+            _grid(block.vary),
+            block.seeds,
+            block.algos,
             start,
         )
     return trials
@@ -216,21 +222,21 @@ def _with_choice(cfg: dict, group: dict, metric: str) -> dict:
 
 
 def expand_spec(
-    spec: str | os.PathLike | dict,
+    spec: str | os.PathLike | dict | ExperimentSpec,
     data_fn: Callable[..., str] | None = None,
     check_paths: bool = True,
     selection: dict | None = None,
-) -> list[dict]:
-    """The spec's trials, each ``{"id", "algo", "benchmark", "seed", "vary", "config"}`` (plus
-    ``"selected"`` where a setting was chosen), with every config validated (``config`` is the
-    resolved TrainConfig as a JSON dict).
+) -> list[Trial]:
+    """The spec's trials (:class:`pbomac.running.records.Trial`: id, algorithm, benchmark, seed,
+    vary point, config, and ``selected`` where a setting was chosen), with every config validated
+    (``config`` is the resolved TrainConfig as a JSON dict).
 
     With a ``select`` block, the trials of a selected (algorithm, benchmark) exist only once
     ``selection`` (:func:`choose`) has chosen its point. ``data_fn`` replaces :func:`default_data`
     for benchmarks with ``"data": ""``; ``check_paths=False`` skips the check that every dataset
     exists."""
-    spec = validate_spec(load_spec(spec))
-    selected = {pair for b in spec["select"] for pair in itertools.product(b["algos"], b["benchmarks"] + b["apply_to"])}
+    spec = experiment_spec(spec)
+    selected = {pair for b in spec.select for pair in itertools.product(b.algos, b.benchmarks + b.apply_to)}
     chosen = {(g["algo"], g["benchmark"]): g for g in (selection or {}).get("groups", []) if g["chosen"]}
 
     def start(algo, bench, cfg):
@@ -239,14 +245,13 @@ def expand_spec(
         group = chosen.get((algo, bench))
         return _with_choice(cfg, group, group["metric"]) if group else None
 
-    trials = _trials(
-        spec, data_fn or default_data, check_paths, (), _grid(spec["vary"]), spec["seeds"], spec["algos"], start
-    )
-    for t in trials:
-        group = chosen.get((t["algo"], t["benchmark"]))
-        if group:
-            t["selected"] = dict(group["chosen"])
-    return trials
+    trials = _trials(spec, data_fn or default_data, check_paths, (), _grid(spec.vary), spec.seeds, spec.algos, start)
+    return [
+        dataclasses.replace(t, selected=dict(chosen[t.algo, t.benchmark]["chosen"]))
+        if (t.algo, t.benchmark) in chosen
+        else t
+        for t in trials
+    ]
 
 
 def trial_dir(exp_dir: str | os.PathLike, trial_id: str) -> Path:

@@ -5,8 +5,12 @@ This module is the public API; each job lives in its own module, layered in this
 imports only those above it):
 
 - :mod:`pbomac.running.scores`: the normalised score and the selection metrics (``METRICS``);
-- :mod:`pbomac.running.spec`: the spec format (documented there), :func:`load_spec`,
-  :func:`validate_spec`, :func:`only_benchmarks`, the data hook :func:`default_data`;
+- :mod:`pbomac.running.records`: the typed records, :class:`Trial`, :class:`TrialRecord` (its
+  ``status`` a :class:`TrialStatus`), :class:`UnchosenPair`, and their strict loader;
+- :mod:`pbomac.running.spec`: the spec format (documented there), :func:`load_spec` (the file as
+  given), :func:`validate_spec` (an :class:`ExperimentSpec` of :class:`Benchmark` and
+  :class:`SelectBlock` records), :func:`experiment_spec` (both), :func:`only_benchmarks`, the data
+  hook :func:`default_data`;
 - :mod:`pbomac.running.expansion`: trials, their ids, configs and folders: :func:`expand_spec`,
   :func:`expand_selection`, :func:`trial_dir`;
 - :mod:`pbomac.running.selection`: settings chosen on validation trials, :func:`choose`;
@@ -24,7 +28,6 @@ from pbomac.running.aggregate import SUMMARY_FILE
 from pbomac.running.execution import (
     CONFIG_FILE,
     LOG_FILE,
-    STATUSES,
     TrialFn,
     failed,
     is_finished,
@@ -34,6 +37,7 @@ from pbomac.running.execution import (
     shared_meta_training,
 )
 from pbomac.running.expansion import SELECT_DIR, TRIALS_DIR, VARY_LABELS, expand_selection, expand_spec, trial_dir
+from pbomac.running.records import STATUSES, Record, Trial, TrialRecord, TrialStatus, UnchosenPair
 from pbomac.running.scores import METRICS
 from pbomac.running.selection import choose
 from pbomac.running.spec import (
@@ -41,7 +45,11 @@ from pbomac.running.spec import (
     FIXED_KEYS,
     SELECT_KEYS,
     SPEC_KEYS,
+    Benchmark,
+    ExperimentSpec,
+    SelectBlock,
     default_data,
+    experiment_spec,
     load_spec,
     only_benchmarks,
     validate_spec,
@@ -49,7 +57,15 @@ from pbomac.running.spec import (
 
 __all__ = [
     "BENCHMARK_KEYS",
+    "Benchmark",
     "CONFIG_FILE",
+    "ExperimentSpec",
+    "Record",
+    "SelectBlock",
+    "Trial",
+    "TrialRecord",
+    "TrialStatus",
+    "UnchosenPair",
     "FIXED_KEYS",
     "LOG_FILE",
     "METRICS",
@@ -63,6 +79,7 @@ __all__ = [
     "VARY_LABELS",
     "choose",
     "default_data",
+    "experiment_spec",
     "expand_selection",
     "expand_spec",
     "failed",

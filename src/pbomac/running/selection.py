@@ -26,32 +26,35 @@ from pathlib import Path
 
 from pbomac.running.aggregate import SUMMARY_FILE
 from pbomac.running.expansion import _grid
+from pbomac.running.records import TrialRecord
 from pbomac.running.scores import METRICS
-from pbomac.running.spec import load_spec, validate_spec
+from pbomac.running.spec import ExperimentSpec, experiment_spec
 
 
-def choose(spec: dict, records: list[dict], exp_dir: str | os.PathLike) -> dict | None:
+def choose(
+    spec: str | os.PathLike | dict | ExperimentSpec, records: typing.Sequence[TrialRecord], exp_dir: str | os.PathLike
+) -> dict | None:
     """The selection from the finished validation trials ``records``: per selected (algorithm,
     benchmark), each grid point's mean ``metric`` over its seeds and the best point (``chosen``,
     ``None`` until every point has all its seeds). Ties go to the first point in grid order."""
-    spec = validate_spec(load_spec(spec))
-    if not spec["select"]:
+    spec = experiment_spec(spec)
+    if not spec.select:
         return None
     groups = []
-    for block in spec["select"]:
-        sense, value_of = METRICS[block["metric"]]
-        for algo in block["algos"]:
-            for bench in (b["id"] for b in spec["benchmarks"] if b["id"] in block["benchmarks"]):
+    for block in spec.select:
+        sense, value_of = METRICS[block.metric]
+        for algo in block.algos:
+            for bench in (b for b in spec.benchmark_ids if b in block.benchmarks):
                 scores: list[dict[str, typing.Any]]
                 scores, tasks, env = [], None, None
-                for point in _grid(block["vary"]):
-                    recs = [r for r in records if r["algo"] == algo and r["benchmark"] == bench and r["vary"] == point]
+                for point in _grid(block.vary):
+                    recs = [r for r in records if r.algo == algo and r.benchmark == bench and r.vary == point]
                     values, missing = [], []
                     for r in recs:
-                        summary = _summary(Path(exp_dir) / r["dir"])
+                        summary = _summary(Path(exp_dir) / r.dir)
                         value = value_of(summary) if summary else None
                         if value is None:
-                            missing.append(r["id"])
+                            missing.append(r.id)
                         else:
                             assert summary is not None  # the value came from it
                             values.append(float(value))
@@ -72,24 +75,24 @@ def choose(spec: dict, records: list[dict], exp_dir: str | os.PathLike) -> dict 
                     "algo": algo,
                     "benchmark": bench,
                     "env": env,
-                    "grid": block["vary"],
-                    "at": block["at"],
-                    "metric": block["metric"],
+                    "grid": block.vary,
+                    "at": block.at,
+                    "metric": block.metric,
                     "sense": sense,
-                    "validation_tasks": block["validation_tasks"],
-                    "seeds": block["seeds"],
+                    "validation_tasks": block.validation_tasks,
+                    "seeds": list(block.seeds),
                     "chosen": dict(best["point"]) if best else None,
                     "validation_task_ids": list(tasks or []),
                     "scores": scores,
                 }
                 groups.append(group)
                 # a benchmark without tasks to validate on takes the choice made here
-                groups += [{**group, "benchmark": target, "applied_from": bench} for target in block["apply_to"]]
-    first = spec["select"][0]
+                groups += [{**group, "benchmark": target, "applied_from": bench} for target in block.apply_to]
+    first = spec.select[0]
     return {
-        "metric": first["metric"],
-        "sense": METRICS[first["metric"]][0],
-        "validation_tasks": first["validation_tasks"],
+        "metric": first.metric,
+        "sense": METRICS[first.metric][0],
+        "validation_tasks": first.validation_tasks,
         "groups": groups,
     }
 

@@ -52,6 +52,7 @@ from pbomac.algos.checks import MAX_SEED
 from pbomac.algos.registry import ALGORITHMS
 from pbomac.errors import ConfigError
 from pbomac.io import read_json_object
+from pbomac.running.records import JsonView, load_record
 from pbomac.running.scores import METRICS
 
 SPEC_KEYS = ("name", "description", "base", "benchmarks", "algos", "seeds", "vary", "overrides", "select")
@@ -59,6 +60,110 @@ SELECT_KEYS = ("vary", "validation_tasks", "metric", "seeds", "algos", "benchmar
 BENCHMARK_KEYS = ("id", "config", "data", "overrides", "algo_configs")
 FIXED_KEYS = ("algo", "seed", "env", "data")  # set by their own spec entries, never varied
 _SAFE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+-]*$")
+
+
+# --------------------------------------------------------------------------------------------
+# the validated spec
+
+
+@dataclasses.dataclass(frozen=True)
+class Benchmark(JsonView):
+    """One entry of the spec's ``benchmarks``: its label, its config (a config object, a preset
+    name or a path; ``None`` when the entry gives none: the default config), its dataset path
+    (``""``: :func:`default_data`), its own overrides and per-algorithm configs."""
+
+    id: str
+    config: dict | str | None = None
+    data: str = ""
+    overrides: dict = dataclasses.field(default_factory=dict)
+    algo_configs: dict = dataclasses.field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        out: dict[str, typing.Any] = {"id": self.id}
+        if self.config is not None:
+            out["config"] = self.config
+        return {**out, "data": self.data, "overrides": self.overrides, "algo_configs": self.algo_configs}
+
+
+@dataclasses.dataclass(frozen=True)
+class SelectBlock(JsonView):
+    """One ``select`` block with its defaults filled in (:mod:`pbomac.running.selection`): the grid
+    it chooses from (``vary``), the validation trials' fixed settings (``at``), ``K``, the metric,
+    the seeds, algorithms and benchmarks it chooses on, and the benchmarks that take its choice."""
+
+    vary: dict
+    validation_tasks: int
+    metric: str
+    seeds: tuple[int, ...]
+    algos: tuple[str, ...]
+    benchmarks: tuple[str, ...]
+    apply_to: tuple[str, ...] = ()
+    at: dict = dataclasses.field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentSpec(JsonView):
+    """A validated experiment spec (:func:`validate_spec`; the format is this module's docstring):
+    the vary grid with its keys in the current layout, the select blocks as a tuple (empty without
+    one), and ``path``, the file it was read from (``""``: given as a dict)."""
+
+    name: str
+    algos: tuple[str, ...]
+    seeds: tuple[int, ...]
+    benchmarks: tuple[Benchmark, ...] = ()
+    description: str = ""
+    base: dict | str = dataclasses.field(default_factory=dict)
+    vary: dict = dataclasses.field(default_factory=dict)
+    overrides: dict = dataclasses.field(default_factory=dict)
+    select: tuple[SelectBlock, ...] = ()
+    path: str = ""
+
+    def to_json(self) -> dict:
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        out["benchmarks"] = [b.to_json() for b in self.benchmarks]
+        out["select"] = [b.to_json() for b in self.select]
+        return out
+
+    @property
+    def benchmark_ids(self) -> list[str]:
+        return [b.id for b in self.benchmarks]
+
+
+def _config_source(value, where: str) -> dict | str:
+    if not isinstance(value, (dict, str)):
+        raise ConfigError(f"field {where}: expected a config object or a path, got {value!r}")
+    return value
+
+
+def _records(cls, convert=None):
+    def read(values, where: str) -> tuple:
+        if not isinstance(values, (list, tuple)):
+            raise ConfigError(f"field {where}: expected a list, got {values!r}")
+        return tuple(load_record(cls, v, f"{where}[{i}]", convert, what="field") for i, v in enumerate(values))
+
+    return read
+
+
+def _typed_spec(spec: dict) -> ExperimentSpec:
+    """The checked, normalised spec dict as an :class:`ExperimentSpec` (strictly, through
+    :func:`pbomac.running.records.load_record`)."""
+    data = {k: v for k, v in spec.items() if not k.startswith("_")}
+    data["path"] = str(spec.get("_path", ""))
+    convert = {
+        "base": _config_source,
+        "benchmarks": _records(Benchmark, {"config": _config_source}),
+        "select": _records(SelectBlock),
+    }
+    return load_record(ExperimentSpec, data, "", convert, what="experiment spec")
+
+
+def experiment_spec(spec: str | os.PathLike | dict | ExperimentSpec) -> ExperimentSpec:
+    """``spec`` loaded (:func:`load_spec`) and validated (:func:`validate_spec`); an
+    :class:`ExperimentSpec` as it is."""
+    return spec if isinstance(spec, ExperimentSpec) else validate_spec(load_spec(spec))
 
 
 # --------------------------------------------------------------------------------------------
@@ -109,7 +214,7 @@ def _train_fields() -> dict[str, typing.Any]:
     return {f.name: f for f in dataclasses.fields(TrainConfig)}
 
 
-def _config_part(value, where: str, spec: dict) -> dict:
+def _config_part(value, where: str, spec: ExperimentSpec) -> dict:
     """A config dict, or the JSON preset it names: a packaged preset's name, or a path relative to
     the working directory or else to the spec file's folder."""
     from pbomac.running.config import load_config_file, upgrade
@@ -120,7 +225,7 @@ def _config_part(value, where: str, spec: dict) -> dict:
         if isinstance(value, str) and value:
             from pbomac.presets import config_path
 
-            folder = Path(spec["_path"]).parent if spec.get("_path") else None
+            folder = Path(spec.path).parent if spec.path else None
             return upgrade(load_config_file(config_path(value, folder).resolve()))
     except ConfigError as exc:
         _fail(where, str(exc))
@@ -227,8 +332,11 @@ def _check_bare_label(bid: str, where: str) -> None:
         )
 
 
-def validate_spec(spec: dict) -> dict:
-    """Check the spec's shape (not yet the trial configs); returns it with defaults filled in."""
+def validate_spec(spec: dict | ExperimentSpec) -> ExperimentSpec:
+    """Check the spec's shape (not yet the trial configs); returns it typed, with defaults filled in
+    (an :class:`ExperimentSpec` as it is)."""
+    if isinstance(spec, ExperimentSpec):
+        return spec
     if not isinstance(spec, dict):
         raise ConfigError(f"an experiment spec is a JSON object, got {type(spec).__name__}")
     unknown = sorted(k for k in spec if k not in SPEC_KEYS and not k.startswith("_"))
@@ -305,14 +413,10 @@ def validate_spec(spec: dict) -> dict:
         _fail("base", f"expected a config object or a path to a config file, got {base!r}")
     vary = _validate_vary(spec.get("vary"))
     select = _validate_select(spec.get("select"), vary, algos, seeds, [b["id"] for b in benchmarks])
-    return {
-        **spec,
-        "description": spec.get("description", ""),
-        "base": base,
-        "overrides": overrides,
-        "vary": vary,
-        "select": select,
-    }
+    return _typed_spec(
+        {**spec, "description": spec.get("description", ""), "base": base, "overrides": overrides, "vary": vary}
+        | {"select": select}
+    )
 
 
 def _validate_select(select, vary: dict, algos: list, seeds: list, benchmarks: list) -> list[dict]:
