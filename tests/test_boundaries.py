@@ -37,7 +37,7 @@ def test_cli_bounds_are_one_line(capsys, tmp_path):
     _one_line_error(capsys, ["train", "--seed", str(2**64 + 1), "--out", out], "seed must be <=")
     collect = ["collect", "--env", "point-robot-wind", "--out", out, "--seed", str(2**64)]
     _one_line_error(capsys, collect, "--seed must be in [0, ")
-    _one_line_error(capsys, ["certify", str(tmp_path), "--window", "-3"], "--window must be >= -1")
+    _one_line_error(capsys, ["certify", str(tmp_path), "--window", "-3"], "dgod_window must be >= -1")
     assert not (tmp_path / "x").exists()  # refused before any folder was made
 
 

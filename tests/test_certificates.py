@@ -343,7 +343,12 @@ def test_evaluate_on_test_tasks_held_elsewhere(tiny, tmp_path):
     other = tmp_path / "other"
     other.mkdir()
     save_dataset(scripted_dataset(n_trajectories=10, seed=5, tasks=[12, 13, 14]), other / "dataset.npz")
-    summary = evaluate_run(setup.run_dir, data=str(other), test_tasks="12-14", num_evals=1)
+    summary = evaluate_run(
+        setup.run_dir,
+        data=str(other),
+        test_tasks="12-14",
+        overrides={"meta_test": {"num_evals": 1, "final_episodes": 1}},
+    )
     out = setup.run_dir / "test-12-14"
     assert summary["meta_test"]["tasks"] == [12, 13, 14] and summary["test_data"] == str(other)
     cert = json.loads((out / "certificate.json").read_text())

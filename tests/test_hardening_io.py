@@ -416,20 +416,27 @@ def test_not_a_run_directory(tmp_path, main_fails):
 
 
 def test_certify_delta_out_of_range(run):
-    cli_fails("certify", run, "--delta", "5", expect="--delta must be in (0, 1), got 5.0")
+    cli_fails(
+        "certify", run, "--delta", "5", expect="cert_delta must be a finite number in (0, 1) (a confidence), got 5.0"
+    )
 
 
 @pytest.mark.parametrize(
     "args, expect",
     [
-        (("certify", "--delta", "0"), "--delta must be in (0, 1)"),
-        (("certify", "--delta", "nan"), "--delta must be in (0, 1)"),
-        (("certify", "--grid-size", "0"), "--grid-size must be >= 1"),
-        (("certify", "--cert-samples", "0"), "--cert-samples must be >= 1"),
-        (("certify", "--cert-epsilon", "7"), "--cert-epsilon must be in (0, 2]"),
-        (("evaluate", "--num-evals", "0"), "--num-evals must be >= 1"),
-        (("evaluate", "--adapt-steps", "-1"), "--adapt-steps must be >= 0"),
-        (("evaluate", "--cert-epsilon", "-1"), "--cert-epsilon must be in (0, 2]"),
+        (("certify", "--delta", "0"), "cert_delta must be a finite number in (0, 1)"),
+        (("certify", "--cert-delta", "nan"), "cert_delta must be a finite number in (0, 1)"),
+        (("certify", "--grid-size", "0"), "grid_size must be >= 1"),
+        (("certify", "--cert-samples", "0"), "cert_samples must be >= 1"),
+        (("certify", "--cert-epsilon", "7"), "cert_epsilon must be a finite number in (0, 2]"),
+        (("certify", "--certify-on", "all"), "certify_on must be one of adapt, adapt+heldout"),
+        (("certify", "--norm-fraction", "0.9"), "norm_fraction + heldout_fraction must be < 1"),
+        (("evaluate", "--num-evals", "0"), "num_evals must be >= 1"),
+        (("evaluate", "--final-episodes", "0"), "final_episodes must be >= 1"),
+        (("evaluate", "--adapt-steps", "-1"), "adapt_steps must be >= 0"),
+        (("evaluate", "--adapt", "somewhere"), "adapt_data must be one of offline, online, random"),
+        (("evaluate", "--cert-epsilon", "-1"), "cert_epsilon must be a finite number in (0, 2]"),
+        (("evaluate", "--heldout-fraction", "0", "--certify-on", "adapt+heldout"), "needs a held-out split"),
     ],
 )
 def test_bad_numeric_flag(run, main_fails, args, expect):

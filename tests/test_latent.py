@@ -135,7 +135,7 @@ def test_bound_adaptation_lowers_its_objective(latent_run):
     from pbomac.running.certificate import per_task_constants
 
     run, _ = latent_run
-    learner, state, _ = load_run(run, adapt_objective="bound", adapt_steps=200)
+    learner, state, _ = load_run(run, overrides={"meta_test": {"adapt_objective": "bound", "adapt_steps": 200}})
     setup = learner.setup
     tasks = setup.test_tasks
     units, consts, _ = per_task_constants(setup, tasks)
@@ -258,7 +258,9 @@ def test_certify_on_adapt_and_heldout_counts_both_splits(latent_run):
     over one draw per row and pass of both, and the held-out loss still reported beside it."""
     run, _ = latent_run
     learner, state, _ = load_run(
-        run, adapt_objective="bound", certificate={"certify_on": "adapt+heldout"}, how="in a test"
+        run,
+        overrides={"meta_test": {"adapt_objective": "bound"}, "certificate": {"certify_on": "adapt+heldout"}},
+        how="in a test",
     )
     setup = learner.setup
     k_adapt, k_cert = jax.random.split(stream_key(0, "certify", int(state.step)))
@@ -308,7 +310,9 @@ def test_task_prior_is_fitted_on_the_normaliser_split_and_certified_against(late
     use the task's own network."""
     run, _ = latent_run
     learner, state, _ = load_run(
-        run, adapt_objective="bound", meta_test={"task_prior": "norm"}, latent={"prior_fit_steps": 30}, how="in a test"
+        run,
+        overrides={"meta_test": {"adapt_objective": "bound", "task_prior": "norm"}, "latent": {"prior_fit_steps": 30}},
+        how="in a test",
     )
     setup = learner.setup
     tasks = setup.test_tasks

@@ -22,7 +22,9 @@ def test_online_adaptation_certifies_the_deployed_normaliser(tmp_path, scripted_
         meta_test=MetaTestConfig(random_episodes=1, num_evals=1, final_episodes=1, adapt_steps=4),
     )
     train(cfg, tmp_path / "run", progress=False)
-    learner, state, _ = load_run(tmp_path / "run", meta_test={"adapt_data": "online", "online_steps": 40})
+    learner, state, _ = load_run(
+        tmp_path / "run", overrides={"meta_test": {"adapt_data": "online", "online_steps": 40}}
+    )
     setup = learner.setup
     tasks = setup.test_tasks
     adaptation = learner.adapt(state, tasks, jax.random.PRNGKey(0))

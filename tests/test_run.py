@@ -248,7 +248,7 @@ def test_evaluate_reloads_the_checkpoint(tiny_run):
 def test_evaluate_with_other_adaptation_settings_writes_beside_the_run(tiny_run):
     run, summary = tiny_run
     before = (run / "summary.json").read_text()
-    other = evaluate_run(run, meta_test={"adapt_lambda_ratio": 1e6, "adapt_init": "trained-variance"})
+    other = evaluate_run(run, overrides={"meta_test": {"adapt_lambda_ratio": 1e6, "adapt_init": "trained-variance"}})
     out = run / "adapt_lambda_ratio-1e+06-adapt_init-trained-variance"
     assert other["out"] == str(out) and (out / "summary.json").is_file()
     assert other["objective"]["adapt_lambda_ratio"] == 1e6 and other["objective"]["adapt_init"] == "trained-variance"
@@ -320,7 +320,7 @@ def test_online_adaptation(tiny_run):
     assert returns.shape == (5, 2) and np.isfinite(returns).all()
     assert data.reward.shape == (5, 600)  # 30 episodes of 20 steps
     assert np.allclose(stats.mean, setup.prior_stats.mean)
-    summary = evaluate_run(run, adapt="online", num_evals=2)
+    summary = evaluate_run(run, overrides={"meta_test": {"adapt_data": "online", "num_evals": 2, "final_episodes": 2}})
     assert summary["meta_test"]["adapt"] == "online"
 
 
@@ -397,7 +397,7 @@ def test_cli_certify(tiny_run):
     for flags, word in (
         (("--delta", "5"), "delta"),
         (("--choice", "eps"), "--choice"),
-        (("--cert-epsilon", "7"), "cert-epsilon"),
+        (("--cert-epsilon", "7"), "cert_epsilon"),
     ):
         bad = _cli("certify", str(run), *flags)
         assert bad.returncode != 0 and "Traceback" not in bad.stderr and word in bad.stderr, bad.stderr
@@ -532,7 +532,11 @@ def test_settings_changed_after_training_are_charged(tiny_run):
     from pbomac.running.train import post_hoc_choices
 
     run, _ = tiny_run
-    learner, _, _ = load_run(run, certificate={"cert_epsilon": 0.25, "cert_delta": 0.1}, window=4, episodes=7)
+    learner, _, _ = load_run(
+        run,
+        overrides={"certificate": {"cert_epsilon": 0.25, "cert_delta": 0.1}, "meta_test": {"final_episodes": 7}},
+        window=4,
+    )
     auto = learner.setup.cfg.certificate.choices
     assert [(c["name"], c["candidates"]) for c in auto] == [
         ("final_episodes", 2),
@@ -542,7 +546,7 @@ def test_settings_changed_after_training_are_charged(tiny_run):
     ]
     assert "0.5 in the run's config.json, 0.25 here" in auto[2]["chosen_on"]
     named = {"name": "eps", "candidates": 3, "chosen_on": "tried 0.25, 0.5, 1"}
-    learner, _, _ = load_run(run, certificate={"cert_epsilon": 0.25, "choices": [named]}, window=None)
+    learner, _, _ = load_run(run, overrides={"certificate": {"cert_epsilon": 0.25, "choices": [named]}}, window=None)
     assert learner.setup.cfg.certificate.choices == (named,)  # --window -1 is the trained model
     cfg = learner.setup.cfg
     assert post_hoc_choices(cfg, cfg) == ()

@@ -27,7 +27,8 @@ def preset_choices(preset: str) -> list[dict]:
 def main(preset: str, runs: list[str]) -> None:
     choices = preset_choices(preset)
     for run in runs:
-        summary = evaluate_run(run, meta_test={"task_prior": "norm"}, certificate={"choices": choices})
+        overrides = {"meta_test": {"task_prior": "norm"}, "certificate": {"choices": choices}}
+        summary = evaluate_run(run, overrides=overrides)
         print(f"{run}: wrote {summary['out']}")
 
 

@@ -109,113 +109,26 @@ def cmd_train(args) -> int:
     return 0
 
 
-def _check_numbers(args) -> None:
-    """The numeric flags of ``evaluate`` and ``certify``, checked before the run is loaded."""
-    checks = (
-        ("delta", lambda v: 0 < v < 1, "in (0, 1)"),
-        ("cert_epsilon", lambda v: 0 < v <= 2, "in (0, 2]"),
-        ("cert_samples", lambda v: v >= 1, ">= 1"),
-        ("grid_size", lambda v: v >= 1, ">= 1"),
-        ("num_evals", lambda v: v >= 1, ">= 1"),
-        ("adapt_steps", lambda v: v >= 0, ">= 0"),
-        ("adapt_lambda_ratio", lambda v: v >= 0, ">= 0"),
-        ("adapt_trajectories", lambda v: v >= 0, ">= 0 (0: the whole adaptation split)"),
-        ("window", lambda v: v >= -1, ">= -1 (-1: whole trajectories), as train's --dgod-window"),
-    )
-    for name, ok, rule in checks:
-        value = getattr(args, name, None)
-        if value is not None and not ok(value):
-            raise PbomacError(f"--{name.replace('_', '-')} must be {rule}, got {value}")
-
-
 def cmd_evaluate(args) -> int:
+    from pbomac.running.overrides import overrides_from_args
     from pbomac.running.reload import evaluate_run
     from pbomac.running.report import format_summary
     from pbomac.running.rundir import check_run_files
 
-    _check_numbers(args)
     check_run_files(Path(args.run))
-    summary = evaluate_run(
-        args.run,
-        adapt=args.adapt,
-        num_evals=args.num_evals,
-        data=args.data,
-        adapt_steps=args.adapt_steps,
-        test_tasks=args.test_tasks,
-        adapt_objective=args.adapt_objective,
-        certificate=_certificate_overrides(args),
-        meta_test={
-            k: v
-            for k, v in (
-                ("adapt_lambda_ratio", args.adapt_lambda_ratio),
-                ("adapt_init", args.adapt_init),
-                ("adapt_trajectories", args.adapt_trajectories),
-                ("task_prior", args.task_prior),
-            )
-            if v is not None
-        },
-        latent=_latent_overrides(args.latent),
-    )
+    summary = evaluate_run(args.run, args.data, args.test_tasks, overrides_from_args(args))
     print(format_summary(summary))
     print(f"wrote {summary['out']}")
     return 0
 
 
-def _latent_overrides(texts) -> dict:
-    """``--latent FIELD=VALUE`` (repeatable): values typed as the field's default."""
-    from dataclasses import fields
-
-    from pbomac.algos.latent import LatentConfig
-    from pbomac.running.reload import LATENT_ADAPTATION
-
-    types: dict[str, type] = {f.name: type(f.default) for f in fields(LatentConfig) if f.name in LATENT_ADAPTATION}
-    out = {}
-    for text in texts or ():
-        name, _, value = text.partition("=")
-        if name not in types or not value:
-            raise PbomacError(f"--latent must look like FIELD=VALUE with FIELD one of {', '.join(types)}, got {text!r}")
-        try:
-            out[name] = types[name](value)
-        except ValueError:
-            raise PbomacError(f"--latent {name}: expected a {types[name].__name__}, got {value!r}") from None
-    return out
-
-
-def _certificate_overrides(args) -> dict:
-    """``--cert-epsilon``, ``--cert-samples`` and ``--choice NAME=K[:WHY]`` (repeatable) of certify / evaluate."""
-    choices = []
-    for text in args.choice or ():
-        name, _, rest = text.partition("=")
-        count, _, why = rest.partition(":")
-        try:
-            k = int(count)
-        except ValueError:
-            k = 0
-        if not name or k < 1:
-            raise PbomacError(f"--choice must look like NAME=K or NAME=K:WHY with K >= 1, got {text!r}")
-        choices.append({"name": name, "candidates": k, "chosen_on": why or "after training"})
-    return {
-        "cert_epsilon": args.cert_epsilon,
-        "cert_samples": args.cert_samples,
-        "certify_on": args.certify_on,
-        "choices": choices,
-    }
-
-
 def cmd_certify(args) -> int:
-    from pbomac.running.certify import CERTIFICATE_FILE, certify_trained_run, window_option
+    from pbomac.running.certify import CERTIFICATE_FILE, certify_trained_run
+    from pbomac.running.overrides import overrides_from_args
     from pbomac.running.report import format_certificate
 
-    _check_numbers(args)
-    cert = certify_trained_run(
-        args.run,
-        args.data,
-        adapt_objective=args.adapt_objective,
-        certificate={**_certificate_overrides(args), "cert_delta": args.delta},
-        window=window_option(args.window),
-        grid_size=args.grid_size,
-        log=print,
-    )
+    overrides = overrides_from_args(args)
+    cert = certify_trained_run(args.run, args.data, overrides, args.window, args.grid_size, log=print)
     print(format_certificate(cert))
     print(f"wrote {Path(args.run) / CERTIFICATE_FILE}")
     return 0
@@ -420,25 +333,22 @@ def _add_train(sub) -> None:
     p.set_defaults(fn=cmd_train)
 
 
-def _add_evaluate(sub) -> None:
-    from pbomac.running.config import ADAPT_DATA
+_CHANGES = (
+    "A setting changed from the run's (meta_test, certificate, --latent, certify's --window) that can change a "
+    "certificate costs ln 2 in every bound (running.reload.POST_HOC_SETTINGS); bad values are refused as "
+    "pbomac train refuses them."
+)
 
-    p = sub.add_parser("evaluate", help="reload a run's checkpoint and meta-test it again")
+
+def _add_evaluate(sub) -> None:
+    p = sub.add_parser(
+        "evaluate",
+        help="reload a run's checkpoint and meta-test it again",
+        description=f"{_CHANGES} Each changed setting writes RUN/<field>-<value>/ (RUN/adapt-<objective>/, "
+        "RUN/eps<epsilon>/, RUN/test-<tasks>/) instead of RUN/summary.json, except --adapt, --adapt-steps, "
+        "--num-evals, --final-episodes, --cert-samples, --certify-on and --choice.",
+    )
     p.add_argument("run")
-    p.add_argument(
-        "--adapt",
-        choices=ADAPT_DATA,
-        default=None,
-        help="the test tasks' context: their offline data, or episodes of the prior's policy or of uniform "
-        "random actions",
-    )
-    p.add_argument("--num-evals", type=int, default=None)
-    p.add_argument(
-        "--adapt-steps",
-        type=int,
-        default=None,
-        help="meta-test adaptation steps (default: the run's meta_test.adapt_steps)",
-    )
     p.add_argument(
         "--data",
         default=None,
@@ -450,73 +360,16 @@ def _add_evaluate(sub) -> None:
         default=None,
         help="meta-test (and certify) on these tasks instead, e.g. 80-99; writes RUN/test-<tasks>/",
     )
-    _add_adaptation_flags(p)
-    _add_certificate_flags(p)
+    _add_override_flags(p)
     p.set_defaults(fn=cmd_evaluate)
 
 
-def _add_adaptation_flags(p) -> None:
-    """``evaluate``'s adaptation settings that replace the run's, each written to a folder of its own."""
-    from pbomac.algos.pbomac import ADAPT_INITS
-    from pbomac.running.config import TASK_PRIORS
+def _add_override_flags(p) -> None:
+    """Every ``meta_test`` and ``certificate`` field as a flag (``running.overrides``), ``--choice``, ``--latent``."""
+    from pbomac.running.config import add_section_flags
+    from pbomac.running.overrides import FLAG_ALIASES, FLAG_HELPS, LATENT_ADAPTATION, OVERRIDE_SECTIONS
 
-    p.add_argument(
-        "--adapt-objective",
-        choices=("td3bc", "bound"),
-        default=None,
-        help="adapt this way instead of the run's; writes RUN/adapt-<objective>/",
-    )
-    p.add_argument(
-        "--adapt-lambda-ratio",
-        type=float,
-        default=None,
-        help="PBOMAC's adaptation c instead of the run's (0: its lambda_ratio); writes RUN/adapt_lambda_ratio-<c>/",
-    )
-    p.add_argument(
-        "--adapt-init",
-        choices=ADAPT_INITS,
-        default=None,
-        help="where PBOMAC's new posteriors start instead of the run's; writes RUN/adapt_init-<init>/",
-    )
-    p.add_argument(
-        "--adapt-trajectories",
-        type=int,
-        default=None,
-        help="adapt (and certify) on the first K trajectories of each test task's adaptation split, or "
-        "K online episodes, instead of the run's (0: the whole split); writes RUN/adapt_trajectories-<K>/",
-    )
-    p.add_argument(
-        "--task-prior",
-        choices=TASK_PRIORS,
-        default=None,
-        help="pbomac-latent: 'norm' fits each test task's own prior on its normaliser split (no certificate "
-        "counts it), 'none' keeps the meta-learned one, instead of the run's; writes RUN/task_prior-<value>/",
-    )
-    p.add_argument(
-        "--latent",
-        action="append",
-        metavar="FIELD=VALUE",
-        help="a pbomac-latent adaptation field instead of the run's (z_adapt_lr, z_adapt_init, z_fit_steps, "
-        "z_adapt_bc, prior_fit_steps, prior_fit_lr; repeatable; charged ln 2 each); writes RUN/<field>-<value>/",
-    )
-
-
-def _add_certificate_flags(p) -> None:
-    from pbomac.running.config import CERTIFY_ON
-
-    p.add_argument(
-        "--cert-epsilon",
-        type=float,
-        default=None,
-        help="certified deviation, a share of max_action (default: the run's)",
-    )
-    p.add_argument("--cert-samples", type=int, default=None, help="posterior draws per row of the Gibbs estimate")
-    p.add_argument(
-        "--certify-on",
-        choices=CERTIFY_ON,
-        default=None,
-        help="the trajectories each per-task certificate counts (default: the run's certificate.certify_on)",
-    )
+    add_section_flags(p, OVERRIDE_SECTIONS, aliases=FLAG_ALIASES, helps=FLAG_HELPS, default_note="(default: the run's)")
     p.add_argument(
         "--choice",
         action="append",
@@ -524,12 +377,20 @@ def _add_certificate_flags(p) -> None:
         help="a setting chosen among K candidates after seeing these tasks (e.g. this --cert-epsilon): "
         "costs ln K in every bound; repeatable",
     )
+    p.add_argument(
+        "--latent",
+        action="append",
+        metavar="FIELD=VALUE",
+        help=f"a pbomac-latent adaptation field instead of the run's ({', '.join(LATENT_ADAPTATION)}; "
+        "repeatable; charged ln 2 each); evaluate writes RUN/<field>-<value>/",
+    )
 
 
 def _add_certify(sub) -> None:
     p = sub.add_parser(
         "certify",
         help="the certificates of a trained run (per-task, transfer, Theorem 1 for comparison) into certificate.json",
+        description=_CHANGES,
     )
     p.add_argument("run")
     p.add_argument(
@@ -538,21 +399,9 @@ def _add_certify(sub) -> None:
         default=None,
         help="k of the dependency window (-1: whole trajectories; default: the run's dgod_window)",
     )
-    p.add_argument(
-        "--delta",
-        type=float,
-        default=None,
-        help="total confidence of the certificate, split over its statements (default: the run's cert_delta)",
-    )
-    p.add_argument(
-        "--adapt-objective",
-        choices=("td3bc", "bound"),
-        default=None,
-        help="adaptation certified (default: the run's; choosing after seeing both costs ln 2)",
-    )
     p.add_argument("--grid-size", type=int, default=32, help="lambda grid of the tightened bound")
-    _add_certificate_flags(p)
     p.add_argument("--data", default=None, help="dataset path, if it moved since training")
+    _add_override_flags(p)
     p.set_defaults(fn=cmd_certify)
 
 

@@ -12,8 +12,10 @@ from pathlib import Path
 
 import jax
 
+from pbomac.algos.checks import check_int
 from pbomac.errors import PbomacError
 from pbomac.io import write_json
+from pbomac.running.config import DatasetConfig
 from pbomac.running.evaluation import certify_returns
 from pbomac.running.learners import is_certified
 from pbomac.running.reload import load_run
@@ -31,25 +33,22 @@ def window_option(flag: int | None) -> int | None | bool:
 def certify_trained_run(
     run: str | Path,
     data: str | None = None,
-    adapt_objective: str | None = None,
-    certificate: dict | None = None,
-    window: int | None | bool = False,
+    overrides: dict | None = None,
+    window: int | None = None,
     grid_size: int = 32,
     log=print,
 ) -> dict:
-    """Reload ``run``, adapt to its test tasks (no rollouts), certify the adaptation (``window`` as
-    :func:`window_option` gives it, ``grid_size`` the lambda grid of the tightened bound) and the
-    adapted policies' returns (``log`` their rollouts), and write ``RUN/certificate.json``.
-    ``data``, ``adapt_objective`` and ``certificate`` (the certificate section's overrides) change
-    the run's settings as :func:`pbomac.running.reload.load_run` charges them. Returns the
-    certificate; a run without a PAC-Bayes posterior is refused."""
+    """Reload ``run``, adapt to its test tasks (no rollouts), certify the adaptation (``window``: the
+    dependency window ``k``, ``-1`` whole trajectories, ``None`` the run's ``dgod_window``;
+    ``grid_size`` the lambda grid of the tightened bound) and the adapted policies' returns (``log``
+    their rollouts), and write ``RUN/certificate.json``. ``data`` and ``overrides`` (``{section:
+    {field: value}}``) change the run's settings as :func:`pbomac.running.reload.load_run` charges
+    them. Returns the certificate; a run without a PAC-Bayes posterior is refused."""
+    if window is not None:
+        DatasetConfig(dgod_window=window)  # checked as train's dgod_window
+    check_int("grid_size", grid_size, 1, "points of the tightened bound's lambda grid")
     learner, state, _ = load_run(
-        run,
-        data,
-        adapt_objective=adapt_objective,
-        certificate=certificate,
-        window=window,
-        how="after training (pbomac certify)",
+        run, data, overrides=overrides, window=window_option(window), how="after training (pbomac certify)"
     )
     setup = learner.setup
     if not is_certified(learner):
@@ -57,7 +56,7 @@ def certify_trained_run(
     key = stream_key(setup.cfg.seed, "certify", int(state.step))
     k_adapt, k_cert = jax.random.split(key)
     adaptation = learner.adapt(state, setup.test_tasks, k_adapt)  # the adaptation only: no rollouts
-    cert = learner.certificate(state, adaptation, k_cert, window=window, grid_size=grid_size)
+    cert = learner.certificate(state, adaptation, k_cert, window=window_option(window), grid_size=grid_size)
     # the return certificates roll the adapted policies out, from the certify key folded with their constants
     cert["return"] = certify_returns(learner, state, adaptation, key, log=log)
     cert["run"] = str(run)

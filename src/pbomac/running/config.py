@@ -429,38 +429,60 @@ def field_comments(cls) -> dict[str, str]:
 
 def add_config_flags(parser: argparse.ArgumentParser, skip: typing.AbstractSet[str] = frozenset()) -> None:
     """Add one flag per config field (defaults ``None``: unset flags do not override)."""
-    sections = [(TrainConfig, "", _FLAG_FIELDS)] + [(cls, name + ".", None) for name, cls in SECTIONS.items()]
-    for cls, prefix, names in sections:
-        hints = typing.get_type_hints(cls)
-        comments = field_comments(cls)
-        group = parser.add_argument_group(_TITLES[prefix[:-1]] if prefix else "run")
-        for f in dataclasses.fields(cls):
-            if (names is not None and f.name not in names) or f.name in skip:
-                continue
-            tp = hints[f.name]
-            if typing.get_origin(tp) is tuple and typing.get_args(tp)[0] is dict:
-                continue  # lists of objects live in config files only
-            dest = prefix + f.name
-            flags = ("--" + f.name.replace("_", "-"), *_FLAG_ALIASES.get(dest, ()))
-            default = f.default if f.default is not dataclasses.MISSING else None
-            if tp is bool:
-                group.add_argument(
-                    *flags,
-                    dest=dest,
-                    action=argparse.BooleanOptionalAction,
-                    default=None,
-                    help=f"{comments.get(f.name, '')} (default {default})".replace("%", "%%"),
-                )
-            else:
-                shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
-                group.add_argument(
-                    *flags,
-                    dest=dest,
-                    type=_flag_type(tp),
-                    default=None,
-                    metavar="V",
-                    help=f"{comments.get(f.name, '')} (default {shown})".replace("%", "%%"),
-                )
+    _add_flags(parser, TrainConfig, "", "run", _FLAG_FIELDS - set(skip), {}, {}, "")
+    add_section_flags(parser, tuple(SECTIONS), skip=skip)
+
+
+def add_section_flags(
+    parser: argparse.ArgumentParser,
+    sections: typing.Iterable[str],
+    skip: typing.AbstractSet[str] = frozenset(),
+    aliases: typing.Mapping[str, tuple[str, ...]] | None = None,
+    helps: typing.Mapping[str, str] | None = None,
+    default_note: str = "",
+) -> None:
+    """One flag per field of each of ``sections`` (names of :data:`SECTIONS`), ``dest`` the dotted
+    path (``meta_test.adapt_steps``), default ``None`` (:func:`section_overrides` reads them back);
+    ``aliases`` / ``helps`` (by dotted path) add flag names / replace the help; ``default_note``
+    replaces ``(default VALUE)`` in every help (e.g. ``"(default: the run's)"``)."""
+    for name in sections:
+        extra = {**_FLAG_ALIASES, **(aliases or {})}
+        fields_ = {f.name for f in dataclasses.fields(SECTIONS[name])} - set(skip)
+        _add_flags(parser, SECTIONS[name], name + ".", _TITLES[name], fields_, extra, helps or {}, default_note)
+
+
+def _add_flags(
+    parser, cls, prefix: str, title: str, names, aliases: typing.Mapping, helps: typing.Mapping, default_note: str
+) -> None:
+    hints = typing.get_type_hints(cls)
+    comments = field_comments(cls)
+    group = parser.add_argument_group(title)
+    for f in dataclasses.fields(cls):
+        tp = hints[f.name]
+        if f.name not in names or (typing.get_origin(tp) is tuple and typing.get_args(tp)[0] is dict):
+            continue  # lists of objects live in config files only
+        dest = prefix + f.name
+        flags = ("--" + f.name.replace("_", "-"), *aliases.get(dest, ()))
+        default = f.default if f.default is not dataclasses.MISSING else None
+        shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
+        text = helps.get(dest) or f"{comments.get(f.name, '')} {default_note or f'(default {shown})'}"
+        if tp is bool:
+            kwargs: dict = {"action": argparse.BooleanOptionalAction}
+        else:
+            kwargs = {"type": _flag_type(tp), "metavar": "V"}
+        group.add_argument(*flags, dest=dest, default=None, help=text.replace("%", "%%"), **kwargs)
+
+
+def section_overrides(args: argparse.Namespace, sections: typing.Iterable[str] = tuple(SECTIONS)) -> dict:
+    """The section flags set in ``args`` (those :func:`add_section_flags` adds) as
+    ``{section: {field: value}}``, sections without one left out."""
+    wanted = set(sections)
+    out: dict[str, dict] = {}
+    for dest, value in vars(args).items():
+        section, _, name = dest.partition(".")
+        if value is not None and name and section in wanted and section in SECTIONS:
+            out.setdefault(section, {})[name] = value
+    return out
 
 
 def resolve(args: argparse.Namespace, base: dict | None = None) -> TrainConfig:
@@ -471,17 +493,15 @@ def resolve(args: argparse.Namespace, base: dict | None = None) -> TrainConfig:
     data = upgrade(base or {})
     if getattr(args, "config", None):
         data = merge(data, upgrade(load_config_file(config_path(args.config))))
-    flags: dict = {}
-    for dest, value in vars(args).items():
-        section, _, name = dest.partition(".")
-        if value is None or not (dest in _FLAG_FIELDS or (name and section in SECTIONS)):
-            continue
-        if name:
-            flags.setdefault(section, {})[name] = value
-        else:
-            flags[dest] = value
-    data = merge(data, flags)
+    flags: dict = {k: v for k, v in vars(args).items() if k in _FLAG_FIELDS and v is not None}
+    data = merge(data, merge(flags, section_overrides(args)))
     return from_dict(TrainConfig, data)
+
+
+def with_overrides(cfg: TrainConfig, overrides: dict) -> TrainConfig:
+    """``cfg`` with ``overrides`` (a partial TrainConfig dict, ``{section: {field: value}}``)
+    deep-merged in and checked as :func:`resolve` checks a config (types, ranges, cross-field rules)."""
+    return from_dict(TrainConfig, merge(to_dict(cfg), upgrade(overrides)))
 
 
 def config_from_json(data: dict) -> TrainConfig:

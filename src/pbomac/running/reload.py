@@ -12,10 +12,11 @@ from typing import Any
 from pbomac.checkpoint import load_checkpoint, read_checkpoint_metadata, save_checkpoint
 from pbomac.errors import ConfigError, RunDirError
 from pbomac.io import read_json_object, write_json
-from pbomac.running.config import TrainConfig, config_from_json, flat_fields, to_dict
+from pbomac.running.config import TrainConfig, config_from_json, flat_fields, to_dict, with_overrides
 from pbomac.running.evaluation import EVAL_COLUMNS, _eval_key, _eval_values, evaluate_state, say, summarize
 from pbomac.running.learners import Learner, make_learner
 from pbomac.running.memory import trim_after_compiles
+from pbomac.running.overrides import LATENT_ADAPTATION
 from pbomac.running.rundir import (
     CHECKPOINT_FILE,
     CONFIG_FILE,
@@ -42,10 +43,15 @@ POST_HOC_SETTINGS = (
     ("meta_test", "adapt_trajectories", ()),
     ("meta_test", "task_prior", ()),
     ("meta_test", "final_episodes", ("num_evals", "episodes")),
+    ("meta_test", "online_steps", ()),
     ("certificate", "cert_delta", ("delta",)),
     ("certificate", "cert_epsilon", ("epsilon", "eps")),
     ("certificate", "cert_samples", ()),
     ("certificate", "certify_on", ()),
+    ("certificate", "norm_fraction", ()),
+    ("certificate", "heldout_fraction", ()),
+    ("certificate", "split_seed", ()),
+    ("certificate", "loss_bound", ()),
     ("dataset", "dgod_window", ("window",)),
     ("latent", "z_adapt_lr", ()),
     ("latent", "z_adapt_init", ()),
@@ -54,8 +60,9 @@ POST_HOC_SETTINGS = (
     ("latent", "prior_fit_steps", ()),
     ("latent", "prior_fit_lr", ()),
 )
-# what meta-training never reads
-LATENT_ADAPTATION = ("z_adapt_lr", "z_adapt_init", "z_fit_steps", "z_adapt_bc", "prior_fit_steps", "prior_fit_lr")
+SPLIT_FIELDS = ("norm_fraction", "heldout_fraction", "split_seed")  # with dataset.prior_fraction > 0, training's data
+# overridden fields that keep evaluate's output in RUN/ itself (as before their flags were generated)
+SAME_FOLDER = frozenset({"adapt_data", "adapt_steps", "num_evals", "final_episodes", "cert_samples", "certify_on"})
 
 
 def post_hoc_choices(trained: TrainConfig, cfg: TrainConfig, given=(), how: str = "after training") -> tuple[dict, ...]:
@@ -117,29 +124,57 @@ def _check_config_file(run: Path, trained: TrainConfig) -> None:
         )
 
 
+def overridden(trained: TrainConfig, cfg: TrainConfig, overrides: dict) -> tuple[TrainConfig, list[str]]:
+    """``cfg`` (``trained``, maybe with other data or test tasks) with ``overrides`` applied
+    (:func:`pbomac.running.config.with_overrides`: checked as a config file is), and the names of
+    the choices they add. Only what meta-training never read can change: the ``meta_test`` and
+    ``certificate`` sections (the splits only if meta-training read none of them) and the latent's
+    :data:`LATENT_ADAPTATION`. ``certificate.choices`` are added to the run's (a choice named again
+    replaces the run's, :func:`renewed_choices`)."""
+    if not overrides:
+        return cfg, []
+    other = sorted(set(overrides) - {"meta_test", "certificate", "latent"})
+    if other:
+        raise ConfigError(
+            f"{', '.join(other)} cannot change after training: only the meta_test and certificate sections "
+            f"and the latent's adaptation fields ({', '.join(LATENT_ADAPTATION)})"
+        )
+    latent = set(overrides.get("latent", {})) - set(LATENT_ADAPTATION)
+    if latent:
+        raise ConfigError(
+            f"latent fields {sorted(latent)} are read by meta-training; "
+            f"after training only {', '.join(LATENT_ADAPTATION)} can change"
+        )
+    certificate = dict(overrides.get("certificate", {}))
+    split = [k for k in SPLIT_FIELDS if k in certificate and certificate[k] != getattr(trained.certificate, k)]
+    if split and trained.dataset.prior_fraction > 0:
+        raise ConfigError(
+            f"certificate.{split[0]} cannot change after training: with dataset.prior_fraction > 0 the splits "
+            f"decide what meta-training read"
+        )
+    extra = tuple(certificate.pop("choices", ()))
+    if extra:
+        certificate["choices"] = list(renewed_choices(cfg.certificate.choices, extra) + extra)
+    cfg = with_overrides(cfg, {**overrides, "certificate": certificate})
+    return cfg, [str(c.get("name")) for c in extra if isinstance(c, dict)]
+
+
 def load_run(
     run: str | Path,
     data: str | None = None,
-    adapt_steps: int | None = None,
     test_tasks: str | None = None,
-    adapt_objective: str | None = None,
-    certificate: dict | None = None,
-    meta_test: dict | None = None,
+    overrides: dict | None = None,
     window: int | None | bool = False,
-    adapt: str | None = None,
-    episodes: int | None = None,
     how: str = "after training",
-    latent: dict | None = None,
 ) -> tuple[Learner, Any, dict]:
     """Rebuild a run's learner (``learner.setup``: its setup), its checkpointed state and the
     checkpoint's metadata from the run directory alone (``data``: the dataset's new path, or with
-    ``test_tasks`` the data holding those meta-test tasks; ``adapt_steps``: another meta-test
-    adaptation budget; ``meta_test``: other ``meta_test`` fields; ``latent``: other fields of the
-    latent's adaptation, :data:`LATENT_ADAPTATION`). Every setting of
-    :data:`POST_HOC_SETTINGS` that differs from the run's is charged as a choice among 2
-    (:func:`post_hoc_choices`; ``how`` says where it changed), with those the caller passes on
-    itself: the certificate's dependency ``window`` (``False``: the run's), the adaptation data
-    ``adapt`` and the final ``episodes`` per task (``None``: the run's)."""
+    ``test_tasks`` the data holding those meta-test tasks). ``overrides`` (``{section: {field:
+    value}}``, :func:`overridden`) changes the run's ``meta_test`` and ``certificate`` settings and the
+    latent's adaptation. Every setting of :data:`POST_HOC_SETTINGS` that differs from the run's is
+    charged as a choice among 2 (:func:`post_hoc_choices`; ``how`` says where it changed), with the
+    certificate's dependency ``window`` (``False``: the run's; ``None``: whole trajectories), which
+    the caller passes to the certificate itself."""
     run = Path(run)
     if not (run / CHECKPOINT_FILE).exists():
         raise RunDirError(f"{run}: not a run directory (no {CHECKPOINT_FILE})")
@@ -150,37 +185,10 @@ def load_run(
         cfg = replace(cfg, test_tasks=test_tasks, test_data=data or "")
     elif data:
         cfg = replace(cfg, data=data)
-    if adapt_steps is not None:
-        cfg = replace(cfg, meta_test=replace(cfg.meta_test, adapt_steps=adapt_steps))
-    if adapt_objective is not None:
-        cfg = replace(cfg, meta_test=replace(cfg.meta_test, adapt_objective=adapt_objective))
-    if meta_test:
-        cfg = replace(cfg, meta_test=replace(cfg.meta_test, **meta_test))
-    if latent:
-        if set(latent) - set(LATENT_ADAPTATION):
-            raise ConfigError(
-                f"latent fields {sorted(set(latent) - set(LATENT_ADAPTATION))} are read by meta-training; "
-                f"after training only {', '.join(LATENT_ADAPTATION)} can change"
-            )
-        cfg = replace(cfg, latent=replace(cfg.latent, **latent))
-    if certificate:  # post-hoc certificate settings: epsilon, posterior draws, choices added after training
-        extra = tuple(certificate.get("choices", ()))
-        rest = {k: v for k, v in certificate.items() if k != "choices" and v is not None}
-        kept = renewed_choices(cfg.certificate.choices, extra)
-        cfg = replace(cfg, certificate=replace(cfg.certificate, **rest, choices=kept + extra))
-    given = [c["name"] for c in (certificate or {}).get("choices", ())]
+    cfg, given = overridden(trained, cfg, overrides or {})
     compared = cfg
     if window is not False:
         compared = replace(compared, dataset=replace(cfg.dataset, dgod_window=-1 if window is None else window))
-    if adapt or episodes:
-        compared = replace(
-            compared,
-            meta_test=replace(
-                cfg.meta_test,
-                adapt_data=adapt or cfg.meta_test.adapt_data,
-                final_episodes=episodes or cfg.meta_test.final_episodes,
-            ),
-        )
     auto = post_hoc_choices(trained, compared, given, how)
     if auto:
         cfg = replace(cfg, certificate=replace(cfg.certificate, choices=cfg.certificate.choices + auto))
@@ -189,59 +197,46 @@ def load_run(
     return learner, state, meta
 
 
+def output_folder(trained: TrainConfig, test_tasks: str | None, overrides: dict) -> str:
+    """The folder of ``RUN`` that ``pbomac evaluate`` writes to (``""``: ``RUN`` itself): ``test-<tasks>``,
+    then a part per overridden field that differs from the run's, ``<field>-<value>`` (``adapt-<objective>``,
+    ``eps<epsilon>``; those of :data:`SAME_FOLDER` and added choices name none), joined by ``-``."""
+    parts = [f"test-{test_tasks.replace(',', '_')}"] if test_tasks else []
+    for section in ("meta_test", "latent", "certificate"):
+        for key, value in overrides.get(section, {}).items():
+            if key in SAME_FOLDER or key == "choices" or value == getattr(getattr(trained, section), key):
+                continue
+            shown = f"{value:g}" if isinstance(value, float) else str(value)
+            parts.append({"adapt_objective": "adapt-", "cert_epsilon": "eps"}.get(key, f"{key}-") + shown)
+    return "-".join(parts)
+
+
 def evaluate_run(
     run: str | Path,
-    adapt: str | None = None,
-    num_evals: int | None = None,
     data: str | None = None,
-    adapt_steps: int | None = None,
     test_tasks: str | None = None,
-    adapt_objective: str | None = None,
-    certificate: dict | None = None,
+    overrides: dict | None = None,
     log=print,
-    meta_test: dict | None = None,
-    latent: dict | None = None,
 ) -> dict:
     """Reload a run's checkpoint, meta-test (and certify) it again and rewrite ``summary.json``;
     with ``test_tasks`` (held in ``data``, or in the run's own data) the meta-test runs on those
-    tasks instead, and with an ``adapt_objective`` other than the run's it adapts that way: both
-    write ``RUN/<test-TASKS>[-]<adapt-OBJECTIVE>/summary.json`` and ``certificate.json`` instead, as
-    do other ``meta_test`` fields (``{"adapt_lambda_ratio": 2048}``: ``RUN/adapt_lambda_ratio-2048/``).
-    ``log`` gets a line per phase."""
-    run = Path(run)
-    learner, state, _ = load_run(
-        run,
-        data,
-        adapt_steps,
-        test_tasks,
-        adapt_objective,
-        certificate,
-        meta_test,
-        adapt=adapt,
-        episodes=num_evals,
-        how="after training (pbomac evaluate)",
-        latent=latent,
-    )
+    tasks instead, and ``overrides`` change the run's settings as :func:`load_run` charges them; both
+    write ``RUN/<folder>/summary.json`` and ``certificate.json`` instead (:func:`output_folder`;
+    ``{"meta_test": {"adapt_lambda_ratio": 2048}}``: ``RUN/adapt_lambda_ratio-2048/``). ``log`` gets
+    a line per phase."""
+    run, overrides = Path(run), overrides or {}
+    learner, state, _ = load_run(run, data, test_tasks, overrides, how="after training (pbomac evaluate)")
     setup = learner.setup
     trained = config_from_json(read_checkpoint_metadata(run / CHECKPOINT_FILE)["config"])
-    other = [f"test-{test_tasks.replace(',', '_')}"] if test_tasks else []
-    if adapt_objective and adapt_objective != trained.meta_test.adapt_objective:
-        other.append(f"adapt-{adapt_objective}")
-    for section, changed in (("meta_test", meta_test), ("latent", latent)):
-        for key, value in (changed or {}).items():
-            if value != getattr(getattr(trained, section), key):
-                other.append(f"{key}-{value:g}" if isinstance(value, float) else f"{key}-{value}")
-    epsilon = (certificate or {}).get("cert_epsilon")
-    if epsilon is not None and epsilon != trained.certificate.cert_epsilon:
-        other.append(f"eps{epsilon:g}")
+    folder = output_folder(trained, test_tasks, overrides)
     previous = {}
     if (run / SUMMARY_FILE).exists():
         previous = json.loads((run / SUMMARY_FILE).read_text())
-    summary = summarize(learner, state, previous.get("throughput", {}), adapt, num_evals, log=log)
+    summary = summarize(learner, state, previous.get("throughput", {}), log=log)
     metrics = MetricsLog.load(run / METRICS_FILE, int(state.step))
     out = run
-    if other:
-        out = run / "-".join(other)
+    if folder:
+        out = run / folder
         out.mkdir(exist_ok=True)
         summary["test_data"] = setup.cfg.test_data or setup.cfg.data
         if "bound" in summary:
