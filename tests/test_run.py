@@ -461,7 +461,7 @@ def test_certify_adapts_without_rollouts(tiny_run, monkeypatch):
 def test_dgod_sampler_trains_with_graph_x_star(tmp_path, scripted_data_path, monkeypatch):
     """The DGOD sampler's sub-datasets, the objective's X*(S) and the certificate's come from one
     dependency graph of the training data, built once per run."""
-    from pbomac.running import certificate as certificate_mod
+    from pbomac.running import certificate_constants as certificate_mod  # where the covers are built
     from pbomac.running import setup as setup_mod
 
     built = []

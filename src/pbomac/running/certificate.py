@@ -21,12 +21,17 @@
 
 ``X*(S)`` of ``paper`` comes from the training data's window graph and ``X*(D)`` from the task
 graph (edgeless: tasks i.i.d. from ``tau``).
+
+This module computes ``per_task``, ``paper`` and ``objective_vs_bound`` and assembles the rest
+from the two modules it was split into, whose names it re-exports:
+:mod:`pbomac.running.certificate_constants` (the graphs and covers, the split of ``delta``, the
+choices' cost, the per-task constants) and :mod:`pbomac.running.certificate_transfer`
+(``transfer`` and ``return``).
 """
 
 from __future__ import annotations
 
 import functools
-import math
 from collections.abc import Callable
 from typing import Any, NamedTuple, cast
 
@@ -36,71 +41,63 @@ import numpy as np
 
 from pbomac.algos import certified, td3bc
 from pbomac.algos import pbomac as pb
-from pbomac.bounds.kl import cover_log_xi, kl_inverse, monte_carlo_upper
+from pbomac.bounds.kl import kl_inverse, monte_carlo_upper
 from pbomac.bounds.pac_bayes import expected_kl_posterior_prior, kl_hyper, theorem1, tightened_theorem1
-from pbomac.bounds.returns import chernoff_kl_upper, return_certificate
-from pbomac.data.dataset import MultiTaskDataset
-from pbomac.dgod import check_cover, check_window_cover, fractional_cover, task_graph, window_cover, window_graph
-from pbomac.errors import PbomacError
+from pbomac.running.certificate_constants import (
+    DELTA_SHARES,
+    checked_window_cover,
+    choices_cost,
+    cover_units,
+    delta_split,
+    per_task_constants,
+    sample_x_star,
+    task_x_star,
+    trajectory_span,
+    window_assumption,
+    x_star_record,
+    x_stars,
+)
+from pbomac.running.certificate_transfer import (
+    RETURN_MEANING,
+    heldout_transfer,
+    prior_saw_reason,
+    return_section,
+    transfer_section,
+)
 
-# shares of the certificate's total delta (``certificate.cert_delta``)
-DELTA_SHARES = {
-    "paper": 0.05,
-    "transfer_task_level": 0.15,
-    "transfer_heldout": 0.1,
-    "per_task_sample_level": 0.5,
-    "per_task_monte_carlo": 0.1,
-    "return_per_task": 0.05,
-    "return_transfer": 0.05,
-}
+__all__ = [  # this module's names, and those of the two it was split into (the constants, transfer and returns)
+    "DELTA_SHARES",
+    "MEANING",
+    "RETURN_MEANING",
+    "CertifiedPosterior",
+    "certify_run",
+    "checked_window_cover",
+    "choices_cost",
+    "cover_units",
+    "delta_split",
+    "heldout_difference",
+    "heldout_transfer",
+    "objective_vs_bound",
+    "per_task_constants",
+    "per_task_section",
+    "prior_saw_reason",
+    "return_section",
+    "sample_x_star",
+    "task_x_star",
+    "theorem1_section",
+    "trajectory_span",
+    "transfer_section",
+    "weight_posterior",
+    "window_assumption",
+    "x_star_record",
+    "x_stars",
+]
+
 MEANING = (
     "a value v means: with probability at least 1 - delta over the data, on at most a share v of "
     "the expert's states of a task (in expectation over the posterior's weights) does the adapted "
     "policy's action differ from the expert's by epsilon * max_action or more in some coordinate"
 )
-
-
-def checked_window_cover(dataset, tasks, k: int | None):
-    """The window graph of ``tasks``' transitions and its optimal cover, checked to be an exact
-    proper fractional cover of weight ``X*``."""
-    graph = window_graph(dataset, k, tasks)
-    cover = window_cover(graph)
-    weight = check_window_cover(graph, cover)
-    if abs(weight - cover.x_star) > 1e-9:
-        raise PbomacError(f"window cover weight {weight} differs from X* = {cover.x_star}")
-    return graph, cover
-
-
-def sample_x_star(dataset, tasks, k: int | None) -> dict:
-    """``X*(S)`` of the window graph of ``tasks``' transitions, with its checked optimal cover."""
-    return x_star_record(*checked_window_cover(dataset, tasks, k))
-
-
-def x_star_record(graph, cover) -> dict:
-    """``X*(S)`` of a window graph and its checked cover, with the graph's size and model."""
-    return {
-        "x_star": cover.x_star,
-        "window": graph.k,
-        "vertices": graph.n_vertices,
-        "sets": len(cover.sets),
-        "model": "k-dependence window within trajectories, trajectories and tasks independent",
-    }
-
-
-def task_x_star(tasks) -> dict:
-    """``X*(D)`` of the edgeless task graph (tasks drawn i.i.d.), with its checked cover."""
-    graph = task_graph(tasks)
-    x_star, cover = fractional_cover(graph)
-    check_cover(graph, cover)
-    return {"x_star": float(x_star), "vertices": graph.number_of_nodes(), "model": "tasks i.i.d. (edgeless)"}
-
-
-def x_stars(setup, window: int | None | bool = False) -> tuple[dict, dict]:
-    """Both graphs of ``setup``'s training tasks (``window`` overrides the config's ``dgod_window``)."""
-    tasks = setup.train_tasks
-    if window is False:
-        return setup.sample_x_star, task_x_star(tasks)
-    return sample_x_star(setup.training_dataset, tasks, window), task_x_star(tasks)
 
 
 def theorem1_section(
@@ -159,118 +156,6 @@ def theorem1_section(
         "assumption": f"dependency graphs: X*(S) = {xs:g} ({graph_s['model']}, k = {graph_s['window']}), "
         f"X*(D) = {xd:g} ({graph_d['model']})",
     }
-
-
-# --------------------------------------------------------------------------------------------
-# per-task (A) and transfer (B) certificates
-
-
-def delta_split(delta: float, n_tasks: int) -> dict:
-    """How the total ``delta`` is shared (:data:`DELTA_SHARES`, summing to 1): every statement of
-    the certificate holds at once with probability ``>= 1 - delta`` (union bound); the per-task
-    shares are divided equally over the ``n_tasks`` meta-test tasks (``return_per_task`` and
-    ``return_transfer`` are further divided by :func:`return_section` over the policies it covers)."""
-    if not 0 < delta < 1:
-        raise PbomacError(f"delta must be in (0, 1), got {delta}")
-    n = max(1, n_tasks)
-    return {
-        "total": delta,
-        "shares": dict(DELTA_SHARES),
-        "n_tasks": n_tasks,
-        "paper": DELTA_SHARES["paper"] * delta,
-        "transfer_task_level": DELTA_SHARES["transfer_task_level"] * delta,
-        "transfer_heldout": DELTA_SHARES["transfer_heldout"] * delta,
-        "per_task_sample_level": DELTA_SHARES["per_task_sample_level"] * delta / n,
-        "per_task_monte_carlo": DELTA_SHARES["per_task_monte_carlo"] * delta / n,
-        "return_per_task": DELTA_SHARES["return_per_task"] * delta / n,
-        "return_transfer": DELTA_SHARES["return_transfer"] * delta,
-    }
-
-
-def choices_cost(setup, tasks=None) -> tuple[list[dict], float]:
-    """The config's data-dependent choices and their total cost in the bounds of ``tasks`` (default
-    the meta-test tasks). A choice costs ``ln(candidates)`` nats (a union bound over the
-    candidates), unless it names the ``tasks`` it looked at and they are disjoint from the
-    certified ones, or belong to another benchmark (``env``): the certified data are then
-    independent of the choice, which is free."""
-    certified = set(setup.test_tasks if tasks is None else tasks)
-    rows = []
-    for c in setup.cfg.certificate.choices:
-        seen = c.get("tasks")
-        elsewhere = c.get("env", setup.cfg.env) != setup.cfg.env
-        free = bool(seen) and (elsewhere or not certified & set(seen))
-        rows.append(
-            {
-                **c,
-                "cost_nats": 0.0 if free else math.log(c["candidates"]),
-                "paid": (
-                    (
-                        "no: chosen on another benchmark's tasks"
-                        if elsewhere
-                        else "no: chosen on tasks disjoint from the certified ones"
-                    )
-                    if free
-                    else "ln(candidates)"
-                ),
-            }
-        )
-    return rows, float(sum(r["cost_nats"] for r in rows))
-
-
-def cover_units(part: MultiTaskDataset, task: int, k: int | None) -> dict:
-    """The DGOD cover of one task's split under the window model: ``K`` samples, its weight ``X*``,
-    the independent units ``K / X*`` and ``ln sum_j (w_j / W) xi(|C_j|)``."""
-    graph, cover = checked_window_cover(part, [task], k)
-    sizes = np.array([len(c) for c in cover.sets])
-    return {
-        "samples": graph.n_vertices,
-        "x_star": float(cover.x_star),
-        "window": graph.k,
-        "units": graph.n_vertices / cover.x_star,
-        "log_xi": cover_log_xi(sizes, cover.weights),
-        "trajectory_span": trajectory_span(graph),
-    }
-
-
-def trajectory_span(graph) -> int:
-    """The largest step span ``max t - min t`` within one trajectory of window graph ``graph``: a
-    window ``k`` below it treats transitions of one trajectory more than ``k`` steps apart as
-    independent."""
-    if not len(graph.step):
-        return 0
-    _, which = np.unique(np.stack([graph.task.astype(np.int64), graph.traj]), axis=1, return_inverse=True)
-    which = np.ravel(which)
-    hi = np.full(which.max() + 1, np.iinfo(np.int64).min)
-    lo = np.full(which.max() + 1, np.iinfo(np.int64).max)
-    np.maximum.at(hi, which, graph.step)
-    np.minimum.at(lo, which, graph.step)
-    return int(np.max(hi - lo))
-
-
-def window_assumption(window: int, span: int) -> str | None:
-    """Why a per-task bound at dependency window ``window`` holds only under an assumption (``None``
-    when the window covers whole trajectories, ``window >= span``)."""
-    if window >= span:
-        return None
-    return (
-        f"the window k = {window} is below the trajectories' step span {span}: the bound treats "
-        f"transitions more than {window} steps apart as independent, which Markov trajectories break "
-        f"(each state depends on every earlier one); it holds only under that assumption"
-    )
-
-
-def per_task_constants(setup, tasks, window: int | None | bool = False, delta: float | None = None, part=None):
-    """For each task: its cover of the certified split (``Setup.part(tasks, "certified")``, or
-    ``part``, a dataset holding the tasks: a collected context) (:func:`cover_units`) and the constant
-    ``const = ln(candidates) + ln xi + ln(1/delta_i)`` of ``kl^-1(e_hat, (KL + const) / units)``."""
-    cfg = setup.cfg.certificate
-    split = delta_split(cfg.cert_delta if delta is None else delta, len(tasks))
-    _, cost = choices_cost(setup, tasks)
-    k = setup.cfg.dataset.window if window is False else window
-    adapt = setup.part(tasks, "certified") if part is None else part
-    rows = [cover_units(adapt, t, k) for t in tasks]
-    consts = [cost + r["log_xi"] + math.log(1 / split["per_task_sample_level"]) for r in rows]
-    return rows, consts, split
 
 
 @functools.partial(jax.jit, static_argnums=(2, 3))
@@ -390,142 +275,6 @@ def per_task_section(
             row["why_not_valid"] = "; ".join(reasons)
         rows.append(row)
     return {"tasks": rows, "delta": split, "posterior_over": posterior.over}
-
-
-def transfer_section(
-    per_task: list[dict],
-    n_tasks: int,
-    delta_task_level: float,
-    hyper_kl: float,
-    delta_heldout: float | None = None,
-    prior_saw=(),
-) -> dict:
-    """Certificate (B): ``er <= kl^-1(mean_i u_i, (ln K + ln(1/delta_t)) / n)`` over ``n`` tasks the
-    prior never saw, ``u_i`` their per-task certificates (all holding at once) and ``ln K =
-    hyper_kl`` the cost of choosing the prior among ``K`` candidates: the hyper-posterior is the
-    point mass on the prior, so the task level is the one-sided Chernoff bound in kl form for ``n``
-    i.i.d. losses in [0, 1] (Hoeffding 1963), with a union bound over the candidates.
-
-    With ``delta_heldout`` and every row's held-out loss, also ``heldout_bound``: ``er <=
-    kl^-1(mean_i heldout_i, (ln K + ln(1/delta_h)) / n)`` (:func:`heldout_transfer`). Both are
-    ``valid: false`` when meta-training read any data of the tasks (``prior_saw``, even a prior
-    split only: the per-task bounds may then hold, but the tasks are not independent of the prior)."""
-    n = n_tasks
-    mean_u = float(np.mean([r["value"] for r in per_task]))
-    c = (hyper_kl + math.log(1 / delta_task_level)) / n
-    saw = prior_saw_reason(prior_saw)
-    reasons = list(dict.fromkeys([*([saw] if saw else []), *(r["why_not_valid"] for r in per_task if not r["valid"])]))
-    out = {
-        "value": kl_inverse(mean_u, c),
-        "per_task_mean": mean_u,
-        "empirical": float(np.mean([r["empirical"] for r in per_task])),
-        "n_tasks": n,
-        "kl": hyper_kl,
-        "floor": kl_inverse(0.0, c),
-        "delta": delta_task_level,
-        "valid": not reasons,
-        "hyper_prior": "point mass on the meta-learned prior, fixed before these tasks were seen "
-        "(KL = the choices' ln(candidates) only)",
-        "form": "kl^-1(mean per-task bound, (ln K + ln(1/delta)) / n_tasks): Chernoff in kl form over the tasks",
-    }
-    if reasons:
-        out["why_not_valid"] = "; ".join(reasons)
-    if all("heldout" in r for r in per_task):
-        out["heldout"] = float(np.mean([r["heldout"] for r in per_task]))
-        if delta_heldout is not None:
-            out["heldout_bound"] = heldout_transfer(per_task, n, delta_heldout, hyper_kl, prior_saw)
-    return out
-
-
-def prior_saw_reason(prior_saw) -> str | None:
-    """Why a task-level (transfer) statement over tasks ``prior_saw`` (those of the certified tasks
-    meta-training read, any split) is not valid, or ``None``."""
-    if not len(prior_saw):
-        return None
-    return (
-        f"the prior was meta-trained on data of the test tasks {sorted(int(t) for t in prior_saw)}: "
-        "they are not independent of it, as a transfer bound needs"
-    )
-
-
-def heldout_transfer(per_task: list[dict], n_tasks: int, delta: float, hyper_kl: float, prior_saw=()) -> dict:
-    """The transfer risk bounded from the held-out losses directly: each row's ``heldout`` (the
-    Gibbs loss of ``Q_i`` on trajectories of task ``i`` that neither the prior nor ``Q_i`` saw) is,
-    given ``Q_i``, an unbiased estimate of ``e_i(Q_i)`` in [0, 1], and the tasks are i.i.d., so the
-    ``heldout_i`` are i.i.d. with mean ``er``: ``er <= kl^-1(mean_i heldout_i, (ln K + ln(1/delta))
-    / n)`` (Chernoff in kl form). It reads no dependency model within trajectories (an expectation
-    needs none), so a window assumption leaves it valid."""
-    values = [r["heldout"] for r in per_task]
-    c = (hyper_kl + math.log(1 / delta)) / n_tasks
-    # valid unless a row fails for a reason other than the window assumption
-    saw = prior_saw_reason(prior_saw)
-    reasons = list(
-        dict.fromkeys(
-            [
-                *([saw] if saw else []),
-                *(
-                    r["why_not_valid"].removesuffix("; " + r.get("assumption", ""))
-                    for r in per_task
-                    if not (r["valid"] or r.get("valid_under_assumption"))
-                ),
-            ]
-        )
-    )
-    out = {
-        "value": chernoff_kl_upper(values, delta, hyper_kl),
-        "heldout_mean": float(np.mean(values)),
-        "n_tasks": n_tasks,
-        "kl": hyper_kl,
-        "floor": kl_inverse(0.0, c),
-        "delta": delta,
-        "valid": not reasons,
-        "form": "kl^-1(mean held-out Gibbs loss, (ln K + ln(1/delta)) / n_tasks): Chernoff in kl form over the tasks",
-    }
-    if reasons:
-        out["why_not_valid"] = "; ".join(reasons)
-    return out
-
-
-RETURN_MEANING = (
-    "lower: with probability at least 1 - delta, the policy's expected normalised return "
-    "clip((R - R_random) / (R_data - R_random), 0, 1) on the task (transfer: on a new task of the "
-    "distribution, after adaptation) is at least lower; so is the probability that an episode's "
-    "return exceeds R_random"
-)
-
-
-def return_section(setup, policies: dict, r_random, r_data, delta: float | None = None) -> dict:
-    """Certificate (C), the return certificates of the policies rolled out on ``setup.test_tasks``:
-    ``policies`` maps a name (``"mean_policy"``, ``"gibbs_policy"``) to ``(returns, covers)``, the
-    returns of shape ``(n_tasks, N)`` and what the policy is; ``r_random`` / ``r_data`` are the
-    random policy's and the behaviour data's mean return of each task, fixed before the episodes
-    (:func:`pbomac.bounds.returns.return_certificate`). The ``return_per_task`` and
-    ``return_transfer`` shares of ``delta`` are divided equally over the policies; the transfer
-    statement pays the choices' ``ln K`` and holds only for tasks the prior never saw."""
-    cfg = setup.cfg.certificate
-    tasks = tuple(setup.test_tasks)
-    split = delta_split(cfg.cert_delta if delta is None else delta, len(tasks))
-    _, cost = choices_cost(setup, tasks)
-    k = len(policies)
-    d_task, d_transfer = split["return_per_task"] / k, split["return_transfer"] / k
-    seen = sorted(set(tasks) & set(setup.train_tasks))
-    out = {
-        "meaning": RETURN_MEANING,
-        "policies": list(policies),
-        "r_random": {str(t): float(r) for t, r in zip(tasks, r_random, strict=True)},
-        "r_data": {str(t): float(r) for t, r in zip(tasks, r_data, strict=True)},
-        "baselines": "R_random: the uniform random policy's mean return over its own episodes (random_episodes); "
-        "R_data: the behaviour data's mean trajectory return; neither reads the evaluation episodes",
-        "delta": {"per_task": d_task, "transfer": d_transfer, "policies": k},
-    }
-    for name, (returns, covers) in policies.items():
-        section = return_certificate(returns, tasks, r_random, r_data, d_task, d_transfer, cost)
-        section["covers"] = covers
-        section["transfer"]["valid"] = not seen
-        if seen:
-            section["transfer"]["why_not_valid"] = prior_saw_reason(seen)
-        out[name] = section
-    return out
 
 
 def objective_vs_bound(setup, per_task_tasks: list[dict], window: int | None | bool = False) -> dict:
