@@ -13,10 +13,12 @@ was split into (``from pbomac.running.train import load_run`` keeps working).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -209,19 +211,34 @@ def compile_ahead(fn, *args):
     return lower(*args).compile() if lower is not None else fn
 
 
-def _train(
-    cfg: TrainConfig,
-    out: Path,
-    progress: bool,
-    setup: Setup | None,
-    learner: Learner | None,
-    log,
-    sink: TensorBoardSink | None = None,
-) -> dict:
-    started, started_at = time.perf_counter(), time.time()
-    resolved = _resolved(cfg)
-    ckpt_path = out / CHECKPOINT_FILE
-    start = _check_resumable(out, read_checkpoint_metadata(ckpt_path), resolved) if ckpt_path.exists() else 0
+@dataclasses.dataclass
+class _Clock:
+    """The timing of a run's training calls (``summary.json``'s ``throughput``): ``started`` (a
+    ``perf_counter``) and ``started_at`` (Unix time) at the start of ``train()``."""
+
+    started: float
+    started_at: float
+    timed_steps: int = 0
+    timed_seconds: float = 0.0
+    compile_seconds: float = 0.0
+    first_step_s: float | None = None
+
+    def throughput(self, state) -> dict:
+        return {
+            "steps_per_s": self.timed_steps / self.timed_seconds if self.timed_seconds else None,
+            "timed_steps": self.timed_steps,
+            "compile_s": self.compile_seconds,
+            "first_step_s": self.first_step_s,
+            "started_at_unix": self.started_at,
+            "device": jax.devices()[0].device_kind,
+            "devices": device_count(state),
+            "note": "meta-steps per second of every training call (each call length compiled ahead of time, "
+            "compile_s); first_step_s: from the start of train() (at started_at_unix) to the first training call",
+        }
+
+
+def _setup_and_learner(cfg: TrainConfig, setup: Setup | None, learner: Learner | None, log) -> tuple[Setup, Learner]:
+    """The run's setup (``learner``'s, or built from ``cfg``) and learner (built on it when absent)."""
     if setup is None and learner is not None:
         setup = learner.setup
     if setup is None:
@@ -231,21 +248,89 @@ def _train(
         learner = make_learner(setup)
     elif learner.setup is not setup:
         raise ValueError("train: the learner was built on another setup")
+    return setup, learner
+
+
+def _start_state(out: Path, template, start: int, log) -> tuple[Any, MetricsLog]:
+    """The state and metrics a run starts from: ``template`` and no rows, or the checkpoint loaded
+    onto ``template`` and the metrics rows up to its step ``start``."""
+    ckpt_path = out / CHECKPOINT_FILE
+    if not ckpt_path.exists():
+        return template, MetricsLog(out / METRICS_FILE)
+    state, _ = load_checkpoint(ckpt_path, template)
+    metrics = MetricsLog.load(out / METRICS_FILE, start)
+    log(f"resuming {out} from step {start}")
+    return state, metrics
+
+
+def _training_call(train_fns: dict, learner: Learner, state, train_data, step: int, end: int, check, saved, clock, log):
+    """One training call from ``step`` to ``end`` (its program compiled ahead the first time its
+    length is met, kept in ``train_fns``): ``(new state, mean metrics, seconds)``; a NaN or an
+    infinity in its metrics or state (``check``) raises :class:`NonFiniteError` (``saved``: the
+    step of the last checkpoint, or ``None``)."""
+    n = end - step
+    if n not in train_fns:
+        say(log, f"step {step}: compiling the {n}-step training call")
+        t0 = time.perf_counter()
+        train_fns[n] = compile_ahead(learner.make_train_fn(n), state, train_data)
+        clock.compile_seconds += time.perf_counter() - t0
+    if clock.first_step_s is None:
+        clock.first_step_s = time.perf_counter() - clock.started
+    t0 = time.perf_counter()
+    new_state, call_metrics = train_fns[n](state, train_data)
+    jax.block_until_ready(new_state)
+    dt = time.perf_counter() - t0
+    values = {k: float(v) for k, v in call_metrics.items()}
+    bad = next((k for k, v in values.items() if not math.isfinite(v)), None) or check(new_state)
+    if bad:
+        kept = f"the checkpoint at step {saved} is kept" if saved is not None else "no checkpoint was saved"
+        raise NonFiniteError(
+            f"training diverged in steps {step}-{step + n}: {bad} is not finite; this "
+            f"state was not saved ({kept}); try a smaller --lr or check the data's rewards"
+        )
+    clock.timed_steps, clock.timed_seconds = clock.timed_steps + n, clock.timed_seconds + dt
+    return new_state, values, dt
+
+
+def _evaluate_and_save(cfg: TrainConfig, out: Path, learner: Learner, state, step: int, metrics, bar, resolved, log):
+    """The evaluation at ``step`` (:func:`evaluate_state`) added to the last metrics row, then the
+    checkpoint; returns the evaluation."""
+    say(log, f"step {step}: evaluating")
+    evaluation = evaluate_state(learner, state, _eval_key(cfg, step), log=log)
+    evaluated = _eval_values(evaluation)
+    metrics.update_last(evaluated)
+    bar.set_postfix({k.replace("_return", ""): f"{v:.2f}" for k, v in evaluated.items()})
+    metrics.write()
+    save_checkpoint(out / CHECKPOINT_FILE, state, {"step": step, "config": resolved})
+    say(log, f"step {step}: meta-test return {evaluated['meta_test_return']:.3f}; checkpoint saved")
+    return evaluation
+
+
+def _train(
+    cfg: TrainConfig,
+    out: Path,
+    progress: bool,
+    setup: Setup | None,
+    learner: Learner | None,
+    log,
+    sink: TensorBoardSink | None = None,
+) -> dict:
+    clock = _Clock(time.perf_counter(), time.time())
+    resolved = _resolved(cfg)
+    ckpt_path = out / CHECKPOINT_FILE
+    start = _check_resumable(out, read_checkpoint_metadata(ckpt_path), resolved) if ckpt_path.exists() else 0
+    setup, learner = _setup_and_learner(cfg, setup, learner, log)
     train_data = setup.training_data.arrays
     template = learner.init_state(stream_key(cfg.seed, "init"))
-    state, metrics = template, MetricsLog(out / METRICS_FILE)
-    if ckpt_path.exists():
-        state, _ = load_checkpoint(ckpt_path, template)
-        metrics = MetricsLog.load(out / METRICS_FILE, start)
-        log(f"resuming {out} from step {start}")
+    state, metrics = _start_state(out, template, start, log)
     metrics.sink = sink
     # the per-task arrays split over the devices (one CPU device per core), for networks where that pays
     state, train_data = split_for_network((state, train_data), len(setup.train_tasks), cfg.td3bc.hidden)
     write_json(out / CONFIG_FILE, resolved)
     check_finite = finiteness_check(template)
     del template  # the initial state: freed as soon as the first training call replaces it
-    train_fns, saved = {}, start if ckpt_path.exists() else None
-    timed_steps, timed_seconds, compile_seconds, first_step_s = 0, 0.0, 0.0, None
+    train_fns: dict = {}
+    saved = start if ckpt_path.exists() else None
     last_eval = None  # (step, evaluate_state's result): the final one is the summary's too
     bar = tqdm(
         total=cfg.steps,
@@ -261,28 +346,10 @@ def _train(
             say(log, "step 0: evaluating the untrained prior")
             metrics.append({"step": 0, **_eval_values(evaluate_state(learner, state, _eval_key(cfg, 0), log=log))})
         for end, evaluate in call_plan(start, cfg.steps, cfg.steps_per_call, cfg.eval_every):
-            n = end - step
-            if n not in train_fns:
-                say(log, f"step {step}: compiling the {n}-step training call")
-                t0 = time.perf_counter()
-                train_fns[n] = compile_ahead(learner.make_train_fn(n), state, train_data)
-                compile_seconds += time.perf_counter() - t0
-            if first_step_s is None:
-                first_step_s = time.perf_counter() - started
-            t0 = time.perf_counter()
-            new_state, call_metrics = train_fns[n](state, train_data)
-            jax.block_until_ready(new_state)
-            dt = time.perf_counter() - t0
-            values = {k: float(v) for k, v in call_metrics.items()}
-            bad = next((k for k, v in values.items() if not math.isfinite(v)), None) or check_finite(new_state)
-            if bad:
-                kept = f"the checkpoint at step {saved} is kept" if saved is not None else "no checkpoint was saved"
-                raise NonFiniteError(
-                    f"training diverged in steps {step}-{step + n}: {bad} is not finite; this "
-                    f"state was not saved ({kept}); try a smaller --lr or check the data's rewards"
-                )
-            state, step = new_state, end
-            timed_steps, timed_seconds = timed_steps + n, timed_seconds + dt
+            new_state, values, dt = _training_call(
+                train_fns, learner, state, train_data, step, end, check_finite, saved, clock, log
+            )
+            state, n, step = new_state, end - step, end
             metrics.append({"step": step, **values, "steps_per_s": n / dt})
             metrics.write()  # losses visible while training
             bar.update(n)
@@ -290,33 +357,15 @@ def _train(
                 if step == cfg.steps:  # the last call (it always evaluates): free the executables before adapting
                     train_fns.clear()
                     release_freed_memory()
-                say(log, f"step {step}: evaluating")
-                last_eval = (step, evaluate_state(learner, state, _eval_key(cfg, step), log=log))
-                evaluated = _eval_values(last_eval[1])
-                metrics.update_last(evaluated)
-                bar.set_postfix({k.replace("_return", ""): f"{v:.2f}" for k, v in evaluated.items()})
-                metrics.write()
-                save_checkpoint(ckpt_path, state, {"step": step, "config": resolved})
+                last_eval = (step, _evaluate_and_save(cfg, out, learner, state, step, metrics, bar, resolved, log))
                 saved = step
-                say(log, f"step {step}: meta-test return {evaluated['meta_test_return']:.3f}; checkpoint saved")
     finally:
         bar.close()
     if saved is None:  # zero-step run: still leave a checkpoint
         save_checkpoint(ckpt_path, state, {"step": step, "config": resolved})
     metrics.write()
-    throughput = {
-        "steps_per_s": timed_steps / timed_seconds if timed_seconds else None,
-        "timed_steps": timed_steps,
-        "compile_s": compile_seconds,
-        "first_step_s": first_step_s,
-        "started_at_unix": started_at,
-        "device": jax.devices()[0].device_kind,
-        "devices": device_count(state),
-        "note": "meta-steps per second of every training call (each call length compiled ahead of time, "
-        "compile_s); first_step_s: from the start of train() (at started_at_unix) to the first training call",
-    }
     final = last_eval[1] if last_eval and last_eval[0] == step else None
-    summary = summarize(learner, state, throughput, log=log, evaluation=final)
+    summary = summarize(learner, state, clock.throughput(state), log=log, evaluation=final)
     if sink is not None:
         sink.emit(step, final_scalars(summary))
     finish_run(out, summary, metrics)
