@@ -9,6 +9,7 @@ import math
 import pytest
 
 from pbomac.running import aggregate as agg
+from pbomac.running.records import Summary
 from pbomac.running.scores import METRICS, normalised_score
 
 T975_1 = 12.706204736174707  # scipy.stats.t.ppf(0.975, 1)
@@ -86,7 +87,7 @@ def test_normalised_score_per_seed_and_across_seeds(tmp_path):
     write_summary(tmp_path / "s0", 0, test=-4.0, behaviour=-2.0, random=-10.0, train=-3.0)  # 6 / 8 = 0.75
     write_summary(tmp_path / "s1", 1, test=-6.0, behaviour=-4.0, random=-10.0)  # 4 / 6 = 2 / 3
     per_seed = [0.75, 2 / 3]
-    assert agg._final(json.loads((tmp_path / "s0" / "summary.json").read_text()))["normalised"] == pytest.approx(0.75)
+    assert agg._final(Summary.read(tmp_path / "s0" / "summary.json"))["normalised"] == pytest.approx(0.75)
     stats = agg.group_stats([tmp_path / "s0", tmp_path / "s1"])
     mean = sum(per_seed) / 2
     sd = math.sqrt(sum((v - mean) ** 2 for v in per_seed))  # ddof=1 with 2 values
@@ -104,11 +105,13 @@ def test_normalised_score_is_none_without_a_spread():
     assert agg.normalised_score(1.0, math.inf, 0.0) is None
     assert (
         agg._final(
-            {"meta_test": {"return_mean": 1.0}, "behaviour": {"return_mean": 2.0}, "random": {"return_mean": 2.0}}
+            Summary.from_json(
+                {"meta_test": {"return_mean": 1.0}, "behaviour": {"return_mean": 2.0}, "random": {"return_mean": 2.0}}
+            )
         )["normalised"]
         is None
     )
-    assert agg._final({"meta_test": {"return_mean": 1.0}})["normalised"] is None
+    assert agg._final(Summary.from_json({"meta_test": {"return_mean": 1.0}}))["normalised"] is None
     assert agg.normalised_score(5.0, 10.0, 0.0) == pytest.approx(0.5)
 
 
@@ -118,18 +121,20 @@ def test_the_normalised_return_metric_is_the_same_score_with_the_same_guard():
     value_of = METRICS["normalised_return"][1]
 
     def summary(test, behaviour, random):
-        return {
-            "meta_test": {"return_mean": test},
-            "behaviour": {"return_mean": behaviour},
-            "random": {"return_mean": random},
-        }
+        return Summary.from_json(
+            {
+                "meta_test": {"return_mean": test},
+                "behaviour": {"return_mean": behaviour},
+                "random": {"return_mean": random},
+            }
+        )
 
     assert agg.normalised_score is normalised_score
     assert value_of(summary(-4.0, -2.0, -10.0)) == pytest.approx(0.75)
     assert value_of(summary(1.0, 3.0, 3.0)) is None  # a zero gap: no division by it
     assert value_of(summary(1.0, math.inf, 0.0)) is None
     assert value_of(summary(math.nan, 1.0, 0.0)) is None
-    assert value_of({"meta_test": {"return_mean": 1.0}}) is None
+    assert value_of(Summary.from_json({"meta_test": {"return_mean": 1.0}})) is None
 
 
 def test_results_markdown_and_csv_have_the_normalised_score(tmp_path):

@@ -11,7 +11,8 @@ import pytest
 from pbomac.errors import ConfigError, RunDirError
 from pbomac.running import aggregate as agg
 from pbomac.running import experiment as ex
-from pbomac.running.records import TrialRecord, TrialStatus, UnchosenPair
+from pbomac.running.records import Returns, Summary, TrialRecord, TrialStatus, UnchosenPair
+from pbomac.running.scores import METRICS
 
 REPO = Path(__file__).resolve().parents[1]
 PRESET = str(REPO / "configs" / "point-robot-wind.json")
@@ -209,3 +210,46 @@ def test_aggregation_refuses_a_damaged_record_in_one_line(tmp_path):
         agg.aggregate_experiment(exp)
     assert "trials[0]" in str(info.value) and "unknown trial status 'finished'" in str(info.value)
     assert "\n" not in str(info.value)
+
+
+def test_a_summary_is_read_for_the_fields_experiments_use():
+    data = {
+        "env": "point-robot-wind",
+        "seed": 2,
+        "steps": 100,
+        "algo": "pbomac",  # the file holds more than the experiment reads: left alone
+        "meta_test": {"return_mean": -4.0, "return_std": 0.1, "tasks": [40, 41]},
+        "meta_train": {"return_mean": -3},
+        "behaviour": {"return_mean": -2.0},
+        "random": {"return_mean": -10.0},
+        "bound": {"paper": {"value": 3.0}, "per_task": [{"task": 40, "value": 0.25}, {"task": 41, "value": 0.5}]},
+    }
+    s = Summary.from_json(data)
+    assert (s.env, s.seed, s.steps, s.generalisation_gap) == ("point-robot-wind", 2, 100, None)
+    assert s.meta_test == Returns(-4.0, (40, 41)) and s.meta_train == Returns(-3, None)
+    assert s.per_task_bounds == (0.25, 0.5)
+    assert METRICS["per_task_bound"][1](s) == 0.5 and METRICS["meta_test_return"][1](s) == -4.0
+    assert METRICS["normalised_return"][1](s) == pytest.approx(0.75)
+    assert agg._final(s)["gap"] == 1.0  # meta-train - meta-test when the summary has no gap
+    empty = Summary.from_json({"bound": None})  # a learner without a certificate
+    assert empty.meta_test == Returns() and empty.per_task_bounds == () and METRICS["per_task_bound"][1](empty) is None
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"meta_test": {"return_mean": "high"}}, "meta_test.return_mean: expected float or null"),
+        ({"meta_test": [1]}, "meta_test: expected an object"),
+        ({"seed": 1.5}, "seed: expected int or null"),
+        ({"bound": {"per_task": [{"value": "x"}]}}, "bound.per_task[0].value: expected float or null"),
+        ({"meta_train": {"tasks": 3}}, "meta_train.tasks: expected a list"),
+    ],
+)
+def test_a_damaged_summary_is_a_one_line_run_dir_error(tmp_path, change, message):
+    path = tmp_path / "summary.json"
+    path.write_text(json.dumps({"meta_test": {"return_mean": 1.0}, **change}))
+    with pytest.raises(RunDirError) as info:
+        Summary.read(path)
+    assert message in str(info.value) and str(path) in str(info.value) and "\n" not in str(info.value)
+    with pytest.raises(RunDirError, match="no such run summary"):
+        Summary.read(tmp_path / "missing.json")

@@ -35,7 +35,7 @@ import numpy as np
 
 from pbomac.errors import RunDirError
 from pbomac.io import atomic_path, read_json_object, write_text
-from pbomac.running.records import TrialRecord
+from pbomac.running.records import Summary, TrialRecord
 from pbomac.running.scores import normalised_score
 
 EXPERIMENT_FILE, METRICS_FILE, SUMMARY_FILE = "experiment.json", "metrics.csv", "summary.json"
@@ -96,12 +96,10 @@ def curve_stats(curves: list[list[tuple[int, float]]]) -> dict:
     return out
 
 
-def _final(summary: dict) -> dict:
-    test = summary.get("meta_test", {}).get("return_mean")
-    train = summary.get("meta_train", {}).get("return_mean")
-    behaviour = summary.get("behaviour", {}).get("return_mean")
-    random = summary.get("random", {}).get("return_mean")
-    gap = summary.get("generalisation_gap")
+def _final(summary: Summary) -> dict:
+    test, train = summary.meta_test.return_mean, summary.meta_train.return_mean
+    behaviour, random = summary.behaviour.return_mean, summary.random.return_mean
+    gap = summary.generalisation_gap
     if gap is None and test is not None and train is not None:
         gap = train - test
     return {
@@ -111,17 +109,17 @@ def _final(summary: dict) -> dict:
         "behaviour": behaviour,
         "random": random,
         "normalised": normalised_score(test, behaviour, random),
-        "steps": summary.get("steps"),
-        "n_train_tasks": len(summary.get("meta_train", {}).get("tasks", [])) or None,
+        "steps": summary.steps,
+        "n_train_tasks": len(summary.meta_train.tasks or ()) or None,
     }
 
 
 def group_stats(run_dirs: list[str | Path]) -> dict:
     """Everything aggregated over one group's finished run directories."""
-    summaries = [json.loads((Path(d) / SUMMARY_FILE).read_text()) for d in run_dirs]
+    summaries = [Summary.read(Path(d) / SUMMARY_FILE) for d in run_dirs]
     finals = [_final(s) for s in summaries]
     out: dict[str, Any] = {
-        "seeds": [s.get("seed") for s in summaries],
+        "seeds": [s.seed for s in summaries],
         "curve": curve_stats([read_curve(d) for d in run_dirs]),
         "train_curve": curve_stats([read_curve(d, "meta_train_return") for d in run_dirs]),
     }

@@ -1,7 +1,8 @@
 """Typed records of an experiment: :class:`TrialStatus`, :class:`Trial` (one expanded trial),
 :class:`TrialRecord` (a trial with its folder and status, one entry of ``experiment.json``'s
 ``trials``) and :class:`UnchosenPair`; the strict loader :func:`load_record` they share with the
-spec's records (:mod:`pbomac.running.spec`).
+spec's records (:mod:`pbomac.running.spec`); and :class:`Summary` (with :class:`Returns`), the
+read-only view of a run's ``summary.json`` that the aggregate and the selection metrics read.
 
 Every record is a frozen dataclass whose ``to_json`` is the dict ``experiment.json`` has always
 held (same keys, same order); :meth:`TrialRecord.from_json` reads one back, refusing unknown keys,
@@ -14,9 +15,10 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import os
 from typing import Any, Callable
 
-from pbomac.errors import ConfigError, PbomacError
+from pbomac.errors import ConfigError, PbomacError, RunDirError
 
 
 class TrialStatus(enum.StrEnum):
@@ -196,4 +198,102 @@ class UnchosenPair(JsonView):
 
 
 Record = TrialRecord | UnchosenPair
-__all__ = ["STATUSES", "JsonView", "Record", "Trial", "TrialRecord", "TrialStatus", "UnchosenPair", "load_record"]
+
+
+# --------------------------------------------------------------------------------------------
+# what experiments read of a run's summary.json
+
+
+@dataclasses.dataclass(frozen=True)
+class Returns:
+    """A returns block of ``summary.json`` (``meta_test``, ``meta_train``, ``behaviour``,
+    ``random``) as experiments read it: the mean return and the tasks (``None`` when not given)."""
+
+    return_mean: float | None = None
+    tasks: tuple | None = None
+
+
+def _json_list(value, where: str) -> tuple:
+    if not isinstance(value, list):
+        raise ConfigError(f"field {where}: expected a list, got {value!r}")
+    return tuple(value)
+
+
+def _returns(value, where: str) -> Returns:
+    if value is None:
+        return Returns()
+    if not isinstance(value, dict):
+        raise ConfigError(f"field {where}: expected an object, got {value!r}")
+    data = {k: value[k] for k in ("return_mean", "tasks") if k in value}
+    return load_record(Returns, data, where, {"return_mean": optional(float), "tasks": _json_list}, what="field")
+
+
+def _per_task_bounds(value, where: str) -> tuple:
+    """The per-task certificates' values of ``summary.json``'s ``bound`` block (``None``: no bound)."""
+    if value is None:
+        return ()
+    rows = value.get("per_task", []) if isinstance(value, dict) else None
+    if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
+        raise ConfigError(f"field {where}.per_task: expected a list of objects, got {rows!r}")
+    return tuple(
+        optional(float)(r["value"], f"{where}.per_task[{i}].value") for i, r in enumerate(rows) if "value" in r
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class Summary:
+    """The fields of one run's ``summary.json`` that experiments read (the aggregate tables, the
+    selection metrics), read-only: the file is written by :func:`pbomac.running.evaluation.summarize`
+    and holds more, which this view leaves alone. :meth:`from_json` checks the types of what it
+    reads and ignores the rest."""
+
+    env: str | None = None
+    seed: int | None = None
+    steps: int | None = None
+    meta_test: Returns = Returns()
+    meta_train: Returns = Returns()
+    behaviour: Returns = Returns()
+    random: Returns = Returns()
+    generalisation_gap: float | None = None
+    per_task_bounds: tuple = ()  # from bound.per_task[*].value
+
+    @classmethod
+    def from_json(cls, data: object, where: str = "summary.json", error: type[PbomacError] = RunDirError) -> Summary:
+        if not isinstance(data, dict):
+            raise error(f"run summary {where}: expected a JSON object, got {type(data).__name__}")
+        convert: dict[str, Callable[[Any, str], Any]] = {
+            "env": optional(str),
+            "seed": optional(int),
+            "steps": optional(int),
+            "generalisation_gap": optional(float),
+            **{k: _returns for k in ("meta_test", "meta_train", "behaviour", "random")},
+        }
+        picked = {k: data[k] for k in convert if k in data}
+        summary = load_record(cls, picked, where, convert, error, "run summary")
+        try:
+            bounds = _per_task_bounds(data.get("bound"), "bound")
+        except ConfigError as exc:
+            raise error(f"run summary {where}: {exc}") from None
+        return dataclasses.replace(summary, per_task_bounds=bounds) if bounds else summary
+
+    @classmethod
+    def read(cls, path: str | os.PathLike) -> Summary:
+        """The ``summary.json`` at ``path`` (a missing, unreadable or damaged file is a one-line
+        :class:`~pbomac.errors.RunDirError`)."""
+        from pbomac.io import read_json_object
+
+        return cls.from_json(read_json_object(path, "run summary", RunDirError), str(path))
+
+
+__all__ = [
+    "STATUSES",
+    "JsonView",
+    "Record",
+    "Returns",
+    "Summary",
+    "Trial",
+    "TrialRecord",
+    "TrialStatus",
+    "UnchosenPair",
+    "load_record",
+]

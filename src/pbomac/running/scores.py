@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import math
 
+from pbomac.running.records import Summary
+
 
 def normalised_score(test, behaviour, random) -> float | None:
     """``(test - random) / (behaviour - random)``: 0 is the random policy, 1 the behaviour data.
@@ -25,20 +27,19 @@ def normalised_score(test, behaviour, random) -> float | None:
     return (test - random) / span
 
 
-def summary_normalised_score(summary: dict) -> float | None:
+def summary_normalised_score(summary: Summary) -> float | None:
     """:func:`normalised_score` of one run's ``summary.json`` (its meta-test, behaviour and random
     ``return_mean``)."""
-    test, behaviour, random = (summary.get(k, {}).get("return_mean") for k in ("meta_test", "behaviour", "random"))
-    return normalised_score(test, behaviour, random)
+    return normalised_score(summary.meta_test.return_mean, summary.behaviour.return_mean, summary.random.return_mean)
 
 
-def _max_per_task_bound(summary: dict):
-    values = [r["value"] for r in (summary.get("bound") or {}).get("per_task", []) if "value" in r]
+def _max_per_task_bound(summary: Summary):
+    values = [v for v in summary.per_task_bounds if v is not None]
     return max(values) if values else None
 
 
-METRICS = {  # name: (sense, value of a validation run's summary.json)
-    "meta_test_return": ("max", lambda s: s.get("meta_test", {}).get("return_mean")),
+METRICS = {  # name: (sense, value of a validation run's summary.json, read as a Summary)
+    "meta_test_return": ("max", lambda s: s.meta_test.return_mean),
     "normalised_return": ("max", summary_normalised_score),
     "per_task_bound": ("min", _max_per_task_bound),
 }

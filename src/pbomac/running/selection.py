@@ -19,14 +19,14 @@ task family's data only (``certificate.choices`` names its ``env``), so it is fr
 
 from __future__ import annotations
 
-import json
 import os
 import typing
 from pathlib import Path
 
+from pbomac.errors import RunDirError
 from pbomac.running.aggregate import SUMMARY_FILE
 from pbomac.running.expansion import _grid
-from pbomac.running.records import TrialRecord
+from pbomac.running.records import Summary, TrialRecord
 from pbomac.running.scores import METRICS
 from pbomac.running.spec import ExperimentSpec, experiment_spec
 
@@ -58,8 +58,9 @@ def choose(
                         else:
                             assert summary is not None  # the value came from it
                             values.append(float(value))
-                            tasks = summary.get("meta_test", {}).get("tasks", tasks)
-                            env = summary.get("env", env)
+                            if summary.meta_test.tasks is not None:
+                                tasks = list(summary.meta_test.tasks)
+                            env = summary.env if summary.env is not None else env
                     scores.append(
                         {
                             "point": point,
@@ -97,8 +98,9 @@ def choose(
     }
 
 
-def _summary(run: Path) -> dict | None:
+def _summary(run: Path) -> Summary | None:
+    """The run's summary, ``None`` when it has none or cannot be read (the trial counts as missing)."""
     try:
-        return json.loads((run / SUMMARY_FILE).read_text())
-    except (OSError, ValueError):
+        return Summary.read(run / SUMMARY_FILE)
+    except RunDirError:
         return None

@@ -138,7 +138,7 @@ def _config_source(value, where: str) -> dict | str:
     return value
 
 
-def _records(cls, convert=None):
+def _record_list(cls, convert=None):
     def read(values, where: str) -> tuple:
         if not isinstance(values, (list, tuple)):
             raise ConfigError(f"field {where}: expected a list, got {values!r}")
@@ -154,8 +154,8 @@ def _typed_spec(spec: dict) -> ExperimentSpec:
     data["path"] = str(spec.get("_path", ""))
     convert = {
         "base": _config_source,
-        "benchmarks": _records(Benchmark, {"config": _config_source}),
-        "select": _records(SelectBlock),
+        "benchmarks": _record_list(Benchmark, {"config": _config_source}),
+        "select": _record_list(SelectBlock),
     }
     return load_record(ExperimentSpec, data, "", convert, what="experiment spec")
 
