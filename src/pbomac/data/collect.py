@@ -115,7 +115,8 @@ _FLAGS = {
 
 def family_fields(family):
     """The family's settings (its dataclass fields), JSON-ready."""
-    fields = dataclasses.asdict(family) if dataclasses.is_dataclass(family) else repr(family)
+    is_instance = dataclasses.is_dataclass(family) and not isinstance(family, type)
+    fields = dataclasses.asdict(family) if is_instance else repr(family)
     return json.loads(json.dumps(fields, sort_keys=True, default=str))
 
 

@@ -13,6 +13,7 @@ import math
 import pickle
 import re
 from pathlib import Path
+from typing import Literal, cast
 
 import numpy as np
 
@@ -59,7 +60,7 @@ class _DType:
     """``numpy.dtype`` as a pickle builds it (name, then the byte order in its state)."""
 
     def __init__(self, name, align=False, copy=False):
-        self.name, self.order = name, "|"
+        self.name, self.order = name, cast(str | None, "|")
 
     def __setstate__(self, state):
         self.order = state[1] if isinstance(state, tuple) and len(state) > 1 else None
@@ -70,7 +71,8 @@ class _DType:
             if not isinstance(self.name, str) or not _DTYPE_NAME.fullmatch(self.name) or self.order not in _ORDERS:
                 raise ValueError(f"dtype {self.name!r} is not one a trajectory holds")
             dtype = np.dtype(self.name)
-            _RESOLVED[key] = dtype.newbyteorder(self.order) if self.order in "<>" else dtype
+            order = cast(Literal["<", ">"], self.order)
+            _RESOLVED[key] = dtype.newbyteorder(order) if self.order in "<>" else dtype
         return _RESOLVED[key]
 
 
@@ -110,7 +112,8 @@ def _array(obj):
     _, shape, dtype, fortran, data = state
     if type(shape) is not tuple or any(type(n) is not int or n < 0 for n in shape):
         raise ValueError(f"a pickled array of shape {shape!r}")
-    dtype, order = dtype.resolve(), "F" if fortran else "C"
+    dtype = dtype.resolve()
+    order: Literal["C", "F"] = "F" if fortran else "C"
     if not dtype.hasobject:  # a read-only view of the pickle's bytes; reshape checks their number
         if type(data) is not bytes:
             raise ValueError(f"a pickled {dtype} array without its bytes")

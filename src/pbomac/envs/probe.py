@@ -80,7 +80,7 @@ class ProbeFamily(TaskFamily):
     def __post_init__(self):
         for name in ("radius", "start_range"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not 0 <= value <= 1:
+            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not 0 <= float(value) <= 1:
                 raise ConfigError(f"{self.id}: {name} must be a number in [0, 1], got {value!r}")
         if self.radius + self.start_range > 1:
             raise ConfigError(
