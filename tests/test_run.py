@@ -567,11 +567,11 @@ def test_final_evaluation_reuses_the_adaptation_and_rolls_out_both_policies(tiny
     from pbomac.running.train import evaluate_state, summarize
 
     run, _ = tiny_run
-    learner, state, _ = load_run(run)
+    learner, state, _ = load_run(run, overrides={"meta_test": {"num_evals": 3, "final_episodes": 3}})
     setup = learner.setup
     step = int(state.step)
     key = stream_key(setup.cfg.seed, "evaluation", step)
-    ev = evaluate_state(learner, state, key, num_evals=3)
+    ev = evaluate_state(learner, state, key)
     real, rolled = evaluation.rollout, []
 
     def recorded(family, tasks, episodes, policy, seed=0, **kw):
@@ -582,7 +582,7 @@ def test_final_evaluation_reuses_the_adaptation_and_rolls_out_both_policies(tiny
     monkeypatch.setattr(evaluation, "rollout", recorded)
     monkeypatch.setattr(learner, "gibbs_policy", lambda *a: None, raising=False)
     quiet = lambda message: None  # noqa: E731
-    same = summarize(learner, state, {}, num_evals=3, log=quiet, evaluation=ev)
+    same = summarize(learner, state, {}, log=quiet, evaluation=ev)
     assert same["meta_test"]["return_mean"] == pytest.approx(float(ev["meta_test"].returns.mean()))
     assert [e for e, _, _ in rolled] == [setup.cfg.meta_test.random_episodes]  # the random baseline only
     assert "gibbs" not in same["meta_test"] and same["bound"]["return"]["policies"] == ["mean_policy"]
@@ -595,9 +595,11 @@ def test_final_evaluation_reuses_the_adaptation_and_rolls_out_both_policies(tiny
         drawn.append(episodes)
         return learner.policy(state_, adaptation)  # a stand-in: any policy of the right shape
 
+    learner, state, _ = load_run(run, overrides={"meta_test": {"num_evals": 3, "final_episodes": 4}})
+    setup = learner.setup
     monkeypatch.setattr(learner, "gibbs_policy", gibbs_policy, raising=False)
     rolled.clear()
-    both = summarize(learner, state, {}, num_evals=4, log=quiet, evaluation=ev)
+    both = summarize(learner, state, {}, log=quiet, evaluation=ev)
     assert [e for e, _, _ in rolled] == [4, 4, setup.cfg.meta_test.random_episodes] and drawn == [4]
     (_, _, mean), (_, _, gibbs), (_, _, rand) = rolled
     assert both["meta_test"]["episodes_per_task"] == 4 and both["meta_test"]["gibbs"]["episodes_per_task"] == 4

@@ -35,26 +35,24 @@ def same_tasks(setup) -> bool:
     return list(setup.train_tasks) == list(setup.test_tasks)
 
 
-def evaluate_state(
-    learner: Learner, state, key, adapt: str | None = None, num_evals: int | None = None, log=None
-) -> dict:
+def evaluate_state(learner: Learner, state, key, log=None) -> dict:
     """Meta-test rollouts on the test tasks and, if configured, on the training tasks, plus the
     algorithm's own per-task policies on the training tasks (where it has them); ``log`` gets a
     line before each part."""
     note = (lambda message: say(log, message)) if log else (lambda message: None)  # noqa: E731
     setup = learner.setup
-    episodes = num_evals or setup.cfg.meta_test.num_evals
-    how = f"adapting ({adapt or setup.cfg.meta_test.adapt_data} data), then {episodes} episodes per task"
+    episodes = setup.cfg.meta_test.num_evals
+    how = f"adapting ({setup.cfg.meta_test.adapt_data} data), then {episodes} episodes per task"
     k_test, k_train, k_post = jax.random.split(key, 3)
     note(f"  meta-testing the {len(setup.test_tasks)} test tasks: {how}")
-    out: dict[str, Any] = {"meta_test": learner.meta_test(state, setup.test_tasks, k_test, adapt, num_evals)}
+    out: dict[str, Any] = {"meta_test": learner.meta_test(state, setup.test_tasks, k_test)}
     if setup.cfg.meta_test.eval_train_tasks:
         if same_tasks(setup):  # the same adaptation and rollouts again would only redraw them
             note("  the training tasks are the test tasks: their meta-test serves both")
             out["meta_train"] = out["meta_test"].rollouts
         else:
             note(f"  meta-testing the {len(setup.train_tasks)} training tasks: {how}")
-            out["meta_train"] = learner.meta_test(state, setup.train_tasks, k_train, adapt, num_evals).rollouts
+            out["meta_train"] = learner.meta_test(state, setup.train_tasks, k_train).rollouts
         trained = learner.train_task_rollouts(state, episodes, seed_from_key(k_post))
         if trained is not None:
             out["train_posterior"] = trained
@@ -187,8 +185,6 @@ def summarize(
     learner: Learner,
     state,
     throughput: dict,
-    adapt: str | None = None,
-    num_evals: int | None = None,
     log=print,
     evaluation: dict | None = None,
 ) -> dict:
@@ -197,8 +193,8 @@ def summarize(
     learner's PAC-Bayes bounds and objective); ``log`` gets a line per phase, and a NaN or an
     infinity in it raises :class:`NonFiniteError`. ``evaluation`` is training's last :func:`evaluate_state` of
     this very state (the curve's last point), reused so that the run is adapted once at its end;
-    without it the state is evaluated here. The test tasks' final episodes (``num_evals``, default
-    ``meta_test.final_episodes``) are the evaluation's own where its episode count agrees, else
+    without it the state is evaluated here. The test tasks' final episodes
+    (``meta_test.final_episodes``) are the evaluation's own where its episode count agrees, else
     rolled out again from the same adaptation; a learner with a Gibbs policy rolls that out too."""
     setup = learner.setup
     cfg = setup.cfg
@@ -207,13 +203,13 @@ def summarize(
     key = _eval_key(cfg, step)  # the key of training's evaluation at this step: the same adaptation
     if evaluation is None:
         say(log, f"final evaluation at step {step}")
-        ev = evaluate_state(learner, state, key, adapt, num_evals, log=log)
+        ev = evaluate_state(learner, state, key, log=log)
     else:
         say(log, f"final evaluation at step {step}: the last training evaluation's adaptation")
         ev = evaluation
     test = ev["meta_test"]
     tasks = tuple(setup.test_tasks)
-    final = num_evals or cfg.meta_test.final_episodes
+    final = cfg.meta_test.final_episodes
     if test.returns.shape[1] != final:
         say(log, f"  the adapted mean policy: {final} final episodes on each of the {len(tasks)} test tasks")
         test = test._replace(rollouts=mean_policy_rollouts(learner, state, test.adaptation, tasks, final, key))
@@ -232,7 +228,7 @@ def summarize(
         "protocol": protocol(setup),
         "meta_test": {
             **_block(test.rollouts, setup.test_tasks),
-            "adapt": adapt or cfg.meta_test.adapt_data,
+            "adapt": cfg.meta_test.adapt_data,
             "adapt_steps": cfg.meta_test.adapt_steps,
             "adapt_trajectories": cfg.meta_test.adapt_trajectories,
             "role": "validation" if cfg.validation_tasks else "test",
