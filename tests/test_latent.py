@@ -326,6 +326,16 @@ def test_task_prior_is_fitted_on_the_normaliser_split_and_certified_against(late
         state, norm, jax.random.fold_in(k_adapt, 2), setup.cfg.latent, setup.cfg.td3bc.batch_size, setup.max_action
     )
     assert np.allclose(again.actor_prior.mean, adapted.actor_prior.mean, atol=1e-5)
+    # observation noise in the fit (prior_fit_obs_noise) changes the prior; its range is checked
+    from dataclasses import replace
+
+    noisy_cfg = replace(setup.cfg.latent, prior_fit_obs_noise=0.5)
+    noisy = lt.fit_task_priors(
+        state, norm, jax.random.fold_in(k_adapt, 2), noisy_cfg, setup.cfg.td3bc.batch_size, setup.max_action
+    )
+    assert not np.allclose(noisy.actor_prior.mean, again.actor_prior.mean, atol=1e-5)
+    with pytest.raises(ConfigError, match="prior_fit_obs_noise"):
+        replace(setup.cfg.latent, prior_fit_obs_noise=-0.1)
     moved = jax.tree.map(
         lambda a, b: float(np.max(np.abs(np.asarray(a[0]) - np.asarray(b)))), adapted.actor_net, state.actor.net
     )

@@ -79,6 +79,7 @@ class LatentConfig:
     z_adapt_bc: float = 0.0  # weight of the behaviour-cloning error added to the bound adaptation's objective
     prior_fit_steps: int = 5000  # Adam steps of a test task's own prior (meta_test.task_prior "norm")
     prior_fit_lr: float = 3e-5  # their step size, on the actor network and the latent
+    prior_fit_obs_noise: float = 0.0  # std of Gaussian noise on its normalised observations (0: none)
 
     def __post_init__(self):
         check_int("z_dim", self.z_dim, 1, "the dimension of z")
@@ -90,6 +91,7 @@ class LatentConfig:
         check_number("z_adapt_bc", self.z_adapt_bc, 0, why="the weight of the cloning error in the bound adaptation")
         check_int("prior_fit_steps", self.prior_fit_steps, 0, "Adam steps of a test task's own prior")
         check_number("prior_fit_lr", self.prior_fit_lr, 0, why="the Adam step size of a task's prior", low_open=True)
+        check_number("prior_fit_obs_noise", self.prior_fit_obs_noise, 0, 10, "a std, in data standard deviations")
         if self.z_adapt_init not in ADAPT_INITS:
             raise ConfigError(f"latent.z_adapt_init must be one of {', '.join(ADAPT_INITS)}, got {self.z_adapt_init!r}")
 
@@ -407,16 +409,21 @@ def fit_task_priors(state: TD3State, fit: TaskArrays, key, cfg: LatentConfig, B:
     """Each new task's own prior from the trajectories ``fit`` (its normaliser split; module
     docstring): ``(theta_i, z_i)`` from ``(theta, mu_j)``, ``j`` the best training posterior there,
     after ``prior_fit_steps`` Adam steps (lr ``prior_fit_lr``) of ``sum_i`` cloning error of
-    ``pi_theta_i(s, z_i)`` on minibatches of ``fit``; ``P_i = N(z_i, exp(z_post_log_var) I)``. The
-    posteriors start at the priors; the critic latents at the best training posteriors (the bound
-    adaptation does not move them)."""
+    ``pi_theta_i(s + sigma xi, z_i)`` on minibatches of ``fit`` (``xi ~ N(0, I)`` per row,
+    ``sigma = prior_fit_obs_noise`` in units of the normalised observation: the expert's action
+    near the states it visited, for the states a rollout drifts to); ``P_i = N(z_i,
+    exp(z_post_log_var) I)``. The posteriors start at the priors; the critic latents at the best
+    training posteriors (the bound adaptation does not move them)."""
     start = adapt_start(state, fit, max_action, "best-train")
     n = fit.size.shape[0]
     params = (td3bc.stack_tasks(state.actor.net, n), start.actor_post.mean)
 
-    def objective(p, batch, _):
+    sigma = cfg.prior_fit_obs_noise
+
+    def objective(p, batch, k):
         nets, z = p
-        pi = task_actions(state.actor.net, nets, batch.obs, z[:, None, :], max_action)
+        obs = batch.obs + sigma * jax.random.normal(k, batch.obs.shape) if sigma > 0 else batch.obs
+        pi = task_actions(state.actor.net, nets, obs, z[:, None, :], max_action)
         return jnp.sum(cloning_error(pi, batch.action, max_action))
 
     nets, z = _adam_steps(optax.adam(cfg.prior_fit_lr), objective, params, fit, key, cfg.prior_fit_steps, B)

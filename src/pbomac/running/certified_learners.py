@@ -302,7 +302,11 @@ class LatentLearner(_CertifiedLearner):
             "z_adapt_bc": latent.z_adapt_bc,
             "task_prior": s.cfg.meta_test.task_prior,
             **(
-                {"prior_fit_steps": latent.prior_fit_steps, "prior_fit_lr": latent.prior_fit_lr}
+                {
+                    "prior_fit_steps": latent.prior_fit_steps,
+                    "prior_fit_lr": latent.prior_fit_lr,
+                    "prior_fit_obs_noise": latent.prior_fit_obs_noise,
+                }
                 if s.cfg.meta_test.task_prior != "none"
                 else {}
             ),

@@ -15,7 +15,15 @@ from pbomac.running.config import section_overrides
 
 OVERRIDE_SECTIONS = ("meta_test", "certificate")  # every field of these has an evaluate / certify flag
 # the latent's fields that meta-training never reads (``--latent FIELD=VALUE``)
-LATENT_ADAPTATION = ("z_adapt_lr", "z_adapt_init", "z_fit_steps", "z_adapt_bc", "prior_fit_steps", "prior_fit_lr")
+LATENT_ADAPTATION = (
+    "z_adapt_lr",
+    "z_adapt_init",
+    "z_fit_steps",
+    "z_adapt_bc",
+    "prior_fit_steps",
+    "prior_fit_lr",
+    "prior_fit_obs_noise",
+)
 FLAG_ALIASES = {"certificate.cert_delta": ("--delta",)}  # older names of generated flags (certify's --delta)
 FLAG_HELPS = {
     "meta_test.num_evals": "episodes per task of this evaluation: sets meta_test.num_evals and, unless "

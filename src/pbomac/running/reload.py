@@ -59,6 +59,7 @@ POST_HOC_SETTINGS = (
     ("latent", "z_adapt_bc", ()),
     ("latent", "prior_fit_steps", ()),
     ("latent", "prior_fit_lr", ()),
+    ("latent", "prior_fit_obs_noise", ()),
 )
 SPLIT_FIELDS = ("norm_fraction", "heldout_fraction", "split_seed")  # with dataset.prior_fraction > 0, training's data
 # overridden fields that keep evaluate's output in RUN/ itself (as before their flags were generated)
