@@ -496,16 +496,11 @@ def make_gibbs_fn(samples: int, max_action: float, eps: float, activations: int 
 # policies
 
 
-@functools.partial(jax.jit, static_argnums=5)
-def _act(net, z, mean, std, obs, max_action: float):
-    """Actions of ``E`` envs, env ``e`` with latent ``z[e]`` and normaliser ``(mean[e], std[e])``."""
-    return actor_actions(net, (obs - mean) / std, z, max_action)
-
-
-@functools.partial(jax.jit, static_argnums=5)
-def _act_own(nets, z, mean, std, obs, max_action: float):
-    """:func:`_act` with env ``e``'s own actor ``nets[e]`` (leaves with a leading ``E`` axis)."""
-    return jax.vmap(lambda p, zz, o: actor_actions(p, o, zz, max_action))(nets, z, (obs - mean) / std)
+@functools.partial(jax.jit, static_argnums=6)
+def _act(net, nets, z, mean, std, obs, max_action: float):
+    """Actions of ``E`` envs, env ``e`` with latent ``z[e]``, normaliser ``(mean[e], std[e])`` and the
+    shared ``net`` or, with ``nets`` (leaves with a leading ``E`` axis), its own actor ``nets[e]``."""
+    return task_actions(net, nets, (obs - mean) / std, z, max_action)
 
 
 def make_policy(net: list, z, stats: ObsStats, max_action: float, per_env: bool = False, nets: list | None = None):
@@ -519,10 +514,8 @@ def make_policy(net: list, z, stats: ObsStats, max_action: float, per_env: bool 
         index = np.asarray(index)
         rows = np.arange(len(index)) if per_env else index
         obs, mean, std = jnp.asarray(obs, jnp.float32), stats.mean[index], stats.std[index]
-        if nets is None:
-            return np.asarray(_act(net, z[rows], mean, std, obs, max_action))
-        own = jax.tree.map(lambda w: w[index], nets)
-        return np.asarray(_act_own(own, z[rows], mean, std, obs, max_action))
+        own = None if nets is None else jax.tree.map(lambda w: w[index], nets)
+        return np.asarray(_act(net, own, z[rows], mean, std, obs, max_action))
 
     return policy
 

@@ -445,8 +445,8 @@ def add_section_flags(
     path (``meta_test.adapt_steps``), default ``None`` (:func:`section_overrides` reads them back);
     ``aliases`` / ``helps`` (by dotted path) add flag names / replace the help; ``default_note``
     replaces ``(default VALUE)`` in every help (e.g. ``"(default: the run's)"``)."""
+    extra = {**_FLAG_ALIASES, **(aliases or {})}
     for name in sections:
-        extra = {**_FLAG_ALIASES, **(aliases or {})}
         fields_ = {f.name for f in dataclasses.fields(SECTIONS[name])} - set(skip)
         _add_flags(parser, SECTIONS[name], name + ".", _TITLES[name], fields_, extra, helps or {}, default_note)
 

@@ -53,13 +53,7 @@ POST_HOC_SETTINGS = (
     ("certificate", "split_seed", ()),
     ("certificate", "loss_bound", ()),
     ("dataset", "dgod_window", ("window",)),
-    ("latent", "z_adapt_lr", ()),
-    ("latent", "z_adapt_init", ()),
-    ("latent", "z_fit_steps", ()),
-    ("latent", "z_adapt_bc", ()),
-    ("latent", "prior_fit_steps", ()),
-    ("latent", "prior_fit_lr", ()),
-    ("latent", "prior_fit_obs_noise", ()),
+    *(("latent", name, ()) for name in LATENT_ADAPTATION),
 )
 SPLIT_FIELDS = ("norm_fraction", "heldout_fraction", "split_seed")  # with dataset.prior_fraction > 0, training's data
 # overridden fields that keep evaluate's output in RUN/ itself (as before their flags were generated)
@@ -226,9 +220,9 @@ def evaluate_run(
     ``{"meta_test": {"adapt_lambda_ratio": 2048}}``: ``RUN/adapt_lambda_ratio-2048/``). ``log`` gets
     a line per phase."""
     run, overrides = Path(run), overrides or {}
-    learner, state, _ = load_run(run, data, test_tasks, overrides, how="after training (pbomac evaluate)")
+    learner, state, meta = load_run(run, data, test_tasks, overrides, how="after training (pbomac evaluate)")
     setup = learner.setup
-    trained = config_from_json(read_checkpoint_metadata(run / CHECKPOINT_FILE)["config"])
+    trained = config_from_json(meta["config"])
     folder = output_folder(trained, test_tasks, overrides)
     previous = {}
     if (run / SUMMARY_FILE).exists():
