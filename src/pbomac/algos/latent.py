@@ -80,6 +80,8 @@ class LatentConfig:
     prior_fit_steps: int = 5000  # Adam steps of a test task's own prior (meta_test.task_prior "norm")
     prior_fit_lr: float = 3e-5  # their step size, on the actor network and the latent
     prior_fit_obs_noise: float = 0.0  # std of Gaussian noise on its normalised observations (0: none)
+    prior_fit_start_steps: int = 20  # a trajectory's first steps (its start transient) ...
+    prior_fit_start_copies: int = 0  # ... counted this many extra times in the fit (0: every row once)
 
     def __post_init__(self):
         check_int("z_dim", self.z_dim, 1, "the dimension of z")
@@ -92,6 +94,8 @@ class LatentConfig:
         check_int("prior_fit_steps", self.prior_fit_steps, 0, "Adam steps of a test task's own prior")
         check_number("prior_fit_lr", self.prior_fit_lr, 0, why="the Adam step size of a task's prior", low_open=True)
         check_number("prior_fit_obs_noise", self.prior_fit_obs_noise, 0, 10, "a std, in data standard deviations")
+        check_int("prior_fit_start_steps", self.prior_fit_start_steps, 0, "the first steps of a trajectory")
+        check_int("prior_fit_start_copies", self.prior_fit_start_copies, 0, "extra copies of the start steps", 1000)
         if self.z_adapt_init not in ADAPT_INITS:
             raise ConfigError(f"latent.z_adapt_init must be one of {', '.join(ADAPT_INITS)}, got {self.z_adapt_init!r}")
 

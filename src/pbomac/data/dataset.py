@@ -86,6 +86,14 @@ class TaskData:
         keep = np.isin(self.traj_id, np.asarray(traj_ids))
         return TaskData(**{name: getattr(self, name)[keep] for name in FIELDS})
 
+    def with_starts_repeated(self, steps: int, copies: int) -> "TaskData":
+        """The task with every row of ``step < steps`` (each trajectory's start) ``copies`` more times,
+        appended after the rows: a sampler uniform over rows then weights the start ``1 + copies``."""
+        starts = self.step < steps
+        return TaskData(
+            **{name: np.concatenate([getattr(self, name)] + [getattr(self, name)[starts]] * copies) for name in FIELDS}
+        )
+
     def trajectory_returns(self) -> np.ndarray:
         """Undiscounted return of every trajectory, in ``traj_id`` order."""
         ids, inverse = np.unique(self.traj_id, return_inverse=True)

@@ -223,8 +223,21 @@ class LatentLearner(_CertifiedLearner):
         if self.setup.cfg.meta_test.task_prior == "none":
             return Adaptation(fn(state, context.data, key), context.stats, context.data)
         s = self.setup
-        fit = split_for_network(s.arrays(tasks, context.stats, s.part(tasks, "norm")), len(tasks), s.cfg.td3bc.hidden)
+        fit = split_for_network(
+            s.arrays(tasks, context.stats, self.prior_fit_data(tasks)), len(tasks), s.cfg.td3bc.hidden
+        )
         return Adaptation(fn(state, context.data, key, fit), context.stats, context.data)
+
+    def prior_fit_data(self, tasks) -> MultiTaskDataset:
+        """What each task's own prior is fitted on: its normaliser split, each trajectory's first
+        ``latent.prior_fit_start_steps`` rows counted ``1 + prior_fit_start_copies`` times."""
+        norm, lcfg = self.setup.part(tasks, "norm"), self.setup.cfg.latent
+        if not lcfg.prior_fit_start_copies:
+            return norm
+        steps, copies = lcfg.prior_fit_start_steps, lcfg.prior_fit_start_copies
+        return dataclasses.replace(
+            norm, tasks={k: t.with_starts_repeated(steps, copies) for k, t in norm.tasks.items()}
+        )
 
     def context_policy(self, state: td3bc.TD3State, n_tasks: int, stats: td3bc.ObsStats) -> Policy:
         """The policy of the prior's mean latent."""
@@ -306,6 +319,8 @@ class LatentLearner(_CertifiedLearner):
                     "prior_fit_steps": latent.prior_fit_steps,
                     "prior_fit_lr": latent.prior_fit_lr,
                     "prior_fit_obs_noise": latent.prior_fit_obs_noise,
+                    "prior_fit_start_steps": latent.prior_fit_start_steps,
+                    "prior_fit_start_copies": latent.prior_fit_start_copies,
                 }
                 if s.cfg.meta_test.task_prior != "none"
                 else {}

@@ -23,6 +23,8 @@ LATENT_ADAPTATION = (
     "prior_fit_steps",
     "prior_fit_lr",
     "prior_fit_obs_noise",
+    "prior_fit_start_steps",
+    "prior_fit_start_copies",
 )
 FLAG_ALIASES = {"certificate.cert_delta": ("--delta",)}  # older names of generated flags (certify's --delta)
 FLAG_HELPS = {
