@@ -23,6 +23,19 @@ def test_round_trip(tmp_path, scripted_data):
     assert not list(tmp_path.glob("*.tmp")), "atomic write left a temporary file"
 
 
+def test_with_starts_repeated_counts_each_trajectorys_start_again(scripted_data):
+    """Rows of ``step < steps`` appear ``1 + copies`` times, every other row once, fields kept aligned."""
+    task = next(iter(scripted_data.tasks.values()))
+    more = task.with_starts_repeated(steps=3, copies=2)
+    starts = int(np.sum(task.step < 3))
+    assert starts == 3 * task.n_trajectories and len(more) == len(task) + 2 * starts
+    assert np.array_equal(more.obs[: len(task)], task.obs)
+    for name in ("obs", "action", "reward", "traj_id", "step"):
+        tail = getattr(more, name)[len(task) :]
+        assert np.array_equal(tail, np.concatenate([getattr(task, name)[task.step < 3]] * 2))
+    assert len(task.with_starts_repeated(steps=3, copies=0)) == len(task)
+
+
 def test_load_any_selects_family_tasks(scripted_data_path):
     fam = get_family("point-robot-wind")
     ds = load_any(scripted_data_path.parent, fam, 2, 2)

@@ -329,6 +329,8 @@ def test_task_prior_is_fitted_on_the_normaliser_split_and_certified_against(late
     # observation noise in the fit (prior_fit_obs_noise) changes the prior; its range is checked
     from dataclasses import replace
 
+    from pbomac.running.certified_learners import prior_fit_data
+
     noisy_cfg = replace(setup.cfg.latent, prior_fit_obs_noise=0.5)
     noisy = lt.fit_task_priors(
         state, norm, jax.random.fold_in(k_adapt, 2), noisy_cfg, setup.cfg.td3bc.batch_size, setup.max_action
@@ -336,6 +338,16 @@ def test_task_prior_is_fitted_on_the_normaliser_split_and_certified_against(late
     assert not np.allclose(noisy.actor_prior.mean, again.actor_prior.mean, atol=1e-5)
     with pytest.raises(ConfigError, match="prior_fit_obs_noise"):
         replace(setup.cfg.latent, prior_fit_obs_noise=-0.1)
+    # the start transient counted again (prior_fit_start_copies) adds rows of the normaliser split only
+    starts_cfg = replace(setup.cfg.latent, prior_fit_start_steps=5, prior_fit_start_copies=3)
+    norm_data = setup.part(tasks, "norm")
+    fit_data = prior_fit_data(norm_data, starts_cfg)
+    assert prior_fit_data(norm_data, setup.cfg.latent) is norm_data  # off by default
+    for task in tasks:
+        t, n = fit_data.tasks[task], norm_data.tasks[task]
+        assert len(t) == len(n) + 3 * int(np.sum(n.step < 5)) and set(t.traj_id) == set(n.traj_id)
+    with pytest.raises(ConfigError, match="prior_fit_start_copies"):
+        replace(setup.cfg.latent, prior_fit_start_copies=-1)
     moved = jax.tree.map(
         lambda a, b: float(np.max(np.abs(np.asarray(a[0]) - np.asarray(b)))), adapted.actor_net, state.actor.net
     )

@@ -169,6 +169,15 @@ class PBOMACLearner(_CertifiedLearner):
         }
 
 
+def prior_fit_data(norm: MultiTaskDataset, cfg: lt.LatentConfig) -> MultiTaskDataset:
+    """What each test task's own prior is fitted on: its normaliser split ``norm``, each trajectory's
+    first ``cfg.prior_fit_start_steps`` rows counted ``1 + cfg.prior_fit_start_copies`` times."""
+    if not cfg.prior_fit_start_copies:
+        return norm
+    steps, copies = cfg.prior_fit_start_steps, cfg.prior_fit_start_copies
+    return dataclasses.replace(norm, tasks={k: t.with_starts_repeated(steps, copies) for k, t in norm.tasks.items()})
+
+
 class LatentLearner(_CertifiedLearner):
     """``pbomac-latent``: PAC-Bayes posteriors over a task latent ``z`` of shared networks
     (:mod:`pbomac.algos.latent`; docs/theory.md §8). Its certificates are over ``z`` alone."""
@@ -224,20 +233,11 @@ class LatentLearner(_CertifiedLearner):
             return Adaptation(fn(state, context.data, key), context.stats, context.data)
         s = self.setup
         fit = split_for_network(
-            s.arrays(tasks, context.stats, self.prior_fit_data(tasks)), len(tasks), s.cfg.td3bc.hidden
+            s.arrays(tasks, context.stats, prior_fit_data(s.part(tasks, "norm"), s.cfg.latent)),
+            len(tasks),
+            s.cfg.td3bc.hidden,
         )
         return Adaptation(fn(state, context.data, key, fit), context.stats, context.data)
-
-    def prior_fit_data(self, tasks) -> MultiTaskDataset:
-        """What each task's own prior is fitted on: its normaliser split, each trajectory's first
-        ``latent.prior_fit_start_steps`` rows counted ``1 + prior_fit_start_copies`` times."""
-        norm, lcfg = self.setup.part(tasks, "norm"), self.setup.cfg.latent
-        if not lcfg.prior_fit_start_copies:
-            return norm
-        steps, copies = lcfg.prior_fit_start_steps, lcfg.prior_fit_start_copies
-        return dataclasses.replace(
-            norm, tasks={k: t.with_starts_repeated(steps, copies) for k, t in norm.tasks.items()}
-        )
 
     def context_policy(self, state: td3bc.TD3State, n_tasks: int, stats: td3bc.ObsStats) -> Policy:
         """The policy of the prior's mean latent."""
