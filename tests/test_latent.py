@@ -329,7 +329,8 @@ def test_task_prior_is_fitted_on_the_normaliser_split_and_certified_against(late
     # observation noise in the fit (prior_fit_obs_noise) changes the prior; its range is checked
     from dataclasses import replace
 
-    from pbomac.running.certified_learners import prior_fit_data
+    from pbomac.running.certified_learners import LatentLearner, prior_fit_data
+    from pbomac.running.setup import Setup
 
     noisy_cfg = replace(setup.cfg.latent, prior_fit_obs_noise=0.5)
     noisy = lt.fit_task_priors(
@@ -348,6 +349,20 @@ def test_task_prior_is_fitted_on_the_normaliser_split_and_certified_against(late
         assert len(t) == len(n) + 3 * int(np.sum(n.step < 5)) and set(t.traj_id) == set(n.traj_id)
     with pytest.raises(ConfigError, match="prior_fit_start_copies"):
         replace(setup.cfg.latent, prior_fit_start_copies=-1)
+    # neighbours: the training tasks ranked best on the normaliser split alone, their first trajectories
+    near_cfg = replace(setup.cfg.latent, prior_fit_neighbours=2, prior_fit_neighbour_trajectories=1)
+    near = LatentLearner(Setup(replace(setup.cfg, latent=near_cfg), setup.family, setup.dataset))
+    neighbours = near.neighbour_data(state, tasks, adaptation.stats, norm_data)
+    ranking = np.asarray(lt.train_ranking(state, setup.arrays(tasks, adaptation.stats, norm_data), setup.max_action))
+    assert np.array_equal(ranking[:, 0], np.asarray(lt.best_train_index(state, norm, setup.max_action)))
+    for i, task in enumerate(tasks):
+        want = [setup.training_dataset.tasks[setup.train_tasks[j]] for j in ranking[i, :2]]
+        got = neighbours[task]
+        assert len(got) == 2 and all(g.n_trajectories == 1 for g in got)
+        assert all(np.array_equal(g.obs, w.obs[w.traj_id == w.traj_id[0]]) for g, w in zip(got, want, strict=True))
+        merged = prior_fit_data(norm_data, near_cfg, neighbours).tasks[task]
+        assert len(merged) == len(norm_data.tasks[task]) + sum(len(g) for g in got)
+    assert near.adapt(state, tasks, k_adapt).adapted.actor_prior.mean.shape == adapted.actor_prior.mean.shape
     moved = jax.tree.map(
         lambda a, b: float(np.max(np.abs(np.asarray(a[0]) - np.asarray(b)))), adapted.actor_net, state.actor.net
     )

@@ -82,6 +82,8 @@ class LatentConfig:
     prior_fit_obs_noise: float = 0.0  # std of Gaussian noise on its normalised observations (0: none)
     prior_fit_start_steps: int = 20  # a trajectory's first steps (its start transient) ...
     prior_fit_start_copies: int = 0  # ... counted this many extra times in the fit (0: every row once)
+    prior_fit_neighbours: int = 0  # the fit also reads this many training tasks (those imitating it best) ...
+    prior_fit_neighbour_trajectories: int = 5  # ... their first trajectories, this many each
 
     def __post_init__(self):
         check_int("z_dim", self.z_dim, 1, "the dimension of z")
@@ -96,6 +98,8 @@ class LatentConfig:
         check_number("prior_fit_obs_noise", self.prior_fit_obs_noise, 0, 10, "a std, in data standard deviations")
         check_int("prior_fit_start_steps", self.prior_fit_start_steps, 0, "the first steps of a trajectory")
         check_int("prior_fit_start_copies", self.prior_fit_start_copies, 0, "extra copies of the start steps", 1000)
+        check_int("prior_fit_neighbours", self.prior_fit_neighbours, 0, "training tasks read by a task's prior fit")
+        check_int("prior_fit_neighbour_trajectories", self.prior_fit_neighbour_trajectories, 1, "trajectories each")
         if self.z_adapt_init not in ADAPT_INITS:
             raise ConfigError(f"latent.z_adapt_init must be one of {', '.join(ADAPT_INITS)}, got {self.z_adapt_init!r}")
 
@@ -304,9 +308,9 @@ def _take(post: Gaussian, index):
     return Gaussian(post.mean[index], post.log_var[index])
 
 
-def best_train_index(state: TD3State, data: TaskArrays, max_action: float):
-    """For each task of ``data``, the training posterior whose mean latent imitates its real rows
-    best: ``argmin_j mean_rows ||pi(s, mu_j) - a||^2`` (``(n_new,)``)."""
+def train_ranking(state: TD3State, data: TaskArrays, max_action: float):
+    """For each task of ``data``, the training posteriors ordered by how well their mean latents
+    imitate its real rows, best first: ``argsort_j mean_rows ||pi(s, mu_j) - a||^2`` (``(n_new, n_train)``)."""
     M = data.obs.shape[1]
     mus = state.actor.post.mean
 
@@ -318,9 +322,15 @@ def best_train_index(state: TD3State, data: TaskArrays, max_action: float):
             pi = actor_actions(state.actor.net, obs, mu, max_action)
             return jnp.sum(jnp.sum(jnp.square(pi - action), -1) * mask) / jnp.maximum(size, 1)
 
-        return jnp.argmin(jax.lax.map(err, mus))
+        return jnp.argsort(jax.lax.map(err, mus))
 
     return jax.lax.map(task, (data.obs, data.action, data.size))
+
+
+def best_train_index(state: TD3State, data: TaskArrays, max_action: float):
+    """For each task of ``data``, the training posterior whose mean latent imitates its real rows
+    best (``(n_new,)``; the first of :func:`train_ranking`, ties to the lower index)."""
+    return train_ranking(state, data, max_action)[:, 0]
 
 
 def adapt_start(state: TD3State, data: TaskArrays, max_action: float, init: str) -> Adapted:

@@ -86,6 +86,13 @@ class TaskData:
         keep = np.isin(self.traj_id, np.asarray(traj_ids))
         return TaskData(**{name: getattr(self, name)[keep] for name in FIELDS})
 
+    @classmethod
+    def concatenated(cls, parts) -> "TaskData":
+        """The rows of ``parts`` one after another, trajectory ids renumbered so no two parts share one."""
+        offsets = np.cumsum([0] + [int(p.traj_id.max()) + 1 if len(p) else 0 for p in parts])
+        fields = {name: np.concatenate([getattr(p, name) for p in parts]) for name in FIELDS if name != "traj_id"}
+        return cls(**fields, traj_id=np.concatenate([p.traj_id + o for p, o in zip(parts, offsets, strict=False)]))
+
     def with_starts_repeated(self, steps: int, copies: int) -> "TaskData":
         """The task with every row of ``step < steps`` (each trajectory's start) ``copies`` more times,
         appended after the rows: a sampler uniform over rows then weights the start ``1 + copies``."""

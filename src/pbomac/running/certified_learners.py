@@ -19,7 +19,7 @@ import numpy as np
 from pbomac.algos import certified, td3bc
 from pbomac.algos import latent as lt
 from pbomac.algos import pbomac as pb
-from pbomac.data.dataset import MultiTaskDataset
+from pbomac.data.dataset import MultiTaskDataset, TaskData
 from pbomac.running.learner_base import Adaptation, Policy, _compiled_adaptation, _jit_init, _Learner
 from pbomac.running.rollout import Rollouts, rollout
 from pbomac.sharding import on_devices_of, on_one_device, split_for_network
@@ -169,13 +169,20 @@ class PBOMACLearner(_CertifiedLearner):
         }
 
 
-def prior_fit_data(norm: MultiTaskDataset, cfg: lt.LatentConfig) -> MultiTaskDataset:
-    """What each test task's own prior is fitted on: its normaliser split ``norm``, each trajectory's
-    first ``cfg.prior_fit_start_steps`` rows counted ``1 + cfg.prior_fit_start_copies`` times."""
-    if not cfg.prior_fit_start_copies:
-        return norm
+def prior_fit_data(norm: MultiTaskDataset, cfg: lt.LatentConfig, neighbours=None) -> MultiTaskDataset:
+    """What each test task's own prior is fitted on: its normaliser split ``norm``, then the
+    trajectories ``neighbours[task]`` (training tasks' data, :meth:`LatentLearner.neighbour_data`),
+    each trajectory's first ``cfg.prior_fit_start_steps`` rows counted ``1 + cfg.prior_fit_start_copies``
+    times."""
+    neighbours = neighbours or {}
     steps, copies = cfg.prior_fit_start_steps, cfg.prior_fit_start_copies
-    return dataclasses.replace(norm, tasks={k: t.with_starts_repeated(steps, copies) for k, t in norm.tasks.items()})
+    if not copies and not neighbours:
+        return norm
+    tasks = {k: TaskData.concatenated([t, *neighbours.get(k, ())]) for k, t in norm.tasks.items()}
+    return dataclasses.replace(norm, tasks={k: t.with_starts_repeated(steps, copies) for k, t in tasks.items()})
+
+
+_train_ranking = jax.jit(lt.train_ranking, static_argnums=2)
 
 
 class LatentLearner(_CertifiedLearner):
@@ -232,12 +239,26 @@ class LatentLearner(_CertifiedLearner):
         if self.setup.cfg.meta_test.task_prior == "none":
             return Adaptation(fn(state, context.data, key), context.stats, context.data)
         s = self.setup
-        fit = split_for_network(
-            s.arrays(tasks, context.stats, prior_fit_data(s.part(tasks, "norm"), s.cfg.latent)),
-            len(tasks),
-            s.cfg.td3bc.hidden,
-        )
+        norm = s.part(tasks, "norm")
+        neighbours = self.neighbour_data(state, tasks, context.stats, norm) if s.cfg.latent.prior_fit_neighbours else {}
+        fit_data = prior_fit_data(norm, s.cfg.latent, neighbours)
+        fit = split_for_network(s.arrays(tasks, context.stats, fit_data), len(tasks), s.cfg.td3bc.hidden)
         return Adaptation(fn(state, context.data, key, fit), context.stats, context.data)
+
+    def neighbour_data(self, state: td3bc.TD3State, tasks, stats: td3bc.ObsStats, norm: MultiTaskDataset) -> dict:
+        """Each test task's ``latent.prior_fit_neighbours`` training tasks whose posterior mean latents
+        imitate its normaliser split best (:func:`~pbomac.algos.latent.train_ranking`), their first
+        ``prior_fit_neighbour_trajectories`` trajectories each (what meta-training read of them):
+        data no certificate of the task counts."""
+        s, cfg = self.setup, self.setup.cfg.latent
+        ranking = np.asarray(_train_ranking(state, s.arrays(tasks, stats, norm), s.max_action))
+        train, dataset = s.train_tasks, s.training_dataset
+        out = {}
+        for i, task in enumerate(tasks):
+            picked = [dataset.tasks[train[j]] for j in ranking[i, : cfg.prior_fit_neighbours]]
+            n = cfg.prior_fit_neighbour_trajectories
+            out[task] = [t.select_trajectories(np.unique(t.traj_id)[:n]) for t in picked]
+        return out
 
     def context_policy(self, state: td3bc.TD3State, n_tasks: int, stats: td3bc.ObsStats) -> Policy:
         """The policy of the prior's mean latent."""
@@ -321,6 +342,8 @@ class LatentLearner(_CertifiedLearner):
                     "prior_fit_obs_noise": latent.prior_fit_obs_noise,
                     "prior_fit_start_steps": latent.prior_fit_start_steps,
                     "prior_fit_start_copies": latent.prior_fit_start_copies,
+                    "prior_fit_neighbours": latent.prior_fit_neighbours,
+                    "prior_fit_neighbour_trajectories": latent.prior_fit_neighbour_trajectories,
                 }
                 if s.cfg.meta_test.task_prior != "none"
                 else {}

@@ -25,6 +25,8 @@ LATENT_ADAPTATION = (
     "prior_fit_obs_noise",
     "prior_fit_start_steps",
     "prior_fit_start_copies",
+    "prior_fit_neighbours",
+    "prior_fit_neighbour_trajectories",
 )
 FLAG_ALIASES = {"certificate.cert_delta": ("--delta",)}  # older names of generated flags (certify's --delta)
 FLAG_HELPS = {
