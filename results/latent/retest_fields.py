@@ -14,12 +14,13 @@ from __future__ import annotations
 import json
 import sys
 
+from pbomac.algos.latent import LatentConfig
 from pbomac.running.reload import evaluate_run
 
 
 def main(config: str, run: str, fields: list[str]) -> None:
     spec = json.loads(open(config).read())
-    latent = {f: spec["latent"][f] for f in fields}
+    latent = {f: spec["latent"].get(f, getattr(LatentConfig(), f)) for f in fields}  # absent: the default
     named = {c["name"]: c for c in spec["certificate"]["choices"]}
     choices = [named[n] for n in [*fields, "looks"] if n in named]
     summary = evaluate_run(run, overrides={"latent": latent, "certificate": {"choices": choices}})
