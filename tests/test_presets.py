@@ -205,8 +205,9 @@ def test_the_half_cheetah_vel_latent_accounts_pay_every_look():
     """The Half-Cheetah-Vel latent presets fit each test task's own prior (chosen on validation tasks
     7-9: free) and pay ln 4 for the four statements made on their meta-test tasks; the 100-task
     preset's own-prior step size, chosen on tasks 50-59, is free on its meta-test tasks. The carve-out
-    30-49 (results/latent/) meta-trains on the other 60 training tasks and pays ln 3 for its third
-    look (the fit's step size and noise chosen on 50-59 after its earlier statements were seen)."""
+    30-49 (results/latent/) meta-trains on the other 60 training tasks and pays ln 4 for its fourth
+    look (the fit's step size, noise and start weight chosen on 50-59 after its earlier statements were
+    seen)."""
     import math
     from types import SimpleNamespace
 
@@ -223,13 +224,17 @@ def test_the_half_cheetah_vel_latent_accounts_pay_every_look():
         assert paid["looks"] == pytest.approx(math.log(4)) and paid["task_prior"] == 0.0
         assert cfg.latent.prior_fit_lr == (1e-4 if name == "cheetah-vel-100-latent" else 3e-5)
         assert paid.get("prior_fit_lr", 0.0) == 0.0 and paid.get("prior_fit_obs_noise", 0.0) == 0.0
+        assert cfg.latent.prior_fit_start_copies == (4 if name == "cheetah-vel-100-latent" else 0)
     cfg = config_from_json(load_config_file(REPO / "results" / "latent" / "cheetah-vel-100-latent-tasks30-49.json"))
     train, test = run_tasks(cfg, get_family(cfg.env, **cfg.env_options))
     assert test == tuple(range(30, 50)) and train == tuple(range(30)) + tuple(range(50, 80))
     rows, _ = choices_cost(SimpleNamespace(cfg=cfg, test_tasks=test))
     paid = {r["name"]: r["cost_nats"] for r in rows}
-    assert paid["looks"] == pytest.approx(math.log(3)) and paid["prior_fit_lr"] == paid["prior_fit_obs_noise"] == 0.0
-    assert cfg.meta_test.task_prior == "norm" and (cfg.latent.prior_fit_lr, cfg.latent.prior_fit_obs_noise) == (
-        1e-4,
-        0.3,
+    assert paid["looks"] == pytest.approx(math.log(4))
+    assert all(
+        paid[n] == 0.0
+        for n in ("prior_fit_lr", "prior_fit_obs_noise", "prior_fit_start_copies", "prior_fit_neighbours")
     )
+    latent = cfg.latent
+    assert cfg.meta_test.task_prior == "norm" and latent.prior_fit_neighbours == 0
+    assert (latent.prior_fit_lr, latent.prior_fit_obs_noise, latent.prior_fit_start_copies) == (1e-4, 0.3, 4)
