@@ -224,6 +224,9 @@ def test_the_half_cheetah_vel_latent_accounts_pay_every_look():
         assert paid["looks"] == pytest.approx(math.log(4)) and paid["task_prior"] == 0.0
         assert cfg.latent.prior_fit_lr == (1e-4 if name == "cheetah-vel-100-latent" else 3e-5)
         assert paid.get("prior_fit_lr", 0.0) == 0.0 and paid.get("prior_fit_obs_noise", 0.0) == 0.0
+        if name == "cheetah-vel-100-latent":  # chosen on a run that read tasks 0-59: free on 60-79, paid on 30-49
+            rows, _ = choices_cost(SimpleNamespace(cfg=cfg, test_tasks=tuple(range(30, 50))))
+            assert {r["name"]: r["cost_nats"] for r in rows}["prior_fit_lr"] == pytest.approx(math.log(3))
         assert cfg.latent.prior_fit_start_copies == (4 if name == "cheetah-vel-100-latent" else 0)
     cfg = config_from_json(load_config_file(REPO / "results" / "latent" / "cheetah-vel-100-latent-tasks30-49.json"))
     train, test = run_tasks(cfg, get_family(cfg.env, **cfg.env_options))
@@ -231,10 +234,10 @@ def test_the_half_cheetah_vel_latent_accounts_pay_every_look():
     rows, _ = choices_cost(SimpleNamespace(cfg=cfg, test_tasks=test))
     paid = {r["name"]: r["cost_nats"] for r in rows}
     assert paid["looks"] == pytest.approx(math.log(4))
-    assert all(
-        paid[n] == 0.0
-        for n in ("prior_fit_lr", "prior_fit_obs_noise", "prior_fit_start_copies", "prior_fit_neighbours")
-    )
+    # the return selection's validation run meta-trained on tasks 0-49, among them 30-49: its four
+    # choices are paid on the carve-out (a union bound over 3 candidates each)
+    fit_choices = ("prior_fit_lr", "prior_fit_obs_noise", "prior_fit_start_copies", "prior_fit_neighbours")
+    assert all(paid[n] == pytest.approx(math.log(3)) for n in fit_choices)
     latent = cfg.latent
     assert cfg.meta_test.task_prior == "norm" and latent.prior_fit_neighbours == 0
     assert (latent.prior_fit_lr, latent.prior_fit_obs_noise, latent.prior_fit_start_copies) == (1e-4, 0.3, 4)
