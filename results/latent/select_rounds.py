@@ -63,12 +63,16 @@ def decide(rows: list[dict]) -> dict:
 def main(run: str, out: str) -> None:
     fixed: dict = {}
     record: dict = {"run": run, "rounds": []}
+    scored: dict = {}  # a round's first candidate is the last round's winner: meta-tested once
     for name, candidates in ROUNDS:
         rows = []
         for value in candidates:
-            latent = {**fixed, name: value}
-            summary = evaluate_run(run, overrides={"latent": latent}, log=lambda _: None)
-            rows.append({"latent": latent, **score(summary)})
+            # every field set: the rounds not yet run at their first candidate (as in the first rounds)
+            latent = {n: fixed.get(n, c[0]) for n, c in ROUNDS} | {name: value}
+            key = json.dumps(latent, sort_keys=True)
+            if key not in scored:
+                scored[key] = score(evaluate_run(run, overrides={"latent": latent}, log=lambda _: None))
+            rows.append({"latent": latent, **scored[key]})
             print(
                 f"{name}={value}: worst {rows[-1]['worst']:.3f} mean {rows[-1]['mean']:.3f} "
                 f"certificate {rows[-1]['certificate_max']:.4f}",
