@@ -205,7 +205,7 @@ def test_the_half_cheetah_vel_latent_accounts_pay_every_look():
     """The Half-Cheetah-Vel latent presets fit each test task's own prior (chosen on validation tasks
     7-9: free) and pay ln 4 for the four statements made on their meta-test tasks; the 100-task
     preset's own-prior step size, chosen on tasks 50-59, is free on its meta-test tasks. The carve-out
-    30-49 (results/latent/) meta-trains on the other 60 training tasks and pays ln 4 for its fourth
+    30-49 (results/latent/) meta-trains on the other 60 training tasks and pays ln 5 for its fifth
     look (the fit's step size, noise and start weight chosen on 50-59 after its earlier statements were
     seen)."""
     import math
@@ -233,11 +233,11 @@ def test_the_half_cheetah_vel_latent_accounts_pay_every_look():
     assert test == tuple(range(30, 50)) and train == tuple(range(30)) + tuple(range(50, 80))
     rows, _ = choices_cost(SimpleNamespace(cfg=cfg, test_tasks=test))
     paid = {r["name"]: r["cost_nats"] for r in rows}
-    assert paid["looks"] == pytest.approx(math.log(4))
-    # the return selection's validation run meta-trained on tasks 0-49, among them 30-49: its four
-    # choices are paid on the carve-out (a union bound over 3 candidates each)
+    assert paid["looks"] == pytest.approx(math.log(5))
+    # its own-prior fit chosen again on a validation run that read no task of 30-49 (0-29, 60-79 -> 50-59)
     fit_choices = ("prior_fit_lr", "prior_fit_obs_noise", "prior_fit_start_copies", "prior_fit_neighbours")
-    assert all(paid[n] == pytest.approx(math.log(3)) for n in fit_choices)
+    assert all(paid[n] == 0.0 for n in fit_choices)
+    assert all(not set(r["tasks"]) & set(range(30, 50)) for r in rows if r["name"] in fit_choices)
     latent = cfg.latent
     assert cfg.meta_test.task_prior == "norm" and latent.prior_fit_neighbours == 0
-    assert (latent.prior_fit_lr, latent.prior_fit_obs_noise, latent.prior_fit_start_copies) == (1e-4, 0.3, 4)
+    assert (latent.prior_fit_lr, latent.prior_fit_obs_noise, latent.prior_fit_start_copies) == (3e-4, 0.1, 4)
