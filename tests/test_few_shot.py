@@ -98,12 +98,12 @@ def test_k_1_adapts_on_exactly_that_trajectory(scripted_data, algo):
 def test_a_collected_context_comes_from_the_stated_policy(scripted_data, algo):
     """``online``: K episodes per task of the learner's own policy before adaptation; ``random``: K
     episodes of uniform random actions, which that policy would not have taken."""
-    learner = make_learner(Setup.build(_config(algo, 2), scripted_data.subset(range(6))))
-    setup = learner.setup
-    state = learner.init_state(stream_key(0, "init"))
-    tasks = setup.test_tasks
     for source in ("online", "random"):
-        context = learner.context(state, tasks, jax.random.PRNGKey(5), source)
+        learner = make_learner(Setup.build(_config(algo, 2, adapt_data=source), scripted_data.subset(range(6))))
+        setup = learner.setup
+        state = learner.init_state(stream_key(0, "init"))
+        tasks = setup.test_tasks
+        context = learner.context(state, tasks, jax.random.PRNGKey(5))
         policy = learner.context_policy(state, len(tasks), context.stats)
         for i, k in enumerate(tasks):
             t = context.collected.tasks[k]

@@ -312,11 +312,11 @@ def test_cli_bad_config_is_one_line(tmp_path, scripted_data_path):
 def test_online_adaptation(tiny_run):
     """--adapt online: the prior's mean policy collects snap_init_steps steps per test task."""
     run, _ = tiny_run
-    learner, state, _ = load_run(run)
-    setup = learner.setup
-    (returns, _, _), adapted, stats, data = learner.meta_test(
-        state, setup.test_tasks, jax.random.PRNGKey(0), adapt="online", num_evals=2
+    learner, state, _ = load_run(
+        run, overrides={"meta_test": {"adapt_data": "online", "num_evals": 2}}, how="in a test"
     )
+    setup = learner.setup
+    (returns, _, _), adapted, stats, data = learner.meta_test(state, setup.test_tasks, jax.random.PRNGKey(0))
     assert returns.shape == (5, 2) and np.isfinite(returns).all()
     assert data.reward.shape == (5, 600)  # 30 episodes of 20 steps
     assert np.allclose(stats.mean, setup.prior_stats.mean)
@@ -427,7 +427,7 @@ def test_certify_adapts_without_rollouts(tiny_run, monkeypatch):
     learner, state, _ = load_run(run)
     setup = learner.setup
     k_adapt, k_cert = jax.random.split(stream_key(setup.cfg.seed, "certify", int(state.step)))
-    test = learner.meta_test(state, setup.test_tasks, k_adapt, num_evals=1)
+    test = learner.meta_test(state, setup.test_tasks, k_adapt)
     expected = learner.certificate(state, test.adaptation, k_cert)
 
     def no_rollout(*args, **kwargs):

@@ -32,10 +32,10 @@ class FocalLearner(_Learner):
         s = self.setup
         return focal.make_train_fn(s.cfg.focal, s.cfg.td3bc, len(s.train_tasks), s.max_action, steps_per_call)
 
-    def adapt(self, state: focal.FocalState, tasks, key, adapt: str | None = None) -> Adaptation:
+    def adapt(self, state: focal.FocalState, tasks, key) -> Adaptation:
         """Each task's latent ``z`` inferred from its context (:meth:`context`)."""
         tasks = tuple(tasks)
-        state, context = self.placed_context(state, tasks, key, adapt)
+        state, context = self.placed_context(state, tasks, key)
         return Adaptation(self._encode(state, context.data, key), context.stats, context.data)
 
     def context_policy(self, state: focal.FocalState, n_tasks: int, stats: td3bc.ObsStats) -> Policy:
@@ -63,11 +63,11 @@ class MultitaskLearner(_Learner):
     def make_train_fn(self, steps_per_call: int):
         return multitask.make_train_fn(self.setup.cfg.td3bc, self.setup.max_action, steps_per_call)
 
-    def adapt(self, state: multitask.MultitaskState, tasks, key, adapt: str | None = None) -> Adaptation:
+    def adapt(self, state: multitask.MultitaskState, tasks, key) -> Adaptation:
         """Per-task copies fine-tuned on each task's context (``pretrain-finetune``, :meth:`context`),
         or no adaptation (``None``, ``mt-td3bc``: the context only sets the normaliser)."""
         tasks = tuple(tasks)
-        state, context = self.placed_context(state, tasks, key, adapt)
+        state, context = self.placed_context(state, tasks, key)
         adapted = None
         if self.finetune:
             assert self._finetune is not None  # built in __init__ whenever finetune is set

@@ -110,11 +110,11 @@ class PBOMACLearner(_CertifiedLearner):
 
         return _compiled_adaptation(self._adapt_cache, ("bound", tasks), collected, build)
 
-    def adapt(self, state: pb.AgentState, tasks, key, adapt: str | None = None) -> Adaptation:
+    def adapt(self, state: pb.AgentState, tasks, key) -> Adaptation:
         """Algorithm 2 on ``tasks``: posteriors start at the prior and adapt on the task's context
         (:meth:`context`: its offline adaptation split, or episodes collected online)."""
         tasks = tuple(tasks)
-        state, context = self.placed_context(state, tasks, key, adapt)
+        state, context = self.placed_context(state, tasks, key)
         if self.setup.cfg.meta_test.adapt_objective == "bound":
             adapted = self._bound_adapt_fn(tasks, context.collected)(state, context.data, key)
         else:
@@ -229,12 +229,12 @@ class LatentLearner(_CertifiedLearner):
 
         return _compiled_adaptation(self._adapt_cache, (objective, tasks), collected, build)
 
-    def adapt(self, state: td3bc.TD3State, tasks, key, adapt: str | None = None) -> Adaptation:
+    def adapt(self, state: td3bc.TD3State, tasks, key) -> Adaptation:
         """Each task's latent posteriors fitted on its context (:meth:`context`), networks frozen;
         with ``meta_test.task_prior = "norm"`` after each task's own prior is fitted on its normaliser
         split (:func:`~pbomac.algos.latent.fit_task_priors`), which no certificate counts."""
         tasks = tuple(tasks)
-        state, context = self.placed_context(state, tasks, key, adapt)
+        state, context = self.placed_context(state, tasks, key)
         fn = self._adapt_fn(tasks, context.collected)
         if self.setup.cfg.meta_test.task_prior == "none":
             return Adaptation(fn(state, context.data, key), context.stats, context.data)

@@ -21,8 +21,6 @@ import jax.numpy as jnp
 
 from pbomac.algos import td3bc
 from pbomac.data.dataset import MultiTaskDataset
-from pbomac.errors import ConfigError
-from pbomac.running.config import ADAPT_DATA
 from pbomac.running.rollout import Rollouts, random_policy, rollout
 from pbomac.sharding import on_devices_of, split_for_network
 
@@ -75,17 +73,17 @@ class Learner(Protocol):
         """``train(state, data) -> (state, metrics)``: ``steps_per_call`` meta-steps in one compiled call."""
         ...
 
-    def adapt(self, state, tasks, key, adapt: str | None = None) -> Adaptation:
-        """``state`` adapted to ``tasks`` (``adapt``: ``"offline"``, ``"online"`` or ``"random"``
-        context, default the run's ``meta_test.adapt_data``); no rollouts of the adapted policy."""
+    def adapt(self, state, tasks, key) -> Adaptation:
+        """``state`` adapted to ``tasks`` on the context ``meta_test.adapt_data`` names (``"offline"``,
+        ``"online"`` or ``"random"``); no rollouts of the adapted policy."""
         ...
 
     def policy(self, state, adaptation: Adaptation) -> Policy:
         """The adapted policy of ``adaptation``'s tasks."""
         ...
 
-    def meta_test(self, state, tasks, key, adapt: str | None = None, num_evals: int | None = None) -> MetaTest:
-        """:meth:`adapt`, then ``num_evals`` episodes per task of the adapted policy."""
+    def meta_test(self, state, tasks, key) -> MetaTest:
+        """:meth:`adapt`, then ``meta_test.num_evals`` episodes per task of the adapted policy."""
         ...
 
     def train_task_rollouts(self, state, num_evals: int, seed: int) -> Rollouts | None:
@@ -157,7 +155,7 @@ class _Learner:
     def __init__(self, setup: Setup):
         self.setup = setup
 
-    def adapt(self, state, tasks, key, adapt: str | None = None) -> Adaptation:
+    def adapt(self, state, tasks, key) -> Adaptation:
         raise NotImplementedError
 
     def policy(self, state, adaptation: Adaptation) -> Policy:
@@ -167,14 +165,14 @@ class _Learner:
         """The learner's policy before any adaptation (what collects an ``"online"`` context)."""
         raise NotImplementedError
 
-    def placed_context(self, state, tasks, key, adapt: str | None = None) -> tuple[Any, Context]:
+    def placed_context(self, state, tasks, key) -> tuple[Any, Context]:
         """:meth:`context`, and ``state`` on its data's devices (what every adaptation starts from:
         the test tasks may be split over other devices than the training tasks)."""
-        context = self.context(state, tasks, key, adapt)
+        context = self.context(state, tasks, key)
         return on_devices_of(state, context.data, len(tuple(tasks))), context
 
-    def context(self, state, tasks, key, adapt: str | None = None) -> Context:
-        """The adaptation data of ``tasks`` (``adapt``, default ``meta_test.adapt_data``):
+    def context(self, state, tasks, key) -> Context:
+        """The adaptation data of ``tasks`` (``meta_test.adapt_data``):
         ``"offline"``, each task's adaptation split (:func:`offline_adaptation_data`); ``"online"``,
         episodes of :meth:`context_policy`; ``"random"``, episodes of the uniform random policy (no
         knowledge of the task). A collected context has ``meta_test.adapt_trajectories`` episodes
@@ -182,9 +180,7 @@ class _Learner:
         is normalised with the training tasks' average (:attr:`Setup.prior_stats`: the deployed
         policy sees no offline data of the task)."""
         setup, mt = self.setup, self.setup.cfg.meta_test
-        source, tasks = adapt or mt.adapt_data, tuple(tasks)
-        if source not in ADAPT_DATA:
-            raise ConfigError(f"adapt_data must be one of {', '.join(ADAPT_DATA)}, got {source!r}")
+        source, tasks = mt.adapt_data, tuple(tasks)
         if source == "offline":
             return Context(*offline_adaptation_data(setup, tasks), None)
         prior = setup.prior_stats
@@ -200,12 +196,12 @@ class _Learner:
         data = setup.arrays(tasks, stats, collected)
         return Context(stats, data, min(len(t) for t in recorded), collected)
 
-    def meta_test(self, state, tasks, key, adapt: str | None = None, num_evals: int | None = None) -> MetaTest:
-        """:meth:`adapt` with ``key``, then ``num_evals`` episodes per task of the adapted policy
+    def meta_test(self, state, tasks, key) -> MetaTest:
+        """:meth:`adapt` with ``key``, then ``meta_test.num_evals`` episodes per task of the adapted policy
         (environment seed ``seed_from_key(key) + 1``)."""
         tasks = tuple(tasks)
-        adaptation = self.adapt(state, tasks, key, adapt)
-        episodes = num_evals or self.setup.cfg.meta_test.num_evals
+        adaptation = self.adapt(state, tasks, key)
+        episodes = self.setup.cfg.meta_test.num_evals
         policy = self.policy(state, adaptation)
         rollouts = rollout(self.setup.family, tasks, episodes, policy, seed=seed_from_key(key) + 1)
         return MetaTest(rollouts, *adaptation)
