@@ -720,16 +720,15 @@ def main(argv=None, dataset: MultiTaskDataset | None = None) -> int:
         key = jax.random.fold_in(jax.random.PRNGKey(args.seed + 4), int(state.step))
         k_adapt, k_cert = jax.random.split(key)
         tasks = setup.test_tasks
-        num_evals = cfg.meta_test.num_evals
         td3bc = with_objective(setup, "td3bc", 0)
-        test_td3bc = make_learner(td3bc).meta_test(state, tasks, k_adapt, num_evals=num_evals)  # the same for every k
+        test_td3bc = make_learner(td3bc).meta_test(state, tasks, k_adapt)  # the same for every k
         D, D_actor = n_params(state.critic_prior), n_params(state.actor_prior)
         done: dict[int, dict] = {}
         for row in trained[(n, m, hidden)]:
             k = row["k"]
             if k not in done:
                 bound = with_objective(setup, "bound", k)
-                test_bound = make_learner(bound).meta_test(state, tasks, k_adapt, num_evals=num_evals)
+                test_bound = make_learner(bound).meta_test(state, tasks, k_adapt)
                 certs = {
                     "td3bc": certify(td3bc, state, test_td3bc, k_cert, k, args),
                     "bound": certify(bound, state, test_bound, k_cert, k, args),
