@@ -1,11 +1,13 @@
 """Where do a pbomac-latent run's rollouts fail? Per-episode returns, velocities, flips."""
+
 import sys
+
 import numpy as np
-import jax
-from pbomac.running.train import load_run
+
+from pbomac.envs import half_cheetah as h
 from pbomac.running.rollout import rollout
 from pbomac.running.streams import stream_key
-from pbomac.envs import half_cheetah as h
+from pbomac.running.train import load_run
 
 run = sys.argv[1]
 episodes = int(sys.argv[2]) if len(sys.argv) > 2 else 10
@@ -28,8 +30,15 @@ for i, t in enumerate(tasks):
     flip = (np.abs(obs[:, 1]).reshape(episodes, -1).max(1) > 1.2).mean()
     data = setup.dataset.tasks[t]
     R = ro.returns[i]
-    print(f"task {t} goal {v[t]:.2f}: return mean {R.mean():.1f} min {R.min():.1f} max {R.max():.1f} | "
-          f"episode mean vel {np.round(vel,2)} | flipped {flip:.2f} | data vel {data.obs[:,8].mean():.2f} "
-          f"data rooty max {np.abs(data.obs[:,1]).max():.2f}", flush=True)
-np.savez("/tmp/diag/rollouts.npz", **{f"obs{t}": ro.data[i].obs for i, t in enumerate(tasks)},
-         **{f"act{t}": ro.data[i].action for i, t in enumerate(tasks)}, returns=ro.returns)
+    print(
+        f"task {t} goal {v[t]:.2f}: return mean {R.mean():.1f} min {R.min():.1f} max {R.max():.1f} | "
+        f"episode mean vel {np.round(vel, 2)} | flipped {flip:.2f} | data vel {data.obs[:, 8].mean():.2f} "
+        f"data rooty max {np.abs(data.obs[:, 1]).max():.2f}",
+        flush=True,
+    )
+np.savez(
+    "/tmp/diag/rollouts.npz",
+    **{f"obs{t}": ro.data[i].obs for i, t in enumerate(tasks)},
+    **{f"act{t}": ro.data[i].action for i, t in enumerate(tasks)},
+    returns=ro.returns,
+)
