@@ -45,7 +45,7 @@ Targets (TD target, smoothed target action) read the posterior means, without gr
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import NamedTuple
 
 import jax
@@ -102,6 +102,10 @@ class LatentConfig:
         check_int("prior_fit_neighbour_trajectories", self.prior_fit_neighbour_trajectories, 1, "trajectories each")
         if self.z_adapt_init not in ADAPT_INITS:
             raise ConfigError(f"latent.z_adapt_init must be one of {', '.join(ADAPT_INITS)}, got {self.z_adapt_init!r}")
+
+
+# the fields of a test task's own-prior fit (meta_test.task_prior "norm"), in LatentConfig's order
+PRIOR_FIT_FIELDS = tuple(f.name for f in fields(LatentConfig) if f.name.startswith("prior_fit_"))
 
 
 class LatentPart(NamedTuple):

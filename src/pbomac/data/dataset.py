@@ -91,7 +91,7 @@ class TaskData:
         """The rows of ``parts`` one after another, trajectory ids renumbered so no two parts share one."""
         offsets = np.cumsum([0] + [int(p.traj_id.max()) + 1 if len(p) else 0 for p in parts])
         fields = {name: np.concatenate([getattr(p, name) for p in parts]) for name in FIELDS if name != "traj_id"}
-        return cls(**fields, traj_id=np.concatenate([p.traj_id + o for p, o in zip(parts, offsets, strict=False)]))
+        return cls(**fields, traj_id=np.concatenate([p.traj_id + o for p, o in zip(parts, offsets[:-1], strict=True)]))
 
     def with_starts_repeated(self, steps: int, copies: int) -> "TaskData":
         """The task with every row of ``step < steps`` (each trajectory's start) ``copies`` more times,

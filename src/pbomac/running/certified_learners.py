@@ -253,10 +253,10 @@ class LatentLearner(_CertifiedLearner):
         s, cfg = self.setup, self.setup.cfg.latent
         ranking = np.asarray(_train_ranking(state, s.arrays(tasks, stats, norm), s.max_action))
         train, dataset = s.train_tasks, s.training_dataset
+        n = cfg.prior_fit_neighbour_trajectories
         out = {}
         for i, task in enumerate(tasks):
             picked = [dataset.tasks[train[j]] for j in ranking[i, : cfg.prior_fit_neighbours]]
-            n = cfg.prior_fit_neighbour_trajectories
             out[task] = [t.select_trajectories(np.unique(t.traj_id)[:n]) for t in picked]
         return out
 
@@ -336,15 +336,7 @@ class LatentLearner(_CertifiedLearner):
             "z_adapt_bc": latent.z_adapt_bc,
             "task_prior": s.cfg.meta_test.task_prior,
             **(
-                {
-                    "prior_fit_steps": latent.prior_fit_steps,
-                    "prior_fit_lr": latent.prior_fit_lr,
-                    "prior_fit_obs_noise": latent.prior_fit_obs_noise,
-                    "prior_fit_start_steps": latent.prior_fit_start_steps,
-                    "prior_fit_start_copies": latent.prior_fit_start_copies,
-                    "prior_fit_neighbours": latent.prior_fit_neighbours,
-                    "prior_fit_neighbour_trajectories": latent.prior_fit_neighbour_trajectories,
-                }
+                {name: getattr(latent, name) for name in lt.PRIOR_FIT_FIELDS}
                 if s.cfg.meta_test.task_prior != "none"
                 else {}
             ),

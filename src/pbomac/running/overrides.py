@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import typing
 
+from pbomac.algos.latent import PRIOR_FIT_FIELDS
 from pbomac.errors import ConfigError
 from pbomac.running.config import section_overrides
 
@@ -20,13 +21,7 @@ LATENT_ADAPTATION = (
     "z_adapt_init",
     "z_fit_steps",
     "z_adapt_bc",
-    "prior_fit_steps",
-    "prior_fit_lr",
-    "prior_fit_obs_noise",
-    "prior_fit_start_steps",
-    "prior_fit_start_copies",
-    "prior_fit_neighbours",
-    "prior_fit_neighbour_trajectories",
+    *PRIOR_FIT_FIELDS,
 )
 FLAG_ALIASES = {"certificate.cert_delta": ("--delta",)}  # older names of generated flags (certify's --delta)
 FLAG_HELPS = {
