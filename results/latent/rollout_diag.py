@@ -5,9 +5,9 @@ import sys
 import numpy as np
 
 from pbomac.envs import half_cheetah as h
+from pbomac.running.reload import load_run
 from pbomac.running.rollout import rollout
 from pbomac.running.streams import stream_key
-from pbomac.running.train import load_run
 
 run = sys.argv[1]
 episodes = int(sys.argv[2]) if len(sys.argv) > 2 else 10
@@ -15,7 +15,7 @@ overrides = {}
 for a in sys.argv[3:]:
     k, v = a.split("=")
     overrides[k] = float(v) if "." in v or "e" in v else int(v)
-learner, state, _ = load_run(run, latent=overrides or None)
+learner, state, _ = load_run(run, overrides={"latent": overrides} if overrides else None)
 setup = learner.setup
 tasks = tuple(setup.test_tasks)
 v = h.velocity_list(100)

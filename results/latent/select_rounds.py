@@ -1,13 +1,14 @@
-"""The own-prior fit's four selection rounds (return-selection.md), run and decided mechanically.
+"""The own-prior fit's selection rounds (return-selection.md), run and decided mechanically.
 
-    python results/latent/select_rounds.py RUN OUT.json
-    # RUN: a validation run of cheetah-vel-100-latent (e.g. runs/cv100-val2, tasks 50-59)
+    python results/latent/select_rounds.py RUN OUT.json            # session 24's four rounds
+    python results/latent/select_rounds.py RUN OUT.json --later    # session 25's two, from 24's choices
+    # RUN: a validation run of cheetah-vel-100-latent (runs/cv100-val2: tasks 50-59; runs/cv100-val3)
 
 Each round meta-tests ``RUN`` again (``evaluate_run``, the code of ``pbomac evaluate``) with one
 ``latent`` field at each of its candidates, the earlier rounds' winners fixed, and keeps:
 
 - out: a candidate whose largest per-task certificate exceeds the round's first candidate's by more
-  than 0.02, both computed without the charges of the four fit fields (``FIELDS``: what a preset's
+  than 0.02, both computed without the charges of the fit fields (``FIELDS``: what a preset's
   validated choice pays on its meta-test tasks, nothing; the post-hoc ``ln 2`` of ``pbomac evaluate``
   differs between candidates and would otherwise decide);
 - of the rest, those within 0.02 of the best worst task's normalised return (mean policy); of those,
@@ -31,7 +32,13 @@ ROUNDS = (
     ("prior_fit_start_copies", (0, 4, 16)),
     ("prior_fit_neighbours", (0, 2, 5)),
 )
-FIELDS = tuple(name for name, _ in ROUNDS)
+# session 25 (return-selection.md, "Rounds 5-6"): from session 24's choices on runs/cv100-val2
+LATER_START = {"prior_fit_lr": 3e-4, "prior_fit_obs_noise": 0.1, "prior_fit_start_copies": 4, "prior_fit_neighbours": 0}
+LATER_ROUNDS = (
+    ("prior_fit_steps", (5000, 1500, 15000)),
+    ("prior_fit_start_steps", (20, 50)),
+)
+FIELDS = tuple(name for name, _ in ROUNDS + LATER_ROUNDS)
 MARGIN = 0.02
 
 
@@ -60,15 +67,15 @@ def decide(rows: list[dict]) -> dict:
     return max(close, key=lambda r: r["mean"])
 
 
-def main(run: str, out: str) -> None:
-    fixed: dict = {}
-    record: dict = {"run": run, "rounds": []}
+def main(run: str, out: str, rounds=ROUNDS, start: dict | None = None) -> None:
+    fixed: dict = dict(start or {})
+    record: dict = {"run": run, "start": fixed, "rounds": []}
     scored: dict = {}  # a round's first candidate is the last round's winner: meta-tested once
-    for name, candidates in ROUNDS:
+    for name, candidates in rounds:
         rows = []
         for value in candidates:
             # every field set: the rounds not yet run at their first candidate (as in the first rounds)
-            latent = {n: fixed.get(n, c[0]) for n, c in ROUNDS} | {name: value}
+            latent = fixed | {n: fixed.get(n, c[0]) for n, c in rounds} | {name: value}
             key = json.dumps(latent, sort_keys=True)
             if key not in scored:
                 scored[key] = score(evaluate_run(run, overrides={"latent": latent}, log=lambda _: None))
@@ -88,4 +95,7 @@ def main(run: str, out: str) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], sys.argv[2])
+    if sys.argv[3:] == ["--later"]:
+        main(sys.argv[1], sys.argv[2], LATER_ROUNDS, LATER_START)
+    else:
+        main(sys.argv[1], sys.argv[2])
