@@ -398,6 +398,57 @@ def test_task_prior_is_fitted_on_the_normaliser_split_and_certified_against(late
         assert np.allclose(acted, _actions_numpy(own, np.asarray(adaptation.data.obs[i, :3]), mq, a_max), atol=1e-4)
 
 
+def test_task_prior_ensemble_acts_and_is_certified_by_the_mean_of_its_networks(latent_run):
+    """``prior_fit_ensemble`` K: each test task fits K networks (independent minibatches, one shared
+    ``z_i``); the deployed policy and the certificate's Gibbs loss both use their mean action."""
+    from dataclasses import replace
+
+    run, _ = latent_run
+    fit = {"prior_fit_steps": 30, "prior_fit_ensemble": 3, "prior_fit_lr": 1e-2}  # members far apart
+    learner, state, _ = load_run(
+        run, overrides={"meta_test": {"adapt_objective": "bound", "task_prior": "norm"}, "latent": fit}, how="in a test"
+    )
+    setup = learner.setup
+    tasks = setup.test_tasks
+    k_adapt, k_cert = jax.random.split(stream_key(0, "certify", int(state.step)))
+    adaptation = learner.adapt(state, tasks, k_adapt)
+    adapted = adaptation.adapted
+    for own, shared in zip(jax.tree.leaves(adapted.actor_net), jax.tree.leaves(state.actor.net), strict=True):
+        assert own.shape == (len(tasks), 3, *shared.shape)
+        assert float(jnp.max(jnp.abs(own[:, 0] - own[:, 1]))) > 0  # members fitted on their own minibatches
+    with pytest.raises(ConfigError, match="prior_fit_ensemble"):
+        replace(setup.cfg.latent, prior_fit_ensemble=0)
+    cert = learner.certificate(state, adaptation, k_cert)
+    eps, a_max = setup.cfg.certificate.cert_epsilon, setup.max_action
+    rng = np.random.default_rng(0)
+    post = adapted.actor_post
+    for i, row in enumerate(cert["per_task"]):
+        members = [
+            [jax.tree.map(lambda w, k=k: np.asarray(w[i, k]), layer) for layer in adapted.actor_net] for k in range(3)
+        ]
+        mq, lq = np.asarray(post.mean[i], np.float64), np.asarray(post.log_var[i], np.float64)
+
+        def mean_action(obs, z, members=members):
+            return np.mean([_actions_numpy(m, obs, z, a_max) for m in members], axis=0)
+
+        rows = int(adaptation.data.size[i])
+        obs, act = np.asarray(adaptation.data.obs[i, :rows]), np.asarray(adaptation.data.action[i, :rows])
+        losses = []
+        for _ in range(100):
+            z = mq + np.exp(0.5 * lq) * rng.standard_normal(mq.shape)
+            d = np.max(np.abs(mean_action(obs, z) - act), axis=1) / a_max
+            losses.append(np.mean(np.clip((d - eps / 2) / (eps / 2), 0, 1)))
+        assert row["empirical"] == pytest.approx(np.mean(losses), abs=4 * np.std(losses) / np.sqrt(100) + 1e-3)
+        raw = np.asarray(adaptation.data.obs[i, :3]) * np.asarray(adaptation.stats.std[i]) + np.asarray(
+            adaptation.stats.mean[i]
+        )
+        acted = learner.policy(state, adaptation)(raw, np.full(3, i))
+        wanted = mean_action(np.asarray(adaptation.data.obs[i, :3]), mq)
+        assert np.allclose(acted, wanted, atol=1e-4)
+        one = _actions_numpy(members[0], np.asarray(adaptation.data.obs[i, :3]), mq, a_max)
+        assert np.max(np.abs(one - wanted)) > 1e-3  # a single member would not pass
+
+
 def test_task_prior_refuses_what_it_cannot_certify(tmp_path, scripted_data_path):
     from pbomac.running.setup import Setup
 

@@ -2,6 +2,7 @@
 
     python results/latent/select_rounds.py RUN OUT.json            # session 24's four rounds
     python results/latent/select_rounds.py RUN OUT.json --later    # session 25's two, from 24's choices
+    python results/latent/select_rounds.py RUN OUT.json --later2 PREVIOUS.json  # rounds 7-8, from its choices
     # RUN: a validation run of cheetah-vel-100-latent (runs/cv100-val2: tasks 50-59; runs/cv100-val3)
 
 Each round meta-tests ``RUN`` again (``evaluate_run``, the code of ``pbomac evaluate``) with one
@@ -38,7 +39,12 @@ LATER_ROUNDS = (
     ("prior_fit_steps", (5000, 1500, 15000)),
     ("prior_fit_start_steps", (20, 50)),
 )
-FIELDS = tuple(name for name, _ in ROUNDS + LATER_ROUNDS)
+# rounds 7-8 (session 25), from the choices of rounds 5-6 (--later's OUT.json)
+LATER2_ROUNDS = (
+    ("prior_fit_steps", (15000, 50000)),
+    ("prior_fit_ensemble", (1, 4)),
+)
+FIELDS = tuple(dict.fromkeys(name for name, _ in ROUNDS + LATER_ROUNDS + LATER2_ROUNDS))
 MARGIN = 0.02
 
 
@@ -97,5 +103,7 @@ def main(run: str, out: str, rounds=ROUNDS, start: dict | None = None) -> None:
 if __name__ == "__main__":
     if sys.argv[3:] == ["--later"]:
         main(sys.argv[1], sys.argv[2], LATER_ROUNDS, LATER_START)
+    elif sys.argv[3:4] == ["--later2"]:
+        main(sys.argv[1], sys.argv[2], LATER2_ROUNDS, json.loads(Path(sys.argv[4]).read_text())["chosen"])
     else:
         main(sys.argv[1], sys.argv[2])

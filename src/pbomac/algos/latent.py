@@ -84,6 +84,7 @@ class LatentConfig:
     prior_fit_start_copies: int = 0  # ... counted this many extra times in the fit (0: every row once)
     prior_fit_neighbours: int = 0  # the fit also reads this many training tasks (those imitating it best) ...
     prior_fit_neighbour_trajectories: int = 5  # ... their first trajectories, this many each
+    prior_fit_ensemble: int = 1  # networks fitted per task (independent minibatches); it acts by their mean action
 
     def __post_init__(self):
         check_int("z_dim", self.z_dim, 1, "the dimension of z")
@@ -100,6 +101,7 @@ class LatentConfig:
         check_int("prior_fit_start_copies", self.prior_fit_start_copies, 0, "extra copies of the start steps", 1000)
         check_int("prior_fit_neighbours", self.prior_fit_neighbours, 0, "training tasks read by a task's prior fit")
         check_int("prior_fit_neighbour_trajectories", self.prior_fit_neighbour_trajectories, 1, "trajectories each")
+        check_int("prior_fit_ensemble", self.prior_fit_ensemble, 1, "networks fitted per task", 64)
         if self.z_adapt_init not in ADAPT_INITS:
             raise ConfigError(f"latent.z_adapt_init must be one of {', '.join(ADAPT_INITS)}, got {self.z_adapt_init!r}")
 
@@ -183,8 +185,17 @@ def kl_tasks(post: Gaussian, prior: Gaussian):
 
 
 def actor_actions(net: list, obs, z, max_action: float):
-    """``pi_theta(s, z) = a_max tanh(f_theta([s, z]))``."""
+    """``pi_theta(s, z) = a_max tanh(f_theta([s, z]))``; for an ensemble (leaves with a leading ``K``
+    axis: a task's own networks, ``prior_fit_ensemble``) their mean action
+    ``(1/K) sum_k a_max tanh(f_theta_k([s, z]))``."""
+    if is_ensemble(net):
+        return jnp.mean(jax.vmap(lambda member: td3bc.actor(member, with_z(obs, z), max_action))(net), axis=0)
     return td3bc.actor(net, with_z(obs, z), max_action)
+
+
+def is_ensemble(net: list) -> bool:
+    """Whether ``net``'s layers carry a leading member axis (weights ``(K, fan_in, fan_out)``)."""
+    return net[0]["w"].ndim == 3
 
 
 def task_actions(net: list, nets: list | None, obs, z, max_action: float):
@@ -431,20 +442,33 @@ def fit_task_priors(state: TD3State, fit: TaskArrays, key, cfg: LatentConfig, B:
     ``sigma = prior_fit_obs_noise`` in units of the normalised observation: the expert's action
     near the states it visited, for the states a rollout drifts to); ``P_i = N(z_i,
     exp(z_post_log_var) I)``. The posteriors start at the priors; the critic latents at the best
-    training posteriors (the bound adaptation does not move them)."""
+    training posteriors (the bound adaptation does not move them). With ``prior_fit_ensemble`` K > 1
+    each task fits K networks ``theta_ik`` from the same start, each on its own minibatches and
+    noise, sharing ``z_i`` (the objective sums their cloning errors); the task then acts by their
+    mean action (:func:`actor_actions`)."""
     start = adapt_start(state, fit, max_action, "best-train")
-    n = fit.size.shape[0]
-    params = (td3bc.stack_tasks(state.actor.net, n), start.actor_post.mean)
+    n, K = fit.size.shape[0], cfg.prior_fit_ensemble
+    net = state.actor.net if K == 1 else td3bc.stack_tasks(state.actor.net, K)
+    params = (td3bc.stack_tasks(net, n), start.actor_post.mean)
 
     sigma = cfg.prior_fit_obs_noise
+
+    def member_actions(member, obs, z):
+        return td3bc.actor(member, with_z(obs, z), max_action)
 
     def objective(p, batch, k):
         nets, z = p
         obs = batch.obs + sigma * jax.random.normal(k, batch.obs.shape) if sigma > 0 else batch.obs
-        pi = task_actions(state.actor.net, nets, obs, z[:, None, :], max_action)
-        return jnp.sum(cloning_error(pi, batch.action, max_action))
+        if K == 1:
+            pi, action = task_actions(state.actor.net, nets, obs, z[:, None, :], max_action), batch.action
+        else:  # member k of task i on rows k B .. (k + 1) B - 1 of the task's minibatch
+            obs, action = (x.reshape(n, K, B, x.shape[-1]) for x in (obs, batch.action))
+            per_task = jax.vmap(member_actions, in_axes=(0, 0, None))  # over the members
+            pi = jax.vmap(per_task)(nets, obs, z[:, None, :])
+        return jnp.sum(cloning_error(pi, action, max_action))
 
-    nets, z = _adam_steps(optax.adam(cfg.prior_fit_lr), objective, params, fit, key, cfg.prior_fit_steps, B)
+    tx = optax.adam(cfg.prior_fit_lr)
+    nets, z = _adam_steps(tx, objective, params, fit, key, cfg.prior_fit_steps, K * B)
     prior = Gaussian(z, jnp.full_like(z, cfg.z_post_log_var))
     return Adapted(prior, start.critic_post, nets, prior)
 
