@@ -98,11 +98,11 @@ def _cat(trees):
 
 def _split_opt(opt_state, i):
     """Task ``i``'s (``i`` int) or the prior's (``i=None``) part of an optax chain state over
-    ``(posteriors, prior)``: Adam moments are split, step counters shared."""
+    a :class:`~pbomac.algos.pbomac.Hierarchy`: Adam moments are split, step counters shared."""
     out = []
     for s in opt_state:
         if hasattr(s, "mu") and hasattr(s, "nu"):
-            pick = (lambda t: t[1]) if i is None else (lambda t: _take(t[0], i))
+            pick = (lambda t: t.prior) if i is None else (lambda t: _take(t.post, i))
             s = s._replace(mu=pick(s.mu), nu=pick(s.nu))
         out.append(s)
     return tuple(out)
@@ -113,7 +113,8 @@ def _join_opt(task_states, prior_state):
     for k, s in enumerate(prior_state):
         if hasattr(s, "mu") and hasattr(s, "nu"):
             s = s._replace(
-                mu=(_cat([t[k].mu for t in task_states]), s.mu), nu=(_cat([t[k].nu for t in task_states]), s.nu)
+                mu=pb.Hierarchy(post=_cat([t[k].mu for t in task_states]), prior=s.mu),
+                nu=pb.Hierarchy(post=_cat([t[k].nu for t in task_states]), prior=s.nu),
             )
         out.append(s)
     return tuple(out)
@@ -146,12 +147,18 @@ class LoopTrainer:
             """Gradients (posterior, prior) of task i's share of ``J``: ``objective(post, prior,
             *inputs, key, beta=0, ...) / n`` for a one-task slice, the key passed through."""
 
-            def grad(post, prior, *inputs):
-                *inputs, raw_key = inputs
-
+            def grad(post, prior, raw_key, **inputs):
                 def f(post, prior):
                     total, aux = objective(
-                        post, prior, *inputs, passthrough_key(raw_key), 0.0, td3, cfg, task_coefs, max_action, False
+                        pb.Hierarchy(post=post, prior=prior),
+                        key=passthrough_key(raw_key),
+                        beta=0.0,
+                        td3=td3,
+                        cfg=cfg,
+                        coefs=task_coefs,
+                        max_action=max_action,
+                        learn_prior=False,
+                        **inputs,
                     )
                     return inv_n * total, aux
 
@@ -160,7 +167,7 @@ class LoopTrainer:
 
             return grad
 
-        # critic: (post, prior, actor_target, critic_target, batch, key); actor: (post, prior, critic_post, batch, key)
+        # critic: (post, prior, key, actor_target=, critic_target=, batch=); actor: (..., critic_post=, batch=)
         critic_grad, actor_grad = task_grad(pb.critic_objective), task_grad(pb.actor_objective)
 
         def meta_grad(prior, beta):
@@ -200,14 +207,14 @@ class LoopTrainer:
         self.cycle_inputs = jax.jit(cycle_inputs)
 
     # state conversion ---------------------------------------------------------------------
-    def from_state(self, s: pb.AgentState) -> dict:
+    def from_state(self, s: td3bc.TD3State) -> dict:
         n = self.n
         return {
-            "actor_post": [_take(s.actor_post, i) for i in range(n)],
-            "actor_prior": s.actor_prior,
+            "actor_post": [_take(s.actor.post, i) for i in range(n)],
+            "actor_prior": s.actor.prior,
             "actor_target": [_take(s.actor_target, i) for i in range(n)],
-            "critic_post": [_take(s.critic_post, i) for i in range(n)],
-            "critic_prior": s.critic_prior,
+            "critic_post": [_take(s.critic.post, i) for i in range(n)],
+            "critic_prior": s.critic.prior,
             "critic_target": [_take(s.critic_target, i) for i in range(n)],
             "actor_opt": [_split_opt(s.actor_opt, i) for i in range(n)],
             "actor_prior_opt": _split_opt(s.actor_opt, None),
@@ -217,18 +224,16 @@ class LoopTrainer:
             "key": s.key,
         }
 
-    def to_state(self, L: dict) -> pb.AgentState:
-        return pb.AgentState(
-            L["actor_prior"],
-            _cat(L["actor_post"]),
-            _cat(L["actor_target"]),
-            L["critic_prior"],
-            _cat(L["critic_post"]),
-            _cat(L["critic_target"]),
-            _join_opt(L["actor_opt"], L["actor_prior_opt"]),
-            _join_opt(L["critic_opt"], L["critic_prior_opt"]),
-            jnp.asarray(L["step"], jnp.int32),
-            L["key"],
+    def to_state(self, L: dict) -> td3bc.TD3State:
+        return td3bc.TD3State(
+            actor=pb.Hierarchy(post=_cat(L["actor_post"]), prior=L["actor_prior"]),
+            critic=pb.Hierarchy(post=_cat(L["critic_post"]), prior=L["critic_prior"]),
+            actor_target=_cat(L["actor_target"]),
+            critic_target=_cat(L["critic_target"]),
+            actor_opt=_join_opt(L["actor_opt"], L["actor_prior_opt"]),
+            critic_opt=_join_opt(L["critic_opt"], L["critic_prior_opt"]),
+            step=jnp.asarray(L["step"], jnp.int32),
+            key=L["key"],
         )
 
     # one TD3 cycle = policy_freq meta-steps --------------------------------------------------
@@ -256,10 +261,10 @@ class LoopTrainer:
                 (g_post, g_prior), _ = self.critic_grad(
                     L["critic_post"][i],
                     L["critic_prior"],
-                    L["actor_target"][i],
-                    L["critic_target"][i],
-                    batches[j][i],
                     critic_keys[j][i],
+                    actor_target=L["actor_target"][i],
+                    critic_target=L["critic_target"][i],
+                    batch=batches[j][i],
                 )
                 prior_grad = self.add(prior_grad, g_prior)
                 L["critic_post"][i], L["critic_opt"][i] = self.critic_adam(
@@ -274,7 +279,11 @@ class LoopTrainer:
         prior_grad = self.meta_grad(L["actor_prior"], beta)
         for i in range(n):
             (g_post, g_prior), _ = self.actor_grad(
-                L["actor_post"][i], L["actor_prior"], L["critic_post"][i], batches[-1][i], actor_keys[i]
+                L["actor_post"][i],
+                L["actor_prior"],
+                actor_keys[i],
+                critic_post=L["critic_post"][i],
+                batch=batches[-1][i],
             )
             prior_grad = self.add(prior_grad, g_prior)
             L["actor_post"][i], L["actor_opt"][i] = self.actor_adam(g_post, L["actor_opt"][i], L["actor_post"][i])
@@ -339,29 +348,28 @@ def check_loop_matches_compiled(tol: float = 1e-5) -> dict:
             full_grads = jax.jit(
                 jax.grad(
                     lambda post, prior, batch, key: pb.critic_objective(
-                        post,
-                        prior,
-                        state.actor_target,
-                        state.critic_target,
-                        batch,
-                        key,
-                        beta,
-                        td3,
-                        cfg,
-                        pb.complexity_coefs(cfg, n, m),
-                        MAX_ACTION,
-                        True,
+                        pb.Hierarchy(post=post, prior=prior),
+                        actor_target=state.actor_target,
+                        critic_target=state.critic_target,
+                        batch=batch,
+                        key=key,
+                        beta=beta,
+                        td3=td3,
+                        cfg=cfg,
+                        coefs=pb.complexity_coefs(cfg, n, m),
+                        max_action=MAX_ACTION,
+                        learn_prior=True,
                     )[0],
                     argnums=(0, 1),
                 )
-            )(state.critic_post, state.critic_prior, _cat(batches[0]), loss_keys[0])
+            )(state.critic.post, state.critic.prior, _cat(batches[0]), loss_keys[0])
         report, failures = {}, []
         for name, a, b in [
             ("critic_grads", record["critic_grads"], full_grads),
-            ("actor_post", got.actor_post, ref.actor_post),
-            ("actor_prior", got.actor_prior, ref.actor_prior),
-            ("critic_post", got.critic_post, ref.critic_post),
-            ("critic_prior", got.critic_prior, ref.critic_prior),
+            ("actor_post", got.actor.post, ref.actor.post),
+            ("actor_prior", got.actor.prior, ref.actor.prior),
+            ("critic_post", got.critic.post, ref.critic.post),
+            ("critic_prior", got.critic.prior, ref.critic.prior),
             ("actor_target", got.actor_target, ref.actor_target),
             ("critic_target", got.critic_target, ref.critic_target),
             ("actor_opt", got.actor_opt, ref.actor_opt),

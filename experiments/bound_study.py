@@ -271,7 +271,7 @@ def failed_record(reason: str, returns: np.ndarray) -> dict:
 def non_finite_tasks(test, tasks) -> list[int]:
     """The tasks whose adapted actor posterior holds a NaN or an infinity."""
     bad = np.zeros(len(tasks), bool)
-    for leaf in jax.tree.leaves(test.adapted.actor_post):
+    for leaf in jax.tree.leaves(test.adapted.actor.post):
         bad |= ~np.isfinite(np.asarray(leaf)).reshape(len(tasks), -1).all(axis=1)
     return [int(t) for t, b in zip(tasks, bad, strict=False) if b]
 
@@ -722,7 +722,7 @@ def main(argv=None, dataset: MultiTaskDataset | None = None) -> int:
         tasks = setup.test_tasks
         td3bc = with_objective(setup, "td3bc", 0)
         test_td3bc = make_learner(td3bc).meta_test(state, tasks, k_adapt)  # the same for every k
-        D, D_actor = n_params(state.critic_prior), n_params(state.actor_prior)
+        D, D_actor = n_params(state.critic.prior), n_params(state.actor.prior)
         done: dict[int, dict] = {}
         for row in trained[(n, m, hidden)]:
             k = row["k"]

@@ -53,9 +53,19 @@ def test_ablation_switch_removes_exactly_its_term(switch):
     state = pb.init_state(jax.random.PRNGKey(0), td3, cfg, 3, 3, 2)
     coefs = pb.complexity_coefs(cfg, 3, 40)
     batch = td3bc.sample_batch(data, jax.random.PRNGKey(1), 16)
-    args = (state.critic_prior, state.actor_target, state.critic_target, batch, jax.random.PRNGKey(2), 1.0)
-    total_on, m_on = pb.critic_objective(state.critic_post, *args, td3, cfg, coefs, 1.0, True)
-    total_off, m_off = pb.critic_objective(state.critic_post, *args, td3, off, coefs, 1.0, True)
+    inputs = dict(
+        actor_target=state.actor_target,
+        critic_target=state.critic_target,
+        batch=batch,
+        key=jax.random.PRNGKey(2),
+        beta=1.0,
+        td3=td3,
+        coefs=coefs,
+        max_action=1.0,
+        learn_prior=True,
+    )
+    total_on, m_on = pb.critic_objective(state.critic, cfg=cfg, **inputs)
+    total_off, m_off = pb.critic_objective(state.critic, cfg=off, **inputs)
     name = "critic_task_kl_term" if switch == "task_kl_term" else "critic_meta_kl_term"
     other = "critic_meta_kl_term" if switch == "task_kl_term" else "critic_task_kl_term"
     assert float(m_on[name]) > 0 and float(m_off[name]) == 0.0
@@ -74,7 +84,7 @@ def test_lambda_ratio_divides_the_sample_level_weights():
 
 def _adapted_distance(td3, cfg, data, state):
     adapted = pb.make_adapt_fn(td3, cfg, 3, 40, 1.0, 60)(state, data, jax.random.PRNGKey(5))
-    d = jax.tree.map(lambda q, p: q - p[None], adapted.actor_post.mean, state.actor_prior.mean)
+    d = jax.tree.map(lambda q, p: q - p[None], adapted.actor.post.mean, state.actor.prior.mean)
     return float(sum(jnp.sum(jnp.square(x)) for x in jax.tree.leaves(d)))
 
 

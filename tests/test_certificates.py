@@ -170,8 +170,8 @@ def test_certified_loss_is_a_ramp_between_two_indicators():
 
 def test_kl_gaussian_matches_numpy():
     td3 = TD3BCConfig(hidden=(8,))
-    q = pb.init_state(jax.random.PRNGKey(0), td3, pb.PBOMACConfig(), 1, 2, 2).actor_prior
-    p = pb.init_state(jax.random.PRNGKey(1), td3, pb.PBOMACConfig(log_var_init_mean=-6), 1, 2, 2).actor_prior
+    q = pb.init_state(jax.random.PRNGKey(0), td3, pb.PBOMACConfig(), 1, 2, 2).actor.prior
+    p = pb.init_state(jax.random.PRNGKey(1), td3, pb.PBOMACConfig(log_var_init_mean=-6), 1, 2, 2).actor.prior
     flat = lambda t: np.concatenate([np.asarray(x, np.float64).ravel() for x in jax.tree.leaves(t)])  # noqa: E731
     mq, lq, mp, lp = flat(q.mean), flat(q.log_var), flat(p.mean), flat(p.log_var)
     ref = 0.5 * np.sum(lp - lq - 1 + (np.exp(lq) + (mq - mp) ** 2) * np.exp(-lp))
@@ -298,8 +298,8 @@ def test_bound_objective_is_the_certified_expression(tiny):
     units, consts, _ = per_task_constants(bound_setup, tasks)
     assert cert["objective_vs_bound"]["adaptation"]["same"]
     for i, r in enumerate(cert["per_task"]):
-        post = jax.tree.map(lambda x: x[i], test.adapted.actor_post)
-        kl = certified.kl_gaussian(post, state.actor_prior)
+        post = jax.tree.map(lambda x: x[i], test.adapted.actor.post)
+        kl = certified.kl_gaussian(post, state.actor.prior)
         value = certified.task_bound(jnp.float32(r["empirical"]), kl, units[i]["units"], consts[i])
         assert float(value) == pytest.approx(r["bound_at_estimate"], abs=1e-6)
         assert r["value"] >= r["bound_at_estimate"]  # the Monte-Carlo correction is the only difference

@@ -160,15 +160,15 @@ class Adam:
 class ReferenceLoop:
     """The authors' structure: per meta-step a Python loop over tasks, one gradient per task."""
 
-    def __init__(self, state: pb.AgentState, m: int):
+    def __init__(self, state: td3bc.TD3State, m: int):
         self.task_coef = CFG.x_star_s / (CFG.lambda_ratio * N * m)
         self.meta_coef = CFG.x_star_s / (CFG.lambda_ratio * N * m) + CFG.x_star_d / N
         self.log_term = math.log(2 / CFG.delta)
         self.p = {
-            "actor_prior": state.actor_prior,
-            "critic_prior": state.critic_prior,
-            **{f"actor_{i}": take(state.actor_post, i) for i in range(N)},
-            **{f"critic_{i}": take(state.critic_post, i) for i in range(N)},
+            "actor_prior": state.actor.prior,
+            "critic_prior": state.critic.prior,
+            **{f"actor_{i}": take(state.actor.post, i) for i in range(N)},
+            **{f"critic_{i}": take(state.critic.post, i) for i in range(N)},
         }
         self.targets = {f"actor_{i}": take(state.actor_target, i) for i in range(N)}
         self.targets |= {f"critic_{i}": take(state.critic_target, i) for i in range(N)}
@@ -293,10 +293,10 @@ def test_compiled_meta_steps_equal_a_per_task_loop():
             assert float(metrics[k]) == pytest.approx(np.mean([float(c[k]) for c in cycles]), rel=1e-5, abs=1e-6), k
         p = ref.p
         posts = {kind: stack([p[f"{kind}_{i}"] for i in range(N)]) for kind in ("actor", "critic")}
-        assert_close("actor_prior", state.actor_prior, p["actor_prior"])
-        assert_close("critic_prior", state.critic_prior, p["critic_prior"])
-        assert_close("actor_post", state.actor_post, posts["actor"])
-        assert_close("critic_post", state.critic_post, posts["critic"])
+        assert_close("actor.prior", state.actor.prior, p["actor_prior"])
+        assert_close("critic.prior", state.critic.prior, p["critic_prior"])
+        assert_close("actor.post", state.actor.post, posts["actor"])
+        assert_close("critic.post", state.critic.post, posts["critic"])
         for kind in ("actor", "critic"):
             assert_close(
                 f"{kind}_target",
@@ -306,8 +306,10 @@ def test_compiled_meta_steps_equal_a_per_task_loop():
             adam = getattr(ref, f"{kind}_adam")
             mu, nu = adam_moments(getattr(state, f"{kind}_opt"))
             for name, got, want in (("mu", mu, adam.mu), ("nu", nu, adam.nu)):
-                assert_close(f"{kind} Adam {name} (prior)", got[1], want[f"{kind}_prior"])
-                assert_close(f"{kind} Adam {name} (posteriors)", got[0], stack([want[f"{kind}_{i}"] for i in range(N)]))
+                assert_close(f"{kind} Adam {name} (prior)", got.prior, want[f"{kind}_prior"])
+                assert_close(
+                    f"{kind} Adam {name} (posteriors)", got.post, stack([want[f"{kind}_{i}"] for i in range(N)])
+                )
     # the run went through both lr decays and the beta_t halvings, with non-trivial KL terms
     assert ref.critic_adam.t == 8 and ref.actor_adam.t == 4 and cycles[-1]["beta"] == 0.25
     assert float(metrics["critic_task_kl_term"]) > 1e-3 and float(metrics["actor_task_kl_term"]) > 1e-3

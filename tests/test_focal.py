@@ -35,7 +35,7 @@ def toy_tasks(M: int = 400, seed: int = 0) -> td3bc.TaskArrays:
 
 def separation(state, data, z):
     """Mean distance between task latents, and mean distance of real rows' embeddings to their task's latent."""
-    q = np.asarray(focal.encoder_forward(state.encoder, data.obs, data.action, data.reward, data.next_obs))
+    q = np.asarray(focal.encoder_forward(state.critic.encoder, data.obs, data.action, data.reward, data.next_obs))
     z = np.asarray(z)
     spread = np.mean([np.linalg.norm(q[i, : int(data.size[i])] - z[i], axis=-1).mean() for i in range(len(z))])
     inter = np.mean([np.linalg.norm(z[i] - z[j]) for i, j in itertools.combinations(range(len(z)), 2)])
@@ -86,7 +86,7 @@ def test_encoder_separates_tasks_by_reward(trained):
     inter, spread = separation(state, data, z)
     assert inter > 3 * spread, (inter, spread)
     # the masked mean ignores the (garbage) padded rows: it is the mean over the real rows
-    q = focal.encoder_forward(state.encoder, data.obs, data.action, data.reward, data.next_obs)
+    q = focal.encoder_forward(state.critic.encoder, data.obs, data.action, data.reward, data.next_obs)
     ref = np.stack([np.asarray(q[i, : int(data.size[i])]).mean(0) for i in range(3)])
     np.testing.assert_allclose(np.asarray(z), ref, atol=1e-5)
     # a sampled context of real rows gives nearly the same latents
@@ -104,7 +104,10 @@ def test_train_fn_metrics_steps_and_critic_learning(trained):
     assert float(m2["critic_loss"]) < 0.5 * float(m1["critic_loss"])
     assert float(m2["metric_loss"]) < float(m1["metric_loss"])
     assert float(m2["z_inter"]) > float(m2["z_intra"])
-    for name in ("encoder", "actor", "critic", "actor_target", "critic_target"):
+    for name in ("encoder", "critic"):  # the critic slot holds both
+        a, b = jax.tree.leaves(getattr(state0.critic, name)), jax.tree.leaves(getattr(state.critic, name))
+        assert not all(np.array_equal(x, y) for x, y in zip(a, b, strict=True)), name
+    for name in ("actor", "actor_target", "critic_target"):
         a, b = jax.tree.leaves(getattr(state0, name)), jax.tree.leaves(getattr(state, name))
         assert not all(np.array_equal(x, y) for x, y in zip(a, b, strict=True)), name
     with pytest.raises(ValueError, match="multiple of policy_freq"):
@@ -117,7 +120,7 @@ def test_encoder_is_trained_by_the_metric_loss_only(trained):
     other = TD3BCConfig(hidden=(16, 16), batch_size=16, lr=1e-2, gamma=0.9, alpha=5.0)
     s_a, _ = focal.make_train_fn(CFG, TD3, 3, 1.0, 20)(state0, data)
     s_b, _ = focal.make_train_fn(CFG, other, 3, 1.0, 20)(state0, data)
-    for x, y in zip(jax.tree.leaves(s_a.encoder), jax.tree.leaves(s_b.encoder), strict=True):
+    for x, y in zip(jax.tree.leaves(s_a.critic.encoder), jax.tree.leaves(s_b.critic.encoder), strict=True):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
     assert not np.allclose(np.asarray(s_a.actor[0]["w"]), np.asarray(s_b.actor[0]["w"]))
 

@@ -313,14 +313,15 @@ def test_nan_injection_stops_and_keeps_the_last_good_checkpoint(tmp_path, script
         def call(state, data):
             state, metrics = fn(state, data)
             if int(state.step) > 10:
-                state = state._replace(critic_prior=jax.tree.map(lambda x: x * jnp.nan, state.critic_prior))
+                poisoned = jax.tree.map(lambda x: x * jnp.nan, state.critic.prior)
+                state = state._replace(critic=state.critic._replace(prior=poisoned))
             return state, metrics
 
         return call
 
     learner.make_train_fn = poisoned
     run = tmp_path / "nan"
-    with pytest.raises(NonFiniteError, match=r"steps 10-20: critic_prior\.\S+ is not finite.*checkpoint at step 10"):
+    with pytest.raises(NonFiniteError, match=r"steps 10-20: critic\.prior\.\S+ is not finite.*checkpoint at step 10"):
         train(cfg, run, progress=False, learner=learner, log=lambda _: None)
     state, meta = load_checkpoint(run / "checkpoint.npz", learner.init_state(jax.random.PRNGKey(0)))
     assert meta["step"] == 10 and all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(state))

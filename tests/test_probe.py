@@ -149,7 +149,7 @@ def test_pbomac_adapts_to_the_analytic_optimum(tmp_path, probe_data):
     error, index, (learner, state, adaptation, states, optimum) = adapted_action_errors(tmp_path / "run", cfg)
     per_task = np.array([error[index == j].mean() for j in range(index.max() + 1)])
     n = len(per_task)
-    prior = td3bc.make_policy(td3bc.stack_tasks(state.actor_prior.mean, n), adaptation.stats, learner.setup.max_action)
+    prior = td3bc.make_policy(td3bc.stack_tasks(state.actor.prior.mean, n), adaptation.stats, learner.setup.max_action)
     prior_error = np.linalg.norm(np.asarray(prior(states, index)) - optimum, axis=1).mean()
     floor = shared_policy_error_floor(targets(learner.setup.family, learner.setup.test_tasks))
 

@@ -336,15 +336,15 @@ def test_certificate_kl_terms_match_numpy(tiny_run):
     cert = theorem1_section(setup, state, adapted, data, jax.random.PRNGKey(1), window=0)
     assert cert["x_star_s"] == 1.0  # k = 0: transitions i.i.d.
     flat = lambda tree: np.concatenate([np.asarray(x, np.float64).ravel() for x in jax.tree.leaves(tree)])  # noqa: E731
-    mu_p, lv_p = flat(state.critic_prior.mean), flat(state.critic_prior.log_var)
+    mu_p, lv_p = flat(state.critic.prior.mean), flat(state.critic.prior.log_var)
     kp, kq = cfg.kappa_prior, cfg.kappa_post
     D = 2 * mu_p.size
     kl_hq = (np.sum(mu_p**2) + np.sum(lv_p**2) + D * kq**2) / (2 * kp**2) + D * np.log(kp / kq) - D / 2
     assert cert["kl_hyper"] == pytest.approx(kl_hq, rel=1e-5)
     ekl = 0.0
     for i in range(len(setup.family.train_tasks)):
-        mu_i = flat(jax.tree.map(lambda x: x[i], state.critic_post.mean))
-        lv_i = flat(jax.tree.map(lambda x: x[i], state.critic_post.log_var))
+        mu_i = flat(jax.tree.map(lambda x: x[i], state.critic.post.mean))
+        lv_i = flat(jax.tree.map(lambda x: x[i], state.critic.post.log_var))
         ekl += 0.5 * np.sum(lv_p - lv_i - 1 + (np.exp(lv_i) + (mu_i - mu_p) ** 2 + kq**2) * np.exp(-lv_p + kq**2 / 2))
     assert cert["kl_tasks_sum"] == pytest.approx(ekl, rel=1e-4)
     assert (

@@ -133,7 +133,7 @@ def test_adaptation_options_change_adaptation_alone(scripted_data_path):
         return sum(
             float(np.sum((np.asarray(q) - np.asarray(p)[None]) ** 2))
             for q, p in zip(
-                jax.tree.leaves(adapted.actor_post.mean), jax.tree.leaves(state.actor_prior.mean), strict=True
+                jax.tree.leaves(adapted.actor.post.mean), jax.tree.leaves(state.actor.prior.mean), strict=True
             )
         )
 
@@ -146,7 +146,7 @@ def test_adaptation_options_change_adaptation_alone(scripted_data_path):
     started = make_learner(narrow).adapt(state, tasks, jax.random.PRNGKey(1)).adapted
     as_paper = make_learner(paper).adapt(state, tasks, jax.random.PRNGKey(1)).adapted
     assert not np.allclose(
-        np.asarray(started.actor_post.log_var[0]["w"]), np.asarray(as_paper.actor_post.log_var[0]["w"])
+        np.asarray(started.actor.post.log_var[0]["w"]), np.asarray(as_paper.actor.post.log_var[0]["w"])
     )
     with pytest.raises(ConfigError, match="adapt_lambda_ratio"):
         MetaTestConfig(adapt_lambda_ratio=-1.0)

@@ -5,8 +5,15 @@ so a checkpoint is weights + config + format version and nothing else. Since ver
 is stored with its path in the state (``.actor.post.mean``, ``.critic_opt[0].mu[1]['w']``, ...) and
 loaded by that name: a field renamed, added or moved is named in the error, and two fields of one
 shape that swap places in the code still load into the right ones. Version-1 checkpoints (leaves
-by position only) still load by position. A missing, truncated or
-corrupt checkpoint raises a one-line :class:`~pbomac.errors.RunDirError` naming the file.
+by position only) still load by position.
+
+Version 3 made :class:`~pbomac.algos.td3bc.TD3State` the state of every learner: PBOMAC's leaves
+moved from ``.actor_prior`` / ``.actor_post`` to ``.actor.prior`` / ``.actor.post`` (in the Adam
+states from ``.mu[1]`` / ``.mu[0]`` to ``.mu.prior`` / ``.mu.post``), FOCAL's encoder into the
+critic's slot (``.critic.encoder``, ``.critic_opt.encoder``; its critics to ``.critic.critic``).
+Older checkpoints of these learners load through the renames of their ``checkpoint_v2_layout``
+(version 1: the positions in that layout). A missing, truncated or corrupt checkpoint raises a
+one-line :class:`~pbomac.errors.RunDirError` naming the file.
 """
 
 from __future__ import annotations
@@ -22,8 +29,8 @@ import numpy as np
 from pbomac.errors import RunDirError
 from pbomac.io import atomic_path, one_line
 
-CHECKPOINT_VERSION = 2
-READABLE_VERSIONS = (1, 2)  # 1: leaves by position only
+CHECKPOINT_VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)  # 1: leaves by position only; 1, 2: PBOMAC's and FOCAL's older layouts
 _ZIP_MAGIC = b"PK\x03\x04"
 # zipfile raises NotImplementedError for an unknown compression method or flag, RuntimeError for a
 # member marked encrypted; json RecursionError for metadata nested too deeply
@@ -101,14 +108,35 @@ def _by_name(path: Path, saved: dict, named: list) -> list:
     return [saved[w] for w in wanted]
 
 
+def _older_layout(template) -> list[tuple[str, str]] | None:
+    """``(path before version 3, path)`` of every leaf of ``template``, in the leaf order of checkpoints
+    before version 3, for PBOMAC's and FOCAL's states (``None`` for the others: unchanged)."""
+    from pbomac.algos import focal, pbomac  # here: the algorithms import nothing of this module's
+
+    tagged = jax.tree_util.tree_map_with_path(lambda p, _: jax.tree_util.keystr(p), template)
+    for layout in (pbomac.checkpoint_v2_layout, focal.checkpoint_v2_layout):
+        older = layout(tagged)
+        if older is not None:
+            return [(jax.tree_util.keystr(p), new) for p, new in jax.tree_util.tree_flatten_with_path(older)[0]]
+    return None
+
+
 def load_checkpoint(path: str | Path, template):
     """The saved state, rebuilt on ``template``'s structure, and its metadata."""
     path = Path(path)
     meta, saved = _read(path, leaves=True)
     named, treedef = jax.tree_util.tree_flatten_with_path(template)
     leaves = [leaf for _, leaf in named]
+    older = _older_layout(template) if meta["checkpoint_version"] < 3 else None
     if "leaf_paths" in meta:
-        saved = _by_name(path, dict(zip(meta["leaf_paths"], saved, strict=True)), named)
+        paths = meta["leaf_paths"]
+        if older is not None:
+            new_name = dict(older)
+            paths = [new_name.get(p, p) for p in paths]
+        saved = _by_name(path, dict(zip(paths, saved, strict=True)), named)
+    elif older is not None and len(saved) == len(older):  # version 1: by position in the older order
+        at = dict(zip((new for _, new in older), saved, strict=True))
+        saved = [at[jax.tree_util.keystr(p)] for p, _ in named]
     if meta["n_leaves"] != len(leaves):
         raise RunDirError(f"{path}: checkpoint has {meta['n_leaves']} arrays, the config needs {len(leaves)}")
     for (key, _), a, b in zip(named, saved, leaves, strict=True):

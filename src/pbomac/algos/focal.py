@@ -11,7 +11,8 @@ One actor ``pi(s, z) = max_action tanh(MLP([s, z]))`` and one pair of critics ``
 (with target networks) are shared by all tasks. Our choice: they are trained with TD3+BC, the
 core's objectives and cycle (:mod:`~pbomac.algos.td3bc`) on observations with ``z`` appended
 (:func:`conditioned`), rather than the paper's BRAC, so that the actor-critic and its regulariser
-are PBOMAC's and a comparison isolates task inference; the encoder step joins the critic step. Each
+are PBOMAC's and a comparison isolates task inference; the encoder step joins the critic step (the
+encoder shares the critic's slot of the :class:`~pbomac.algos.td3bc.TD3State`, :class:`CriticEncoder`). Each
 meta-step draws ``batch_size`` transitions per task for the actor-critic and a separate context of
 ``context_size`` transitions per task (uniformly from its real rows) for the encoder and ``z``;
 losses are means over tasks. At meta-test :func:`make_encode_fn` infers each new task's ``z``
@@ -22,12 +23,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import partial
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from pbomac.algos import td3bc
 from pbomac.algos.checks import check_int, check_number, check_widths, is_int
@@ -62,20 +62,13 @@ class FocalConfig:
             raise ConfigError(f"adapt_context must be >= 1, or -1 for all real rows, got {self.adapt_context!r}")
 
 
-class FocalState(NamedTuple):
-    """Everything meta-training updates; networks are mean-MLP param lists, critic leaves carry
-    the twin axis (size 2) first. ``step`` counts critic steps."""
+class CriticEncoder(NamedTuple):
+    """FOCAL's critic slot of its :class:`~pbomac.algos.td3bc.TD3State`, updated together: the twin
+    critics (mean-MLP param lists, twin axis first) and the context encoder; the slot's optimiser
+    state is the pair of their Adam states, named alike."""
 
-    encoder: list
-    actor: list
-    critic: list
-    actor_target: list
-    critic_target: list
-    encoder_opt: optax.OptState
-    actor_opt: optax.OptState
-    critic_opt: optax.OptState
-    step: jax.Array
-    key: jax.Array
+    critic: Any
+    encoder: Any
 
 
 # --------------------------------------------------------------------------------------------
@@ -149,7 +142,7 @@ def conditioned(batch: TaskArrays, z) -> TaskArrays:
 # state
 
 
-def init_state(key, cfg: FocalConfig, td3: TD3BCConfig, obs_dim: int, act_dim: int) -> FocalState:
+def init_state(key, cfg: FocalConfig, td3: TD3BCConfig, obs_dim: int, act_dim: int) -> TD3State:
     """Networks from PBOMAC's initialisation (``U(+-1/sqrt(fan_in))``), targets equal to them."""
     k_enc, k_actor, k_critic, k_state = jax.random.split(key, 4)
     encoder = init_gaussian_mlp(k_enc, [2 * obs_dim + act_dim + 1, *cfg.encoder_hidden, cfg.latent_dim]).mean
@@ -157,17 +150,15 @@ def init_state(key, cfg: FocalConfig, td3: TD3BCConfig, obs_dim: int, act_dim: i
         net.mean for net in td3bc.init_networks(k_actor, k_critic, obs_dim + cfg.latent_dim, act_dim, td3.hidden)
     )
     actor_tx, critic_tx = td3bc.optimizers(td3)
-    return FocalState(
-        encoder,
-        actor,
-        critic,
-        actor,
-        critic,
-        _encoder_tx(cfg, td3).init(encoder),
-        actor_tx.init(actor),
-        critic_tx.init(critic),
-        jnp.zeros((), jnp.int32),
-        k_state,
+    return TD3State(
+        actor=actor,
+        critic=CriticEncoder(critic=critic, encoder=encoder),
+        actor_target=actor,
+        critic_target=critic,
+        actor_opt=actor_tx.init(actor),
+        critic_opt=CriticEncoder(critic=critic_tx.init(critic), encoder=_encoder_tx(cfg, td3).init(encoder)),
+        step=jnp.zeros((), jnp.int32),
+        key=k_state,
     )
 
 
@@ -176,24 +167,11 @@ def _encoder_tx(cfg: FocalConfig, td3: TD3BCConfig):
     return td3bc.adam(cfg.encoder_lr, td3.decay_step)
 
 
-def _as_td3(s: FocalState) -> TD3State:
-    """The TD3 cycle's view: the encoder updates with the critic, so it shares the critic's slot."""
-    critic, critic_opt = (s.critic, s.encoder), (s.critic_opt, s.encoder_opt)
-    return TD3State(s.actor, critic, s.actor_target, s.critic_target, s.actor_opt, critic_opt, s.step, s.key)
-
-
-def _from_td3(t: TD3State) -> FocalState:
-    (critic, encoder), (critic_opt, encoder_opt) = t.critic, t.critic_opt
-    return FocalState(
-        encoder, t.actor, critic, t.actor_target, t.critic_target, encoder_opt, t.actor_opt, critic_opt, t.step, t.key
-    )
-
-
 # --------------------------------------------------------------------------------------------
 # objective and compiled loops
 
 
-def encoder_objective(encoder: list, context: TaskArrays, cfg: FocalConfig):
+def encoder_objective(encoder: list, *, context: TaskArrays, cfg: FocalConfig):
     """``L_dml`` over the ``n * context_size`` embeddings of a context (leading axes ``(n, C)``);
     aux: the embeddings ``(n, C, latent_dim)``."""
     q = encoder_forward(encoder, context.obs, context.action, context.reward, context.next_obs)
@@ -211,32 +189,31 @@ def make_train_fn(cfg: FocalConfig, td3: TD3BCConfig, n: int, max_action: float,
     enc_tx = _encoder_tx(cfg, td3)
     actor_tx, critic_tx = td3bc.optimizers(td3)
 
-    def critic_update(state: TD3State, critic_and_encoder, opt_states, data: TaskArrays, key):
-        (critic, encoder), (critic_opt, encoder_opt) = critic_and_encoder, opt_states
+    def critic_update(state: TD3State, nets: CriticEncoder, opts: CriticEncoder, data: TaskArrays, key):
         k_ctx, k_batch, k_noise = jax.random.split(key, 3)
         context = td3bc.sample_batch(data._replace(dgod=None), k_ctx, cfg.context_size)
         encoder, encoder_opt, (m_loss, q) = td3bc.gradient_step(
-            enc_tx, encoder_objective, encoder, encoder_opt, context, cfg
+            enc_tx, encoder_objective, nets.encoder, opts.encoder, context=context, cfg=cfg
         )
         z = jax.lax.stop_gradient(jnp.mean(q, axis=1))  # (n, latent_dim), from the encoder before its step
         batch = conditioned(td3bc.sample_batch(data, k_batch, td3.batch_size), z)
         critic, critic_opt, metrics = td3bc.critic_step(
-            critic_tx, state, critic, critic_opt, batch, k_noise, td3, max_action
+            critic_tx, state, nets.critic, opts.critic, batch, k_noise, td3, max_action
         )
         intra, inter = embedding_distances(q.reshape(-1, q.shape[-1]), jnp.repeat(jnp.arange(n), q.shape[1]))
         metrics = {**metrics, "metric_loss": m_loss, "z_intra": intra, "z_inter": inter}
-        return (critic, encoder), (critic_opt, encoder_opt), batch, metrics
+        return (
+            CriticEncoder(critic=critic, encoder=encoder),
+            CriticEncoder(critic=critic_opt, encoder=encoder_opt),
+            batch,
+            metrics,
+        )
 
-    def actor_update(state: TD3State, critic_and_encoder, batch: TaskArrays, _):
-        return td3bc.actor_step(actor_tx, state, critic_and_encoder[0], batch, td3, max_action)
+    def actor_update(state: TD3State, nets: CriticEncoder, batch: TaskArrays, _):
+        return td3bc.actor_step(actor_tx, state, nets.critic, batch, td3, max_action)
 
-    cycle = td3bc.make_cycle(critic_update, actor_update, td3, tracked=lambda actor, critic: (actor, critic[0]))
-
-    def focal_cycle(state: FocalState, data: TaskArrays):
-        new, metrics = cycle(_as_td3(state), data)
-        return _from_td3(new), metrics
-
-    return td3bc.make_train_fn(focal_cycle, td3, steps_per_call)
+    cycle = td3bc.make_cycle(critic_update, actor_update, td3, tracked=lambda actor, nets: (actor, nets.critic))
+    return td3bc.make_train_fn(cycle, td3, steps_per_call)
 
 
 def make_encode_fn(cfg: FocalConfig):
@@ -244,16 +221,16 @@ def make_encode_fn(cfg: FocalConfig):
     ``adapt_context`` transitions drawn uniformly (with replacement) from its real rows, or over
     all its real rows (a masked mean, one task at a time) when ``adapt_context == -1``."""
 
-    def encode(state: FocalState, data: TaskArrays, key):
+    def encode(state: TD3State, data: TaskArrays, key):
         if cfg.adapt_context > 0:
             ctx = td3bc.sample_batch(data._replace(dgod=None), key, cfg.adapt_context)
-            q = encoder_forward(state.encoder, ctx.obs, ctx.action, ctx.reward, ctx.next_obs)
+            q = encoder_forward(state.critic.encoder, ctx.obs, ctx.action, ctx.reward, ctx.next_obs)
             return jnp.mean(q, axis=1)
         M = data.reward.shape[1]
 
         def task(args):
             obs, action, reward, next_obs, size = args
-            q = encoder_forward(state.encoder, obs, action, reward, next_obs)
+            q = encoder_forward(state.critic.encoder, obs, action, reward, next_obs)
             mask = (jnp.arange(M) < size).astype(q.dtype)[:, None]
             return jnp.sum(q * mask, axis=0) / jnp.maximum(size, 1).astype(q.dtype)
 
@@ -262,7 +239,7 @@ def make_encode_fn(cfg: FocalConfig):
     return td3bc.compiled(encode)
 
 
-def make_policy(state: FocalState, z, stats: ObsStats, max_action: float):
+def make_policy(state: TD3State, z, stats: ObsStats, max_action: float):
     """``policy(obs, index)``: ``pi(s_norm, z[index])`` with ``s_norm = (s - mean[index]) / std[index]``
     for ``E`` envs at once (one jitted call); ``obs`` raw ``(E, obs_dim)``, ``index`` ``(E,)``."""
     z, actor = on_one_device((jnp.asarray(z, jnp.float32), state.actor))
@@ -275,3 +252,38 @@ def make_policy(state: FocalState, z, stats: ObsStats, max_action: float):
 def _act(actor, z, mean, std, obs, index, max_action: float):
     """:func:`make_policy`'s actions, compiled once per shape (the weights are arguments)."""
     return actor_forward(actor, (obs - mean[index]) / std[index], z[index], max_action)
+
+
+class _StateV2(NamedTuple):
+    """The fields of FOCAL's train state in checkpoints before version 3, in their order."""
+
+    encoder: Any
+    actor: Any
+    critic: Any
+    actor_target: Any
+    critic_target: Any
+    encoder_opt: Any
+    actor_opt: Any
+    critic_opt: Any
+    step: Any
+    key: Any
+
+
+def checkpoint_v2_layout(state) -> _StateV2 | None:
+    """``state`` laid out as checkpoints before version 3 stored FOCAL's (its own state type, the
+    encoder and its optimiser state fields of their own), or ``None`` if it is not FOCAL's: the
+    renames of :func:`pbomac.checkpoint.load_checkpoint`."""
+    if not (isinstance(state, TD3State) and isinstance(state.critic, CriticEncoder)):
+        return None
+    return _StateV2(
+        encoder=state.critic.encoder,
+        actor=state.actor,
+        critic=state.critic.critic,
+        actor_target=state.actor_target,
+        critic_target=state.critic_target,
+        encoder_opt=state.critic_opt.encoder,
+        actor_opt=state.actor_opt,
+        critic_opt=state.critic_opt.critic,
+        step=state.step,
+        key=state.key,
+    )

@@ -27,7 +27,14 @@ def init_state(key, td3: TD3BCConfig, obs_dim: int, act_dim: int) -> TD3State:
     actor, critic = (net.mean for net in td3bc.init_networks(k_actor, k_critic, obs_dim, act_dim, td3.hidden))
     actor_tx, critic_tx = td3bc.optimizers(td3)
     return TD3State(
-        actor, critic, actor, critic, actor_tx.init(actor), critic_tx.init(critic), jnp.zeros((), jnp.int32), k_state
+        actor=actor,
+        critic=critic,
+        actor_target=actor,
+        critic_target=critic,
+        actor_opt=actor_tx.init(actor),
+        critic_opt=critic_tx.init(critic),
+        step=jnp.zeros((), jnp.int32),
+        key=k_state,
     )
 
 

@@ -9,10 +9,12 @@ stacked :class:`Gaussian` with a leading task axis. One meta-step takes a gradie
 
 jointly in the posteriors and the prior, for the critic at every step and for the actor every
 ``policy_freq`` steps (followed by the soft target update): the TD3 cycle of the TD3+BC core
-(:mod:`~pbomac.algos.td3bc`) with the posteriors and the prior in its actor and critic slots.
+(:mod:`~pbomac.algos.td3bc`) on a :class:`~pbomac.algos.td3bc.TD3State` whose actor and critic
+slots are :class:`Hierarchy` pairs ``(post, prior)``.
 :func:`make_train_fn` compiles many meta-steps into one call with ``lax.scan``; :func:`make_adapt_fn`
 is meta-testing's inner loop (Algorithm 2): posteriors of new tasks start at the prior and take
-``adapt_steps`` steps on ``lhat(Q_new) + X*(S) E KL(Q_new||P) / (c m_new)`` with the prior held fixed.
+``adapt_steps`` steps on ``lhat(Q_new) + X*(S) E KL(Q_new||P) / (c m_new)`` with the prior held fixed
+(the same ``(post, prior)`` pair optimised, the prior's updates zero: :func:`optimizers`).
 
 Our choices (the paper leaves them open): posteriors start equal to the prior
 (``posterior_init="prior"``); target networks keep only means and are evaluated as mean networks;
@@ -91,20 +93,36 @@ class PBOMACConfig:
         check_number("lambda_ratio", self.lambda_ratio, 0, why="c = lambda W / K", low_open=True)
 
 
-class AgentState(NamedTuple):
-    """Everything meta-training updates. Posterior and target leaves carry a leading task axis;
-    critic leaves additionally carry the twin axis (size 2) after it."""
+class Hierarchy(NamedTuple):
+    """The actor's or the twin critics' side of PBOMAC's :class:`~pbomac.algos.td3bc.TD3State`: the
+    per-task posteriors ``Q_i`` (leaves with a leading task axis; critic leaves the twin axis after
+    it) and the prior ``P``. ``post`` comes first, so the leaves are in the order of the optimised
+    ``(post, prior)`` tuple of checkpoints before version 3."""
 
-    actor_prior: Gaussian
-    actor_post: Gaussian
-    actor_target: list
-    critic_prior: Gaussian
-    critic_post: Gaussian
-    critic_target: list
-    actor_opt: optax.OptState
-    critic_opt: optax.OptState
-    step: jax.Array
-    key: jax.Array
+    post: Gaussian
+    prior: Gaussian
+
+
+def frozen() -> optax.GradientTransformation:
+    """Updates ``-0.0`` for every leaf: ``apply_updates`` leaves them bit-exactly as they are
+    (``x + (-0.0) = x`` for every float ``x``, ``-0.0`` included; ``+0.0`` would turn ``-0.0`` into
+    ``+0.0``), and the gradients they replace are not computed."""
+
+    def update(updates, state, params=None):
+        return jax.tree.map(lambda u: jnp.full_like(u, -0.0), updates), state
+
+    return optax.GradientTransformation(lambda params: optax.EmptyState(), update)
+
+
+def optimizers(td3: TD3BCConfig, learn_prior: bool = True):
+    """``(actor_tx, critic_tx)`` over a :class:`Hierarchy`: :func:`td3bc.optimizers`' Adam on the
+    posteriors and the prior, or, with ``learn_prior=False`` (meta-test adaptation), on the posteriors
+    with the prior frozen (``optax.multi_transform`` with :func:`frozen` on its leaves)."""
+    txs = td3bc.optimizers(td3)
+    if learn_prior:
+        return txs
+    labels = Hierarchy(post="post", prior="prior")  # type: ignore[arg-type]  # multi_transform's tree of labels
+    return tuple(optax.multi_transform({"post": tx, "prior": frozen()}, labels) for tx in txs)
 
 
 def _init_nets(key, td3: TD3BCConfig, cfg: PBOMACConfig, obs_dim: int, act_dim: int):
@@ -113,8 +131,9 @@ def _init_nets(key, td3: TD3BCConfig, cfg: PBOMACConfig, obs_dim: int, act_dim: 
     return td3bc.init_networks(key_actor, key_critic, obs_dim, act_dim, td3.hidden, lv)
 
 
-def init_state(key, td3: TD3BCConfig, cfg: PBOMACConfig, n_tasks: int, obs_dim: int, act_dim: int) -> AgentState:
-    """Prior from the authors' initialisation; posteriors equal to the prior (or independent draws)."""
+def init_state(key, td3: TD3BCConfig, cfg: PBOMACConfig, n_tasks: int, obs_dim: int, act_dim: int) -> td3bc.TD3State:
+    """Prior from the authors' initialisation; posteriors equal to the prior (or independent draws);
+    targets at the posteriors' means."""
     k_prior, k_post, k_state = jax.random.split(key, 3)
     actor_prior, critic_prior = _init_nets(k_prior, td3, cfg, obs_dim, act_dim)
     if cfg.posterior_init == "prior":
@@ -123,18 +142,17 @@ def init_state(key, td3: TD3BCConfig, cfg: PBOMACConfig, n_tasks: int, obs_dim: 
         actor_post, critic_post = jax.vmap(lambda k: _init_nets(k, td3, cfg, obs_dim, act_dim))(
             jax.random.split(k_post, n_tasks)
         )
-    actor_tx, critic_tx = td3bc.optimizers(td3)
-    return AgentState(
-        actor_prior,
-        actor_post,
-        actor_post.mean,
-        critic_prior,
-        critic_post,
-        critic_post.mean,
-        actor_tx.init((actor_post, actor_prior)),
-        critic_tx.init((critic_post, critic_prior)),
-        jnp.zeros((), jnp.int32),
-        k_state,
+    actor, critic = Hierarchy(post=actor_post, prior=actor_prior), Hierarchy(post=critic_post, prior=critic_prior)
+    actor_tx, critic_tx = optimizers(td3)
+    return td3bc.TD3State(
+        actor=actor,
+        critic=critic,
+        actor_target=actor_post.mean,
+        critic_target=critic_post.mean,
+        actor_opt=actor_tx.init(actor),
+        critic_opt=critic_tx.init(critic),
+        step=jnp.zeros((), jnp.int32),
+        key=k_state,
     )
 
 
@@ -183,10 +201,10 @@ def complexity_terms(post: Gaussian, prior: Gaussian, cfg: PBOMACConfig, coefs: 
 
 
 def critic_objective(
-    critic_post,
-    critic_prior,
-    actor_target,
-    critic_target,
+    critic: Hierarchy,
+    *,
+    actor_target: list,
+    critic_target: list,
     batch: TaskArrays,
     key,
     beta,
@@ -196,7 +214,9 @@ def critic_objective(
     max_action: float,
     learn_prior: bool,
 ):
-    """``J`` of the critic and its parts."""
+    """``J`` of the critic and its parts: ``(1/n) sum_i lhat_i(Q_i) + coefs.task sum_i E KL(Q_i||P)
+    + beta coefs.meta (KL(HQ||HP) + ln(2/delta))`` (the last term only with ``learn_prior``),
+    ``lhat_i`` the TD3+BC critic loss with both critics drawn from ``Q_i``."""
     n = batch.obs.shape[0]
 
     def task_loss(post, a_targ, c_targ, obs, action, reward, next_obs, done, k):
@@ -211,7 +231,7 @@ def critic_objective(
         return td3bc.critic_loss(q[0], q[1], y), jnp.mean(q[0])
 
     losses, q_means = jax.vmap(task_loss)(
-        critic_post,
+        critic.post,
         actor_target,
         critic_target,
         batch.obs,
@@ -221,7 +241,7 @@ def critic_objective(
         batch.done,
         jax.random.split(key, n),
     )
-    task_term, meta_term, ekl, kl_hq = complexity_terms(critic_post, critic_prior, cfg, coefs, beta, learn_prior)
+    task_term, meta_term, ekl, kl_hq = complexity_terms(critic.post, critic.prior, cfg, coefs, beta, learn_prior)
     loss = jnp.mean(losses)
     total = loss + task_term + meta_term
     return total, {
@@ -235,9 +255,9 @@ def critic_objective(
 
 
 def actor_objective(
-    actor_post,
-    actor_prior,
-    critic_post,
+    actor: Hierarchy,
+    *,
+    critic_post: Gaussian,
     batch: TaskArrays,
     key,
     beta,
@@ -247,7 +267,9 @@ def actor_objective(
     max_action: float,
     learn_prior: bool,
 ):
-    """``J`` of the actor and its parts."""
+    """``J`` of the actor and its parts, :func:`critic_objective`'s terms with ``lhat_i`` the TD3+BC
+    actor loss of an actor drawn from ``Q_i`` against ``Q_1`` of the critic posterior's mean (no
+    gradient into it)."""
     n = batch.obs.shape[0]
 
     def task_loss(post, critic_mean, obs, action, k):
@@ -256,9 +278,9 @@ def actor_objective(
         return td3bc.actor_loss(pi, action, q, td3.alpha), jnp.mean(jnp.square(pi - action))
 
     losses, bc = jax.vmap(task_loss)(
-        actor_post, jax.lax.stop_gradient(critic_post.mean), batch.obs, batch.action, jax.random.split(key, n)
+        actor.post, jax.lax.stop_gradient(critic_post.mean), batch.obs, batch.action, jax.random.split(key, n)
     )
-    task_term, meta_term, ekl, kl_hq = complexity_terms(actor_post, actor_prior, cfg, coefs, beta, learn_prior)
+    task_term, meta_term, ekl, kl_hq = complexity_terms(actor.post, actor.prior, cfg, coefs, beta, learn_prior)
     loss = jnp.mean(losses)
     total = loss + task_term + meta_term
     return total, {
@@ -282,75 +304,61 @@ def meta_factor(step, schedule: tuple[int, ...]):
 # compiled update loops
 
 
-def _td3_view(state: AgentState, learn_prior: bool) -> td3bc.TD3State:
-    """The TD3 cycle's view of ``state``: the optimisers update the posteriors, and the prior with
-    them unless it is held fixed (``learn_prior=False``)."""
-    actor: Gaussian | tuple[Gaussian, Gaussian] = state.actor_post
-    critic: Gaussian | tuple[Gaussian, Gaussian] = state.critic_post
-    if learn_prior:
-        actor, critic = (state.actor_post, state.actor_prior), (state.critic_post, state.critic_prior)
-    return td3bc.TD3State(
-        actor, critic, state.actor_target, state.critic_target, state.actor_opt, state.critic_opt, state.step, state.key
-    )
-
-
 def make_step_fn(td3: TD3BCConfig, cfg: PBOMACConfig, n: int, m: int, max_action: float, learn_prior: bool = True):
-    """One TD3 cycle (:func:`td3bc.make_cycle`): ``policy_freq`` critic steps, then one actor step
-    and the soft target update of the posterior means, each step a gradient step on ``J``.
+    """One TD3 cycle (:func:`td3bc.make_cycle`) on a state of :class:`Hierarchy` slots:
+    ``policy_freq`` critic steps, then one actor step and the soft target update of the posterior
+    means, each step a gradient step on ``J`` in posteriors and prior.
 
-    With ``learn_prior=False`` (meta-test adaptation) the prior is held fixed and the optimiser
-    states cover the posteriors only.
+    With ``learn_prior=False`` (meta-test adaptation) the prior is frozen (:func:`optimizers`) and
+    ``J`` has no meta term.
     """
     coefs = complexity_coefs(cfg, n, m)
-    actor_tx, critic_tx = td3bc.optimizers(td3)
+    actor_tx, critic_tx = optimizers(td3, learn_prior)
 
-    def step_fn(state: AgentState, data: TaskArrays):
+    def step_fn(state: td3bc.TD3State, data: TaskArrays):
         beta = meta_factor(state.step, cfg.meta_schedule) if learn_prior else jnp.zeros(())
-        settings = (beta, td3, cfg, coefs, max_action, learn_prior)  # both objectives' trailing arguments
+        settings = dict(beta=beta, td3=td3, cfg=cfg, coefs=coefs, max_action=max_action, learn_prior=learn_prior)
 
-        def split(params, prior) -> tuple[Any, Any]:
-            """``(posterior, prior)`` from what an optimiser updates."""
-            return params if learn_prior else (params, prior)
-
-        def critic_update(view: td3bc.TD3State, params, opt_state, data: TaskArrays, key):
+        def critic_update(state: td3bc.TD3State, critic: Hierarchy, opt_state, data: TaskArrays, key):
             k_batch, k_loss = jax.random.split(key)
             batch = td3bc.sample_batch(data, k_batch, td3.batch_size)
-            args: tuple[Any, ...] = (view.actor_target, view.critic_target, batch, k_loss, *settings)
-            params, opt_state, (_, metrics) = td3bc.gradient_step(
-                critic_tx, lambda p: critic_objective(*split(p, state.critic_prior), *args), params, opt_state
+            critic, opt_state, (_, metrics) = td3bc.gradient_step(
+                critic_tx,
+                critic_objective,
+                critic,
+                opt_state,
+                actor_target=state.actor_target,
+                critic_target=state.critic_target,
+                batch=batch,
+                key=k_loss,
+                **settings,
             )
-            return params, opt_state, batch, metrics
+            return critic, opt_state, batch, metrics
 
-        def actor_update(view: td3bc.TD3State, critic, batch: TaskArrays, key):
-            args: tuple[Any, ...] = (split(critic, state.critic_prior)[0], batch, key, *settings)
-            params, opt_state, (_, metrics) = td3bc.gradient_step(
-                actor_tx, lambda p: actor_objective(*split(p, state.actor_prior), *args), view.actor, view.actor_opt
+        def actor_update(state: td3bc.TD3State, critic: Hierarchy, batch: TaskArrays, key):
+            actor, opt_state, (_, metrics) = td3bc.gradient_step(
+                actor_tx,
+                actor_objective,
+                state.actor,
+                state.actor_opt,
+                critic_post=critic.post,
+                batch=batch,
+                key=key,
+                **settings,
             )
-            return params, opt_state, metrics
-
-        def posterior_means(actor, critic):
-            return split(actor, state.actor_prior)[0].mean, split(critic, state.critic_prior)[0].mean
+            return actor, opt_state, metrics
 
         # PBOMAC's actor step draws its own key, and its critic metrics are the cycle's last step's
         cycle = td3bc.make_cycle(
-            critic_update, actor_update, td3, posterior_means, actor_key=True, critic_metrics=lambda x: x[-1]
+            critic_update,
+            actor_update,
+            td3,
+            tracked=lambda actor, critic: (actor.post.mean, critic.post.mean),
+            actor_key=True,
+            critic_metrics=lambda x: x[-1],
         )
-        new, metrics = cycle(_td3_view(state, learn_prior), data)
-        actor_post, actor_prior = split(new.actor, state.actor_prior)
-        critic_post, critic_prior = split(new.critic, state.critic_prior)
-        new_state = AgentState(
-            actor_prior,
-            actor_post,
-            new.actor_target,
-            critic_prior,
-            critic_post,
-            new.critic_target,
-            new.actor_opt,
-            new.critic_opt,
-            new.step,
-            new.key,
-        )
-        return new_state, {**metrics, "beta": jnp.asarray(beta, jnp.float32)}
+        new, metrics = cycle(state, data)
+        return new, {**metrics, "beta": jnp.asarray(beta, jnp.float32)}
 
     return step_fn
 
@@ -374,22 +382,24 @@ def adapt_start(prior: Gaussian, trained_post: Gaussian, init: str = "prior") ->
     return Gaussian(prior.mean, jax.tree.map(lambda v: jnp.mean(v, axis=0), trained_post.log_var))
 
 
-def init_adapt_state(state: AgentState, td3: TD3BCConfig, n_new: int, key, init: str = "prior") -> AgentState:
-    """Posteriors of ``n_new`` new tasks at :func:`adapt_start`, fresh optimisers over the posteriors."""
-    actor_post = stack_tasks(adapt_start(state.actor_prior, state.actor_post, init), n_new)
-    critic_post = stack_tasks(adapt_start(state.critic_prior, state.critic_post, init), n_new)
-    actor_tx, critic_tx = td3bc.optimizers(td3)
-    return AgentState(
-        state.actor_prior,
-        actor_post,
-        actor_post.mean,
-        state.critic_prior,
-        critic_post,
-        critic_post.mean,
-        actor_tx.init(actor_post),
-        critic_tx.init(critic_post),
-        jnp.zeros((), jnp.int32),
-        key,
+def init_adapt_state(state: td3bc.TD3State, td3: TD3BCConfig, n_new: int, key, init: str = "prior") -> td3bc.TD3State:
+    """Posteriors of ``n_new`` new tasks at :func:`adapt_start` beside ``state``'s priors, targets at
+    their means, fresh optimisers that hold the priors fixed (``optimizers(td3, learn_prior=False)``)."""
+
+    def side(part: Hierarchy) -> Hierarchy:
+        return part._replace(post=stack_tasks(adapt_start(part.prior, part.post, init), n_new))
+
+    actor, critic = side(state.actor), side(state.critic)
+    actor_tx, critic_tx = optimizers(td3, learn_prior=False)
+    return td3bc.TD3State(
+        actor=actor,
+        critic=critic,
+        actor_target=actor.post.mean,
+        critic_target=critic.post.mean,
+        actor_opt=actor_tx.init(actor),
+        critic_opt=critic_tx.init(critic),
+        step=jnp.zeros((), jnp.int32),
+        key=key,
     )
 
 
@@ -404,7 +414,7 @@ def make_adapt_fn(
     step_fn = make_step_fn(td3, cfg, n_new, m_new, max_action, learn_prior=False)
     cycles = td3bc.adapt_cycles(steps, td3)
 
-    def adapt(state: AgentState, data: TaskArrays, key):
+    def adapt(state: td3bc.TD3State, data: TaskArrays, key):
         return td3bc.run_cycles(step_fn, init_adapt_state(state, td3, n_new, key, init), data, cycles)[0]
 
     return td3bc.compiled(adapt)
@@ -418,27 +428,34 @@ def make_bound_adapt_fn(td3: TD3BCConfig, n_new: int, max_action: float, steps: 
     from pbomac.algos import certified
 
     units, consts = jnp.asarray(units, jnp.float32), jnp.asarray(consts, jnp.float32)
-    tx = td3bc.optimizers(td3)[0]
+    tx = optimizers(td3, learn_prior=False)[0]
 
-    def total(post, prior, batch, key):
+    def total(actor: Hierarchy, batch, key):
         values, _, _ = jax.vmap(certified.bound_objective, in_axes=(0, None, 0, 0, 0, 0, 0, None, None))(
-            post, prior, batch.obs, batch.action, jax.random.split(key, n_new), units, consts, max_action, eps
+            actor.post,
+            actor.prior,
+            batch.obs,
+            batch.action,
+            jax.random.split(key, n_new),
+            units,
+            consts,
+            max_action,
+            eps,
         )
         return jnp.sum(values)
 
-    def adapt(state: AgentState, data: TaskArrays, key):
+    def adapt(state: td3bc.TD3State, data: TaskArrays, key):
         new = init_adapt_state(state, td3, n_new, key)
 
         def step(carry, k):
-            post, opt = carry
+            actor, opt = carry
             kb, kl = jax.random.split(k)
             batch = td3bc.sample_batch(data, kb, td3.batch_size)
-            grads = jax.grad(total)(post, state.actor_prior, batch, kl)
-            updates, opt = tx.update(grads, opt, post)
-            return (optax.apply_updates(post, updates), opt), None
+            updates, opt = tx.update(jax.grad(total)(actor, batch, kl), opt, actor)
+            return (optax.apply_updates(actor, updates), opt), None
 
-        (post, opt), _ = jax.lax.scan(step, (new.actor_post, tx.init(new.actor_post)), jax.random.split(key, steps))
-        return new._replace(actor_post=post, actor_target=post.mean, actor_opt=opt)
+        (actor, opt), _ = jax.lax.scan(step, (new.actor, new.actor_opt), jax.random.split(key, steps))
+        return new._replace(actor=actor, actor_target=actor.post.mean, actor_opt=opt)
 
     return td3bc.compiled(adapt)
 
@@ -451,7 +468,7 @@ def make_surrogate_fn(td3: TD3BCConfig, max_action: float, loss_bound: float, mc
     b = loss_bound
 
     @jax.jit
-    def surrogate(state: AgentState, data: TaskArrays, key):
+    def surrogate(state: td3bc.TD3State, data: TaskArrays, key):
         n, M = data.reward.shape
         mask = (jnp.arange(M)[None, :] < data.size[:, None]).astype(jnp.float32)
 
@@ -472,7 +489,7 @@ def make_surrogate_fn(td3: TD3BCConfig, max_action: float, loss_bound: float, mc
         return jax.lax.map(
             lambda args: task(*args),
             (
-                state.critic_post,
+                state.critic.post,
                 state.actor_target,
                 state.critic_target,
                 data.obs,
@@ -486,3 +503,47 @@ def make_surrogate_fn(td3: TD3BCConfig, max_action: float, loss_bound: float, mc
         )
 
     return surrogate
+
+
+# --------------------------------------------------------------------------------------------
+# checkpoints before version 3
+
+
+class _StateV2(NamedTuple):
+    """The fields of PBOMAC's train state in checkpoints before version 3, in their order."""
+
+    actor_prior: Any
+    actor_post: Any
+    actor_target: Any
+    critic_prior: Any
+    critic_post: Any
+    critic_target: Any
+    actor_opt: Any
+    critic_opt: Any
+    step: Any
+    key: Any
+
+
+def checkpoint_v2_layout(state) -> _StateV2 | None:
+    """``state`` laid out as checkpoints before version 3 stored PBOMAC's (its own state type, the
+    optimised pairs ``(post, prior)`` tuples), or ``None`` if it is not PBOMAC's: the renames of
+    :func:`pbomac.checkpoint.load_checkpoint`."""
+    if not (isinstance(state, td3bc.TD3State) and isinstance(state.actor, Hierarchy)):
+        return None
+
+    def pairs(opt):
+        is_pair = lambda x: isinstance(x, Hierarchy)  # noqa: E731
+        return jax.tree.map(lambda x: tuple(x) if is_pair(x) else x, opt, is_leaf=is_pair)
+
+    return _StateV2(
+        actor_prior=state.actor.prior,
+        actor_post=state.actor.post,
+        actor_target=state.actor_target,
+        critic_prior=state.critic.prior,
+        critic_post=state.critic.post,
+        critic_target=state.critic_target,
+        actor_opt=pairs(state.actor_opt),
+        critic_opt=pairs(state.critic_opt),
+        step=state.step,
+        key=state.key,
+    )

@@ -9,8 +9,10 @@
 - Adam with the staircase schedule (:func:`optimizers`), and one TD3 cycle (:func:`make_cycle`):
   ``policy_freq`` critic steps under ``lax.scan``, one actor step, the soft target updates.
 
-What an algorithm trains is opaque to the cycle (:class:`TD3State`): PBOMAC puts its posteriors and
-prior in the actor and critic slots, FOCAL its encoder next to the critic.
+:class:`TD3State` is the train state of every learner. What an algorithm trains is opaque to the
+cycle: PBOMAC puts a named pair of posteriors and prior in the actor and critic slots
+(``pbomac.Hierarchy``), FOCAL its encoder next to the critic (``focal.CriticEncoder``), the latent
+learner its networks, posteriors and prior (``latent.LatentPart``).
 """
 
 from __future__ import annotations
@@ -243,7 +245,7 @@ def actor_loss(pi, action, q_pi, alpha: float):
 
 
 def critic_objective(
-    critic: list, actor_target: list, critic_target: list, batch: TaskArrays, key, cfg: TD3BCConfig, max_action
+    critic: list, *, actor_target: list, critic_target: list, batch: TaskArrays, key, cfg: TD3BCConfig, max_action
 ):
     """Mean over tasks of ``critic_loss`` for one deterministic actor-critic shared by the tasks of
     ``batch`` (leading axes ``(n, B)``), ``a'`` the smoothed target action; aux: ``mean Q1(s, a)``."""
@@ -257,7 +259,7 @@ def critic_objective(
     return jnp.mean(jax.vmap(critic_loss)(q[0], q[1], y)), jnp.mean(q[0])
 
 
-def actor_objective(actor_params: list, critic: list, batch: TaskArrays, cfg: TD3BCConfig, max_action):
+def actor_objective(actor_params: list, *, critic: list, batch: TaskArrays, cfg: TD3BCConfig, max_action):
     """Mean over tasks of ``actor_loss`` with ``Q_1(s, pi(s))``; aux: ``mean (pi(s) - a)^2``."""
     pi = actor(actor_params, batch.obs, max_action)
     q = q1(critic, batch.obs, pi)
@@ -281,9 +283,10 @@ def optimizers(cfg: TD3BCConfig):
     return adam(cfg.lr, max(1, cfg.decay_step // cfg.policy_freq)), adam(cfg.lr, cfg.decay_step)
 
 
-def gradient_step(tx, objective: Callable, params, opt_state, *args):
-    """One step of ``tx`` on ``objective(params, *args) -> (value, aux)``: ``(params, opt_state, (value, aux))``."""
-    out, grads = jax.value_and_grad(objective, has_aux=True)(params, *args)
+def gradient_step(tx, objective: Callable, params, opt_state, **inputs):
+    """One step of ``tx`` on ``objective(params, **inputs) -> (value, aux)`` (the gradient in ``params``
+    alone): ``(params, opt_state, (value, aux))``."""
+    out, grads = jax.value_and_grad(objective, has_aux=True)(params, **inputs)
     updates, opt_state = tx.update(grads, opt_state, params)
     return optax.apply_updates(params, updates), opt_state, out
 
@@ -297,8 +300,9 @@ def soft_update(target, online, tau: float):
 
 
 class TD3State(NamedTuple):
-    """A TD3 train state. ``actor`` and ``critic`` are what the two optimisers update (mean MLPs, or
-    an algorithm's own pytrees); the targets are mean networks; ``step`` counts critic steps."""
+    """The train state of every learner. ``actor`` and ``critic`` are what the two optimisers update
+    (mean MLPs, or an algorithm's own named pytrees); the targets are mean networks (with a leading
+    task axis where each task has its own); ``step`` counts critic steps."""
 
     actor: Any
     critic: Any
@@ -313,7 +317,16 @@ class TD3State(NamedTuple):
 def critic_step(tx, state: TD3State, critic, opt_state, batch: TaskArrays, key, cfg: TD3BCConfig, max_action):
     """One step of ``tx`` on :func:`critic_objective` against ``state``'s targets."""
     critic, opt_state, (loss, q_mean) = gradient_step(
-        tx, critic_objective, critic, opt_state, state.actor_target, state.critic_target, batch, key, cfg, max_action
+        tx,
+        critic_objective,
+        critic,
+        opt_state,
+        actor_target=state.actor_target,
+        critic_target=state.critic_target,
+        batch=batch,
+        key=key,
+        cfg=cfg,
+        max_action=max_action,
     )
     return critic, opt_state, {"critic_loss": loss, "q_mean": q_mean}
 
@@ -321,7 +334,14 @@ def critic_step(tx, state: TD3State, critic, opt_state, batch: TaskArrays, key, 
 def actor_step(tx, state: TD3State, critic, batch: TaskArrays, cfg: TD3BCConfig, max_action):
     """One step of ``tx`` on :func:`actor_objective` against the (fixed) ``critic``."""
     actor_params, opt_state, (loss, bc) = gradient_step(
-        tx, actor_objective, state.actor, state.actor_opt, jax.lax.stop_gradient(critic), batch, cfg, max_action
+        tx,
+        actor_objective,
+        state.actor,
+        state.actor_opt,
+        critic=jax.lax.stop_gradient(critic),
+        batch=batch,
+        cfg=cfg,
+        max_action=max_action,
     )
     return actor_params, opt_state, {"actor_loss": loss, "bc_mse": bc}
 
@@ -361,15 +381,15 @@ def make_cycle(
         last = jax.tree.map(lambda x: x[-1], inputs)
         actor_params, actor_opt, a_metrics = actor_update(state, critic, last, k_actor)
         online_actor, online_critic = tracked(actor_params, critic)
-        new = TD3State(
-            actor_params,
-            critic,
-            soft_update(state.actor_target, online_actor, cfg.tau),
-            soft_update(state.critic_target, online_critic, cfg.tau),
-            actor_opt,
-            critic_opt,
-            state.step + cfg.policy_freq,
-            key,
+        new = state._replace(
+            actor=actor_params,
+            critic=critic,
+            actor_target=soft_update(state.actor_target, online_actor, cfg.tau),
+            critic_target=soft_update(state.critic_target, online_critic, cfg.tau),
+            actor_opt=actor_opt,
+            critic_opt=critic_opt,
+            step=state.step + cfg.policy_freq,
+            key=key,
         )
         return new, {**jax.tree.map(critic_metrics, c_metrics), **a_metrics}
 

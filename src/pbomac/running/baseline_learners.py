@@ -24,7 +24,7 @@ class FocalLearner(_Learner):
         super().__init__(setup)
         self._encode = focal.make_encode_fn(setup.cfg.focal)
 
-    def init_state(self, key) -> focal.FocalState:
+    def init_state(self, key) -> td3bc.TD3State:
         s = self.setup
         return _jit_init(focal.init_state, key, s.cfg.focal, s.cfg.td3bc, s.obs_dim, s.act_dim)
 
@@ -32,18 +32,18 @@ class FocalLearner(_Learner):
         s = self.setup
         return focal.make_train_fn(s.cfg.focal, s.cfg.td3bc, len(s.train_tasks), s.max_action, steps_per_call)
 
-    def adapt(self, state: focal.FocalState, tasks, key) -> Adaptation:
+    def adapt(self, state: td3bc.TD3State, tasks, key) -> Adaptation:
         """Each task's latent ``z`` inferred from its context (:meth:`context`)."""
         tasks = tuple(tasks)
         state, context = self.placed_context(state, tasks, key)
         return Adaptation(self._encode(state, context.data, key), context.stats, context.data)
 
-    def context_policy(self, state: focal.FocalState, n_tasks: int, stats: td3bc.ObsStats) -> Policy:
+    def context_policy(self, state: td3bc.TD3State, n_tasks: int, stats: td3bc.ObsStats) -> Policy:
         """The policy at the latent space's origin ``z = 0`` (FOCAL has no prior over ``z``)."""
         z = np.zeros((n_tasks, self.setup.cfg.focal.latent_dim), np.float32)
         return focal.make_policy(state, z, stats, self.setup.max_action)
 
-    def policy(self, state: focal.FocalState, adaptation: Adaptation) -> Policy:
+    def policy(self, state: td3bc.TD3State, adaptation: Adaptation) -> Policy:
         return focal.make_policy(state, adaptation.adapted, adaptation.stats, self.setup.max_action)
 
 

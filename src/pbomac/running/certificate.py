@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from typing import Any, NamedTuple, cast
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -102,8 +102,8 @@ MEANING = (
 
 def theorem1_section(
     setup,
-    state: pb.AgentState,
-    adapted_test: pb.AgentState,
+    state: td3bc.TD3State,
+    adapted_test: td3bc.TD3State,
     test_data: td3bc.TaskArrays,
     key,
     window: int | None | bool = False,
@@ -125,7 +125,7 @@ def theorem1_section(
     k1, k2 = jax.random.split(key)
     empirical = float(jnp.mean(surrogate(state, train_data, k1)))
     held_out = float(jnp.mean(surrogate(adapted_test, test_data, k2)))
-    kl_hq, ekl = (float(x) for x in _critic_kls(state.critic_post, state.critic_prior, cfg.kappa_prior, cfg.kappa_post))
+    kl_hq, ekl = (float(x) for x in _critic_kls(state.critic.post, state.critic.prior, cfg.kappa_prior, cfg.kappa_post))
     c = cfg.lambda_ratio
     paper = theorem1(empirical, kl_hq, ekl, n, m, delta, b, xs, xd, c)
     value = paper.pop("value")
@@ -195,13 +195,13 @@ class CertifiedPosterior(NamedTuple):
     over: str
 
 
-def weight_posterior(setup, state: pb.AgentState, adaptation) -> CertifiedPosterior:
+def weight_posterior(setup, state: td3bc.TD3State, adaptation) -> CertifiedPosterior:
     """PBOMAC's: ``Q_i`` and ``P`` are mean-field Gaussians over the actor's weights."""
     cfg = setup.cfg.certificate
-    posts = adaptation.adapted.actor_post
+    posts = adaptation.adapted.actor.post
     gibbs = _gibbs_fn(cfg.cert_samples, setup.max_action, cfg.cert_epsilon)
     return CertifiedPosterior(
-        np.asarray(_task_kls(posts, state.actor_prior), np.float64),
+        np.asarray(_task_kls(posts, state.actor.prior), np.float64),
         lambda data, i, key: float(gibbs(posts, data, i, key)),
         "the actor's weights (mean-field Gaussian)",
     )
@@ -355,7 +355,7 @@ def heldout_difference(cfg) -> list[str]:
 
 def certify_run(
     setup,
-    state: pb.AgentState | td3bc.TD3State,
+    state: td3bc.TD3State,
     adaptation,
     key,
     window: int | None | bool = False,
@@ -373,7 +373,6 @@ def certify_run(
     k_paper, k_task = jax.random.split(key)
     split = delta_split(delta, len(tasks))
     if posterior is None:  # PBOMAC's weight posteriors, and Theorem 1 over them
-        state = cast(pb.AgentState, state)  # a learner without a posterior of its own is PBOMAC
         posterior = weight_posterior(setup, state, adaptation)
         paper = theorem1_section(
             setup, state, adaptation.adapted, adaptation.data, k_paper, window, split["paper"], grid_size

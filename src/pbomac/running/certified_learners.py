@@ -67,7 +67,7 @@ class PBOMACLearner(_CertifiedLearner):
         super().__init__(setup)
         self._adapt_cache: dict = {}
 
-    def init_state(self, key) -> pb.AgentState:
+    def init_state(self, key) -> td3bc.TD3State:
         s = self.setup
         return _jit_init(pb.init_state, key, s.cfg.td3bc, s.cfg.pbomac, len(s.train_tasks), s.obs_dim, s.act_dim)
 
@@ -110,7 +110,7 @@ class PBOMACLearner(_CertifiedLearner):
 
         return _compiled_adaptation(self._adapt_cache, ("bound", tasks), collected, build)
 
-    def adapt(self, state: pb.AgentState, tasks, key) -> Adaptation:
+    def adapt(self, state: td3bc.TD3State, tasks, key) -> Adaptation:
         """Algorithm 2 on ``tasks``: posteriors start at the prior and adapt on the task's context
         (:meth:`context`: its offline adaptation split, or episodes collected online)."""
         tasks = tuple(tasks)
@@ -121,17 +121,17 @@ class PBOMACLearner(_CertifiedLearner):
             adapted = self._adapt_fn(len(tasks), context.m)(state, context.data, key)
         return Adaptation(adapted, context.stats, context.data)
 
-    def context_policy(self, state: pb.AgentState, n_tasks: int, stats: td3bc.ObsStats) -> Policy:
+    def context_policy(self, state: td3bc.TD3State, n_tasks: int, stats: td3bc.ObsStats) -> Policy:
         """The prior's mean policy."""
-        return td3bc.make_policy(td3bc.stack_tasks(state.actor_prior.mean, n_tasks), stats, self.setup.max_action)
+        return td3bc.make_policy(td3bc.stack_tasks(state.actor.prior.mean, n_tasks), stats, self.setup.max_action)
 
-    def policy(self, state: pb.AgentState, adaptation: Adaptation) -> Policy:
+    def policy(self, state: td3bc.TD3State, adaptation: Adaptation) -> Policy:
         """The adapted posteriors' mean policies."""
-        return td3bc.make_policy(adaptation.adapted.actor_post.mean, adaptation.stats, self.setup.max_action)
+        return td3bc.make_policy(adaptation.adapted.actor.post.mean, adaptation.stats, self.setup.max_action)
 
-    def gibbs_policy(self, state: pb.AgentState, adaptation: Adaptation, episodes: int, key) -> Policy:
+    def gibbs_policy(self, state: td3bc.TD3State, adaptation: Adaptation, episodes: int, key) -> Policy:
         """Env ``e`` (task ``e // episodes``) acts with its own weights ``h_e ~ Q_task`` (one draw per episode)."""
-        posts = adaptation.adapted.actor_post
+        posts = adaptation.adapted.actor.post
         n = adaptation.data.size.shape[0]
         index = np.repeat(np.arange(n), episodes)
         weights = _draw_weights_per_episode(posts, jnp.asarray(index), key)
@@ -139,13 +139,13 @@ class PBOMACLearner(_CertifiedLearner):
         policy = td3bc.make_policy(weights, stats, self.setup.max_action)
         return lambda obs, _index: policy(obs, np.arange(len(obs)))
 
-    def train_task_rollouts(self, state: pb.AgentState, num_evals: int, seed: int) -> Rollouts:
+    def train_task_rollouts(self, state: td3bc.TD3State, num_evals: int, seed: int) -> Rollouts:
         """The meta-trained posteriors themselves on their training tasks."""
         training = self.setup.training_data
-        policy = td3bc.make_policy(state.actor_post.mean, training.stats, self.setup.max_action)
+        policy = td3bc.make_policy(state.actor.post.mean, training.stats, self.setup.max_action)
         return rollout(self.setup.family, training.tasks, num_evals, policy, seed=seed)
 
-    def certificate(self, state: pb.AgentState, adaptation: Adaptation, key, **options) -> dict:
+    def certificate(self, state: td3bc.TD3State, adaptation: Adaptation, key, **options) -> dict:
         from pbomac.running.certificate import certify_run
 
         state = on_devices_of(state, adaptation.data, adaptation.data.size.shape[0])  # the adaptation's devices
