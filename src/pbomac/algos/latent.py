@@ -145,7 +145,7 @@ def init_state(key, td3: TD3BCConfig, cfg: LatentConfig, n_tasks: int, obs_dim: 
         post = Gaussian(
             cfg.z_post_mean_std * jax.random.normal(k, (n_tasks, d)), jnp.full((n_tasks, d), cfg.z_post_log_var)
         )
-        return LatentPart(net, post, prior)
+        return LatentPart(net=net, post=post, prior=prior)
 
     actor_part, critic_part = part(actor, k_za), part(critic, k_zc)
     actor_tx, critic_tx = td3bc.optimizers(td3)
@@ -196,7 +196,7 @@ def task_actions(net: list, nets: list | None, obs, z, max_action: float):
 
 
 def critic_losses(
-    critic_net, z_critic, actor_target, critic_target, za_bar, zc_bar, batch: TaskArrays, key, td3, max_action
+    critic_net, z_critic, *, actor_target, critic_target, za_bar, zc_bar, batch: TaskArrays, key, td3, max_action
 ):
     """Per task the TD3+BC critic loss with ``Q_phi(s, a, z')``, ``z'`` given per row ``(n, B, d)``;
     the target reads the posterior means ``za_bar``, ``zc_bar`` ``(n, 1, d)``. Returns ``(losses (n,), mean Q1)``."""
@@ -209,7 +209,7 @@ def critic_losses(
     return jax.vmap(td3bc.critic_loss)(q[0], q[1], y), jnp.mean(q[0])
 
 
-def actor_losses(actor_net, z_actor, critic_net, zc_bar, batch: TaskArrays, td3, max_action):
+def actor_losses(actor_net, z_actor, *, critic_net, zc_bar, batch: TaskArrays, td3, max_action):
     """Per task the TD3+BC actor loss of ``pi_theta(s, z)``, ``z`` per row, against
     ``Q_phi,1(s, pi, zc_bar)`` (no gradient into the critic). Returns ``(losses (n,), bc mse)``."""
     pi = actor_actions(actor_net, batch.obs, z_actor, max_action)
@@ -247,14 +247,14 @@ def make_train_fn(td3: TD3BCConfig, cfg: pb.PBOMACConfig, n: int, m: int, max_ac
                 losses, q_mean = critic_losses(
                     part.net,
                     z,
-                    view.actor_target,
-                    view.critic_target,
-                    _bar(view.actor.post),
-                    _bar(part.post),
-                    batch,
-                    k_noise,
-                    td3,
-                    max_action,
+                    actor_target=view.actor_target,
+                    critic_target=view.critic_target,
+                    za_bar=_bar(view.actor.post),
+                    zc_bar=_bar(part.post),
+                    batch=batch,
+                    key=k_noise,
+                    td3=td3,
+                    max_action=max_action,
                 )
                 task_term, meta_term, ekl, kl_hq = pb.complexity_terms(part.post, part.prior, cfg, coefs, beta, True)
                 loss = jnp.mean(losses)
@@ -273,7 +273,15 @@ def make_train_fn(td3: TD3BCConfig, cfg: pb.PBOMACConfig, n: int, m: int, max_ac
         def actor_update(view: TD3State, critic: LatentPart, batch: TaskArrays, key):
             def objective(part: LatentPart):
                 z = sample_z(part.post, key, B)
-                losses, bc = actor_losses(part.net, z, critic.net, _bar(critic.post), batch, td3, max_action)
+                losses, bc = actor_losses(
+                    part.net,
+                    z,
+                    critic_net=critic.net,
+                    zc_bar=_bar(critic.post),
+                    batch=batch,
+                    td3=td3,
+                    max_action=max_action,
+                )
                 task_term, meta_term, ekl, kl_hq = pb.complexity_terms(part.post, part.prior, cfg, coefs, beta, True)
                 loss = jnp.mean(losses)
                 return loss + task_term + meta_term, {
@@ -377,23 +385,23 @@ def make_adapt_fn(td3: TD3BCConfig, cfg: LatentConfig, max_action: float, steps:
             c_losses, _ = critic_losses(
                 state.critic.net,
                 sample_z(post.critic_post, k_zc, B),
-                state.actor_target,
-                state.critic_target,
-                _bar(post.actor_post),
-                _bar(post.critic_post),
-                batch,
-                k_noise,
-                td3,
-                max_action,
+                actor_target=state.actor_target,
+                critic_target=state.critic_target,
+                za_bar=_bar(post.actor_post),
+                zc_bar=_bar(post.critic_post),
+                batch=batch,
+                key=k_noise,
+                td3=td3,
+                max_action=max_action,
             )
             a_losses, _ = actor_losses(
                 state.actor.net,
                 sample_z(post.actor_post, k_za, B),
-                state.critic.net,
-                _bar(post.critic_post),
-                batch,
-                td3,
-                max_action,
+                critic_net=state.critic.net,
+                zc_bar=_bar(post.critic_post),
+                batch=batch,
+                td3=td3,
+                max_action=max_action,
             )
             kl = kl_tasks(post.actor_post, state.actor.prior) + kl_tasks(post.critic_post, state.critic.prior)
             return jnp.sum(c_losses + a_losses + weights * kl)
