@@ -214,12 +214,9 @@ def test_pbomac_gibbs_policy_draws_weights_per_episode(tmp_path, scripted_data_p
     tasks = learner.setup.test_tasks[:2]
     adaptation = learner.adapt(state, tasks, jax.random.PRNGKey(0))
     # widen the posteriors so that one draw's actions differ visibly from another's
-    posts = adaptation.adapted.actor_post
-    wide = adaptation._replace(
-        adapted=adaptation.adapted._replace(
-            actor_post=posts._replace(log_var=jax.tree.map(jnp.zeros_like, posts.log_var))
-        )
-    )
+    actor = adaptation.adapted.actor
+    wide_post = actor.post._replace(log_var=jax.tree.map(jnp.zeros_like, actor.post.log_var))
+    wide = adaptation._replace(adapted=adaptation.adapted._replace(actor=actor._replace(post=wide_post)))
     episodes = 3
     obs = np.zeros((len(tasks) * episodes, learner.setup.obs_dim), np.float32)
     index = np.repeat(np.arange(len(tasks)), episodes)

@@ -106,7 +106,7 @@ class Hierarchy(NamedTuple):
 def frozen() -> optax.GradientTransformation:
     """Updates ``-0.0`` for every leaf: ``apply_updates`` leaves them bit-exactly as they are
     (``x + (-0.0) = x`` for every float ``x``, ``-0.0`` included; ``+0.0`` would turn ``-0.0`` into
-    ``+0.0``), and the gradients they replace are not computed."""
+    ``+0.0``); the prior's gradients, which nothing reads then, are dropped by XLA."""
 
     def update(updates, state, params=None):
         return jax.tree.map(lambda u: jnp.full_like(u, -0.0), updates), state
