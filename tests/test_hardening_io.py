@@ -345,7 +345,7 @@ def test_checkpoint_without_metadata_or_of_another_version(run, main_fails):
     main_fails("certify", run, expect="corrupt or truncated checkpoint")
     with open(ckpt, "wb") as fh:
         np.savez(fh, metadata=np.array(json.dumps({"checkpoint_version": 9, "n_leaves": 0})))
-    main_fails("evaluate", run, expect="checkpoint version 9 is not one of (1, 2)")
+    main_fails("evaluate", run, expect="checkpoint version 9 is not one of (1, 2, 3)")
 
 
 # --------------------------------------------------------------------------------------------
@@ -606,7 +606,7 @@ def test_written_files_follow_the_umask(tmp_path, umask):
 
 
 def test_checkpoint_leaves_load_by_name(tmp_path):
-    """Version-2 checkpoints name every leaf by its path in the state: two same-shaped fields that
+    """Checkpoints since version 2 name every leaf by its path in the state: two same-shaped fields that
     swap places in the code still load into the right ones, a renamed field is refused by name,
     and a version-1 checkpoint (leaves by position) still loads."""
     from typing import NamedTuple
@@ -628,7 +628,7 @@ def test_checkpoint_leaves_load_by_name(tmp_path):
     path = tmp_path / "checkpoint.npz"
     save_checkpoint(path, Before(np.full(3, 1.0), np.full(3, 2.0)), {"step": 1})
     state, meta = load_checkpoint(path, After(np.zeros(3), np.zeros(3)))
-    assert meta["checkpoint_version"] == 2 and meta["leaf_paths"] == [".actor", ".critic"]
+    assert meta["checkpoint_version"] == 3 and meta["leaf_paths"] == [".actor", ".critic"]
     assert float(state.actor[0]) == 1.0 and float(state.critic[0]) == 2.0
     with pytest.raises(RunDirError, match=r"missing \.critics; not in the config \.critic"):
         load_checkpoint(path, Renamed(np.zeros(3), np.zeros(3)))
