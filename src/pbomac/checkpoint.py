@@ -12,8 +12,8 @@ moved from ``.actor_prior`` / ``.actor_post`` to ``.actor.prior`` / ``.actor.pos
 states from ``.mu[1]`` / ``.mu[0]`` to ``.mu.prior`` / ``.mu.post``), FOCAL's encoder into the
 critic's slot (``.critic.encoder``, ``.critic_opt.encoder``; its critics to ``.critic.critic``).
 Older checkpoints of these learners load through the renames of their ``checkpoint_v2_layout``
-(version 1: the positions in that layout). A missing, truncated or corrupt checkpoint raises a
-one-line :class:`~pbomac.errors.RunDirError` naming the file.
+(registered with :func:`older_layout`; version 1: the positions in that layout). A missing,
+truncated or corrupt checkpoint raises a one-line :class:`~pbomac.errors.RunDirError` naming the file.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import zipfile
 import zlib
+from collections.abc import Callable
 from pathlib import Path
 
 import jax
@@ -38,6 +39,8 @@ _UNREADABLE = (
     *(zipfile.BadZipFile, zlib.error, OSError, ValueError, KeyError, EOFError),
     *(NotImplementedError, RuntimeError, RecursionError),
 )
+# state -> the same leaves laid out as before version 3, or None where the state is not that learner's
+_OLDER_LAYOUTS: list[Callable] = []
 _REMEDY = "delete it and run the training (or collection) that wrote it again, or restore it from a copy"
 
 
@@ -108,13 +111,19 @@ def _by_name(path: Path, saved: dict, named: list) -> list:
     return [saved[w] for w in wanted]
 
 
+def older_layout(layout: Callable) -> Callable:
+    """Register ``layout(state)``: ``state``'s leaves laid out as checkpoints before version 3 stored
+    them, or ``None`` where ``state`` is not its learner's (``algos.pbomac`` and ``algos.focal``
+    register theirs; the others' layouts did not change)."""
+    _OLDER_LAYOUTS.append(layout)
+    return layout
+
+
 def _older_layout(template) -> list[tuple[str, str]] | None:
     """``(path before version 3, path)`` of every leaf of ``template``, in the leaf order of checkpoints
-    before version 3, for PBOMAC's and FOCAL's states (``None`` for the others: unchanged)."""
-    from pbomac.algos import focal, pbomac  # here: the algorithms import nothing of this module's
-
+    before version 3, where a registered layout knows ``template`` (``None``: the layout is unchanged)."""
     tagged = jax.tree_util.tree_map_with_path(lambda p, _: jax.tree_util.keystr(p), template)
-    for layout in (pbomac.checkpoint_v2_layout, focal.checkpoint_v2_layout):
+    for layout in _OLDER_LAYOUTS:
         older = layout(tagged)
         if older is not None:
             return [(jax.tree_util.keystr(p), new) for p, new in jax.tree_util.tree_flatten_with_path(older)[0]]

@@ -32,6 +32,7 @@ import numpy as np
 from pbomac.algos import td3bc
 from pbomac.algos.checks import check_int, check_number, check_widths, is_int
 from pbomac.algos.td3bc import ObsStats, TaskArrays, TD3BCConfig, TD3State
+from pbomac.checkpoint import older_layout
 from pbomac.errors import ConfigError
 from pbomac.nets.gaussian import init_gaussian_mlp, mean_forward
 from pbomac.sharding import on_one_device
@@ -269,6 +270,7 @@ class _StateV2(NamedTuple):
     key: Any
 
 
+@older_layout
 def checkpoint_v2_layout(state) -> _StateV2 | None:
     """``state`` laid out as checkpoints before version 3 stored FOCAL's (its own state type, the
     encoder and its optimiser state fields of their own), or ``None`` if it is not FOCAL's: the

@@ -43,6 +43,7 @@ from pbomac.algos import td3bc
 from pbomac.algos.checks import check_number, is_int
 from pbomac.algos.td3bc import TaskArrays, TD3BCConfig, stack_tasks
 from pbomac.bounds.pac_bayes import expected_kl_posterior_prior, kl_hyper, meta_complexity_coef
+from pbomac.checkpoint import older_layout
 from pbomac.errors import ConfigError
 from pbomac.nets.gaussian import Gaussian, mlp_forward
 
@@ -524,6 +525,7 @@ class _StateV2(NamedTuple):
     key: Any
 
 
+@older_layout
 def checkpoint_v2_layout(state) -> _StateV2 | None:
     """``state`` laid out as checkpoints before version 3 stored PBOMAC's (its own state type, the
     optimised pairs ``(post, prior)`` tuples), or ``None`` if it is not PBOMAC's: the renames of
