@@ -35,7 +35,7 @@ for k in range(3):
     ]
     print(
         f"fit draw {k}: "
-        + " ".join(f"{t}:{v:.2f}/{st:.2f}" for t, v, st in zip(tasks, norm, stuck))
+        + " ".join(f"{t}:{v:.2f}/{st:.2f}" for t, v, st in zip(tasks, norm, stuck, strict=True))
         + f" | mean {np.mean(norm):.3f} worst {min(norm):.3f}",
         flush=True,
     )
