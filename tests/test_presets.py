@@ -205,9 +205,9 @@ def test_the_half_cheetah_vel_latent_accounts_pay_every_look():
     """The Half-Cheetah-Vel latent presets fit each test task's own prior (chosen on validation tasks
     7-9: free) and pay ln 4 for the four statements made on their meta-test tasks; the 100-task
     preset's own-prior step size, chosen on tasks 50-59, is free on its meta-test tasks. The carve-out
-    30-49 (results/latent/) meta-trains on the other 60 training tasks and pays ln 5 for its fifth
-    look (the fit's step size, noise and start weight chosen on 50-59 after its earlier statements were
-    seen)."""
+    30-49 (results/latent/) meta-trains on the other 60 training tasks and pays ln 6 for its sixth
+    look (the fit's step size, noise and start weight chosen on 50-59, its step count on another
+    validation run, after its earlier statements were seen)."""
     import math
     from types import SimpleNamespace
 
@@ -233,9 +233,12 @@ def test_the_half_cheetah_vel_latent_accounts_pay_every_look():
     assert test == tuple(range(30, 50)) and train == tuple(range(30)) + tuple(range(50, 80))
     rows, _ = choices_cost(SimpleNamespace(cfg=cfg, test_tasks=test))
     paid = {r["name"]: r["cost_nats"] for r in rows}
-    assert paid["looks"] == pytest.approx(math.log(5))
-    # its own-prior fit chosen again on a validation run that read no task of 30-49 (0-29, 60-79 -> 50-59)
+    assert paid["looks"] == pytest.approx(math.log(6))
+    # its own-prior fit chosen again on validation runs that read no task of 30-49 (0-29, 60-79 -> 50-59;
+    # 50 tasks of 0-29 and 50-79 -> 8, 14, 28, 53, 54, 56-58, 60, 77)
     fit_choices = ("prior_fit_lr", "prior_fit_obs_noise", "prior_fit_start_copies", "prior_fit_neighbours")
+    fit_choices += ("prior_fit_steps", "prior_fit_start_steps", "prior_fit_ensemble")
+    assert cfg.latent.prior_fit_steps == 15000 and all(n in paid for n in fit_choices)
     assert all(paid[n] == 0.0 for n in fit_choices)
     assert all(not set(r["tasks"]) & set(range(30, 50)) for r in rows if r["name"] in fit_choices)
     latent = cfg.latent
