@@ -10,6 +10,7 @@ import pytest
 from scipy.optimize import brentq
 
 from pbomac.algos import latent as lt
+from pbomac.algos import td3bc
 from pbomac.algos.registry import ALGORITHMS
 from pbomac.algos.td3bc import TD3BCConfig
 from pbomac.bounds.kl import monte_carlo_upper
@@ -444,6 +445,35 @@ def test_task_prior_ensemble_acts_and_is_certified_by_the_mean_of_its_networks(l
         assert np.allclose(acted, wanted, atol=1e-4)
         one = _actions_numpy(members[0], np.asarray(adaptation.data.obs[i, :3]), mq, a_max)
         assert np.max(np.abs(one - wanted)) > 1e-3  # a single member would not pass
+
+
+def test_task_prior_critic_term_raises_the_critics_value_of_the_fitted_actions(latent_run):
+    """``prior_fit_q_weight`` w > 0 adds TD3+BC's ``-w Q1(s, pi_i(s), z'_i) / mean|Q1|`` to the fit:
+    from the same start and draws, the fitted actions score higher under the frozen critic."""
+    from dataclasses import replace
+
+    run, _ = latent_run
+    learner, state, _ = load_run(
+        run,
+        overrides={"meta_test": {"adapt_objective": "bound", "task_prior": "norm"}, "latent": {"prior_fit_steps": 30}},
+        how="in a test",
+    )
+    setup = learner.setup
+    tasks = setup.test_tasks
+    stats = learner.adapt(state, tasks, jax.random.PRNGKey(0)).stats
+    norm = setup.arrays(tasks, stats, setup.part(tasks, "norm"))
+    key, B, a_max = jax.random.PRNGKey(3), setup.cfg.td3bc.batch_size, setup.max_action
+
+    def fitted_q(weight):
+        cfg = replace(setup.cfg.latent, prior_fit_lr=1e-2, prior_fit_q_weight=weight)
+        fit = lt.fit_task_priors(state, norm, key, cfg, B, a_max)
+        pi = lt.task_actions(state.actor.net, fit.actor_net, norm.obs, fit.actor_prior.mean[:, None, :], a_max)
+        zc = fit.critic_post.mean[:, None, :]
+        return float(jnp.mean(td3bc.q1(state.critic.net, lt.with_z(norm.obs, zc), pi)))
+
+    assert fitted_q(20.0) > fitted_q(0.0) + 1e-3
+    with pytest.raises(ConfigError, match="prior_fit_q_weight"):
+        replace(setup.cfg.latent, prior_fit_q_weight=-1.0)
 
 
 def test_task_prior_refuses_what_it_cannot_certify(tmp_path, scripted_data_path):

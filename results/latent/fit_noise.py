@@ -26,11 +26,13 @@ CARVE_OUT = Path(__file__).with_name("cheetah-vel-100-latent-tasks30-49.json")
 EPISODES, ENV_SEED = 20, 777
 
 
-def carve_out_learner(run: str):
-    """``(learner, state, bounds)``: ``run`` reloaded with the carve-out config's fit fields, and each
-    meta-test task's ``(R_random, R_data)`` from the run's summary (the return certificate's)."""
-    latent = json.loads(CARVE_OUT.read_text())["latent"]
-    fit = {name: latent[name] for name in PRIOR_FIT_FIELDS if name in latent}
+def carve_out_learner(run: str, fit: dict | None = None):
+    """``(learner, state, bounds)``: ``run`` reloaded with the carve-out config's fit fields (or the
+    ``latent`` fields ``fit``), and each meta-test task's ``(R_random, R_data)`` from the run's summary
+    (the return certificate's)."""
+    if fit is None:
+        latent = json.loads(CARVE_OUT.read_text())["latent"]
+        fit = {name: latent[name] for name in PRIOR_FIT_FIELDS if name in latent}
     learner, state, _ = load_run(run, overrides={"latent": fit})
     rows = json.loads((Path(run) / "summary.json").read_text())["bound"]["return"]["mean_policy"]["per_task"]
     return learner, state, {r["task"]: (r["r_random"], r["r_data"]) for r in rows}
@@ -45,12 +47,19 @@ def adapted(learner, state, draw: int, record: bool = False):
     return tasks, rollout(learner.setup.family, tasks, EPISODES, policy, seed=ENV_SEED, record=record)
 
 
+def draw_returns(learner, state, bounds, draw: int) -> tuple[list, list, list]:
+    """Fit draw ``draw``: ``(tasks, normalised return of each task's mean return, share of its
+    episodes below 0.5)``."""
+    tasks, ro = adapted(learner, state, draw)
+    norm = [1 - float(episode_costs(np.mean(ro.returns[i]), *bounds[t])) for i, t in enumerate(tasks)]
+    stuck = [float(np.mean(episode_costs(ro.returns[i], *bounds[t]) > 0.5)) for i, t in enumerate(tasks)]
+    return list(tasks), norm, stuck
+
+
 def main(run: str) -> None:
     learner, state, bounds = carve_out_learner(run)
     for draw in range(3):
-        tasks, ro = adapted(learner, state, draw)
-        norm = [1 - float(episode_costs(np.mean(ro.returns[i]), *bounds[t])) for i, t in enumerate(tasks)]
-        stuck = [float(np.mean(episode_costs(ro.returns[i], *bounds[t]) > 0.5)) for i, t in enumerate(tasks)]
+        tasks, norm, stuck = draw_returns(learner, state, bounds, draw)
         cells = " ".join(f"{t}:{v:.2f}/{st:.2f}" for t, v, st in zip(tasks, norm, stuck, strict=True))
         print(f"fit draw {draw}: {cells} | mean {np.mean(norm):.3f} worst {min(norm):.3f}", flush=True)
 

@@ -24,6 +24,7 @@ import json
 import sys
 from pathlib import Path
 
+from pbomac.algos.latent import PRIOR_FIT_FIELDS
 from pbomac.bounds.kl import kl_inverse
 from pbomac.running.reload import evaluate_run
 
@@ -44,7 +45,7 @@ LATER2_ROUNDS = (
     ("prior_fit_steps", (15000, 50000)),
     ("prior_fit_ensemble", (1, 4)),
 )
-FIELDS = tuple(dict.fromkeys(name for name, _ in ROUNDS + LATER_ROUNDS + LATER2_ROUNDS))
+FIELDS = PRIOR_FIT_FIELDS  # every round's field is one (those no round varied are never charged)
 MARGIN = 0.02
 
 

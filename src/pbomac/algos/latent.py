@@ -85,6 +85,7 @@ class LatentConfig:
     prior_fit_neighbours: int = 0  # the fit also reads this many training tasks (those imitating it best) ...
     prior_fit_neighbour_trajectories: int = 5  # ... their first trajectories, this many each
     prior_fit_ensemble: int = 1  # networks fitted per task (independent minibatches); it acts by their mean action
+    prior_fit_q_weight: float = 0.0  # weight w of the critic's -Q1(s, pi) / mean|Q1| in the fit (0: cloning only)
 
     def __post_init__(self):
         check_int("z_dim", self.z_dim, 1, "the dimension of z")
@@ -102,6 +103,7 @@ class LatentConfig:
         check_int("prior_fit_neighbours", self.prior_fit_neighbours, 0, "training tasks read by a task's prior fit")
         check_int("prior_fit_neighbour_trajectories", self.prior_fit_neighbour_trajectories, 1, "trajectories each")
         check_int("prior_fit_ensemble", self.prior_fit_ensemble, 1, "networks fitted per task", 64)
+        check_number("prior_fit_q_weight", self.prior_fit_q_weight, 0, 1000, "the weight of the critic term in the fit")
         if self.z_adapt_init not in ADAPT_INITS:
             raise ConfigError(f"latent.z_adapt_init must be one of {', '.join(ADAPT_INITS)}, got {self.z_adapt_init!r}")
 
@@ -453,7 +455,11 @@ def fit_task_priors(state: TD3State, fit: TaskArrays, key, cfg: LatentConfig, B:
     training posteriors (the bound adaptation does not move them). With ``prior_fit_ensemble`` K > 1
     each task fits K networks ``theta_ik`` from the same start, each on its own minibatches and
     noise, sharing ``z_i`` (the objective sums their cloning errors); the task then acts by their
-    mean action (:func:`actor_actions`)."""
+    mean action (:func:`actor_actions`). With ``prior_fit_q_weight`` w > 0 each task's fit objective
+    also has TD3+BC's critic term, ``- w mean_rows Q_phi,1(s, pi_i(s), z'_i) / mean_rows |Q_phi,1|``
+    (the normaliser without gradient, the meta-trained critic frozen, ``z'_i`` the best training
+    critic posterior's mean): the cloning error alone does not say which of the actions near the
+    expert's keep the body level, the critic learned on the training tasks does."""
     start = adapt_start(state, fit, max_action, "best-train")
     n, K = fit.size.shape[0], cfg.prior_fit_ensemble
     net = state.actor.net if K == 1 else td3bc.stack_tasks(state.actor.net, K)
@@ -473,8 +479,14 @@ def fit_task_priors(state: TD3State, fit: TaskArrays, key, cfg: LatentConfig, B:
             obs, action = (x.reshape(n, K, B, x.shape[-1]) for x in (obs, batch.action))
             per_task = jax.vmap(member_actions, in_axes=(0, 0, None))  # over the members
             pi = jax.vmap(per_task)(nets, obs, z[:, None, :])
-        return jnp.sum(cloning_error(pi, action, max_action))
+        loss = jnp.sum(cloning_error(pi, action, max_action))
+        if cfg.prior_fit_q_weight:
+            flat_obs, flat_pi = (x.reshape(n, -1, x.shape[-1]) for x in (obs, pi))
+            q = td3bc.q1(critic, with_z(flat_obs, zc), flat_pi)
+            loss -= cfg.prior_fit_q_weight * jnp.sum(jnp.mean(q, -1) / jax.lax.stop_gradient(jnp.mean(jnp.abs(q), -1)))
+        return loss
 
+    critic, zc = jax.lax.stop_gradient(state.critic.net), start.critic_post.mean[:, None, :]
     tx = optax.adam(cfg.prior_fit_lr)
     nets, z = _adam_steps(tx, objective, params, fit, key, cfg.prior_fit_steps, K * B)
     prior = Gaussian(z, jnp.full_like(z, cfg.z_post_log_var))
