@@ -38,11 +38,17 @@ def carve_out_learner(run: str, fit: dict | None = None):
     return learner, state, {r["task"]: (r["r_random"], r["r_data"]) for r in rows}
 
 
-def adapted(learner, state, draw: int, record: bool = False):
-    """The meta-test tasks adapted with fit draw ``draw`` and rolled out: ``(tasks, rollouts)``."""
+def draw_key(learner, state, draw: int):
+    """The adaptation key of fit draw ``draw``."""
+    return jax.random.fold_in(stream_key(learner.setup.cfg.seed, "evaluation", int(state.step)), 1000 + draw)
+
+
+def adapted(learner, state, draw: int, record: bool = False, adaptation=None):
+    """The meta-test tasks adapted with fit draw ``draw`` (or ``adaptation``, that draw's) and rolled
+    out: ``(tasks, rollouts)``."""
     tasks = tuple(learner.setup.test_tasks)
-    key = jax.random.fold_in(stream_key(learner.setup.cfg.seed, "evaluation", int(state.step)), 1000 + draw)
-    adaptation = learner.adapt(state, tasks, key)
+    if adaptation is None:
+        adaptation = learner.adapt(state, tasks, draw_key(learner, state, draw))
     policy = learner.policy(state, adaptation)
     return tasks, rollout(learner.setup.family, tasks, EPISODES, policy, seed=ENV_SEED, record=record)
 
