@@ -69,6 +69,8 @@ def test_meta_test_return_is_written_for_a_trial_done_in_this_call_only():
         ({"error": 7}, "error: expected str or null"),
         ({"selected": [1]}, "selected: expected dict or null"),
         ({"vary": None}, "vary: expected an object"),
+        ({"seconds": True}, "seconds: expected float or null, got True"),
+        ({"status": None}, "status: unknown trial status None"),
     ],
 )
 def test_a_bad_trial_record_is_a_one_line_error(change, message):
@@ -143,6 +145,29 @@ def test_a_bad_spec_is_a_one_line_error(change, message):
     with pytest.raises(ConfigError) as info:
         ex.validate_spec({**raw, **change})
     assert message in str(info.value) and "\n" not in str(info.value)
+
+
+def test_the_typed_spec_reads_its_records_strictly():
+    """The spec's records load through the configs' strict loader (validate_spec checks first and
+    keeps its own messages; this is the loader behind it): paths name the record in its list."""
+    from pbomac.running.spec import _typed_spec
+
+    raw = {"name": "t", "algos": ["pbomac"], "seeds": [0], "benchmarks": [{"id": "prw"}]}
+    assert _typed_spec(raw).benchmarks == (ex.Benchmark("prw"),)
+    for change, message in (
+        (
+            {"benchmarks": [{"id": "prw"}, {"id": "cd", "config": 3}]},
+            "benchmarks[1].config: expected dict or str or null",
+        ),
+        ({"benchmarks": [{"config": "x"}]}, "missing config field(s) benchmarks[0].id"),
+        ({"select": [{"vary": {}, "validation_tasks": "3"}]}, "missing config field(s) select[0].metric"),
+        ({"seeds": [0, "1"]}, "config field seeds[1]: expected an integer, got '1'"),
+        ({"base": 3}, "config field base: expected dict or str, got 3"),
+    ):
+        with pytest.raises(ConfigError) as info:
+            _typed_spec({**raw, **change})
+        text = str(info.value)
+        assert text.startswith("experiment spec: ") and message in text and "\n" not in text, text
 
 
 def test_expanded_trials_are_typed_and_serialise_as_before(tmp_path):
@@ -243,6 +268,9 @@ def test_a_summary_is_read_for_the_fields_experiments_use():
         ({"seed": 1.5}, "seed: expected int or null"),
         ({"bound": {"per_task": [{"value": "x"}]}}, "bound.per_task[0].value: expected float or null"),
         ({"meta_train": {"tasks": 3}}, "meta_train.tasks: expected a list"),
+        ({"random": {"return_mean": True}}, "random.return_mean: expected float or null, got True"),
+        ({"bound": 3}, "config field bound: expected an object, got 3"),
+        ({"bound": {"per_task": [1]}}, "config field bound.per_task[0]: expected an object, got 1"),
     ],
 )
 def test_a_damaged_summary_is_a_one_line_run_dir_error(tmp_path, change, message):

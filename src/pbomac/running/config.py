@@ -23,6 +23,7 @@ from pbomac.algos.latent import LatentConfig
 from pbomac.algos.pbomac import ADAPT_INITS, PBOMACConfig
 from pbomac.algos.td3bc import TD3BCConfig
 from pbomac.errors import ConfigError
+from pbomac.running.strict import from_dict
 
 MAX_STEPS = 10**9  # meta-steps of one run (a larger count is a typo, not a plan)
 
@@ -300,63 +301,6 @@ def flat_fields(d: dict, prefix: str = "") -> dict:
 def to_dict(cfg) -> dict:
     """A JSON-ready dict of a (nested) config dataclass."""
     return json.loads(json.dumps(dataclasses.asdict(cfg)))
-
-
-def _coerce(cls, name: str, tp, value, where: str):
-    origin = typing.get_origin(tp)
-    try:
-        if dataclasses.is_dataclass(tp):
-            if not isinstance(value, dict):
-                raise TypeError("expected an object")
-            return from_dict(tp, value, f"{where}{name}.")
-        if tp is bool:
-            if not isinstance(value, bool):
-                raise TypeError("expected true or false")
-            return value
-        if tp is int:
-            if isinstance(value, bool) or not isinstance(value, int):
-                if isinstance(value, float) and value.is_integer():
-                    return int(value)
-                raise TypeError("expected an integer")
-            return value
-        if tp is float:
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise TypeError("expected a number")
-            return float(value)
-        if tp is str:
-            if not isinstance(value, str):
-                raise TypeError("expected a string")
-            return value
-        if tp is dict or origin is dict:
-            if not isinstance(value, dict):
-                raise TypeError("expected an object")
-            return dict(value)
-        if origin is tuple:
-            if not isinstance(value, (list, tuple)):
-                raise TypeError("expected a list")
-            (inner, _) = typing.get_args(tp)
-            return tuple(_coerce(cls, name, inner, v, where) for v in value)
-    except TypeError as exc:
-        raise ConfigError(f"config field {where}{name}: {exc}, got {value!r}") from None
-    raise ConfigError(f"config field {where}{name}: unsupported type {tp}")
-
-
-def shown_key(key: str) -> str:
-    """``key`` as an error message shows it: as it is if it looks like a field name, else quoted
-    (a key with a line break or other odd characters keeps the message on one line)."""
-    return key if re.fullmatch(r"[\w.+-]+", key) else repr(key)
-
-
-def from_dict(cls, data: dict, where: str = ""):
-    """Build dataclass ``cls`` from ``data``, rejecting unknown keys and wrong types."""
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        shown = ", ".join(shown_key(where + u) for u in unknown)
-        raise ConfigError(f"unknown config field(s) {shown}; known: {', '.join(sorted(names))}")
-    kwargs = {k: _coerce(cls, k, hints[k], v, where) for k, v in data.items()}
-    return cls(**kwargs)
 
 
 def merge(base: dict, override: dict) -> dict:

@@ -5,8 +5,9 @@ spec's records (:mod:`pbomac.running.spec`); and :class:`Summary` (with :class:`
 read-only view of a run's ``summary.json`` that the aggregate and the selection metrics read.
 
 Every record is a frozen dataclass whose ``to_json`` is the dict ``experiment.json`` has always
-held (same keys, same order); :meth:`TrialRecord.from_json` reads one back, refusing unknown keys,
-wrong types and unknown statuses. Records also answer ``record["key"]``, ``record.get("key")``
+held (same keys, same order); :meth:`TrialRecord.from_json` reads one back through the strict
+loader of the configs (:func:`pbomac.running.strict.from_dict`), refusing unknown keys, wrong types
+and unknown statuses. Records also answer ``record["key"]``, ``record.get("key")``
 and ``"key" in record`` on their JSON keys (:class:`JsonView`), for callers that still read the
 dict form (``cli.cmd_experiment``); new code reads the attributes.
 """
@@ -16,9 +17,10 @@ from __future__ import annotations
 import dataclasses
 import enum
 import os
-from typing import Any, Callable
+from typing import Any
 
 from pbomac.errors import ConfigError, PbomacError, RunDirError
+from pbomac.running.strict import Number, coerce, from_dict
 
 
 class TrialStatus(enum.StrEnum):
@@ -55,50 +57,19 @@ def load_record(
     cls,
     data: object,
     where: str,
-    convert: dict[str, Callable[[Any, str], Any]] | None = None,
     error: type[PbomacError] = ConfigError,
     what: str = "record",
 ):
-    """Dataclass ``cls`` from the JSON object ``data`` through :func:`pbomac.running.config.from_dict`
-    (unknown keys and wrong types refused, as for configs). The fields whose types ``from_dict``
-    does not read (unions, enums, nested records) are read by ``convert[name](value, where)``
-    instead; they need defaults. Errors are ``error``, one line, naming ``what`` and ``where``."""
-    from pbomac.running.config import from_dict
-
-    convert = convert or {}
+    """Dataclass ``cls`` from the JSON object ``data`` through :func:`pbomac.running.strict.from_dict`
+    (unknown keys, missing fields and wrong types refused, as for configs; optional fields, enums
+    and nested records included). Errors are ``error``, one line, naming ``what`` and ``where``."""
     at = f" {where}" if where else ""
     if not isinstance(data, dict):
         raise error(f"{what}{at}: expected a JSON object, got {data!r}")
     try:
-        record = from_dict(cls, {k: v for k, v in data.items() if k not in convert})
-        extra = {k: fn(data[k], f"{where}.{k}" if where else k) for k, fn in convert.items() if k in data}
-        return dataclasses.replace(record, **extra) if extra else record
+        return from_dict(cls, data)
     except ConfigError as exc:
         raise error(f"{what}{at}: {exc}") from None
-    except TypeError as exc:  # a required field missing: the dataclass's own message names it
-        raise error(f"{what}{at}: {exc}") from None
-
-
-def optional(tp: type) -> Callable[[Any, str], Any]:
-    """A ``convert`` entry of :func:`load_record` for a field of type ``tp`` or ``null``."""
-
-    def read(value, where: str):
-        if value is None:
-            return None
-        if tp is float and isinstance(value, int) and not isinstance(value, bool):
-            return value  # a number as written, so the record reads back to the same JSON
-        if not isinstance(value, tp) or (tp is not bool and isinstance(value, bool)):
-            raise ConfigError(f"field {where}: expected {tp.__name__} or null, got {value!r}")
-        return value
-
-    return read
-
-
-def _status(value, where: str) -> TrialStatus:
-    try:
-        return TrialStatus(value)
-    except ValueError:
-        raise ConfigError(f"field {where}: unknown trial status {value!r}; known: {', '.join(STATUSES)}") from None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -142,8 +113,8 @@ class TrialRecord(Trial):
     dir: str
     status: TrialStatus = TrialStatus.PENDING
     error: str | None = None
-    seconds: float | None = None
-    meta_test_return: float | None = None
+    seconds: Number | None = None  # a number as written: the record reads back to the same JSON
+    meta_test_return: Number | None = None
 
     @classmethod
     def of(cls, trial: Trial, dir: str, **fields) -> TrialRecord:
@@ -160,14 +131,7 @@ class TrialRecord(Trial):
     @classmethod
     def from_json(cls, data: object, where: str = "trial", error: type[PbomacError] = ConfigError) -> TrialRecord:
         """A record from its ``to_json`` dict (an entry of ``experiment.json``), strictly."""
-        convert = {
-            "selected": optional(dict),
-            "status": _status,
-            "error": optional(str),
-            "seconds": optional(float),
-            "meta_test_return": optional(float),
-        }
-        return load_record(cls, data, where, convert, error, "experiment record")
+        return load_record(cls, data, where, error, "experiment record")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -209,34 +173,21 @@ class Returns:
     """A returns block of ``summary.json`` (``meta_test``, ``meta_train``, ``behaviour``,
     ``random``) as experiments read it: the mean return and the tasks (``None`` when not given)."""
 
-    return_mean: float | None = None
+    return_mean: Number | None = None
     tasks: tuple | None = None
 
 
-def _json_list(value, where: str) -> tuple:
-    if not isinstance(value, list):
-        raise ConfigError(f"field {where}: expected a list, got {value!r}")
-    return tuple(value)
-
-
-def _returns(value, where: str) -> Returns:
-    if value is None:
-        return Returns()
-    if not isinstance(value, dict):
-        raise ConfigError(f"field {where}: expected an object, got {value!r}")
-    data = {k: value[k] for k in ("return_mean", "tasks") if k in value}
-    return load_record(Returns, data, where, {"return_mean": optional(float), "tasks": _json_list}, what="field")
+RETURN_BLOCKS = ("meta_test", "meta_train", "behaviour", "random")  # the returns blocks Summary reads
 
 
 def _per_task_bounds(value, where: str) -> tuple:
-    """The per-task certificates' values of ``summary.json``'s ``bound`` block (``None``: no bound)."""
+    """The per-task certificates' values of ``summary.json``'s ``bound`` block (``None``: no
+    bound; a row without a value is left out)."""
     if value is None:
         return ()
-    rows = value.get("per_task", []) if isinstance(value, dict) else None
-    if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
-        raise ConfigError(f"field {where}.per_task: expected a list of objects, got {rows!r}")
+    rows = coerce(tuple[dict, ...], coerce(dict, value, where).get("per_task", []), f"{where}.per_task")
     return tuple(
-        optional(float)(r["value"], f"{where}.per_task[{i}].value") for i, r in enumerate(rows) if "value" in r
+        coerce(Number | None, r["value"], f"{where}.per_task[{i}].value") for i, r in enumerate(rows) if "value" in r
     )
 
 
@@ -254,22 +205,21 @@ class Summary:
     meta_train: Returns = Returns()
     behaviour: Returns = Returns()
     random: Returns = Returns()
-    generalisation_gap: float | None = None
+    generalisation_gap: Number | None = None
     per_task_bounds: tuple = ()  # from bound.per_task[*].value
 
     @classmethod
     def from_json(cls, data: object, where: str = "summary.json", error: type[PbomacError] = RunDirError) -> Summary:
         if not isinstance(data, dict):
             raise error(f"run summary {where}: expected a JSON object, got {type(data).__name__}")
-        convert: dict[str, Callable[[Any, str], Any]] = {
-            "env": optional(str),
-            "seed": optional(int),
-            "steps": optional(int),
-            "generalisation_gap": optional(float),
-            **{k: _returns for k in ("meta_test", "meta_train", "behaviour", "random")},
-        }
-        picked = {k: data[k] for k in convert if k in data}
-        summary = load_record(cls, picked, where, convert, error, "run summary")
+        # the part of the file this view reads: its fields (but the bounds), and of each returns
+        # block the mean and the tasks (a block that is null is not given)
+        read = {f.name for f in dataclasses.fields(cls)} - {"per_task_bounds"}
+        picked = {k: v for k, v in data.items() if k in read and not (k in RETURN_BLOCKS and v is None)}
+        for k in RETURN_BLOCKS:
+            if isinstance(picked.get(k), dict):
+                picked[k] = {f: v for f, v in picked[k].items() if f in ("return_mean", "tasks")}
+        summary = load_record(cls, picked, where, error, "run summary")
         try:
             bounds = _per_task_bounds(data.get("bound"), "bound")
         except ConfigError as exc:

@@ -54,6 +54,7 @@ from pbomac.errors import ConfigError
 from pbomac.io import read_json_object
 from pbomac.running.records import JsonView, load_record
 from pbomac.running.scores import METRICS
+from pbomac.running.strict import shown_key
 
 SPEC_KEYS = ("name", "description", "base", "benchmarks", "algos", "seeds", "vary", "overrides", "select")
 SELECT_KEYS = ("vary", "validation_tasks", "metric", "seeds", "algos", "benchmarks", "apply_to", "at")
@@ -132,32 +133,12 @@ class ExperimentSpec(JsonView):
         return [b.id for b in self.benchmarks]
 
 
-def _config_source(value, where: str) -> dict | str:
-    if not isinstance(value, (dict, str)):
-        raise ConfigError(f"field {where}: expected a config object or a path, got {value!r}")
-    return value
-
-
-def _record_list(cls, convert=None):
-    def read(values, where: str) -> tuple:
-        if not isinstance(values, (list, tuple)):
-            raise ConfigError(f"field {where}: expected a list, got {values!r}")
-        return tuple(load_record(cls, v, f"{where}[{i}]", convert, what="field") for i, v in enumerate(values))
-
-    return read
-
-
 def _typed_spec(spec: dict) -> ExperimentSpec:
     """The checked, normalised spec dict as an :class:`ExperimentSpec` (strictly, through
     :func:`pbomac.running.records.load_record`)."""
     data = {k: v for k, v in spec.items() if not k.startswith("_")}
     data["path"] = str(spec.get("_path", ""))
-    convert = {
-        "base": _config_source,
-        "benchmarks": _record_list(Benchmark, {"config": _config_source}),
-        "select": _record_list(SelectBlock),
-    }
-    return load_record(ExperimentSpec, data, "", convert, what="experiment spec")
+    return load_record(ExperimentSpec, data, "", what="experiment spec")
 
 
 def experiment_spec(spec: str | os.PathLike | dict | ExperimentSpec) -> ExperimentSpec:
@@ -186,8 +167,6 @@ def default_data(env: str, env_options: dict | None = None) -> str:
 
 def _keys(keys) -> str:
     """The keys of a spec object as a message shows them (one line, whatever they hold)."""
-    from pbomac.running.config import shown_key
-
     return ", ".join(shown_key(k) for k in keys)
 
 
