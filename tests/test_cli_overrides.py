@@ -15,7 +15,7 @@ from pbomac.data import save_dataset
 from pbomac.errors import ConfigError
 from pbomac.running.config import SECTIONS, DatasetConfig, MetaTestConfig, TrainConfig, to_dict, with_overrides
 from pbomac.running.learners import make_learner
-from pbomac.running.overrides import OVERRIDE_SECTIONS, overrides_from_args
+from pbomac.running.overrides import OVERRIDE_SECTIONS, overrides_from_args, window_from_args
 from pbomac.running.reload import POST_HOC_SETTINGS, load_run, output_folder, overridden, post_hoc_choices
 from pbomac.running.setup import Setup
 
@@ -100,9 +100,21 @@ def test_old_flag_names_give_the_same_overrides():
     }
     args = cli.build_parser().parse_args("certify RUN --delta 0.1 --window 4 --grid-size 8".split())
     assert overrides_from_args(args) == {"certificate": {"cert_delta": 0.1}}
-    assert (args.window, args.grid_size) == (4, 8)
+    assert (window_from_args(args), args.grid_size) == (4, 8)
     args = cli.build_parser().parse_args("evaluate RUN --num-evals 3 --final-episodes 7".split())
     assert overrides_from_args(args) == {"meta_test": {"num_evals": 3, "final_episodes": 7}}
+
+
+def test_certifys_window_is_trains_generated_flag():
+    """certify's --window is train's dataset.dgod_window flag, generated from the same field: the
+    same flag name and type (its old name an alias), read back apart from the overrides."""
+    train = {a.dest: a for a in _subparser("train")._actions}["dataset.dgod_window"]
+    window = {a.dest: a for a in _subparser("certify")._actions}["dataset.dgod_window"]
+    assert window.option_strings == [*train.option_strings, "--window"] and window.type is train.type is int
+    assert not {a.dest for a in _subparser("certify")._actions} & {"dataset.sampler", "window"}
+    for argv, want in (("certify RUN --window 4", 4), ("certify RUN --dgod-window -1", -1), ("certify RUN", None)):
+        args = cli.build_parser().parse_args(argv.split())
+        assert window_from_args(args) == want and "dataset" not in overrides_from_args(args)
 
 
 @pytest.mark.parametrize("section, name", [(s, n) for s, n, _ in POST_HOC_SETTINGS if s in OVERRIDE_SECTIONS])
@@ -196,5 +208,6 @@ def test_bad_values_are_trains_one_line_errors(run, tmp_path, capsys, monkeypatc
         assert error("evaluate", run, *flags) == line
         assert error("certify", run, *flags) == line
     assert error("certify", run, "--delta", "5") == error("train", "--out", tmp_path / "x", "--cert-delta", "5")
-    assert error("certify", run, "--window", "-2") == error("train", "--out", tmp_path / "x", "--dgod-window", "-2")
+    line = error("train", "--out", tmp_path / "x", "--dgod-window", "-3")
+    assert error("certify", run, "--window", "-3") == error("certify", run, "--dgod-window", "-3") == line
     assert not (tmp_path / "x").exists()

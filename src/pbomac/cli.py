@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 from pathlib import Path
@@ -124,11 +125,11 @@ def cmd_evaluate(args) -> int:
 
 def cmd_certify(args) -> int:
     from pbomac.running.certify import CERTIFICATE_FILE, certify_trained_run
-    from pbomac.running.overrides import overrides_from_args
+    from pbomac.running.overrides import overrides_from_args, window_from_args
     from pbomac.running.report import format_certificate
 
     overrides = overrides_from_args(args)
-    cert = certify_trained_run(args.run, args.data, overrides, args.window, args.grid_size, log=print)
+    cert = certify_trained_run(args.run, args.data, overrides, window_from_args(args), args.grid_size, log=print)
     print(format_certificate(cert))
     print(f"wrote {Path(args.run) / CERTIFICATE_FILE}")
     return 0
@@ -386,6 +387,17 @@ def _add_override_flags(p) -> None:
     )
 
 
+def _add_window_flag(p) -> None:
+    """certify's dependency window: train's ``dataset.dgod_window`` flag, generated from the section
+    as train's (``--dgod-window``, the same checks and errors), ``--window`` kept as its alias."""
+    from pbomac.running.config import SECTIONS, add_section_flags
+    from pbomac.running.overrides import WINDOW_ALIASES, WINDOW_FIELD, WINDOW_HELPS
+
+    section, name = WINDOW_FIELD
+    others = {f.name for f in dataclasses.fields(SECTIONS[section])} - {name}
+    add_section_flags(p, (section,), skip=others, aliases=WINDOW_ALIASES, helps=WINDOW_HELPS)
+
+
 def _add_certify(sub) -> None:
     p = sub.add_parser(
         "certify",
@@ -393,12 +405,7 @@ def _add_certify(sub) -> None:
         description=_CHANGES,
     )
     p.add_argument("run")
-    p.add_argument(
-        "--window",
-        type=int,
-        default=None,
-        help="k of the dependency window (-1: whole trajectories; default: the run's dgod_window)",
-    )
+    _add_window_flag(p)
     p.add_argument("--grid-size", type=int, default=32, help="lambda grid of the tightened bound")
     p.add_argument("--data", default=None, help="dataset path, if it moved since training")
     _add_override_flags(p)

@@ -15,7 +15,7 @@ import jax
 from pbomac.algos.checks import check_int
 from pbomac.errors import PbomacError
 from pbomac.io import write_json
-from pbomac.running.config import DatasetConfig
+from pbomac.running.config import DatasetConfig, from_dict
 from pbomac.running.evaluation import certify_returns
 from pbomac.running.learners import is_certified
 from pbomac.running.reload import load_run
@@ -45,7 +45,7 @@ def certify_trained_run(
     {field: value}}``) change the run's settings as :func:`pbomac.running.reload.load_run` charges
     them. Returns the certificate; a run without a PAC-Bayes posterior is refused."""
     if window is not None:
-        DatasetConfig(dgod_window=window)  # checked as train's dgod_window
+        from_dict(DatasetConfig, {"dgod_window": window}, "dataset.")  # checked as train's dataset.dgod_window
     check_int("grid_size", grid_size, 1, "points of the tightened bound's lambda grid")
     learner, state, _ = load_run(
         run, data, overrides=overrides, window=window_option(window), how="after training (pbomac certify)"

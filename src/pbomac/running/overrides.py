@@ -24,6 +24,13 @@ LATENT_ADAPTATION = (
     *PRIOR_FIT_FIELDS,
 )
 FLAG_ALIASES = {"certificate.cert_delta": ("--delta",)}  # older names of generated flags (certify's --delta)
+# certify's dependency window: train's field, its flag generated as train's (--dgod-window), --window its older name
+WINDOW_FIELD = ("dataset", "dgod_window")
+WINDOW_ALIASES = {"dataset.dgod_window": ("--window",)}
+WINDOW_HELPS = {
+    "dataset.dgod_window": "k of the certificates' dependency window (-1: whole trajectories; default: the "
+    "run's dataset.dgod_window; another costs ln 2)",
+}
 FLAG_HELPS = {
     "meta_test.num_evals": "episodes per task of this evaluation: sets meta_test.num_evals and, unless "
     "--final-episodes is given, meta_test.final_episodes (default: the run's)",
@@ -44,6 +51,12 @@ def overrides_from_args(args: argparse.Namespace) -> dict:
     if latent:
         out["latent"] = latent
     return out
+
+
+def window_from_args(args: argparse.Namespace) -> int | None:
+    """certify's dependency window (``--dgod-window`` / ``--window``; ``None``: not given, the run's)."""
+    section, name = WINDOW_FIELD
+    return section_overrides(args, (section,)).get(section, {}).get(name)
 
 
 def parse_choices(texts) -> list[dict]:
