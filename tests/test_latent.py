@@ -476,6 +476,39 @@ def test_task_prior_critic_term_raises_the_critics_value_of_the_fitted_actions(l
         replace(setup.cfg.latent, prior_fit_q_weight=-1.0)
 
 
+def test_pooled_normaliser_is_the_training_tasks_together_for_every_task(latent_run, tmp_path, scripted_data_path):
+    """``dataset.normaliser = "pooled"``: one mean and std, of the meta-training tasks' observations
+    taken together, normalise every task, training and meta-test alike; a meta-test task's own data
+    do not move it. A run trains and meta-tests with it."""
+    from dataclasses import replace
+
+    from pbomac.running.config import DatasetConfig
+    from pbomac.running.setup import Setup
+
+    run, _ = latent_run
+    learner, _, _ = load_run(run, how="in a test")
+    own = learner.setup
+    pooled = Setup(replace(own.cfg, dataset=replace(own.cfg.dataset, normaliser="pooled")), own.family, own.dataset)
+    obs = np.concatenate([own.training_dataset.tasks[k].obs for k in own.train_tasks])
+    train_stats = pooled.stats(own.train_tasks)
+    test_stats, _, _ = pooled.adaptation_data(own.test_tasks)
+    for stats, n in ((train_stats, len(own.train_tasks)), (test_stats, len(own.test_tasks))):
+        assert np.asarray(stats.mean).shape == (n, obs.shape[1])
+        assert np.allclose(stats.mean, obs.mean(0), atol=1e-5) and np.allclose(stats.std, obs.std(0) + 1e-3, atol=1e-5)
+    assert not np.allclose(
+        own.stats(own.train_tasks).mean[0], own.stats(own.train_tasks).mean[1]
+    )  # "task": each its own
+    test = own.test_tasks[0]
+    moved = {**own.dataset.tasks, test: replace(own.dataset.tasks[test], obs=own.dataset.tasks[test].obs + 5.0)}
+    other = Setup(pooled.cfg, own.family, replace(own.dataset, tasks=moved))
+    assert np.allclose(other.adaptation_data(own.test_tasks)[0].mean, test_stats.mean)
+    with pytest.raises(ConfigError, match="normaliser"):
+        DatasetConfig(normaliser="global")
+    cfg = TrainConfig(data=str(scripted_data_path), **{**TINY, "dataset": DatasetConfig(normaliser="pooled")})
+    summary = train(cfg, tmp_path / "pooled", progress=False)
+    assert np.isfinite(summary["meta_test"]["return_mean"])
+
+
 def test_task_prior_refuses_what_it_cannot_certify(tmp_path, scripted_data_path):
     from pbomac.running.setup import Setup
 

@@ -108,6 +108,14 @@ def obs_stats(dataset: MultiTaskDataset, tasks, eps: float = 1e-3) -> ObsStats:
     return ObsStats(jnp.asarray(mean, jnp.float32), jnp.asarray(std, jnp.float32))
 
 
+def pooled_obs_stats(dataset: MultiTaskDataset, pool, n: int, eps: float = 1e-3) -> ObsStats:
+    """Mean and ``std + eps`` of the observations of tasks ``pool`` taken together, as the
+    statistics of each of ``n`` tasks: one normaliser, so that a state reads the same to every task."""
+    obs = np.concatenate([dataset.tasks[k].obs for k in pool])
+    mean, std = obs.mean(0), obs.std(0) + eps
+    return ObsStats(jnp.asarray(np.tile(mean, (n, 1)), jnp.float32), jnp.asarray(np.tile(std, (n, 1)), jnp.float32))
+
+
 def task_arrays(
     dataset: MultiTaskDataset, tasks, stats: ObsStats, terminal_at_timeout: bool, dgod: WindowMembers | None = None
 ) -> TaskArrays:

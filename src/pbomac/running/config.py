@@ -28,6 +28,9 @@ from pbomac.running.strict import from_dict
 MAX_STEPS = 10**9  # meta-steps of one run (a larger count is a typo, not a plan)
 
 
+NORMALISERS = ("task", "pooled")
+
+
 @dataclass(frozen=True)
 class DatasetConfig:
     """How the offline data is read and sampled (docs/theory.md §3).
@@ -41,10 +44,13 @@ class DatasetConfig:
     sampler: str = "uniform"  # minibatches: "uniform", or "dgod" (one i.i.d. sub-dataset each)
     dgod_window: int = -1  # k of the k-dependence window; -1 = whole trajectory (clique)
     prior_fraction: float = 0.0  # tasks both trained and tested on: share of trajectories meta-training reads (0: all)
+    normaliser: str = "task"  # observation statistics: "task" (each task its own), "pooled" (the training tasks')
 
     def __post_init__(self):
         if self.sampler not in ("uniform", "dgod"):
             raise ConfigError(f"sampler must be 'uniform' or 'dgod', got {self.sampler!r}")
+        if self.normaliser not in NORMALISERS:
+            raise ConfigError(f"normaliser must be one of {', '.join(NORMALISERS)}, got {self.normaliser!r}")
         check_int("dgod_window", self.dgod_window, -1, "the window k; -1 = whole trajectories")
         check_number(
             "prior_fraction", self.prior_fraction, 0, 1, "a share of a task's trajectories (0: all)", high_open=True

@@ -85,7 +85,17 @@ class Setup:
         return self.spaces[2]
 
     def stats(self, tasks) -> td3bc.ObsStats:
+        """The observation statistics of meta-training tasks ``tasks``: each task's own, or with
+        ``dataset.normaliser = "pooled"`` the training tasks' together (:meth:`pooled_stats`)."""
+        if self.cfg.dataset.normaliser == "pooled":
+            return self.pooled_stats(len(tuple(tasks)))
         return td3bc.obs_stats(self.training_dataset, tasks)
+
+    def pooled_stats(self, n: int) -> td3bc.ObsStats:
+        """The meta-training tasks' observations taken together, as the statistics of each of ``n``
+        tasks (``dataset.normaliser = "pooled"``: training data only, so no split of a meta-test task
+        is read)."""
+        return td3bc.pooled_obs_stats(self.training_dataset, self.train_tasks, n)
 
     @cached_property
     def training_dataset(self) -> MultiTaskDataset:
@@ -208,10 +218,14 @@ class Setup:
 
     def adaptation_data(self, tasks) -> tuple[td3bc.ObsStats, td3bc.TaskArrays, int]:
         """What a new task adapts on: its ``adapt`` split, normalised with statistics of its ``norm``
-        split, and ``m = min_i m_i`` of the adaptation splits."""
+        split (or the training tasks' pooled statistics, ``dataset.normaliser = "pooled"``), and
+        ``m = min_i m_i`` of the adaptation splits."""
         tasks = tuple(tasks)
         adapt = self.part(tasks, "adapt")
-        stats = td3bc.obs_stats(self.part(tasks, "norm"), tasks)
+        if self.cfg.dataset.normaliser == "pooled":
+            stats = self.pooled_stats(len(tasks))
+        else:
+            stats = td3bc.obs_stats(self.part(tasks, "norm"), tasks)
         return stats, self.arrays(tasks, stats, adapt), min(len(adapt.tasks[k]) for k in tasks)
 
     def m(self, tasks) -> int:
