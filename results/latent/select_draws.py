@@ -1,6 +1,7 @@
 """Round 9 of the own-prior fit's selection (return-selection.md), scored over several fit draws.
 
     python results/latent/select_draws.py RUN OUT.json     # RUN: runs/cv100-val3 (validation tasks only)
+    python results/latent/select_draws.py RUN OUT.json --score   # the carve-out's fit settings on RUN alone
 
 As select_rounds.py, from the carve-out config's fit fields (rounds 1-8's choices), one new field at
 each of its candidates, but a candidate's returns are each task's normalised return averaged over
@@ -74,5 +75,20 @@ def main(run: str, out: str, field=ROUND9) -> None:
     print(f"round {name}: chosen {winner['latent'][name]}", flush=True)
 
 
+def score_carve_out(run: str, out: str) -> None:
+    """The carve-out's fit settings on ``run`` alone, scored as a round's candidate (design D5)."""
+    row = {"latent": carve_out_fit(), **scored(run, carve_out_fit())}
+    Path(out).write_text(json.dumps({"run": run, "draws": 1 + DRAWS, "candidates": [row]}, indent=1) + "\n")
+    print(
+        f"{run}: worst {row['worst']:.3f} mean {row['mean']:.3f} certificate {row['certificate_max']:.4f} "
+        f"(worst per draw {' '.join(f'{w:.2f}' for w in row['draw_worst'])}); "
+        + " ".join(f"{t}:{v:.2f}" for t, v in row["returns"].items()),
+        flush=True,
+    )
+
+
 if __name__ == "__main__":
-    main(sys.argv[1], sys.argv[2])
+    if sys.argv[3:] == ["--score"]:  # python select_draws.py RUN OUT.json --score
+        score_carve_out(sys.argv[1], sys.argv[2])
+    else:
+        main(sys.argv[1], sys.argv[2])
