@@ -233,12 +233,14 @@ def test_the_half_cheetah_vel_latent_accounts_pay_every_look():
     assert test == tuple(range(30, 50)) and train == tuple(range(30)) + tuple(range(50, 80))
     rows, _ = choices_cost(SimpleNamespace(cfg=cfg, test_tasks=test))
     paid = {r["name"]: r["cost_nats"] for r in rows}
-    assert paid["looks"] == pytest.approx(math.log(6))
+    assert paid["looks"] == pytest.approx(math.log(7))
     # its own-prior fit chosen again on validation runs that read no task of 30-49 (0-29, 60-79 -> 50-59;
     # 50 tasks of 0-29 and 50-79 -> 8, 14, 28, 53, 54, 56-58, 60, 77)
     fit_choices = ("prior_fit_lr", "prior_fit_obs_noise", "prior_fit_start_copies", "prior_fit_neighbours")
     fit_choices += ("prior_fit_steps", "prior_fit_start_steps", "prior_fit_ensemble", "prior_fit_q_weight")
+    fit_choices += ("normaliser",)  # one normaliser for every task, chosen on the same validation run
     assert cfg.latent.prior_fit_steps == 15000 and all(n in paid for n in fit_choices)
+    assert cfg.dataset.normaliser == "pooled"
     assert all(paid[n] == 0.0 for n in fit_choices)
     assert all(not set(r["tasks"]) & set(range(30, 50)) for r in rows if r["name"] in fit_choices)
     latent = cfg.latent
