@@ -490,3 +490,32 @@ def test_a_hand_edited_config_json_is_refused_by_evaluate_and_certify(tmp_path, 
         assert err.count("\n") == 0 and "differs from the config the checkpoint was trained with" in err
     (run / "config.json").write_text(json.dumps({k: v for k, v in resolved.items() if k != "latent"}))
     train_mod._check_config_file(run, train_mod.config_from_json(resolved))  # a default left out is no edit
+
+
+def test_a_trial_another_experiment_runs_is_waited_for_and_taken_as_it_finished(tmp_path, monkeypatch):
+    """Two experiments into one folder: the one that loses the race for a trial's lock (``RunLocked``
+    from the trial: another live process trains into it) waits for that process, then takes its
+    finished summary instead of failing the trial or running it again."""
+    import threading
+
+    from pbomac.errors import RunLocked
+    from pbomac.running import execution
+
+    run = tmp_path / "trial"
+    run.mkdir()
+    owner = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(3)"])
+    threading.Thread(target=owner.wait, daemon=True).start()  # reaped as it ends (a zombie looks alive)
+    calls = []
+
+    def trial_fn(cfg, out):
+        calls.append(out)
+        (Path(out) / ".lock").write_text(f"{owner.pid} {socket.gethostname()}\n")
+        (Path(out) / "summary.json").write_text(json.dumps({"meta_test": {"return_mean": -1.5}}))
+        raise RunLocked(f"{out}: PID {owner.pid} is training into it")
+
+    monkeypatch.setattr(execution, "_finished_conflict", lambda _run, _config: None)  # its config is ours
+    try:
+        result = execution._execute(trial_fn, {"seed": 0}, str(run))
+    finally:
+        owner.kill()
+    assert result["ok"] and result["meta_test_return"] == -1.5 and calls == [str(run)]

@@ -18,3 +18,7 @@ class DatasetError(PbomacError):
 
 class RunDirError(PbomacError):
     """A run directory that cannot be created, resumed or evaluated."""
+
+
+class RunLocked(RunDirError):
+    """A run directory another live process is training into (its ``.lock``)."""

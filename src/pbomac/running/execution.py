@@ -128,12 +128,41 @@ def _release_lock_of_a_lost_node(run: Path) -> None:
         lock.unlink(missing_ok=True)
 
 
+def _wait_for_its_other_run(run: Path, poll: float = 2.0) -> bool:
+    """Wait while another live process trains into ``run`` (another experiment into the same
+    folder runs this trial); returns whether it waited."""
+    from pbomac.running.rundir import lock_holder
+
+    waited = False
+    while lock_holder(run) is not None:
+        waited = True
+        time.sleep(poll)
+    return waited
+
+
+def _run_or_take(trial_fn: TrialFn, config: dict, out: Path) -> dict | None:
+    """``trial_fn(config, out)``, or, where another process was training into ``out`` (it held the
+    lock before this one checked, or took it first), its summary once it has finished there with
+    this config (else the trial runs: it resumes from that process's checkpoint)."""
+    from pbomac.errors import RunLocked
+
+    while True:
+        if _wait_for_its_other_run(out) and is_finished(out) and _finished_conflict(out, config) is None:
+            return json.loads((out / SUMMARY_FILE).read_text())
+        try:
+            return trial_fn(config, str(out))
+        except RunLocked:
+            continue  # another process took the lock between the wait and the run: wait for it
+
+
 def _execute(trial_fn: TrialFn, config: dict, out: str) -> dict:
-    """Run one trial, never raising: ``{"ok", "seconds", "meta_test_return", "error"}``."""
+    """Run one trial, never raising: ``{"ok", "seconds", "meta_test_return", "error"}``. A trial
+    that another process is running into the same folder is waited for, and once it has finished
+    there with this config, taken as it is (not run again)."""
     t0 = time.time()
     _release_lock_of_a_lost_node(Path(out))
     try:
-        summary = trial_fn(config, out)
+        summary = _run_or_take(trial_fn, config, Path(out))
     except BaseException as exc:  # noqa: BLE001  (a trial's failure is data, the others go on)
         if isinstance(exc, KeyboardInterrupt):
             raise

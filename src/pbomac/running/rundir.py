@@ -19,7 +19,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from pbomac.errors import PbomacError, RunDirError
+from pbomac.errors import PbomacError, RunDirError, RunLocked
 from pbomac.io import read_json_object, write_json, write_text
 from pbomac.running.config import TrainConfig, config_from_json, flat_fields, to_dict
 
@@ -181,6 +181,11 @@ def _live_owner(path: Path) -> str | None:
     return f"PID {pid}"
 
 
+def lock_holder(out: Path) -> str | None:
+    """Who is training into run directory ``out`` now (``"PID 123"``), or ``None``."""
+    return _live_owner(out / LOCK_FILE)
+
+
 @contextmanager
 def run_lock(out: Path):
     """Hold ``out/.lock`` (created with ``O_EXCL``, holding this PID and host) while training into
@@ -193,7 +198,7 @@ def run_lock(out: Path):
         except FileExistsError:
             owner = _live_owner(path)
             if owner:
-                raise RunDirError(
+                raise RunLocked(
                     f"{out}: {owner} is training into it (lock {path}); wait for it, or remove "
                     f"the lock if that process is gone"
                 ) from None
