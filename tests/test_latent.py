@@ -301,17 +301,23 @@ def _actions_numpy(net, obs, z, a_max):
     return x
 
 
+def _with_task_prior(run):
+    """``run`` reloaded with each test task's own prior (30 fit steps, set after training: charged)."""
+    learner, state, _ = load_run(
+        run,
+        overrides={"meta_test": {"adapt_objective": "bound", "task_prior": "norm"}, "latent": {"prior_fit_steps": 30}},
+        how="in a test",
+    )
+    return learner, state
+
+
 def test_task_prior_is_fitted_on_the_normaliser_split_and_certified_against(latent_run):
     """``meta_test.task_prior = "norm"`` (set after training here, so charged): each test task's own
     network and prior ``P_i(z)`` come from its normaliser split alone, whose trajectories no
     certificate counts; the certificate's KL is to ``P_i``, its Gibbs loss and the deployed policy
     use the task's own network."""
     run, _ = latent_run
-    learner, state, _ = load_run(
-        run,
-        overrides={"meta_test": {"adapt_objective": "bound", "task_prior": "norm"}, "latent": {"prior_fit_steps": 30}},
-        how="in a test",
-    )
+    learner, state = _with_task_prior(run)
     setup = learner.setup
     tasks = setup.test_tasks
     k_adapt, k_cert = jax.random.split(stream_key(0, "certify", int(state.step)))
@@ -453,11 +459,7 @@ def test_task_prior_critic_term_raises_the_critics_value_of_the_fitted_actions(l
     from dataclasses import replace
 
     run, _ = latent_run
-    learner, state, _ = load_run(
-        run,
-        overrides={"meta_test": {"adapt_objective": "bound", "task_prior": "norm"}, "latent": {"prior_fit_steps": 30}},
-        how="in a test",
-    )
+    learner, state = _with_task_prior(run)
     setup = learner.setup
     tasks = setup.test_tasks
     stats = learner.adapt(state, tasks, jax.random.PRNGKey(0)).stats
