@@ -307,3 +307,46 @@ def test_four_processes_share_one_cache(cache):
     alone = cache.parent / "alone"
     collect_scripted_point(get_family("point-robot-wind", **SMALL), alone, progress=False, **SCRIPTED_POINT_SETTINGS)
     assert hashlib.sha256((alone / "dataset.npz").read_bytes()).hexdigest() == shared
+
+
+@pytest.mark.slow  # four whole experiments at once: 10.5 min on 2 cores beside other jobs (session 26)
+def test_four_experiments_share_one_cache(cache, tmp_path):
+    """Four `pbomac experiment` processes started together on one PBOMAC_CACHE (uncached default
+    data, empty compile cache), two into one output folder and two into folders of their own:
+    one collection, every process exits 0, every trial finishes once per folder, and each trial's
+    numbers are equal to those of the same spec run alone."""
+    import os
+    import subprocess
+    import sys
+
+    from tests.conftest import TINY_TRIAL
+
+    spec = {
+        "name": "shared",
+        "benchmarks": [{"id": "prw", "config": {**TINY_TRIAL, "env_options": SMALL}, "data": ""}],
+        "algos": ["pbomac", "mt-td3bc"],
+        "seeds": [0, 1],
+    }
+    path = tmp_path / "shared.json"
+    path.write_text(json.dumps(spec))
+    env = {**os.environ, "PBOMAC_CACHE": str(cache)}
+    outs = [tmp_path / "one", tmp_path / "one", tmp_path / "two", tmp_path / "three"]
+    cmd = [sys.executable, "-m", "pbomac.cli", "experiment", str(path), "--local", "--no-progress", "--out"]
+    procs = [
+        subprocess.Popen(cmd + [str(o)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+        for o in outs
+    ]
+    logs = [p.communicate(timeout=1200)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0, 0, 0], "\n\n".join(logs)
+    assert sum(log.count("collecting") for log in logs) <= 1, "\n\n".join(logs)
+
+    def results(root: Path) -> dict:
+        found = sorted((root / "shared" / "trials").rglob("summary.json"))
+        assert len(found) == 4
+        return {str(f.parent.relative_to(root)): json.loads(f.read_text())["meta_test"]["per_task"] for f in found}
+
+    alone = tmp_path / "alone"
+    subprocess.run(cmd + [str(alone)], check=True, env=env, capture_output=True, timeout=1200)
+    expected = results(alone)
+    for root in (tmp_path / "one", tmp_path / "two", tmp_path / "three"):
+        assert results(root) == expected
