@@ -108,12 +108,16 @@ def obs_stats(dataset: MultiTaskDataset, tasks, eps: float = 1e-3) -> ObsStats:
     return ObsStats(jnp.asarray(mean, jnp.float32), jnp.asarray(std, jnp.float32))
 
 
-def pooled_obs_stats(dataset: MultiTaskDataset, pool, n: int, eps: float = 1e-3) -> ObsStats:
-    """Mean and ``std + eps`` of the observations of tasks ``pool`` taken together, as the
-    statistics of each of ``n`` tasks: one normaliser, so that a state reads the same to every task."""
+def pooled_obs_stats(dataset: MultiTaskDataset, pool, eps: float = 1e-3) -> ObsStats:
+    """Mean and ``std + eps`` of the observations of tasks ``pool`` taken together (one row: one
+    normaliser, so that a state reads the same to every task; :func:`repeat_stats` for ``n`` tasks)."""
     obs = np.concatenate([dataset.tasks[k].obs for k in pool])
-    mean, std = obs.mean(0), obs.std(0) + eps
-    return ObsStats(jnp.asarray(np.tile(mean, (n, 1)), jnp.float32), jnp.asarray(np.tile(std, (n, 1)), jnp.float32))
+    return ObsStats(jnp.asarray(obs.mean(0)[None], jnp.float32), jnp.asarray(obs.std(0)[None] + eps, jnp.float32))
+
+
+def repeat_stats(stats: ObsStats, n: int) -> ObsStats:
+    """One row of statistics ``(1, d)`` as the statistics of each of ``n`` tasks."""
+    return ObsStats(jnp.repeat(stats.mean, n, 0), jnp.repeat(stats.std, n, 0))
 
 
 def task_arrays(

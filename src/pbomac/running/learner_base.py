@@ -17,7 +17,6 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple, Protocol, TypeGuard
 
 import jax
-import jax.numpy as jnp
 
 from pbomac.algos import td3bc
 from pbomac.data.dataset import MultiTaskDataset
@@ -183,8 +182,7 @@ class _Learner:
         source, tasks = mt.adapt_data, tuple(tasks)
         if source == "offline":
             return Context(*offline_adaptation_data(setup, tasks), None)
-        prior = setup.prior_stats
-        stats = td3bc.ObsStats(jnp.repeat(prior.mean, len(tasks), 0), jnp.repeat(prior.std, len(tasks), 0))
+        stats = td3bc.repeat_stats(setup.prior_stats, len(tasks))
         episodes = mt.adapt_trajectories or max(1, math.ceil(mt.online_steps / setup.family.horizon))
         seed = seed_from_key(key)
         if source == "online":

@@ -84,18 +84,19 @@ class Setup:
     def max_action(self) -> float:
         return self.spaces[2]
 
-    def stats(self, tasks) -> td3bc.ObsStats:
-        """The observation statistics of meta-training tasks ``tasks``: each task's own, or with
-        ``dataset.normaliser = "pooled"`` the training tasks' together (:meth:`pooled_stats`)."""
+    def stats(self, tasks, dataset: MultiTaskDataset | None = None) -> td3bc.ObsStats:
+        """The observation statistics of ``tasks``: each task's own in ``dataset`` (default what
+        meta-training reads), or with ``dataset.normaliser = "pooled"`` :attr:`pooled_stats` for each."""
+        tasks = tuple(tasks)
         if self.cfg.dataset.normaliser == "pooled":
-            return self.pooled_stats(len(tuple(tasks)))
-        return td3bc.obs_stats(self.training_dataset, tasks)
+            return td3bc.repeat_stats(self.pooled_stats, len(tasks))
+        return td3bc.obs_stats(self.training_dataset if dataset is None else dataset, tasks)
 
-    def pooled_stats(self, n: int) -> td3bc.ObsStats:
-        """The meta-training tasks' observations taken together, as the statistics of each of ``n``
-        tasks (``dataset.normaliser = "pooled"``: training data only, so no split of a meta-test task
-        is read)."""
-        return td3bc.pooled_obs_stats(self.training_dataset, self.train_tasks, n)
+    @cached_property
+    def pooled_stats(self) -> td3bc.ObsStats:
+        """The meta-training tasks' observations taken together (one row; ``dataset.normaliser =
+        "pooled"``: training data only, so no split of a meta-test task is read)."""
+        return td3bc.pooled_obs_stats(self.training_dataset, self.train_tasks)
 
     @cached_property
     def training_dataset(self) -> MultiTaskDataset:
@@ -222,10 +223,7 @@ class Setup:
         ``m = min_i m_i`` of the adaptation splits."""
         tasks = tuple(tasks)
         adapt = self.part(tasks, "adapt")
-        if self.cfg.dataset.normaliser == "pooled":
-            stats = self.pooled_stats(len(tasks))
-        else:
-            stats = td3bc.obs_stats(self.part(tasks, "norm"), tasks)
+        stats = self.stats(tasks, self.part(tasks, "norm"))
         return stats, self.arrays(tasks, stats, adapt), min(len(adapt.tasks[k]) for k in tasks)
 
     def m(self, tasks) -> int:
