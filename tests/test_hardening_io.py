@@ -26,6 +26,7 @@ from pbomac.checkpoint import save_checkpoint
 from pbomac.cli import main
 from pbomac.data import FIELDS, save_dataset
 from pbomac.data.collect import finished_collection, record_arguments
+from pbomac.data.dataset import read_dataset_metadata
 from pbomac.errors import RunDirError
 from pbomac.io import write_json, write_text
 from pbomac.running.config import MetaTestConfig, TrainConfig, to_dict
@@ -483,6 +484,9 @@ def test_bad_collect_flags(tmp_path, main_fails):
         (("--trajectories", "-2"), "--trajectories must be >= 1"),
         (("--envs-per-task", "0"), "--envs-per-task must be >= 1"),
         (("--action-noise", "-1"), "--action-noise must be a finite number >= 0"),
+        (("--hidden", "64,x"), "--hidden must be comma-separated positive integers"),
+        (("--hidden", "0"), "--hidden must be comma-separated positive integers"),
+        (("--hidden", "8", "--expert", "scripted"), "the scripted expert has no network"),
     ):
         main_fails("collect", "--env", "point-robot-wind", "--out", tmp_path / "c", *flags, expect=expect)
 
@@ -540,6 +544,13 @@ def test_collect_refuses_to_redo_or_overwrite(tmp_path):
     assert forced.returncode == 0, forced.stderr
     assert "training SAC experts" in forced.stdout
     assert _collect(out, "--budget", "60", "--seed", "3").returncode == 0
+
+    narrow = _collect(out, "--budget", "60", "--seed", "3", "--hidden", "16,8")
+    line = _one_line_error(narrow.returncode, narrow.stderr, "collected with other arguments")
+    assert "--hidden: [64, 64] in the dataset, [16, 8] now" in line
+    assert _collect(out, "--budget", "60", "--seed", "3", "--hidden", "16,8", "--force").returncode == 0
+    stored = read_dataset_metadata(dataset)["extra"]["collect_arguments"]["sac_config"]
+    assert stored["hidden"] == [16, 8] and stored["init_temperature"] == 0.1  # the family's other defaults kept
 
 
 def test_collect_refuses_a_dataset_of_unknown_arguments(tmp_path, main_fails):

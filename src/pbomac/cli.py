@@ -72,6 +72,7 @@ def cmd_collect(args) -> int:
         raise PbomacError(f"--seed must be in [0, {MAX_SEED}] (31-bit seeds), got {args.seed}")
     if not args.action_noise >= 0 or args.action_noise == float("inf"):
         raise PbomacError(f"--action-noise must be a finite number >= 0, got {args.action_noise}")
+    hidden = _parse_widths("--hidden", args.hidden)
     from pbomac.io import collection_lock
 
     out = output_dir(args.out)
@@ -88,9 +89,23 @@ def cmd_collect(args) -> int:
             expert=args.expert or ("scripted" if args.env.startswith("metaworld-") else "sac"),
             action_noise=args.action_noise,
             force=args.force,
+            hidden=hidden,
             log=print,
         )
     return 0
+
+
+def _parse_widths(flag: str, text: str | None) -> tuple[int, ...] | None:
+    """``"64,64"`` -> ``(64, 64)``; ``None`` stays ``None``; anything but positive integers is an error."""
+    if text is None:
+        return None
+    try:
+        widths = tuple(int(w) for w in text.split(","))
+    except ValueError:
+        widths = ()
+    if not widths or min(widths) < 1:
+        raise PbomacError(f"{flag} must be comma-separated positive integers such as 64,64, got {text!r}")
+    return widths
 
 
 def cmd_train(args) -> int:
@@ -286,6 +301,11 @@ def _add_collect(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--budget", type=int, default=None, help="SAC environment steps per task (default: per env)")
     p.add_argument("--trajectories", type=int, default=50, help="trajectories recorded per task")
+    p.add_argument(
+        "--hidden",
+        default=None,
+        help="hidden-layer widths of the SAC actor and critics, e.g. 64,64 (default: per env)",
+    )
     p.add_argument(
         "--envs-per-task",
         type=int,

@@ -110,6 +110,7 @@ _FLAGS = {
     "trajectories": "--trajectories",
     "envs_per_task": "--envs-per-task",
     "action_noise": "--action-noise",
+    "sac_config.hidden": "--hidden",
 }
 
 

@@ -3,7 +3,10 @@ finished collection kept) and its behaviour returns reported."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
+
+from pbomac.errors import ConfigError
 
 
 def collect_expert_data(
@@ -19,16 +22,20 @@ def collect_expert_data(
     expert: str = "sac",
     action_noise: float = 0.1,
     force: bool = False,
+    hidden: tuple[int, ...] | None = None,
     log=print,
 ):
     """Collect ``env``'s offline data into ``out/dataset.npz`` with per-task SAC experts (``expert``
     ``"sac"``: :func:`pbomac.data.collect.collect`) or MetaWorld's scripted policies (``"scripted"``),
-    keeping a finished collection of the same arguments unless ``force``; ``log`` the phases, the
+    keeping a finished collection of the same arguments unless ``force``; ``hidden`` replaces the
+    SAC networks' widths of the family's default budget; ``log`` the phases, the
     throughput and the behaviour return per task. Returns the dataset."""
-    from pbomac.data.collect import collect, family_fields, finished_collection, record_arguments
+    from pbomac.data.collect import collect, default_budget, family_fields, finished_collection, record_arguments
     from pbomac.envs import get_family
 
     family = get_family(env, **(env_options or {}))
+    if hidden is not None and expert == "scripted":
+        raise ConfigError("--hidden sets the SAC experts' widths; the scripted expert has no network")
     if expert == "scripted":
         from pbomac.data.scripted import collect_scripted
 
@@ -66,6 +73,7 @@ def collect_expert_data(
             envs_per_task=envs_per_task,
             asynchronous=asynchronous,
             force=force,
+            config=None if hidden is None else dataclasses.replace(default_budget(family)["config"], hidden=hidden),
             log=log,
         )
         already = report.get("already_collected", False)
