@@ -545,3 +545,29 @@ def test_empty_data_means_the_default_dataset(tmp_path, monkeypatch, scripted_da
     cached.mkdir(parents=True)
     (cached / "dataset.npz").write_bytes(Path(scripted_data_path).read_bytes())
     assert {t["config"]["data"] for t in ex.expand_spec(s)} == {str(cached)}
+
+
+def test_own_data_is_the_cached_collection_and_never_collected(tmp_path, monkeypatch, scripted_data_path):
+    """``"data": "own"`` (the ``-own`` presets): our collected data in the cache, whatever else is
+    there; missing, a clear error naming the collect command (in a spec, a train config, a Setup)."""
+    from pbomac.presets import config_path
+    from pbomac.running.config import config_from_json, load_config_file
+    from pbomac.running.setup import dataset_path
+
+    monkeypatch.setenv("PBOMAC_CACHE", str(tmp_path / "cache"))
+    official = tmp_path / "official" / "cheetah_dir_new_norm"
+    official.mkdir(parents=True)
+    monkeypatch.setenv("PBOMAC_OFFICIAL_DATA", str(official.parent))  # not taken for "own"
+    s = spec("", benchmarks=[{"id": "cd", "config": {**TINY, "env": "cheetah-dir"}, "data": "own"}])
+    cached = tmp_path / "cache" / "data" / "cheetah-dir"
+    expect = rf"benchmarks\[0\]\.data.*no cheetah-dir data of our own.*pbomac collect --env cheetah-dir --out {cached}"
+    with pytest.raises(ConfigError, match=expect):
+        ex.expand_spec(s)
+    preset = config_from_json(load_config_file(config_path("cheetah-dir-own")))
+    assert preset.data == "own" and preset.env == "cheetah-dir"
+    with pytest.raises(ConfigError, match="pbomac collect --env cheetah-dir"):
+        dataset_path(preset)
+    cached.mkdir(parents=True)
+    (cached / "dataset.npz").write_bytes(Path(scripted_data_path).read_bytes())
+    assert {t["config"]["data"] for t in ex.expand_spec(s)} == {"own"}  # resolved on each worker
+    assert dataset_path(preset) == str(cached)

@@ -17,9 +17,19 @@ def is_minari_ref(path) -> bool:
     return isinstance(path, str) and path.startswith(MINARI_PREFIX)
 
 
+OWN_DATA = "own"
+"""The data reference of our own collected expert data of a run's benchmark (``--data own``, the
+``-own`` presets): ``pbomac collect --env ENV``'s output in the cache, :func:`pbomac.data.cache.own_dataset`."""
+
+
+def is_own_ref(path) -> bool:
+    """Whether ``path`` is :data:`OWN_DATA`, our own collected data of the run's benchmark."""
+    return path == OWN_DATA
+
+
 def resolve_data_ref(path) -> str:
-    """``path`` made absolute for a config or an experiment spec; ``minari:NAME`` as it is."""
-    if is_minari_ref(path):
+    """``path`` made absolute for a config or an experiment spec; ``minari:NAME`` and ``own`` as they are."""
+    if is_minari_ref(path) or is_own_ref(path):
         return path
     try:
         return str(Path(path).resolve())
@@ -104,6 +114,8 @@ __all__ = [
     "load_every_task",
     "is_minari_ref",
     "resolve_data_ref",
+    "is_own_ref",
+    "OWN_DATA",
     "MINARI_PREFIX",
     "DATASET_FILE",
     "DatasetError",

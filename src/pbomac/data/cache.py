@@ -42,6 +42,21 @@ def cached_data_dir(env: str) -> Path:
     return cache_dir() / "data" / env
 
 
+def own_dataset(env: str) -> str:
+    """The folder of our own collected expert data of ``env`` (``--data own``): the cache's
+    ``data/<env>``, which ``pbomac collect --env ENV --out`` that folder writes. Never collected
+    implicitly (the MuJoCo experts take about an hour): a missing one is a :class:`ConfigError`
+    naming the command."""
+    cached = cached_data_dir(env)
+    if not (cached / "dataset.npz").exists():
+        raise ConfigError(
+            f"--data own: no {env} data of our own in {cached}: collect it first with "
+            f"`pbomac collect --env {env} --out {cached}` (per-task SAC experts, the budget of "
+            f"pbomac.data.collect.DEFAULT_BUDGETS), or name the data explicitly"
+        )
+    return str(cached)
+
+
 def default_dataset(env: str, progress: bool = True, log=print) -> str:
     """The dataset ``env`` trains on when none is given: the cached expert data, else the authors'
     folder under ``$PBOMAC_OFFICIAL_DATA``, else (Point-Robot-Wind only) freshly collected data."""

@@ -170,7 +170,7 @@ class TrainConfig:
     algo: str = "pbomac"  # algorithm id (``pbomac algos`` lists them)
     env: str = "point-robot-wind"  # benchmark id (``pbomac envs`` lists them)
     env_options: dict = field(default_factory=dict)  # task-family options, e.g. {"action_scale": 0.1}
-    data: str = ""  # dataset: our .npz / folder, or the authors' goal_idx<k> folder
+    data: str = ""  # dataset: our .npz / folder, the authors' goal_idx<k> folder, minari:NAME or own (collected)
     steps: int = 4000  # meta-steps (critic updates)
     seed: int = 0  # seed of initialisation, minibatches and evaluation
     steps_per_call: int = 250  # meta-steps compiled into one call (the last call runs the remainder)

@@ -49,9 +49,18 @@ def _resolve_data(bench: Benchmark, cfg: dict, where: str, data_fn, check_paths:
             data = default_data(env, options) if data_fn is default_data else data_fn(env)
         except ConfigError as exc:
             _fail(f"{where}.data", str(exc))
-    from pbomac.data import is_minari_ref
+    from pbomac.data import is_minari_ref, is_own_ref
 
     if is_minari_ref(data):  # a local Minari dataset: resolved on each worker (MINARI_DATASETS_PATH)
+        return data
+    if is_own_ref(data):  # our own collected data: the cache's, on each worker
+        if check_paths:
+            from pbomac.data.cache import own_dataset
+
+            try:
+                own_dataset(cfg.get("env", "point-robot-wind"))
+            except ConfigError as exc:
+                _fail(f"{where}.data", str(exc))
         return data
     try:
         path = Path(data).resolve()

@@ -16,8 +16,8 @@ import numpy as np
 from pbomac.algos import pbomac as pb
 from pbomac.algos import td3bc
 from pbomac.algos.registry import get_algo
-from pbomac.data import load_any
-from pbomac.data.cache import default_dataset_for
+from pbomac.data import is_own_ref, load_any
+from pbomac.data.cache import default_dataset_for, own_dataset
 from pbomac.data.dataset import MultiTaskDataset, TaskData
 from pbomac.data.splits import TaskSplit, split_task
 from pbomac.dgod import WindowCover, WindowGraph, window_graph, window_members
@@ -36,6 +36,13 @@ class TrainingData(NamedTuple):
     arrays: td3bc.TaskArrays
 
 
+def dataset_path(cfg: TrainConfig) -> str:
+    """Where ``cfg``'s data are: ``cfg.data``, our own collected data for ``own``, or the benchmark's default."""
+    if is_own_ref(cfg.data):
+        return own_dataset(cfg.env)
+    return cfg.data or default_dataset_for(cfg.env, cfg.env_options, progress=False)
+
+
 @dataclass
 class Setup:
     """A benchmark, its data and the device arrays training and meta-testing need."""
@@ -50,7 +57,7 @@ class Setup:
         if dataset is None:
             obs_dim, act_dim, _ = family.spaces()
             needed = run_tasks(cfg, family)
-            path = cfg.data or default_dataset_for(cfg.env, cfg.env_options, progress=False)
+            path = dataset_path(cfg)
             dataset = load_any(path, family, obs_dim, act_dim, partial=True)
             if cfg.test_data:
                 test = load_any(cfg.test_data, family, obs_dim, act_dim, partial=True)
