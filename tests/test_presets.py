@@ -95,7 +95,8 @@ def test_every_packaged_spec_expands_by_name_from_any_folder(tmp_path, monkeypat
         assert all(b["config"] in train_presets() for b in raw["benchmarks"]), name
         trials = ex.expand_spec(name, data_fn=fake_data, check_paths=False)  # those that need no choice
         trials += ex.expand_selection(name, data_fn=fake_data, check_paths=False)
-        assert trials and all(t["config"]["data"] == fake_data(t["config"]["env"]) for t in trials), name
+        # data "" is the hook's; "own" (our collected data) is resolved on each worker
+        assert trials and all(t["config"]["data"] in (fake_data(t["config"]["env"]), "own") for t in trials), name
     trials = ex.expand_spec("figure3-point-robot-wind", data_fn=fake_data, check_paths=False)
     assert len(trials) == 18 and trials[0]["config"]["steps"] == 4000
 

@@ -42,18 +42,28 @@ def cached_data_dir(env: str) -> Path:
     return cache_dir() / "data" / env
 
 
-def own_dataset(env: str) -> str:
+def own_dataset(env: str, progress: bool = True, log=print) -> str:
     """The folder of our own collected expert data of ``env`` (``--data own``): the cache's
-    ``data/<env>``, which ``pbomac collect --env ENV --out`` that folder writes. Never collected
-    implicitly (the MuJoCo experts take about an hour): a missing one is a :class:`ConfigError`
-    naming the command."""
+    ``data/<env>``, which ``pbomac collect --env ENV --out`` that folder writes. Point-Robot-Wind's
+    is collected on first use (about 2 minutes); the MuJoCo experts take about an hour, so a
+    missing one is a :class:`ConfigError` naming the command."""
     cached = cached_data_dir(env)
-    if not (cached / "dataset.npz").exists():
+    if (cached / "dataset.npz").exists():
+        return str(cached)
+    if env not in AUTO_COLLECT:
         raise ConfigError(
             f"--data own: no {env} data of our own in {cached}: collect it first with "
             f"`pbomac collect --env {env} --out {cached}` (per-task SAC experts, the budget of "
             f"pbomac.data.collect.DEFAULT_BUDGETS), or name the data explicitly"
         )
+    from pbomac.data.collect import collect
+    from pbomac.envs import get_family
+
+    with collection_lock(cached, log):  # runs sharing the cache collect it once: the others wait, then read it
+        if not (cached / "dataset.npz").exists():
+            log(f"collecting the default {env} expert data (per-task SAC) into {cached}")
+            family = get_family(env)
+            collect(family, cached, seed=0, n_trajectories=50, progress=progress, tasks=family.all_tasks)
     return str(cached)
 
 
@@ -71,15 +81,7 @@ def default_dataset(env: str, progress: bool = True, log=print) -> str:
             f"no default dataset for {env}: run `pbomac collect --env {env} --out {cached}`, "
             f"set PBOMAC_OFFICIAL_DATA to the authors' data folder, or name the data explicitly"
         )
-    from pbomac.data.collect import collect
-    from pbomac.envs import get_family
-
-    with collection_lock(cached, log):  # runs sharing the cache collect it once: the others wait, then read it
-        if not (cached / "dataset.npz").exists():
-            log(f"collecting the default {env} expert data (per-task SAC) into {cached}")
-            family = get_family(env)
-            collect(family, cached, seed=0, n_trajectories=50, progress=progress, tasks=family.all_tasks)
-    return str(cached)
+    return own_dataset(env, progress, log)
 
 
 # the scripted expert's settings for the cached Point-Robot-Wind data of non-default families:

@@ -39,7 +39,7 @@ class TrainingData(NamedTuple):
 def dataset_path(cfg: TrainConfig) -> str:
     """Where ``cfg``'s data are: ``cfg.data``, our own collected data for ``own``, or the benchmark's default."""
     if is_own_ref(cfg.data):
-        return own_dataset(cfg.env)
+        return own_dataset(cfg.env, progress=False)
     return cfg.data or default_dataset_for(cfg.env, cfg.env_options, progress=False)
 
 
