@@ -85,7 +85,10 @@ def test_expansion_of_algorithms_and_example_specs(tmp_path):
     for path in sorted(folder.glob("*.json")):
         trials = ex.expand_spec(path, data_fn=lambda env: f"/data/{env}", check_paths=False)
         counts[path.stem] = len(trials)
-        assert all(t["config"]["data"] == f"/data/{t['config']['env']}" for t in trials)
+        own = {b["id"] for b in json.loads(path.read_text())["benchmarks"] if b.get("data") == "own"}
+        assert all(
+            t["config"]["data"] == ("own" if t["benchmark"] in own else f"/data/{t['config']['env']}") for t in trials
+        )
     # figure3-cpu: 60 trials, of which the 24 of the selected pairs (pbomac on 5 benchmarks, pretrain-finetune
     # on 3; Fwd-Back's take Half-Cheetah-Vel's choice) wait for their validation trials
     assert counts == {
@@ -99,6 +102,7 @@ def test_expansion_of_algorithms_and_example_specs(tmp_path):
         "pbomac-adaptation": 0,  # ... and for PBOMAC's adaptation lambda and start
         "fwd-back-capacity": 0,  # ... and for the network size chosen on Half-Cheetah-Vel
         "few-shot": 300,  # focal and mt-td3bc: 5 benchmarks x 10 contexts x 3 seeds; the others wait for K = 1's choice
+        "default-path": 6,  # pbomac-latent and pretrain-finetune x 3 seeds; pbomac waits for its lambda_ratio
     }
     validation = ex.expand_selection(folder / "figure3-cpu.json", data_fn=lambda env: f"/data/{env}", check_paths=False)
     assert len(validation) == 3 + 6 + 2 + 3 and all(t["config"]["validation_tasks"] == 3 for t in validation)
