@@ -58,7 +58,7 @@ def _resolve_data(bench: Benchmark, cfg: dict, where: str, data_fn, check_paths:
             from pbomac.data.cache import own_dataset
 
             try:
-                own_dataset(cfg.get("env", "point-robot-wind"))
+                own_dataset(cfg.get("env", "point-robot-wind"), progress=False)
             except ConfigError as exc:
                 _fail(f"{where}.data", str(exc))
         return data
