@@ -232,8 +232,9 @@ def cmd_experiment(args) -> int:
 def cmd_demo(args) -> int:
     from pbomac.data.cache import cached_data_dir
     from pbomac.io import output_dir
+    from pbomac.presets import config_path
     from pbomac.running.collection import collect_expert_data
-    from pbomac.running.config import TrainConfig
+    from pbomac.running.config import config_from_json, load_config_file, with_overrides
     from pbomac.running.report import format_summary
     from pbomac.running.train import train
 
@@ -253,7 +254,8 @@ def cmd_demo(args) -> int:
             log=print,
         )
     print(f"step 2/2: meta-training PBOMAC for {args.steps} meta-steps into {args.out}")
-    cfg = TrainConfig(env="point-robot-wind", data=str(data_dir), steps=args.steps, seed=args.seed)
+    preset = config_from_json(load_config_file(config_path("point-robot-wind")))  # its validated settings
+    cfg = with_overrides(preset, {"data": str(data_dir), "steps": args.steps, "seed": args.seed})
     summary = train(cfg, args.out, progress=not args.no_progress)
     print(format_summary(summary))
     print(f"run directory: {args.out} (summary.json, metrics.csv, curve.png, checkpoint.npz)")
@@ -517,7 +519,9 @@ def _add_experiment(sub) -> None:
 
 
 def _add_demo(sub) -> None:
-    p = sub.add_parser("demo", help="collect expert data (cached), meta-train, meta-test, print a table")
+    p = sub.add_parser(
+        "demo", help="collect expert data (cached), meta-train the point-robot-wind preset, meta-test, print a table"
+    )
     p.add_argument("--out", default="runs/demo")
     p.add_argument("--steps", type=int, default=DEMO_STEPS)
     p.add_argument("--seed", type=int, default=0)
