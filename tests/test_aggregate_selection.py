@@ -210,3 +210,29 @@ def test_aggregate_experiment_writes_selection_csv_only_with_a_selection(tmp_pat
     md = (new / "results.md").read_text()
     assert md.index("| benchmark") < md.index("## How settings were chosen") < md.index("### prw, pbomac")
     assert "**chosen**" in md and "prw / mt-td3bc: as configured" in md and "prw / pbomac:" not in md
+
+
+def test_the_worst_task_is_each_seeds_lowest_per_task_return_then_averaged(tmp_path):
+    write_summary(tmp_path / "s0", 0, test=-4.0, behaviour=-2.0, random=-10.0)
+    write_summary(tmp_path / "s1", 1, test=-5.0, behaviour=-2.0, random=-10.0)
+    for run, per_task in (("s0", {"10": -2.0, "11": -6.0}), ("s1", {"10": -4.0, "11": -3.0})):
+        path = tmp_path / run / "summary.json"
+        summary = json.loads(path.read_text())
+        summary["meta_test"]["per_task"] = per_task
+        path.write_text(json.dumps(summary))
+    stats = agg.group_stats([tmp_path / "s0", tmp_path / "s1"])
+    assert stats["worst"]["mean"] == pytest.approx(-5.0)  # -6 (task 11) and -4 (task 10), not a task's mean
+    assert stats["worst_normalised"]["mean"] == pytest.approx((4 / 8 + 6 / 8) / 2)
+    row = agg.table_rows(
+        [{"benchmark": "prw", "algo": "pbomac", "vary": {}, "n_seeds": 2, "missing": [], "stats": stats}], []
+    )[0]
+    md = agg.results_markdown([row], [])
+    assert "worst task: return (normalised)" in md and f"| -5.00 ± {T975_1 * 1.0:.2f} (0.62 ± " in md
+    # a summary without per-task returns (or with one that is not a number) has no worst task
+    write_summary(tmp_path / "s2", 2, test=-4.0, behaviour=-2.0, random=-10.0)
+    assert agg._final(Summary.read(tmp_path / "s2" / "summary.json"))["worst"] is None
+    path = tmp_path / "s0" / "summary.json"
+    summary = json.loads(path.read_text())
+    summary["meta_test"]["per_task"] = {"10": -2.0, "11": "lost"}
+    path.write_text(json.dumps(summary))
+    assert Summary.read(path).meta_test.worst_task is None

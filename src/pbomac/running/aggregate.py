@@ -109,6 +109,8 @@ def _final(summary: Summary) -> dict:
         "behaviour": behaviour,
         "random": random,
         "normalised": normalised_score(test, behaviour, random),
+        "worst": summary.meta_test.worst_task,
+        "worst_normalised": normalised_score(summary.meta_test.worst_task, behaviour, random),
         "steps": summary.steps,
         "n_train_tasks": len(summary.meta_train.tasks or ()) or None,
     }
@@ -123,7 +125,7 @@ def group_stats(run_dirs: list[str | Path]) -> dict:
         "curve": curve_stats([read_curve(d) for d in run_dirs]),
         "train_curve": curve_stats([read_curve(d, "meta_train_return") for d in run_dirs]),
     }
-    for key in ("meta_test", "meta_train", "gap", "behaviour", "random", "normalised"):
+    for key in ("meta_test", "meta_train", "gap", "behaviour", "random", "normalised", "worst", "worst_normalised"):
         out[key] = mean_ci([f[key] for f in finals])
     steps = [f["steps"] for f in finals if f["steps"] is not None]
     out["final_step"] = min(steps) if steps else None
@@ -225,6 +227,10 @@ CSV_COLUMNS = (
     "meta_test_ci95",
     "normalised_mean",
     "normalised_ci95",
+    "worst_mean",
+    "worst_ci95",
+    "worst_normalised_mean",
+    "worst_normalised_ci95",
     "meta_train_mean",
     "meta_train_ci95",
     "gap_mean",
@@ -245,7 +251,7 @@ def table_rows(groups: list[dict], vary_keys: list[str]) -> list[dict]:
         if TASKS_KEY in vary_keys:
             row["train_tasks"] = _train_tasks(g)
         row.update(n_seeds=g["n_seeds"], n_missing=len(g["missing"]), final_step=s.get("final_step"))
-        for key in ("meta_test", "normalised", "meta_train", "gap"):
+        for key in ("meta_test", "normalised", "worst", "worst_normalised", "meta_train", "gap"):
             block = s.get(key) or {}
             row[f"{key}_mean"], row[f"{key}_ci95"] = block.get("mean"), block.get("ci95")
         for key in ("behaviour", "random"):
@@ -279,6 +285,7 @@ def results_markdown(rows: list[dict], vary_keys: list[str], title: str = "") ->
         "seeds",
         "meta-test return",
         "normalised (random 0, data 1)",
+        "worst task: return (normalised)",
         "meta-train return",
         "gap (train - test)",
         "behaviour",
@@ -289,7 +296,9 @@ def results_markdown(rows: list[dict], vary_keys: list[str], title: str = "") ->
         "Final returns (each run's summary.json): mean ± half-width of the 95% Student-t "
         "interval across seeds; with 1 seed there is no interval. Gap = meta-train - meta-test "
         "return, per seed. Normalised = (meta-test - random) / (behaviour - random) from each seed's "
-        "own summary.json (random policy 0, behaviour data 1), then mean ± 95% interval across seeds.\n",
+        "own summary.json (random policy 0, behaviour data 1), then mean ± 95% interval across seeds. "
+        "Worst task: each seed's lowest per-task meta-test return (normalised as above), then mean ± "
+        "95% interval across seeds.\n",
         "| " + " | ".join(head) + " |",
         "|" + "---|" * len(head),
     ]
@@ -303,6 +312,8 @@ def results_markdown(rows: list[dict], vary_keys: list[str], title: str = "") ->
             seeds,
             _fmt(r["meta_test_mean"], r["meta_test_ci95"], n),
             _fmt(r["normalised_mean"], r["normalised_ci95"], n),
+            f"{_fmt(r['worst_mean'], r['worst_ci95'], n)} "
+            f"({_fmt(r['worst_normalised_mean'], r['worst_normalised_ci95'], n)})",
             _fmt(r["meta_train_mean"], r["meta_train_ci95"], n),
             _fmt(r["gap_mean"], r["gap_ci95"], n),
             _fmt(r["behaviour_mean"]),

@@ -175,6 +175,14 @@ class Returns:
 
     return_mean: Number | None = None
     tasks: tuple | None = None
+    per_task: dict | None = None  # task -> mean return (read of meta_test only)
+
+    @property
+    def worst_task(self) -> float | None:
+        """The lowest per-task mean return (``None`` without per-task numbers)."""
+        values = list((self.per_task or {}).values())
+        numbers = [float(v) for v in values if isinstance(v, (int, float)) and not isinstance(v, bool)]
+        return min(numbers) if numbers and len(numbers) == len(values) else None
 
 
 RETURN_BLOCKS = ("meta_test", "meta_train", "behaviour", "random")  # the returns blocks Summary reads
@@ -218,7 +226,8 @@ class Summary:
         picked = {k: v for k, v in data.items() if k in read and not (k in RETURN_BLOCKS and v is None)}
         for k in RETURN_BLOCKS:
             if isinstance(picked.get(k), dict):
-                picked[k] = {f: v for f, v in picked[k].items() if f in ("return_mean", "tasks")}
+                wanted = ("return_mean", "tasks", "per_task") if k == "meta_test" else ("return_mean", "tasks")
+                picked[k] = {f: v for f, v in picked[k].items() if f in wanted}
         summary = load_record(cls, picked, where, error, "run summary")
         try:
             bounds = _per_task_bounds(data.get("bound"), "bound")
