@@ -1,6 +1,7 @@
 """pbomac-latent: the task-latent posterior, its certificate recomputed from the definition, and
 its Gibbs policy (one latent draw per episode)."""
 
+import dataclasses
 import json
 
 import jax
@@ -235,8 +236,12 @@ def test_every_benchmark_preset_has_a_latent_preset():
     from pbomac.presets import config_path, train_presets
     from pbomac.running.config import config_from_json, load_config_file
 
-    bases = [p for p in train_presets() if not p.endswith(("-paper", "-latent"))]
+    bases = [p for p in train_presets() if not p.endswith(("-paper", "-latent", "-own"))]
     assert len(bases) >= 9
+    for own in (p for p in train_presets() if p.endswith("-own")):  # a benchmark preset on our own data
+        with_own = config_from_json(load_config_file(config_path(own)))
+        base = config_from_json(load_config_file(config_path(own.removesuffix("-own"))))
+        assert with_own.data == "own" and dataclasses.replace(with_own, data=base.data) == base, own
     for base in bases:
         assert f"{base}-latent" in train_presets(), base
         latent = config_from_json(load_config_file(config_path(f"{base}-latent")))
