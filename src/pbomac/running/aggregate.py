@@ -99,7 +99,7 @@ def curve_stats(curves: list[list[tuple[int, float]]]) -> dict:
 def _final(summary: Summary) -> dict:
     test, train = summary.meta_test.return_mean, summary.meta_train.return_mean
     behaviour, random = summary.behaviour.return_mean, summary.random.return_mean
-    gap = summary.generalisation_gap
+    gap, worst = summary.generalisation_gap, summary.meta_test.worst_task
     if gap is None and test is not None and train is not None:
         gap = train - test
     return {
@@ -109,8 +109,8 @@ def _final(summary: Summary) -> dict:
         "behaviour": behaviour,
         "random": random,
         "normalised": normalised_score(test, behaviour, random),
-        "worst": summary.meta_test.worst_task,
-        "worst_normalised": normalised_score(summary.meta_test.worst_task, behaviour, random),
+        "worst": worst,
+        "worst_normalised": normalised_score(worst, behaviour, random),
         "steps": summary.steps,
         "n_train_tasks": len(summary.meta_train.tasks or ()) or None,
     }

@@ -34,9 +34,9 @@ def collect_expert_data(
     from pbomac.envs import get_family
 
     family = get_family(env, **(env_options or {}))
-    if hidden is not None and expert == "scripted":
-        raise ConfigError("--hidden sets the SAC experts' widths; the scripted expert has no network")
     if expert == "scripted":
+        if hidden is not None:
+            raise ConfigError("--hidden sets the SAC experts' widths; the scripted expert has no network")
         from pbomac.data.scripted import collect_scripted
 
         arguments = {

@@ -42,9 +42,9 @@ VARY_LABELS = {  # short names of vary keys in trial ids
 
 
 def _resolve_data(bench: Benchmark, cfg: dict, where: str, data_fn, check_paths: bool) -> str:
-    data = bench.data or cfg.get("data", "")
+    data, env = bench.data or cfg.get("data", ""), cfg.get("env", "point-robot-wind")
     if not data:
-        env, options = cfg.get("env", "point-robot-wind"), cfg.get("env_options") or {}
+        options = cfg.get("env_options") or {}
         try:  # the default hook reads the family's options; a caller's data_fn(env) replaces it whole
             data = default_data(env, options) if data_fn is default_data else data_fn(env)
         except ConfigError as exc:
@@ -58,7 +58,7 @@ def _resolve_data(bench: Benchmark, cfg: dict, where: str, data_fn, check_paths:
             from pbomac.data.cache import own_dataset
 
             try:
-                own_dataset(cfg.get("env", "point-robot-wind"), progress=False)
+                own_dataset(env, progress=False)
             except ConfigError as exc:
                 _fail(f"{where}.data", str(exc))
         return data
